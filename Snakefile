@@ -1,0 +1,23 @@
+# URAvatar: universal relightable Gaussian codec avatars, as a staged, cached pipeline.
+# The table of contents: config, helpers, one include per stage group, and the final target.
+
+from snakemake.utils import min_version
+
+min_version("9.0")
+
+
+configfile: "config/config.yaml"
+
+
+report: "workflow/report/workflow.rst"
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/synthetic.smk"
+
+
+rule all:
+    input:
+        get_final_output(),
+    localrule: True
+    default_target: True

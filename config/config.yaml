@@ -1,0 +1,87 @@
+# uravatar workflow configuration. Validated against workflow/schemas/config.schema.yaml;
+# see config/README.md for every key.
+
+# Scale preset: tiny (2 CPU cores, minutes), small, paper (published sizes, GPUs).
+scale: tiny
+
+# Subject sheets (paths relative to the working directory).
+subjects: config/subjects.tsv
+studio: config/studio.tsv
+
+# CPU threads per job. Outputs are reproducible for a fixed thread count.
+threads: 2
+
+# Every size in the pipeline derives from the chosen preset.
+presets:
+  tiny:
+    phone_width: 180
+    phone_height: 320
+    phone_fps: 30
+    neutral_frames: 60
+    expression_frames: 30
+    orbit_yaw_deg: 65
+    studio_subjects: 8
+    studio_views: 6
+    studio_frames: 9
+    studio_width: 128
+    studio_height: 128
+    studio_lights: 32
+    heldout_views: 3
+    heldout_frames: 2
+    template_columns: 96
+    template_rows: 72
+    eye_segments: 16
+    texture_size: 512
+    eye_texture_size: 128
+    environment_width: 128
+    environment_lights: 16
+    shadow_map_size: 256
+    supersample: 2
+  small:
+    phone_width: 360
+    phone_height: 640
+    phone_fps: 30
+    neutral_frames: 150
+    expression_frames: 90
+    orbit_yaw_deg: 65
+    studio_subjects: 32
+    studio_views: 16
+    studio_frames: 30
+    studio_width: 256
+    studio_height: 256
+    studio_lights: 128
+    heldout_views: 5
+    heldout_frames: 4
+    template_columns: 192
+    template_rows: 144
+    eye_segments: 24
+    texture_size: 1024
+    eye_texture_size: 256
+    environment_width: 256
+    environment_lights: 64
+    shadow_map_size: 512
+    supersample: 2
+  paper:
+    phone_width: 1080
+    phone_height: 1920
+    phone_fps: 30
+    neutral_frames: 600
+    expression_frames: 600
+    orbit_yaw_deg: 65
+    studio_subjects: 342
+    studio_views: 110
+    studio_frames: 300
+    studio_width: 1024
+    studio_height: 1024
+    studio_lights: 460
+    heldout_views: 8
+    heldout_frames: 16
+    template_columns: 512
+    template_rows: 384
+    eye_segments: 48
+    texture_size: 2048
+    eye_texture_size: 512
+    environment_width: 1024
+    environment_lights: 256
+    shadow_map_size: 1024
+    supersample: 2

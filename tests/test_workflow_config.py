@@ -1,0 +1,85 @@
+"""The workflow's plan, lint, and rejection of bad configs and sheets before any job runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from conftest import make_workdir, run_snakemake
+from uravatar.workflow_validation import ConfigurationError, read_sheet, validate_config
+
+SCHEMAS = Path(__file__).resolve().parents[1] / "workflow" / "schemas"
+
+
+def test_dry_run_plans_demo_subject_and_studio_corpus(tmp_path):
+    work = make_workdir(tmp_path)
+    result = run_snakemake(work, "-n", "--cores", "2")
+    assert result.returncode == 0, result.stderr + result.stdout
+    plan = result.stdout
+    assert "results/synthetic/phone/demo/manifest.json" in plan
+    for i in range(8):
+        assert f"results/synthetic/studio/studio_{i:03d}/manifest.json" in plan
+    assert "synth_environment" in plan and "synth_phone" in plan and "synth_studio" in plan
+    assert not (work / "results").exists(), "a dry run must not create results"
+
+
+def test_lint_is_clean(tmp_path):
+    result = run_snakemake(make_workdir(tmp_path), "--lint")
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_broken_config_is_rejected_with_field_and_allowed_values(tmp_path):
+    work = make_workdir(tmp_path, {"scale": "huge"})
+    result = run_snakemake(work, "-n", "--cores", "1")
+    assert result.returncode != 0
+    message = result.stderr + result.stdout
+    assert "field 'scale'" in message and "'huge'" in message
+    assert "'tiny', 'small', 'paper'" in message
+    assert not (work / "results").exists() and not (work / "logs").exists()
+
+
+def test_subject_id_that_is_a_path_is_rejected(tmp_path):
+    sheet = "subject_id\tsource\tseed\tenvironment\n../x\tsynthetic\t1\tsky_sun\n"
+    work = make_workdir(tmp_path, subjects=sheet)
+    result = run_snakemake(work, "-n", "--cores", "1")
+    assert result.returncode != 0
+    message = result.stderr + result.stdout
+    assert "subjects.tsv line 2" in message and "'../x'" in message
+    assert "column 'subject_id'" in message and "letters, digits" in message
+    assert not (work / "results").exists()
+
+
+def test_config_defaults_are_filled():
+    cfg = {"presets": {"tiny": {}, "small": {}, "paper": {}}}
+    with pytest.raises(ConfigurationError, match=r"field 'presets.paper.phone_width' is required"):
+        validate_config(cfg, SCHEMAS / "config.schema.yaml")
+    assert cfg["scale"] == "tiny" and cfg["threads"] == 2
+
+
+def test_unknown_config_key_and_wrong_type_are_named(repo):
+    import yaml
+
+    cfg = yaml.safe_load((repo / "config" / "config.yaml").read_text())
+    cfg["scael"] = "tiny"
+    with pytest.raises(ConfigurationError, match=r"unknown key\(s\): 'scael'"):
+        validate_config(cfg, SCHEMAS / "config.schema.yaml")
+    cfg = yaml.safe_load((repo / "config" / "config.yaml").read_text())
+    cfg["presets"]["tiny"]["studio_lights"] = 3
+    with pytest.raises(ConfigurationError, match=r"presets.tiny.studio_lights.*groups of 5"):
+        validate_config(cfg, SCHEMAS / "config.schema.yaml")
+
+
+def test_sheet_rules(tmp_path):
+    sheet = tmp_path / "s.tsv"
+    sheet.write_text("subject_id\tsource\tsplit\na\tsynthetic\ttrain\na\tsynthetic\theldout\n")
+    with pytest.raises(ConfigurationError, match="appears more than once"):
+        read_sheet(sheet, SCHEMAS / "studio.schema.yaml")
+    sheet.write_text("subject_id\tsource\tsplit\na\tsynthetic\tvalidation\n")
+    with pytest.raises(ConfigurationError, match=r"column 'split'.*allowed values: 'train', 'heldout'"):
+        read_sheet(sheet, SCHEMAS / "studio.schema.yaml")
+    sheet.write_text("subject_id\tsource\tsplit\nok_1\tsynthetic\ttrain\n")
+    table = read_sheet(sheet, SCHEMAS / "studio.schema.yaml")
+    assert table.loc["ok_1", "seed"] == "0"
+    with pytest.raises(ConfigurationError, match="does not exist"):
+        read_sheet(tmp_path / "missing.tsv", SCHEMAS / "studio.schema.yaml")

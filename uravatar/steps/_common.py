@@ -1,0 +1,36 @@
+"""Shared command-line plumbing of step modules: logging, threads, determinism, presets."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+import torch
+
+from uravatar.config import ScalePreset
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+def base_parser(description: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads for torch (fixed so outputs are reproducible)")
+    return parser
+
+
+def add_preset_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset-json", required=True, help="the resolved scale preset as JSON (see uravatar.config.ScalePreset)")
+
+
+def start(args: argparse.Namespace, name: str) -> logging.Logger:
+    """Logging to stderr (Snakemake redirects it to the rule's log), fixed thread count and
+    deterministic kernels, so a seed gives byte-identical outputs."""
+    logging.basicConfig(level=logging.INFO, format=LOG_FORMAT, stream=sys.stderr)
+    torch.set_num_threads(max(1, args.threads))
+    torch.use_deterministic_algorithms(True)
+    return logging.getLogger(name)
+
+
+def preset_from(args: argparse.Namespace) -> ScalePreset:
+    return ScalePreset.from_json(args.preset_json)

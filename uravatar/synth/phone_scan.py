@@ -1,0 +1,207 @@
+"""Synthetic phone scans: a hand-held orbit around a still head, then an expression segment.
+
+What a phone records goes to the capture bundle (an mp4, provided noisy landmarks and masks,
+capture.json without any camera calibration); what the world knows goes to ground truth
+(cameras, meshes, poses, exact landmarks and masks, lights, exposure). Held-out relighting
+captures of the same subject under other environments are written for evaluation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from uravatar.config import ScalePreset
+from uravatar.geometry.camera import PinholeCamera, intrinsics_from_fov
+from uravatar.synth.background import Room, build_room
+from uravatar.synth.environments import DirectionalLights, median_cut_lights, sample_latlong
+from uravatar.synth.head import EXPRESSIONS, Pose
+from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings
+from uravatar.synth.subject import Subject, auto_exposure, project_landmarks
+
+HEAD_CENTRE = np.array([0.0, 0.0, 0.01])
+
+
+@dataclass(frozen=True)
+class PhoneScanSettings:
+    """Phone scan geometry and sensor.
+
+    Fields:
+        fov_y_deg: vertical field of view of the portrait frame (a phone's main camera held
+            upright, about 62°).
+        distance: camera-to-head distance in metres at arm's length.
+        orbit_pitch_deg: amplitude of the pitch wobble during the orbit.
+        shake_deg: hand-shake amplitude (look-at jitter and roll).
+        exposure_target: metered median luminance of the subject (linear).
+        read_noise, shot_noise: sensor noise in linear units (σ = read + shot·sqrt(x)).
+        landmark_noise_px: σ of the provided landmarks at 180 px frame width (scales with
+            width), as a detector would have.
+        room_texture_size: wall texture resolution.
+    """
+
+    fov_y_deg: float = 62.0
+    distance: float = 0.42
+    orbit_pitch_deg: float = 8.0
+    shake_deg: float = 0.6
+    exposure_target: float = 0.2
+    read_noise: float = 0.002
+    shot_noise: float = 0.006
+    landmark_noise_px: float = 0.8
+    room_texture_size: int = 512
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, knots: int) -> np.ndarray:
+    grid = np.linspace(0.0, 1.0, knots)
+    values = rng.standard_normal(knots)
+    return np.interp(np.linspace(0.0, 1.0, n), grid, values)
+
+
+def orbit_cameras(preset: ScalePreset, settings: PhoneScanSettings, rng: np.random.Generator) -> list[PinholeCamera]:
+    """Cameras of the neutral orbit then the expression segment, looking at the head."""
+    n_orbit, n_expr = preset.neutral_frames, preset.expression_frames
+    t = np.linspace(0.0, 1.0, n_orbit)
+    yaw = np.radians(preset.orbit_yaw_deg) * np.sin(2.0 * np.pi * t)
+    pitch = np.radians(5.0 + settings.orbit_pitch_deg * np.sin(4.0 * np.pi * t))
+    te = np.linspace(0.0, 1.0, max(n_expr, 1))[:n_expr]
+    yaw = np.concatenate([yaw, np.radians(8.0) * np.sin(2.0 * np.pi * te)])
+    pitch = np.concatenate([pitch, np.radians(3.0) * np.ones(n_expr)])
+    n = n_orbit + n_expr
+    shake = np.radians(settings.shake_deg)
+    jitter = np.stack([_smooth_noise(rng, n, max(n // 6, 2)) for _ in range(4)]) * shake
+    distance = settings.distance * (1.0 + 0.03 * _smooth_noise(rng, n, max(n // 10, 2)))
+    K = intrinsics_from_fov(settings.fov_y_deg, preset.phone_width, preset.phone_height, dtype=torch.float64)
+    cams = []
+    for i in range(n):
+        direction = np.array([np.sin(yaw[i]) * np.cos(pitch[i]), np.sin(pitch[i]), np.cos(yaw[i]) * np.cos(pitch[i])])
+        eye = HEAD_CENTRE + distance[i] * direction
+        target = HEAD_CENTRE + distance[i] * np.array([jitter[0, i], jitter[1, i], 0.0])
+        up = np.array([np.sin(jitter[2, i]), np.cos(jitter[2, i]), 0.0])
+        cams.append(PinholeCamera.look_at(eye, target, up, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), preset.phone_width, preset.phone_height, dtype=torch.float64))
+    return cams
+
+
+def _bump(t: np.ndarray, centre: float, width: float) -> np.ndarray:
+    return np.exp(-0.5 * ((t - centre) / width) ** 2)
+
+
+def expression_poses(n_orbit: int, n_expr: int) -> list[Pose]:
+    """Neutral during the orbit; then jaw open, smile, brow raise, blinks, a gaze sweep and
+    neck rotation, each peaking at its own time so every one appears in the segment."""
+    poses = [Pose.neutral() for _ in range(n_orbit)]
+    for t in np.linspace(0.0, 1.0, max(n_expr, 1))[:n_expr]:
+        expr = np.zeros(len(EXPRESSIONS))
+        expr[0] = 0.9 * _bump(t, 0.12, 0.06)
+        expr[1] = 0.8 * _bump(t, 0.30, 0.06)
+        expr[2] = 0.9 * _bump(t, 0.45, 0.05)
+        expr[3] = _bump(t, 0.56, 0.02) + 0.9 * _bump(t, 0.92, 0.02)
+        expr[4] = _bump(t, 0.56, 0.02)
+        sweep = np.clip((t - 0.6) / 0.3, 0.0, 1.0)
+        gaze_yaw = 0.35 * np.sin(2.0 * np.pi * sweep) * (0.6 < t < 0.9)
+        gaze_pitch = 0.2 * _bump(t, 0.75, 0.04)
+        gaze = np.array([[gaze_yaw, gaze_pitch], [gaze_yaw, gaze_pitch]])
+        neck = np.array([0.25 * np.sin(2.0 * np.pi * t), 0.10 * np.sin(4.0 * np.pi * t), 0.05 * np.sin(2.0 * np.pi * t + 1.0)])
+        poses.append(Pose(np.clip(expr, 0.0, 1.0), gaze, neck))
+    return poses
+
+
+def environment_lights(env: np.ndarray, count: int) -> Lights:
+    lights: DirectionalLights = median_cut_lights(env, count)
+    return Lights("directional", lights.directions, lights.irradiance)
+
+
+@dataclass
+class PhoneFrame:
+    """One rendered phone frame: linear rgb [H, W, 3] (exposed, before noise), alpha [H, W],
+    camera, pose, 2D landmarks [L, 2] and their visibility [L]."""
+
+    index: int
+    segment: str
+    rgb: np.ndarray
+    alpha: np.ndarray
+    camera: PinholeCamera
+    pose: Pose
+    landmarks: np.ndarray
+    landmarks_visible: np.ndarray
+    vertices: np.ndarray
+
+
+def render_phone_scan(subject: Subject, env: np.ndarray, preset: ScalePreset, settings: PhoneScanSettings, seed: int) -> Iterator[PhoneFrame]:
+    """Yields the phone scan's frames in order (so callers can stream them to a video)."""
+    rng = np.random.default_rng(seed * 4099 + 11)
+    cams = orbit_cameras(preset, settings, rng)
+    poses = expression_poses(preset.neutral_frames, preset.expression_frames)
+    lights = environment_lights(env, preset.environment_lights)
+    renderer = GroundTruthRenderer(subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size))
+    room = build_room(seed, settings.room_texture_size, brightness=np.median(env.reshape(-1, 3), axis=0) * 1.5)
+    exposure = None
+    lit = None
+    for i, (cam, pose) in enumerate(zip(cams, poses)):
+        neutral = i < preset.neutral_frames
+        if lit is None or not neutral:
+            mesh, landmarks3d = subject.scene(pose)
+            lit = renderer.light(mesh, lights)
+        result = renderer.render(lit, cam, room.radiance)
+        if exposure is None:
+            exposure = auto_exposure(result.rgb, result.alpha, settings.exposure_target)
+        lm, vis = project_landmarks(lit.mesh, landmarks3d, cam)
+        yield PhoneFrame(i, "neutral_orbit" if neutral else "expression", result.rgb * exposure, result.alpha, cam, pose, lm, vis, lit.mesh.vertices)
+
+
+def sensor_noise(rgb: np.ndarray, settings: PhoneScanSettings, rng: np.random.Generator) -> np.ndarray:
+    sigma = settings.read_noise + settings.shot_noise * np.sqrt(np.clip(rgb, 0.0, None))
+    return np.clip(rgb + sigma * rng.standard_normal(rgb.shape), 0.0, 1.0)
+
+
+def heldout_cameras(preset: ScalePreset) -> list[PinholeCamera]:
+    """Evaluation views spread over ±35° yaw at 0.6 m, framing head and shoulders."""
+    yaws = np.radians(np.linspace(-35.0, 35.0, preset.heldout_views)) if preset.heldout_views > 1 else np.zeros(1)
+    K = intrinsics_from_fov(40.0, preset.studio_width, preset.studio_height, dtype=torch.float64)
+    cams = []
+    for yaw in yaws:
+        eye = HEAD_CENTRE + 0.6 * np.array([np.sin(yaw), 0.05, np.cos(yaw)])
+        cams.append(PinholeCamera.look_at(eye, HEAD_CENTRE - np.array([0.0, 0.03, 0.0]), [0.0, 1.0, 0.0], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), preset.studio_width, preset.studio_height, dtype=torch.float64))
+    return cams
+
+
+def heldout_poses(count: int) -> list[Pose]:
+    """Neutral first, then expressions from the phone segment's repertoire."""
+    poses = [Pose.neutral()]
+    repertoire = expression_poses(0, 8)[1::2]
+    poses += repertoire[: max(count - 1, 0)]
+    return poses[:count]
+
+
+@dataclass
+class HeldoutFrame:
+    view: int
+    frame: int
+    rgb: np.ndarray
+    alpha: np.ndarray
+    camera: PinholeCamera
+    pose: Pose
+    vertices: np.ndarray
+
+
+def render_heldout(subject: Subject, env: np.ndarray, preset: ScalePreset, exposure_target: float) -> tuple[list[HeldoutFrame], float]:
+    """All views × frames of one held-out environment, with the environment as background.
+    Returns the frames and the exposure applied (a camera setting the capture records)."""
+    lights = environment_lights(env, preset.environment_lights)
+    renderer = GroundTruthRenderer(subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size))
+    background = lambda origin, dirs: sample_latlong(env, dirs)  # noqa: E731
+    frames: list[HeldoutFrame] = []
+    exposure = None
+    for f, pose in enumerate(heldout_poses(preset.heldout_frames)):
+        mesh, _ = subject.scene(pose)
+        lit = renderer.light(mesh, lights)
+        for v, cam in enumerate(heldout_cameras(preset)):
+            result = renderer.render(lit, cam, background)
+            if exposure is None:
+                exposure = auto_exposure(result.rgb, result.alpha, exposure_target)
+            frames.append(HeldoutFrame(v, f, result.rgb * exposure, result.alpha, cam, pose, mesh.vertices))
+    return frames, float(exposure if exposure is not None else 1.0)
+
+
+__all__ = ["PhoneScanSettings", "render_phone_scan", "render_heldout", "sensor_noise", "Room"]

@@ -1,0 +1,93 @@
+# Everything that is not a rule: validation, sheets, wildcard constraints, input functions.
+
+import shlex
+import sys
+from pathlib import Path
+
+sys.path.insert(0, workflow.basedir)
+
+from uravatar.config import ScalePreset
+from uravatar.synth.environments import PROCEDURAL_ENVIRONMENTS
+from uravatar.workflow_validation import ConfigurationError, read_sheet, validate_config
+
+SCHEMAS = Path(workflow.basedir) / "workflow" / "schemas"
+ENV = "../../envs/uravatar.yaml"  # relative to the rule files
+
+try:
+    validate_config(config, SCHEMAS / "config.schema.yaml", source="config")
+    SUBJECTS = read_sheet(config["subjects"], SCHEMAS / "subjects.schema.yaml")
+    STUDIO = read_sheet(config["studio"], SCHEMAS / "studio.schema.yaml")
+except ConfigurationError as error:
+    raise WorkflowError(f"invalid configuration: {error}") from None
+
+PRESET = ScalePreset.from_config(config)
+PRESET_JSON = PRESET.to_json()
+
+
+def step_command(name):
+    """The command that runs step module `name`; it finds the package in this checkout
+    whether or not it is installed (conda environments do not install it)."""
+    return (
+        f"PYTHONPATH={shlex.quote(workflow.basedir)}${{PYTHONPATH:+:$PYTHONPATH}} "
+        f"python -m uravatar.steps.{name}"
+    )
+
+
+
+wildcard_constraints:
+    subject="[A-Za-z0-9_-]+",
+    env="|".join(PROCEDURAL_ENVIRONMENTS),
+
+
+def _environment_file(spec):
+    """A procedural environment name maps to its generated EXR; anything else is a path."""
+    if spec in PROCEDURAL_ENVIRONMENTS:
+        return f"results/synthetic/environments/{spec}.exr"
+    return spec
+
+
+def _environment_name(spec):
+    return spec if spec in PROCEDURAL_ENVIRONMENTS else Path(spec).stem
+
+
+def _heldout_specs(subject):
+    text = SUBJECTS.loc[subject, "heldout_environments"]
+    return [s for s in text.split(",") if s]
+
+
+def get_phone_environment(wildcards):
+    return _environment_file(SUBJECTS.loc[wildcards.subject, "environment"])
+
+
+def get_heldout_environments(wildcards):
+    return [_environment_file(s) for s in _heldout_specs(wildcards.subject)]
+
+
+def get_phone_environment_arg(wildcards):
+    spec = SUBJECTS.loc[wildcards.subject, "environment"]
+    return shlex.quote(f"{_environment_name(spec)}={_environment_file(spec)}")
+
+
+def get_heldout_args(wildcards):
+    return " ".join(
+        f"--heldout {shlex.quote(f'{_environment_name(s)}={_environment_file(s)}')}"
+        for s in _heldout_specs(wildcards.subject)
+    )
+
+
+def get_synthetic_seed(sheet):
+    return lambda wildcards: int(sheet.loc[wildcards.subject, "seed"])
+
+
+def synthetic_phone_subjects():
+    return SUBJECTS.index[SUBJECTS["source"] == "synthetic"].tolist()
+
+
+def synthetic_studio_subjects():
+    return STUDIO.index[STUDIO["source"] == "synthetic"].tolist()
+
+
+def get_final_output():
+    targets = expand("results/synthetic/phone/{subject}/manifest.json", subject=synthetic_phone_subjects())
+    targets.extend(expand("results/synthetic/studio/{subject}/manifest.json", subject=synthetic_studio_subjects()))
+    return targets

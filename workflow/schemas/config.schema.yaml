@@ -1,0 +1,67 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: uravatar workflow configuration (config/config.yaml)
+type: object
+additionalProperties: false
+properties:
+  scale:
+    description: the scale preset every size derives from
+    type: string
+    enum: [tiny, small, paper]
+    default: tiny
+  subjects:
+    description: path of the phone-scan subject sheet (TSV)
+    type: string
+    default: config/subjects.tsv
+  studio:
+    description: path of the studio corpus sheet (TSV)
+    type: string
+    default: config/studio.tsv
+  threads:
+    description: CPU threads per job
+    type: integer
+    minimum: 1
+    default: 2
+  presets:
+    description: sizes of each scale preset
+    type: object
+    additionalProperties: false
+    required: [tiny, small, paper]
+    properties:
+      tiny: {$ref: "#/$defs/preset"}
+      small: {$ref: "#/$defs/preset"}
+      paper: {$ref: "#/$defs/preset"}
+required: [presets]
+$defs:
+  count: {type: integer, minimum: 1}
+  preset:
+    type: object
+    additionalProperties: false
+    required: [phone_width, phone_height, phone_fps, neutral_frames, expression_frames, orbit_yaw_deg,
+               studio_subjects, studio_views, studio_frames, studio_width, studio_height, studio_lights,
+               heldout_views, heldout_frames, template_columns, template_rows, eye_segments,
+               texture_size, eye_texture_size, environment_width, environment_lights,
+               shadow_map_size, supersample]
+    properties:
+      phone_width: {description: "phone frame width in pixels (even, portrait so < phone_height)", type: integer, minimum: 16, multipleOf: 2}
+      phone_height: {description: "phone frame height in pixels (even)", type: integer, minimum: 16, multipleOf: 2}
+      phone_fps: {description: "phone video frame rate", type: number, exclusiveMinimum: 0, maximum: 240}
+      neutral_frames: {description: "frames of the neutral orbit", type: integer, minimum: 8}
+      expression_frames: {description: "frames of the expression segment", type: integer, minimum: 0}
+      orbit_yaw_deg: {description: "half-range of the orbit's yaw sweep in degrees (the scan needs at least 60)", type: number, minimum: 60, maximum: 90}
+      studio_subjects: {$ref: "#/$defs/count"}
+      studio_views: {$ref: "#/$defs/count"}
+      studio_frames: {description: "studio frames (every third has all lights on)", type: integer, minimum: 3}
+      studio_width: {type: integer, minimum: 16}
+      studio_height: {type: integer, minimum: 16}
+      studio_lights: {description: "point lights in the rig (at least 5 for the groups of 5)", type: integer, minimum: 5}
+      heldout_views: {$ref: "#/$defs/count"}
+      heldout_frames: {$ref: "#/$defs/count"}
+      template_columns: {type: integer, minimum: 16}
+      template_rows: {type: integer, minimum: 16}
+      eye_segments: {type: integer, minimum: 8}
+      texture_size: {type: integer, minimum: 64}
+      eye_texture_size: {type: integer, minimum: 32}
+      environment_width: {description: "lat-long width (height is half)", type: integer, minimum: 16, multipleOf: 2}
+      environment_lights: {description: "median-cut lights per environment (a power of two)", type: integer, enum: [1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024]}
+      shadow_map_size: {type: integer, minimum: 32}
+      supersample: {type: integer, minimum: 1, maximum: 4}

@@ -1,0 +1,33 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: one row of the phone-scan subject sheet (config/subjects.tsv)
+type: object
+additionalProperties: false
+required: [subject_id, source]
+properties:
+  subject_id:
+    description: "a subject id may use only letters, digits, '_' and '-' (it becomes a folder name)"
+    type: string
+    pattern: "^[A-Za-z0-9_-]+$"
+  source:
+    description: "where the scan comes from; 'synthetic' generates a subject of the synthetic world (more sources arrive with the ingest stage)"
+    type: string
+    enum: [synthetic]
+  path:
+    description: input path (unused for synthetic subjects)
+    type: string
+    default: ""
+  seed:
+    description: seed of a synthetic subject
+    type: string
+    pattern: "^[0-9]+$"
+    default: "0"
+  environment:
+    description: "lighting of the scan: a procedural environment (sky_sun, indoor_window, studio_colored) or a path to a lat-long .exr/.hdr"
+    type: string
+    pattern: "^(sky_sun|indoor_window|studio_colored|.+\\.(exr|hdr|EXR|HDR))$"
+    default: sky_sun
+  heldout_environments:
+    description: "comma-separated environments (names or .exr/.hdr paths) for held-out relighting captures"
+    type: string
+    pattern: "^((sky_sun|indoor_window|studio_colored|[^,]+\\.(exr|hdr|EXR|HDR))(,(sky_sun|indoor_window|studio_colored|[^,]+\\.(exr|hdr|EXR|HDR)))*)?$"
+    default: ""
