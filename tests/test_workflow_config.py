@@ -83,3 +83,19 @@ def test_sheet_rules(tmp_path):
     assert table.loc["ok_1", "seed"] == "0"
     with pytest.raises(ConfigurationError, match="does not exist"):
         read_sheet(tmp_path / "missing.tsv", SCHEMAS / "studio.schema.yaml")
+
+
+def test_user_environment_file_replaces_procedural_generation(tmp_path):
+    import numpy as np
+
+    from uravatar.io.images import write_exr
+
+    env = tmp_path / "my_room.exr"
+    write_exr(env, np.ones((8, 16, 3), np.float32))
+    sheet = f"subject_id\tsource\tseed\tenvironment\theldout_environments\nme\tsynthetic\t3\t{env}\tstudio_colored\n"
+    work = make_workdir(tmp_path, subjects=sheet)
+    result = run_snakemake(work, "-n", "-p", "--cores", "1", "results/synthetic/phone/me/manifest.json")
+    assert result.returncode == 0, result.stderr
+    assert f"my_room={env}" in result.stdout
+    assert "results/synthetic/environments/studio_colored.exr" in result.stdout
+    assert "results/synthetic/environments/sky_sun.exr" not in result.stdout

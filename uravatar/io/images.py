@@ -279,6 +279,17 @@ def _draw_label(tile: np.ndarray, text: str) -> None:
         cv2.putText(tile, text, origin, LABEL_FONT, LABEL_FONT_SCALE, color, thickness, cv2.LINE_AA)
 
 
+def _letterbox(tile: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Fit ``tile`` [h, w, 3] into [height, width, 3] without distorting it."""
+    scale = min(height / tile.shape[0], width / tile.shape[1])
+    h, w = max(1, round(tile.shape[0] * scale)), max(1, round(tile.shape[1] * scale))
+    resized = cv2.resize(tile, (w, h), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    out = np.full((height, width, tile.shape[2]), SHEET_BACKGROUND, dtype=np.uint8)
+    top, left = (height - h) // 2, (width - w) // 2
+    out[top : top + h, left : left + w] = resized
+    return out
+
+
 def contact_sheet(
     images: Sequence[np.ndarray],
     columns: int,
@@ -288,7 +299,8 @@ def contact_sheet(
     """Tile images into one uint8 [rows*H + (rows+1)*pad, cols*W + (cols+1)*pad, 3] sheet.
 
     Args:
-        images: uint8 [H, W, 3] (or [H, W] grey); each is resized to the first's size.
+        images: uint8 [H, W, 3] (or [H, W] grey); each is fitted into the first's size
+            keeping its aspect ratio (letterboxed on the background colour).
         columns: tiles per row (clamped to the number of images).
         labels: optional text drawn in each tile's top-left corner.
         pad: background gap in pixels between and around tiles.
@@ -310,7 +322,7 @@ def contact_sheet(
     )
     for index, tile in enumerate(tiles):
         if tile.shape[:2] != (height, width):
-            tile = cv2.resize(tile, (width, height), interpolation=cv2.INTER_AREA)
+            tile = _letterbox(tile, height, width)
         tile = tile.copy()
         if labels is not None and labels[index]:
             _draw_label(tile, str(labels[index]))

@@ -1,0 +1,43 @@
+"""One full run of the main job (default config, tiny preset) through Snakemake."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from conftest import make_workdir, run_snakemake
+from uravatar.io.manifest import read_manifest
+
+pytestmark = pytest.mark.workflow
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    work = make_workdir(tmp_path_factory.mktemp("e2e"))
+    result = run_snakemake(work, "--cores", "2")
+    assert result.returncode == 0, result.stderr[-4000:]
+    return work
+
+
+def test_main_job_writes_every_target_with_manifests(finished_run):
+    phone = finished_run / "results" / "synthetic" / "phone" / "demo"
+    for name in ("capture/video.mp4", "capture/capture.json", "ground_truth/meshes.npz", "heldout/indoor_window/calibration.json", "heldout/studio_colored/calibration.json", "contact_sheet.png"):
+        assert (phone / name).is_file(), name
+    manifest = read_manifest(phone / "manifest.json")
+    assert manifest["params"]["preset"]["name"] == "tiny" and manifest["figures"]["frames"] == 90
+    capture = json.loads((phone / "capture" / "capture.json").read_text())
+    assert capture["frame_count"] == 90 and (capture["width"], capture["height"]) == (180, 320)
+    studio = sorted((finished_run / "results" / "synthetic" / "studio").iterdir())
+    assert [p.name for p in studio] == [f"studio_{i:03d}" for i in range(8)]
+    for folder in studio:
+        assert read_manifest(folder / "manifest.json")["figures"]["views"] == 6
+        assert (folder / "contact_sheet.png").is_file()
+    for rule in ("synth_phone", "synth_studio", "synth_environment"):
+        assert any((finished_run / "logs" / rule).iterdir()), f"{rule} wrote no log"
+
+
+def test_rerun_has_nothing_to_do(finished_run):
+    result = run_snakemake(finished_run, "-n", "--cores", "2")
+    assert result.returncode == 0
+    assert "Nothing to be done" in result.stdout + result.stderr
