@@ -22,13 +22,8 @@ from uravatar.io.images import read_exr, read_png
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import synth_environment, synth_phone, synth_studio
 from uravatar.synth import template as tpl
-from uravatar.synth.environments import (
-    direction_to_latlong,
-    latlong_directions,
-    latlong_solid_angles,
-    median_cut_lights,
-    procedural_environment,
-)
+from uravatar.render.latlong import direction_to_latlong, latlong_directions, latlong_solid_angles
+from uravatar.synth.environments import median_cut_lights, procedural_environment
 from uravatar.synth.head import EXPRESSIONS, Pose
 from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings, SceneMesh
 from uravatar.synth.subject import build_subject
@@ -264,3 +259,20 @@ def test_renderer_matches_lambert_and_casts_shadows():
     expected = 0.5 / np.pi * 2.0 * tilt[0, 2]
     assert img[32, 32].mean() < 0.05 * expected, "the centre lies in the blocker's shadow"
     assert np.allclose(img[60, 4], expected, rtol=1e-6), "a far corner is lit"
+
+
+def test_bad_environment_fails_clearly_and_leaves_nothing(tmp_path, micro_preset):
+    from uravatar.io.errors import StageInputError
+    from uravatar.io.images import write_exr
+
+    square = tmp_path / "square.exr"
+    write_exr(square, np.ones((16, 16, 3), np.float32))
+    out = tmp_path / "phone" / "bad"
+    with pytest.raises(StageInputError) as info:
+        synth_phone.main(["--subject", "bad", "--seed", "1", "--environment", f"square={square}", "--preset-json", micro_preset.to_json(), "--out", str(out)])
+    message = str(info.value)
+    assert "[synth_phone] subject 'bad'" in message and "lat-long" in message and "Fix:" in message
+    assert not out.exists()
+    with pytest.raises(StageInputError, match="cannot read environment"):
+        synth_phone.main(["--subject", "bad", "--seed", "1", "--environment", f"gone={tmp_path / 'gone.exr'}", "--preset-json", micro_preset.to_json(), "--out", str(out)])
+    assert not out.exists()

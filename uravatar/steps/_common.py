@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Callable
 
 import torch
 
 from uravatar.config import ScalePreset
+from uravatar.io.errors import StageInputError
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
@@ -34,3 +36,13 @@ def start(args: argparse.Namespace, name: str) -> logging.Logger:
 
 def preset_from(args: argparse.Namespace) -> ScalePreset:
     return ScalePreset.from_json(args.preset_json)
+
+
+def run_cli(main: Callable[[], None]) -> None:
+    """Runs a step's main; bad input ends the process with its one-line message and exit
+    status 2 instead of a traceback (the step has written nothing by then)."""
+    try:
+        main()
+    except StageInputError as error:
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None

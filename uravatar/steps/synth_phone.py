@@ -21,7 +21,7 @@ from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_linear_image, write_exr
 from uravatar.io.manifest import StageRun
-from uravatar.steps._common import add_preset_argument, base_parser, preset_from, start
+from uravatar.steps._common import add_preset_argument, base_parser, preset_from, run_cli, start
 from uravatar.synth.phone_scan import PhoneScanSettings, render_heldout, render_phone_scan
 from uravatar.synth.subject import build_subject
 from uravatar.synth.writers import subject_record, write_contact_sheet, write_heldout, write_phone_capture
@@ -60,9 +60,9 @@ def main(argv: list[str] | None = None) -> None:
     settings = PhoneScanSettings()
     env_name, env_path = args.environment
     run = StageRun(stage=STAGE, subject=args.subject, params={"seed": args.seed, "environment": env_name, "heldout": [n for n, _ in args.heldout], "preset": preset, "settings": settings})
-    run.add_input("environment", env_path)
     env = _load_environment(args.subject, env_name, env_path)
     heldout = [(name, _load_environment(args.subject, name, path)) for name, path in args.heldout]
+    run.add_input("environment", env_path)
     for name, path in args.heldout:
         run.add_input(f"heldout_{name}", path)
 
@@ -90,4 +90,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

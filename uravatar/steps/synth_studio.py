@@ -13,7 +13,7 @@ from pathlib import Path
 
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.manifest import StageRun
-from uravatar.steps._common import add_preset_argument, base_parser, preset_from, start
+from uravatar.steps._common import add_preset_argument, base_parser, preset_from, run_cli, start
 from uravatar.synth.studio import StudioSettings, render_studio
 from uravatar.synth.subject import build_subject
 from uravatar.synth.writers import write_contact_sheet, write_studio_capture
@@ -46,4 +46,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -1,0 +1,1 @@
+"""Rendering: lat-long environment maps, lighting, Gaussian splatting, radiance transfer."""
