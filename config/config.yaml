@@ -11,9 +11,19 @@ studio: config/studio.tsv
 # CPU threads per job. Outputs are reproducible for a fixed thread count.
 threads: 2
 
+# Frame selection of phone scans (the cap on selected frames is the preset's ingest_max_frames).
+ingest:
+  min_frames: 8
+
+# Structure from motion: feature masks. static = ignore the person in the expression segment
+# (only the room is static there), head = keep only the person in the neutral orbit, none.
+colmap:
+  mask_mode: static
+
 # Every size in the pipeline derives from the chosen preset.
 presets:
   tiny:
+    ingest_max_frames: 60
     phone_width: 180
     phone_height: 320
     phone_fps: 30
@@ -38,6 +48,7 @@ presets:
     shadow_map_size: 256
     supersample: 2
   small:
+    ingest_max_frames: 150
     phone_width: 360
     phone_height: 640
     phone_fps: 30
@@ -62,6 +73,7 @@ presets:
     shadow_map_size: 512
     supersample: 2
   paper:
+    ingest_max_frames: 300
     phone_width: 1080
     phone_height: 1920
     phone_fps: 30

@@ -22,3 +22,13 @@ dependencies:
       - matplotlib==3.11.2
       - pillow==13.0.0
       - tqdm==4.70.1
+      - pycolmap==4.2.1
+      - rawpy==0.28.0
+      - xatlas==0.0.11
+      - absl-py==2.5.1
+      - attrs==26.1.0
+      - flatbuffers==25.12.19
+      - protobuf==4.25.9
+      # mediapipe declares jax, sounddevice and GUI OpenCV as dependencies; the venv set-up
+      # installs it --no-deps (requirements-nodeps.txt). Here pip resolves them normally.
+      - mediapipe==0.10.14

@@ -19,6 +19,7 @@ REAL_DATA = REPO.parent / "shared" / "data" / "real"
 
 # Smaller than `tiny` so unit tests of the synthetic world take seconds; same code paths.
 MICRO_PRESET = dict(
+    ingest_max_frames=16,
     phone_width=90, phone_height=160, phone_fps=30, neutral_frames=10, expression_frames=6, orbit_yaw_deg=65,
     studio_subjects=2, studio_views=3, studio_frames=4, studio_width=64, studio_height=64, studio_lights=8,
     heldout_views=2, heldout_frames=2, template_columns=48, template_rows=40, eye_segments=12,

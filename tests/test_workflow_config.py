@@ -52,7 +52,7 @@ def test_subject_id_that_is_a_path_is_rejected(tmp_path):
 
 def test_config_defaults_are_filled():
     cfg = {"presets": {"tiny": {}, "small": {}, "paper": {}}}
-    with pytest.raises(ConfigurationError, match=r"field 'presets.paper.phone_width' is required"):
+    with pytest.raises(ConfigurationError, match=r"field 'presets.paper.ingest_max_frames' is required"):
         validate_config(cfg, SCHEMAS / "config.schema.yaml")
     assert cfg["scale"] == "tiny" and cfg["threads"] == 2
 

@@ -33,7 +33,13 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     for folder in studio:
         assert read_manifest(folder / "manifest.json")["figures"]["views"] == 6
         assert (folder / "contact_sheet.png").is_file()
-    for rule in ("synth_phone", "synth_studio", "synth_environment"):
+    ingest = finished_run / "results" / "subjects" / "demo" / "00_ingest"
+    capture_ingest = json.loads((ingest / "capture.json").read_text())
+    assert 8 <= capture_ingest["selected_count"] <= 60
+    assert len(list((ingest / "frames").glob("*.png"))) == capture_ingest["selected_count"]
+    landmarks = finished_run / "results" / "subjects" / "demo" / "01_landmarks"
+    assert (landmarks / "landmarks.npz").is_file() and (landmarks / "overlay.png").is_file()
+    for rule in ("synth_phone", "synth_studio", "synth_environment", "ingest", "landmarks"):
         assert any((finished_run / "logs" / rule).iterdir()), f"{rule} wrote no log"
 
 

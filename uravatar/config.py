@@ -18,6 +18,7 @@ class ScalePreset:
 
     Fields:
         name: tiny, small or paper.
+        ingest_max_frames: most frames ingest keeps from a phone scan.
         phone_width, phone_height: phone video frame size in pixels (portrait, W < H).
         phone_fps: phone video frame rate.
         neutral_frames: frames of the neutral orbit segment (camera sweeps ±orbit_yaw_deg).
@@ -38,6 +39,7 @@ class ScalePreset:
     """
 
     name: str
+    ingest_max_frames: int
     phone_width: int
     phone_height: int
     phone_fps: float

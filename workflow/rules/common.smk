@@ -79,6 +79,29 @@ def get_synthetic_seed(sheet):
     return lambda wildcards: int(sheet.loc[wildcards.subject, "seed"])
 
 
+def get_ingest_source(wildcards):
+    """What ingest reads: the synthetic bundle, an imported Goliath bundle, or the sheet's path."""
+    row = SUBJECTS.loc[wildcards.subject]
+    if row["source"] == "synthetic":
+        return f"results/synthetic/phone/{wildcards.subject}/capture"
+    if row["source"] == "goliath_phone":
+        return f"results/imports/{wildcards.subject}/capture"
+    return row["path"]
+
+
+def get_ingest_source_kind(wildcards):
+    source = SUBJECTS.loc[wildcards.subject, "source"]
+    return "bundle" if source in ("synthetic", "goliath_phone") else source
+
+
+def get_ingest_source_path(wildcards):
+    return get_ingest_source(wildcards)
+
+
+def get_goliath_heads(wildcards):
+    return SUBJECTS.loc[wildcards.subject, "path"]
+
+
 def synthetic_phone_subjects():
     return SUBJECTS.index[SUBJECTS["source"] == "synthetic"].tolist()
 
@@ -89,5 +112,6 @@ def synthetic_studio_subjects():
 
 def get_final_output():
     targets = expand("results/synthetic/phone/{subject}/manifest.json", subject=synthetic_phone_subjects())
+    targets.extend(expand("results/subjects/{subject}/01_landmarks", subject=SUBJECTS.index))
     targets.extend(expand("results/synthetic/studio/{subject}/manifest.json", subject=synthetic_studio_subjects()))
     return targets

@@ -21,6 +21,28 @@ properties:
     type: integer
     minimum: 1
     default: 2
+  ingest:
+    description: frame selection of phone scans
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      min_frames:
+        description: "fewest usable frames a scan may have (fewer stops the run with an error)"
+        type: integer
+        minimum: 2
+        default: 8
+  colmap:
+    description: structure from motion
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      mask_mode:
+        description: "where SIFT features may lie"
+        type: string
+        enum: [static, head, none]
+        default: static
   presets:
     description: sizes of each scale preset
     type: object
@@ -36,12 +58,13 @@ $defs:
   preset:
     type: object
     additionalProperties: false
-    required: [phone_width, phone_height, phone_fps, neutral_frames, expression_frames, orbit_yaw_deg,
+    required: [ingest_max_frames, phone_width, phone_height, phone_fps, neutral_frames, expression_frames, orbit_yaw_deg,
                studio_subjects, studio_views, studio_frames, studio_width, studio_height, studio_lights,
                heldout_views, heldout_frames, template_columns, template_rows, eye_segments,
                texture_size, eye_texture_size, environment_width, environment_lights,
                shadow_map_size, supersample]
     properties:
+      ingest_max_frames: {description: "most frames ingest keeps from a phone scan", type: integer, minimum: 2}
       phone_width: {description: "phone frame width in pixels (even, portrait so < phone_height)", type: integer, minimum: 16, multipleOf: 2}
       phone_height: {description: "phone frame height in pixels (even)", type: integer, minimum: 16, multipleOf: 2}
       phone_fps: {description: "phone video frame rate", type: number, exclusiveMinimum: 0, maximum: 240}

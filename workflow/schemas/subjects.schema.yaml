@@ -3,17 +3,21 @@ description: one row of the phone-scan subject sheet (config/subjects.tsv)
 type: object
 additionalProperties: false
 required: [subject_id, source]
+if:
+  properties: {source: {not: {const: synthetic}}}
+then:
+  required: [path]
 properties:
   subject_id:
     description: "a subject id may use only letters, digits, '_' and '-' (it becomes a folder name)"
     type: string
     pattern: "^[A-Za-z0-9_-]+$"
   source:
-    description: "where the scan comes from; 'synthetic' generates a subject of the synthetic world (more sources arrive with the ingest stage)"
+    description: "where the scan comes from: 'synthetic' generates a subject of the synthetic world; video (a video file), frames (a folder of PNG/JPEG), dng (a folder of DNG raw stills), exr (a folder of EXR/HDR frames), goliath_phone (a Goliath iPhone Heads/ folder) read the sheet's path"
     type: string
-    enum: [synthetic]
+    enum: [synthetic, video, frames, dng, exr, goliath_phone]
   path:
-    description: input path (unused for synthetic subjects)
+    description: "input path: required unless source is synthetic"
     type: string
     default: ""
   seed:

@@ -1,0 +1,1 @@
+"""Capture-side processing of phone scans: readers of capture formats, face landmarks and masks."""

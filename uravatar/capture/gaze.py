@@ -1,0 +1,251 @@
+"""Gaze and neck of every phone frame: inputs of URAvatar's decoders.
+
+URAvatar conditions its decoders on per-frame gaze (the eyes are separate, explicitly rotated
+eyeballs; Sec. 3.1) and poses the head on the body by linear blend skinning with a neck
+rotation. Both are measured here from the tracked head (uravatar.capture.head_pose):
+
+- Eyeball centres (`fit_eyeball_centres`): the template's are the average head's. When the
+  subject's iris centres were triangulated from the static-head frames, and the subject looked
+  straight ahead there (the neutral-orbit protocol: gaze = the head's +z), each eyeball
+  centre is the iris centre moved back by the eyeball radius along −z.
+- Gaze (`gaze_directions`): the camera ray through the iris landmark meets the eyeball sphere
+  (centre under the head pose, the template's eyeball radius) at its nearest intersection, or
+  at the sphere point closest to the ray where it misses; gaze = normalize(hit − centre),
+  rotated into the head frame. Per eye, [K, 2, 3] (left = the subject's left, +x).
+- Neck (`neck_rotations`): head → world = inverse(world → camera) ∘ (head → camera), with the
+  shoulders fixed in the world; its rotation about the template's neck pivot, as an axis-angle
+  [3], is what the skinning applies. Zero in the static-head segments by construction.
+
+Angle conventions follow the synthetic world (uravatar.synth.head): gaze yaw/pitch with
+direction = R_y(yaw) R_x(−pitch) e_z; neck yaw/pitch/roll with R = R_y(yaw) R_x(−pitch) R_z(roll).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from uravatar.capture.head_pose import IRISES, SOURCE_COLMAP, HeadPoseInputs, HeadPoseSettings, TrackedHead, ici_smooth, robust_local_fit, undistort
+from uravatar.geometry.head_template import HeadTemplate
+
+# Head → camera of a frontal view: the subject's left (+x) on image right, up (+y) on image
+# up (−y_cam), the face (+z) toward the camera (−z_cam).
+FRONTAL = np.diag([1.0, -1.0, -1.0])
+# Foreshortening cap of the gaze spread: a grazing view (cos → 0) counts as cos = 0.2.
+MIN_COS = 0.2
+
+
+@dataclass(frozen=True)
+class GazeSettings:
+    """Tunables of gaze measurement.
+
+    Fields:
+        min_confidence: 0.3; an iris landmark counts as observed above this confidence
+            (higher than for skin points: an occluded iris says nothing about the gaze).
+        neutral_gaze_forward: True; the subject looked straight ahead during the static-head
+            segment, so the triangulated iris centres fit the eyeball centres. False keeps
+            the template's eyeball centres.
+        max_centre_shift_m: 0.006; a fitted eyeball centre further than this from the
+            template's is not trusted (triangulation failed) and the template's is kept.
+        binocular: True; smooth the eyes' common direction (version) and their slowly varying
+            vergence offsets separately (`smooth_binocular`).
+        bandwidths: (0, 0.5, 1, 2, 4, 8) frame spacings tried by the adaptive ICI smoothing
+            (`uravatar.capture.head_pose.ici_smooth`); ici_gamma: 2.0, its interval width.
+    """
+
+    min_confidence: float = 0.3
+    neutral_gaze_forward: bool = True
+    max_centre_shift_m: float = 0.006
+    binocular: bool = True
+    bandwidths: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)
+    ici_gamma: float = 2.0
+
+
+def fit_eyeball_centres(template_centres: np.ndarray, iris_centres: np.ndarray | None, radius: float, settings: GazeSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Eyeball centres [2, 3] in the head frame and, per eye, whether they were fitted [2].
+
+    iris_centres [2, 3]: the subject's triangulated iris centres (left, right), or None."""
+    centres = template_centres.astype(np.float64).copy()
+    fitted = np.zeros(2, bool)
+    if iris_centres is None or not settings.neutral_gaze_forward:
+        return centres, fitted
+    candidate = iris_centres - np.array([0.0, 0.0, radius])
+    ok = np.isfinite(candidate).all(1) & (np.linalg.norm(candidate - template_centres, axis=1) <= settings.max_centre_shift_m)
+    centres[ok] = candidate[ok]
+    return centres, ok
+
+
+def ray_sphere(directions: np.ndarray, centres: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest intersection of rays from the camera origin with spheres.
+
+    directions [N, 3] (any length), centres [N, 3], radius. Where a ray misses, the sphere
+    point closest to the ray. Returns points [N, 3] and hit [N] bool."""
+    d = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    along = np.einsum("ni,ni->n", d, centres)
+    closest = along[:, None] * d  # point of the ray nearest the centre
+    off2 = np.sum((centres - closest) ** 2, axis=1)
+    hit = off2 <= radius**2
+    depth = along - np.sqrt(np.maximum(radius**2 - off2, 0.0))
+    points = depth[:, None] * d
+    towards = closest - centres
+    norm = np.linalg.norm(towards, axis=1, keepdims=True)
+    miss_points = centres + radius * towards / np.maximum(norm, 1e-12)
+    return np.where(hit[:, None], points, miss_points), hit
+
+
+def gaze_directions(iris_points: np.ndarray, observed: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, dist: np.ndarray, centres: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit gaze [K, 2, 3] in the head frame, validity [K, 2] and angular spread [K, 2]
+    (radians of gaze per pixel of iris error: 1 / (eyeball radius in pixels · cos of the
+    angle between the eyeball's surface normal and the view ray), large for a foreshortened
+    eye).
+
+    iris_points [K, 2, 2] pixels (left, right iris), observed [K, 2], head → camera R [K, 3, 3]
+    and t [K, 3], intrinsics K [3, 3] with distortion `dist`, eyeball centres [2, 3] (head
+    frame), radius. Unobserved eyes get the head's forward direction (+z) and valid False."""
+    n = len(iris_points)
+    pts = undistort(np.nan_to_num(iris_points), K, dist)
+    Kinv = np.linalg.inv(K)
+    gaze = np.tile(np.array([0.0, 0.0, 1.0]), (n, 2, 1))
+    spread = np.full((n, 2), np.inf)
+    valid = observed & np.isfinite(iris_points).all(2)
+    focal = np.sqrt(K[0, 0] * K[1, 1])
+    for e in range(2):
+        rays = np.concatenate([pts[:, e], np.ones((n, 1))], axis=1) @ Kinv.T
+        centre_cam = np.einsum("kij,j->ki", R, centres[e]) + t
+        hits, _ = ray_sphere(rays, centre_cam, radius)
+        direction_cam = (hits - centre_cam) / radius
+        cos = np.abs(np.einsum("ki,ki->k", direction_cam, rays / np.linalg.norm(rays, axis=1, keepdims=True)))
+        radius_px = focal * radius / np.maximum(centre_cam[:, 2], 1e-6)
+        direction = np.einsum("kji,kj->ki", R, direction_cam)  # R^T: camera → head
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        gaze[valid[:, e], e] = direction[valid[:, e]]
+        spread[valid[:, e], e] = 1.0 / (radius_px[valid[:, e]] * np.maximum(cos[valid[:, e]], MIN_COS))
+    return gaze, valid, spread
+
+
+def _normalise(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def smooth_binocular(gaze: np.ndarray, valid: np.ndarray, spread: np.ndarray, times: np.ndarray, groups: np.ndarray, settings: GazeSettings) -> np.ndarray:
+    """Temporal smoothing of both eyes' gaze [K, 2, 3] (valid [K, 2], spread [K, 2] from
+    `gaze_directions`, the relative noise of each measurement) within each group, with the
+    adaptive ICI rule (`ici_smooth`); eyes without a measurement are filled from neighbours.
+
+    With `binocular`, the eyes move together (Hering's law of equal innervation): each eye's
+    direction is split into the binocular version (the precision-weighted mean direction)
+    and its own vergence offset; the offsets change slowly and the version is seen by both
+    eyes, so each is smoothed on its own and they are recombined. Otherwise each eye is
+    smoothed alone."""
+    out = gaze.copy()
+    bandwidths, gamma = settings.bandwidths, settings.ici_gamma
+    for g in np.unique(groups):
+        f = np.flatnonzero(groups == g)
+        G, V, S, T = gaze[f], valid[f], np.where(valid[f], spread[f], np.inf), times[f]
+        if not V.any():
+            continue
+        both = V.all(1)
+        if settings.binocular and both.sum() >= 3:
+            w = np.where(V, 1.0 / S**2, 0.0)
+            version_obs = _normalise((G * w[..., None]).sum(1) / np.maximum(w.sum(1), 1e-12)[:, None])
+            pair = np.sqrt(S[:, 0] ** 2 + S[:, 1] ** 2)
+            offsets = np.stack([ici_smooth(T, G[:, e] - version_obs, both, bandwidths, gamma, scale=np.where(both, pair, 1.0))[0] for e in range(2)], 1)
+            offsets = np.nan_to_num(offsets)
+            version = ((G - offsets) * w[..., None]).sum(1) / np.maximum(w.sum(1), 1e-12)[:, None]
+            version_scale = np.where(V.any(1), 1.0 / np.sqrt(np.maximum(w.sum(1), 1e-12)), 1.0)
+            smoothed, _ = ici_smooth(T, version, V.any(1), bandwidths, gamma, scale=version_scale)
+            result = smoothed[:, None] + offsets
+        else:
+            result = np.stack([ici_smooth(T, G[:, e], V[:, e], bandwidths, gamma, scale=np.where(V[:, e], S[:, e], 1.0))[0] for e in range(2)], 1)
+        result = np.where(np.isfinite(result), result, G)
+        out[f] = _normalise(result)
+    return out
+
+
+def neck_rotations(R_head_cam: np.ndarray, R_world_cam: np.ndarray, static: np.ndarray) -> np.ndarray:
+    """Axis-angle [K, 3] of head → world (R_world_camᵀ R_head_cam), zero where `static`.
+
+    The rotation part of head → world is the same about any pivot; the skinning applies it
+    about the template's neck pivot (uravatar.synth.template.NECK_PIVOT)."""
+    rel = np.swapaxes(R_world_cam, -1, -2) @ R_head_cam
+    neck = Rotation.from_matrix(rel).as_rotvec()
+    neck[static] = 0.0
+    return neck
+
+
+def smooth_rotvecs(rotvecs: np.ndarray, times: np.ndarray, groups: np.ndarray, sigma_frames: float, radius: int) -> np.ndarray:
+    """Local-linear Gaussian smoothing of small rotation vectors [K, 3] within groups."""
+    if sigma_frames <= 0:
+        return rotvecs
+    out = rotvecs.copy()
+    spacing = np.median(np.diff(times)) if len(times) > 1 else 1.0
+    for g in np.unique(groups):
+        frames = np.flatnonzero(groups == g)
+        for i, k in enumerate(frames):
+            nb = frames[max(0, i - radius) : i + radius + 1]
+            w = np.exp(-0.5 * ((times[nb] - times[k]) / (sigma_frames * spacing)) ** 2)
+            out[k] = robust_local_fit(times[nb], rotvecs[nb], w, times[k], np.inf)
+    return out
+
+
+def yaw_pitch_roll(R: np.ndarray) -> np.ndarray:
+    """[..., 3, 3] → [..., 3] yaw, pitch, roll (radians) with R = R_y(yaw) R_x(−pitch) R_z(roll),
+    the synthetic world's neck convention."""
+    euler = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler("YXZ")
+    out = np.stack([euler[:, 0], -euler[:, 1], euler[:, 2]], axis=1)
+    return out.reshape(*R.shape[:-2], 3)
+
+
+def head_yaw_pitch_roll(R_head_cam: np.ndarray) -> np.ndarray:
+    """Yaw, pitch, roll [K, 3] of the head relative to a frontal view of the camera."""
+    return yaw_pitch_roll(np.swapaxes(FRONTAL, 0, 1) @ R_head_cam)
+
+
+def gaze_yaw_pitch(gaze: np.ndarray) -> np.ndarray:
+    """Unit directions [..., 3] → yaw, pitch [..., 2] with d = R_y(yaw) R_x(−pitch) e_z."""
+    return np.stack([np.arctan2(gaze[..., 0], gaze[..., 2]), np.arcsin(np.clip(gaze[..., 1], -1.0, 1.0))], axis=-1)
+
+
+def gaze_from_yaw_pitch(yaw_pitch: np.ndarray) -> np.ndarray:
+    """Inverse of gaze_yaw_pitch: [..., 2] → unit [..., 3]."""
+    yaw, pitch = yaw_pitch[..., 0], yaw_pitch[..., 1]
+    return np.stack([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)], axis=-1)
+
+
+@dataclass
+class GazeAndNeck:
+    """Per-frame decoder inputs: gaze [K, 2, 3] unit directions (head frame; left, right),
+    gaze_valid [K, 2] (an observed iris; others are filled from neighbours), neck [K, 3]
+    axis-angle, eye_centres [2, 3] used, eye_fitted [2]."""
+
+    gaze: np.ndarray
+    gaze_valid: np.ndarray
+    neck: np.ndarray
+    eye_centres: np.ndarray
+    eye_fitted: np.ndarray
+
+
+def measure_gaze_and_neck(inputs: HeadPoseInputs, tracked: TrackedHead, template: HeadTemplate, settings: GazeSettings, pose_settings: HeadPoseSettings) -> GazeAndNeck:
+    """Gaze and neck of every frame from the tracked head (module docstring)."""
+    iris = tracked.subject.landmarks[IRISES] if tracked.subject.source in (SOURCE_COLMAP, "pnp") else None
+    centres, fitted = fit_eyeball_centres(template.eye_centres, iris, template.eye_radius, settings)
+    observed = (inputs.confidence[:, IRISES] > settings.min_confidence) & inputs.valid[:, None] & tracked.track.valid[:, None]
+    # Each frame's own PnP pose, not the smoothed or COLMAP one: the eyeball must sit where
+    # this frame's landmarks put it (a millimetre off is about 5 degrees of gaze).
+    # tracked.points are already free of lens distortion.
+    R, t = tracked.track.raw_R, tracked.track.raw_t
+    gaze, valid, spread = gaze_directions(tracked.points[:, IRISES], observed, R, t, tracked.intrinsics.K, np.zeros(0), centres, template.eye_radius)
+    gaze = smooth_binocular(gaze, valid, spread, inputs.timestamps, inputs.segment, settings)
+    neck = neck_rotations(tracked.track.R, tracked.world_R, inputs.static)
+    moving = ~inputs.static
+    smoothed = smooth_rotvecs(neck, inputs.timestamps, np.where(moving, inputs.segment, "\0static"), pose_settings.smoothing_sigma, pose_settings.smoothing_radius)
+    neck = np.where(moving[:, None], smoothed, 0.0)
+    return GazeAndNeck(gaze, valid, neck, centres, fitted)
+
+
+__all__ = [
+    "GazeAndNeck", "measure_gaze_and_neck", "GazeSettings", "IRISES", "fit_eyeball_centres", "ray_sphere", "gaze_directions", "smooth_binocular",
+    "neck_rotations", "smooth_rotvecs", "yaw_pitch_roll", "head_yaw_pitch_roll", "gaze_yaw_pitch", "gaze_from_yaw_pitch",
+]

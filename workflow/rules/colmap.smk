@@ -1,0 +1,31 @@
+# 02_colmap: structure from motion over the ingested frames (pycolmap), person masks from
+# 01_landmarks per colmap.mask_mode, and the similarity into the metric head frame found from
+# the triangulated neutral-orbit landmarks. One directory output written atomically by the
+# step: model/ (COLMAP binary), alignment.json, cameras.json, report.json, preview.png,
+# manifest.json (docs/phone_stages.md).
+
+
+rule colmap:
+    input:
+        ingest="results/subjects/{subject}/00_ingest",
+        landmarks="results/subjects/{subject}/01_landmarks",
+    output:
+        colmap=directory("results/subjects/{subject}/02_colmap"),
+    params:
+        step=step_command("colmap"),
+        mask_mode=lookup(dpath="colmap/mask_mode", within=config, default="static"),
+        template_columns=PRESET.template_columns,
+        template_rows=PRESET.template_rows,
+        eye_segments=PRESET.eye_segments,
+    log:
+        "logs/colmap/{subject}.log",
+    benchmark:
+        "results/benchmarks/colmap/{subject}.tsv"
+    conda:
+        ENV
+    threads: config["threads"]
+    shell:
+        "{params.step} --subject {wildcards.subject} --ingest {input.ingest} "
+        "--landmarks {input.landmarks} --mask-mode {params.mask_mode} "
+        "--template-columns {params.template_columns} --template-rows {params.template_rows} "
+        "--eye-segments {params.eye_segments} --out {output.colmap} --threads {threads} 2> {log}"
