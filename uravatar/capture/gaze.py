@@ -9,9 +9,12 @@ rotation. Both are measured here from the tracked head (uravatar.capture.head_po
   straight ahead there (the neutral-orbit protocol: gaze = the head's +z), each eyeball
   centre is the iris centre moved back by the eyeball radius along −z.
 - Gaze (`gaze_directions`): the camera ray through the iris landmark meets the eyeball sphere
-  (centre under the head pose, the template's eyeball radius) at its nearest intersection, or
-  at the sphere point closest to the ray where it misses; gaze = normalize(hit − centre),
-  rotated into the head frame. Per eye, [K, 2, 3] (left = the subject's left, +x).
+  (centre under the frame's own PnP head pose, the template's eyeball radius) at its nearest
+  intersection, or at the sphere point closest to the ray where it misses; gaze =
+  normalize(hit − centre), rotated into the head frame. Per eye, [K, 2, 3] (left = the
+  subject's left, +x). Each measurement's noise grows with foreshortening; both eyes are
+  then smoothed together over time (`smooth_binocular`: version and vergence, adaptive ICI
+  windows), which also fills eyes the landmarks missed.
 - Neck (`neck_rotations`): head → world = inverse(world → camera) ∘ (head → camera), with the
   shoulders fixed in the world; its rotation about the template's neck pivot, as an axis-angle
   [3], is what the skinning applies. Zero in the static-head segments by construction.
@@ -27,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from uravatar.capture.head_pose import IRISES, SOURCE_COLMAP, HeadPoseInputs, HeadPoseSettings, TrackedHead, ici_smooth, robust_local_fit, undistort
+from uravatar.capture.head_pose import IRISES, SOURCE_COLMAP, SOURCE_PNP, HeadPoseInputs, HeadPoseSettings, TrackedHead, ici_smooth, undistort
 from uravatar.geometry.head_template import HeadTemplate
 
 # Head → camera of a frontal view: the subject's left (+x) on image right, up (+y) on image
@@ -151,7 +154,8 @@ def smooth_binocular(gaze: np.ndarray, valid: np.ndarray, spread: np.ndarray, ti
             w = np.where(V, 1.0 / S**2, 0.0)
             version_obs = _normalise((G * w[..., None]).sum(1) / np.maximum(w.sum(1), 1e-12)[:, None])
             pair = np.sqrt(S[:, 0] ** 2 + S[:, 1] ** 2)
-            offsets = np.stack([ici_smooth(T, G[:, e] - version_obs, both, bandwidths, gamma, scale=np.where(both, pair, 1.0))[0] for e in range(2)], 1)
+            # local constant: the offsets drift slowly and must not be extrapolated into gaps
+            offsets = np.stack([ici_smooth(T, G[:, e] - version_obs, both, bandwidths, gamma, scale=np.where(both, pair, 1.0), degree=0)[0] for e in range(2)], 1)
             offsets = np.nan_to_num(offsets)
             version = ((G - offsets) * w[..., None]).sum(1) / np.maximum(w.sum(1), 1e-12)[:, None]
             version_scale = np.where(V.any(1), 1.0 / np.sqrt(np.maximum(w.sum(1), 1e-12)), 1.0)
@@ -175,18 +179,14 @@ def neck_rotations(R_head_cam: np.ndarray, R_world_cam: np.ndarray, static: np.n
     return neck
 
 
-def smooth_rotvecs(rotvecs: np.ndarray, times: np.ndarray, groups: np.ndarray, sigma_frames: float, radius: int) -> np.ndarray:
-    """Local-linear Gaussian smoothing of small rotation vectors [K, 3] within groups."""
-    if sigma_frames <= 0:
-        return rotvecs
+def smooth_rotvecs(rotvecs: np.ndarray, times: np.ndarray, groups: np.ndarray, bandwidths: tuple[float, ...], gamma: float) -> np.ndarray:
+    """Adaptive (ICI) smoothing of rotation vectors [K, 3] within groups (small rotations, so
+    the vectors themselves are a good chart)."""
     out = rotvecs.copy()
-    spacing = np.median(np.diff(times)) if len(times) > 1 else 1.0
     for g in np.unique(groups):
-        frames = np.flatnonzero(groups == g)
-        for i, k in enumerate(frames):
-            nb = frames[max(0, i - radius) : i + radius + 1]
-            w = np.exp(-0.5 * ((times[nb] - times[k]) / (sigma_frames * spacing)) ** 2)
-            out[k] = robust_local_fit(times[nb], rotvecs[nb], w, times[k], np.inf)
+        f = np.flatnonzero(groups == g)
+        if len(f) >= 3:
+            out[f], _ = ici_smooth(times[f], rotvecs[f], np.ones(len(f), bool), bandwidths, gamma)
     return out
 
 
@@ -229,7 +229,7 @@ class GazeAndNeck:
 
 def measure_gaze_and_neck(inputs: HeadPoseInputs, tracked: TrackedHead, template: HeadTemplate, settings: GazeSettings, pose_settings: HeadPoseSettings) -> GazeAndNeck:
     """Gaze and neck of every frame from the tracked head (module docstring)."""
-    iris = tracked.subject.landmarks[IRISES] if tracked.subject.source in (SOURCE_COLMAP, "pnp") else None
+    iris = tracked.subject.landmarks[IRISES] if tracked.subject.source in (SOURCE_COLMAP, SOURCE_PNP) else None
     centres, fitted = fit_eyeball_centres(template.eye_centres, iris, template.eye_radius, settings)
     observed = (inputs.confidence[:, IRISES] > settings.min_confidence) & inputs.valid[:, None] & tracked.track.valid[:, None]
     # Each frame's own PnP pose, not the smoothed or COLMAP one: the eyeball must sit where
@@ -240,8 +240,9 @@ def measure_gaze_and_neck(inputs: HeadPoseInputs, tracked: TrackedHead, template
     gaze = smooth_binocular(gaze, valid, spread, inputs.timestamps, inputs.segment, settings)
     neck = neck_rotations(tracked.track.R, tracked.world_R, inputs.static)
     moving = ~inputs.static
-    smoothed = smooth_rotvecs(neck, inputs.timestamps, np.where(moving, inputs.segment, "\0static"), pose_settings.smoothing_sigma, pose_settings.smoothing_radius)
-    neck = np.where(moving[:, None], smoothed, 0.0)
+    if pose_settings.smoothing:
+        smoothed = smooth_rotvecs(neck, inputs.timestamps, np.where(moving, inputs.segment, "\0static"), pose_settings.bandwidths, pose_settings.ici_gamma)
+        neck = np.where(moving[:, None], smoothed, 0.0)
     return GazeAndNeck(gaze, valid, neck, centres, fitted)
 
 

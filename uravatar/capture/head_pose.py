@@ -1,34 +1,41 @@
 """Stage 03_head_pose: head → camera rigid transforms and intrinsics for every ingested frame.
 
-The tracking front end of the phone pipeline (URAvatar, Sec. 3.3: the phone scan is tracked
-with a generic head before the avatar is fitted; docs/phone_stages.md, 03_head_pose):
+The tracking front end of the phone pipeline (URAvatar, Sec. 3.3: a phone scan is tracked with
+a generic head before the avatar is fitted to it; docs/phone_stages.md, 03_head_pose):
 
 1. Intrinsics (`choose_intrinsics`): COLMAP's shared refined camera (02_colmap/cameras.json)
    when present; else the capture's `provided_intrinsics` (an importer read a calibration);
    else square pixels, the principal point at the image centre and the focal length that
-   minimises the landmark reprojection error of the static-head frames over a log grid
-   (`focal_search`; a phone's main camera lies around 0.8–1.2 × the long image side).
-2. PnP (`solve_frame_pnp`): per frame, `cv2.solvePnPRansac` of the 2D landmarks against the
-   3D landmarks, then `cv2.solvePnPRefineLM` on the inliers (landmark reprojection refinement).
+   best explains the static-head frames (`focal_search`: the profile of the landmark fitting
+   cost of step 3 over a log grid of 0.5–1.6 × the long image side, refined by golden
+   section; a phone's main camera lies near 0.8–1.2 ×).
+2. PnP (`solve_frame_pnp`): per frame, `cv2.solvePnPRansac` of the 2D landmarks against 3D
+   landmarks, sampling only points expressions barely move, then `cv2.solvePnPRefineLM` on
+   every point consistent with that pose (landmark reprojection refinement).
 3. Subject landmarks (`fit_subject_landmarks`): the template is the average head, not the
    subject. The neutral orbit sees the still head from many sides, so the subject's own 3D
    landmarks (and iris centres) are triangulated from the static-head frames, regularised
    toward the template (a MAP estimate with the template as prior). With COLMAP the cameras
-   are COLMAP's (metric, head frame); without, poses and landmarks alternate, each time
-   re-aligned to the template by a similarity (the template fixes the frame and the scale,
-   which a single moving camera cannot observe). Every frame is then solved against the
-   subject's landmarks.
-4. Temporal smoothing (`smooth_poses`): per segment, outliers (poses far from a robust local
-   fit of their neighbours) are dropped, then a Gaussian-weighted local-linear fit in the
-   tangent space of SO(3) (rotations) and in R^3 (translations).
+   are COLMAP's (metric, head frame); without, PnP and triangulation alternate, each result
+   re-aligned to the template by a similarity (the template fixes the head frame and the
+   scale, which a single moving camera cannot observe). Every frame is then solved against
+   the subject's landmarks.
+4. Temporal smoothing (`smooth_poses`): per segment, outliers (far from the interpolation of
+   their neighbours) are dropped, then adaptive local-quadratic smoothing with the
+   intersection-of-confidence-intervals rule (`ici_smooth`), rotations in the tangent space of
+   SO(3) at each frame, each pose weighted by its PnP covariance. Frames without a pose are
+   interpolated from their neighbours (`interpolate_poses`).
 5. COLMAP fusion (`fuse_colmap`): in the static-head segments the head is the world, so a
-   registered frame's COLMAP camera is its head → camera; elsewhere PnP stands. Frames without
-   either are interpolated (slerp). `pose_consistency` reports PnP against COLMAP.
-6. The world pose of every camera (`world_cameras`, used for the neck in `uravatar.capture.gaze`):
-   COLMAP's camera where registered; in static-head frames the head pose itself; elsewhere a
-   camera located against room points triangulated from two posed frames
-   (`BackgroundSettings`), falling back to the assumption that the camera did not move in the
-   world since the nearest posed frame.
+   registered frame's COLMAP camera is its head → camera; elsewhere PnP stands.
+   `pose_consistency` reports PnP (against the template, and against the subject landmarks)
+   versus COLMAP on the frames both cover.
+6. The world pose of every camera (`world_cameras`, for the neck in uravatar.capture.gaze):
+   COLMAP's camera where registered; in static-head frames the head pose itself; elsewhere
+   the rotation from the nearest posed frame found by aligning the room behind the person
+   (`align_rotation`, `BackgroundSettings`), with the camera centre held there; where that
+   fails the camera is held at the nearest posed frame (the shoulders fixed relative to the
+   camera since then). A capture with neither a static head nor COLMAP takes the head's pose
+   in its first tracked frame as the rest pose.
 
 Conventions: head frame of the template (metres, y up, z out of the face, x to the subject's
 left); x_cam = R x_head + t (OpenCV camera: x right, y down, z forward).
@@ -81,19 +88,24 @@ class HeadPoseSettings:
     Fields:
         min_confidence: 0.1; a landmark counts as observed above this confidence (as in
             01_landmarks).
+        iris_min_confidence: 0.3 for the iris centres (an occluded iris is a guess).
         min_points: 8 observed skin landmarks for a frame's PnP (6 is the minimum of the
             solvers; a couple more keeps RANSAC meaningful).
         exclude_jaw_contour: False; drop the jaw contour (iBUG 0–16) from PnP. Detectors put
             those points on the silhouette, not on fixed skin; enable for detector landmarks
             whose contour slides. The synthetic world's contour is fixed skin.
+        stable_landmarks: the points expressions barely move, which RANSAC samples from:
+            the jaw contour above the mouth (0–3, 13–16), the nose (27–35) and the eye corners
+            (36, 39, 42, 45). An open jaw moves a third of the 68 points coherently, enough
+            to win a RANSAC vote over all of them.
         ransac_threshold: 0.02 of the image's short side as the RANSAC inlier threshold
             (detector noise scales with resolution; 3.6 px at 180 px).
         ransac_iterations: 300; ransac_confidence: 0.999.
         min_inlier_fraction: 0.5; fewer inliers than this fraction of the observed points
             rejects the frame's PnP (then it is interpolated).
         focal_range: (0.5, 1.6) × the long image side, the focal search interval when no
-            calibration exists; focal_steps: 25 log-spaced candidates, then a parabolic
-            refinement around the best.
+            calibration exists; focal_steps: 12 log-spaced candidates, then
+            focal_refinements: 8 golden-section steps around the best.
         focal_frames: 24 frames (evenly spread static-head frames) score each candidate.
         shape_iterations: 3 alternations of PnP and triangulation without COLMAP cameras.
         shape_prior_m: 0.006; σ of the template prior in the landmark triangulation (the
@@ -103,36 +115,48 @@ class HeadPoseSettings:
         min_shape_frames: 6 static-head frames with PnP are needed to fit subject landmarks;
             fewer keeps the template.
         huber_px: 2.0 at 180 px; robust loss scale of triangulation residuals.
-        smoothing_sigma: 1.0; Gaussian σ of the temporal smoothing in frame spacings (the
-            median time between selected frames); 0 disables smoothing.
-        smoothing_radius: 3 frames either side enter each local fit.
+        smoothing: True; robust adaptive temporal smoothing of the poses (`smooth_poses`).
+        bandwidths: (0, 0.5, 1, 2, 4) frame spacings (the median time between selected
+            frames) tried by the ICI rule; ici_gamma: 2.0, the width of its intervals;
+            smoothing_degree: 2, local quadratic fits (an orbit accelerates; local-linear
+            fits would flatten its turns).
         outlier_rotation_deg: 6.0 and outlier_translation: 0.04 of the head size; a pose
-            further than this from the robust local fit of its neighbours is an outlier.
+            further than this (or than half the motion between its neighbours) from the
+            interpolation of its neighbours is an outlier.
         static_segment_pattern: "neutral"; segments whose name matches (case-insensitive)
             hold a still head (the neutral orbit; Goliath's NeutralScan). A capture without
             segments counts as one static-head orbit.
+        gaze_segment_pattern: "gaze"; static-head segments whose name also matches have the
+            eyes moving (Goliath's NeutralScanGaze): their iris centres are not triangulated
+            (the eyeball fit assumes the eyes look straight ahead, uravatar.capture.gaze).
     """
 
     min_confidence: float = 0.1
+    iris_min_confidence: float = 0.3
     min_points: int = 8
     exclude_jaw_contour: bool = False
+    stable_landmarks: tuple[int, ...] = (0, 1, 2, 3, 13, 14, 15, 16, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 39, 42, 45)
     ransac_threshold: float = 0.02
     ransac_iterations: int = 300
     ransac_confidence: float = 0.999
     min_inlier_fraction: float = 0.5
     focal_range: tuple[float, float] = (0.5, 1.6)
-    focal_steps: int = 25
+    focal_steps: int = 12
+    focal_refinements: int = 8
     focal_frames: int = 24
     shape_iterations: int = 3
     shape_prior_m: float = 0.006
     landmark_sigma_px: float = 1.0
     min_shape_frames: int = 6
     huber_px: float = 2.0
-    smoothing_sigma: float = 1.0
-    smoothing_radius: int = 3
+    smoothing: bool = True
+    bandwidths: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0)
+    ici_gamma: float = 2.0
+    smoothing_degree: int = 2
     outlier_rotation_deg: float = 6.0
     outlier_translation: float = 0.04
     static_segment_pattern: str = "neutral"
+    gaze_segment_pattern: str = "gaze"
 
 
 @dataclass(frozen=True)
@@ -263,8 +287,11 @@ def read_inputs(ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, 
     capture_path = ingest_dir / "capture.json"
     if not capture_path.is_file():
         raise _fail(subject, f"{capture_path} does not exist", _rerun(subject, "00_ingest"))
-    capture = json.loads(capture_path.read_text())
-    width, height = int(capture["width"]), int(capture["height"])
+    try:
+        capture = json.loads(capture_path.read_text())
+        width, height = int(capture["width"]), int(capture["height"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise _fail(subject, f"{capture_path} is unreadable or lacks width/height ({exc})", _rerun(subject, "00_ingest")) from exc
 
     timestamps = np.arange(count, dtype=float)
     segment = np.array([""] * count, dtype=object)
@@ -372,13 +399,15 @@ def centred_intrinsics(focal: float, width: int, height: int) -> np.ndarray:
 @dataclass
 class FramePose:
     """One frame's PnP: R [3, 3], t [3] head → camera, ok, inliers [L] bool over the model's
-    points, rms_px over the inliers."""
+    points, rms_px over the inliers, and the pose's standard deviations (radians, metres)."""
 
     R: np.ndarray
     t: np.ndarray
     ok: bool
     inliers: np.ndarray
     rms_px: float
+    sigma_rot: float = float("inf")
+    sigma_trans: float = float("inf")
 
 
 def _scale_px(settings_px: float, width: int, height: int) -> float:
@@ -394,11 +423,13 @@ def pnp_landmark_ids(settings: HeadPoseSettings) -> np.ndarray:
     return ids
 
 
-def solve_frame_pnp(points: np.ndarray, observed: np.ndarray, model: np.ndarray, K: np.ndarray, threshold_px: float, settings: HeadPoseSettings, guess: tuple[np.ndarray, np.ndarray] | None = None) -> FramePose:
-    """PnP of one frame: cv2.solvePnPRansac (SQPnP minimal sets) then cv2.solvePnPRefineLM on
-    the inliers, then once more with the inliers of the refined pose.
+def solve_frame_pnp(points: np.ndarray, observed: np.ndarray, model: np.ndarray, K: np.ndarray, threshold_px: float, settings: HeadPoseSettings, stable: np.ndarray | None = None) -> FramePose:
+    """PnP of one frame: cv2.solvePnPRansac (SQPnP minimal sets) on the observed `stable`
+    points (those expressions do not move; all points when too few are observed), then
+    cv2.solvePnPRefineLM on every point within `threshold_px` of that pose, twice.
 
-    points [L, 2] pixels (undistorted), observed [L] bool, model [L, 3] head-frame points, K.
+    points [L, 2] pixels (undistorted), observed [L] bool, model [L, 3] head-frame points, K,
+    stable [L] bool (default all).
     """
     fail = FramePose(np.eye(3), np.zeros(3), False, np.zeros(len(points), bool), float("nan"))
     idx = np.flatnonzero(observed & np.isfinite(points).all(1))
@@ -406,33 +437,49 @@ def solve_frame_pnp(points: np.ndarray, observed: np.ndarray, model: np.ndarray,
         return fail
     obj = np.ascontiguousarray(model[idx], np.float64)
     img = np.ascontiguousarray(points[idx], np.float64)
-    use_guess = guess is not None
-    rvec0 = cv2.Rodrigues(guess[0])[0] if use_guess else None
-    tvec0 = guess[1].reshape(3, 1).copy() if use_guess else None
+    core = np.ones(len(idx), bool) if stable is None else np.asarray(stable, bool)[idx]
+    if core.sum() < settings.min_points:
+        core[:] = True
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        obj, img, K, None, rvec=rvec0, tvec=tvec0, useExtrinsicGuess=use_guess,
-        iterationsCount=settings.ransac_iterations, reprojectionError=threshold_px,
+        obj[core], img[core], K, None, iterationsCount=settings.ransac_iterations, reprojectionError=threshold_px,
         confidence=settings.ransac_confidence, flags=cv2.SOLVEPNP_SQPNP,
     )
-    if not ok or inl is None or len(inl) < max(6, settings.min_inlier_fraction * len(idx)):
+    if not ok or inl is None or len(inl) < max(6, settings.min_inlier_fraction * core.sum()):
         return fail
+    core_ids = np.flatnonzero(core)[inl.ravel()]
+    rvec, tvec = cv2.solvePnPRefineLM(obj[core_ids], img[core_ids], K, None, rvec, tvec)
     inliers = np.zeros(len(idx), bool)
-    inliers[inl.ravel()] = True
-    for _ in range(2):
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], K, None, rvec, tvec)
+    for _ in range(3):
         R = cv2.Rodrigues(rvec)[0]
         err = np.linalg.norm(project(obj, R, tvec.ravel(), K) - img, axis=1)
         new = err < threshold_px
         if new.sum() < 6 or np.array_equal(new, inliers):
             break
         inliers = new
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], K, None, rvec, tvec)
     R, t = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    err = np.linalg.norm(project(obj, R, t, K) - img, axis=1)
     if t[2] <= 0 or inliers.sum() < max(6, settings.min_inlier_fraction * len(idx)):
         return fail
     full = np.zeros(len(points), bool)
     full[idx[inliers]] = True
     rms = float(np.sqrt(np.mean(err[inliers] ** 2)))
-    return FramePose(R, t, True, full, rms)
+    sigma_rot, sigma_trans = _pose_spread(obj[inliers], rvec, tvec, K, rms)
+    return FramePose(R, t, True, full, rms, sigma_rot, sigma_trans)
+
+
+def _pose_spread(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K: np.ndarray, rms_px: float) -> tuple[float, float]:
+    """Standard deviations (radians, metres; per component, averaged over axes) of a PnP pose
+    from the Gauss–Newton covariance σ² (JᵀJ)⁻¹, σ² the per-axis residual variance."""
+    _, jac = cv2.projectPoints(obj, rvec, tvec, K, None)
+    J = jac[:, :6]
+    dof = max(J.shape[0] - 6, 1)
+    var = (rms_px**2) * obj.shape[0] / dof / 2.0  # per image axis
+    try:
+        cov = var * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return float("inf"), float("inf")
+    return float(np.sqrt(np.trace(cov[:3, :3]) / 3.0)), float(np.sqrt(np.trace(cov[3:, 3:]) / 3.0))
 
 
 def observed_mask(inputs: HeadPoseInputs, settings: HeadPoseSettings) -> np.ndarray:
@@ -444,23 +491,11 @@ def observed_mask(inputs: HeadPoseInputs, settings: HeadPoseSettings) -> np.ndar
 def solve_all(points: np.ndarray, observed: np.ndarray, model: np.ndarray, K: np.ndarray, ids: np.ndarray, threshold_px: float, settings: HeadPoseSettings, frames: Sequence[int] | None = None) -> list[FramePose | None]:
     """PnP of `frames` (default all) with the landmarks `ids` of `model` [70, 3]."""
     frames = range(len(points)) if frames is None else frames
+    stable = np.isin(ids, settings.stable_landmarks)
     out: list[FramePose | None] = [None] * len(points)
     for k in frames:
-        out[k] = solve_frame_pnp(points[k, ids], observed[k, ids], model[ids], K, threshold_px, settings)
+        out[k] = solve_frame_pnp(points[k, ids], observed[k, ids], model[ids], K, threshold_px, settings, stable)
     return out
-
-
-def _clipped_rms(points: np.ndarray, observed: np.ndarray, model: np.ndarray, poses: Sequence[FramePose | None], K: np.ndarray, ids: np.ndarray, clip_px: float) -> float:
-    """Median over solved frames of the RMS reprojection error, residuals clipped at clip_px
-    (so that frames do not win by rejecting points)."""
-    scores = []
-    for k, pose in enumerate(poses):
-        if pose is None or not pose.ok:
-            continue
-        obs = observed[k, ids]
-        err = np.linalg.norm(project(model[ids][obs], pose.R, pose.t, K) - points[k, ids][obs], axis=1)
-        scores.append(np.sqrt(np.mean(np.minimum(err, clip_px) ** 2)))
-    return float(np.median(scores)) if scores else float("inf")
 
 
 # ----------------------------------------------------------------------------- subject landmarks
@@ -508,12 +543,14 @@ def triangulate_landmarks(points: np.ndarray, observed: np.ndarray, R: np.ndarra
 class SubjectLandmarks:
     """The subject's 3D landmarks [70, 3] in the head frame (skin points, then the iris
     centres), where they came from ("template", "colmap" or "pnp"), the static frames used,
-    and the similarity scale that aligned them (1 with COLMAP)."""
+    the similarity scale that aligned them (1 with COLMAP) and the final fitting cost per
+    observation (`_map_cost`; inf when not fitted by alternation)."""
 
     landmarks: np.ndarray
     source: str
     frames: int
     scale: float = 1.0
+    cost: float = float("inf")
 
 
 def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray, K: np.ndarray, settings: HeadPoseSettings, points: np.ndarray | None = None) -> SubjectLandmarks:
@@ -525,6 +562,9 @@ def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray
     """
     points = inputs.points if points is None else points
     observed = observed_mask(inputs, settings)
+    moving_eyes = np.array([bool(re.search(settings.gaze_segment_pattern, n, re.IGNORECASE)) for n in inputs.segment]) if settings.gaze_segment_pattern else np.zeros(inputs.count, bool)
+    observed[np.ix_(moving_eyes, IRISES)] = False
+    observed[:, IRISES] &= inputs.confidence[:, IRISES] > settings.iris_min_confidence
     static = np.flatnonzero(inputs.static & inputs.valid)
     sigma = _scale_px(settings.landmark_sigma_px, inputs.width, inputs.height)
     huber = _scale_px(settings.huber_px, inputs.width, inputs.height)
@@ -539,8 +579,7 @@ def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray
         return SubjectLandmarks(template_landmarks.copy(), "template", 0)
     ids = pnp_landmark_ids(settings)
     X = template_landmarks.copy()
-    scale = 1.0
-    used = 0
+    scale, used, cost = 1.0, 0, float("inf")
     for _ in range(settings.shape_iterations):
         poses = solve_all(points, observed, X, K, ids, threshold, settings, frames=static)
         good = [k for k in static if poses[k] is not None and poses[k].ok]
@@ -552,12 +591,24 @@ def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray
         inl = np.stack([poses[k].inliers for k in good])
         obs = observed[good].copy()
         obs[:, ids] &= inl[:, ids]  # RANSAC outliers (expression, mislocated points) leave
-        new, _ = triangulate_landmarks(points[good], obs, R, t, K, X, settings.shape_prior_m, sigma, huber)
+        new, _ = triangulate_landmarks(points[good], obs, R, t, K, template_landmarks, settings.shape_prior_m, sigma, huber)
+        cost = _map_cost(points[good], obs, R, t, K, new, template_landmarks, settings.shape_prior_m, sigma, huber)
         # The template fixes the head frame and scale (gauge of monocular reconstruction).
         s, Rs, ts = similarity(new[SKIN], template_landmarks[SKIN])
         X = new @ Rs.T * s + ts
         scale *= s
-    return SubjectLandmarks(X, SOURCE_PNP if used else "template", used, scale)
+    return SubjectLandmarks(X, SOURCE_PNP if used else "template", used, scale, cost)
+
+
+def _map_cost(points: np.ndarray, observed: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, X: np.ndarray, prior: np.ndarray, prior_sigma_m: float, sigma_px: float, huber_px: float) -> float:
+    """The objective `triangulate_landmarks` minimises (robust reprojection cost in units of
+    σ_px² plus the template prior), per observation."""
+    cam = np.einsum("fij,lj->fli", R, X) + t[:, None, :]
+    proj = cam[..., :2] / np.maximum(cam[..., 2:3], 1e-6) * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+    r = np.linalg.norm(np.where(observed[..., None], proj - np.nan_to_num(points), 0.0), axis=-1)
+    huber = np.where(r <= huber_px, r**2, 2 * huber_px * r - huber_px**2)
+    data = float(np.sum(huber * observed)) / sigma_px**2
+    return (data + float(np.sum((X - prior) ** 2)) / prior_sigma_m**2) / max(int(observed.sum()), 1)
 
 
 # ----------------------------------------------------------------------------- intrinsics
@@ -575,11 +626,12 @@ class Intrinsics:
 
 
 def focal_search(inputs: HeadPoseInputs, template_landmarks: np.ndarray, settings: HeadPoseSettings) -> Intrinsics:
-    """The focal length (square pixels, centred principal point) whose static-head PnP
-    reprojection error (after fitting subject landmarks, so the template's bias does not pick
-    the focal) is least, over a log grid then a parabola through the best three."""
+    """The focal length (square pixels, centred principal point) that best explains the
+    static-head frames: for each candidate the subject landmarks and poses are fitted
+    (`fit_subject_landmarks`), and the candidate with the least fitting cost (reprojection
+    plus template prior, a profile of the MAP objective) wins; a log grid over
+    `focal_range`, then golden-section refinement inside the best grid interval."""
     long_side = max(inputs.width, inputs.height)
-    observed = observed_mask(inputs, settings)
     pool = np.flatnonzero(inputs.static & inputs.valid)
     if len(pool) < settings.min_shape_frames:
         pool = np.flatnonzero(inputs.valid)
@@ -589,29 +641,31 @@ def focal_search(inputs: HeadPoseInputs, template_landmarks: np.ndarray, setting
         width=inputs.width, height=inputs.height, timestamps=inputs.timestamps[frames], segment=inputs.segment[frames],
         static=np.ones(len(frames), bool),
     )
-    ids = pnp_landmark_ids(settings)
-    threshold = settings.ransac_threshold * min(inputs.width, inputs.height)
-    clip = 2.0 * _scale_px(settings.huber_px, inputs.width, inputs.height)
-    quick = HeadPoseSettings(**{**settings.__dict__, "shape_iterations": 2})
+    cache: dict[float, float] = {}
 
-    def score(focal: float) -> float:
-        K = centred_intrinsics(focal, inputs.width, inputs.height)
-        shape = fit_subject_landmarks(sub, template_landmarks, K, quick)
-        poses = solve_all(sub.points, observed[frames], shape.landmarks, K, ids, threshold, settings)
-        return _clipped_rms(sub.points, observed[frames], shape.landmarks, poses, K, ids, clip)
+    def score(log_focal: float) -> float:
+        if log_focal not in cache:
+            K = centred_intrinsics(float(np.exp(log_focal)), inputs.width, inputs.height)
+            cache[log_focal] = fit_subject_landmarks(sub, template_landmarks, K, settings).cost
+        return cache[log_focal]
 
-    lo, hi = settings.focal_range
-    grid = long_side * np.exp(np.linspace(np.log(lo), np.log(hi), settings.focal_steps))
-    scores = np.array([score(f) for f in grid])
+    lo, hi = np.log(long_side * np.array(settings.focal_range))
+    grid = np.linspace(lo, hi, settings.focal_steps)
+    scores = np.array([score(x) for x in grid])
     best = int(np.argmin(scores))
-    focal = float(grid[best])
-    if 0 < best < len(grid) - 1 and np.all(np.isfinite(scores[best - 1 : best + 2])):
-        x = np.log(grid[best - 1 : best + 2])
-        a, b, _ = np.polyfit(x, scores[best - 1 : best + 2], 2)
-        if a > 0:
-            focal = float(np.exp(np.clip(-b / (2 * a), x[0], x[2])))
-    search = [(float(f), float(s)) for f, s in zip(grid, scores)]
-    return Intrinsics(centred_intrinsics(focal, inputs.width, inputs.height), np.zeros(5), INTRINSICS_ESTIMATED, search)
+    a, b = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
+    golden = (np.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - golden * (b - a), a + golden * (b - a)
+    for _ in range(settings.focal_refinements):
+        if score(c) < score(d):
+            b, d = d, c
+            c = b - golden * (b - a)
+        else:
+            a, c = c, d
+            d = a + golden * (b - a)
+    best_x = min(cache, key=cache.get)
+    search = sorted((float(np.exp(x)), float(v)) for x, v in cache.items())
+    return Intrinsics(centred_intrinsics(float(np.exp(best_x)), inputs.width, inputs.height), np.zeros(5), INTRINSICS_ESTIMATED, search)
 
 
 def choose_intrinsics(inputs: HeadPoseInputs, template_landmarks: np.ndarray, settings: HeadPoseSettings) -> Intrinsics:
@@ -634,27 +688,6 @@ def choose_intrinsics(inputs: HeadPoseInputs, template_landmarks: np.ndarray, se
 # ----------------------------------------------------------------------------- smoothing
 
 
-def robust_local_fit(times: np.ndarray, values: np.ndarray, weights: np.ndarray, at: float, scale: float, iterations: int = 3) -> np.ndarray:
-    """Weighted local-linear fit of values [N, D] over times [N] with weights [N], evaluated at
-    time `at`; residuals beyond `scale` are down-weighted (Huber, IRLS)."""
-    w = weights.copy()
-    A = np.stack([np.ones_like(times), times - at], 1)
-    coef = None
-    for _ in range(iterations):
-        if w.sum() <= 0:
-            break
-        if (w > 0).sum() >= 3:
-            Aw = A * w[:, None]
-            coef = np.linalg.lstsq(Aw.T @ A + 1e-9 * np.eye(2), Aw.T @ values, rcond=None)[0]
-            pred = coef[0] + np.outer(times - at, coef[1])
-        else:
-            coef = np.stack([(w @ values) / w.sum(), np.zeros(values.shape[1])])
-            pred = np.broadcast_to(coef[0], values.shape)
-        res = np.linalg.norm(values - pred, axis=1)
-        w = weights * np.where(res <= scale, 1.0, scale / np.maximum(res, 1e-12))
-    return coef[0] if coef is not None else values[np.argmax(weights)]
-
-
 def noise_sigma(times: np.ndarray, values: np.ndarray, valid: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
     """Robust per-component noise σ [D] of a time series values [N, D] (in units of the
     per-sample `scale` [N] when given): the MAD of each valid sample's deviation from the
@@ -672,7 +705,41 @@ def noise_sigma(times: np.ndarray, values: np.ndarray, valid: np.ndarray, scale:
     return np.maximum(1.4826 * mad, 1e-12)
 
 
-def ici_smooth(times: np.ndarray, values: np.ndarray, valid: np.ndarray, bandwidths: Sequence[float], gamma: float, scale: np.ndarray | None = None, sigma: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def ici_estimate(times: np.ndarray, values: np.ndarray, have: np.ndarray, at: float, own: int | None, bandwidths: Sequence[float], gamma: float, scale: np.ndarray, sigma: np.ndarray, spacing: float, degree: int = 1) -> tuple[np.ndarray, float]:
+    """One sample of `ici_smooth`: the estimate at time `at` [D] and its bandwidth (NaN when
+    none is supported). have: indices of usable samples; own: the sample at `at` (or None);
+    degree: of the local polynomial (lowered where too few samples support it)."""
+    dim = values.shape[1]
+    lower, upper = np.full(dim, -np.inf), np.full(dim, np.inf)
+    out, chosen = np.full(dim, np.nan), float("nan")
+    for h in bandwidths:
+        if h <= 0:
+            if own is None:
+                continue
+            est, std = values[own], sigma * scale[own]
+        else:
+            dt = times[have] - at
+            near = np.abs(dt) <= 3.0 * h * spacing
+            if near.sum() < 2:
+                continue
+            w = np.exp(-0.5 * (dt[near] / (h * spacing)) ** 2) / scale[have[near]] ** 2
+            x = dt[near] / spacing
+            deg = min(degree, len(np.unique(np.round(x, 6))) - 1)
+            if deg >= 1:
+                A = np.stack([x**p for p in range(deg + 1)], 1)
+                lin = np.linalg.solve((A * w[:, None]).T @ A + 1e-12 * np.eye(deg + 1), (A * w[:, None]).T)[0]
+            else:
+                lin = w / w.sum()
+            est, std = lin @ values[have[near]], sigma * np.sqrt(np.sum((lin * scale[have[near]]) ** 2))
+        lo, hi = np.maximum(lower, est - gamma * std), np.minimum(upper, est + gamma * std)
+        if np.any(lo > hi) and np.isfinite(chosen):
+            break
+        lower, upper = lo, hi
+        out, chosen = est, float(h)
+    return out, chosen
+
+
+def ici_smooth(times: np.ndarray, values: np.ndarray, valid: np.ndarray, bandwidths: Sequence[float], gamma: float, scale: np.ndarray | None = None, sigma: np.ndarray | None = None, degree: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Adaptive local-linear smoothing with the intersection-of-confidence-intervals rule
     (Goldenshluger & Nemirovski, "On spatially adaptive estimation of nonparametric
     regression", 1997; Katkovnik, "A new method for varying adaptive bandwidth selection",
@@ -692,100 +759,93 @@ def ici_smooth(times: np.ndarray, values: np.ndarray, valid: np.ndarray, bandwid
     rel = np.ones(n) if scale is None else np.asarray(scale, float)
     sigma = noise_sigma(times, values, valid, rel) if sigma is None else np.asarray(sigma, float)
     spacing = float(np.median(np.diff(times))) if n > 1 else 1.0
-    have = np.flatnonzero(valid & np.isfinite(values).all(1) & np.isfinite(rel))
+    usable = valid & np.isfinite(values).all(1) & np.isfinite(rel)
+    have = np.flatnonzero(usable)
     out = np.full((n, dim), np.nan)
     chosen = np.full(n, np.nan)
     for k in range(n):
-        lower, upper = np.full(dim, -np.inf), np.full(dim, np.inf)
-        for h in bandwidths:
-            if h <= 0:
-                if k not in have:
-                    continue
-                est, std = values[k], sigma * rel[k]
-            else:
-                dt = times[have] - times[k]
-                near = np.abs(dt) <= 3.0 * h * spacing
-                if near.sum() < 2:
-                    continue
-                w = np.exp(-0.5 * (dt[near] / (h * spacing)) ** 2) / rel[have[near]] ** 2
-                A = np.stack([np.ones(near.sum()), dt[near] / spacing], 1)
-                if near.sum() >= 3 and np.ptp(dt[near]) > 0:
-                    l = np.linalg.solve((A * w[:, None]).T @ A + 1e-12 * np.eye(2), (A * w[:, None]).T)[0]
-                else:
-                    l = w / w.sum()
-                est, std = l @ values[have[near]], sigma * np.sqrt(np.sum((l * rel[have[near]]) ** 2))
-            lo, hi = np.maximum(lower, est - gamma * std), np.minimum(upper, est + gamma * std)
-            if np.any(lo > hi) and np.isfinite(chosen[k]):
-                break
-            lower, upper = lo, hi
-            out[k], chosen[k] = est, h
+        out[k], chosen[k] = ici_estimate(times, values, have, times[k], k if usable[k] else None, bandwidths, gamma, rel, sigma, spacing, degree)
     return out, chosen
 
 
-def smooth_poses(R: np.ndarray, t: np.ndarray, have: np.ndarray, times: np.ndarray, groups: np.ndarray, head_size: float, settings: HeadPoseSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def smooth_poses(R: np.ndarray, t: np.ndarray, have: np.ndarray, times: np.ndarray, groups: np.ndarray, head_size: float, settings: HeadPoseSettings, sigma_rot: np.ndarray | None = None, sigma_trans: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robust temporal smoothing of head poses within each group (segment).
 
-    R [K, 3, 3], t [K, 3], have [K] (pose present), times [K], groups [K] labels. Rotations
-    are expressed as rotation vectors in the tangent space at each frame's own rotation.
-    Returns smoothed R, t and the outlier flags [K] (outliers are removed, left to
+    R [K, 3, 3], t [K, 3], have [K] (pose present), times [K], groups [K] labels, and each
+    pose's noise (sigma_rot [K] radians, sigma_trans [K] metres, from PnP; estimated from the
+    series when None). First, outliers: poses further than `outlier_rotation_deg` /
+    `outlier_translation` (or half the motion between the neighbours, if more) from the
+    interpolation of their two neighbours (slerp; the first and last frame of a group are not
+    judged). Then the adaptive ICI
+    smoothing (`ici_smooth`) of the rotation vectors in the chart at the group's middle
+    rotation and of the translations; a fast orbit keeps short windows, a steady head wide
+    ones. Returns smoothed R, t and the outlier flags [K] (outliers are removed, left to
     interpolation).
     """
     R_out, t_out = R.copy(), t.copy()
     outlier = np.zeros(len(R), bool)
-    if settings.smoothing_sigma <= 0:
+    if not settings.smoothing:
         return R_out, t_out, outlier
-    rot_scale = np.radians(settings.outlier_rotation_deg)
-    trans_scale = settings.outlier_translation * head_size
+    rot_limit, trans_limit = settings.outlier_rotation_deg, settings.outlier_translation * head_size
     spacing = np.median(np.diff(times)) if len(times) > 1 else 1.0
-    sigma = settings.smoothing_sigma * spacing
     for g in np.unique(groups):
         frames = np.flatnonzero((groups == g) & have)
-        # outliers: far from the robust fit of their neighbours (themselves left out)
-        for i, k in enumerate(frames):
-            nb = frames[max(0, i - settings.smoothing_radius) : i + settings.smoothing_radius + 1]
-            nb = nb[nb != k]
-            if len(nb) < 2:
-                continue
-            vec = Rotation.from_matrix(np.swapaxes(R[k], 0, 1) @ R[nb]).as_rotvec()
-            w = np.exp(-0.5 * ((times[nb] - times[k]) / sigma) ** 2)
-            fit_r = robust_local_fit(times[nb], vec, w, times[k], 0.5 * rot_scale)
-            fit_t = robust_local_fit(times[nb], t[nb], w, times[k], 0.5 * trans_scale)
-            if np.linalg.norm(fit_r) > rot_scale or np.linalg.norm(fit_t - t[k]) > trans_scale:
+        # outliers: far from the interpolation of both neighbours (tolerance grows with how far
+        # the neighbours are apart, so a fast orbit does not flag its own frames)
+        for prev, k, nxt in zip(frames[:-2], frames[1:-1], frames[2:]):
+            pred_R = Slerp(times[[prev, nxt]], Rotation.from_matrix(R[[prev, nxt]]))(times[k]).as_matrix()
+            lam = (times[k] - times[prev]) / (times[nxt] - times[prev])
+            pred_t = (1 - lam) * t[prev] + lam * t[nxt]
+            rot_tol = max(rot_limit, 0.5 * float(rotation_angle_deg(R[prev], R[nxt])))
+            trans_tol = max(trans_limit, 0.5 * float(np.linalg.norm(t[nxt] - t[prev])))
+            if rotation_angle_deg(pred_R, R[k]) > rot_tol or np.linalg.norm(pred_t - t[k]) > trans_tol:
                 outlier[k] = True
         keep = frames[~outlier[frames]]
+        if len(keep) < 3:
+            continue
+        sr = np.ones(len(keep)) if sigma_rot is None else sigma_rot[keep]
+        st = np.ones(len(keep)) if sigma_trans is None else sigma_trans[keep]
+        sub_t = times[keep]
+        everyone = np.arange(len(keep))
+        unit = np.ones(3)
+        noise_r = unit if sigma_rot is not None else None
+        noise_t = unit if sigma_trans is not None else noise_sigma(sub_t, t[keep], np.ones(len(keep), bool))
         for i, k in enumerate(keep):
-            nb = keep[max(0, i - settings.smoothing_radius) : i + settings.smoothing_radius + 1]
-            w = np.exp(-0.5 * ((times[nb] - times[k]) / sigma) ** 2)
-            vec = Rotation.from_matrix(np.swapaxes(R[k], 0, 1) @ R[nb]).as_rotvec()
-            delta = robust_local_fit(times[nb], vec, w, times[k], 0.5 * rot_scale)
-            R_out[k] = R[k] @ Rotation.from_rotvec(delta).as_matrix()
-            t_out[k] = robust_local_fit(times[nb], t[nb], w, times[k], 0.5 * trans_scale)
+            # rotations in the tangent space at this frame's own rotation
+            tangent = Rotation.from_matrix(np.swapaxes(R[k], 0, 1) @ R[keep]).as_rotvec()
+            nr = noise_r if noise_r is not None else noise_sigma(sub_t, tangent, np.ones(len(keep), bool))
+            vec, _ = ici_estimate(sub_t, tangent, everyone, times[k], i, settings.bandwidths, settings.ici_gamma, sr, nr, spacing, settings.smoothing_degree)
+            R_out[k] = R[k] @ Rotation.from_rotvec(vec).as_matrix()
+            t_out[k], _ = ici_estimate(sub_t, t[keep], everyone, times[k], i, settings.bandwidths, settings.ici_gamma, st, noise_t, spacing, settings.smoothing_degree)
     return R_out, t_out, outlier
 
 
-def interpolate_poses(R: np.ndarray, t: np.ndarray, have: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fills frames without a pose: slerp / linear between the nearest posed frames, the
-    nearest pose held beyond the ends. Returns R, t and `between` [K] (True where a missing
-    frame lies between two posed frames)."""
+def interpolate_poses(R: np.ndarray, t: np.ndarray, have: np.ndarray, times: np.ndarray, span: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fills frames without a pose from the posed frames around them: a cubic through up to
+    `span` posed frames on each side (rotations in the tangent space at the nearest one;
+    slerp / linear with one each side), the nearest pose held beyond the ends. A sparse orbit
+    turns too fast between samples for slerp. Returns R, t and `between` [K] (True where a
+    missing frame lies between two posed frames)."""
     R, t = R.copy(), t.copy()
     known = np.flatnonzero(have)
     between = np.zeros(len(R), bool)
     if len(known) == 0:
         return R, t, between
-    missing = np.flatnonzero(~have)
-    if len(known) == 1:
-        R[missing], t[missing] = R[known[0]], t[known[0]]
-        return R, t, between
-    inside = missing[(times[missing] > times[known[0]]) & (times[missing] < times[known[-1]])]
-    if len(inside):
-        R[inside] = Slerp(times[known], Rotation.from_matrix(R[known]))(times[inside]).as_matrix()
-        for d in range(3):
-            t[inside, d] = np.interp(times[inside], times[known], t[known, d])
-        between[inside] = True
-    for k in missing[times[missing] <= times[known[0]]]:
-        R[k], t[k] = R[known[0]], t[known[0]]
-    for k in missing[times[missing] >= times[known[-1]]]:
-        R[k], t[k] = R[known[-1]], t[known[-1]]
+    for k in np.flatnonzero(~have):
+        before, after = known[times[known] < times[k]][-span:], known[times[known] > times[k]][:span]
+        if len(before) == 0 or len(after) == 0:
+            nearest = known[np.argmin(np.abs(times[known] - times[k]))]
+            R[k], t[k] = R[nearest], t[nearest]
+            continue
+        nb = np.concatenate([before, after])
+        anchor = nb[np.argmin(np.abs(times[nb] - times[k]))]
+        x = times[nb] - times[k]
+        tangent = Rotation.from_matrix(np.swapaxes(R[anchor], 0, 1) @ R[nb]).as_rotvec()
+        degree = len(nb) - 1
+        vec = np.array([np.polyval(np.polyfit(x, tangent[:, d], degree), 0.0) for d in range(3)])
+        R[k] = R[anchor] @ Rotation.from_rotvec(vec).as_matrix()
+        t[k] = [np.polyval(np.polyfit(x, t[nb, d], degree), 0.0) for d in range(3)]
+        between[k] = True
     return R, t, between
 
 
@@ -822,8 +882,10 @@ def pnp_track(inputs: HeadPoseInputs, model: np.ndarray, K: np.ndarray, head_siz
     t = np.stack([p.t if p is not None else np.zeros(3) for p in poses])
     rms = np.array([p.rms_px if p is not None and p.ok else np.nan for p in poses])
     inl = np.array([int(p.inliers.sum()) if p is not None and p.ok else 0 for p in poses])
+    sigma_rot = np.array([p.sigma_rot if p is not None and p.ok else np.inf for p in poses])
+    sigma_trans = np.array([p.sigma_trans if p is not None and p.ok else np.inf for p in poses])
     raw_R, raw_t = R.copy(), t.copy()
-    R, t, outlier = smooth_poses(R, t, have, inputs.timestamps, inputs.segment, head_size, settings)
+    R, t, outlier = smooth_poses(R, t, have, inputs.timestamps, inputs.segment, head_size, settings, sigma_rot, sigma_trans)
     measured = have & ~outlier
     R, t, between = interpolate_poses(R, t, measured, inputs.timestamps)
     source = np.where(measured, SOURCE_PNP, SOURCE_INTERPOLATED).astype(object)
@@ -964,16 +1026,23 @@ def world_cameras(inputs: HeadPoseInputs, track: PoseTrack, K: np.ndarray, setti
         if k in inputs.colmap:
             world[k] = (inputs.colmap[k]["R"], inputs.colmap[k]["t"])
             source[k] = WORLD_COLMAP
-        elif inputs.static[k] and track.valid[k]:
+        elif inputs.static[k] and track.source[k] == SOURCE_PNP:
             world[k] = (track.R[k], track.t[k])
             source[k] = WORLD_STATIC_HEAD
     R = np.tile(np.eye(3), (count, 1, 1))
     t = np.zeros((count, 3))
     for k, (Rk, tk) in world.items():
         R[k], t[k] = Rk, tk
+    if not world and track.valid.any():
+        # No static head and no COLMAP: the head's pose in the first tracked frame is the rest
+        # pose (the world), and the neck is measured from there.
+        first = int(np.flatnonzero(track.source == SOURCE_PNP)[0]) if (track.source == SOURCE_PNP).any() else int(np.flatnonzero(track.valid)[0])
+        world[first] = (track.R[first], track.t[first])
+        source[first] = WORLD_STATIC_HEAD
+        R[first], t[first] = world[first]
     posed = np.array(sorted(world), int)
     if len(posed) == 0:
-        return R, t, source  # no world at all: the first camera is the world
+        return R, t, source
     usable = settings.enabled and inputs.frames_dir is not None and inputs.frames_dir.is_dir()
     pyramids: dict[int, _Pyramid] = {}
 
@@ -1086,7 +1155,12 @@ def _counts(values: np.ndarray) -> dict[str, int]:
 
 def stage_report(inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAndNeck", template: "HeadTemplate") -> dict:
     """report.json content: frames and pose sources, intrinsics, reprojection, PnP vs COLMAP
-    consistency, subject landmarks, world cameras, eyeballs, neck and gaze ranges."""
+    consistency, subject landmarks, world cameras, eyeballs, neck and gaze ranges.
+
+    Consistency is given twice: `template_pnp_vs_colmap` (PnP against the average head, fully
+    independent of COLMAP) and `subject_pnp_vs_colmap` (against the subject landmarks, which
+    COLMAP's cameras helped triangulate), each the smoothed PnP track on the static-head
+    frames COLMAP registered."""
     track = tracked.track
     rms = track.rms_px[np.isfinite(track.rms_px)]
     subject_shift = np.linalg.norm(tracked.subject.landmarks - template.landmarks, axis=1)

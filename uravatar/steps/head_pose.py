@@ -45,11 +45,11 @@ def main(argv: list[str] | None = None) -> None:
     log = start(args, hp.STAGE)
     cv2.setNumThreads(max(1, args.threads))
     settings, background, gaze_settings = hp.HeadPoseSettings(), hp.BackgroundSettings(), GazeSettings()
-    template = head_template(args.template_columns, args.template_rows, args.eye_segments)
 
     # Everything that can reject the input happens before the output folder exists.
     inputs = hp.read_inputs(args.ingest, args.landmarks, args.colmap, args.subject, settings)
     hp.require_enough_frames(inputs, args.min_frames, args.subject)
+    template = head_template(args.template_columns, args.template_rows, args.eye_segments)
     run = StageRun(
         stage=hp.STAGE, subject=args.subject,
         params={"template": [args.template_columns, args.template_rows, args.eye_segments], "min_frames": args.min_frames, "settings": settings, "background": background, "gaze": gaze_settings},
@@ -60,6 +60,9 @@ def main(argv: list[str] | None = None) -> None:
             run.add_input(name, args.ingest / name)
     if args.colmap is not None:
         run.add_input("colmap_cameras", args.colmap / "cameras.json")
+    for name, path in (("frames", args.ingest / "frames"), ("masks", args.landmarks / "masks")):
+        if path.is_dir():  # the room behind the person locates cameras COLMAP missed
+            run.add_input(name, path)
 
     tracked = hp.track_head(inputs, template, settings, background)
     measured = measure_gaze_and_neck(inputs, tracked, template, gaze_settings, settings)
