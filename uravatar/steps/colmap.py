@@ -22,68 +22,13 @@ import tempfile
 from pathlib import Path
 
 import cv2
-import numpy as np
-import pandas as pd
 
 from uravatar.capture import colmap_sfm as sfm
 from uravatar.geometry.head_template import head_template
-from uravatar.io.arrays import load_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
-from uravatar.io.images import read_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.steps._common import base_parser, run_cli, start
-
-SKIN_LANDMARKS = 68  # the uravatar-70 skin points; the last two (irises) move with the gaze
-
-
-def _fail(subject: str, problem: str, fix: str) -> StageInputError:
-    return StageInputError(sfm.STAGE, subject, problem, fix)
-
-
-def _read_frames(subject: str, ingest: Path) -> sfm.FrameSet:
-    """The ingested frames and their segments (frames.csv; "" when the capture has none)."""
-    rerun = f"rerun the ingest stage (delete {ingest})"
-    frames_dir = ingest / "frames"
-    names = sorted(p.name for p in frames_dir.glob("*.png")) if frames_dir.is_dir() else []
-    if not names:
-        raise _fail(subject, f"{frames_dir} holds no frames", rerun)
-    if names != [f"{k:05d}.png" for k in range(len(names))]:
-        raise _fail(subject, f"{frames_dir} does not hold frames named 00000.png..{len(names) - 1:05d}.png", rerun)
-    segments = [sfm.NO_SEGMENT] * len(names)
-    table_path = ingest / "frames.csv"
-    if table_path.is_file():
-        table = pd.read_csv(table_path, keep_default_na=False, dtype={"segment": str})
-        selected = table[table["output"].astype(int) >= 0]
-        if sorted(selected["output"].astype(int)) != list(range(len(names))):
-            raise _fail(subject, f"{table_path} lists outputs that do not match the {len(names)} frames", rerun)
-        for k, segment in zip(selected["output"].astype(int), selected["segment"]):
-            segments[k] = str(segment)
-    first = read_png(frames_dir / names[0])
-    return sfm.FrameSet(names=names, segments=segments, width=int(first.shape[1]), height=int(first.shape[0]))
-
-
-def _read_landmarks(subject: str, folder: Path, frames: sfm.FrameSet) -> tuple[dict, list[np.ndarray]]:
-    rerun = f"rerun the landmarks stage (delete {folder})"
-    path = folder / "landmarks.npz"
-    if not path.is_file():
-        raise _fail(subject, f"{path} does not exist", rerun)
-    arrays = load_npz(path)
-    count = len(frames.names)
-    points, confidence, valid = arrays.get("points"), arrays.get("confidence"), arrays.get("valid")
-    if points is None or points.shape[0] != count or points.shape[1] < SKIN_LANDMARKS or confidence is None or valid is None or len(valid) != count:
-        raise _fail(subject, f"{path} does not hold points [{count}, 70, 2], confidence and valid for the {count} ingested frames", rerun)
-    masks = []
-    for name in frames.names:
-        mask_path = folder / "masks" / name
-        if not mask_path.is_file():
-            raise _fail(subject, f"{mask_path} is missing", rerun)
-        mask = read_png(mask_path)
-        mask = mask[..., 0] if mask.ndim == 3 else mask
-        if mask.shape != (frames.height, frames.width):
-            mask = cv2.resize(mask, (frames.width, frames.height), interpolation=cv2.INTER_NEAREST)
-        masks.append(mask)
-    return {"points": np.asarray(points, np.float64), "confidence": np.asarray(confidence, np.float64), "valid": np.asarray(valid, bool)}, masks
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -97,6 +42,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--pairing", choices=sfm.PAIRINGS, default=defaults.pairing, help="auto: exhaustive up to --exhaustive-max-frames frames, else sequential with loop detection")
     parser.add_argument("--exhaustive-max-frames", type=int, default=defaults.exhaustive_max_frames)
     parser.add_argument("--neutral-segments", default=",".join(sfm.NEUTRAL_SEGMENTS), help="comma-separated names of segments with a still head")
+    parser.add_argument("--no-landmark-bundle", action="store_true", help="skip the bundle adjustment with the neutral orbit's landmark tracks (for captures with poor landmarks)")
+    parser.add_argument("--colmap-log", choices=tuple(sfm.COLMAP_LOG_LEVELS), default="warning", help="lowest severity of COLMAP's own log lines")
     parser.add_argument("--template-columns", type=int, required=True)
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
@@ -104,20 +51,24 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     log = start(args, sfm.STAGE)
     cv2.setNumThreads(max(1, args.threads))
-    settings = sfm.SfmSettings(camera_model=args.camera_model, pairing=args.pairing, exhaustive_max_frames=args.exhaustive_max_frames)
+    sfm.set_colmap_log_level(args.colmap_log)
+    settings = sfm.SfmSettings(
+        camera_model=args.camera_model, pairing=args.pairing, exhaustive_max_frames=args.exhaustive_max_frames,
+        landmark_bundle=not args.no_landmark_bundle,
+    )
     align_settings = sfm.AlignmentSettings()
     neutral_segments = tuple(s for s in args.neutral_segments.split(",") if s)
     problems = settings.problems()
     if problems:
-        raise _fail(args.subject, "invalid COLMAP settings: " + "; ".join(problems), "fix the colmap block of the config")
+        raise StageInputError(sfm.STAGE, args.subject, "invalid COLMAP settings: " + "; ".join(problems), "fix the colmap block of the config")
 
-    frames = _read_frames(args.subject, args.ingest)
-    landmarks, person_masks = _read_landmarks(args.subject, args.landmarks, frames)
+    frames = sfm.read_frame_set(args.subject, args.ingest)
+    landmarks = sfm.read_landmark_inputs(args.subject, args.landmarks, frames)
     neutral = frames.neutral(neutral_segments)
     capture_path = args.ingest / "capture.json"
     capture = json.loads(capture_path.read_text()) if capture_path.is_file() else {}
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
-    target = template.landmarks[:SKIN_LANDMARKS]
+    target = template.landmarks[: sfm.SKIN_LANDMARKS]
 
     run = StageRun(stage=sfm.STAGE, subject=args.subject, params={
         "mask_mode": args.mask_mode, "neutral_segments": neutral_segments, "sfm": settings, "alignment": align_settings,
@@ -137,20 +88,26 @@ def main(argv: list[str] | None = None) -> None:
         mask_dir = None
         if args.mask_mode != sfm.MASK_NONE:
             mask_dir = work / "masks"
-            sfm.write_colmap_masks(mask_dir, frames, person_masks, args.mask_mode, settings.mask_margin, neutral_segments)
+            sfm.write_colmap_masks(mask_dir, frames, landmarks.masks, args.mask_mode, settings.mask_margin, neutral_segments)
         result = sfm.run_sfm(args.ingest / "frames", frames, mask_dir, work, settings, args.threads, capture.get("provided_intrinsics"))
         registered = sfm.registered_frames(result.reconstruction, frames)
         sfm.require_registration(args.subject, registered, neutral, settings)
         rec = result.reconstruction
+        landmark_bundle = None
+        if settings.landmark_bundle:
+            landmark_bundle = sfm.landmark_bundle_adjustment(rec, frames, neutral, landmarks.points, landmarks.confidence, landmarks.valid, settings, args.threads)
+            registered = sfm.registered_frames(rec, frames)
+            log.info("landmark bundle adjustment: %d tracks, %d observations, focal %.1f -> %.1f px", landmark_bundle.tracks, landmark_bundle.observations, landmark_bundle.focal_before, landmark_bundle.focal_after)
         camera = sfm.shared_camera(rec)
         alignment = sfm.align_to_template(
-            args.subject, camera, registered, neutral, landmarks["points"], landmarks["confidence"], landmarks["valid"],
+            args.subject, camera, registered, neutral, landmarks.points, landmarks.confidence, landmarks.valid,
             target, template.size, align_settings,
         )
         cameras = sfm.head_frame_cameras(alignment, camera, registered, frames)
         report = sfm.sfm_report(result, registered, frames, neutral)
         report.update(
             mask_mode=args.mask_mode,
+            landmark_bundle=landmark_bundle,
             alignment_residual_rms_m=alignment.rms,
             alignment_residual_median_m=alignment.median,
             alignment_residual_rms_head_size=alignment.rms / template.size,
@@ -182,6 +139,8 @@ def main(argv: list[str] | None = None) -> None:
                 focal_px=float(K[0, 0]),
                 distortion=dist,
                 pairing=result.pairing,
+                verified_pairs=result.verified_pairs,
+                loop_pairs=result.loop_pairs,
                 alignment_residual_rms_m=alignment.rms,
                 alignment_scale=alignment.transform.scale,
             )

@@ -13,7 +13,7 @@ rule colmap:
         colmap=directory("results/subjects/{subject}/02_colmap"),
     params:
         step=step_command("colmap"),
-        mask_mode=lookup(dpath="colmap/mask_mode", within=config, default="static"),
+        mask_mode=lookup(dpath="colmap/mask_mode", within=config),
         template_columns=PRESET.template_columns,
         template_rows=PRESET.template_rows,
         eye_segments=PRESET.eye_segments,
