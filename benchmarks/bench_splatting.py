@@ -22,6 +22,7 @@ reported for the 256^2 forward pass.
 Usage::
 
     python benchmarks/bench_splatting.py [--runs 7] [--bruteforce-rows 8] [--scene blobs|discs] [--threads N]
+        [--cpu-time]
 """
 
 from __future__ import annotations
@@ -100,14 +101,19 @@ def head_scene(
     return {k: v.to(dtype) for k, v in scene.items()}, camera
 
 
+# Wall clock by default; --cpu-time switches to process CPU time (single thread only), which
+# stays meaningful when other jobs share the cores.
+_clock: Callable[[], float] = time.perf_counter
+
+
 def _median_seconds(fn: Callable[[], object], runs: int) -> float:
     for _ in range(WARMUP_RUNS):
         fn()
     times = []
     for _ in range(runs):
-        start = time.perf_counter()
+        start = _clock()
         fn()
-        times.append(time.perf_counter() - start)
+        times.append(_clock() - start)
     return statistics.median(times)
 
 
@@ -150,14 +156,14 @@ def time_bruteforce(
         return splat_bruteforce(**kwargs, row_range=(r0, r1))
 
     background = torch.ones(3, dtype=scene["means"].dtype)
-    start = time.perf_counter()
+    start = _clock()
     with torch.no_grad():
         out = render(**scene, cameras=[camera], background=background)
-    forward = time.perf_counter() - start
+    forward = _clock() - start
     params = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
-    start = time.perf_counter()
+    start = _clock()
     _loss(render(**params, cameras=[camera], background=background)).backward()
-    forward_backward = time.perf_counter() - start
+    forward_backward = _clock() - start
     return Timing(forward * scale, forward_backward * scale), out, (r0, r1)
 
 
@@ -175,12 +181,19 @@ def main() -> None:
                         help="central rows the brute force renders (extrapolated); 0 = full image")
     parser.add_argument("--scene", choices=("blobs", "discs"), default="blobs")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch's default)")
+    parser.add_argument("--cpu-time", action="store_true",
+                        help="time with process CPU time instead of wall clock (implies --threads 1)")
     args = parser.parse_args()
+    if args.cpu_time:
+        global _clock  # noqa: PLW0603 - one switch for all timings of the run
+        _clock = time.process_time
+        args.threads = 1
     if args.threads > 0:
         torch.set_num_threads(args.threads)
 
+    clock = "process CPU time" if args.cpu_time else "wall clock"
     print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"threads {torch.get_num_threads()}, dtype float32, scene {args.scene}")
+          f"threads {torch.get_num_threads()}, dtype float32, scene {args.scene}, {clock}")
     print()
     print("| image | Gaussians | coverage | ours fwd (s) | ours fwd+bwd (s) | brute fwd (s) | brute fwd+bwd (s) "
           "| ratio fwd | ratio fwd+bwd | max abs diff |")
