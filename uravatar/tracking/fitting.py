@@ -138,6 +138,13 @@ class _Targets:
         colmap = np.char.startswith(inputs.pose_source.astype(str), "colmap")
         self.pose_prior = torch.as_tensor(np.where(colmap, settings.w_pose_prior, settings.w_pose_prior_free), dtype=torch.float32)
         self.static = torch.as_tensor(inputs.static & inputs.usable)
+        rows = inputs.code_rows
+        self.code_rows = torch.as_tensor(rows)
+        code_static = np.zeros(int(rows.max()) + 1 if rows.size else 0, bool)
+        np.logical_or.at(code_static, rows, inputs.static & inputs.usable)
+        self.code_static = torch.as_tensor(code_static)
+        # Temporal smoothness of codes only when each frame has its own code in time order.
+        self.codes_in_time = inputs.code_index is None
         self.usable = torch.as_tensor(inputs.usable)
         # The identity stage fits the neutral segment, or every frame when there is none.
         self.identity_frames = self.static if bool(self.static.any()) else self.usable
@@ -170,7 +177,7 @@ def _outline_points(fragments: Fragments, faces: Tensor, vertices_cam: Tensor, b
 class _Fitter:
     def __init__(self, inputs: MeshTrackInputs, template: HeadTemplate, settings: MeshTrackSettings) -> None:
         self.inputs, self.template, self.settings = inputs, template, settings
-        self.model = TrackedHead(template, inputs.head_R, inputs.head_t, inputs.neck, inputs.gaze, inputs.gaze_valid, settings.geometry)
+        self.model = TrackedHead(template, inputs.head_R, inputs.head_t, inputs.neck, inputs.gaze, inputs.gaze_valid, settings.geometry, inputs.code_rows)
         self.targets = _Targets(inputs, template, settings)
         self.faces = torch.as_tensor(template.faces, dtype=torch.long)
         n_head = template.num_head_vertices
@@ -236,15 +243,15 @@ class _Fitter:
             terms["laplacian_identity"] = L.laplacian_loss(self.laplacian, ident)
             terms["identity_prior"] = (ident**2).sum(-1).mean()
         if stage == "expression":
-            codes = m.codes * (~t.static)[:, None]
+            codes = m.codes * (~t.code_static)[:, None]
             terms["code"] = (codes**2).sum(-1).mean()
-            if len(t.gaps):
+            if len(t.gaps) and t.codes_in_time:
                 terms["code_temporal"] = L.temporal_loss(codes, t.gaps)
         return terms
 
     def _expression_laplacian(self, batch: Tensor) -> Tensor:
         m = self.model
-        maps = m.geometry.expression_maps(m.codes[batch] * (~self.targets.static[batch])[:, None])
+        maps = m.geometry.expression_maps(m.codes[m.code_index[batch]] * (~self.targets.static[batch])[:, None])
         offsets = m.geometry.at_vertices(maps) * 1000
         return L.laplacian_loss(self.laplacian, offsets)
 
@@ -274,6 +281,11 @@ class _Fitter:
         size = min(self.settings.batch_frames, pool.size)
         return torch.as_tensor(np.sort(self.rng.choice(pool, size=size, replace=False)))
 
+    def _renders(self, stage: str) -> bool:
+        """Whether any rendered term has weight in ``stage`` (rasterizing is most of a step)."""
+        s = self.settings
+        return s.w_contour > 0 or (stage != "rigid" and s.w_photometric > 0)
+
     def run_stage(self, stage: str) -> None:
         iterations = self.settings.iterations.get(stage, 0)
         optimizer = self._optimizer(stage)
@@ -284,7 +296,8 @@ class _Fitter:
             vertices, landmarks = self.model.camera_frame(self.all_frames, with_expression)
             terms = self._landmark_terms(stage, self.all_frames, vertices, landmarks)
             batch = self._batch(stage)
-            terms.update(self._render_terms(stage, batch, vertices[batch]))
+            if self._renders(stage):
+                terms.update(self._render_terms(stage, batch, vertices[batch]))
             terms.update(self._regularizers(stage))
             if with_expression:
                 terms["laplacian_expression"] = self._expression_laplacian(batch)
@@ -292,14 +305,14 @@ class _Fitter:
             total.backward()
             if with_expression:
                 with torch.no_grad():
-                    self.model.codes.grad[self.targets.static] = 0
+                    self.model.codes.grad[self.targets.code_static] = 0
             optimizer.step()
             record = {"stage": stage, "step": step, "total": total.item()}
             record.update({name: value.item() for name, value in terms.items()})
             self.history.append(record)
         if iterations:
             last = self.history[-1]
-            _LOG.info("stage %s: %d steps, total %.4f, landmarks %.3f, contour %.3f, photometric %s", stage, iterations, last["total"], last["landmarks"], last["contour"], f"{last.get('photometric', float('nan')):.4f}")
+            _LOG.info("stage %s: %d steps, total %.4f, landmarks %.3f, contour %s, photometric %s", stage, iterations, last["total"], last["landmarks"], f"{last.get('contour', float('nan')):.3f}", f"{last.get('photometric', float('nan')):.4f}")
 
     def result(self) -> TrackingResult:
         m = self.model
@@ -315,7 +328,7 @@ class _Fitter:
                 lo = m.num_head_vertices + e * m.eye_vertex_count
                 neutral[lo : lo + m.eye_vertex_count] += m.eye_offsets[e]
             texture = torch.exp(self.texture)[0].permute(1, 2, 0)
-        codes = m.codes.detach() * (~self.targets.static)[:, None] if with_expression else torch.zeros_like(m.codes)
+        codes = m.codes.detach() * (~self.targets.code_static)[:, None] if with_expression else torch.zeros_like(m.codes)
         return TrackingResult(
             vertices=vertices.numpy().astype(np.float32), head_R=R.numpy().astype(np.float64), head_t=t.numpy().astype(np.float64),
             codes=codes.numpy().astype(np.float32), neutral=neutral.numpy().astype(np.float32), texture=texture.numpy().astype(np.float32),

@@ -59,12 +59,14 @@ class TrackedHead(nn.Module):
         neck ``[K, 3]``: axis-angle of the head relative to the shoulders.
         gaze ``[K, 2, 3]``, gaze_valid ``[K, 2]``: eye directions in the head frame.
         settings: position-map sizes.
+        code_index ``[K]``: the code row of each frame (views of one time share it); None is
+            one code per frame.
 
-    Parameters: ``geometry`` (identity map, expression decoder), ``codes [K, code_size]``,
+    Parameters: ``geometry`` (identity map, expression decoder), ``codes [C, code_size]``,
     ``eye_offsets [2, 3]`` (identity), ``rotation_deltas [K, 3]``, ``translation_deltas [K, 3]``.
     """
 
-    def __init__(self, template: HeadTemplate, head_R: np.ndarray, head_t: np.ndarray, neck: np.ndarray, gaze: np.ndarray, gaze_valid: np.ndarray, settings: PositionMapSettings) -> None:
+    def __init__(self, template: HeadTemplate, head_R: np.ndarray, head_t: np.ndarray, neck: np.ndarray, gaze: np.ndarray, gaze_valid: np.ndarray, settings: PositionMapSettings, code_index: np.ndarray | None = None) -> None:
         super().__init__()
         count = head_R.shape[0]
         n_head = template.num_head_vertices
@@ -84,7 +86,9 @@ class TrackedHead(nn.Module):
         eye_count = (template.vertices.shape[0] - n_head) // 2
         self.eye_vertex_count = eye_count
         self.geometry = PositionMapGeometry(template.uv[:n_head], template.rig.topology.weld, settings)
-        self.codes = nn.Parameter(torch.zeros(count, settings.code_size))
+        rows = np.arange(count) if code_index is None else np.asarray(code_index, np.int64)
+        self.register_buffer("code_index", torch.as_tensor(rows), persistent=False)
+        self.codes = nn.Parameter(torch.zeros(int(rows.max()) + 1 if rows.size else 0, settings.code_size))
         self.eye_offsets = nn.Parameter(torch.zeros(2, 3))
         self.rotation_deltas = nn.Parameter(torch.zeros(count, 3))
         self.translation_deltas = nn.Parameter(torch.zeros(count, 3))
@@ -92,12 +96,12 @@ class TrackedHead(nn.Module):
 
     @property
     def count(self) -> int:
-        return int(self.codes.shape[0])
+        return int(self.code_index.shape[0])
 
     def head_frame(self, frames: Tensor, with_expression: bool = True) -> tuple[Tensor, Tensor]:
         """Vertices ``[B, V, 3]`` and iris centres ``[B, 2, 3]`` of ``frames [B]`` in the head frame."""
         n_head = self.num_head_vertices
-        offsets = self.geometry(self.codes[frames], with_expression)
+        offsets = self.geometry(self.codes[self.code_index[frames]], with_expression)
         head = self.template_vertices[:n_head] + offsets
         # Neck LBS: the head bone is the frame itself; the shoulders turn by the inverse neck.
         shoulders = (head - self.pivot) @ self.shoulder_R[frames].transpose(1, 2) + self.pivot

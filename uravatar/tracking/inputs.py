@@ -23,7 +23,10 @@ class MeshTrackInputs:
     pixels, confidence [K, 70], landmark_valid [K]; head_R [K, 3, 3], head_t [K, 3], K [K, 3, 3],
     pose_valid [K], pose_source [K] (colmap / pnp / interpolated); neck [K, 3]; gaze [K, 2, 3],
     gaze_valid [K, 2]; timestamps [K] s; static [K] (a neutral segment: the head is still and
-    the face neutral; all False for a capture without segments)."""
+    the face neutral; all False for a capture without segments); code_index [K] or None: the
+    expression-code row of each frame. A calibrated multi-view capture folds its views into
+    frames (one per camera and time) that share the code of their time; None is one code per
+    frame."""
 
     frames: np.ndarray
     masks: np.ndarray
@@ -40,6 +43,7 @@ class MeshTrackInputs:
     gaze_valid: np.ndarray
     timestamps: np.ndarray
     static: np.ndarray
+    code_index: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -52,6 +56,11 @@ class MeshTrackInputs:
     @property
     def width(self) -> int:
         return int(self.frames.shape[2])
+
+    @property
+    def code_rows(self) -> np.ndarray:
+        """[K] the expression-code row of each frame."""
+        return np.arange(self.count) if self.code_index is None else np.asarray(self.code_index, np.int64)
 
     @property
     def usable(self) -> np.ndarray:
