@@ -22,6 +22,8 @@ include: "workflow/rules/mesh_track.smk"
 include: "workflow/rules/albedo.smk"
 include: "workflow/rules/uv_unwrap.smk"
 include: "workflow/rules/light_init.smk"
+include: "workflow/rules/studio.smk"
+include: "workflow/rules/prior.smk"
 
 
 rule all:

@@ -29,6 +29,20 @@ mesh_track:
 light_init:
   count: 512
 
+# Studio corpus tracking (the phone tracker over every calibrated camera).
+studio_track:
+  iterations_scale: 1.0
+
+# Universal prior training (URAvatar Sec. 3.2.7; the paper's lr is 5e-4). batch_size is the
+# global batch; processes > 1 trains data-parallel under torchrun; gpus is the rule's resource.
+prior_train:
+  steps: 400
+  batch_size: 4
+  lr: 5.0e-4
+  checkpoint_every: 50
+  processes: 1
+  gpus: 0
+
 # Every size in the pipeline derives from the chosen preset.
 presets:
   tiny:

@@ -7,6 +7,7 @@ from pathlib import Path
 sys.path.insert(0, workflow.basedir)
 
 from uravatar.config import ScalePreset
+from uravatar.model.config import from_preset_name
 from uravatar.synth.environments import PROCEDURAL_ENVIRONMENTS
 from uravatar.workflow_validation import ConfigurationError, read_sheet, validate_config
 
@@ -22,6 +23,13 @@ except ConfigurationError as error:
 
 PRESET = ScalePreset.from_config(config)
 PRESET_JSON = PRESET.to_json()
+TEMPLATE_ARGS = (
+    f"--template-columns {PRESET.template_columns} --template-rows {PRESET.template_rows} "
+    f"--eye-segments {PRESET.eye_segments}"
+)
+# The prior's input maps: T_mean / G_mean at its Gaussian map size, ΔG at its encoder's input.
+_MODEL = from_preset_name(config["scale"])
+PRIOR_MAP_SIZE = max(_MODEL.gaussian_map_size, _MODEL.expression_input_size)
 
 
 def step_command(name):
@@ -136,10 +144,61 @@ def synthetic_studio_subjects():
     return STUDIO.index[STUDIO["source"] == "synthetic"].tolist()
 
 
+def get_studio_capture(wildcards):
+    """The studio capture bundle a subject's chain reads: generated or imported."""
+    source = STUDIO.loc[wildcards.subject, "source"]
+    if source == "synthetic":
+        return f"results/synthetic/studio/{wildcards.subject}/capture"
+    return f"results/imports/{wildcards.subject}/studio/capture"
+
+
+def studio_subjects(split):
+    return STUDIO.index[STUDIO["split"] == split].tolist()
+
+
+def _studio_paths(subject):
+    return (
+        get_studio_capture(type("W", (), {"subject": subject})),
+        f"results/studio/{subject}/01_track",
+        f"results/studio/{subject}/02_uv",
+    )
+
+
+def get_prior_inputs(split):
+    """Named inputs (capture, 01_track, 02_uv of every subject of a split) for unpack()."""
+
+    def inputs(wildcards):
+        named = {}
+        for subject in studio_subjects(split):
+            capture, track, uv = _studio_paths(subject)
+            named[f"{subject}_capture"], named[f"{subject}_track"], named[f"{subject}_uv"] = capture, track, uv
+        return named
+
+    return inputs
+
+
+def get_prior_subject_args(split):
+    return lambda wildcards: " ".join(
+        "--subject " + " ".join(shlex.quote(x) for x in (subject, *_studio_paths(subject)))
+        for subject in studio_subjects(split)
+    )
+
+
+def get_prior_launcher(wildcards, threads):
+    """One process, or torchrun with prior_train.processes data-parallel workers."""
+    processes = int(config["prior_train"]["processes"])
+    if processes <= 1:
+        return step_command("prior_train")
+    return step_command("prior_train").replace(
+        "python -m", f"OMP_NUM_THREADS=1 python -m torch.distributed.run --standalone --nproc_per_node {processes} -m", 1
+    )
+
+
 def get_final_output():
     targets = expand("results/synthetic/phone/{subject}/manifest.json", subject=synthetic_phone_subjects())
     targets.extend(
         expand("results/subjects/{subject}/{stage}", subject=SUBJECTS.index, stage=["06_uv", "07_light_init"])
     )
     targets.extend(expand("results/synthetic/studio/{subject}/manifest.json", subject=synthetic_studio_subjects()))
+    targets.append("results/prior/evaluation")
     return targets

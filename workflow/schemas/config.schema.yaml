@@ -65,6 +65,53 @@ properties:
         type: integer
         minimum: 1
         default: 512
+  studio_track:
+    description: mesh tracking of studio subjects (every calibrated camera)
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      iterations_scale:
+        description: "multiplies the step count of the identity and expression stages"
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0
+  prior_train:
+    description: training of the universal prior on the studio corpus
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      steps:
+        description: "Adam steps in all (a rerun with more steps continues the checkpoint)"
+        type: integer
+        minimum: 1
+        default: 400
+      batch_size:
+        description: "global batch (samples per step over all processes)"
+        type: integer
+        minimum: 1
+        default: 4
+      lr:
+        description: "Adam learning rate (the paper's 5e-4)"
+        type: number
+        exclusiveMinimum: 0
+        default: 5.0e-4
+      checkpoint_every:
+        description: "steps between checkpoints (a kill loses at most this many)"
+        type: integer
+        minimum: 1
+        default: 50
+      processes:
+        description: "data-parallel worker processes (torchrun; must divide batch_size)"
+        type: integer
+        minimum: 1
+        default: 1
+      gpus:
+        description: "GPUs the rule asks for (the 'gpu' resource; 0 trains on CPU)"
+        type: integer
+        minimum: 0
+        default: 0
   presets:
     description: sizes of each scale preset
     type: object

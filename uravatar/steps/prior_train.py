@@ -1,0 +1,106 @@
+"""Step prior_train: the universal relightable prior trained on the studio corpus.
+
+    python -m uravatar.steps.prior_train --model-preset tiny \
+        --subject studio_000 results/synthetic/studio/studio_000/capture results/studio/studio_000/01_track results/studio/studio_000/02_uv \
+        [--subject ...] --template-columns 96 --template-rows 72 --eye-segments 16 \
+        --steps 600 --batch-size 4 --lr 5e-4 --checkpoint-every 50 \
+        --work results/cache/prior_train --out results/prior --threads 2
+
+    torchrun --standalone --nproc_per_node 2 -m uravatar.steps.prior_train ...   (data parallel)
+
+Adam over every encoder and decoder (URAvatar Sec. 3.2.7; lr 5e-4 at paper scale), batches that
+mix subjects, cameras, frames and light patterns (``uravatar.training.prior_task``). Checkpoints
+go to --work every --checkpoint-every steps, outside the output folder, so a killed run resumes
+from its last one when rerun (a workflow engine deletes the outputs of a failed job). At the end
+<out>/ appears atomically with model.pt (state dict), model.json (what builds the network again),
+loss.csv, loss.png, preview.png and manifest.json.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from uravatar.geometry.head_template import head_template
+from uravatar.io.atomic import atomic_directory, atomic_write_json
+from uravatar.io.manifest import MANIFEST_NAME, StageRun
+from uravatar.model import LossWeights
+from uravatar.model.config import from_preset_name
+from uravatar.steps._common import base_parser, run_cli
+from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, cleanup_distributed, distributed_context, train
+from uravatar.training.prior_data import PriorCorpus, load_subject
+from uravatar.training.prior_task import PriorTask
+
+STAGE = "prior_train"
+MODEL_FORMAT = "uravatar-prior"
+MODEL_VERSION = 1
+
+
+def model_description(preset: str, columns: int, rows: int, eyes: int) -> dict:
+    """model.json: enough to rebuild the network and its template for the checkpoint."""
+    return {"format": MODEL_FORMAT, "version": MODEL_VERSION, "model_preset": preset, "template": [columns, rows, eyes], "config": asdict(from_preset_name(preset))}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = base_parser(__doc__)
+    parser.add_argument("--model-preset", required=True, help="tiny, small or paper (uravatar.model.config)")
+    parser.add_argument("--subject", nargs=4, action="append", required=True, metavar=("NAME", "CAPTURE", "TRACK", "UV"), help="a training subject: its capture bundle, 01_track and 02_uv")
+    parser.add_argument("--template-columns", type=int, required=True)
+    parser.add_argument("--template-rows", type=int, required=True)
+    parser.add_argument("--eye-segments", type=int, required=True)
+    parser.add_argument("--steps", type=int, required=True)
+    parser.add_argument("--batch-size", type=int, required=True, help="global batch (all processes)")
+    parser.add_argument("--lr", type=float, required=True)
+    parser.add_argument("--checkpoint-every", type=int, required=True)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--work", type=Path, required=True, help="checkpoint folder (kept across failed runs)")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    torch.use_deterministic_algorithms(True)
+    log = logging.getLogger(STAGE)
+
+    context = distributed_context()
+    try:
+        config = from_preset_name(args.model_preset)
+        template = head_template(args.template_columns, args.template_rows, args.eye_segments)
+        subjects = [load_subject(name, Path(capture), Path(track), Path(uv), config.gaussian_map_size, config.expression_input_size, template.num_head_vertices) for name, capture, track, uv in args.subject]
+        corpus = PriorCorpus(subjects)
+        task = PriorTask(corpus, config, template, LossWeights())
+        threads = None if context.world_size > 1 else max(1, args.threads)
+        settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr, checkpoint_every=args.checkpoint_every, seed=args.seed, threads=threads)
+        description = model_description(args.model_preset, args.template_columns, args.template_rows, args.eye_segments)
+        signature = {"model": description, "subjects": [s[0] for s in args.subject]}
+        if context.is_main:
+            log.info("training on %d subjects, %d samples, %d process(es)", len(subjects), corpus.count, context.world_size)
+        result = train(task, settings, args.work, context=context, signature=signature)
+        if not context.is_main:
+            return
+        run = StageRun(stage=STAGE, subject="corpus", params={"model_preset": args.model_preset, "settings": settings, "loss_weights": LossWeights(), "subjects": [s[0] for s in args.subject], "processes": context.world_size})
+        for name, capture, track, uv in args.subject:
+            run.add_input(f"{name}/samples", Path(uv) / "samples.npz")
+            run.add_input(f"{name}/t_mean", Path(uv) / "t_mean.exr")
+        with atomic_directory(args.out) as tmp:
+            for name in (MODEL_NAME, LOSS_CSV_NAME, LOSS_PNG_NAME, "preview.png"):
+                if (args.work / name).is_file():
+                    shutil.copy2(args.work / name, tmp / name)
+                    run.add_output(name, tmp / name)
+            atomic_write_json(tmp / "model.json", description)
+            run.figures.update(steps=result.steps, samples=corpus.count, subjects=len(subjects), final_loss=result.final_loss, smoothed_final_loss=result.smoothed_final_loss, resumed_from=result.resumed_from, processes=context.world_size)
+            run.write(tmp / MANIFEST_NAME)
+        log.info("wrote %s: %d steps, loss %.4f (smoothed %.4f)%s", args.out, result.steps, result.final_loss, result.smoothed_final_loss, f", resumed from step {result.resumed_from}" if result.resumed_from else "")
+    finally:
+        cleanup_distributed()
+
+
+def load_model_description(folder: Path) -> dict:
+    return json.loads((Path(folder) / "model.json").read_text())
+
+
+if __name__ == "__main__":
+    run_cli(main)
