@@ -5,7 +5,9 @@ The layout is the synthetic world's (``uravatar.synth.writers.write_studio_captu
 ``capture.json``, ``calibration.json`` (OpenCV world → camera), ``lights.json`` (light positions
 in metres, RGB intensities, patterns, each frame's pattern), ``landmarks.npz`` (points
 [F, V, 70, 2], confidence [F, V, 70]), ``images/cam{id}/{frame:06d}.exr`` (scene-linear) and
-``masks/cam{id}/{frame:06d}.png``. Every problem is a ``StageInputError`` naming the subject,
+``masks/cam{id}/{frame:06d}.png``; optionally ``views.npz`` (``present [F, V]``: an imported
+capture may lack some views of a frame) and per-pattern ``intensities`` in lights.json (Goliath's
+light-on durations differ between patterns). Every problem is a ``StageInputError`` naming the subject,
 the stage that reads and what to fix.
 """
 
@@ -29,19 +31,18 @@ MASK_PATTERN = "masks/cam{camera}/{frame:06d}.png"
 class LightRig:
     """positions [L, 3] metres (world), intensity [L, 3] radiant intensity (relative units),
     patterns: per pattern the lit light ids; frame_pattern [F] each frame's pattern index
-    (pattern 0 lights every light in the synthetic world and in Goliath)."""
+    (pattern 0 lights every light in the synthetic world and in Goliath); pattern_intensity
+    [P, L, 3]: each light's intensity in each pattern (0 when unlit)."""
 
     positions: np.ndarray
     intensity: np.ndarray
     patterns: list[np.ndarray]
     frame_pattern: np.ndarray
+    pattern_intensity: np.ndarray
 
     def frame_intensity(self, frame: int) -> np.ndarray:
         """[L, 3] the intensity of every light in ``frame`` (0 for the unlit ones)."""
-        out = np.zeros_like(self.intensity)
-        lit = self.patterns[int(self.frame_pattern[frame])]
-        out[lit] = self.intensity[lit]
-        return out
+        return self.pattern_intensity[int(self.frame_pattern[frame])]
 
     @property
     def full_on(self) -> np.ndarray:
@@ -54,7 +55,8 @@ class LightRig:
 class StudioBundle:
     """A studio capture: ``root`` folder, camera ids, world → camera R [V, 3, 3], t [V, 3],
     intrinsics K [V, 3, 3], image size, ``frames`` count, exposure (multiplies every light),
-    the light rig, landmarks points [F, V, 70, 2] and confidence [F, V, 70]."""
+    the light rig, landmarks points [F, V, 70, 2] and confidence [F, V, 70] (0 where a view is
+    absent), present [F, V] the views that have an image and a mask."""
 
     root: Path
     camera_ids: list[str]
@@ -68,6 +70,7 @@ class StudioBundle:
     lights: LightRig
     points: np.ndarray
     confidence: np.ndarray
+    present: np.ndarray
 
     @property
     def views(self) -> int:
@@ -99,8 +102,12 @@ def read_lights(path: Path, frames: int, stage: str, subject: str) -> LightRig:
         lights = sorted(data["lights"], key=lambda light: int(light["id"]))
         positions = np.array([light["position"] for light in lights], np.float64).reshape(-1, 3)
         intensity = np.array([np.broadcast_to(light["intensity"], 3) for light in lights], np.float64).reshape(-1, 3)
-        patterns_by_id = {int(p["id"]): np.asarray(p["lights"], np.int64) for p in data["patterns"]}
-        patterns = [patterns_by_id[k] for k in range(len(patterns_by_id))]
+        patterns_by_id = {int(p["id"]): p for p in data["patterns"]}
+        patterns = [np.asarray(patterns_by_id[k]["lights"], np.int64) for k in range(len(patterns_by_id))]
+        pattern_intensity = np.zeros((len(patterns), len(positions), 3))
+        for k, lit in enumerate(patterns):
+            own = patterns_by_id[k].get("intensities")
+            pattern_intensity[k, lit] = intensity[lit] if own is None else np.broadcast_to(np.asarray(own, np.float64).reshape(len(lit), -1), (len(lit), 3))
         frame_pattern = np.full(frames, -1, np.int64)
         for entry in data["frames"]:
             if 0 <= int(entry["frame"]) < frames:
@@ -111,7 +118,7 @@ def read_lights(path: Path, frames: int, stage: str, subject: str) -> LightRig:
         raise _fail(stage, subject, f"{path}: frames {np.flatnonzero((frame_pattern < 0) | (frame_pattern >= len(patterns))).tolist()} have no light pattern")
     if not len(positions) or any(((p < 0) | (p >= len(positions))).any() for p in patterns):
         raise _fail(stage, subject, f"{path}: a pattern names a light that does not exist")
-    return LightRig(positions, intensity, patterns, frame_pattern)
+    return LightRig(positions, intensity, patterns, frame_pattern, pattern_intensity)
 
 
 def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBundle:
@@ -148,7 +155,16 @@ def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBund
     confidence = np.asarray(marks.get("confidence", np.ones(points.shape[:3])), np.float32)
     if points.shape[:2] != (frames, len(ids)):
         raise _fail(stage, subject, f"{marks_path} holds landmarks of {points.shape[:2]} (frames, views), the capture has {(frames, len(ids))}")
-    return StudioBundle(root, ids, R, t, K, width, height, frames, float(meta.get("exposure", 1.0)), lights, points, confidence)
+    present = np.ones((frames, len(ids)), bool)
+    if (root / "views.npz").is_file():
+        try:
+            present = np.asarray(load_npz(root / "views.npz")["present"], bool)
+        except (OSError, ValueError, KeyError) as exc:
+            raise _fail(stage, subject, f"{root / 'views.npz'} is unreadable or lacks 'present' ({exc})") from exc
+        if present.shape != (frames, len(ids)):
+            raise _fail(stage, subject, f"{root / 'views.npz'} covers {present.shape} (frames, views), the capture has {(frames, len(ids))}")
+    confidence = np.where(present[..., None], confidence, 0.0).astype(np.float32)
+    return StudioBundle(root, ids, R, t, K, width, height, frames, float(meta.get("exposure", 1.0)), lights, points, confidence, present)
 
 
 def read_view(bundle: StudioBundle, frame: int, view: int, subject: str, stage: str) -> tuple[np.ndarray, np.ndarray]:
@@ -170,10 +186,11 @@ def read_view(bundle: StudioBundle, frame: int, view: int, subject: str, stage: 
 
 
 def read_views(bundle: StudioBundle, frames: np.ndarray, subject: str, stage: str) -> tuple[np.ndarray, np.ndarray]:
-    """Images [len(frames), V, H, W, 3] and masks [len(frames), V, H, W] of every view."""
+    """Images [len(frames), V, H, W, 3] and masks [len(frames), V, H, W] of every view (zeros
+    for the absent ones)."""
     images = np.zeros((len(frames), bundle.views, bundle.height, bundle.width, 3), np.float32)
     masks = np.zeros((len(frames), bundle.views, bundle.height, bundle.width), bool)
     for i, f in enumerate(frames):
-        for v in range(bundle.views):
-            images[i, v], masks[i, v] = read_view(bundle, int(f), v, subject, stage)
+        for v in np.flatnonzero(bundle.present[int(f)]):
+            images[i, v], masks[i, v] = read_view(bundle, int(f), int(v), subject, stage)
     return images, masks

@@ -63,7 +63,7 @@ def fold_views(bundle: StudioBundle, poses: StudioPoses, frames: np.ndarray, ima
     inputs = MeshTrackInputs(
         frames=images.reshape(T * V, *images.shape[2:]), masks=masks.reshape(T * V, *masks.shape[2:]),
         points=points.astype(np.float32), confidence=confidence.astype(np.float32),
-        landmark_valid=confidence.max(1) > 0, head_R=head_R, head_t=head_t, K=bundle.K[view_of],
+        landmark_valid=(confidence.max(1) > 0) & bundle.present[frame_of, view_of], head_R=head_R, head_t=head_t, K=bundle.K[view_of],
         pose_valid=poses.valid[frame_of], pose_source=np.full(T * V, "calibrated"),
         neck=poses.neck[frame_of], gaze=poses.gaze[frame_of], gaze_valid=poses.gaze_valid[frame_of],
         timestamps=np.arange(T * V, dtype=float), static=np.zeros(T * V, bool), code_index=time_of,

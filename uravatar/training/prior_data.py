@@ -112,8 +112,7 @@ def load_subject(name: str, capture: Path, track: Path, uv: Path, map_size: int,
     # Lights in the body frame: directions from its origin, irradiance I / d².
     positions = np.einsum("fji,flj->fli", R_bw, table["light_positions"][None] - t_bw[:, None])  # [F, L, 3]
     distance = np.linalg.norm(positions, axis=-1, keepdims=True)
-    lit = table["pattern_lights"][table["frame_pattern"]]  # [F, L]
-    irradiance = table["light_intensity"][None] / distance**2 * lit[..., None]
+    irradiance = table["pattern_intensity"][table["frame_pattern"]] / distance**2  # [F, L, 3]
     first_view = np.array([np.flatnonzero(tracking["frame_of"] == f)[0] for f in range(F)])
     tracked = head_to_body(tracking["vertices"][first_view][:, :num_head_vertices].astype(np.float64), table["neck"])
     height, width = (int(v) for v in table["image_size"])

@@ -119,24 +119,30 @@ def evaluate_prior(model: UniversalPrior, corpus: PriorCorpus, batch_size: int =
     return EvaluationResult(per_sample, summary, {k: np.stack(v) for k, v in shown.items() if v})
 
 
+def frontal_sample(subject) -> int:
+    """The fully lit sample whose camera looks most directly at the face (+z of the body frame)."""
+    centres = -torch.einsum("nji,nj->ni", subject.camera_R, subject.camera_t)
+    facing = (centres[:, 2] / centres.norm(dim=-1)).numpy()
+    facing[~subject.full_on[subject.frame]] = -np.inf
+    return int(np.argmax(facing))
+
+
 @torch.no_grad()
-def expression_transfer_grid(model: UniversalPrior, corpus: PriorCorpus, view: int = 0, frames: int = 4) -> np.ndarray:
-    """[rows·H, cols·W, 3] renders: row i is subject i's identity, column j decodes subject 0's
-    expression code of its j-th frame (fully lit frame 0's camera ``view`` and lights)."""
+def expression_transfer_grid(model: UniversalPrior, corpus: PriorCorpus, frames: int = 4) -> np.ndarray:
+    """[rows·H, cols·W, 3] renders: row i is subject i's identity seen from its most frontal fully
+    lit camera; column j decodes subject 0's expression code of one of its frames (its first
+    frame, then the ones whose ΔG moves most), with that frame's gaze and no neck turn."""
     model.eval()
     source = corpus.subjects[0]
-    picks = np.linspace(0, source.delta_g.shape[0] - 1, min(frames, source.delta_g.shape[0])).round().astype(int)
+    motion = source.delta_g.flatten(1).abs().amax(1).numpy()
+    picks = np.concatenate([[0], [f for f in np.argsort(-motion, kind="stable") if f != 0][: max(frames - 1, 0)]]).astype(int)
     codes = model.encode_expression(source.delta_g[picks], sample=False)
     rows = []
-    for subject in corpus.subjects:
-        n = int(np.flatnonzero((subject.view == view) & subject.full_on[subject.frame])[0]) if ((subject.view == view) & subject.full_on[subject.frame]).any() else 0
-        base = corpus.batch(np.array([corpus.offsets[corpus.subjects.index(subject)] + n]))
+    for s, subject in enumerate(corpus.subjects):
+        base = corpus.batch(np.array([corpus.offsets[s] + frontal_sample(subject)]))
         k = len(picks)
         identity = model.encode_identity(base.t_mean.expand(k, -1, -1, -1), base.g_mean.expand(k, -1, -1, -1))
-        gaze = source.gaze[picks]
-        neck = torch.zeros(k, 3)
-        out = model.decode(identity, codes, gaze, neck, base.camera_center.expand(k, -1))
+        out = model.decode(identity, codes, source.gaze[picks], torch.zeros(k, 3), base.camera_center.expand(k, -1))
         image = render_prior(out.gaussians, base.cameras * k, base.lights * k).image.clamp(0, 1)
         rows.append(np.concatenate(list(image.numpy()), axis=1))
     return np.concatenate(rows, axis=0)
-

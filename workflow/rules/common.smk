@@ -144,12 +144,25 @@ def synthetic_studio_subjects():
     return STUDIO.index[STUDIO["source"] == "synthetic"].tolist()
 
 
+def _studio_capture(subject):
+    """(the rule output that holds a subject's studio capture bundle, the bundle folder)."""
+    if STUDIO.loc[subject, "source"] == "synthetic":
+        folder = f"results/synthetic/studio/{subject}/capture"
+        return folder, folder
+    return f"results/imports/{subject}/studio", f"results/imports/{subject}/studio/capture"
+
+
 def get_studio_capture(wildcards):
-    """The studio capture bundle a subject's chain reads: generated or imported."""
-    source = STUDIO.loc[wildcards.subject, "source"]
-    if source == "synthetic":
-        return f"results/synthetic/studio/{wildcards.subject}/capture"
-    return f"results/imports/{wildcards.subject}/studio/capture"
+    """The studio bundle's producing output: generated (synth_studio) or imported (Goliath)."""
+    return _studio_capture(wildcards.subject)[0]
+
+
+def get_studio_capture_dir(wildcards):
+    return _studio_capture(wildcards.subject)[1]
+
+
+def get_goliath_studio_path(wildcards):
+    return STUDIO.loc[wildcards.subject, "path"]
 
 
 def studio_subjects(split):
@@ -157,11 +170,8 @@ def studio_subjects(split):
 
 
 def _studio_paths(subject):
-    return (
-        get_studio_capture(type("W", (), {"subject": subject})),
-        f"results/studio/{subject}/01_track",
-        f"results/studio/{subject}/02_uv",
-    )
+    """(capture bundle folder, 01_track, 02_uv) of a studio subject."""
+    return _studio_capture(subject)[1], f"results/studio/{subject}/01_track", f"results/studio/{subject}/02_uv"
 
 
 def get_prior_inputs(split):
@@ -170,8 +180,8 @@ def get_prior_inputs(split):
     def inputs(wildcards):
         named = {}
         for subject in studio_subjects(split):
-            capture, track, uv = _studio_paths(subject)
-            named[f"{subject}_capture"], named[f"{subject}_track"], named[f"{subject}_uv"] = capture, track, uv
+            named[f"{subject}_capture"] = _studio_capture(subject)[0]
+            _, named[f"{subject}_track"], named[f"{subject}_uv"] = _studio_paths(subject)
         return named
 
     return inputs

@@ -4,6 +4,26 @@
 # the prior's UV layout, the training-sample table). Contracts: docs/studio_capture.md.
 
 
+rule import_goliath_studio:
+    input:
+        capture=get_goliath_studio_path,
+    output:
+        bundle=directory("results/imports/{subject}/studio"),
+    params:
+        step=step_command("import_goliath_studio"),
+        max_size=max(PRESET.studio_width, PRESET.studio_height),
+    log:
+        "logs/import_goliath_studio/{subject}.log",
+    benchmark:
+        "results/benchmarks/import_goliath_studio/{subject}.tsv"
+    conda:
+        ENV
+    threads: 1
+    shell:
+        "{params.step} --subject {wildcards.subject} --capture {input.capture:q} "
+        "--max-size {params.max_size} --out {output.bundle} --threads {threads} 2> {log}"
+
+
 rule studio_track:
     input:
         capture=get_studio_capture,
@@ -11,6 +31,7 @@ rule studio_track:
         track=directory("results/studio/{subject}/01_track"),
     params:
         step=step_command("studio_track"),
+        capture=get_studio_capture_dir,
         template=TEMPLATE_ARGS,
         iterations_scale=lookup(dpath="studio_track/iterations_scale", within=config),
     log:
@@ -21,7 +42,7 @@ rule studio_track:
         ENV
     threads: config["threads"]
     shell:
-        "{params.step} --subject {wildcards.subject} --capture {input.capture} {params.template} "
+        "{params.step} --subject {wildcards.subject} --capture {params.capture} {params.template} "
         "--iterations-scale {params.iterations_scale} --out {output.track} --threads {threads} 2> {log}"
 
 
@@ -33,6 +54,7 @@ rule studio_uv:
         uv=directory("results/studio/{subject}/02_uv"),
     params:
         step=step_command("studio_uv"),
+        capture=get_studio_capture_dir,
         template=TEMPLATE_ARGS,
         uv_size=PRIOR_MAP_SIZE,
     log:
@@ -43,5 +65,5 @@ rule studio_uv:
         ENV
     threads: 1  # the appearance code runs torch on one thread (faster than two on shared cores)
     shell:
-        "{params.step} --subject {wildcards.subject} --capture {input.capture} --track {input.track} "
+        "{params.step} --subject {wildcards.subject} --capture {params.capture} --track {input.track} "
         "{params.template} --uv-size {params.uv_size} --out {output.uv} --threads {threads} 2> {log}"

@@ -9,11 +9,11 @@ properties:
     type: string
     pattern: "^[A-Za-z0-9_-]+$"
   source:
-    description: "'synthetic' generates a studio capture of the synthetic world"
+    description: "'synthetic' generates a studio capture of the synthetic world; 'goliath_studio' imports a Goliath relightable head capture (path: its m--…--Head folder)"
     type: string
-    enum: [synthetic]
+    enum: [synthetic, goliath_studio]
   path:
-    description: capture folder (unused for synthetic subjects)
+    description: capture folder (the Goliath head folder; unused for synthetic subjects)
     type: string
     default: ""
   seed:

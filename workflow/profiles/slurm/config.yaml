@@ -91,13 +91,30 @@ set-resources:
   light_init:
     runtime: "120 * attempt"
     mem_mb: "8000 * attempt"
-  # GPU rules: none exists yet. When the prior's training rules land (prior_train,
-  # finetune), give them a GPU partition and GPUs here, e.g.
-  #   prior_train:
-  #     slurm_partition: "'gpu'"
-  #     gpu: 1
-  #     gpu_model: "'a100'"
-  #     cpus_per_task: 8       # the plugin reads cpus_per_task before cpus_per_gpu
-  #     runtime: "2880 * attempt"
-  #     mem_mb: "64000 * attempt"
+  # Studio corpus, per subject (like mesh_track: the tracker over every camera of every frame).
+  import_goliath_studio:
+    runtime: "240 * attempt"
+    mem_mb: "16000 * attempt"
+  studio_track:
+    runtime: "480 * attempt"
+    mem_mb: "16000 * attempt"
+  studio_uv:
+    runtime: "240 * attempt"
+    mem_mb: "16000 * attempt"
+  # GPU rules: the prior's training (one job over the corpus) and its evaluation. The
+  # plugin reads cpus_per_task before cpus_per_gpu; set prior_train.processes in the config to
+  # the GPU count so torchrun starts one worker per GPU.
+  prior_train:
+    slurm_partition: "'gpu'"
+    gpu: 1
+    gpu_model: "'a100'"
+    cpus_per_task: 8
+    runtime: "2880 * attempt"
+    mem_mb: "64000 * attempt"
+  prior_evaluate:
+    slurm_partition: "'gpu'"
+    gpu: 1
+    gpu_model: "'a100'"
+    runtime: "240 * attempt"
+    mem_mb: "32000 * attempt"
   # (tests/test_profiles.py checks that every rule named here exists in the workflow).
