@@ -198,7 +198,7 @@ def test_two_process_ddp_follows_the_single_process_trajectory(corpus, trained, 
     ddp = pd.read_csv(out / "loss.csv")["loss"].to_numpy()
     single = pd.read_csv(trained / "out" / "loss.csv")["loss"].to_numpy()
     print("loss 1 process:", np.round(single, 5), "\nloss 2 processes:", np.round(ddp, 5))
-    np.testing.assert_allclose(ddp, single, rtol=2e-3)
+    np.testing.assert_allclose(ddp, single, rtol=1e-4)
 
 
 def test_evaluation_compares_the_prior_with_both_baselines(corpus, trained, tmp_path):

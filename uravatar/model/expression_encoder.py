@@ -27,17 +27,20 @@ class ExpressionCode:
     z: Tensor
 
 
-def reparameterize(mu: Tensor, logvar: Tensor, sample: bool = True, generator: torch.Generator | None = None) -> Tensor:
+def reparameterize(mu: Tensor, logvar: Tensor, sample: bool = True, generator: torch.Generator | None = None, noise: Tensor | None = None) -> Tensor:
     """z = μ + σ ε with σ = exp(½ log σ²), ε ~ N(0, I) (Eq. (6)); z = μ when not sampling.
 
     Args:
         mu, logvar: [B, D].
         sample: draw ε (training) or return μ (evaluation, driving).
         generator: optional torch generator for ε (reproducible draws).
+        noise: optional ε [B, D] itself (e.g. drawn per sample, so data-parallel training draws
+            the same ε for a sample whichever process holds it).
     """
     if not sample:
         return mu
-    noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+    if noise is None:
+        noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
     return mu + torch.exp(0.5 * logvar) * noise
 
 
@@ -56,7 +59,7 @@ class ExpressionEncoder(nn.Module):
         self.mu_head = nn.Conv2d(widths[-1], config.latent_channels, 1)
         self.logvar_head = nn.Conv2d(widths[-1], config.latent_channels, 1)
 
-    def forward(self, delta_g: Tensor, sample: bool | None = None, generator: torch.Generator | None = None) -> ExpressionCode:
+    def forward(self, delta_g: Tensor, sample: bool | None = None, generator: torch.Generator | None = None, noise: Tensor | None = None) -> ExpressionCode:
         """Encode ΔG_exp.
 
         Args:
@@ -64,9 +67,10 @@ class ExpressionEncoder(nn.Module):
                 resampled to ``expression_input_size`` if needed.
             sample: reparameterise (True) or use μ (False); default ``self.training``.
             generator: optional generator for the reparameterisation noise.
+            noise: optional ε [B, latent_dim] (``reparameterize``).
         """
         features = self.downs(resize_map(delta_g, self.config.expression_input_size) * self.config.delta_g_scale)
         mu = self.mu_head(features).flatten(1) * self.config.mu_scale
         logvar = self.logvar_head(features).flatten(1) * self.config.logvar_scale
         do_sample = self.training if sample is None else sample
-        return ExpressionCode(mu=mu, logvar=logvar, z=reparameterize(mu, logvar, do_sample, generator))
+        return ExpressionCode(mu=mu, logvar=logvar, z=reparameterize(mu, logvar, do_sample, generator, noise))

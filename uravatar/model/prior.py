@@ -134,9 +134,10 @@ class UniversalPrior(nn.Module):
             g_eye = crop_eye_regions(g_mean, boxes, size) if g_eye is None else g_eye
         return IdentityCode(face=self.identity_encoder(t_mean, g_mean), eye=self.eye_model.encode(t_eye, g_eye), g_mean=g_mean)
 
-    def encode_expression(self, delta_g: Tensor, sample: bool | None = None, generator: torch.Generator | None = None) -> ExpressionCode:
-        """E_exp (Eqs. (5)–(6)) of ΔG_exp [B, 3, H, W]; samples z in training mode by default."""
-        return self.expression_encoder(delta_g, sample=sample, generator=generator)
+    def encode_expression(self, delta_g: Tensor, sample: bool | None = None, generator: torch.Generator | None = None, noise: Tensor | None = None) -> ExpressionCode:
+        """E_exp (Eqs. (5)–(6)) of ΔG_exp [B, 3, H, W]; samples z in training mode by default
+        (with ``noise`` ε [B, D] when given)."""
+        return self.expression_encoder(delta_g, sample=sample, generator=generator, noise=noise)
 
     def decode_maps(self, identity: IdentityCode, z: Tensor, gaze: Tensor, neck: Tensor, view_dir: Tensor) -> PriorMaps:
         """All decoders (Eqs. (7)–(9), (11)–(13)) as UV maps.
@@ -175,7 +176,7 @@ class UniversalPrior(nn.Module):
         ])
         return PriorOutput(gaussians=gaussians, guide=guide, expression=expression, maps=maps, kl=kl_divergence(expression.mu, expression.logvar))
 
-    def forward(self, t_mean: Tensor, g_mean: Tensor, delta_g: Tensor, gaze: Tensor, neck: Tensor, camera_center: Tensor, sample: bool | None = None) -> PriorOutput:
+    def forward(self, t_mean: Tensor, g_mean: Tensor, delta_g: Tensor, gaze: Tensor, neck: Tensor, camera_center: Tensor, sample: bool | None = None, noise: Tensor | None = None) -> PriorOutput:
         """Encode and decode one batch (Fig. 3a).
 
         Args:
@@ -186,10 +187,11 @@ class UniversalPrior(nn.Module):
             neck: [B, 3] axis-angle neck rotation.
             camera_center: [B, 3] camera centres (head frame).
             sample: reparameterise z (default: in training mode).
+            noise: optional reparameterisation ε [B, latent_dim].
 
         Returns:
             ``PriorOutput``; render it with ``uravatar.model.render.render_prior``.
         """
         identity = self.encode_identity(t_mean, g_mean)
-        expression = self.encode_expression(delta_g, sample=sample)
+        expression = self.encode_expression(delta_g, sample=sample, noise=noise)
         return self.decode(identity, expression, gaze, neck, camera_center)

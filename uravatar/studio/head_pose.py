@@ -1,9 +1,9 @@
 """Head pose, neck rotation and gaze of a calibrated multi-view capture, from its landmarks.
 
 Per frame the landmarks of every view are triangulated through the calibration (robust DLT,
-``uravatar.capture.triangulation``); the template's expression-stable landmarks (eye corners and
-nose, which brows and mouth do not move) are aligned to them by a rigid fit, trimmed for
-outliers: the head → world pose. The body of a seated studio subject stays put while the head
+``uravatar.capture.triangulation``); the template's landmarks that expressions move least (brows,
+eyes, nose; not the mouth and jaw) are aligned to them by a rigid fit, trimmed for outliers (a
+raised brow is one): the head → world pose. The body of a seated studio subject stays put while the head
 turns, so the body's orientation is the rotation mean of the frames' head rotations and each
 frame's neck rotation is the head's rotation relative to it. Gaze is the direction from the
 template's eyeball centre to the triangulated iris in the head frame.
@@ -21,18 +21,19 @@ from uravatar.capture.triangulation import TriangulationSettings, robust_similar
 from uravatar.geometry.head_template import HeadTemplate
 from uravatar.studio.capture import StudioBundle
 
-STABLE_LANDMARKS = np.array(layouts.RIGHT_EYE + layouts.LEFT_EYE + layouts.NOSE_BRIDGE + layouts.NOSE_LOWER)
+STABLE_LANDMARKS = np.array(layouts.RIGHT_BROW + layouts.LEFT_BROW + layouts.RIGHT_EYE + layouts.LEFT_EYE + layouts.NOSE_BRIDGE + layouts.NOSE_LOWER)
 IRISES = np.array([layouts.LEFT_IRIS, layouts.RIGHT_IRIS])  # eye 0 is the left eye (+x), as in the template
 
 
 @dataclass(frozen=True)
 class StudioPoseSettings:
-    """Fields: min_confidence 0.3 (landmarks below it are not observed); min_points 8 stable
-    landmarks triangulated for a frame to get a pose; max_gaze_deg 45 (a farther iris is a
+    """Fields: min_confidence 0.3 (landmarks below it are not observed); min_points 6 stable
+    landmarks triangulated for a frame to get a pose (with cameras 45° apart an eye corner is
+    often seen by one camera only); max_gaze_deg 45 (a farther iris is a
     mis-detection: gaze invalid)."""
 
     min_confidence: float = 0.3
-    min_points: int = 8
+    min_points: int = 6
     max_gaze_deg: float = 45.0
 
 

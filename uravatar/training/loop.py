@@ -130,6 +130,11 @@ class TrainTask(ABC):
         must be the same on every rank and must not be step, loss, lr or seconds.
         """
 
+    def begin_step(self, step: int) -> None:
+        """Optional: called with the step number before its ``batch``; randomness a task draws
+        per sample from (seed, step, sample index) instead of the process's stream is then the
+        same however many processes share the batch."""
+
     def figures(self, model: nn.Module, out_dir: Path, step: int) -> None:
         """Optional: write figures of the (unwrapped) model; called on the main rank at every
         checkpoint, under ``torch.no_grad()`` and with the training RNG stream set aside."""
@@ -430,6 +435,7 @@ def _train(task: Any, settings: TrainSettings, out_dir: Path, context: Distribut
             for group in optimizer.param_groups:
                 group["lr"] = lr
             indices = rank_indices(settings.seed, step, settings.batch_size, num_samples, context.rank, context.world_size)
+            task.begin_step(step)
             batch = task.batch(indices, context.device)
             optimizer.zero_grad(set_to_none=True)
             loss, terms = task.loss(model, batch)

@@ -27,9 +27,9 @@ from uravatar.training.prior_data import PriorBatch, PriorCorpus
 PREVIEW_SAMPLES = 4
 
 
-def render_batch(model: nn.Module, batch: PriorBatch, sample: bool | None = None):
+def render_batch(model: nn.Module, batch: PriorBatch, sample: bool | None = None, noise: Tensor | None = None):
     """Forward (through ``model``, so DDP sees it) and render; returns (output, render)."""
-    out = model(batch.t_mean, batch.g_mean, batch.delta_g, batch.gaze, batch.neck, batch.camera_center, sample=sample)
+    out = model(batch.t_mean, batch.g_mean, batch.delta_g, batch.gaze, batch.neck, batch.camera_center, sample=sample, noise=noise)
     return out, render_prior(out.gaussians, batch.cameras, batch.lights)
 
 
@@ -47,24 +47,34 @@ class PriorTask(TrainTask):
     def __init__(self, corpus: PriorCorpus, config: ModelConfig, template: HeadTemplate, weights: LossWeights = LossWeights()) -> None:
         self.corpus, self.config, self.template, self.weights = corpus, config, template, weights
         self.num_samples = corpus.count
+        self.step = 0
         rng = np.random.default_rng(0)
         self.preview = np.sort(rng.choice(corpus.count, size=min(PREVIEW_SAMPLES, corpus.count), replace=False))
 
     def build_model(self) -> nn.Module:
         return UniversalPrior(self.config, PriorTemplate(self.template, self.config))
 
-    def batch(self, indices: np.ndarray, device: torch.device) -> PriorBatch:
-        return self.corpus.batch(indices, device)
+    def begin_step(self, step: int) -> None:
+        self.step = step
 
-    def loss(self, model: nn.Module, batch: PriorBatch) -> tuple[Tensor, dict[str, float]]:
-        out, render = render_batch(model, batch)
+    def noise(self, indices: np.ndarray) -> Tensor:
+        """ε [B, D] of the reparameterisation, drawn from (step, sample index): the same for a
+        sample whichever process holds it, so 2 processes × B/2 take 1 process × B's step."""
+        return torch.stack([torch.randn(self.config.latent_dim, generator=torch.Generator().manual_seed(int(self.step) * 1_000_003 + int(i))) for i in indices])
+
+    def batch(self, indices: np.ndarray, device: torch.device) -> tuple[PriorBatch, Tensor]:
+        return self.corpus.batch(indices, device), self.noise(indices).to(device)
+
+    def loss(self, model: nn.Module, batch: tuple[PriorBatch, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        batch, noise = batch
+        out, render = render_batch(model, batch, noise=noise)
         terms = batch_loss(out, render, batch, self.weights)
         names = [k for k in asdict(self.weights) if hasattr(terms, k)]
         return terms.total, {name: float(getattr(terms, name).detach()) for name in names}
 
     def figures(self, model: nn.Module, out_dir: Path, step: int) -> None:
         """preview.png: captured (top) and rendered (bottom) for a few fixed training samples."""
-        batch = self.batch(self.preview, torch.device("cpu"))
+        batch = self.corpus.batch(self.preview)
         _, render = render_batch(unwrap_model(model), batch, sample=False)
         top = np.concatenate(list(batch.target.numpy()), axis=1)
         bottom = np.concatenate(list(render.image.detach().clamp(0, 1).numpy()), axis=1)
