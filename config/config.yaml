@@ -36,7 +36,7 @@ studio_track:
 # Universal prior training (URAvatar Sec. 3.2.7; the paper's lr is 5e-4). batch_size is the
 # global batch; processes > 1 trains data-parallel under torchrun; gpus is the rule's resource.
 prior_train:
-  steps: 400
+  steps: 1000
   batch_size: 4
   lr: 5.0e-4
   checkpoint_every: 50
@@ -53,7 +53,7 @@ presets:
     neutral_frames: 60
     expression_frames: 30
     orbit_yaw_deg: 65
-    studio_subjects: 8
+    studio_subjects: 10
     studio_views: 6
     studio_frames: 9
     studio_width: 128

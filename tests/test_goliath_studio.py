@@ -370,3 +370,28 @@ def test_bad_input_is_a_stage_input_error_and_writes_nothing(world, tmp_path, mo
     with pytest.raises(SystemExit) as exit_:
         run_cli(import_step.main)
     assert exit_.value.code == 2 and not out.exists()
+
+
+def test_the_studio_chain_runs_on_the_imported_capture(imported, tmp_path):
+    """studio_track and studio_uv on the imported bundle: absent views are skipped, samples are
+    the present views of frames with a head pose, and each pattern keeps its own intensities."""
+    from uravatar.steps import studio_track, studio_uv
+
+    capture = imported / "capture"
+    template = ["--template-columns", str(MICRO_PRESET["template_columns"]), "--template-rows", str(MICRO_PRESET["template_rows"]), "--eye-segments", str(MICRO_PRESET["eye_segments"])]
+    studio_track.main(["--subject", "AXE977", "--capture", str(capture), *template, "--iterations-scale", "0.25", "--min-frames", "2", "--out", str(tmp_path / "01_track")])
+    studio_uv.main(["--subject", "AXE977", "--capture", str(capture), "--track", str(tmp_path / "01_track"), *template, "--uv-size", "32", "--out", str(tmp_path / "02_uv")])
+    present = load_npz(capture / "views.npz")["present"]
+    poses = load_npz(tmp_path / "01_track" / "poses.npz")
+    table = load_npz(tmp_path / "02_uv" / "samples.npz")
+    assert poses["valid"].sum() >= 2
+    expected = np.argwhere(present & poses["valid"][:, None])
+    tracked = load_npz(tmp_path / "01_track" / "tracking.npz")["valid"].reshape(present.shape)
+    assert not (tracked & ~present).any(), "an absent view was tracked"
+    assert {tuple(x) for x in np.stack([table["frame"], table["view"]], 1)} <= {tuple(x) for x in expected}
+    assert table["frame"].size == int((present & poses["valid"][:, None] & tracked).sum())
+    lights = json.loads((capture / "lights.json").read_text())
+    for k, pattern in enumerate(lights["patterns"]):
+        np.testing.assert_allclose(table["pattern_intensity"][k][pattern["lights"]], np.asarray(pattern["intensities"]))
+    for name in ("t_mean.exr", "g_mean.exr", "delta_g.npz", "manifest.json"):
+        assert (tmp_path / "02_uv" / name).is_file(), name

@@ -1,4 +1,9 @@
-"""One full run of the main job (default config, tiny preset) through Snakemake."""
+"""One full run of the main job (default config, tiny preset) through Snakemake.
+
+The studio corpus is cut to two subjects (one to train on, one held out) and the prior to a few
+steps, so the run stays a wiring test inside the suite's time; the full corpus and training are
+measured by the main job itself (benchmarks/RESULTS.md) and their quality by
+tests/test_studio_prior.py."""
 
 from __future__ import annotations
 
@@ -14,7 +19,9 @@ pytestmark = pytest.mark.workflow
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
-    work = make_workdir(tmp_path_factory.mktemp("e2e"))
+    studio = "subject_id\tsource\tpath\tseed\tsplit\nstudio_000\tsynthetic\t\t1000\ttrain\nstudio_006\tsynthetic\t\t1006\theldout\n"
+    changes = {"prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "processes": 1, "gpus": 0}, "studio_track": {"iterations_scale": 0.25}}
+    work = make_workdir(tmp_path_factory.mktemp("e2e"), changes, studio=studio)
     result = run_snakemake(work, "--cores", "2")
     assert result.returncode == 0, result.stderr[-4000:]
     return work
@@ -29,7 +36,7 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     capture = json.loads((phone / "capture" / "capture.json").read_text())
     assert capture["frame_count"] == 90 and (capture["width"], capture["height"]) == (180, 320)
     studio = sorted((finished_run / "results" / "synthetic" / "studio").iterdir())
-    assert [p.name for p in studio] == [f"studio_{i:03d}" for i in range(8)]
+    assert [p.name for p in studio] == ["studio_000", "studio_006"]
     for folder in studio:
         assert read_manifest(folder / "manifest.json")["figures"]["views"] == 6
         assert (folder / "contact_sheet.png").is_file()
@@ -55,7 +62,15 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     assert read_manifest(subject / "06_uv")["figures"]["coverage_face"] >= 0.95
     light = read_manifest(subject / "07_light_init")["figures"]
     assert light["lights"] == 512 and light["reference_shown"] is True
-    for rule in ("synth_phone", "synth_studio", "synth_environment", "ingest", "landmarks", "colmap", "head_pose", "mesh_track", "albedo", "uv_atlas", "uv_unwrap", "light_init"):
+    for subject in ("studio_000", "studio_006"):
+        for stage, name in (("01_track", "tracking.npz"), ("01_track", "overlay.png"), ("02_uv", "t_mean.exr"), ("02_uv", "samples.npz")):
+            assert (finished_run / "results" / "studio" / subject / stage / name).is_file(), f"{subject}/{stage}/{name}"
+    prior = finished_run / "results" / "prior"
+    assert read_manifest(prior / "train" / "manifest.json")["figures"]["steps"] == 6
+    assert (prior / "train" / "model.pt").is_file() and (prior / "train" / "loss.png").is_file()
+    assert (finished_run / "results" / "cache" / "prior_train" / "checkpoint.pt").is_file()
+    assert "| all | prior |" in (prior / "evaluation" / "summary.md").read_text()
+    for rule in ("synth_phone", "synth_studio", "synth_environment", "ingest", "landmarks", "colmap", "head_pose", "mesh_track", "albedo", "uv_atlas", "uv_unwrap", "light_init", "studio_track", "studio_uv", "prior_train", "prior_evaluate"):
         assert any((finished_run / "logs" / rule).iterdir()), f"{rule} wrote no log"
 
 

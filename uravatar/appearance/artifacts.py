@@ -36,7 +36,7 @@ def _frame_names(count: int, frame_ids: np.ndarray | None) -> list[str]:
     return [f"{int(k):05d}" for k in ids]
 
 
-def write_albedo_stage(folder: str | Path, estimate: AlbedoEstimate, frames: np.ndarray | None = None, frame_ids: np.ndarray | None = None) -> dict:
+def write_albedo_stage(folder: str | Path, estimate: AlbedoEstimate, frames: np.ndarray | None = None, frame_ids: np.ndarray | None = None, per_frame: bool = True) -> dict:
     """05_albedo: per-frame de-lit albedo and shading, SH lighting, vertex albedo, previews.
 
     Args:
@@ -44,10 +44,12 @@ def write_albedo_stage(folder: str | Path, estimate: AlbedoEstimate, frames: np.
         estimate: ``estimate_albedo`` result.
         frames: [K, H, W, 3] the input frames, for the preview sheet (optional).
         frame_ids: [K] output indices of the frames (file names); default 0..K-1.
+        per_frame: also write albedo/, shading/ EXRs and vertex_albedo.npz (a caller that bakes
+            T_mean itself keeps only lighting.npz and the preview sheet).
     """
     folder = Path(folder)
     names = _frame_names(len(estimate.screen_albedo), frame_ids)
-    for k, name in enumerate(names):
+    for k, name in enumerate(names if per_frame else []):
         rgba = np.concatenate([estimate.screen_albedo[k], estimate.confidence[k][..., None]], axis=-1)
         write_exr(folder / "albedo" / f"{name}.exr", rgba)
         write_exr(folder / "shading" / f"{name}.exr", estimate.shading[k])
@@ -55,7 +57,8 @@ def write_albedo_stage(folder: str | Path, estimate: AlbedoEstimate, frames: np.
         folder / "lighting.npz", sh=estimate.sh, shared_sh=estimate.shared_sh, degree=np.array(estimate.degree),
         frame=np.asarray([int(n) for n in names]), convention=np.array(SH_CONVENTION),
     )
-    save_npz(folder / "vertex_albedo.npz", albedo=estimate.vertex_albedo.astype(np.float32), observed=estimate.vertex_observed)
+    if per_frame:
+        save_npz(folder / "vertex_albedo.npz", albedo=estimate.vertex_albedo.astype(np.float32), observed=estimate.vertex_observed)
     picks = np.unique(np.linspace(0, len(names) - 1, min(PREVIEW_FRAMES, len(names))).round().astype(int))
     fg = estimate.foreground
     level = float(np.median(estimate.screen_albedo[fg].mean(-1))) if fg.any() else 1.0

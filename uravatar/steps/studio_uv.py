@@ -115,17 +115,9 @@ def main(argv: list[str] | None = None) -> None:
     face_texels = face_region_texels(texels.face, texels.barycentrics, faces, template_face_region(template))
 
     with atomic_directory(args.out) as tmp:
-        albedo_figures = write_albedo_stage(tmp, estimate, obs_images, lit)
+        albedo_figures = write_albedo_stage(tmp, estimate, obs_images, lit, per_frame=False)
         figures = write_uv_stage(tmp, t_mean, g_mean, delta_g, face_texels, texels.covered, None, np.arange(bundle.frames))
         samples = write_samples(tmp / "samples.npz", bundle, poses, valid.reshape(bundle.frames, bundle.views) if len(valid) == bundle.frames * bundle.views else None)
-        for name in ("albedo", "shading", "vertex_albedo.npz"):
-            path = tmp / name
-            if path.is_dir():
-                for child in path.iterdir():
-                    child.unlink()
-                path.rmdir()
-            elif path.exists():
-                path.unlink()
         run.figures.update(figures, lit_views=int(lit.size), inlier_fraction=albedo_figures.get("inlier_fraction"), samples=samples, frames=bundle.frames, views=bundle.views)
         for name in OUTPUTS:
             run.add_output(name, tmp / name)

@@ -29,11 +29,14 @@ IRISES = np.array([layouts.LEFT_IRIS, layouts.RIGHT_IRIS])  # eye 0 is the left 
 class StudioPoseSettings:
     """Fields: min_confidence 0.3 (landmarks below it are not observed); min_points 6 stable
     landmarks triangulated for a frame to get a pose (with cameras 45° apart an eye corner is
-    often seen by one camera only); max_gaze_deg 45 (a farther iris is a
+    often seen by one camera only); min_views 2 cameras agreeing on a landmark (calibrated
+    views triangulate from two; the rigid fit's trimming rejects the outliers two views cannot);
+    max_gaze_deg 45 (a farther iris is a
     mis-detection: gaze invalid)."""
 
     min_confidence: float = 0.3
     min_points: int = 6
+    min_views: int = 2
     max_gaze_deg: float = 45.0
 
 
@@ -76,7 +79,7 @@ def estimate_studio_poses(bundle: StudioBundle, template: HeadTemplate, settings
     valid = np.zeros(frames, bool)
     world = np.full((frames, layouts.URAVATAR_POINTS, 3), np.nan)
     rms = np.full(frames, np.nan)
-    triangulation = TriangulationSettings()
+    triangulation = TriangulationSettings(min_views=settings.min_views)
     for f in range(frames):
         confidence = np.where(bundle.confidence[f] >= settings.min_confidence, bundle.confidence[f], 0.0)
         points = normalised_points(bundle.points[f].astype(np.float64), bundle.K)

@@ -86,7 +86,7 @@ properties:
         description: "Adam steps in all (a rerun with more steps continues the checkpoint)"
         type: integer
         minimum: 1
-        default: 400
+        default: 1000
       batch_size:
         description: "global batch (samples per step over all processes)"
         type: integer
