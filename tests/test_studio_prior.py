@@ -210,3 +210,46 @@ def test_evaluation_compares_the_prior_with_both_baselines(corpus, trained, tmp_
     assert np.isfinite(summary[["mae", "mse", "psnr", "ssim"]].to_numpy()).all()
     assert (out / "comparison.png").is_file() and (out / "expression_transfer.png").is_file()
     assert "| all | prior |" in (out / "summary.md").read_text()
+
+
+def _copied_capture(corpus: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    capture = tmp_path / "capture"
+    shutil.copytree(corpus / "synthetic" / "studio_a" / "capture", capture)
+    return capture
+
+
+def test_landmarks_that_triangulate_into_no_pose_fail_without_output(corpus, tmp_path):
+    capture = _copied_capture(corpus, tmp_path)
+    marks = load_npz(capture / "landmarks.npz")
+    np.savez(capture / "landmarks.npz", points=marks["points"], confidence=np.zeros_like(marks["confidence"]))
+    result = _step("studio_track", "--subject", "studio_a", "--capture", str(capture), *_template_args(), "--out", str(tmp_path / "out"), check=False)
+    assert result.returncode == 2 and "frames have enough landmarks triangulated for a head pose" in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_capture_without_fully_lit_frames_fails_in_studio_uv(corpus, tmp_path):
+    capture = _copied_capture(corpus, tmp_path)
+    lights = json.loads((capture / "lights.json").read_text())
+    lights["patterns"][0]["lights"] = lights["patterns"][0]["lights"][1:]
+    (capture / "lights.json").write_text(json.dumps(lights))
+    result = _step("studio_uv", "--subject", "studio_a", "--capture", str(capture), "--track", str(corpus / "studio_a" / "01_track"), *_template_args(), "--uv-size", UV_SIZE, "--out", str(tmp_path / "out"), check=False)
+    assert result.returncode == 2 and "tracked views have all lights on" in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_evaluating_a_missing_prior_names_the_rule_to_rerun(corpus, tmp_path):
+    (tmp_path / "prior").mkdir()
+    result = _step("prior_evaluate", "--prior", str(tmp_path / "prior"), *_subject_args(corpus, "studio_b"), "--out", str(tmp_path / "out"), check=False)
+    assert result.returncode == 2 and "holds no readable trained prior" in result.stderr and "rerun prior_train" in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_workflow_sizes_the_prior_maps_like_the_model():
+    from uravatar.config import PRIOR_MAP_SIZES
+    from uravatar.model.config import from_preset_name
+
+    for name, size in PRIOR_MAP_SIZES.items():
+        config = from_preset_name(name)
+        assert size == max(config.gaussian_map_size, config.expression_input_size), name

@@ -84,3 +84,10 @@ class ScalePreset:
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
+
+
+# Side of the maps the universal prior reads (T_mean / G_mean at its Gaussian map size, ΔG at its
+# expression encoder's input; the larger of the two) per model preset, so the workflow can size
+# studio_uv's maps without importing torch (uravatar.model pulls it in; a 342-subject dry run
+# would pay seconds for it). tests/test_studio_prior.py checks it against uravatar.model.config.
+PRIOR_MAP_SIZES = {"tiny": 64, "small": 256, "paper": 1024}

@@ -6,8 +6,7 @@ from pathlib import Path
 
 sys.path.insert(0, workflow.basedir)
 
-from uravatar.config import ScalePreset
-from uravatar.model.config import from_preset_name
+from uravatar.config import PRIOR_MAP_SIZES, ScalePreset
 from uravatar.synth.environments import PROCEDURAL_ENVIRONMENTS
 from uravatar.workflow_validation import ConfigurationError, read_sheet, validate_config
 
@@ -27,9 +26,7 @@ TEMPLATE_ARGS = (
     f"--template-columns {PRESET.template_columns} --template-rows {PRESET.template_rows} "
     f"--eye-segments {PRESET.eye_segments}"
 )
-# The prior's input maps: T_mean / G_mean at its Gaussian map size, ΔG at its encoder's input.
-_MODEL = from_preset_name(config["scale"])
-PRIOR_MAP_SIZE = max(_MODEL.gaussian_map_size, _MODEL.expression_input_size)
+PRIOR_MAP_SIZE = PRIOR_MAP_SIZES[config["scale"]]  # the prior's input maps (uravatar.config)
 
 
 def step_command(name):
@@ -144,9 +141,15 @@ def synthetic_studio_subjects():
     return STUDIO.index[STUDIO["source"] == "synthetic"].tolist()
 
 
+# Plain dicts of the studio sheet: input functions run once per job, and a pandas .loc lookup
+# costs ~0.2 ms, which a 342-subject corpus plan pays thousands of times.
+STUDIO_SOURCE = STUDIO["source"].to_dict()
+STUDIO_SPLIT = STUDIO["split"].to_dict()
+
+
 def _studio_capture(subject):
     """(the rule output that holds a subject's studio capture bundle, the bundle folder)."""
-    if STUDIO.loc[subject, "source"] == "synthetic":
+    if STUDIO_SOURCE[subject] == "synthetic":
         folder = f"results/synthetic/studio/{subject}/capture"
         return folder, folder
     return f"results/imports/{subject}/studio", f"results/imports/{subject}/studio/capture"
@@ -166,7 +169,7 @@ def get_goliath_studio_path(wildcards):
 
 
 def studio_subjects(split):
-    return STUDIO.index[STUDIO["split"] == split].tolist()
+    return [subject for subject, value in STUDIO_SPLIT.items() if value == split]
 
 
 def _studio_paths(subject):
@@ -209,6 +212,7 @@ def get_final_output():
     targets.extend(
         expand("results/subjects/{subject}/{stage}", subject=SUBJECTS.index, stage=["06_uv", "07_light_init"])
     )
-    targets.extend(expand("results/synthetic/studio/{subject}/manifest.json", subject=synthetic_studio_subjects()))
+    # The studio corpus is reached through the prior's evaluation (which needs every subject's
+    # chain); listing 342 synth manifests as targets too made the corpus dry run 10 % slower.
     targets.append("results/prior/evaluation")
     return targets
