@@ -26,6 +26,10 @@ include: "workflow/rules/studio.smk"
 include: "workflow/rules/prior.smk"
 
 
+onerror:
+    print(failure_summary(recent_failures(Path("logs"), RUN_STARTED)), file=sys.stderr)
+
+
 rule all:
     input:
         get_final_output(),

@@ -67,3 +67,47 @@ def test_rerun_retries_only_the_failed_jobs(failed_run):
     dry = run_snakemake(work, "-n", "--cores", "2", "results/subjects/faceless/01_landmarks")
     text = dry.stdout + dry.stderr
     assert dry.returncode == 0 and "rule landmarks" in text and "rule ingest" not in text, text[-1500:]
+
+
+def test_the_run_ends_with_a_per_subject_failure_summary(failed_run):
+    _, result = failed_run
+    text = result.stderr
+    assert "uravatar: 3 job(s) failed for 3 subject(s):" in text, text[-2000:]
+    assert "  faceless: landmarks: [landmarks] subject 'faceless'" in text
+    assert "  truncated: ingest: [ingest] subject 'truncated'" in text and "cannot open" in text
+    assert "  two_frames: ingest: [ingest] subject 'two_frames'" in text
+
+
+def test_status_shows_done_failed_and_pending_stages_then_stale_after_a_parameter_change(failed_run, repo):
+    import subprocess
+    import sys
+
+    import yaml
+
+    from conftest import snakemake_env
+
+    work, _ = failed_run
+
+    def status() -> dict[tuple[str, str], tuple[str, str]]:
+        result = subprocess.run([sys.executable, "-m", "uravatar.cli", "--snakefile", str(repo / "Snakefile"), "status"], capture_output=True, text=True, cwd=work, env=snakemake_env())
+        rows = {}
+        for line in result.stdout.splitlines()[1:]:
+            subject, stage, state, *detail = line.split(None, 3)
+            rows[(subject, stage)] = (state, detail[0] if detail else "")
+        assert result.returncode == 1, result.stdout + result.stderr  # failures exit 1
+        return rows
+
+    rows = status()
+    assert rows[("faceless", "00_ingest")][0] == "done"
+    assert rows[("faceless", "01_landmarks")] == ("failed", rows[("faceless", "01_landmarks")][1]) and "face" in rows[("faceless", "01_landmarks")][1]
+    assert rows[("truncated", "00_ingest")][0] == "failed" and "cannot open" in rows[("truncated", "00_ingest")][1]
+    assert rows[("truncated", "01_landmarks")][0] == "pending"
+    config = work / "config" / "config.yaml"
+    original = config.read_text()
+    cfg = yaml.safe_load(original)
+    cfg["ingest"]["min_frames"] = 9
+    config.write_text(yaml.safe_dump(cfg))
+    try:
+        assert status()[("faceless", "00_ingest")][0] == "stale"
+    finally:
+        config.write_text(original)

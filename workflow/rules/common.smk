@@ -2,15 +2,18 @@
 
 import shlex
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, workflow.basedir)
 
 from uravatar.config import PRIOR_MAP_SIZES, ScalePreset
+from uravatar.failures import failure_summary, recent_failures
 from uravatar.synth.environments import PROCEDURAL_ENVIRONMENTS
 from uravatar.workflow_validation import ConfigurationError, read_sheet, validate_config
 
 SCHEMAS = Path(workflow.basedir) / "workflow" / "schemas"
+RUN_STARTED = time.time() - 1.0  # logs written from here on belong to this run (the failure summary)
 ENV = "../../envs/uravatar.yaml"  # relative to the rule files
 
 try:

@@ -1,0 +1,226 @@
+"""The operator CLI: ``uravatar run | status | dag | clean``, a thin layer over Snakemake.
+
+    uravatar run demo                     # one subject's chain (its final stages)
+    uravatar run --all --cores 8          # every target of the config
+    uravatar run demo -n                  # the plan only
+    uravatar status                       # subject × stage: done, stale, failed, pending
+    uravatar dag [--rulegraph] > dag.dot  # Snakemake's DAG (or rule graph) as dot
+    uravatar clean demo --stage 04_mesh_track
+
+Every command runs in the current directory (the workflow's working directory: config/,
+results/, logs/); ``--snakefile`` points at the workflow (default: the package's checkout).
+``run`` passes ``-n``, ``--unlock``, ``--rerun-incomplete``, ``--keep-going``, ``--cores``
+and ``--profile`` through and writes a provenance file per run to results/provenance/.
+``status`` reads ``snakemake --summary`` (which output is current, which an update would
+redo) and the stage manifests' headline figures; a stage whose folder is missing and whose
+log ends in a step's ``error:`` line is failed, with that line as the reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from uravatar.io.manifest import MANIFEST_NAME
+from uravatar.provenance import write_provenance
+
+CHECKOUT = Path(__file__).resolve().parents[1]
+# Headline figures shown per stage (the first ones present in its manifest).
+HEADLINES = (
+    "selected_count", "frames", "registered", "tracked", "landmark_reprojection_median_px", "silhouette_iou_median",
+    "coverage_face", "lights", "samples", "steps", "final_loss", "prior_mae",
+)
+
+
+@dataclass(frozen=True)
+class StageStatus:
+    subject: str
+    stage: str
+    state: str
+    detail: str
+
+
+def snakemake_command(snakefile: Path, extra: list[str]) -> list[str]:
+    return [sys.executable, "-m", "snakemake", "-s", str(snakefile), *extra]
+
+
+def subject_targets(subject: str, workdir: Path) -> list[str]:
+    """The final stage folders of one subject, phone or studio."""
+    phone = _sheet(workdir / "config" / "subjects.tsv")
+    studio = _sheet(workdir / "config" / "studio.tsv")
+    if subject in phone:
+        return [f"results/subjects/{subject}/06_uv", f"results/subjects/{subject}/07_light_init"]
+    if subject in studio:
+        return [f"results/studio/{subject}/02_uv"]
+    raise SystemExit(f"error: subject '{subject}' is in neither config/subjects.tsv nor config/studio.tsv")
+
+
+def _sheet(path: Path) -> list[str]:
+    if not path.is_file():
+        return []
+    return pd.read_csv(path, sep="\t", dtype=str, keep_default_na=False)["subject_id"].tolist()
+
+
+def read_summary(snakefile: Path, workdir: Path) -> pd.DataFrame:
+    """``snakemake --summary`` as a table (output_file, date, rule, log-file(s), status, plan)."""
+    result = subprocess.run(snakemake_command(snakefile, ["-d", str(workdir), "--summary", "--nolock", "--quiet"]), capture_output=True, text=True)
+    if result.returncode != 0:
+        raise SystemExit(f"error: snakemake --summary failed:\n{result.stderr[-2000:]}")
+    lines = [line for line in result.stdout.splitlines() if "\t" in line]
+    if not lines:
+        return pd.DataFrame(columns=["output_file", "date", "rule", "log-file(s)", "status", "plan"])
+    rows = [line.split("\t") for line in lines[1:]]
+    return pd.DataFrame(rows, columns=lines[0].split("\t")[: len(rows[0])] if rows else lines[0].split("\t"))
+
+
+def _stage_of(path: str) -> tuple[str, str] | None:
+    parts = Path(path).parts
+    if len(parts) >= 4 and parts[0] == "results" and parts[1] in ("subjects", "studio"):
+        return parts[2], parts[3]
+    if len(parts) >= 3 and parts[0] == "results" and parts[1] == "prior":
+        return "corpus", f"prior/{parts[2]}"
+    return None
+
+
+def _failure(workdir: Path, logs: str) -> str | None:
+    for log in (s.strip() for s in logs.split(",")):
+        path = workdir / log
+        if log and path.is_file():
+            errors = [line for line in path.read_text(errors="replace").splitlines() if line.startswith("error:")]
+            if errors:
+                return errors[-1][len("error:"):].strip()
+    return None
+
+
+def _headline(folder: Path) -> str:
+    manifest = folder / MANIFEST_NAME
+    if not manifest.is_file():
+        return ""
+    figures = json.loads(manifest.read_text()).get("figures", {})
+    shown = [f"{k}={figures[k]:.4g}" if isinstance(figures[k], float) else f"{k}={figures[k]}" for k in HEADLINES if k in figures and not isinstance(figures[k], (list, dict))]
+    return ", ".join(shown[:3])
+
+
+def stage_statuses(summary: pd.DataFrame, workdir: Path) -> list[StageStatus]:
+    """One row per stage folder the workflow knows (subjects, studio subjects, the prior)."""
+    out = []
+    for output_file, _, _, logs, status, plan, *_ in summary.itertuples(index=False, name=None):
+        where = _stage_of(output_file)
+        if where is None:
+            continue
+        subject, stage = where
+        folder = workdir / output_file
+        status, plan = str(status), str(plan)
+        if status == "ok" and plan == "no update":
+            state, detail = "done", _headline(folder)
+        elif folder.exists():
+            state, detail = "stale", f"{status}; {plan}"
+        else:
+            reason = _failure(workdir, str(logs))
+            state, detail = ("failed", reason) if reason else ("pending", "not run yet")
+        out.append(StageStatus(subject, stage, state, detail))
+    return out
+
+
+def status_table(statuses: list[StageStatus]) -> str:
+    if not statuses:
+        return "no stages found (is this the workflow's working directory?)"
+    frame = pd.DataFrame([s.__dict__ for s in statuses]).drop_duplicates(["subject", "stage"]).sort_values(["subject", "stage"], kind="stable")
+    width = {c: max(len(c), frame[c].astype(str).str.len().max()) for c in ("subject", "stage", "state")}
+    lines = [f"{'subject':<{width['subject']}}  {'stage':<{width['stage']}}  {'state':<{width['state']}}  detail"]
+    for s in frame.itertuples(index=False):
+        lines.append(f"{s.subject:<{width['subject']}}  {s.stage:<{width['stage']}}  {s.state:<{width['state']}}  {s.detail}")
+    return "\n".join(lines)
+
+
+def _passthrough(args: argparse.Namespace) -> list[str]:
+    extra = []
+    for flag in ("dry_run", "unlock", "rerun_incomplete", "keep_going"):
+        if getattr(args, flag):
+            extra.append({"dry_run": "-n", "unlock": "--unlock", "rerun_incomplete": "--rerun-incomplete", "keep_going": "--keep-going"}[flag])
+    extra += ["--cores", str(args.cores)]
+    if args.profile:
+        extra += ["--profile", args.profile]
+    elif (args.snakefile.parent / "workflow" / "profiles" / "default").is_dir():
+        extra += ["--workflow-profile", str(args.snakefile.parent / "workflow" / "profiles" / "default")]
+    return extra
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    workdir = Path.cwd()
+    if not args.all and not args.subject:
+        raise SystemExit("error: name a SUBJECT or pass --all")
+    targets = [] if args.all else subject_targets(args.subject, workdir)
+    if not args.dry_run and not args.unlock:
+        path = write_provenance(workdir / "results" / "provenance", CHECKOUT, workdir)
+        print(f"provenance: {path}", file=sys.stderr)
+    return subprocess.call(snakemake_command(args.snakefile, ["-d", str(workdir), *_passthrough(args), *targets]))
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    workdir = Path.cwd()
+    statuses = stage_statuses(read_summary(args.snakefile, workdir), workdir)
+    if args.subject:
+        statuses = [s for s in statuses if s.subject == args.subject]
+    print(status_table(statuses))
+    return 1 if any(s.state == "failed" for s in statuses) else 0
+
+
+def cmd_dag(args: argparse.Namespace) -> int:
+    return subprocess.call(snakemake_command(args.snakefile, ["-d", str(Path.cwd()), "--rulegraph" if args.rulegraph else "--dag", "--quiet", "all"]))
+
+
+def cmd_clean(args: argparse.Namespace) -> int:
+    workdir = Path.cwd()
+    roots = [workdir / "results" / "subjects" / args.subject, workdir / "results" / "studio" / args.subject]
+    folders = [root / args.stage for root in roots if (root / args.stage).exists()]
+    if not folders:
+        print(f"nothing to clean: no stage '{args.stage}' of subject '{args.subject}' under results/")
+        return 0
+    for folder in folders:
+        shutil.rmtree(folder) if folder.is_dir() else folder.unlink()
+        print(f"removed {folder.relative_to(workdir)}")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    top = argparse.ArgumentParser(prog="uravatar", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    top.add_argument("--snakefile", type=Path, default=CHECKOUT / "Snakefile", help="the workflow's Snakefile (default: %(default)s)")
+    sub = top.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run one subject's chain or everything")
+    run.add_argument("subject", nargs="?")
+    run.add_argument("--all", action="store_true", help="every target of the config")
+    run.add_argument("-n", "--dry-run", action="store_true")
+    run.add_argument("--unlock", action="store_true")
+    run.add_argument("--rerun-incomplete", action="store_true")
+    run.add_argument("--keep-going", action="store_true")
+    run.add_argument("--cores", default="all")
+    run.add_argument("--profile", default=None)
+    run.set_defaults(func=cmd_run)
+    status = sub.add_parser("status", help="subject × stage: done, stale, failed, pending")
+    status.add_argument("subject", nargs="?")
+    status.set_defaults(func=cmd_status)
+    dag = sub.add_parser("dag", help="print the job DAG (or --rulegraph) as dot")
+    dag.add_argument("--rulegraph", action="store_true")
+    dag.set_defaults(func=cmd_dag)
+    clean = sub.add_parser("clean", help="delete one stage folder of a subject (it reruns next time)")
+    clean.add_argument("subject")
+    clean.add_argument("--stage", required=True, help="a stage folder name, e.g. 04_mesh_track or 01_track")
+    clean.set_defaults(func=cmd_clean)
+    return top
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
