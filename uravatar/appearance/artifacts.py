@@ -134,6 +134,16 @@ def write_uv_stage(
     }
 
 
+def write_prior_maps(folder: str | Path, t_mean: UnwrapResult, g_mean: np.ndarray, delta_g: np.ndarray, frame_ids: np.ndarray) -> None:
+    """T_mean, G_mean and ΔG in the prior's UV layout: t_mean.exr/png, g_mean.exr, delta_g.npz
+    (``delta_g [K, S, S, 3]`` float16, ``frame [K]``), the files prior_train's studio_uv writes."""
+    folder = Path(folder)
+    write_exr(folder / "t_mean.exr", t_mean.texture.astype(np.float32))
+    write_preview_png(folder / "t_mean.png", t_mean.texture.astype(np.float32))
+    write_exr(folder / "g_mean.exr", g_mean.astype(np.float32), half=False)
+    save_npz(folder / "delta_g.npz", delta_g=delta_g.astype(np.float16), frame=np.asarray(frame_ids))
+
+
 def delta_g_preview(delta_g: np.ndarray, chart_texels: np.ndarray, names: list[str], count: int = PREVIEW_FRAMES) -> np.ndarray:
     """uint8 sheet of |ΔG| of the ``count`` frames that move most (in frame order), one colour
     scale (inferno, 0 to the largest shown offset) for all tiles; black between charts."""

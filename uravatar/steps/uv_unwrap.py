@@ -12,7 +12,8 @@ silhouette ramp, one Cauchy reweighting, push-pull fill of unseen texels); G_mea
 tracked geometry of the neutral frames and ΔG = each frame's position map minus it
 (``geometry_maps``). The frames are 05_albedo's (the valid ones). Writes <out>/t_mean.exr,
 t_mean.png, coverage.png, weight.exr, face_region.png, g_mean.exr, g_mean.png, delta_g.npz,
-delta_g.png, atlas.npz, manifest.json (docs/appearance_stages.md, 06_uv); the folder appears
+delta_g.png, atlas.npz, manifest.json, and with --prior-uv-size the same maps in the prior's UV
+layout under prior/ (docs/appearance_stages.md, 06_uv); the folder appears
 atomically. Missing, corrupt or stale inputs: exit status 2, nothing written.
 """
 
@@ -23,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from uravatar.appearance import inputs as appearance_inputs
-from uravatar.appearance.artifacts import write_uv_stage
+from uravatar.appearance.artifacts import write_prior_maps, write_uv_stage
 from uravatar.appearance.face_region import face_region_texels, template_face_region
 from uravatar.appearance.geometry_maps import geometry_maps
 from uravatar.appearance.screen import frame_geometries
@@ -34,9 +35,11 @@ from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.steps._common import base_parser, run_cli, start_single_threaded
+from uravatar.studio.uv_layout import template_uv_atlas
 
 STAGE = "uv_unwrap"
 OUTPUTS = ("t_mean.exr", "t_mean.png", "coverage.png", "weight.exr", "face_region.png", "g_mean.exr", "g_mean.png", "delta_g.npz", "delta_g.png", "atlas.npz")
+PRIOR_OUTPUTS = ("prior/t_mean.exr", "prior/t_mean.png", "prior/g_mean.exr", "prior/delta_g.npz")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -50,6 +53,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
     parser.add_argument("--uv-size", type=int, required=True, help="texels per side (the scale preset's texture_size)")
+    parser.add_argument("--prior-uv-size", type=int, default=None, help="also write T_mean, G_mean and ΔG in the prior's UV layout at this size (prior/)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start_single_threaded(args, STAGE)
@@ -80,11 +84,21 @@ def main(argv: list[str] | None = None) -> None:
     # G_mean over the neutral orbit (the identity's rest shape); all frames when there is none.
     g_mean, delta_g = geometry_maps(tracked.vertices, tracked.faces, texels, mean_frames=tracked.static if tracked.static.any() else None)
     face_texels = face_region_texels(texels.face, texels.barycentrics, tracked.faces, template_face_region(template))
+    prior_maps = None
+    if args.prior_uv_size:
+        # The prior reads the template grid's own UV layout (docs/studio_capture.md, 02_uv).
+        prior_texels = atlas_texels(template_uv_atlas(template, args.prior_uv_size))
+        prior_t_mean = unwrap_frames(albedo["albedo"], albedo["confidence"], tracked.vertices, tracked.faces, tracked.head_R, tracked.head_t, tracked.K, prior_texels, weld=tracked.weld, settings=settings, geometries=geometries)
+        prior_g_mean, prior_delta_g = geometry_maps(tracked.vertices, tracked.faces, prior_texels, mean_frames=tracked.static if tracked.static.any() else None)
+        prior_maps = (prior_t_mean, prior_g_mean, prior_delta_g)
 
     with atomic_directory(args.out) as tmp:
         figures = write_uv_stage(tmp, t_mean, g_mean, delta_g, face_texels, texels.covered, atlas, frame_ids)
         run.figures.update(figures, frames=int(len(frame_ids)), g_mean_frames=int(tracked.static.sum()) or int(len(frame_ids)))
-        for name in OUTPUTS:
+        if prior_maps is not None:
+            write_prior_maps(tmp / "prior", *prior_maps, frame_ids)
+            run.figures.update(prior_uv_size=args.prior_uv_size)
+        for name in OUTPUTS + (PRIOR_OUTPUTS if prior_maps is not None else ()):
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
     log.info(

@@ -38,6 +38,7 @@ rule uv_unwrap:
         template_rows=PRESET.template_rows,
         eye_segments=PRESET.eye_segments,
         uv_size=PRESET.texture_size,
+        prior_uv_size=PRIOR_MAP_SIZE,
     log:
         "logs/uv_unwrap/{subject}.log",
     benchmark:
@@ -50,4 +51,4 @@ rule uv_unwrap:
         "--mesh-track {input.mesh_track} --albedo {input.albedo} --atlas {input.atlas} "
         "--template-columns {params.template_columns} --template-rows {params.template_rows} "
         "--eye-segments {params.eye_segments} --uv-size {params.uv_size} "
-        "--out {output.uv} --threads {threads} 2> {log}"
+        "--prior-uv-size {params.prior_uv_size} --out {output.uv} --threads {threads} 2> {log}"

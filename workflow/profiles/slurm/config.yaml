@@ -1,7 +1,14 @@
 # SLURM cluster runs through snakemake-executor-plugin-slurm (written against 2.8.0):
 #
-#   pip install snakemake-executor-plugin-slurm
+#   pip install --no-deps snakemake-executor-plugin-slurm==2.8.0 snakemake-executor-plugin-slurm-jobstep==0.6.1
 #   snakemake --profile workflow/profiles/slurm            # add -n first to see the plan
+#
+# --no-deps: plugin 2.8.0 declares numpy>=2.4.5, while the pinned OpenCV needs numpy<2.3; the
+# plugin runs on the pinned numpy (only its optional efficiency report uses numpy).
+# On a cluster without accounting storage (no sacct) add `slurm-status-command: squeue` and
+# make sure the cluster's MinJobAge is several minutes, so finished jobs stay visible to squeue.
+# tests/test_slurm_cluster.py runs the demo subject's first stages with this profile on a
+# one-node test cluster (its partition and memory swapped in, GPU keys dropped).
 #
 # Use it alone: adding `--workflow-profile workflow/profiles/default` would bring that
 # profile's `cores: all` along (a workflow profile overrides this one key by key), capping
