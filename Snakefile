@@ -24,6 +24,7 @@ include: "workflow/rules/uv_unwrap.smk"
 include: "workflow/rules/light_init.smk"
 include: "workflow/rules/studio.smk"
 include: "workflow/rules/prior.smk"
+include: "workflow/rules/personalize.smk"
 
 
 onerror:

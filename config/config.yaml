@@ -43,6 +43,12 @@ prior_train:
   processes: 1
   gpus: 0
 
+# Light fit (URAvatar Sec. 3.3.1; the paper runs 3k iterations): Adam steps and neutral-orbit
+# frames the lights are fitted on.
+light_fit:
+  iterations: 200
+  frames: 12
+
 # Every size in the pipeline derives from the chosen preset.
 presets:
   tiny:

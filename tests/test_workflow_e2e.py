@@ -20,7 +20,11 @@ pytestmark = pytest.mark.workflow
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
     studio = "subject_id\tsource\tpath\tseed\tsplit\nstudio_000\tsynthetic\t\t1000\ttrain\nstudio_006\tsynthetic\t\t1006\theldout\n"
-    changes = {"prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "processes": 1, "gpus": 0}, "studio_track": {"iterations_scale": 0.25}}
+    changes = {
+        "prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "processes": 1, "gpus": 0},
+        "studio_track": {"iterations_scale": 0.25},
+        "light_fit": {"iterations": 40, "frames": 4},
+    }
     work = make_workdir(tmp_path_factory.mktemp("e2e"), changes, studio=studio)
     result = run_snakemake(work, "--cores", "2")
     assert result.returncode == 0, result.stderr[-4000:]
@@ -70,8 +74,31 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     assert (prior / "train" / "model.pt").is_file() and (prior / "train" / "loss.png").is_file()
     assert (finished_run / "results" / "cache" / "prior_train" / "checkpoint.pt").is_file()
     assert "| all | prior |" in (prior / "evaluation" / "summary.md").read_text()
-    for rule in ("synth_phone", "synth_studio", "synth_environment", "ingest", "landmarks", "colmap", "head_pose", "mesh_track", "albedo", "uv_atlas", "uv_unwrap", "light_init", "studio_track", "studio_uv", "prior_train", "prior_evaluate"):
+    for name in ("lights.npz", "lights.exr", "comparison.png", "renders.png", "loss.png"):
+        assert (subject / "08_light_fit" / name).is_file(), f"08_light_fit/{name}"
+    for rule in ("synth_phone", "synth_studio", "synth_environment", "ingest", "landmarks", "colmap", "head_pose", "mesh_track", "albedo", "uv_atlas", "uv_unwrap", "light_init", "studio_track", "studio_uv", "prior_train", "prior_evaluate", "light_fit"):
         assert any((finished_run / "logs" / rule).iterdir()), f"{rule} wrote no log"
+
+
+def test_light_fit_lowers_the_face_l1_and_its_sh_matches_the_environment(finished_run):
+    """URAvatar Sec. 3.3.1 through the (barely trained) prior of this run: the fit lowers the
+    face-region L1 below light_init's, and its lights' SH (bands 0-2) correlates with the
+    environment the scan was rendered in (the synthetic world frame is the neutral head frame)."""
+    import numpy as np
+
+    from uravatar.appearance.light_init import lights_sh
+    from uravatar.io.images import read_exr
+    from uravatar.render.lighting import DistantLights, project_envmap_to_sh
+
+    figures = read_manifest(finished_run / "results" / "subjects" / "demo" / "08_light_fit" / "manifest.json")["figures"]
+    print(f"face-region L1: light_init {figures['l1_initial']:.5f}, light_fit {figures['l1_final']:.5f}")
+    assert figures["l1_final"] < figures["l1_initial"]
+    lights = np.load(finished_run / "results" / "subjects" / "demo" / "08_light_fit" / "lights.npz")
+    truth = project_envmap_to_sh(read_exr(finished_run / "results" / "synthetic" / "phone" / "demo" / "ground_truth" / "environment.exr")[..., :3].astype(np.float64), 2)
+    fitted = lights_sh(DistantLights(lights["directions"], lights["intensities"]), 2)
+    correlation = float(np.corrcoef(fitted.ravel(), np.asarray(truth).ravel())[0, 1])
+    print(f"SH correlation of the fitted lights with the environment: {correlation:.3f}")
+    assert correlation >= 0.9
 
 
 def test_rerun_has_nothing_to_do(finished_run):

@@ -213,7 +213,7 @@ def get_prior_launcher(wildcards, threads):
 def get_final_output():
     targets = expand("results/synthetic/phone/{subject}/manifest.json", subject=synthetic_phone_subjects())
     targets.extend(
-        expand("results/subjects/{subject}/{stage}", subject=SUBJECTS.index, stage=["06_uv", "07_light_init"])
+        expand("results/subjects/{subject}/{stage}", subject=SUBJECTS.index, stage=["06_uv", "07_light_init", "08_light_fit"])
     )
     # The studio corpus is reached through the prior's evaluation (which needs every subject's
     # chain); listing 342 synth manifests as targets too made the corpus dry run 10 % slower.

@@ -112,6 +112,22 @@ properties:
         type: integer
         minimum: 0
         default: 0
+  light_fit:
+    description: fitting the scan's lights through the frozen prior
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      iterations:
+        description: "Adam steps on the light intensities (the paper's 3k)"
+        type: integer
+        minimum: 1
+        default: 200
+      frames:
+        description: "neutral-orbit frames the lights are fitted on"
+        type: integer
+        minimum: 1
+        default: 12
   presets:
     description: sizes of each scale preset
     type: object

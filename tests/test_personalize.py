@@ -1,0 +1,57 @@
+"""Pieces of the personalization stages that need no trained prior: frame selection, resampled
+intrinsics, the perceptual substitute, and the bad-input path of the phone subject's reader.
+The stages themselves run in tests/test_workflow_e2e.py (light fit against the scan's
+environment)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from uravatar.io.arrays import save_npz
+from uravatar.io.errors import StageInputError
+from uravatar.personalize.finetune import VGG16Features, gradient_l1, perceptual_substitute
+from uravatar.personalize.phone_data import load_phone_subject, scaled_intrinsics, select_frames
+
+
+def test_frames_come_from_the_neutral_orbit_spread_evenly():
+    static = np.zeros(60, bool)
+    static[:40] = True
+    frames = select_frames(np.arange(60), static, 5)
+    assert frames.tolist() == [0, 10, 20, 29, 39]
+    assert select_frames(np.arange(60), static, 5, neutral_only=False).tolist() == [0, 15, 30, 44, 59]
+    assert select_frames(np.arange(10), np.zeros(60, bool), 3).tolist() == [0, 4, 9]
+
+
+def test_scaled_intrinsics_follow_the_pixel_centre_convention():
+    K = np.array([[200.0, 0, 89.5], [0, 200.0, 159.5], [0, 0, 1]])
+    half = scaled_intrinsics(K, 0.5)
+    point = np.array([0.03, -0.02, 0.5])
+    full_px = (K @ point)[:2] / point[2]
+    half_px = (half @ point)[:2] / point[2]
+    np.testing.assert_allclose(half_px, (full_px + 0.5) * 0.5 - 0.5)
+
+
+def test_perceptual_substitute_is_zero_for_equal_images_and_grows_with_blur():
+    rng = np.random.default_rng(0)
+    image = torch.as_tensor(rng.random((1, 32, 32, 3)), dtype=torch.float32)
+    blurred = torch.nn.functional.avg_pool2d(image.permute(0, 3, 1, 2), 3, 1, 1).permute(0, 2, 3, 1)
+    assert float(perceptual_substitute(image, image)) == pytest.approx(0.0, abs=1e-6)
+    assert float(perceptual_substitute(blurred, image)) > 0.05
+    assert float(gradient_l1(blurred, image)) > 0
+
+
+def test_vgg_trunk_uses_torchvision_parameter_names():
+    names = [k for k in VGG16Features().state_dict()]
+    assert names[:2] == ["features.0.weight", "features.0.bias"] and names[-2:] == ["features.21.weight", "features.21.bias"]  # conv4_3, the last before relu4_3
+
+
+def test_missing_prior_layout_maps_name_the_stage_to_rerun(tmp_path):
+    for stage, name in (("04_mesh_track", "tracking.npz"), ("03_head_pose", "poses.npz")):
+        (tmp_path / stage).mkdir()
+        save_npz(tmp_path / stage / name, static=np.ones(4, bool))
+    (tmp_path / "06_uv").mkdir()
+    with pytest.raises(StageInputError) as caught:
+        load_phone_subject("demo", tmp_path / "00_ingest", tmp_path / "01_landmarks", tmp_path / "03_head_pose", tmp_path / "04_mesh_track", tmp_path / "06_uv", tmp_path / "07_light_init", None, 64, 64, 4, "light_fit")
+    assert caught.value.stage == "light_fit" and "delta_g.npz" in caught.value.problem and "06_uv" in caught.value.fix

@@ -1,0 +1,162 @@
+"""Finetuning the universal prior on one phone scan (URAvatar Sec. 3.3.2), as a task of the
+generic training loop (``uravatar.training.train``: checkpoints, exact resume, loss curves).
+
+The fitted lights are frozen; every encoder and decoder is trained with
+L = L_rec + L_reg + λ_kl L_kl (the prior's loss) + L_alpha (rendered alpha against the capture's
+matte) + L_perc. URAvatar's L_perc is a VGG loss, whose pretrained weights this pipeline never
+downloads: with a local VGG-16 state dict (torchvision's key names) it is the L1 between VGG-16
+feature maps; without one, a documented substitute with no learned weights: L1 between image
+gradients plus 1 − SSIM at half and quarter resolution (multi-scale structure, edges). The
+manifest records which was used. Captured frames are composited on black with their matte, as
+the avatar renders on black.
+
+The fitted lights are shaded through the rendering core's prefiltered-environment path,
+prefiltered from the 512 lights themselves (``prefilter_environment`` integrates the specular lobe
+over them exactly at each rung of its roughness ladder): the same light, at a cost that does not
+grow with the light count (measured on the tiny demo: 512 point lights made a training step
+about 7 s, most of it in the per-light specular terms and their gradients).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from uravatar.io.color import linear_to_srgb_uint8
+from uravatar.io.images import write_png
+from uravatar.model import LossWeights, PriorTemplate, UniversalPrior
+from uravatar.model.config import ModelConfig
+from uravatar.model.losses import ssim_loss
+from uravatar.render.appearance import prefilter_environment
+from uravatar.render.lighting import DistantLights
+from uravatar.training.loop import TrainTask, unwrap_model
+from uravatar.training.prior_data import PriorBatch, PriorCorpus
+from uravatar.training.prior_task import batch_loss, render_batch
+
+VGG16_LAYERS = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512)  # through relu4_3
+SUBSTITUTE = "gradient L1 + (1 - SSIM) at 1/2 and 1/4 resolution (no pretrained weights)"
+
+
+@dataclass(frozen=True)
+class FinetuneWeights:
+    """Fields: alpha 1.0 (L1 of rendered alpha against the matte); perceptual 0.1."""
+
+    alpha: float = 1.0
+    perceptual: float = 0.1
+
+
+class VGG16Features(nn.Module):
+    """VGG-16's convolutional trunk to relu4_3 with torchvision's parameter names
+    (``features.{i}.weight``), for a locally stored state dict; ImageNet normalisation inside."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        channels = 3
+        for entry in VGG16_LAYERS:
+            if entry == "M":
+                layers.append(nn.MaxPool2d(2))
+            else:
+                layers += [nn.Conv2d(channels, int(entry), 3, padding=1), nn.ReLU(inplace=False)]
+                channels = int(entry)
+        self.features = nn.Sequential(*layers)
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, image: Tensor) -> list[Tensor]:
+        x = (image.permute(0, 3, 1, 2).clamp(0, 1) - self.mean) / self.std
+        out = []
+        for layer in self.features:
+            x = layer(x)
+            if isinstance(layer, nn.ReLU):
+                out.append(x)
+        return out
+
+
+def load_vgg(path: Path) -> VGG16Features:
+    vgg = VGG16Features()
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    vgg.load_state_dict({k: v for k, v in state.items() if k.startswith("features.") and int(k.split(".")[1]) < len(vgg.features)})
+    for p in vgg.parameters():
+        p.requires_grad_(False)
+    return vgg.eval()
+
+
+def gradient_l1(image: Tensor, target: Tensor) -> Tensor:
+    dx = lambda t: t[:, :, 1:] - t[:, :, :-1]  # noqa: E731
+    dy = lambda t: t[:, 1:] - t[:, :-1]  # noqa: E731
+    return (dx(image) - dx(target)).abs().mean() + (dy(image) - dy(target)).abs().mean()
+
+
+def perceptual_substitute(image: Tensor, target: Tensor) -> Tensor:
+    """Gradient L1 plus 1 − SSIM at half and quarter resolution of [B, H, W, 3] images."""
+    loss = gradient_l1(image, target)
+    a, b = image.permute(0, 3, 1, 2), target.permute(0, 3, 1, 2)
+    for _ in range(2):
+        a, b = F.avg_pool2d(a, 2), F.avg_pool2d(b, 2)
+        loss = loss + ssim_loss(a.permute(0, 2, 3, 1), b.permute(0, 2, 3, 1))
+    return loss
+
+
+class FinetuneTask(TrainTask):
+    """Args: the subject's frames (one ``SubjectData`` carrying the fitted lights), the prior's
+    state dict and config, the template, loss weights, an optional local VGG-16."""
+
+    def __init__(self, corpus: PriorCorpus, prior_state: dict, config: ModelConfig, template, weights: LossWeights = LossWeights(), extra: FinetuneWeights = FinetuneWeights(), vgg: VGG16Features | None = None) -> None:
+        self.corpus, self.prior_state, self.config, self.template = corpus, prior_state, config, template
+        self.weights, self.extra, self.vgg = weights, extra, vgg
+        self.num_samples = corpus.count
+        self.step = 0
+        self.preview = np.unique(np.linspace(0, corpus.count - 1, min(4, corpus.count)).round().astype(int))
+        subject = corpus.subjects[0]
+        lights = DistantLights(subject.light_directions[0].double(), subject.light_irradiance[0].double())
+        self.environment = prefilter_environment(lights).to(dtype=torch.float32)
+
+    @property
+    def perceptual_kind(self) -> str:
+        return "vgg16 (local weights)" if self.vgg is not None else SUBSTITUTE
+
+    def build_model(self) -> nn.Module:
+        model = UniversalPrior(self.config, PriorTemplate(self.template, self.config))
+        model.load_state_dict(self.prior_state)
+        return model
+
+    def begin_step(self, step: int) -> None:
+        self.step = step
+
+    def batch(self, indices: np.ndarray, device: torch.device) -> tuple[PriorBatch, Tensor]:
+        batch = self.corpus.batch(indices, device)
+        batch.target = batch.target * batch.mask[..., None]  # the avatar renders on black
+        batch.lights = [self.environment.to(device=device)] * len(indices)
+        noise = torch.stack([torch.randn(self.config.latent_dim, generator=torch.Generator().manual_seed(int(self.step) * 1_000_003 + int(i))) for i in indices])
+        return batch, noise.to(device)
+
+    def perceptual(self, image: Tensor, target: Tensor) -> Tensor:
+        if self.vgg is None:
+            return perceptual_substitute(image, target)
+        return sum((a - b).abs().mean() for a, b in zip(self.vgg(image), self.vgg(target)))
+
+    def loss(self, model: nn.Module, batch: tuple[PriorBatch, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        batch, noise = batch
+        out, render = render_batch(model, batch, noise=noise)
+        terms = batch_loss(out, render, batch, self.weights)
+        alpha = (render.alpha - batch.mask).abs().mean()
+        perceptual = self.perceptual(render.image, batch.target)
+        total = terms.total + self.extra.alpha * alpha + self.extra.perceptual * perceptual
+        logged = {name: float(getattr(terms, name).detach()) for name in ("l1", "ssim", "geometry", "kl", "scale", "negative_color")}
+        logged.update(alpha=float(alpha.detach()), perceptual=float(perceptual.detach()))
+        return total, logged
+
+    def figures(self, model: nn.Module, out_dir: Path, step: int) -> None:
+        """preview.png: captured on black (top) and the finetuned avatar (bottom)."""
+        batch = self.corpus.batch(self.preview)
+        batch.lights = [self.environment] * len(self.preview)
+        _, render = render_batch(unwrap_model(model), batch, sample=False)
+        top = np.concatenate(list((batch.target * batch.mask[..., None]).numpy()), axis=1)
+        bottom = np.concatenate(list(render.image.clamp(0, 1).numpy()), axis=1)
+        write_png(Path(out_dir) / "preview.png", linear_to_srgb_uint8(np.concatenate([top, bottom], axis=0)))

@@ -1,0 +1,115 @@
+"""Light fitting (URAvatar Sec. 3.3.1): the frozen prior, conditioned on the subject, relit by N
+distant lights whose RGB intensities alone are optimised to match the captured frames.
+
+Every encoder and decoder is frozen, so each frame's Gaussians (geometry, albedo, radiance
+transfer, visibility) are decoded once; a step only shades them under the current lights and
+splats them. Intensities start from 07_light_init and stay non-negative (projected after every
+Adam step); the loss is the L1 between render and capture over the face region.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from uravatar.geometry.camera import PinholeCamera
+from uravatar.model.assembly import PriorGaussians
+from uravatar.model.prior import UniversalPrior
+from uravatar.model.render import render_prior
+from uravatar.render.lighting import DistantLights
+from uravatar.training.prior_data import PriorCorpus, SubjectData
+
+_LOG = logging.getLogger("light_fit")
+
+
+@dataclass(frozen=True)
+class LightFitSettings:
+    """Fields: iterations 300 Adam steps (the paper's 3k at its scale); batch_frames 4 frames
+    per step; lr 0.05, relative to the mean initial intensity (Adam's steps are in parameter
+    units); seed 0 (frame sampling)."""
+
+    iterations: int = 300
+    batch_frames: int = 4
+    lr: float = 0.05
+    seed: int = 0
+
+
+@dataclass
+class LightFitResult:
+    """directions [N, 3], intensities [N, 3] fitted and initial_intensities [N, 3]; history:
+    per step {step, l1}; l1_initial / l1_final: the face-region L1 over all frames before and
+    after; renders_initial / renders_final [F, H, W, 3] of every frame."""
+
+    directions: np.ndarray
+    intensities: np.ndarray
+    initial_intensities: np.ndarray
+    history: list[dict[str, float]]
+    l1_initial: float
+    l1_final: float
+    renders_initial: np.ndarray
+    renders_final: np.ndarray
+
+
+@torch.no_grad()
+def decode_frames(model: UniversalPrior, subject: SubjectData) -> tuple[list[PriorGaussians], list[PinholeCamera]]:
+    """Each frame's Gaussians (posterior-mean expression) and body-frame camera, decoded once."""
+    model.eval()
+    corpus = PriorCorpus([subject])
+    gaussians, cameras = [], []
+    for n in range(subject.count):
+        batch = corpus.batch(np.array([n]))
+        identity = model.encode_identity(batch.t_mean, batch.g_mean)
+        expression = model.encode_expression(batch.delta_g, sample=False)
+        gaussians.append(model.decode(identity, expression, batch.gaze, batch.neck, batch.camera_center).gaussians)
+        cameras.append(batch.cameras[0])
+    return gaussians, cameras
+
+
+def _masked_l1(image: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    weight = mask[..., None].to(image)
+    return ((image - target).abs() * weight).sum() / (weight.sum() * 3).clamp_min(1.0)
+
+
+def _render(gaussians: PriorGaussians, camera: PinholeCamera, lights: DistantLights) -> Tensor:
+    return render_prior(gaussians, [camera], [lights]).image[0]
+
+
+def fit_lights(model: UniversalPrior, subject: SubjectData, face_masks: np.ndarray, settings: LightFitSettings = LightFitSettings()) -> LightFitResult:
+    for p in model.parameters():
+        p.requires_grad_(False)
+    gaussians, cameras = decode_frames(model, subject)
+    targets, masks = subject.images, torch.as_tensor(face_masks)
+    directions = subject.light_directions[0]
+    initial = subject.light_irradiance[0].clone()
+    intensity = torch.nn.Parameter(initial.clone())
+    scale = float(initial.mean().clamp_min(1e-6))
+    optimizer = torch.optim.Adam([intensity], lr=settings.lr * scale)
+    rng = np.random.default_rng(settings.seed)
+
+    def all_l1(values: Tensor) -> tuple[float, np.ndarray]:
+        lights = DistantLights(directions, values.detach())
+        with torch.no_grad():
+            renders = torch.stack([_render(g, c, lights) for g, c in zip(gaussians, cameras)])
+            losses = [float(_masked_l1(r, t, m)) for r, t, m in zip(renders, targets, masks)]
+        return float(np.mean(losses)), renders.clamp(0, 1).numpy()
+
+    l1_initial, renders_initial = all_l1(initial)
+    history = []
+    for step in tqdm(range(settings.iterations), desc="light_fit", mininterval=5.0, leave=False):
+        batch = rng.choice(subject.count, size=min(settings.batch_frames, subject.count), replace=False)
+        optimizer.zero_grad(set_to_none=True)
+        lights = DistantLights(directions, intensity)
+        loss = torch.stack([_masked_l1(_render(gaussians[n], cameras[n], lights), targets[n], masks[n]) for n in batch]).mean()
+        loss.backward()
+        optimizer.step()
+        with torch.no_grad():
+            intensity.clamp_(min=0.0)
+        history.append({"step": step, "l1": float(loss)})
+    l1_final, renders_final = all_l1(intensity)
+    _LOG.info("light fit: %d steps, face-region L1 %.5f -> %.5f", settings.iterations, l1_initial, l1_final)
+    return LightFitResult(directions.numpy(), intensity.detach().numpy(), initial.numpy(), history, l1_initial, l1_final, renders_initial, renders_final)

@@ -1,0 +1,104 @@
+"""Step 09_finetune: the universal prior finetuned on one phone scan under its fitted lights
+(URAvatar Sec. 3.3.2; the paper: lr 1e-4, 10k iterations).
+
+    python -m uravatar.steps.finetune --subject S --prior results/prior/train \
+        --ingest results/subjects/S/00_ingest --landmarks results/subjects/S/01_landmarks \
+        --head-pose results/subjects/S/03_head_pose --mesh-track results/subjects/S/04_mesh_track \
+        --uv results/subjects/S/06_uv --light-fit results/subjects/S/08_light_fit \
+        --steps 150 --batch-size 2 --lr 1e-4 --checkpoint-every 25 --frames 24 \
+        --work results/cache/finetune/S --out results/subjects/S/09_finetune [--vgg-weights vgg16.pth]
+
+Every encoder and decoder trains on the scan's frames (neutral orbit and expressions) with the
+fitted lights frozen: L_rec + L_reg + λ_kl L_kl + L_alpha + L_perc
+(``uravatar.personalize.finetune``; L_perc is a VGG-16 feature loss only with --vgg-weights, a
+local file, else a documented substitute, recorded in the manifest). Checkpoints go to --work so
+a killed run resumes. <out>/ appears atomically with model.pt, model.json, lights.npz (the
+frozen lights), loss.csv, loss.png, preview.png and manifest.json.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from uravatar.geometry.head_template import head_template
+from uravatar.io.arrays import load_npz
+from uravatar.io.atomic import atomic_directory, atomic_write_json
+from uravatar.io.errors import StageInputError
+from uravatar.io.manifest import MANIFEST_NAME, StageRun
+from uravatar.model import LossWeights
+from uravatar.personalize.finetune import FinetuneTask, FinetuneWeights, load_vgg
+from uravatar.personalize.phone_data import load_phone_subject
+from uravatar.steps._common import base_parser, run_cli
+from uravatar.steps.prior_evaluate import load_prior
+from uravatar.steps.prior_train import load_model_description
+from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, train
+from uravatar.training.prior_data import PriorCorpus
+
+STAGE = "finetune"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = base_parser(__doc__)
+    parser.add_argument("--subject", required=True)
+    parser.add_argument("--prior", type=Path, required=True)
+    for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-fit"):
+        parser.add_argument(f"--{name}", type=Path, required=True)
+    parser.add_argument("--steps", type=int, required=True)
+    parser.add_argument("--batch-size", type=int, required=True)
+    parser.add_argument("--lr", type=float, required=True)
+    parser.add_argument("--checkpoint-every", type=int, required=True)
+    parser.add_argument("--frames", type=int, default=24, help="frames trained on (spread over the scan)")
+    parser.add_argument("--image-scale", type=float, default=0.5, help="frames are resampled by this for training (0.5: a quarter of the pixels)")
+    parser.add_argument("--vgg-weights", type=Path, default=None, help="a local VGG-16 state dict (torchvision names); never downloaded")
+    parser.add_argument("--work", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    torch.use_deterministic_algorithms(True)
+    log = logging.getLogger(STAGE)
+
+    prior = load_prior(args.prior)
+    description = load_model_description(args.prior)
+    template = head_template(*description["template"])
+    try:
+        fitted = load_npz(args.light_fit / "lights.npz")
+    except (OSError, ValueError) as exc:
+        raise StageInputError(STAGE, args.subject, f"{args.light_fit / 'lights.npz'} is missing or unreadable ({exc})", f"rerun light_fit (delete results/subjects/{args.subject}/08_light_fit)") from exc
+    subject, _, frames = load_phone_subject(
+        args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_fit.parent / "07_light_init",
+        template, prior.config.gaussian_map_size, prior.config.expression_input_size, args.frames, STAGE, neutral_only=False, image_scale=args.image_scale,
+    )
+    lights = torch.as_tensor(np.broadcast_to(fitted["intensities"], (subject.count, *fitted["intensities"].shape)).copy(), dtype=torch.float32)
+    subject = replace(subject, light_directions=torch.as_tensor(np.broadcast_to(fitted["directions"], lights.shape).copy(), dtype=torch.float32), light_irradiance=lights)
+    if args.vgg_weights is not None and not args.vgg_weights.is_file():
+        raise StageInputError(STAGE, args.subject, f"--vgg-weights {args.vgg_weights} does not exist", "give a local VGG-16 state dict or leave the option out (a substitute loss is used)")
+    vgg = load_vgg(args.vgg_weights) if args.vgg_weights is not None else None
+    task = FinetuneTask(PriorCorpus([subject]), prior.state_dict(), prior.config, template, LossWeights(), FinetuneWeights(), vgg)
+    settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr, checkpoint_every=args.checkpoint_every, threads=max(1, args.threads))
+    signature = {"prior": description, "subject": args.subject, "frames": frames.tolist(), "perceptual": task.perceptual_kind}
+    result = train(task, settings, args.work, signature=signature)
+
+    run = StageRun(stage=STAGE, subject=args.subject, params={"image_scale": args.image_scale, "settings": settings, "loss_weights": LossWeights(), "finetune_weights": FinetuneWeights(), "perceptual": task.perceptual_kind, "frames": frames.tolist()})
+    for name, path in (("prior", args.prior / MODEL_NAME), ("lights", args.light_fit / "lights.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("maps", args.uv / "prior")):
+        run.add_input(name, path)
+    with atomic_directory(args.out) as tmp:
+        for name in (MODEL_NAME, LOSS_CSV_NAME, LOSS_PNG_NAME, "preview.png"):
+            if (args.work / name).is_file():
+                shutil.copy2(args.work / name, tmp / name)
+                run.add_output(name, tmp / name)
+        shutil.copy2(args.light_fit / "lights.npz", tmp / "lights.npz")
+        atomic_write_json(tmp / "model.json", description)
+        first, last = result.history[0], result.history[-1]
+        run.figures.update(steps=result.steps, frames=int(subject.count), l1_first=first["l1"], l1_last=last["l1"], final_loss=result.final_loss, smoothed_final_loss=result.smoothed_final_loss, resumed_from=result.resumed_from, perceptual=task.perceptual_kind)
+        run.write(tmp / MANIFEST_NAME)
+    log.info("wrote %s: %d steps on %d frames, image L1 %.4f -> %.4f, perceptual loss: %s", args.out, result.steps, subject.count, first["l1"], last["l1"], task.perceptual_kind)
+
+
+if __name__ == "__main__":
+    run_cli(main)
