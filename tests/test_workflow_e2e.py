@@ -21,7 +21,7 @@ pytestmark = pytest.mark.workflow
 def finished_run(tmp_path_factory):
     studio = "subject_id\tsource\tpath\tseed\tsplit\nstudio_000\tsynthetic\t\t1000\ttrain\nstudio_006\tsynthetic\t\t1006\theldout\n"
     changes = {
-        "prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "processes": 1, "gpus": 0},
+        "prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "lr_final_fraction": 0.05, "ssim_weight": 0.2, "processes": 1, "gpus": 0},
         "studio_track": {"iterations_scale": 0.25},
         "light_fit": {"iterations": 40, "frames": 4},
     }

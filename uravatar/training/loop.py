@@ -62,6 +62,9 @@ class TrainSettings:
         seed: 0. Seeds the model initialisation and the batch sampling.
         grad_clip: None. Clip the global gradient norm to this value; None = no clipping.
         lr_warmup_steps: 0. Linear warm-up: step s uses lr · min(1, s / lr_warmup_steps).
+        lr_decay_steps: 0 (off). Cosine decay from lr to lr · lr_final_fraction over this many
+            steps, then constant; a horizon of its own, so a longer run continues at the final lr.
+        lr_final_fraction: 0.1.
         threads: None. torch threads per process; None = CPU count // processes (at least 1),
             so co-located ranks do not oversubscribe the cores.
         find_unused_parameters: False. Passed to DDP; needed only when some trainable
@@ -77,6 +80,8 @@ class TrainSettings:
     seed: int = 0
     grad_clip: float | None = None
     lr_warmup_steps: int = 0
+    lr_decay_steps: int = 0
+    lr_final_fraction: float = 0.1
     threads: int | None = None
     find_unused_parameters: bool = False
     ema_alpha: float = DEFAULT_EMA_ALPHA
@@ -184,10 +189,14 @@ def rank_indices(seed: int, step: int, batch_size: int, num_samples: int, rank: 
 
 
 def learning_rate(settings: TrainSettings, step: int) -> float:
-    """Learning rate of step ``step`` (1-based): linear warm-up, then constant."""
+    """Learning rate of step ``step`` (1-based): linear warm-up, then constant or cosine-decayed."""
+    lr = settings.lr
+    if settings.lr_decay_steps > 0:
+        progress = min(1.0, (step - 1) / settings.lr_decay_steps)
+        lr *= settings.lr_final_fraction + (1.0 - settings.lr_final_fraction) * 0.5 * (1.0 + math.cos(math.pi * progress))
     if settings.lr_warmup_steps > 0:
-        return settings.lr * min(1.0, step / settings.lr_warmup_steps)
-    return settings.lr
+        lr *= min(1.0, step / settings.lr_warmup_steps)
+    return lr
 
 
 def unwrap_model(model: nn.Module) -> nn.Module:

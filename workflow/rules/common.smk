@@ -200,11 +200,20 @@ def get_prior_subject_args(split):
     )
 
 
+def gpu_lease(command, gpus):
+    """A command that takes one GPU takes the machine's first free one (uravatar.gpu_lease), so
+    several GPU jobs on one multi-GPU machine each get their own CUDA_VISIBLE_DEVICES."""
+    if int(gpus) != 1:
+        return command
+    return command.replace("python -m", "python -m uravatar.gpu_lease -- python -m", 1)
+
+
 def get_prior_launcher(wildcards, threads):
-    """One process, or torchrun with prior_train.processes data-parallel workers."""
+    """One process (on a GPU of its own when prior_train.gpus is 1), or torchrun with
+    prior_train.processes data-parallel workers (one per visible GPU, cuda:LOCAL_RANK)."""
     processes = int(config["prior_train"]["processes"])
     if processes <= 1:
-        return step_command("prior_train")
+        return gpu_lease(step_command("prior_train"), config["prior_train"]["gpus"])
     return step_command("prior_train").replace(
         "python -m", f"OMP_NUM_THREADS=1 python -m torch.distributed.run --standalone --nproc_per_node {processes} -m", 1
     )

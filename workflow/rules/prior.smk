@@ -19,6 +19,8 @@ rule prior_train:
         batch_size=lookup(dpath="prior_train/batch_size", within=config),
         lr=lookup(dpath="prior_train/lr", within=config),
         checkpoint_every=lookup(dpath="prior_train/checkpoint_every", within=config),
+        lr_final_fraction=lookup(dpath="prior_train/lr_final_fraction", within=config),
+        ssim_weight=lookup(dpath="prior_train/ssim_weight", within=config),
         work="results/cache/prior_train",
     log:
         "logs/prior_train/train.log",
@@ -32,7 +34,8 @@ rule prior_train:
     shell:
         "{params.launcher} --model-preset {params.preset} {params.subjects} {params.template} "
         "--steps {params.steps} --batch-size {params.batch_size} --lr {params.lr} "
-        "--checkpoint-every {params.checkpoint_every} --work {params.work} "
+        "--checkpoint-every {params.checkpoint_every} --lr-final-fraction {params.lr_final_fraction} "
+        "--ssim-weight {params.ssim_weight} --work {params.work} "
         "--out {output.prior} --threads {threads} 2> {log}"
 
 

@@ -102,6 +102,17 @@ properties:
         type: integer
         minimum: 1
         default: 50
+      lr_final_fraction:
+        description: "the lr decays by a cosine to this fraction of itself over the steps (1: constant)"
+        type: number
+        exclusiveMinimum: 0
+        maximum: 1
+        default: 0.05
+      ssim_weight:
+        description: "weight of 1 - SSIM in the reconstruction loss (RGCA's 0.2)"
+        type: number
+        minimum: 0
+        default: 0.2
       processes:
         description: "data-parallel worker processes (torchrun; must divide batch_size)"
         type: integer

@@ -124,4 +124,10 @@ set-resources:
     gpu_model: "'a100'"
     runtime: "240 * attempt"
     mem_mb: "32000 * attempt"
+  light_fit:
+    slurm_partition: "'gpu'"
+    gpu: 1
+    gpu_model: "'a100'"
+    runtime: "240 * attempt"
+    mem_mb: "32000 * attempt"
   # (tests/test_profiles.py checks that every rule named here exists in the workflow).
