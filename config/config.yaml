@@ -35,7 +35,8 @@ studio_track:
 
 # Universal prior training (URAvatar Sec. 3.2.7; the paper's lr is 5e-4). batch_size is the
 # global batch; the lr decays by a cosine to lr_final_fraction of itself over the steps;
-# ssim_weight weighs 1 - SSIM in L_rec (RGCA's 0.2); processes > 1 trains data-parallel under
+# ssim_weight weighs 1 - SSIM in L_rec (RGCA's is 0.2; 2.0 measured better on the held-out
+# subjects, benchmarks/RESULTS.md); processes > 1 trains data-parallel under
 # torchrun; gpus is the rule's resource (1: the job takes one free GPU of the machine).
 prior_train:
   steps: 1000
@@ -43,7 +44,7 @@ prior_train:
   lr: 5.0e-4
   checkpoint_every: 50
   lr_final_fraction: 0.05
-  ssim_weight: 0.2
+  ssim_weight: 2.0
   processes: 1
   gpus: 0
 
