@@ -36,7 +36,7 @@ from uravatar.render.appearance import prefilter_environment
 from uravatar.render.lighting import DistantLights
 from uravatar.training.loop import TrainTask, unwrap_model
 from uravatar.training.prior_data import PriorBatch, PriorCorpus
-from uravatar.training.prior_task import batch_loss, render_batch
+from uravatar.training.prior_task import batch_loss, render_batch, reparameterization_noise
 
 VGG16_LAYERS = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512)  # through relu4_3
 SUBSTITUTE = "gradient L1 + (1 - SSIM) at 1/2 and 1/4 resolution (no pretrained weights)"
@@ -133,8 +133,7 @@ class FinetuneTask(TrainTask):
         batch = self.corpus.batch(indices, device)
         batch.target = batch.target * batch.mask[..., None]  # the avatar renders on black
         batch.lights = [self.environment.to(device=device)] * len(indices)
-        noise = torch.stack([torch.randn(self.config.latent_dim, generator=torch.Generator().manual_seed(int(self.step) * 1_000_003 + int(i))) for i in indices])
-        return batch, noise.to(device)
+        return batch, reparameterization_noise(self.step, indices, self.config.latent_dim).to(device)
 
     def perceptual(self, image: Tensor, target: Tensor) -> Tensor:
         if self.vgg is None:

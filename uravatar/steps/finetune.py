@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import load_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
@@ -35,8 +34,7 @@ from uravatar.model import LossWeights
 from uravatar.personalize.finetune import FinetuneTask, FinetuneWeights, load_vgg
 from uravatar.personalize.phone_data import load_phone_subject
 from uravatar.steps._common import base_parser, run_cli
-from uravatar.steps.prior_evaluate import load_prior
-from uravatar.steps.prior_train import load_model_description
+from uravatar.model.checkpoint import load_prior
 from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, train
 from uravatar.training.prior_data import PriorCorpus
 
@@ -63,9 +61,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.use_deterministic_algorithms(True)
     log = logging.getLogger(STAGE)
 
-    prior = load_prior(args.prior)
-    description = load_model_description(args.prior)
-    template = head_template(*description["template"])
+    prior, template, description = load_prior(args.prior, args.subject, STAGE)
     try:
         fitted = load_npz(args.light_fit / "lights.npz")
     except (OSError, ValueError) as exc:

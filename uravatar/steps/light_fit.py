@@ -41,9 +41,7 @@ from uravatar.personalize.light_fit import LightFitSettings, fit_lights  # noqa:
 from uravatar.personalize.phone_data import load_phone_subject  # noqa: E402
 from uravatar.render.lighting import DistantLights  # noqa: E402
 from uravatar.steps._common import base_parser, run_cli, start  # noqa: E402
-from uravatar.steps.prior_evaluate import load_prior  # noqa: E402
-from uravatar.steps.prior_train import load_model_description  # noqa: E402
-from uravatar.geometry.head_template import head_template  # noqa: E402
+from uravatar.model.checkpoint import load_prior  # noqa: E402
 
 STAGE = "light_fit"
 OUTPUTS = ("lights.npz", "lights.exr", "comparison.png", "renders.png", "loss.csv", "loss.png")
@@ -72,10 +70,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     log = start(args, STAGE)
 
-    model = load_prior(args.prior)
+    model, template, _ = load_prior(args.prior, args.subject, STAGE)
     reference = appearance_inputs.read_reference_environment(args.reference_environment, args.subject, STAGE) if args.reference_environment else None
     subject, face_masks, frames = load_phone_subject(
-        args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init, head_template(*load_model_description(args.prior)["template"]),
+        args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init, template,
         model.config.gaussian_map_size, model.config.expression_input_size, args.frames, STAGE,
     )
     settings = LightFitSettings(iterations=args.iterations)

@@ -22,7 +22,6 @@ import numpy as np
 import pandas as pd
 
 from uravatar.geometry.head_template import head_template
-from uravatar.io.arrays import save_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.errors import StageInputError
@@ -33,7 +32,7 @@ from uravatar.steps._common import base_parser, run_cli, start
 from uravatar.tracking import figures
 from uravatar.tracking.fitting import STAGES, MeshTrackSettings, track_mesh
 from uravatar.tracking.inputs import STAGE, read_inputs
-from uravatar.tracking.report import camera_vertices, projected_landmarks, tracking_report
+from uravatar.tracking.report import camera_vertices, projected_landmarks, save_tracking, tracking_report
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -74,13 +73,7 @@ def main(argv: list[str] | None = None) -> None:
     report = tracking_report(result, template, inputs)
 
     with atomic_directory(args.out) as tmp:
-        save_npz(
-            tmp / "tracking.npz", vertices=result.vertices, head_R=result.head_R, head_t=result.head_t, K=inputs.K,
-            valid=inputs.usable, codes=result.codes, neutral=result.neutral, faces=template.faces.astype(np.int32),
-            uv=template.uv.astype(np.float32), face_material=template.face_material.astype(np.int8),
-            num_head_vertices=np.array(template.num_head_vertices), weld=template.rig.weld.astype(np.int32),
-            landmark_ids=template.landmark_ids.astype(np.int32), static=inputs.static,
-        )
+        save_tracking(tmp / "tracking.npz", result, template, inputs)
         texture = linear_to_srgb_uint8(result.texture)
         write_png(tmp / "texture.png", texture)
         skin = template.face_material == 0

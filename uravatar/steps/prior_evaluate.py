@@ -19,37 +19,18 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from uravatar.geometry.head_template import head_template
 from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.color import linear_to_srgb_uint8
-from uravatar.io.errors import StageInputError
 from uravatar.io.images import write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
-from uravatar.model import PriorTemplate, UniversalPrior
-from uravatar.model.config import from_preset_name
+from uravatar.model.checkpoint import load_prior
 from uravatar.steps._common import base_parser, run_cli, start
-from uravatar.steps.prior_train import load_model_description
 from uravatar.training import MODEL_NAME
 from uravatar.training.prior_data import PriorCorpus, load_subject
 from uravatar.training.prior_eval import METHODS, evaluate_prior, expression_transfer_grid
 
 STAGE = "prior_evaluate"
-
-
-def load_prior(folder: Path) -> UniversalPrior:
-    """The trained prior of a prior_train output folder (model.json + model.pt)."""
-    try:
-        description = load_model_description(folder)
-        state = torch.load(Path(folder) / MODEL_NAME, map_location="cpu", weights_only=True)
-    except (OSError, ValueError, KeyError, RuntimeError) as exc:
-        raise StageInputError(STAGE, "corpus", f"{folder} holds no readable trained prior ({type(exc).__name__}: {exc})", f"rerun prior_train (delete {folder})") from exc
-    config = from_preset_name(description["model_preset"])
-    template = head_template(*description["template"])
-    model = UniversalPrior(config, PriorTemplate(template, config))
-    model.load_state_dict(state)
-    return model
 
 
 def markdown_table(summary) -> str:
@@ -67,10 +48,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     log = start(args, STAGE)
 
-    model = load_prior(args.prior)
-    config, template = model.config, model.template
-    description = load_model_description(args.prior)
-    num_head = head_template(*description["template"]).num_head_vertices
+    model, template, _ = load_prior(args.prior, "corpus", STAGE)
+    config, num_head = model.config, template.num_head_vertices
     subjects = [load_subject(name, Path(c), Path(t), Path(u), config.gaussian_map_size, config.expression_input_size, num_head, STAGE) for name, c, t, u in args.subject]
     corpus = PriorCorpus(subjects)
     run = StageRun(stage=STAGE, subject="corpus", params={"subjects": [s[0] for s in args.subject], "methods": METHODS})

@@ -18,7 +18,6 @@ loss.csv, loss.png, preview.png and manifest.json.
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 from dataclasses import asdict, replace
@@ -30,6 +29,7 @@ from uravatar.geometry.head_template import head_template
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.model import LossWeights
+from uravatar.model.checkpoint import model_description
 from uravatar.model.config import from_preset_name
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, block_means, cleanup_distributed, distributed_context, is_monotone_decreasing, train
@@ -37,13 +37,6 @@ from uravatar.training.prior_data import PriorCorpus, load_subject
 from uravatar.training.prior_task import PriorTask
 
 STAGE = "prior_train"
-MODEL_FORMAT = "uravatar-prior"
-MODEL_VERSION = 1
-
-
-def model_description(preset: str, columns: int, rows: int, eyes: int) -> dict:
-    """model.json: enough to rebuild the network and its template for the checkpoint."""
-    return {"format": MODEL_FORMAT, "version": MODEL_VERSION, "model_preset": preset, "template": [columns, rows, eyes], "config": asdict(from_preset_name(preset))}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -103,10 +96,6 @@ def main(argv: list[str] | None = None) -> None:
         log.info("wrote %s: %d steps, loss %.4f (smoothed %.4f)%s", args.out, result.steps, result.final_loss, result.smoothed_final_loss, f", resumed from step {result.resumed_from}" if result.resumed_from else "")
     finally:
         cleanup_distributed()
-
-
-def load_model_description(folder: Path) -> dict:
-    return json.loads((Path(folder) / "model.json").read_text())
 
 
 if __name__ == "__main__":

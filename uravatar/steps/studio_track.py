@@ -31,7 +31,7 @@ from uravatar.studio.head_pose import StudioPoseSettings, estimate_studio_poses
 from uravatar.studio.tracking import fold_views, studio_track_settings
 from uravatar.tracking import figures
 from uravatar.tracking.fitting import track_mesh
-from uravatar.tracking.report import camera_vertices, projected_landmarks, tracking_report
+from uravatar.tracking.report import camera_vertices, projected_landmarks, save_tracking, tracking_report
 
 STAGE = "studio_track"
 OUTPUTS = ("tracking.npz", "poses.npz", "overlay.png", "loss.csv", "loss.png", "report.json")
@@ -72,14 +72,7 @@ def main(argv: list[str] | None = None) -> None:
     report["head_pose"] = {"frames_with_pose": int(poses.valid.sum()), "rigid_fit_rms_mm_median": float(np.nanmedian(poses.rms_m) * 1000), "gaze_valid_fraction": float(poses.gaze_valid.mean())}
 
     with atomic_directory(args.out) as tmp:
-        save_npz(
-            tmp / "tracking.npz", vertices=result.vertices, head_R=result.head_R, head_t=result.head_t, K=inputs.K,
-            valid=inputs.usable, codes=result.codes, neutral=result.neutral, faces=template.faces.astype(np.int32),
-            uv=template.uv.astype(np.float32), face_material=template.face_material.astype(np.int8),
-            num_head_vertices=np.array(template.num_head_vertices), weld=template.rig.weld.astype(np.int32),
-            landmark_ids=template.landmark_ids.astype(np.int32), static=inputs.static,
-            frame_of=folded.frame_of.astype(np.int32), view_of=folded.view_of.astype(np.int32),
-        )
+        save_tracking(tmp / "tracking.npz", result, template, inputs, frame_of=folded.frame_of.astype(np.int32), view_of=folded.view_of.astype(np.int32))
         save_npz(tmp / "poses.npz", R=poses.R, t=poses.t, valid=poses.valid, neck=poses.neck, gaze=poses.gaze, gaze_valid=poses.gaze_valid, body_R=poses.body_R, landmarks_world=poses.landmarks_world)
         labels = [f"f{f} cam{bundle.camera_ids[v]}" for f, v in zip(folded.frame_of, folded.view_of)]
         picks = figures.write_overlays(tmp / "overlay.png", inputs.frames, camera_vertices(result), template.faces, inputs.K, inputs.points[:, :68], projected_landmarks(result, template, inputs), labels)

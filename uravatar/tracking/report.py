@@ -3,14 +3,29 @@ reprojection against the observed landmarks, silhouette IoU against the masks, o
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
 from uravatar.geometry.head_template import HeadTemplate
 from uravatar.geometry.rasterizer import rasterize_screen
+from uravatar.io.arrays import save_npz
 from uravatar.tracking.fitting import TrackingResult
 from uravatar.tracking.inputs import MeshTrackInputs
 from uravatar.tracking.losses import project
+
+
+def save_tracking(path: Path, result: TrackingResult, template: HeadTemplate, inputs: MeshTrackInputs, **extra: np.ndarray) -> None:
+    """tracking.npz, the 04_mesh_track contract (docs/phone_stages.md); ``extra`` arrays are
+    stored beside it (studio_track adds frame_of / view_of)."""
+    save_npz(
+        path, vertices=result.vertices, head_R=result.head_R, head_t=result.head_t, K=inputs.K,
+        valid=inputs.usable, codes=result.codes, neutral=result.neutral, faces=template.faces.astype(np.int32),
+        uv=template.uv.astype(np.float32), face_material=template.face_material.astype(np.int8),
+        num_head_vertices=np.array(template.num_head_vertices), weld=template.rig.weld.astype(np.int32),
+        landmark_ids=template.landmark_ids.astype(np.int32), static=inputs.static, **extra,
+    )
 
 
 def camera_vertices(result: TrackingResult) -> np.ndarray:

@@ -27,6 +27,12 @@ from uravatar.training.prior_data import PriorBatch, PriorCorpus
 PREVIEW_SAMPLES = 4
 
 
+def reparameterization_noise(step: int, indices: np.ndarray, dim: int) -> Tensor:
+    """ε [B, dim] of the reparameterisation, drawn from (step, sample index): the same for a
+    sample whichever process holds it, so 2 processes × B/2 take 1 process × B's step."""
+    return torch.stack([torch.randn(dim, generator=torch.Generator().manual_seed(int(step) * 1_000_003 + int(i))) for i in indices])
+
+
 def render_batch(model: nn.Module, batch: PriorBatch, sample: bool | None = None, noise: Tensor | None = None):
     """Forward (through ``model``, so DDP sees it) and render; returns (output, render)."""
     out = model(batch.t_mean, batch.g_mean, batch.delta_g, batch.gaze, batch.neck, batch.camera_center, sample=sample, noise=noise)
@@ -57,13 +63,8 @@ class PriorTask(TrainTask):
     def begin_step(self, step: int) -> None:
         self.step = step
 
-    def noise(self, indices: np.ndarray) -> Tensor:
-        """ε [B, D] of the reparameterisation, drawn from (step, sample index): the same for a
-        sample whichever process holds it, so 2 processes × B/2 take 1 process × B's step."""
-        return torch.stack([torch.randn(self.config.latent_dim, generator=torch.Generator().manual_seed(int(self.step) * 1_000_003 + int(i))) for i in indices])
-
     def batch(self, indices: np.ndarray, device: torch.device) -> tuple[PriorBatch, Tensor]:
-        return self.corpus.batch(indices, device), self.noise(indices).to(device)
+        return self.corpus.batch(indices, device), reparameterization_noise(self.step, indices, self.config.latent_dim).to(device)
 
     def loss(self, model: nn.Module, batch: tuple[PriorBatch, Tensor]) -> tuple[Tensor, dict[str, float]]:
         batch, noise = batch

@@ -1,0 +1,46 @@
+"""A trained prior on disk (prior_train's output folder): ``model.pt`` (state dict) beside
+``model.json`` (the model preset and template sizes that rebuild the network), read by every
+stage that uses the prior (prior_evaluate, light_fit, finetune)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from uravatar.geometry.head_template import HeadTemplate, head_template
+from uravatar.io.errors import StageInputError
+from uravatar.model.config import from_preset_name
+from uravatar.model.prior import UniversalPrior
+from uravatar.model.template import PriorTemplate
+
+MODEL_FORMAT = "uravatar-prior"
+MODEL_VERSION = 1
+MODEL_FILE = "model.pt"
+DESCRIPTION_FILE = "model.json"
+
+
+def model_description(preset: str, columns: int, rows: int, eyes: int) -> dict:
+    """model.json: enough to rebuild the network and its template for the checkpoint."""
+    return {"format": MODEL_FORMAT, "version": MODEL_VERSION, "model_preset": preset, "template": [columns, rows, eyes], "config": asdict(from_preset_name(preset))}
+
+
+def load_model_description(folder: Path) -> dict:
+    return json.loads((Path(folder) / DESCRIPTION_FILE).read_text())
+
+
+def load_prior(folder: Path, subject: str, stage: str) -> tuple[UniversalPrior, HeadTemplate, dict]:
+    """(the prior, its head template, its description) of a prior_train output folder; a missing
+    or unreadable one is a ``StageInputError`` of ``stage`` naming the rule to rerun."""
+    try:
+        description = load_model_description(folder)
+        state = torch.load(Path(folder) / MODEL_FILE, map_location="cpu", weights_only=True)
+        config = from_preset_name(description["model_preset"])
+        template = head_template(*description["template"])
+        model = UniversalPrior(config, PriorTemplate(template, config))
+        model.load_state_dict(state)
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
+        raise StageInputError(stage, subject, f"{folder} holds no readable trained prior ({type(exc).__name__}: {exc})", f"rerun prior_train (delete {folder})") from exc
+    return model, template, description
