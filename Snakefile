@@ -25,6 +25,7 @@ include: "workflow/rules/light_init.smk"
 include: "workflow/rules/studio.smk"
 include: "workflow/rules/prior.smk"
 include: "workflow/rules/personalize.smk"
+include: "workflow/rules/export.smk"
 
 
 onerror:

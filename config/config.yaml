@@ -54,6 +54,27 @@ light_fit:
   iterations: 200
   frames: 12
 
+# Finetuning (URAvatar Sec. 3.3.2; the paper: lr 1e-4, 10k iterations): every encoder and decoder
+# on the scan's frames under the frozen fitted lights. frames are spread over the whole scan
+# (orbit and expressions), resampled by image_scale; vgg_weights: a local VGG-16 state dict
+# (torchvision names) for L_perc, empty for the documented substitute (docs/personalize.md).
+finetune:
+  steps: 150
+  batch_size: 2
+  lr: 3.0e-4
+  checkpoint_every: 25
+  frames: 24
+  image_scale: 0.5
+  vgg_weights: ""
+
+# Export (10_export): library environments the avatar is relit under in relit.png, the side of
+# the exported renders and videos, turntable frames and frames per driving sweep.
+export:
+  environments: [sky_sun, indoor_window, studio_colored]
+  size: 192
+  turntable_frames: 32
+  sweep_frames: 12
+
 # Every size in the pipeline derives from the chosen preset.
 presets:
   tiny:

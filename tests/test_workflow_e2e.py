@@ -24,6 +24,7 @@ def finished_run(tmp_path_factory):
         "prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "lr_final_fraction": 0.05, "ssim_weight": 0.2, "processes": 1, "gpus": 0},
         "studio_track": {"iterations_scale": 0.25},
         "light_fit": {"iterations": 40, "frames": 4},
+        "finetune": {"steps": 6, "batch_size": 2, "lr": 3e-4, "checkpoint_every": 3, "frames": 4, "image_scale": 0.5, "vgg_weights": ""},
     }
     work = make_workdir(tmp_path_factory.mktemp("e2e"), changes, studio=studio)
     result = run_snakemake(work, "--cores", "2")

@@ -151,6 +151,20 @@ class FinetuneTask(TrainTask):
         logged.update(alpha=float(alpha.detach()), perceptual=float(perceptual.detach()))
         return total, logged
 
+    @torch.no_grad()
+    def frame_l1(self, model: nn.Module) -> float:
+        """Mean L1 between the avatar (posterior-mean codes) and every training frame inside its
+        matte: the headline of the finetune, measured on all frames rather than a step's batch."""
+        model = unwrap_model(model).eval()
+        errors = []
+        for n in range(self.corpus.count):
+            batch = self.corpus.batch(np.array([n]))
+            batch.lights = [self.environment]
+            _, render = render_batch(model, batch, sample=False)
+            weight = batch.mask[..., None].expand_as(render.image)
+            errors.append(float(((render.image - batch.target * weight).abs() * weight).sum() / weight.sum().clamp_min(1.0)))
+        return float(np.mean(errors))
+
     def figures(self, model: nn.Module, out_dir: Path, step: int) -> None:
         """preview.png: captured on black (top) and the finetuned avatar (bottom)."""
         batch = self.corpus.batch(self.preview)

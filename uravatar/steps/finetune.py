@@ -4,7 +4,8 @@
     python -m uravatar.steps.finetune --subject S --prior results/prior/train \
         --ingest results/subjects/S/00_ingest --landmarks results/subjects/S/01_landmarks \
         --head-pose results/subjects/S/03_head_pose --mesh-track results/subjects/S/04_mesh_track \
-        --uv results/subjects/S/06_uv --light-fit results/subjects/S/08_light_fit \
+        --uv results/subjects/S/06_uv --light-init results/subjects/S/07_light_init \
+        --light-fit results/subjects/S/08_light_fit \
         --steps 150 --batch-size 2 --lr 1e-4 --checkpoint-every 25 --frames 24 \
         --work results/cache/finetune/S --out results/subjects/S/09_finetune [--vgg-weights vgg16.pth]
 
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--prior", type=Path, required=True)
-    for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-fit"):
+    for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init", "light-fit"):
         parser.add_argument(f"--{name}", type=Path, required=True)
     parser.add_argument("--steps", type=int, required=True)
     parser.add_argument("--batch-size", type=int, required=True)
@@ -67,7 +68,7 @@ def main(argv: list[str] | None = None) -> None:
     except (OSError, ValueError) as exc:
         raise StageInputError(STAGE, args.subject, f"{args.light_fit / 'lights.npz'} is missing or unreadable ({exc})", f"rerun light_fit (delete results/subjects/{args.subject}/08_light_fit)") from exc
     subject, _, frames = load_phone_subject(
-        args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_fit.parent / "07_light_init",
+        args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init,
         template, prior.config.gaussian_map_size, prior.config.expression_input_size, args.frames, STAGE, neutral_only=False, image_scale=args.image_scale,
     )
     lights = torch.as_tensor(np.broadcast_to(fitted["intensities"], (subject.count, *fitted["intensities"].shape)).copy(), dtype=torch.float32)
@@ -78,7 +79,9 @@ def main(argv: list[str] | None = None) -> None:
     task = FinetuneTask(PriorCorpus([subject]), prior.state_dict(), prior.config, template, LossWeights(), FinetuneWeights(), vgg)
     settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr, checkpoint_every=args.checkpoint_every, threads=max(1, args.threads))
     signature = {"prior": description, "subject": args.subject, "frames": frames.tolist(), "perceptual": task.perceptual_kind}
+    l1_before = task.frame_l1(task.build_model())
     result = train(task, settings, args.work, signature=signature)
+    l1_after = task.frame_l1(result.model)
 
     run = StageRun(stage=STAGE, subject=args.subject, params={"image_scale": args.image_scale, "settings": settings, "loss_weights": LossWeights(), "finetune_weights": FinetuneWeights(), "perceptual": task.perceptual_kind, "frames": frames.tolist()})
     for name, path in (("prior", args.prior / MODEL_NAME), ("lights", args.light_fit / "lights.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("maps", args.uv / "prior")):
@@ -91,9 +94,9 @@ def main(argv: list[str] | None = None) -> None:
         shutil.copy2(args.light_fit / "lights.npz", tmp / "lights.npz")
         atomic_write_json(tmp / "model.json", description)
         first, last = result.history[0], result.history[-1]
-        run.figures.update(steps=result.steps, frames=int(subject.count), l1_first=first["l1"], l1_last=last["l1"], final_loss=result.final_loss, smoothed_final_loss=result.smoothed_final_loss, resumed_from=result.resumed_from, perceptual=task.perceptual_kind)
+        run.figures.update(frame_l1_prior=l1_before, frame_l1_finetuned=l1_after, steps=result.steps, frames=int(subject.count), l1_first=first["l1"], l1_last=last["l1"], final_loss=result.final_loss, smoothed_final_loss=result.smoothed_final_loss, resumed_from=result.resumed_from, perceptual=task.perceptual_kind)
         run.write(tmp / MANIFEST_NAME)
-    log.info("wrote %s: %d steps on %d frames, image L1 %.4f -> %.4f, perceptual loss: %s", args.out, result.steps, subject.count, first["l1"], last["l1"], task.perceptual_kind)
+    log.info("wrote %s: %d steps on %d frames, matte L1 over all frames %.5f (prior) -> %.5f (finetuned), perceptual loss: %s", args.out, result.steps, subject.count, l1_before, l1_after, task.perceptual_kind)
 
 
 if __name__ == "__main__":

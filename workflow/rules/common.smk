@@ -109,6 +109,12 @@ def get_reference_environment_arg(wildcards, input):
     return f"--reference-environment {shlex.quote(str(input.reference_environment))}"
 
 
+def get_vgg_weights_arg(wildcards):
+    """finetune's L_perc: a local VGG-16 state dict when configured (never downloaded)."""
+    path = config["finetune"].get("vgg_weights") or ""
+    return f"--vgg-weights {shlex.quote(path)}" if path else ""
+
+
 def get_synthetic_seed(sheet):
     return lambda wildcards: int(sheet.loc[wildcards.subject, "seed"])
 
@@ -200,6 +206,13 @@ def get_prior_subject_args(split):
     )
 
 
+def get_export_driver_uv(wildcards):
+    """02_uv of the first held-out studio subject (else the first studio subject): its ΔG maps
+    drive the export's expression-transfer demo with another identity's expressions."""
+    drivers = studio_subjects("heldout") or list(STUDIO_SPLIT)
+    return f"results/studio/{drivers[0]}/02_uv"
+
+
 def gpu_lease(command, gpus):
     """A command that takes one GPU takes the machine's first free one (uravatar.gpu_lease), so
     several GPU jobs on one multi-GPU machine each get their own CUDA_VISIBLE_DEVICES."""
@@ -222,7 +235,7 @@ def get_prior_launcher(wildcards, threads):
 def get_final_output():
     targets = expand("results/synthetic/phone/{subject}/manifest.json", subject=synthetic_phone_subjects())
     targets.extend(
-        expand("results/subjects/{subject}/{stage}", subject=SUBJECTS.index, stage=["06_uv", "07_light_init", "08_light_fit"])
+        expand("results/subjects/{subject}/{stage}", subject=SUBJECTS.index, stage=["06_uv", "07_light_init", "08_light_fit", "09_finetune", "10_export"])
     )
     # The studio corpus is reached through the prior's evaluation (which needs every subject's
     # chain); listing 342 synth manifests as targets too made the corpus dry run 10 % slower.

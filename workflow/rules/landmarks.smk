@@ -25,7 +25,13 @@ rule landmarks:
     input:
         ingest="results/subjects/{subject}/00_ingest",
     output:
-        landmarks=directory("results/subjects/{subject}/01_landmarks"),
+        landmarks=report(
+            directory("results/subjects/{subject}/01_landmarks"),
+            patterns=["overlay.png"],
+            caption="../report/landmarks_overlay.rst",
+            category="Phone scan",
+            subcategory="{subject}",
+        ),
     params:
         step=step_command("landmarks"),
         min_frames=config["ingest"]["min_frames"],

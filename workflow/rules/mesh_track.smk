@@ -11,7 +11,13 @@ rule mesh_track:
         landmarks="results/subjects/{subject}/01_landmarks",
         head_pose="results/subjects/{subject}/03_head_pose",
     output:
-        mesh_track=directory("results/subjects/{subject}/04_mesh_track"),
+        mesh_track=report(
+            directory("results/subjects/{subject}/04_mesh_track"),
+            patterns=["overlay.png"],
+            caption="../report/mesh_track_overlay.rst",
+            category="Phone scan",
+            subcategory="{subject}",
+        ),
     params:
         step=step_command("mesh_track"),
         template_columns=PRESET.template_columns,

@@ -1,5 +1,6 @@
 # Personalization of the universal prior to a phone scan (URAvatar Sec. 3.3): 08_light_fit (the
-# scan's environment as 512 distant lights through the frozen prior). Contracts:
+# scan's environment as 512 distant lights through the frozen prior), then 09_finetune (every
+# encoder and decoder trained on the scan under the frozen fitted lights). Contracts:
 # docs/personalize.md.
 
 
@@ -14,7 +15,13 @@ rule light_fit:
         light_init="results/subjects/{subject}/07_light_init",
         reference_environment=get_reference_environment,
     output:
-        light_fit=directory("results/subjects/{subject}/08_light_fit"),
+        light_fit=report(
+            directory("results/subjects/{subject}/08_light_fit"),
+            patterns=["comparison.png"],
+            caption="../report/light_fit.rst",
+            category="Personalization",
+            subcategory="{subject}",
+        ),
     params:
         step=step_command("light_fit"),
         iterations=lookup(dpath="light_fit/iterations", within=config),
@@ -32,3 +39,48 @@ rule light_fit:
         "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "
         "--uv {input.uv} --light-init {input.light_init} --iterations {params.iterations} "
         "--frames {params.frames} {params.reference} --out {output.light_fit} --threads {threads} 2> {log}"
+
+
+rule finetune:
+    input:
+        prior="results/prior/train",
+        ingest="results/subjects/{subject}/00_ingest",
+        landmarks="results/subjects/{subject}/01_landmarks",
+        head_pose="results/subjects/{subject}/03_head_pose",
+        mesh_track="results/subjects/{subject}/04_mesh_track",
+        uv="results/subjects/{subject}/06_uv",
+        light_init="results/subjects/{subject}/07_light_init",
+        light_fit="results/subjects/{subject}/08_light_fit",
+    output:
+        finetune=report(
+            directory("results/subjects/{subject}/09_finetune"),
+            patterns=["preview.png"],
+            caption="../report/finetune.rst",
+            category="Personalization",
+            subcategory="{subject}",
+        ),
+    params:
+        step=step_command("finetune"),
+        steps=lookup(dpath="finetune/steps", within=config),
+        batch_size=lookup(dpath="finetune/batch_size", within=config),
+        lr=lookup(dpath="finetune/lr", within=config),
+        checkpoint_every=lookup(dpath="finetune/checkpoint_every", within=config),
+        frames=lookup(dpath="finetune/frames", within=config),
+        image_scale=lookup(dpath="finetune/image_scale", within=config),
+        vgg=get_vgg_weights_arg,
+        # Checkpoints outside the output: a killed finetune resumes (as prior_train's).
+        work="results/cache/finetune/{subject}",
+    log:
+        "logs/finetune/{subject}.log",
+    benchmark:
+        "results/benchmarks/finetune/{subject}.tsv"
+    conda:
+        ENV
+    threads: config["threads"]
+    shell:
+        "{params.step} --subject {wildcards.subject} --prior {input.prior} --ingest {input.ingest} "
+        "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "
+        "--uv {input.uv} --light-init {input.light_init} --light-fit {input.light_fit} --steps {params.steps} --batch-size {params.batch_size} "
+        "--lr {params.lr} --checkpoint-every {params.checkpoint_every} --frames {params.frames} "
+        "--image-scale {params.image_scale} {params.vgg} --work {params.work} --out {output.finetune} "
+        "--threads {threads} 2> {log}"

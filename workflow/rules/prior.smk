@@ -44,7 +44,12 @@ rule prior_evaluate:
         unpack(get_prior_inputs("heldout")),
         prior="results/prior/train",
     output:
-        evaluation=directory("results/prior/evaluation"),
+        evaluation=report(
+            directory("results/prior/evaluation"),
+            patterns=["comparison.png"],
+            caption="../report/prior_evaluation.rst",
+            category="Universal prior",
+        ),
     params:
         step=step_command("prior_evaluate"),
         subjects=get_prior_subject_args("heldout"),

@@ -31,7 +31,13 @@ rule uv_unwrap:
         albedo="results/subjects/{subject}/05_albedo",
         atlas=get_uv_atlas,
     output:
-        uv=directory("results/subjects/{subject}/06_uv"),
+        uv=report(
+            directory("results/subjects/{subject}/06_uv"),
+            patterns=["t_mean.png"],
+            caption="../report/albedo_uv.rst",
+            category="Phone scan",
+            subcategory="{subject}",
+        ),
     params:
         step=step_command("uv_unwrap"),
         template_columns=PRESET.template_columns,

@@ -139,6 +139,74 @@ properties:
         type: integer
         minimum: 1
         default: 12
+  finetune:
+    description: finetuning the prior on the scan under the fitted lights
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      steps:
+        description: "training steps (the paper's 10k)"
+        type: integer
+        minimum: 1
+        default: 150
+      batch_size:
+        description: "frames per step"
+        type: integer
+        minimum: 1
+        default: 2
+      lr:
+        description: "Adam learning rate (the paper's 1e-4 over 10k steps)"
+        type: number
+        exclusiveMinimum: 0
+        default: 3.0e-4
+      checkpoint_every:
+        description: "steps between checkpoints (results/cache/finetune/{subject})"
+        type: integer
+        minimum: 1
+        default: 25
+      frames:
+        description: "frames trained on, spread over the whole scan"
+        type: integer
+        minimum: 1
+        default: 24
+      image_scale:
+        description: "frames are resampled by this factor for training"
+        type: number
+        exclusiveMinimum: 0
+        maximum: 1
+        default: 0.5
+      vgg_weights:
+        description: "local VGG-16 state dict for the perceptual loss; empty: the documented substitute"
+        type: string
+        default: ""
+  export:
+    description: the exported avatar's renders and videos
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      environments:
+        description: "library environments of relit.png (uravatar.synth.environments)"
+        type: array
+        items: {type: string, enum: [sky_sun, indoor_window, studio_colored]}
+        minItems: 1
+        default: [sky_sun, indoor_window, studio_colored]
+      size:
+        description: "side of the exported renders and videos (pixels)"
+        type: integer
+        minimum: 16
+        default: 192
+      turntable_frames:
+        description: "frames of turntable.mp4"
+        type: integer
+        minimum: 2
+        default: 32
+      sweep_frames:
+        description: "frames per sweep of driving.mp4 (transfer, gaze, neck)"
+        type: integer
+        minimum: 2
+        default: 12
   presets:
     description: sizes of each scale preset
     type: object

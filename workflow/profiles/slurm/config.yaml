@@ -130,4 +130,13 @@ set-resources:
     gpu_model: "'a100'"
     runtime: "240 * attempt"
     mem_mb: "32000 * attempt"
+  finetune:
+    slurm_partition: "'gpu'"
+    gpu: 1
+    gpu_model: "'a100'"
+    runtime: "720 * attempt"
+    mem_mb: "32000 * attempt"
+  export:
+    runtime: "120 * attempt"
+    mem_mb: "16000 * attempt"
   # (tests/test_profiles.py checks that every rule named here exists in the workflow).

@@ -1,0 +1,1 @@
+"""Personalized avatars: loading, driving, rendering, export."""
