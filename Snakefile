@@ -26,6 +26,7 @@ include: "workflow/rules/studio.smk"
 include: "workflow/rules/prior.smk"
 include: "workflow/rules/personalize.smk"
 include: "workflow/rules/export.smk"
+include: "workflow/rules/evaluate.smk"
 
 
 onerror:

@@ -54,18 +54,28 @@ light_fit:
   iterations: 200
   frames: 12
 
-# Finetuning (URAvatar Sec. 3.3.2; the paper: lr 1e-4, 10k iterations): every encoder and decoder
-# on the scan's frames under the frozen fitted lights. frames are spread over the whole scan
-# (orbit and expressions), resampled by image_scale; vgg_weights: a local VGG-16 state dict
-# (torchvision names) for L_perc, empty for the documented substitute (docs/personalize.md).
+# Finetuning (URAvatar Sec. 3.3.2; the paper: lr 1e-4, 10k iterations): the prior's encoders and
+# decoders on the scan's frames under the frozen fitted lights. frames are spread over the whole
+# scan (orbit and expressions), resampled by image_scale; freeze keeps parts of the prior frozen
+# (the expression encoder by default, so driving codes keep their meaning; docs/personalize.md
+# has the measurements behind steps, lr and freeze); vgg_weights: a local VGG-16 state dict
+# (torchvision names) for L_perc, empty for the documented substitute.
 finetune:
-  steps: 150
+  steps: 60
   batch_size: 2
-  lr: 3.0e-4
-  checkpoint_every: 25
+  lr: 1.0e-4
+  checkpoint_every: 20
   frames: 24
   image_scale: 0.5
+  ssim_weight: 0.2
+  freeze: [expression_encoder]
   vgg_weights: ""
+
+# The FLARE-style baseline of the evaluation (a mesh with a fitted albedo texture, Lambertian +
+# Cook-Torrance under 512 distant lights, no learned transfer): Adam steps, neutral-orbit frames.
+baseline_fit:
+  iterations: 600
+  frames: 16
 
 # Export (10_export): library environments the avatar is relit under in relit.png, the side of
 # the exported renders and videos, turntable frames and frames per driving sweep.

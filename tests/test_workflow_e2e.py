@@ -24,7 +24,9 @@ def finished_run(tmp_path_factory):
         "prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "lr_final_fraction": 0.05, "ssim_weight": 0.2, "processes": 1, "gpus": 0},
         "studio_track": {"iterations_scale": 0.25},
         "light_fit": {"iterations": 40, "frames": 4},
-        "finetune": {"steps": 6, "batch_size": 2, "lr": 3e-4, "checkpoint_every": 3, "frames": 4, "image_scale": 0.5, "vgg_weights": ""},
+        "finetune": {"steps": 6, "batch_size": 2, "lr": 3e-4, "checkpoint_every": 3, "frames": 4, "image_scale": 0.5, "ssim_weight": 0.2, "freeze": ["expression_encoder"], "vgg_weights": ""},
+        "baseline_fit": {"iterations": 40, "frames": 4},
+        "export": {"environments": ["sky_sun"], "size": 64, "turntable_frames": 4, "sweep_frames": 2},
     }
     work = make_workdir(tmp_path_factory.mktemp("e2e"), changes, studio=studio)
     result = run_snakemake(work, "--cores", "2")
@@ -77,7 +79,19 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     assert "| all | prior |" in (prior / "evaluation" / "summary.md").read_text()
     for name in ("lights.npz", "lights.exr", "comparison.png", "renders.png", "loss.png"):
         assert (subject / "08_light_fit" / name).is_file(), f"08_light_fit/{name}"
-    for rule in ("synth_phone", "synth_studio", "synth_environment", "ingest", "landmarks", "colmap", "head_pose", "mesh_track", "albedo", "uv_atlas", "uv_unwrap", "light_init", "studio_track", "studio_uv", "prior_train", "prior_evaluate", "light_fit"):
+    finetune = read_manifest(subject / "09_finetune" / "manifest.json")["figures"]
+    assert finetune["steps"] == 6 and finetune["perceptual"].startswith("gradient L1")
+    assert (subject / "09_finetune" / "model.pt").is_file() and (subject / "09_finetune" / "preview.png").is_file()
+    assert (finished_run / "results" / "cache" / "finetune" / "demo" / "checkpoint.pt").is_file()
+    for name in ("bundle/bundle.json", "avatar.ply", "guide_mesh.glb", "environment.exr", "relit.png", "turntable.mp4", "driving.mp4", "driving.png"):
+        assert (subject / "10_export" / name).is_file(), f"10_export/{name}"
+    assert read_manifest(subject / "10_export" / "manifest.json")["figures"]["ply_max_abs_error"] < 1e-4
+    for name in ("albedo.exr", "renders.png", "loss.png"):
+        assert (subject / "baseline_flare" / name).is_file(), f"baseline_flare/{name}"
+    table = (subject / "eval" / "table.md").read_text()
+    for row in ("| FLARE-style baseline |", "| Ours (zero-shot prior, no finetune) |", "| Ours |"):
+        assert row in table, row
+    for rule in ("synth_phone", "synth_studio", "synth_environment", "ingest", "landmarks", "colmap", "head_pose", "mesh_track", "albedo", "uv_atlas", "uv_unwrap", "light_init", "studio_track", "studio_uv", "prior_train", "prior_evaluate", "light_fit", "finetune", "export", "baseline_fit", "evaluate"):
         assert any((finished_run / "logs" / rule).iterdir()), f"{rule} wrote no log"
 
 
@@ -109,3 +123,56 @@ def test_rerun_has_nothing_to_do(finished_run):
     result = run_snakemake(finished_run, "-n", "--cores", "2")
     assert result.returncode == 0
     assert "Nothing to be done" in result.stdout + result.stderr
+
+
+def test_exported_ply_has_the_standard_3dgs_attributes(finished_run):
+    """The PLY a 3DGS viewer reads (plyfile, the reference implementation's names, degree 0)."""
+    from plyfile import PlyData
+
+    vertex = PlyData.read(str(finished_run / "results" / "subjects" / "demo" / "10_export" / "avatar.ply"))["vertex"]
+    names = [p.name for p in vertex.properties]
+    assert names == ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    assert vertex.count == read_manifest(finished_run / "results" / "subjects" / "demo" / "10_export" / "manifest.json")["figures"]["gaussians"]
+
+
+def _planned_jobs(output: str) -> dict[str, int]:
+    """Rule -> count from a dry run's 'Job stats' table."""
+    lines = output.split("Job stats:")[1].splitlines()[3:]
+    jobs = {}
+    for line in lines:
+        parts = line.split()
+        if len(parts) != 2 or not parts[1].isdigit() or parts[0] == "total":
+            break
+        jobs[parts[0]] = int(parts[1])
+    return jobs
+
+
+@pytest.mark.parametrize(
+    ("block", "key", "value", "expected"),
+    [
+        ("export", "size", 48, {"export", "all"}),
+        ("light_fit", "iterations", 41, {"light_fit", "finetune", "export", "evaluate", "all"}),
+    ],
+)
+def test_changing_one_parameter_plans_only_that_stage_and_what_depends_on_it(finished_run, block, key, value, expected):
+    import yaml
+
+    path = finished_run / "config" / "config.yaml"
+    original = path.read_text()
+    config = yaml.safe_load(original)
+    config[block][key] = value
+    try:
+        path.write_text(yaml.safe_dump(config))
+        result = run_snakemake(finished_run, "-n", "--cores", "2")
+    finally:
+        path.write_text(original)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert set(_planned_jobs(result.stdout + result.stderr)) == expected
+
+
+def test_report_has_the_captioned_figures_and_the_metrics_table(finished_run):
+    result = run_snakemake(finished_run, "--report", "report.html")
+    assert result.returncode == 0, result.stderr[-2000:]
+    html = (finished_run / "report.html").read_text(errors="replace")
+    for fragment in ("Light fit (08_light_fit", "Finetuning (09_finetune", "The exported avatar (10_export)", "Environment relighting of the phone-captured subject", "T_mean (06_uv)", "PiCA-style", "relit.png", "table.csv"):
+        assert fragment in html, fragment

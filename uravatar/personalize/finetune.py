@@ -39,6 +39,8 @@ from uravatar.training.prior_data import PriorBatch, PriorCorpus
 from uravatar.training.prior_task import batch_loss, render_batch, reparameterization_noise
 
 VGG16_LAYERS = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512)  # through relu4_3
+# Parts of the prior that can be kept frozen (UniversalPrior's submodules, Sec. 3.2.5's groups Φ).
+FREEZABLE = ("identity_encoder", "expression_encoder", "geometry_decoder", "view_independent_decoder", "view_dependent_decoder", "eye_model")
 SUBSTITUTE = "gradient L1 + (1 - SSIM) at 1/2 and 1/4 resolution (no pretrained weights)"
 
 
@@ -107,8 +109,11 @@ class FinetuneTask(TrainTask):
     """Args: the subject's frames (one ``SubjectData`` carrying the fitted lights), the prior's
     state dict and config, the template, loss weights, an optional local VGG-16."""
 
-    def __init__(self, corpus: PriorCorpus, prior_state: dict, config: ModelConfig, template, weights: LossWeights = LossWeights(), extra: FinetuneWeights = FinetuneWeights(), vgg: VGG16Features | None = None) -> None:
-        self.corpus, self.prior_state, self.config, self.template = corpus, prior_state, config, template
+    def __init__(self, corpus: PriorCorpus, prior_state: dict, config: ModelConfig, template, weights: LossWeights = LossWeights(), extra: FinetuneWeights = FinetuneWeights(), vgg: VGG16Features | None = None, frozen: tuple[str, ...] = ()) -> None:
+        unknown = [name for name in frozen if name not in FREEZABLE]
+        if unknown:
+            raise ValueError(f"cannot freeze {unknown}: the prior's parts are {', '.join(FREEZABLE)}")
+        self.corpus, self.prior_state, self.config, self.template, self.frozen = corpus, prior_state, config, template, tuple(frozen)
         self.weights, self.extra, self.vgg = weights, extra, vgg
         self.num_samples = corpus.count
         self.step = 0
@@ -124,6 +129,9 @@ class FinetuneTask(TrainTask):
     def build_model(self) -> nn.Module:
         model = UniversalPrior(self.config, PriorTemplate(self.template, self.config))
         model.load_state_dict(self.prior_state)
+        for name in self.frozen:
+            for p in getattr(model, name).parameters():
+                p.requires_grad_(False)
         return model
 
     def begin_step(self, step: int) -> None:

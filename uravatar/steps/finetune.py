@@ -32,7 +32,7 @@ from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.model import LossWeights
-from uravatar.personalize.finetune import FinetuneTask, FinetuneWeights, load_vgg
+from uravatar.personalize.finetune import FREEZABLE, FinetuneTask, FinetuneWeights, load_vgg
 from uravatar.personalize.phone_data import load_phone_subject
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.model.checkpoint import load_prior
@@ -55,6 +55,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=24, help="frames trained on (spread over the scan)")
     parser.add_argument("--image-scale", type=float, default=0.5, help="frames are resampled by this for training (0.5: a quarter of the pixels)")
     parser.add_argument("--vgg-weights", type=Path, default=None, help="a local VGG-16 state dict (torchvision names); never downloaded")
+    parser.add_argument("--ssim-weight", type=float, default=LossWeights().ssim, help="weight of 1 - SSIM in L_rec (prior_train.ssim_weight)")
+    parser.add_argument("--freeze", nargs="*", default=[], choices=FREEZABLE, help="parts of the prior kept frozen (default: none, as the paper)")
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
@@ -76,14 +78,15 @@ def main(argv: list[str] | None = None) -> None:
     if args.vgg_weights is not None and not args.vgg_weights.is_file():
         raise StageInputError(STAGE, args.subject, f"--vgg-weights {args.vgg_weights} does not exist", "give a local VGG-16 state dict or leave the option out (a substitute loss is used)")
     vgg = load_vgg(args.vgg_weights) if args.vgg_weights is not None else None
-    task = FinetuneTask(PriorCorpus([subject]), prior.state_dict(), prior.config, template, LossWeights(), FinetuneWeights(), vgg)
+    weights = replace(LossWeights(), ssim=args.ssim_weight)
+    task = FinetuneTask(PriorCorpus([subject]), prior.state_dict(), prior.config, template, weights, FinetuneWeights(), vgg, frozen=tuple(args.freeze))
     settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr, checkpoint_every=args.checkpoint_every, threads=max(1, args.threads))
-    signature = {"prior": description, "subject": args.subject, "frames": frames.tolist(), "perceptual": task.perceptual_kind}
+    signature = {"prior": description, "subject": args.subject, "frames": frames.tolist(), "perceptual": task.perceptual_kind, "frozen": list(args.freeze)}
     l1_before = task.frame_l1(task.build_model())
     result = train(task, settings, args.work, signature=signature)
     l1_after = task.frame_l1(result.model)
 
-    run = StageRun(stage=STAGE, subject=args.subject, params={"image_scale": args.image_scale, "settings": settings, "loss_weights": LossWeights(), "finetune_weights": FinetuneWeights(), "perceptual": task.perceptual_kind, "frames": frames.tolist()})
+    run = StageRun(stage=STAGE, subject=args.subject, params={"image_scale": args.image_scale, "settings": settings, "loss_weights": weights, "finetune_weights": FinetuneWeights(), "perceptual": task.perceptual_kind, "frozen": list(args.freeze), "frames": frames.tolist()})
     for name, path in (("prior", args.prior / MODEL_NAME), ("lights", args.light_fit / "lights.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("maps", args.uv / "prior")):
         run.add_input(name, path)
     with atomic_directory(args.out) as tmp:

@@ -115,6 +115,11 @@ def get_vgg_weights_arg(wildcards):
     return f"--vgg-weights {shlex.quote(path)}" if path else ""
 
 
+def get_finetune_freeze_arg(wildcards):
+    parts = config["finetune"].get("freeze") or []
+    return ("--freeze " + " ".join(parts)) if parts else ""
+
+
 def get_synthetic_seed(sheet):
     return lambda wildcards: int(sheet.loc[wildcards.subject, "seed"])
 
@@ -237,6 +242,8 @@ def get_final_output():
     targets.extend(
         expand("results/subjects/{subject}/{stage}", subject=SUBJECTS.index, stage=["06_uv", "07_light_init", "08_light_fit", "09_finetune", "10_export"])
     )
+    # Table 1 needs held-out relighting captures with ground truth: synthetic subjects with some.
+    targets.extend(f"results/subjects/{subject}/eval" for subject in synthetic_phone_subjects() if _heldout_specs(subject))
     # The studio corpus is reached through the prior's evaluation (which needs every subject's
     # chain); listing 342 synth manifests as targets too made the corpus dry run 10 % slower.
     targets.append("results/prior/evaluation")

@@ -12,7 +12,7 @@ rule export:
     output:
         export=report(
             directory("results/subjects/{subject}/10_export"),
-            patterns=["relit.png"],
+            patterns=["{figure,relit|driving}.png"],
             caption="../report/relit_renders.rst",
             category="Avatar",
             subcategory="{subject}",

@@ -27,7 +27,7 @@ rule landmarks:
     output:
         landmarks=report(
             directory("results/subjects/{subject}/01_landmarks"),
-            patterns=["overlay.png"],
+            patterns=["{figure,overlay}.png"],
             caption="../report/landmarks_overlay.rst",
             category="Phone scan",
             subcategory="{subject}",

@@ -13,7 +13,7 @@ rule mesh_track:
     output:
         mesh_track=report(
             directory("results/subjects/{subject}/04_mesh_track"),
-            patterns=["overlay.png"],
+            patterns=["{figure,overlay|loss}.png"],
             caption="../report/mesh_track_overlay.rst",
             category="Phone scan",
             subcategory="{subject}",

@@ -17,7 +17,7 @@ rule light_fit:
     output:
         light_fit=report(
             directory("results/subjects/{subject}/08_light_fit"),
-            patterns=["comparison.png"],
+            patterns=["{figure,comparison|renders|loss}.png"],
             caption="../report/light_fit.rst",
             category="Personalization",
             subcategory="{subject}",
@@ -54,7 +54,7 @@ rule finetune:
     output:
         finetune=report(
             directory("results/subjects/{subject}/09_finetune"),
-            patterns=["preview.png"],
+            patterns=["{figure,preview|loss}.png"],
             caption="../report/finetune.rst",
             category="Personalization",
             subcategory="{subject}",
@@ -67,6 +67,8 @@ rule finetune:
         checkpoint_every=lookup(dpath="finetune/checkpoint_every", within=config),
         frames=lookup(dpath="finetune/frames", within=config),
         image_scale=lookup(dpath="finetune/image_scale", within=config),
+        ssim_weight=lookup(dpath="finetune/ssim_weight", within=config),
+        freeze=get_finetune_freeze_arg,
         vgg=get_vgg_weights_arg,
         # Checkpoints outside the output: a killed finetune resumes (as prior_train's).
         work="results/cache/finetune/{subject}",
@@ -82,5 +84,5 @@ rule finetune:
         "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "
         "--uv {input.uv} --light-init {input.light_init} --light-fit {input.light_fit} --steps {params.steps} --batch-size {params.batch_size} "
         "--lr {params.lr} --checkpoint-every {params.checkpoint_every} --frames {params.frames} "
-        "--image-scale {params.image_scale} {params.vgg} --work {params.work} --out {output.finetune} "
+        "--image-scale {params.image_scale} --ssim-weight {params.ssim_weight} {params.freeze} {params.vgg} --work {params.work} --out {output.finetune} "
         "--threads {threads} 2> {log}"

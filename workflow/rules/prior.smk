@@ -46,7 +46,7 @@ rule prior_evaluate:
     output:
         evaluation=report(
             directory("results/prior/evaluation"),
-            patterns=["comparison.png"],
+            patterns=["{figure,comparison|expression_transfer}.png"],
             caption="../report/prior_evaluation.rst",
             category="Universal prior",
         ),

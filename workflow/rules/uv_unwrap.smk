@@ -33,7 +33,7 @@ rule uv_unwrap:
     output:
         uv=report(
             directory("results/subjects/{subject}/06_uv"),
-            patterns=["t_mean.png"],
+            patterns=["{figure,t_mean|coverage}.png"],
             caption="../report/albedo_uv.rst",
             category="Phone scan",
             subcategory="{subject}",

@@ -149,22 +149,22 @@ properties:
         description: "training steps (the paper's 10k)"
         type: integer
         minimum: 1
-        default: 150
+        default: 60
       batch_size:
         description: "frames per step"
         type: integer
         minimum: 1
         default: 2
       lr:
-        description: "Adam learning rate (the paper's 1e-4 over 10k steps)"
+        description: "Adam learning rate (the paper's 1e-4)"
         type: number
         exclusiveMinimum: 0
-        default: 3.0e-4
+        default: 1.0e-4
       checkpoint_every:
         description: "steps between checkpoints (results/cache/finetune/{subject})"
         type: integer
         minimum: 1
-        default: 25
+        default: 20
       frames:
         description: "frames trained on, spread over the whole scan"
         type: integer
@@ -176,10 +176,36 @@ properties:
         exclusiveMinimum: 0
         maximum: 1
         default: 0.5
+      ssim_weight:
+        description: "weight of 1 - SSIM in L_rec (RGCA's 0.2)"
+        type: number
+        minimum: 0
+        default: 0.2
+      freeze:
+        description: "parts of the prior kept frozen while finetuning"
+        type: array
+        items: {type: string, enum: [identity_encoder, expression_encoder, geometry_decoder, view_independent_decoder, view_dependent_decoder, eye_model]}
+        default: [expression_encoder]
       vgg_weights:
         description: "local VGG-16 state dict for the perceptual loss; empty: the documented substitute"
         type: string
         default: ""
+  baseline_fit:
+    description: the FLARE-style baseline the evaluation compares with
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      iterations:
+        description: "Adam steps of the baseline's fit"
+        type: integer
+        minimum: 1
+        default: 600
+      frames:
+        description: "neutral-orbit frames the baseline is fitted on"
+        type: integer
+        minimum: 1
+        default: 16
   export:
     description: the exported avatar's renders and videos
     type: object

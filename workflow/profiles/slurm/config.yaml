@@ -139,4 +139,10 @@ set-resources:
   export:
     runtime: "120 * attempt"
     mem_mb: "16000 * attempt"
+  baseline_fit:
+    runtime: "240 * attempt"
+    mem_mb: "16000 * attempt"
+  evaluate:
+    runtime: "120 * attempt"
+    mem_mb: "16000 * attempt"
   # (tests/test_profiles.py checks that every rule named here exists in the workflow).
