@@ -41,6 +41,10 @@ SUBJECT = "p1"
 SEED = 5
 EXPRESSION_FRAMES = 12  # tiny has 30; fewer keeps the test short, the orbit is unchanged
 THREADS = 2
+# COLMAP's multi-threaded matching and mapping are not deterministic: with 2 threads the same
+# inputs once registered 60 of 60 frames at a median 0.22° and once 50 of 60 at 1.14° (a full
+# fresh-clone suite). One thread makes the reconstruction the tests judge the same every run.
+COLMAP_THREADS = 1
 
 
 def _tiny_preset() -> ScalePreset:
@@ -54,7 +58,7 @@ def _template_args(preset: ScalePreset) -> list[str]:
 
 
 def _colmap_args(subject: str, ingest_dir: Path, landmarks_dir: Path, out: Path, preset: ScalePreset, *extra: str) -> list[str]:
-    return ["--subject", subject, "--ingest", str(ingest_dir), "--landmarks", str(landmarks_dir), "--out", str(out), "--threads", str(THREADS), *_template_args(preset), *extra]
+    return ["--subject", subject, "--ingest", str(ingest_dir), "--landmarks", str(landmarks_dir), "--out", str(out), "--threads", str(COLMAP_THREADS), *_template_args(preset), *extra]
 
 
 @pytest.fixture(scope="module")
