@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor
@@ -21,9 +20,10 @@ from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.head_template import HeadTemplate
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
-from uravatar.io.images import read_exr
 from uravatar.model.assembly import PriorGaussians
 from uravatar.model.checkpoint import load_prior
+from uravatar.personalize.phone_data import read_prior_maps
+from uravatar.training.prior_data import resize_map_array
 from uravatar.model.expression_encoder import ExpressionCode
 from uravatar.model.prior import IdentityCode, PriorOutput, UniversalPrior
 from uravatar.model.render import Lighting, render_prior
@@ -43,14 +43,8 @@ class AvatarFrame:
     gaussians: PriorGaussians
 
 
-def _resize(image: np.ndarray, size: int) -> np.ndarray:
-    if image.shape[0] == size:
-        return image
-    return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA if image.shape[0] > size else cv2.INTER_LINEAR)
-
-
 def _as_chw(image: np.ndarray, size: int) -> Tensor:
-    return torch.as_tensor(_resize(np.asarray(image, np.float32), size).transpose(2, 0, 1).copy())[None]
+    return torch.as_tensor(resize_map_array(np.asarray(image, np.float32), size).transpose(2, 0, 1).copy())[None]
 
 
 def rotate_lighting(lights: DistantLights, rotation: np.ndarray) -> DistantLights:
@@ -85,11 +79,7 @@ class Avatar:
         avatar), 06_uv/prior's maps and 08_light_fit's lights. Missing inputs are a
         ``StageInputError`` of ``stage``."""
         model, template, _ = load_prior(model_dir, subject, stage)
-        try:
-            t_mean = read_exr(Path(uv_dir) / "prior" / "t_mean.exr")[..., :3]
-            g_mean = read_exr(Path(uv_dir) / "prior" / "g_mean.exr")[..., :3]
-        except Exception as exc:  # noqa: BLE001 - any reader error means the stage must be rerun
-            raise StageInputError(stage, subject, f"{Path(uv_dir) / 'prior'} lacks the prior-layout maps ({type(exc).__name__}: {exc})", f"rerun uv_unwrap (delete results/subjects/{subject}/06_uv)") from exc
+        t_mean, g_mean = read_prior_maps(Path(uv_dir), subject, stage)
         try:
             fitted = load_npz(Path(light_fit_dir) / "lights.npz")
         except (OSError, ValueError) as exc:
@@ -103,7 +93,7 @@ class Avatar:
         """Posterior-mean codes z [K, D] of ΔG maps [K, S, S, 3] (head frame, prior UV layout)."""
         delta = np.asarray(delta_g.detach().cpu() if isinstance(delta_g, Tensor) else delta_g, np.float32)
         size = self.model.config.expression_input_size
-        maps = torch.as_tensor(np.stack([_resize(d, size) for d in delta]).transpose(0, 3, 1, 2).copy())
+        maps = torch.as_tensor(np.stack([resize_map_array(d, size) for d in delta]).transpose(0, 3, 1, 2).copy())
         return self.model.encode_expression(maps, sample=False).mu
 
     def neutral_code(self) -> Tensor:

@@ -25,7 +25,7 @@ from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_exr, read_png
 from uravatar.tracking.losses import project
-from uravatar.training.prior_data import SubjectData, _resize_map, body_to_world, head_to_body
+from uravatar.training.prior_data import SubjectData, resize_map_array, body_to_world, head_to_body
 
 
 def _load(path: Path, stage: str, subject: str, rerun: str) -> dict[str, np.ndarray]:
@@ -33,6 +33,15 @@ def _load(path: Path, stage: str, subject: str, rerun: str) -> dict[str, np.ndar
         return load_npz(path)
     except (OSError, ValueError) as exc:
         raise StageInputError(stage, subject, f"{path} is missing or unreadable ({exc})", f"rerun {rerun} (delete results/subjects/{subject}/{rerun})") from exc
+
+
+def read_prior_maps(uv: Path, subject: str, stage: str) -> tuple[np.ndarray, np.ndarray]:
+    """T_mean and G_mean [S, S, 3] of 06_uv/prior/ (the prior's UV layout); unreadable maps are a
+    ``StageInputError`` of ``stage``."""
+    try:
+        return read_exr(Path(uv) / "prior" / "t_mean.exr")[..., :3], read_exr(Path(uv) / "prior" / "g_mean.exr")[..., :3]
+    except Exception as exc:  # noqa: BLE001 - any reader error: the stage must be rerun
+        raise StageInputError(stage, subject, f"{Path(uv) / 'prior'} lacks the prior-layout maps ({type(exc).__name__}: {exc})", f"rerun uv_unwrap with --prior-uv-size (delete results/subjects/{subject}/06_uv)") from exc
 
 
 def select_frames(frame_ids: np.ndarray, static: np.ndarray, count: int, neutral_only: bool = True) -> np.ndarray:
@@ -69,11 +78,7 @@ def load_phone_subject(
     poses = _load(head_pose / "poses.npz", stage, subject, "03_head_pose")
     delta = _load(uv / "prior" / "delta_g.npz", stage, subject, "06_uv")
     init = _load(lights / "lights_init.npz", stage, subject, "07_light_init")
-    try:
-        t_mean = read_exr(uv / "prior" / "t_mean.exr")[..., :3]
-        g_mean = read_exr(uv / "prior" / "g_mean.exr")[..., :3]
-    except Exception as exc:  # noqa: BLE001 - any reader error: the stage must be rerun
-        raise StageInputError(stage, subject, f"{uv / 'prior'} lacks the prior-layout maps ({type(exc).__name__}: {exc})", f"rerun uv_unwrap with --prior-uv-size (delete results/subjects/{subject}/06_uv)") from exc
+    t_mean, g_mean = read_prior_maps(uv, subject, stage)
     delta_frames = np.asarray(delta["frame"], np.int64)
     frames = select_frames(delta_frames, np.asarray(track["static"], bool), max_frames, neutral_only)
     rows = np.searchsorted(delta_frames, frames)
@@ -105,9 +110,9 @@ def load_phone_subject(
     directions, intensities = np.asarray(init["directions"], np.float64), np.asarray(init["intensities"], np.float64)
     count = len(frames)
     data = SubjectData(
-        name=subject, t_mean=torch.as_tensor(_resize_map(t_mean, map_size).transpose(2, 0, 1).copy(), **f32),
-        g_mean=torch.as_tensor(_resize_map(g_mean, map_size).transpose(2, 0, 1).copy(), **f32),
-        delta_g=torch.as_tensor(np.stack([_resize_map(d.astype(np.float32), delta_size) for d in delta["delta_g"][rows]]).transpose(0, 3, 1, 2), **f32),
+        name=subject, t_mean=torch.as_tensor(resize_map_array(t_mean, map_size).transpose(2, 0, 1).copy(), **f32),
+        g_mean=torch.as_tensor(resize_map_array(g_mean, map_size).transpose(2, 0, 1).copy(), **f32),
+        delta_g=torch.as_tensor(np.stack([resize_map_array(d.astype(np.float32), delta_size) for d in delta["delta_g"][rows]]).transpose(0, 3, 1, 2), **f32),
         tracked=torch.as_tensor(tracked_head[:, :n_head], **f32), images=torch.as_tensor(np.stack(images)), masks=torch.as_tensor(np.stack(masks), **f32),
         frame=np.arange(count), view=np.zeros(count, np.int64), camera_R=torch.as_tensor(cam_R, **f32), camera_t=torch.as_tensor(cam_t, **f32),
         camera_K=torch.as_tensor(Ks, **f32), light_directions=torch.as_tensor(np.broadcast_to(directions, (count, *directions.shape)).copy(), **f32),

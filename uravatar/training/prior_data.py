@@ -83,7 +83,7 @@ def head_to_body(vertices: np.ndarray, neck: np.ndarray) -> np.ndarray:
     return np.einsum("fij,fvj->fvi", Rn, vertices - pivot) + pivot
 
 
-def _resize_map(image: np.ndarray, size: int) -> np.ndarray:
+def resize_map_array(image: np.ndarray, size: int) -> np.ndarray:
     if image.shape[0] == size:
         return image
     return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA if image.shape[0] > size else cv2.INTER_LINEAR)
@@ -127,11 +127,11 @@ def load_subject(name: str, capture: Path, track: Path, uv: Path, map_size: int,
         except Exception as exc:  # noqa: BLE001 - any decoder error is a bad capture
             raise _fail(stage, name, f"{image_path} or its mask is missing or unreadable ({type(exc).__name__})", fix) from exc
         masks[n] = (m if m.ndim == 2 else m[..., 0]) > 127
-    maps = np.stack([_resize_map(d.astype(np.float32), delta_size) for d in delta["delta_g"]]).transpose(0, 3, 1, 2)
+    maps = np.stack([resize_map_array(d.astype(np.float32), delta_size) for d in delta["delta_g"]]).transpose(0, 3, 1, 2)
     f32 = dict(dtype=torch.float32)
     return SubjectData(
-        name=name, t_mean=torch.as_tensor(_resize_map(t_mean, map_size).transpose(2, 0, 1).copy(), **f32),
-        g_mean=torch.as_tensor(_resize_map(g_mean, map_size).transpose(2, 0, 1).copy(), **f32),
+        name=name, t_mean=torch.as_tensor(resize_map_array(t_mean, map_size).transpose(2, 0, 1).copy(), **f32),
+        g_mean=torch.as_tensor(resize_map_array(g_mean, map_size).transpose(2, 0, 1).copy(), **f32),
         delta_g=torch.as_tensor(maps, **f32), tracked=torch.as_tensor(tracked, **f32),
         images=torch.as_tensor(images), masks=torch.as_tensor(masks), frame=frame, view=view,
         camera_R=torch.as_tensor(cam_R, **f32), camera_t=torch.as_tensor(cam_t, **f32), camera_K=torch.as_tensor(table["camera_K"][view], **f32),
