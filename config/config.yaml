@@ -37,7 +37,9 @@ studio_track:
 # global batch; the lr decays by a cosine to lr_final_fraction of itself over the steps;
 # ssim_weight weighs 1 - SSIM in L_rec (RGCA's is 0.2; 2.0 measured better on the held-out
 # subjects, benchmarks/RESULTS.md); processes > 1 trains data-parallel under
-# torchrun; gpus is the rule's resource (1: the job takes one free GPU of the machine).
+# torchrun; gpus is the rule's resource (1: the job takes one free GPU of the machine);
+# gaussian_map_size: side of the face Gaussian maps instead of the preset's (null; tiny's is 64:
+# 128 relights more sharply but trains ~2.5x slower, benchmarks/RESULTS.md).
 prior_train:
   steps: 1000
   batch_size: 4
@@ -45,6 +47,7 @@ prior_train:
   checkpoint_every: 50
   lr_final_fraction: 0.05
   ssim_weight: 2.0
+  gaussian_map_size: null
   processes: 1
   gpus: 0
 

@@ -139,6 +139,37 @@ def test_config_validates_level_lists():
     assert from_preset_name("tiny", latent_channels=2).latent_dim == 2 * 16
 
 
+def test_gaussian_map_size_override_adds_or_drops_levels_at_the_map_end():
+    tiny = from_preset_name("tiny")
+    larger = from_preset_name("tiny", 128)
+    # One more upsampling block and E_id level, repeating the widths nearest the maps (the
+    # configuration benchmarks/RESULTS.md measured at 128²); everything else is tiny's.
+    assert larger.gaussian_map_size == 128 and larger.upsampling_blocks == tiny.upsampling_blocks + 1
+    assert larger.decoder_channels == (32, 16, 8, 8) and larger.identity_channels == (8, 8, 16, 16, 32)
+    assert (larger.geometry_map_size, larger.expression_input_size, larger.eye_map_size) == (tiny.geometry_map_size, tiny.expression_input_size, tiny.eye_map_size)
+    smaller = tiny.with_gaussian_map_size(32)
+    assert smaller.decoder_channels == (32, 16) and smaller.identity_channels == (16, 16, 32)
+    assert from_preset_name("tiny", 64) == tiny
+    with pytest.raises(ValueError, match="power of two"):
+        tiny.with_gaussian_map_size(96)
+    with torch.device("meta"):
+        model = UniversalPrior(larger)
+        maps_in = torch.empty(1, 3, 128, 128)
+        identity = model.encode_identity(maps_in, maps_in, torch.empty(1, 2, 3, 16, 16), torch.empty(1, 2, 3, 16, 16))
+        maps = model.decode_maps(identity, torch.empty(1, larger.latent_dim), torch.empty(1, 2, 3), torch.empty(1, 3), torch.empty(1, 3))
+    assert maps.view_independent.position_offset.shape == (1, 3, 128, 128) and identity.face.albedo.shape == (1, 3, 128, 128)
+
+
+def test_model_description_rebuilds_a_resized_prior():
+    from uravatar.model.checkpoint import description_config, model_description
+
+    default = model_description("tiny", 32, 24, 8)
+    assert "gaussian_map_size" not in default and description_config(default) == from_preset_name("tiny")
+    resized = model_description("tiny", 32, 24, 8, 128)
+    assert description_config(resized) == from_preset_name("tiny", 128)
+    assert resized["config"]["gaussian_map_size"] == 128
+
+
 # --------------------------------------------------------------------------- (b) forward / backward
 
 

@@ -91,3 +91,9 @@ class ScalePreset:
 # studio_uv's maps without importing torch (uravatar.model pulls it in; a 342-subject dry run
 # would pay seconds for it). tests/test_studio_prior.py checks it against uravatar.model.config.
 PRIOR_MAP_SIZES = {"tiny": 64, "small": 256, "paper": 1024}
+
+
+def prior_map_size(scale: str, gaussian_map_size: int | None = None) -> int:
+    """Side of the prior's input maps for a scale preset whose face Gaussian maps may be resized
+    (prior_train.gaussian_map_size): never below what the preset's expression encoder reads."""
+    return max(PRIOR_MAP_SIZES[scale], int(gaussian_map_size or 0))

@@ -12,7 +12,7 @@ import torch
 
 from uravatar.geometry.head_template import HeadTemplate, head_template
 from uravatar.io.errors import StageInputError
-from uravatar.model.config import from_preset_name
+from uravatar.model.config import ModelConfig, from_preset_name
 from uravatar.model.prior import UniversalPrior
 from uravatar.model.template import PriorTemplate
 
@@ -22,9 +22,18 @@ MODEL_FILE = "model.pt"
 DESCRIPTION_FILE = "model.json"
 
 
-def model_description(preset: str, columns: int, rows: int, eyes: int) -> dict:
-    """model.json: enough to rebuild the network and its template for the checkpoint."""
-    return {"format": MODEL_FORMAT, "version": MODEL_VERSION, "model_preset": preset, "template": [columns, rows, eyes], "config": asdict(from_preset_name(preset))}
+def model_description(preset: str, columns: int, rows: int, eyes: int, gaussian_map_size: int | None = None) -> dict:
+    """model.json: enough to rebuild the network and its template for the checkpoint (the preset,
+    and the face Gaussian map size when it is not the preset's)."""
+    description = {"format": MODEL_FORMAT, "version": MODEL_VERSION, "model_preset": preset, "template": [columns, rows, eyes], "config": asdict(from_preset_name(preset, gaussian_map_size))}
+    if gaussian_map_size is not None:
+        description["gaussian_map_size"] = int(gaussian_map_size)
+    return description
+
+
+def description_config(description: dict) -> ModelConfig:
+    """The ``ModelConfig`` a model.json describes."""
+    return from_preset_name(description["model_preset"], description.get("gaussian_map_size"))
 
 
 def load_model_description(folder: Path) -> dict:
@@ -37,7 +46,7 @@ def load_prior(folder: Path, subject: str, stage: str) -> tuple[UniversalPrior, 
     try:
         description = load_model_description(folder)
         state = torch.load(Path(folder) / MODEL_FILE, map_location="cpu", weights_only=True)
-        config = from_preset_name(description["model_preset"])
+        config = description_config(description)
         template = head_template(*description["template"])
         model = UniversalPrior(config, PriorTemplate(template, config))
         model.load_state_dict(state)

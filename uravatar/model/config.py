@@ -128,6 +128,24 @@ class ModelConfig:
             if len(getattr(self, list_name)) != length:
                 raise ValueError(f"ModelConfig.{list_name} needs {length} entries, got {len(getattr(self, list_name))}")
 
+    def with_gaussian_map_size(self, size: int) -> ModelConfig:
+        """This configuration with face Gaussian maps of side ``size`` (a power of two above
+        decoder_base_size): one upsampling block of D_fi / D_fv and one E_id level per doubling.
+        A larger map repeats the last decoder width and the first E_id width (the levels
+        closest to the maps), a smaller one drops them; every other size is unchanged."""
+        if size == self.gaussian_map_size:
+            return self
+        if not _is_power_of_two(size) or size <= self.decoder_base_size:
+            raise ValueError(f"gaussian_map_size must be a power of two above decoder_base_size={self.decoder_base_size}, got {size}")
+        blocks = _levels(size, self.decoder_base_size)
+        extra = blocks - self.upsampling_blocks
+        if extra > 0:
+            decoder = (*self.decoder_channels, *(self.decoder_channels[-1],) * extra)
+            identity = ((self.identity_channels[0],) * extra + self.identity_channels)
+        else:
+            decoder, identity = self.decoder_channels[:blocks], self.identity_channels[-extra:]
+        return replace(self, name="custom", gaussian_map_size=size, decoder_channels=decoder, identity_channels=identity)
+
     @property
     def upsampling_blocks(self) -> int:
         """Upsampling blocks of D_fi / D_fv: log2(S / decoder_base_size) [7]."""
@@ -189,8 +207,10 @@ PAPER = ModelConfig(name="paper")
 PRESETS: dict[str, ModelConfig] = {"tiny": TINY, "small": SMALL, "paper": PAPER}
 
 
-def from_preset_name(name: str, **overrides: object) -> ModelConfig:
-    """The `ModelConfig` of a scale preset (tiny, small, paper), optionally with fields replaced."""
+def from_preset_name(name: str, gaussian_map_size: int | None = None, **overrides: object) -> ModelConfig:
+    """The `ModelConfig` of a scale preset (tiny, small, paper), optionally with another face
+    Gaussian map size (``ModelConfig.with_gaussian_map_size``) and fields replaced."""
     if name not in PRESETS:
         raise ValueError(f"unknown model preset {name!r}; expected one of {', '.join(PRESETS)}")
-    return replace(PRESETS[name], **overrides) if overrides else PRESETS[name]
+    config = PRESETS[name] if gaussian_map_size is None else PRESETS[name].with_gaussian_map_size(gaussian_map_size)
+    return replace(config, **overrides) if overrides else config

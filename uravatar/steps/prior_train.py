@@ -42,6 +42,7 @@ STAGE = "prior_train"
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--model-preset", required=True, help="tiny, small or paper (uravatar.model.config)")
+    parser.add_argument("--gaussian-map-size", type=int, default=None, help="face Gaussian maps of this side instead of the preset's (a power of two; the subjects' 02_uv maps should be at least this size)")
     parser.add_argument("--subject", nargs=4, action="append", required=True, metavar=("NAME", "CAPTURE", "TRACK", "UV"), help="a training subject: its capture bundle, 01_track and 02_uv")
     parser.add_argument("--template-columns", type=int, required=True)
     parser.add_argument("--template-rows", type=int, required=True)
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> None:
 
     context = distributed_context()
     try:
-        config = from_preset_name(args.model_preset)
+        config = from_preset_name(args.model_preset, args.gaussian_map_size)
         template = head_template(args.template_columns, args.template_rows, args.eye_segments)
         subjects = [load_subject(name, Path(capture), Path(track), Path(uv), config.gaussian_map_size, config.expression_input_size, template.num_head_vertices) for name, capture, track, uv in args.subject]
         corpus = PriorCorpus(subjects)
@@ -71,14 +72,14 @@ def main(argv: list[str] | None = None) -> None:
         threads = None if context.world_size > 1 else max(1, args.threads)
         settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr, checkpoint_every=args.checkpoint_every, seed=args.seed, threads=threads,
                                  lr_decay_steps=args.steps if args.lr_final_fraction < 1.0 else 0, lr_final_fraction=args.lr_final_fraction)
-        description = model_description(args.model_preset, args.template_columns, args.template_rows, args.eye_segments)
+        description = model_description(args.model_preset, args.template_columns, args.template_rows, args.eye_segments, args.gaussian_map_size)
         signature = {"model": description, "subjects": [s[0] for s in args.subject], "loss_weights": asdict(weights)}
         if context.is_main:
             log.info("training on %d subjects, %d samples, %d process(es)", len(subjects), corpus.count, context.world_size)
         result = train(task, settings, args.work, context=context, signature=signature)
         if not context.is_main:
             return
-        run = StageRun(stage=STAGE, subject="corpus", params={"model_preset": args.model_preset, "settings": settings, "loss_weights": weights, "subjects": [s[0] for s in args.subject], "processes": context.world_size})
+        run = StageRun(stage=STAGE, subject="corpus", params={"model_preset": args.model_preset, "gaussian_map_size": config.gaussian_map_size, "settings": settings, "loss_weights": weights, "subjects": [s[0] for s in args.subject], "processes": context.world_size})
         for name, capture, track, uv in args.subject:
             run.add_input(f"{name}/samples", Path(uv) / "samples.npz")
             run.add_input(f"{name}/t_mean", Path(uv) / "t_mean.exr")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 sys.path.insert(0, workflow.basedir)
 
-from uravatar.config import PRIOR_MAP_SIZES, ScalePreset
+from uravatar.config import ScalePreset, prior_map_size
 from uravatar.failures import failure_summary, recent_failures
 from uravatar.synth.environments import PROCEDURAL_ENVIRONMENTS
 from uravatar.workflow_validation import ConfigurationError, read_sheet, validate_config
@@ -29,7 +29,9 @@ TEMPLATE_ARGS = (
     f"--template-columns {PRESET.template_columns} --template-rows {PRESET.template_rows} "
     f"--eye-segments {PRESET.eye_segments}"
 )
-PRIOR_MAP_SIZE = PRIOR_MAP_SIZES[config["scale"]]  # the prior's input maps (uravatar.config)
+GAUSSIAN_MAP_SIZE = config.get("prior_train", {}).get("gaussian_map_size")  # None: the model preset's
+PRIOR_MAP_SIZE = prior_map_size(config["scale"], GAUSSIAN_MAP_SIZE)  # the prior's input maps (uravatar.config)
+GAUSSIAN_MAP_ARGS = "" if GAUSSIAN_MAP_SIZE is None else f"--gaussian-map-size {GAUSSIAN_MAP_SIZE}"
 
 
 def step_command(name):

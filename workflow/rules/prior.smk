@@ -15,6 +15,7 @@ rule prior_train:
         subjects=get_prior_subject_args("train"),
         template=TEMPLATE_ARGS,
         preset=config["scale"],
+        gaussian_map=GAUSSIAN_MAP_ARGS,
         steps=lookup(dpath="prior_train/steps", within=config),
         batch_size=lookup(dpath="prior_train/batch_size", within=config),
         lr=lookup(dpath="prior_train/lr", within=config),
@@ -32,7 +33,7 @@ rule prior_train:
     resources:
         gpu=lookup(dpath="prior_train/gpus", within=config),
     shell:
-        "{params.launcher} --model-preset {params.preset} {params.subjects} {params.template} "
+        "{params.launcher} --model-preset {params.preset} {params.gaussian_map} {params.subjects} {params.template} "
         "--steps {params.steps} --batch-size {params.batch_size} --lr {params.lr} "
         "--checkpoint-every {params.checkpoint_every} --lr-final-fraction {params.lr_final_fraction} "
         "--ssim-weight {params.ssim_weight} --work {params.work} "

@@ -113,6 +113,11 @@ properties:
         type: number
         minimum: 0
         default: 0.2
+      gaussian_map_size:
+        description: "side of the face Gaussian maps instead of the scale preset's (null); studio_uv and uv_unwrap make the prior's maps at least this size"
+        type: [integer, "null"]
+        enum: [null, 16, 32, 64, 128, 256, 512, 1024, 2048]
+        default: null
       processes:
         description: "data-parallel worker processes (torchrun; must divide batch_size)"
         type: integer
