@@ -29,7 +29,7 @@ from uravatar.avatar.avatar import Avatar  # noqa: E402
 from uravatar.evaluation.flare_baseline import head_faces, load_flare, mesh_pixels  # noqa: E402
 from uravatar.evaluation.heldout import phone_alignment, read_heldout  # noqa: E402
 from uravatar.evaluation.relighting import least_squares_gain, to_compared  # noqa: E402
-from uravatar.model.losses import SSIM_C1, SSIM_C2, _gaussian_window  # noqa: E402
+from uravatar.model.losses import SSIM_C1, SSIM_C2, ssim_map, ssim_statistics  # noqa: E402
 from uravatar.steps.evaluate import face_mask, relight_lights, render_ours  # noqa: E402
 
 STAGE = "relight_diagnostics"
@@ -38,21 +38,11 @@ WINDOW, SIGMA = 11, 1.5  # the evaluation's SSIM window
 
 def ssim_terms(prediction: np.ndarray, target: np.ndarray) -> dict[str, np.ndarray]:
     """Per-pixel SSIM, its luminance / contrast / structure terms and both local std [H, W, 3]."""
-    x, y = (torch.as_tensor(a, dtype=torch.float64).permute(2, 0, 1)[None] for a in (prediction, target))
-    kernel = _gaussian_window(WINDOW, SIGMA, x.dtype, x.device)
-    pad = WINDOW // 2
-
-    def blur(t: torch.Tensor) -> torch.Tensor:
-        t = F.pad(t, (pad,) * 4, mode="replicate")
-        t = F.conv2d(t, kernel.view(1, 1, 1, -1).expand(3, 1, 1, WINDOW), groups=3)
-        return F.conv2d(t, kernel.view(1, 1, -1, 1).expand(3, 1, WINDOW, 1), groups=3)
-
-    mx, my = blur(x), blur(y)
-    vx, vy = (blur(x * x) - mx**2).clamp_min(0), (blur(y * y) - my**2).clamp_min(0)
-    cov = blur(x * y) - mx * my
-    sx, sy = vx.sqrt(), vy.sqrt()
+    x, y = (torch.as_tensor(a, dtype=torch.float64)[None] for a in (prediction, target))
+    mx, my, vx, vy, cov = ssim_statistics(x, y, WINDOW, SIGMA)
+    sx, sy = vx.clamp_min(0).sqrt(), vy.clamp_min(0).sqrt()
     terms = {
-        "SSIM": ((2 * mx * my + SSIM_C1) * (2 * cov + SSIM_C2)) / ((mx**2 + my**2 + SSIM_C1) * (vx + vy + SSIM_C2)),
+        "SSIM": ssim_map(x, y, WINDOW, SIGMA).permute(0, 3, 1, 2),
         "luminance": (2 * mx * my + SSIM_C1) / (mx**2 + my**2 + SSIM_C1),
         "contrast": (2 * sx * sy + SSIM_C2) / (vx + vy + SSIM_C2),
         "structure": (cov + SSIM_C2 / 2) / (sx * sy + SSIM_C2 / 2),

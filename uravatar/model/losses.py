@@ -91,13 +91,9 @@ def _gaussian_window(size: int, sigma: float, dtype: torch.dtype, device: torch.
     return weights / weights.sum()
 
 
-def ssim_map(image: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
-    """Per-pixel SSIM [B, H, W, C] of images [B, H, W, C] (Wang et al. 2004).
-
-    Local means, variances and covariance use a separable Gaussian window; borders are
-    replicate-padded, so a constant image has constant statistics everywhere. For constant
-    images a, b it equals (2ab + C1) / (a² + b² + C1) exactly.
-    """
+def ssim_statistics(image: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Local means μ_x, μ_y, variances σ_x², σ_y² and covariance σ_xy [B, C, H, W] of images
+    [B, H, W, C] under SSIM's separable Gaussian window (borders replicate-padded)."""
     x = image.permute(0, 3, 1, 2)
     y = target.permute(0, 3, 1, 2)
     channels = x.shape[1]
@@ -110,9 +106,17 @@ def ssim_map(image: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5
         return F.conv2d(t, kernel.view(1, 1, -1, 1).expand(channels, 1, window, 1), groups=channels)
 
     mu_x, mu_y = blur(x), blur(y)
-    var_x = blur(x * x) - mu_x**2
-    var_y = blur(y * y) - mu_y**2
-    cov = blur(x * y) - mu_x * mu_y
+    return mu_x, mu_y, blur(x * x) - mu_x**2, blur(y * y) - mu_y**2, blur(x * y) - mu_x * mu_y
+
+
+def ssim_map(image: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """Per-pixel SSIM [B, H, W, C] of images [B, H, W, C] (Wang et al. 2004).
+
+    Local means, variances and covariance use a separable Gaussian window; borders are
+    replicate-padded, so a constant image has constant statistics everywhere. For constant
+    images a, b it equals (2ab + C1) / (a² + b² + C1) exactly.
+    """
+    mu_x, mu_y, var_x, var_y, cov = ssim_statistics(image, target, window, sigma)
     value = ((2 * mu_x * mu_y + SSIM_C1) * (2 * cov + SSIM_C2)) / ((mu_x**2 + mu_y**2 + SSIM_C1) * (var_x + var_y + SSIM_C2))
     return value.permute(0, 2, 3, 1)
 
@@ -245,4 +249,5 @@ __all__ = [
     "scale_bound_loss",
     "ssim_loss",
     "ssim_map",
+    "ssim_statistics",
 ]
