@@ -105,7 +105,8 @@ class PrefilterConfig:
             position exact); bounds the O(pixels × lights × levels) cost. Ignored for
             ``DistantLights`` sources, which are used as they are.
         sh_degree: 8. Degree of the lighting SH stored alongside for the diffuse term.
-        chunk_pixels: 4096. Output directions per block, bounding the [chunk, K] work matrices.
+        chunk_pixels: 512. Output directions per block, bounding the [chunk, K] work matrix (on CPU
+            512 keeps it in cache: 3-4x faster than 4096, benchmarks/bench_prefilter.py).
     """
 
     height: int = 128
@@ -114,7 +115,7 @@ class PrefilterConfig:
     levels: int = 11
     source_width: int = 64
     sh_degree: int = 8
-    chunk_pixels: int = 4096
+    chunk_pixels: int = 512
 
     def roughness_ladder(self) -> np.ndarray:
         """[levels] float64 geometric σ ladder from min_roughness to max_roughness."""
@@ -268,20 +269,23 @@ def _prefilter_level(
 
     Each exponent is shifted by its row maximum (the nearest light) before the matmul, so F is
     accurate for any sharpness without underflow. ∂ log F/∂ log σ = −2λ Σ_k w_k (a·ω_k − 1)
-    with w_k the lights' shares of F.
+    with w_k the lights' shares of F. Σ_k lobe_k (a·ω_k) I_k is a · (Σ_k lobe_k ω_k I_kᵀ), so one
+    matmul against [I | ω ⊗ I] gives both sums and the [P, K] work matrix is built once, in place.
     """
     sharpness = float(sg_sharpness_from_roughness(roughness))
+    directions, intensities = lights.directions, lights.intensities
+    moments = torch.cat([intensities, (directions[:, :, None] * intensities[:, None, :]).reshape(-1, 9)], 1)  # [K, 12]
     log_values, log_slopes = [], []
     for start in range(0, axes.shape[0], chunk):
-        cosine_gap = axes[start : start + chunk] @ lights.directions.T - 1.0  # [P, K], ≤ 0
-        exponent = sharpness * cosine_gap
-        shift = exponent.max(dim=1, keepdim=True).values
-        lobes = torch.exp(exponent - shift)
-        total = lobes @ lights.intensities  # [P, 3]
-        weighted_gap = (lobes * cosine_gap) @ lights.intensities
+        block = axes[start : start + chunk]
+        lobes = torch.mm(block, directions.T).mul_(sharpness)  # λ a·ω, [P, K]
+        shift = lobes.max(dim=1, keepdim=True).values
+        sums = torch.mm(lobes.sub_(shift).exp_(), moments)
+        total = sums[:, :3]
+        weighted_gap = torch.einsum("pj,pjc->pc", block, sums[:, 3:].reshape(-1, 3, 3)) - total
         lit = total > 0
         safe_total = torch.where(lit, total, torch.ones_like(total))
-        log_values.append(torch.where(lit, torch.log(safe_total) + shift, torch.full_like(total, _LOG_FLOOR)))
+        log_values.append(torch.where(lit, torch.log(safe_total) + (shift - sharpness), torch.full_like(total, _LOG_FLOOR)))
         log_slopes.append(torch.where(lit, -2.0 * sharpness * weighted_gap / safe_total, torch.zeros_like(total)))
     log_value = torch.cat(log_values).clamp_min(_LOG_FLOOR)
     return log_value, torch.cat(log_slopes)
