@@ -1,7 +1,9 @@
 """One full run of the main job (default config, tiny preset) through Snakemake.
 
-The studio corpus is cut to two subjects (one to train on, one held out) and the prior to a few
-steps, so the run stays a wiring test inside the suite's time; the full corpus and training are
+The studio corpus is cut to two subjects (one to train on, one held out), the prior to a few
+steps, the trackers to a quarter of their steps and the synthetic renders to no supersampling,
+with one thread per job so that the studio and phone branches run side by side on the suite's
+two cores: the run stays a wiring test inside the suite's time; the full corpus and training are
 measured by the main job itself (benchmarks/RESULTS.md) and their quality by
 tests/test_studio_prior.py."""
 
@@ -10,8 +12,9 @@ from __future__ import annotations
 import json
 
 import pytest
+import yaml
 
-from conftest import make_workdir, run_snakemake
+from conftest import REPO, make_workdir, run_snakemake
 from uravatar.io.manifest import read_manifest
 
 pytestmark = pytest.mark.workflow
@@ -23,11 +26,16 @@ def finished_run(tmp_path_factory):
     changes = {
         "prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "lr_final_fraction": 0.05, "ssim_weight": 0.2, "processes": 1, "gpus": 0},
         "studio_track": {"iterations_scale": 0.25},
+        "mesh_track": {"iterations_scale": 0.25},
+        "threads": 1,
         "light_fit": {"iterations": 40, "frames": 4},
         "finetune": {"steps": 6, "batch_size": 2, "lr": 3e-4, "checkpoint_every": 3, "frames": 4, "image_scale": 0.5, "ssim_weight": 0.2, "freeze": ["expression_encoder"], "vgg_weights": ""},
         "baseline_fit": {"iterations": 40, "frames": 4},
         "export": {"environments": ["sky_sun"], "size": 64, "turntable_frames": 4, "sweep_frames": 2},
     }
+    presets = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["presets"]
+    presets["tiny"]["supersample"] = 1
+    changes["presets"] = presets
     work = make_workdir(tmp_path_factory.mktemp("e2e"), changes, studio=studio)
     result = run_snakemake(work, "--cores", "2")
     assert result.returncode == 0, result.stderr[-4000:]
@@ -155,8 +163,6 @@ def _planned_jobs(output: str) -> dict[str, int]:
     ],
 )
 def test_changing_one_parameter_plans_only_that_stage_and_what_depends_on_it(finished_run, block, key, value, expected):
-    import yaml
-
     path = finished_run / "config" / "config.yaml"
     original = path.read_text()
     config = yaml.safe_load(original)
