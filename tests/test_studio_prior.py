@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -57,11 +58,17 @@ def corpus(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("studio")
     tiny = ScalePreset.from_config(__import__("yaml").safe_load((REPO / "config" / "config.yaml").read_text()))
     preset = replace(tiny, name="studio-test", studio_views=4, studio_frames=6)
-    for subject, seed in SUBJECTS.items():
-        _step("synth_studio", "--subject", subject, "--seed", str(seed), "--preset-json", preset.to_json(), "--out", str(root / "synthetic" / subject), "--threads", "2")
+
+    def chain(subject: str, seed: int) -> None:
+        # One thread per subject, both subjects at once: the steps scale poorly past one thread.
+        _step("synth_studio", "--subject", subject, "--seed", str(seed), "--preset-json", preset.to_json(), "--out", str(root / "synthetic" / subject), "--threads", "1")
         capture = root / "synthetic" / subject / "capture"
-        _step("studio_track", "--subject", subject, "--capture", str(capture), *_template_args(), "--out", str(root / subject / "01_track"), "--threads", "2")
+        _step("studio_track", "--subject", subject, "--capture", str(capture), *_template_args(), "--out", str(root / subject / "01_track"), "--threads", "1")
         _step("studio_uv", "--subject", subject, "--capture", str(capture), "--track", str(root / subject / "01_track"), *_template_args(), "--uv-size", UV_SIZE, "--out", str(root / subject / "02_uv"))
+
+    with ThreadPoolExecutor(len(SUBJECTS)) as pool:
+        for done in [pool.submit(chain, subject, seed) for subject, seed in SUBJECTS.items()]:
+            done.result()
     return root
 
 
