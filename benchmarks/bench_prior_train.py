@@ -1,7 +1,8 @@
-"""Seconds per prior training step: one process against 2-process data-parallel (torchrun, gloo
-on CPU) on the same global batch, and the evaluation table of the main job's prior.
+"""Seconds per prior training step: one process on 2 threads and on 1 thread against 2-process
+data-parallel (torchrun, gloo on CPU, 1 thread each) on the same global batch, and the
+evaluation table of the main job's prior.
 
-    .venv/bin/python benchmarks/bench_prior_train.py [--steps 30] [--batch-size 4]
+    .venv/bin/python benchmarks/bench_prior_train.py [--steps 30] [--batch-size 4] [--gaussian-map-size 128]
 
 Reads the studio corpus the main job made (results/studio/*/{01_track,02_uv}, the synthetic
 captures) and the training subjects of config/studio.tsv; runs prior_train twice into a
@@ -36,8 +37,9 @@ def _subject_args() -> list[str]:
     return args
 
 
-def _run(prefix: list[str], steps: int, batch: int, threads: int, scratch: Path) -> tuple[float, float]:
-    args = [*prefix, "--model-preset", "tiny", *_subject_args(), "--template-columns", "96", "--template-rows", "72", "--eye-segments", "16",
+def _run(prefix: list[str], steps: int, batch: int, threads: int, map_size: int | None, scratch: Path) -> tuple[float, float]:
+    resize = [] if map_size is None else ["--gaussian-map-size", str(map_size)]
+    args = [*prefix, "--model-preset", "tiny", *resize, *_subject_args(), "--template-columns", "96", "--template-rows", "72", "--eye-segments", "16",
             "--steps", str(steps), "--batch-size", str(batch), "--lr", "5e-4", "--checkpoint-every", str(steps), "--work", str(scratch / "work"), "--out", str(scratch / "out"), "--threads", str(threads)]
     # The step sets torch's threads itself (--threads, or cpu_count / processes under torchrun).
     env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS=str(threads))
@@ -54,17 +56,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--gaussian-map-size", type=int, default=None, help="prior_train.gaussian_map_size (default: the preset's)")
     args = parser.parse_args()
-    python = sys.executable
+    single = [sys.executable, "-m", "uravatar.steps.prior_train"]
+    ddp = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "uravatar.steps.prior_train"]
+    runs = {"1 process, 2 threads": (single, 2), "1 process, 1 thread": (single, 1), "2 processes (DDP, gloo), 1 thread each": (ddp, 1)}
+    timings = {}
     with tempfile.TemporaryDirectory() as scratch:
-        one, one_total = _run([python, "-m", "uravatar.steps.prior_train"], args.steps, args.batch_size, 2, Path(scratch) / "one")
-        two, two_total = _run([python, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "uravatar.steps.prior_train"], args.steps, args.batch_size, 1, Path(scratch) / "two")
-    print(f"prior_train, tiny preset, global batch {args.batch_size}, {args.steps} steps, {os.cpu_count()} CPUs")
-    print("| run | s / step | wall incl. start-up (s) |")
-    print("|---|---:|---:|")
-    print(f"| 1 process, 2 threads | {one:.3f} | {one_total:.1f} |")
-    print(f"| 2 processes (DDP, gloo), 1 thread each | {two:.3f} | {two_total:.1f} |")
-    print(f"| ratio 1-process / 2-process | {one / two:.2f}x | |")
+        for k, (name, (prefix, threads)) in enumerate(runs.items()):
+            timings[name] = _run(prefix, args.steps, args.batch_size, threads, args.gaussian_map_size, Path(scratch) / str(k))
+    maps = "the preset's" if args.gaussian_map_size is None else f"{args.gaussian_map_size}²"
+    print(f"prior_train, tiny preset, {maps} Gaussian maps, global batch {args.batch_size}, {args.steps} steps, {os.cpu_count()} CPUs")
+    print("| run | s / step | wall incl. start-up (s) | speed-up over 1 process, 2 threads |")
+    print("|---|---:|---:|---:|")
+    reference = timings["1 process, 2 threads"][0]
+    for name, (per_step, total) in timings.items():
+        print(f"| {name} | {per_step:.3f} | {total:.1f} | {reference / per_step:.2f}x |")
     summary = REPO / "results" / "prior" / "evaluation" / "summary.md"
     if summary.is_file():
         print("\nmain job's prior evaluation (held-out subjects):\n" + summary.read_text())

@@ -8,8 +8,10 @@ scale: tiny
 subjects: config/subjects.tsv
 studio: config/studio.tsv
 
-# CPU threads per job. Outputs are reproducible for a fixed thread count.
-threads: 2
+# CPU threads per job. Outputs are reproducible for a fixed thread count. One: at tiny a job on
+# two threads is no faster than on one (benchmarks/RESULTS.md), so Snakemake runs two jobs side
+# by side on a 2-core machine instead.
+threads: 1
 
 # Frame selection of phone scans (the cap on selected frames is the preset's ingest_max_frames).
 ingest:
@@ -36,8 +38,10 @@ studio_track:
 # Universal prior training (URAvatar Sec. 3.2.7; the paper's lr is 5e-4). batch_size is the
 # global batch; the lr decays by a cosine to lr_final_fraction of itself over the steps;
 # ssim_weight weighs 1 - SSIM in L_rec (RGCA's is 0.2; 2.0 measured better on the held-out
-# subjects, benchmarks/RESULTS.md); processes > 1 trains data-parallel under
-# torchrun; gpus is the rule's resource (1: the job takes one free GPU of the machine);
+# subjects, benchmarks/RESULTS.md); processes > 1 trains data-parallel under torchrun, one worker
+# per GPU, or one thread each on CPU (2 on a 2-core machine: 1.23x faster per step at tiny,
+# benchmarks/RESULTS.md; the rule then takes that many cores); gpus is the rule's resource (1: the
+# job takes one free GPU of the machine);
 # gaussian_map_size: side of the face Gaussian maps instead of the preset's (null; tiny's is 64:
 # 128 relights more sharply but trains ~2.5x slower, benchmarks/RESULTS.md).
 prior_train:

@@ -91,7 +91,8 @@ def test_slurm_resources_evaluate_in_a_dry_run(tmp_path):
     blocks = {m.group(1): m.group(2) for m in re.finditer(r"rule (\w+):\n(.*?)(?:\n\n|\Z)", plan, re.S)}
     assert "mem_mb=16000" in blocks["synth_studio"] and "runtime=480" in blocks["synth_studio"]
     assert "mem_mb=2000" in blocks["synth_environment"] and "slurm_partition=cpu" in blocks["ingest"]
-    assert "cpus_per_task=2" in blocks["mesh_track"]  # follows threads (config threads: 2)
+    assert "cpus_per_task=1" in blocks["mesh_track"]  # follows threads (config threads: 1)
+    assert "cpus_per_task=8" in blocks["prior_train"]  # the profile's own value for the GPU rule
 
 
 @pytest.mark.skipif(importlib.util.find_spec("snakemake_executor_plugin_slurm") is None,

@@ -70,7 +70,7 @@ def test_config_defaults_are_filled():
     cfg = {"presets": {"tiny": {}, "small": {}, "paper": {}}}
     with pytest.raises(ConfigurationError, match=r"field 'presets.paper.ingest_max_frames' is required"):
         validate_config(cfg, SCHEMAS / "config.schema.yaml")
-    assert cfg["scale"] == "tiny" and cfg["threads"] == 2
+    assert cfg["scale"] == "tiny" and cfg["threads"] == 1
 
 
 def test_unknown_config_key_and_wrong_type_are_named(repo):

@@ -29,7 +29,7 @@ rule prior_train:
         "results/benchmarks/prior_train/train.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: max(config["threads"], config["prior_train"]["processes"])  # a core per data-parallel worker
     resources:
         gpu=lookup(dpath="prior_train/gpus", within=config),
     shell:

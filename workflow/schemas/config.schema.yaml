@@ -20,7 +20,7 @@ properties:
     description: CPU threads per job
     type: integer
     minimum: 1
-    default: 2
+    default: 1
   ingest:
     description: frame selection of phone scans
     type: object
