@@ -38,12 +38,12 @@ studio_track:
 # Universal prior training (URAvatar Sec. 3.2.7; the paper's lr is 5e-4). batch_size is the
 # global batch; the lr decays by a cosine to lr_final_fraction of itself over the steps;
 # ssim_weight weighs 1 - SSIM in L_rec (RGCA's is 0.2; 2.0 measured better on the held-out
-# subjects, benchmarks/RESULTS.md); processes > 1 trains data-parallel under torchrun, one worker
-# per GPU, or one thread each on CPU (2 on a 2-core machine: 1.23x faster per step at tiny,
-# benchmarks/RESULTS.md; the rule then takes that many cores); gpus is the rule's resource (1: the
-# job takes one free GPU of the machine);
-# gaussian_map_size: side of the face Gaussian maps instead of the preset's (null; tiny's is 64:
-# 128 relights more sharply but trains ~2.5x slower, benchmarks/RESULTS.md).
+# subjects, benchmarks/RESULTS.md); gaussian_map_size: side of the face Gaussian maps instead of
+# the preset's (null: tiny's 64; 128 is what makes the avatar beat the FLARE-style baseline on
+# held-out SSIM, benchmarks/RESULTS.md); processes > 1 trains data-parallel under torchrun: one
+# worker per GPU (set it to the GPU count), or one thread each on CPU (2 on a 2-core machine:
+# 1.53x faster per step at 128², benchmarks/RESULTS.md; the rule takes that many cores); gpus is
+# the rule's resource (1: the job takes one free GPU of the machine, so set processes to 1).
 prior_train:
   steps: 1000
   batch_size: 4
@@ -51,8 +51,8 @@ prior_train:
   checkpoint_every: 50
   lr_final_fraction: 0.05
   ssim_weight: 2.0
-  gaussian_map_size: null
-  processes: 1
+  gaussian_map_size: 128
+  processes: 2
   gpus: 0
 
 # Light fit (URAvatar Sec. 3.3.1; the paper runs 3k iterations): Adam steps and neutral-orbit

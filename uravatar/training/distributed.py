@@ -77,6 +77,11 @@ def distributed_context(use_cuda: bool | None = None) -> DistributedContext:
     if use_cuda:
         if not torch.cuda.is_available():
             raise RuntimeError("use_cuda=True but torch sees no CUDA device")
+        if local_rank >= torch.cuda.device_count():
+            raise RuntimeError(
+                f"worker {local_rank} has no GPU of its own ({torch.cuda.device_count()} visible): set prior_train.processes"
+                " to the number of GPUs (the config's default, 2, is for the 2-core CPU machine)"
+            )
         device = torch.device("cuda", local_rank)
         # nccl picks the current device for its communicator; it must be ours before init
         torch.cuda.set_device(device)
