@@ -1,7 +1,8 @@
 """One full run of the main job (default config, tiny preset) through Snakemake.
 
 The studio corpus is cut to two subjects (one to train on, one held out), the prior to a few
-steps, the trackers to a quarter of their steps and the synthetic renders to no supersampling,
+steps in one process with the preset's 64² Gaussian maps (the shipped 128² / two-worker setting
+is planned by tests/test_workflow_config.py and measured end to end in benchmarks/RESULTS.md), the trackers to a quarter of their steps and the synthetic renders to no supersampling,
 with one thread per job so that the studio and phone branches run side by side on the suite's
 two cores: the run stays a wiring test inside the suite's time; the full corpus and training are
 measured by the main job itself (benchmarks/RESULTS.md) and their quality by
