@@ -215,6 +215,10 @@ class FrameSet:
         """[K] bool: frames of a still head (a neutral segment, or no segment at all)."""
         return np.array([s in neutral_segments or s == NO_SEGMENT for s in self.segments], bool)
 
+    def labels_orbit(self, neutral_segments: Sequence[str] = NEUTRAL_SEGMENTS) -> bool:
+        """Whether the capture names a still-head segment (a bundle's labels, not a plain video)."""
+        return any(s in neutral_segments for s in self.segments)
+
 
 COLMAP_LOG_LEVELS = {"info": 0, "warning": 1, "error": 2}  # glog severities
 
@@ -896,6 +900,12 @@ def sfm_report(result: SfmResult, registered: Sequence[RegisteredFrame], frames:
             camera={"model": camera.model.name, "params": list(map(float, camera.params)), "focal_px": float(camera.mean_focal_length())},
         )
     return report
+
+
+def enough_registered(registered: Sequence[RegisteredFrame], neutral: np.ndarray, settings: SfmSettings) -> bool:
+    """At least ``min_registered_fraction`` of the neutral frames (and two) registered."""
+    need = math.ceil(settings.min_registered_fraction * int(neutral.sum()))
+    return int(neutral.sum()) > 0 and int(sum(neutral[f.k] for f in registered)) >= max(need, 2)
 
 
 def require_registration(subject: str, registered: Sequence[RegisteredFrame], neutral: np.ndarray, settings: SfmSettings) -> None:

@@ -50,8 +50,10 @@ class GazeSettings:
         neutral_gaze_forward: True; the subject looked straight ahead during the static-head
             segment, so the triangulated iris centres fit the eyeball centres. False keeps
             the template's eyeball centres.
-        max_centre_shift_m: 0.006; a fitted eyeball centre further than this from the
-            template's is not trusted (triangulation failed) and the template's is kept.
+        max_centre_shift_m: 0.008; a fitted eyeball centre further than this from the
+            template's is not trusted (triangulation failed) and the template's is kept (the
+            corner-anchored centres of a plain clip move by the template's 4 mm offset and the
+            subject's own few millimetres).
         binocular: True; smooth the eyes' common direction (version) and their slowly varying
             vergence offsets separately (`smooth_binocular`).
         bandwidths: (0, 0.5, 1, 2, 4, 8) frame spacings tried by the adaptive ICI smoothing
@@ -60,7 +62,7 @@ class GazeSettings:
 
     min_confidence: float = 0.3
     neutral_gaze_forward: bool = True
-    max_centre_shift_m: float = 0.006
+    max_centre_shift_m: float = 0.008
     binocular: bool = True
     bandwidths: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)
     ici_gamma: float = 2.0
@@ -78,6 +80,29 @@ def fit_eyeball_centres(template_centres: np.ndarray, iris_centres: np.ndarray |
     ok = np.isfinite(candidate).all(1) & (np.linalg.norm(candidate - template_centres, axis=1) <= settings.max_centre_shift_m)
     centres[ok] = candidate[ok]
     return centres, ok
+
+
+EYE_CORNERS = ((42, 45), (36, 39))  # (left eye, right eye) corner pairs of uravatar-70
+
+
+def corner_anchored_centres(template_landmarks: np.ndarray, template_centres: np.ndarray, subject_landmarks: np.ndarray, settings: GazeSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Eyeball centres [2, 3] placed where the template has them relative to the midpoint of
+    each eye's corners, on the subject's triangulated corners, and whether each was moved [2].
+    Needs no assumption on where the subject looked (a plain clip has no gaze-forward segment);
+    a shift beyond max_centre_shift_m keeps the template's centre.
+
+    Only the depth of the template's centre behind the corners is kept, not its sideways
+    offset: a real eye at rest has its iris in the middle of the opening between the corners,
+    where a detector's corners put it, while the synthetic template's corners sit 4 mm to the
+    side of its eyeball (kept, the eyes would diverge by about 2 asin(4/12) = 39 degrees)."""
+    centres = template_centres.astype(np.float64).copy()
+    moved = np.zeros(2, bool)
+    for e, (a, b) in enumerate(EYE_CORNERS):
+        behind = np.array([0.0, 0.0, template_centres[e, 2] - 0.5 * (template_landmarks[a, 2] + template_landmarks[b, 2])])
+        candidate = 0.5 * (subject_landmarks[a] + subject_landmarks[b]) + behind
+        if np.isfinite(candidate).all() and np.linalg.norm(candidate - template_centres[e]) <= settings.max_centre_shift_m:
+            centres[e], moved[e] = candidate, True
+    return centres, moved
 
 
 def ray_sphere(directions: np.ndarray, centres: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
@@ -214,6 +239,37 @@ def gaze_from_yaw_pitch(yaw_pitch: np.ndarray) -> np.ndarray:
     return np.stack([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)], axis=-1)
 
 
+def gaze_convergence(gaze: np.ndarray, R_head_cam: np.ndarray, t_head_cam: np.ndarray, centres: np.ndarray, valid: np.ndarray) -> dict:
+    """Ground-truth-free plausibility of binocular gaze, in each frame's camera frame: the
+    angle between each eye's gaze and its ray to the camera (a selfie looks at or near the
+    lens), the vergence angle between the eyes, and the share of frames whose rays meet in front
+    of the face (closest approach at positive distance along both rays and nearer than 3 m:
+    diverging or crossed-behind rays are not a gaze)."""
+    both = valid.all(1)
+    if not both.any():
+        return {"frames": 0, "to_camera_deg_median": None, "vergence_deg_median": None, "converging_fraction": None, "convergence_distance_m_median": None}
+    origin = np.einsum("kij,ej->kei", R_head_cam, centres) + t_head_cam[:, None]
+    direction = np.einsum("kij,kej->kei", R_head_cam, gaze)
+    to_camera = -origin / np.linalg.norm(origin, axis=-1, keepdims=True)
+    off = np.degrees(np.arccos(np.clip((direction * to_camera).sum(-1), -1.0, 1.0)))[both]
+    d0, d1 = direction[both, 0], direction[both, 1]
+    vergence = np.degrees(np.arccos(np.clip((d0 * d1).sum(-1), -1.0, 1.0)))
+    w = origin[both, 0] - origin[both, 1]
+    a, b, c = (d0 * d0).sum(-1), (d0 * d1).sum(-1), (d1 * d1).sum(-1)
+    d, e = (d0 * w).sum(-1), (d1 * w).sum(-1)
+    den = a * c - b * b
+    s0 = np.where(den > 1e-9, (b * e - c * d) / np.maximum(den, 1e-12), np.inf)
+    s1 = np.where(den > 1e-9, (a * e - b * d) / np.maximum(den, 1e-12), np.inf)
+    meet = (s0 > 0) & (s1 > 0) & (s0 < 3.0) & (s1 < 3.0)
+    return {
+        "frames": int(both.sum()),
+        "to_camera_deg_median": float(np.median(off)),
+        "vergence_deg_median": float(np.median(vergence)),
+        "converging_fraction": float(meet.mean()),
+        "convergence_distance_m_median": float(np.median(0.5 * (s0[meet] + s1[meet]))) if meet.any() else None,
+    }
+
+
 @dataclass
 class GazeAndNeck:
     """Per-frame decoder inputs: gaze [K, 2, 3] unit directions (head frame; left, right),
@@ -229,8 +285,12 @@ class GazeAndNeck:
 
 def measure_gaze_and_neck(inputs: HeadPoseInputs, tracked: TrackedHead, template: HeadTemplate, settings: GazeSettings, pose_settings: HeadPoseSettings) -> GazeAndNeck:
     """Gaze and neck of every frame from the tracked head (module docstring)."""
-    iris = tracked.subject.landmarks[IRISES] if tracked.subject.source in (SOURCE_COLMAP, SOURCE_PNP) else None
+    # The iris centres fit the eyeballs only where the subject is known to look straight ahead
+    # (a labelled still-head segment); a plain clip keeps the template's eyeballs.
+    iris = tracked.subject.landmarks[IRISES] if tracked.subject.source in (SOURCE_COLMAP, SOURCE_PNP) and inputs.labelled else None
     centres, fitted = fit_eyeball_centres(template.eye_centres, iris, template.eye_radius, settings)
+    if iris is None and tracked.subject.source in (SOURCE_COLMAP, SOURCE_PNP):
+        centres, fitted = corner_anchored_centres(template.landmarks, template.eye_centres, tracked.subject.landmarks, settings)
     observed = (inputs.confidence[:, IRISES] > settings.min_confidence) & inputs.valid[:, None] & tracked.track.valid[:, None]
     # Each frame's own PnP pose, not the smoothed or COLMAP one: the eyeball must sit where
     # this frame's landmarks put it (a millimetre off is about 5 degrees of gaze).
@@ -248,5 +308,5 @@ def measure_gaze_and_neck(inputs: HeadPoseInputs, tracked: TrackedHead, template
 
 __all__ = [
     "GazeAndNeck", "measure_gaze_and_neck", "GazeSettings", "IRISES", "fit_eyeball_centres", "ray_sphere", "gaze_directions", "smooth_binocular",
-    "neck_rotations", "smooth_rotvecs", "yaw_pitch_roll", "head_yaw_pitch_roll", "gaze_yaw_pitch", "gaze_from_yaw_pitch",
+    "neck_rotations", "smooth_rotvecs", "gaze_convergence", "yaw_pitch_roll", "head_yaw_pitch_roll", "gaze_yaw_pitch", "gaze_from_yaw_pitch",
 ]

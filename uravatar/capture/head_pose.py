@@ -56,6 +56,8 @@ import pandas as pd
 from scipy.spatial.transform import Rotation, Slerp
 
 from uravatar.capture import landmark_layouts as layouts
+from uravatar.capture import segments as seg
+from uravatar.capture.capture_mode import MODE_FILE, MODE_HANDHELD, MODE_STILL_CAMERA
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_png
@@ -73,6 +75,7 @@ WORLD_COLMAP = "colmap"
 WORLD_STATIC_HEAD = "static_head"
 WORLD_BACKGROUND = "background"
 WORLD_HELD = "held"
+WORLD_FIXED = "fixed_camera"
 INTRINSICS_COLMAP = "colmap"
 INTRINSICS_PROVIDED = "provided"
 INTRINSICS_ESTIMATED = "estimated"
@@ -223,6 +226,10 @@ class HeadPoseInputs:
         provided_intrinsics: capture.json's dict or None.
         colmap: {k: {"K", "dist", "R", "t"}} of registered frames (empty without 02_colmap).
         frames_dir, masks_dir: 00_ingest/frames and 01_landmarks/masks (for the background).
+        capture_mode: 02_colmap's capture_mode.json mode ("" without it; uravatar.capture.
+            capture_mode): ``still_camera`` keeps one fixed camera as the world.
+        rigid [K] bool or None: frames whose face is neutral, so the head is one rigid shape
+            (subject landmarks and the focal search use them); None: the static frames.
     """
 
     points: np.ndarray
@@ -237,10 +244,20 @@ class HeadPoseInputs:
     colmap: dict[int, dict] = field(default_factory=dict)
     frames_dir: Path | None = None
     masks_dir: Path | None = None
+    capture_mode: str = ""
+    rigid: np.ndarray | None = None
 
     @property
     def count(self) -> int:
         return int(self.points.shape[0])
+
+    @property
+    def labelled(self) -> bool:
+        return any(str(s) for s in self.segment)
+
+    @property
+    def rigid_frames(self) -> np.ndarray:
+        return self.static if self.rigid is None else self.rigid
 
 
 def _fail(subject: str, problem: str, fix: str) -> StageInputError:
@@ -327,12 +344,21 @@ def read_inputs(ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, 
         if not cam_path.is_file():
             raise _fail(subject, f"{cam_path} does not exist", _rerun(subject, "02_colmap") + ", or run without --colmap")
         colmap = read_colmap_cameras(cam_path, count, subject)
+    capture_mode = ""
+    if colmap_dir is not None and (Path(colmap_dir) / MODE_FILE).is_file():
+        try:
+            capture_mode = str(json.loads((Path(colmap_dir) / MODE_FILE).read_text())["mode"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise _fail(subject, f"{Path(colmap_dir) / MODE_FILE} is unreadable ({exc})", _rerun(subject, "02_colmap")) from exc
+    static = static_flags(segment, settings.static_segment_pattern)
+    if capture_mode in (MODE_STILL_CAMERA, MODE_HANDHELD) and not any(segment):
+        static = np.zeros(count, bool)  # the head moves in front of the camera: never the world
     masks_dir = landmarks_dir / "masks"
     return HeadPoseInputs(
         points=points, confidence=confidence, valid=valid, width=width, height=height,
-        timestamps=timestamps, segment=segment.astype(str), static=static_flags(segment, settings.static_segment_pattern),
+        timestamps=timestamps, segment=segment.astype(str), static=static,
         provided_intrinsics=capture.get("provided_intrinsics"), colmap=colmap,
-        frames_dir=ingest_dir / "frames", masks_dir=masks_dir if masks_dir.is_dir() else None,
+        frames_dir=ingest_dir / "frames", masks_dir=masks_dir if masks_dir.is_dir() else None, capture_mode=capture_mode,
     )
 
 
@@ -577,7 +603,7 @@ def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray
     moving_eyes = np.array([bool(re.search(settings.gaze_segment_pattern, n, re.IGNORECASE)) for n in inputs.segment]) if settings.gaze_segment_pattern else np.zeros(inputs.count, bool)
     observed[np.ix_(moving_eyes, IRISES)] = False
     observed[:, IRISES] &= inputs.confidence[:, IRISES] > settings.iris_min_confidence
-    static = np.flatnonzero(inputs.static & inputs.valid)
+    static = np.flatnonzero(inputs.rigid_frames & inputs.valid)
     sigma = _scale_px(settings.landmark_sigma_px, inputs.width, inputs.height)
     huber = _scale_px(settings.huber_px, inputs.width, inputs.height)
     threshold = settings.ransac_threshold * min(inputs.width, inputs.height)
@@ -644,7 +670,7 @@ def focal_search(inputs: HeadPoseInputs, template_landmarks: np.ndarray, setting
     plus template prior, a profile of the MAP objective) wins; a log grid over
     `focal_range`, then golden-section refinement inside the best grid interval."""
     long_side = max(inputs.width, inputs.height)
-    pool = np.flatnonzero(inputs.static & inputs.valid)
+    pool = np.flatnonzero(inputs.rigid_frames & inputs.valid)
     if len(pool) < settings.min_shape_frames:
         pool = np.flatnonzero(inputs.valid)
     frames = pool[np.unique(np.linspace(0, len(pool) - 1, min(settings.focal_frames, len(pool))).round().astype(int))]
@@ -1032,6 +1058,8 @@ def world_cameras(inputs: HeadPoseInputs, track: PoseTrack, K: np.ndarray, setti
     """World → camera of every frame (module docstring, step 6), in the head frame of the
     static segment. Returns R [K, 3, 3], t [K, 3] and the source [K] (WORLD_*)."""
     count = inputs.count
+    if inputs.capture_mode == MODE_STILL_CAMERA and not inputs.static.any():
+        return (*fixed_world(track), np.full(count, WORLD_FIXED, dtype=object))
     world: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     source = np.full(count, WORLD_HELD, dtype=object)
     for k in range(count):
@@ -1091,6 +1119,29 @@ def world_cameras(inputs: HeadPoseInputs, track: PoseTrack, K: np.ndarray, setti
     return R, t, source
 
 
+def fixed_world(track: PoseTrack) -> tuple[np.ndarray, np.ndarray]:
+    """World → camera of a still camera: the same for every frame, the head's rest pose (the
+    chordal mean of the measured head rotations, projected onto SO(3), and the median
+    translation), so the neck is the head's rotation away from where it mostly faces."""
+    use = track.valid & (track.source != SOURCE_INTERPOLATED) if (track.source != SOURCE_INTERPOLATED).any() else track.valid
+    U, _, Vt = np.linalg.svd(track.R[use].mean(0))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    t = np.median(track.t[use], axis=0)
+    count = len(track.R)
+    return np.tile(R, (count, 1, 1)), np.tile(t, (count, 1))
+
+
+def find_segments(inputs: HeadPoseInputs, template_landmarks: np.ndarray, settings: HeadPoseSettings, segment_settings: seg.SegmentSettings = seg.SegmentSettings()) -> np.ndarray:
+    """Labels of an unlabelled clip (uravatar.capture.segments): PnP against the template at a
+    provisional focal length of the long side (the scores barely depend on it)."""
+    K = centred_intrinsics(float(max(inputs.width, inputs.height)), inputs.width, inputs.height)
+    track, have = pnp_track(inputs, template_landmarks, K, 0.2, settings)
+    projected = np.stack([project(template_landmarks, track.raw_R[k], track.raw_t[k], K) for k in range(inputs.count)])
+    scores = seg.expression_scores(inputs.points, projected, have)
+    speed = seg.angular_speed_deg(track.raw_R, inputs.timestamps, have)
+    return seg.label_segments(scores, speed, segment_settings)
+
+
 # ----------------------------------------------------------------------------- the whole stage
 
 
@@ -1117,10 +1168,16 @@ class TrackedHead:
     world_t: np.ndarray
     world_source: np.ndarray
     consistency: dict
+    found_segments: np.ndarray | None = None
 
 
 def track_head(inputs: HeadPoseInputs, template: "HeadTemplate", settings: HeadPoseSettings, background: BackgroundSettings) -> TrackedHead:
-    """Steps 1–6 of the module docstring on one subject's inputs."""
+    """Steps 1–6 of the module docstring on one subject's inputs (an unlabelled clip first gets
+    its segments from the data, `find_segments`)."""
+    found = None
+    if not inputs.labelled:
+        found = find_segments(inputs, template.landmarks, settings)
+        inputs = replace(inputs, rigid=(found == seg.NEUTRAL) | ((found == "") & inputs.static))
     intrinsics = choose_intrinsics(inputs, template.landmarks, settings)
     K = intrinsics.K
     points = undistort(inputs.points, K, intrinsics.dist)
@@ -1133,7 +1190,7 @@ def track_head(inputs: HeadPoseInputs, template: "HeadTemplate", settings: HeadP
     }
     fused = fuse_colmap(track, inputs)
     world_R, world_t, world_source = world_cameras(inputs, fused, K, background)
-    return TrackedHead(intrinsics, points, template_track, template_have, subject, fused, have, world_R, world_t, world_source, consistency)
+    return TrackedHead(intrinsics, points, template_track, template_have, subject, fused, have, world_R, world_t, world_source, consistency, found)
 
 
 def pose_arrays(tracked: TrackedHead, measured: "GazeAndNeck") -> dict[str, np.ndarray]:
@@ -1157,6 +1214,7 @@ def pose_arrays(tracked: TrackedHead, measured: "GazeAndNeck") -> dict[str, np.n
         "world_R": tracked.world_R,
         "world_t": tracked.world_t,
         "world_source": tracked.world_source.astype(str),
+        "segment": (tracked.found_segments if tracked.found_segments is not None else np.array([""] * count)).astype(str),
     }
 
 
@@ -1173,8 +1231,11 @@ def stage_report(inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAn
     independent of COLMAP) and `subject_pnp_vs_colmap` (against the subject landmarks, which
     COLMAP's cameras helped triangulate), each the smoothed PnP track on the static-head
     frames COLMAP registered."""
+    from uravatar.capture.gaze import gaze_convergence, head_yaw_pitch_roll
+
     track = tracked.track
     rms = track.rms_px[np.isfinite(track.rms_px)]
+    head = np.degrees(head_yaw_pitch_roll(track.R[track.valid])) if track.valid.any() else np.zeros((0, 3))
     subject_shift = np.linalg.norm(tracked.subject.landmarks - template.landmarks, axis=1)
     neck_deg = np.degrees(np.linalg.norm(measured.neck, axis=1))
     return {
@@ -1216,8 +1277,17 @@ def stage_report(inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAn
             "shift_from_template_m": np.linalg.norm(measured.eye_centres - template.eye_centres, axis=1).tolist(),
             "radius_m": float(template.eye_radius),
         },
-        "neck": {"max_deg": float(neck_deg.max()) if len(neck_deg) else 0.0, "median_moving_deg": float(np.median(neck_deg[~inputs.static])) if (~inputs.static).any() else 0.0},
-        "gaze": {"valid_left": int(measured.gaze_valid[:, 0].sum()), "valid_right": int(measured.gaze_valid[:, 1].sum())},
+        "neck": {"max_deg": float(neck_deg.max()) if len(neck_deg) else 0.0, "median_moving_deg": float(np.median(neck_deg[~inputs.static])) if (~inputs.static).any() else 0.0,
+                 "measured_frames": int((~inputs.static).sum())},
+        "gaze": {"valid_left": int(measured.gaze_valid[:, 0].sum()), "valid_right": int(measured.gaze_valid[:, 1].sum()),
+                 "convergence": gaze_convergence(measured.gaze, track.raw_R, track.raw_t, measured.eye_centres, measured.gaze_valid & track.valid[:, None])},
+        "capture_mode": inputs.capture_mode or None,
+        "found_segments": _counts(tracked.found_segments) if tracked.found_segments is not None else None,
+        "head_vs_camera_deg": {
+            "yaw_median": float(np.median(head[:, 0])) if len(head) else None, "pitch_median": float(np.median(head[:, 1])) if len(head) else None,
+            "roll_median": float(np.median(head[:, 2])) if len(head) else None,
+            "yaw_range": [float(head[:, 0].min()), float(head[:, 0].max())] if len(head) else None,
+        },
     }
 
 

@@ -13,6 +13,13 @@ the template's (uravatar.capture.colmap_sfm). Writes <out>/model/ (COLMAP binary
 <out>/preview.png and <out>/manifest.json (docs/phone_stages.md); the folder appears
 atomically. Too few registered neutral frames or a failed alignment: exit status 2,
 nothing written.
+
+The capture mode (uravatar.capture.capture_mode) is found first, in about a second: a still
+camera (the room does not move) skips COLMAP, whose model could have no baseline, and the
+folder holds capture_mode.json, an empty cameras.json, report.json and preview.png; so does a
+moving camera whose registered cameras spread under a tenth of their distance to the head
+(``handheld``), or that COLMAP cannot follow in an unlabelled clip. A labelled orbit without a
+baseline is an error.
 """
 
 from __future__ import annotations
@@ -22,11 +29,15 @@ import tempfile
 from pathlib import Path
 
 import cv2
+import numpy as np
 
+from uravatar.capture import capture_mode as cm
 from uravatar.capture import colmap_sfm as sfm
+from uravatar.capture import triangulation as tri
 from uravatar.geometry.head_template import head_template
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
+from uravatar.io.images import read_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.steps._common import base_parser, run_cli, start
 
@@ -81,6 +92,17 @@ def main(argv: list[str] | None = None) -> None:
     run.add_input("landmarks", args.landmarks / "landmarks.npz")
     run.add_input("masks", args.landmarks / "masks")
 
+    images = [read_png(args.ingest / "frames" / name) for name in frames.names]
+    mode = cm.classify(cm.measure_capture_motion(images, landmarks.masks, landmarks.points, landmarks.valid), labelled_orbit=frames.labels_orbit(neutral_segments))
+    run.params["capture_mode"] = mode.settings
+    log.info("capture mode %s: %s", mode.mode, mode.reason)
+    if mode.mode == cm.MODE_STILL_CAMERA:
+        # No baseline can come out of a still camera: COLMAP is not run, the head's poses come
+        # from the face (03_head_pose) under one fixed camera.
+        _write_without_cameras(args.out, run, mode, frames, {"frames": len(frames.names), "registered": 0, "colmap_run": False})
+        log.info("wrote %s: %s, COLMAP not run", args.out, mode.mode)
+        return
+
     # Everything that can reject the input happens before the output folder exists.
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f".{args.out.name}.work-", dir=args.out.parent) as scratch:
@@ -91,6 +113,14 @@ def main(argv: list[str] | None = None) -> None:
             sfm.write_colmap_masks(mask_dir, frames, landmarks.masks, args.mask_mode, settings.mask_margin, neutral_segments)
         result = sfm.run_sfm(args.ingest / "frames", frames, mask_dir, work, settings, args.threads, capture.get("provided_intrinsics"))
         registered = sfm.registered_frames(result.reconstruction, frames)
+        labelled = frames.labels_orbit(neutral_segments)
+        if not labelled and not sfm.enough_registered(registered, neutral, settings):
+            # An unlabelled clip whose moving camera COLMAP cannot follow (a hand-held selfie,
+            # a blurred room): the face still gives the head's poses.
+            mode = cm.CaptureMode(cm.MODE_HANDHELD, f"{mode.reason}, but structure from motion registered only {len(registered)} of {len(frames.names)} frames: the head's poses come from the face and the camera's rotation from the room", mode.motion, settings=mode.settings)
+            _write_without_cameras(args.out, run, mode, frames, sfm.sfm_report(result, registered, frames, neutral) | {"colmap_run": True})
+            log.info("wrote %s: %s, COLMAP's model not used", args.out, mode.mode)
+            return
         sfm.require_registration(args.subject, registered, neutral, settings)
         rec = result.reconstruction
         landmark_bundle = None
@@ -104,7 +134,16 @@ def main(argv: list[str] | None = None) -> None:
             target, template.size, align_settings,
         )
         cameras = sfm.head_frame_cameras(alignment, camera, registered, frames)
+        centres = tri.camera_centres(np.array([c["R"] for c in cameras]), np.array([c["t"] for c in cameras]))
+        mode = cm.after_colmap(mode, cm.baseline_ratio(centres, np.zeros(3)))
         report = sfm.sfm_report(result, registered, frames, neutral)
+        report.update(colmap_run=True, capture_mode=mode.record())
+        if mode.mode != cm.MODE_ORBIT:
+            if labelled:
+                raise StageInputError(sfm.STAGE, args.subject, mode.reason, "capture the labelled orbit again, moving the phone around the still head by at least ±30 degrees")
+            _write_without_cameras(args.out, run, mode, frames, report)
+            log.info("wrote %s: %s, COLMAP's model not used", args.out, mode.mode)
+            return
         report.update(
             mask_mode=args.mask_mode,
             landmark_bundle=landmark_bundle,
@@ -121,13 +160,17 @@ def main(argv: list[str] | None = None) -> None:
             (tmp / "model").mkdir()
             rec.write_binary(tmp / "model")
             atomic_write_json(tmp / "alignment.json", alignment.record())
+            atomic_write_json(tmp / cm.MODE_FILE, mode.record())
             atomic_write_json(tmp / "cameras.json", {
                 "convention": "opencv world->camera in the metric head frame, x_cam = R x + t (metres)",
+                "capture_mode": mode.mode,
                 "camera_model": camera.model.name, "colmap_params": list(map(float, camera.params)), "frames": cameras,
             })
             atomic_write_json(tmp / "report.json", report)
             sfm.preview_figure(tmp / "preview.png", alignment, cameras, alignment.transform.apply(sfm.sparse_points(rec)), target, neutral_segments)
             run.figures.update(
+                capture_mode=mode.mode,
+                baseline_ratio=mode.baseline_ratio,
                 frames=report["frames"],
                 registered=report["registered"],
                 registered_neutral=report["registered_neutral"],
@@ -144,14 +187,32 @@ def main(argv: list[str] | None = None) -> None:
                 alignment_residual_rms_m=alignment.rms,
                 alignment_scale=alignment.transform.scale,
             )
-            for name in ("model", "alignment.json", "cameras.json", "report.json", "preview.png"):
+            for name in ("model", "alignment.json", cm.MODE_FILE, "cameras.json", "report.json", "preview.png"):
                 run.add_output(name, tmp / name)
             run.write(tmp / MANIFEST_NAME)
     log.info(
-        "wrote %s: %d of %d frames registered (%d of %d neutral), reprojection %.2f px, track %.1f, %d points, alignment rms %.1f mm",
-        args.out, report["registered"], report["frames"], report["registered_neutral"], report["neutral_frames"],
+        "wrote %s: %s (baseline %.2f), %d of %d frames registered (%d of %d neutral), reprojection %.2f px, track %.1f, %d points, alignment rms %.1f mm",
+        args.out, mode.mode, mode.baseline_ratio, report["registered"], report["frames"], report["registered_neutral"], report["neutral_frames"],
         report["mean_reprojection_error_px"], report["mean_track_length"], report["points3D"], alignment.rms * 1000,
     )
+
+
+def _write_without_cameras(out: Path, run: StageRun, mode: cm.CaptureMode, frames: sfm.FrameSet, report: dict) -> None:
+    """The stage folder of a capture whose head poses come from the face: the mode and its
+    evidence, no cameras (03_head_pose then keeps one fixed camera or the room's rotation)."""
+    report = dict(report, capture_mode=mode.record())
+    with atomic_directory(out) as tmp:
+        atomic_write_json(tmp / cm.MODE_FILE, mode.record())
+        atomic_write_json(tmp / "cameras.json", {
+            "convention": "opencv world->camera in the metric head frame, x_cam = R x + t (metres)",
+            "capture_mode": mode.mode, "frames": [],
+        })
+        atomic_write_json(tmp / "report.json", report)
+        cm.mode_figure(tmp / "preview.png", mode, frames.names)
+        run.figures.update(capture_mode=mode.mode, capture_mode_reason=mode.reason, baseline_ratio=mode.baseline_ratio, frames=len(frames.names), registered=int(report.get("registered", 0)), colmap_run=bool(report.get("colmap_run")))
+        for name in (cm.MODE_FILE, "cameras.json", "report.json", "preview.png"):
+            run.add_output(name, tmp / name)
+        run.write(tmp / MANIFEST_NAME)
 
 
 if __name__ == "__main__":

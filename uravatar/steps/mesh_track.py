@@ -15,13 +15,15 @@ the folder appears atomically. Too few trackable frames: exit status 2, nothing 
 
 from __future__ import annotations
 
-from dataclasses import replace
+import shutil
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from uravatar.geometry.head_template import head_template
+from uravatar.io.arrays import load_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.errors import StageInputError
@@ -32,7 +34,7 @@ from uravatar.steps._common import base_parser, run_cli, start
 from uravatar.tracking import figures
 from uravatar.tracking.fitting import STAGES, MeshTrackSettings, track_mesh
 from uravatar.tracking.inputs import STAGE, read_inputs
-from uravatar.tracking.report import camera_vertices, projected_landmarks, save_tracking, tracking_report
+from uravatar.tracking.report import TrackingGates, gate_problems, camera_vertices, projected_landmarks, save_tracking, tracking_report
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -59,6 +61,8 @@ def main(argv: list[str] | None = None) -> None:
         )
     except ValueError as exc:
         raise StageInputError(STAGE, args.subject, str(exc), "pass --stages as a prefix of rigid,identity,expression") from None
+    landmark_source = str(load_npz(args.landmarks / "landmarks.npz").get("source", "provided")) if (args.landmarks / "landmarks.npz").is_file() else "provided"
+    settings = settings.for_landmark_source(landmark_source)
     inputs = read_inputs(args.ingest, args.landmarks, args.head_pose, args.subject)
     if int(inputs.usable.sum()) < args.min_frames:
         raise StageInputError(STAGE, args.subject, f"only {int(inputs.usable.sum())} of {inputs.count} frames have both a head pose and landmarks (need {args.min_frames})", "capture a longer scan with the face visible, or lower ingest/min_frames")
@@ -71,6 +75,17 @@ def main(argv: list[str] | None = None) -> None:
 
     result = track_mesh(inputs, template, settings)
     report = tracking_report(result, template, inputs)
+    problems = gate_problems(report, inputs.width)
+    report["gates"] = {"passed": not problems, "problems": problems, "thresholds": asdict(TrackingGates())}
+    rejected = args.out.parent / f"{args.out.name}.rejected"
+    shutil.rmtree(rejected, ignore_errors=True)
+    if problems:
+        # The rejected fit's overlay and report go beside the stage folder, for a person to look
+        # at; the stage folder itself is not written, so nothing downstream trusts the mesh.
+        rejected.mkdir(parents=True, exist_ok=True)
+        figures.write_overlays(rejected / "overlay.png", inputs.frames, camera_vertices(result), template.faces, inputs.K, inputs.points[:, :68], projected_landmarks(result, template, inputs), [str(k) for k in range(inputs.count)])
+        atomic_write_json(rejected / "report.json", report)
+        raise StageInputError(STAGE, args.subject, "the tracked mesh fails its own checks: " + "; ".join(problems) + f" (overlay and report in {rejected})", "look at the overlay; a face that is small, blurred, turned far from the camera or covered (hands, hair over the eyes) cannot be tracked: capture the face larger and unobstructed")
 
     with atomic_directory(args.out) as tmp:
         save_tracking(tmp / "tracking.npz", result, template, inputs)

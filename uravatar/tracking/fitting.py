@@ -14,7 +14,7 @@ both move vertices. Everything runs on the frames' own pixels, never on ground t
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -59,6 +59,15 @@ class MeshTrackSettings:
         huber_px: 2.0 pixel scale of the robust terms, at 180 px frame width (scales with it).
         min_confidence: 0.3 landmark confidence below which a point is ignored.
         seed: 0 batch sampling seed.
+        contour_one_sided: False; True penalises only the rendered outline outside the person
+            mask. A real person's mask holds hair (over the forehead, down the cheeks), which
+            the template does not model: a two-sided contour term drags the skull out into the
+            hair, folding flaps out of the forehead and cones over the crown (measured on the
+            real selfie clips). One-sided, the mesh may sit inside the hair, as a head does.
+        w_expression_prior: 0.0 (mm²): weight of the squared expression offsets beyond
+            expression_free_mm (8 mm: a wide-open jaw moves the chin by about that much at the
+            tiny template's scale). Real clips set it (for_landmark_source): without it the
+            decoder explains pose and hair with centimetres of offset.
     """
 
     stages: tuple[str, ...] = STAGES
@@ -88,6 +97,17 @@ class MeshTrackSettings:
     huber_px: float = 2.0
     min_confidence: float = 0.3
     seed: int = 0
+    contour_one_sided: bool = False
+    w_expression_prior: float = 0.0
+    expression_free_mm: float = 8.0
+
+    def for_landmark_source(self, source: str) -> "MeshTrackSettings":
+        """Detector landmarks (01_landmarks' ``mediapipe``) mean a real person: hair and glasses
+        in the mask, a face the template matches less well (see contour_one_sided and
+        w_expression_prior)."""
+        if source != "mediapipe":
+            return self
+        return replace(self, contour_one_sided=True, w_expression_prior=0.5)
 
     def __post_init__(self) -> None:
         if tuple(self.stages) != STAGES[: len(self.stages)] or not self.stages:
@@ -216,7 +236,7 @@ class _Fitter:
             points = _outline_points(fragments, self.faces, verts)
             if points.shape[0]:
                 pixels = L.project(points[None], t.K[k : k + 1])
-                contour.append(L.contour_loss(t.sdf[k : k + 1] / t.px, pixels / t.px, torch.ones(1, points.shape[0]), s.huber_px))
+                contour.append(L.contour_loss(t.sdf[k : k + 1] / t.px, pixels / t.px, torch.ones(1, points.shape[0]), s.huber_px, one_sided=s.contour_one_sided))
             if stage != "rigid":
                 uv = interpolate(self.uv, self.faces, fragments)
                 grid = uv[None] * 2 - 1
@@ -249,11 +269,13 @@ class _Fitter:
                 terms["code_temporal"] = L.temporal_loss(codes, t.gaps)
         return terms
 
-    def _expression_laplacian(self, batch: Tensor) -> Tensor:
-        m = self.model
+    def _expression_terms(self, batch: Tensor) -> dict[str, Tensor]:
+        """Laplacian of the batch's expression offsets and their magnitude beyond the free radius."""
+        m, s = self.model, self.settings
         maps = m.geometry.expression_maps(m.codes[m.code_index[batch]] * (~self.targets.static[batch])[:, None])
         offsets = m.geometry.at_vertices(maps) * 1000
-        return L.laplacian_loss(self.laplacian, offsets)
+        excess = torch.relu(offsets.norm(dim=-1) - s.expression_free_mm)
+        return {"laplacian_expression": L.laplacian_loss(self.laplacian, offsets), "expression_prior": (excess**2).mean()}
 
     def _optimizer(self, stage: str) -> torch.optim.Optimizer:
         m, s = self.model, self.settings
@@ -273,7 +295,7 @@ class _Fitter:
         return {
             "landmarks": s.w_landmarks, "inside": s.w_inside, "contour": s.w_contour, "photometric": s.w_photometric,
             "laplacian_identity": s.w_laplacian_identity, "laplacian_expression": s.w_laplacian_expression,
-            "identity_prior": s.w_identity_prior, "code": s.w_code, "code_temporal": s.w_code_temporal, "pose_prior": 1.0, "pose_temporal": s.w_pose_temporal,
+            "identity_prior": s.w_identity_prior, "expression_prior": s.w_expression_prior, "code": s.w_code, "code_temporal": s.w_code_temporal, "pose_prior": 1.0, "pose_temporal": s.w_pose_temporal,
         }
 
     def _batch(self, stage: str) -> Tensor:
@@ -300,7 +322,7 @@ class _Fitter:
                 terms.update(self._render_terms(stage, batch, vertices[batch]))
             terms.update(self._regularizers(stage))
             if with_expression:
-                terms["laplacian_expression"] = self._expression_laplacian(batch)
+                terms.update(self._expression_terms(batch))
             total = sum(weights[name] * value for name, value in terms.items())
             total.backward()
             if with_expression:

@@ -55,10 +55,14 @@ def inside_loss(sdf: Tensor, pixels: Tensor, in_view: Tensor) -> Tensor:
     return (torch.relu(d) ** 2 * in_view).sum() / in_view.sum().clamp(min=1)
 
 
-def contour_loss(sdf: Tensor, pixels: Tensor, weights: Tensor, huber_px: float) -> Tensor:
+def contour_loss(sdf: Tensor, pixels: Tensor, weights: Tensor, huber_px: float, one_sided: bool = False) -> Tensor:
     """The rendered outline lies on the mask's outline: robust sdf² at the projections
-    ``pixels [B, N, 2]`` of surface points on the rendered silhouette (``weights [B, N]``)."""
+    ``pixels [B, N, 2]`` of surface points on the rendered silhouette (``weights [B, N]``).
+    ``one_sided``: only outline points outside the mask count (the mask may extend beyond
+    what the mesh models: hair)."""
     d = sample_image(sdf, pixels)[..., 0]
+    if one_sided:
+        d = torch.relu(d)
     return (weights * huber(d, huber_px)).sum() / weights.sum().clamp(min=1)
 
 
