@@ -1,10 +1,12 @@
-"""The real selfie video (../shared/data/real/selfie_turns.mp4, a hand-held clip with head
-turns both ways) through ingest → landmarks (MediaPipe) → head_pose (no COLMAP: the person
-moves, the room does not fill the frame) → mesh_track → albedo → uv_unwrap → light_init. No ground truth exists, so the checks are
-the plausibility the issue asks for: the yaw track turns both ways by tens of degrees, agrees
-in sign and timing with an image-only cue (the nose between the jaw ends), is made of a few
-monotone stretches rather than jitter, and the stages write overlays a person can look at.
-Skips where the folder is absent."""
+"""The real selfie video (../shared/data/real/selfie_turns.mp4, a still camera in front of a
+woman turning her head and making expressions, plain wall) through the chain the workflow runs:
+ingest → landmarks (MediaPipe) → colmap (which finds the capture mode and, for a still
+camera, does not run COLMAP) → head_pose (segments found from the landmarks, one fixed
+camera) → mesh_track (gated by its own figures) → albedo → uv_unwrap → light_init. No ground
+truth exists, so the checks are the ground-truth-free figures and their thresholds: the mode,
+the yaw track (turns both ways, agrees with an image-only cue, a few monotone stretches), the
+neck measured on every frame, the tracked mesh inside the person and over the face, expression
+offsets of millimetres. Skips where the folder is absent."""
 
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from uravatar.capture import landmarks as lm
 from uravatar.io.arrays import load_npz
-from uravatar.steps import albedo, head_pose, ingest, landmarks, light_init, mesh_track, uv_atlas, uv_unwrap
+from uravatar.steps import albedo, colmap, head_pose, ingest, landmarks, light_init, mesh_track, uv_atlas, uv_unwrap
 
 REPO = Path(__file__).resolve().parents[1]
 SELFIE = REPO.parent / "shared" / "data" / "real" / "selfie_turns.mp4"
@@ -35,7 +37,8 @@ def chain(tmp_path_factory) -> Path:
     common = ["--subject", "selfie", "--threads", "2"]
     ingest.main([*common, "--source-kind", "video", "--source", str(SELFIE), "--max-frames", str(MAX_FRAMES), "--min-frames", "8", "--out", str(root / "00_ingest")])
     landmarks.main([*common, "--ingest", str(root / "00_ingest"), "--min-frames", "8", "--out", str(root / "01_landmarks")])
-    head_pose.main([*common, "--ingest", str(root / "00_ingest"), "--landmarks", str(root / "01_landmarks"), *TEMPLATE, "--out", str(root / "03_head_pose")])
+    colmap.main([*common, "--ingest", str(root / "00_ingest"), "--landmarks", str(root / "01_landmarks"), *TEMPLATE, "--out", str(root / "02_colmap")])
+    head_pose.main([*common, "--ingest", str(root / "00_ingest"), "--landmarks", str(root / "01_landmarks"), "--colmap", str(root / "02_colmap"), *TEMPLATE, "--out", str(root / "03_head_pose")])
     mesh_track.main([*common, "--ingest", str(root / "00_ingest"), "--landmarks", str(root / "01_landmarks"), "--head-pose", str(root / "03_head_pose"), *TEMPLATE, "--iterations-scale", "0.5", "--out", str(root / "04_mesh_track")])
     atlas = root.parent / "uv_atlas.npz"
     uv_atlas.main(["--threads", "1", *TEMPLATE, "--size", str(UV_SIZE), "--out", str(atlas), "--manifest", str(root.parent / "uv_atlas.manifest.json")])
@@ -73,9 +76,44 @@ def test_yaw_track_turns_both_ways_in_a_few_monotone_stretches(chain, capsys):
     assert reversals <= 8 and jitter < 3.0
 
 
+def test_still_camera_is_found_and_colmap_is_not_run(chain):
+    mode = json.loads((chain / "02_colmap" / "capture_mode.json").read_text())
+    assert mode["mode"] == "still_camera", mode["reason"]
+    assert not (chain / "02_colmap" / "model").exists()
+    assert json.loads((chain / "02_colmap" / "cameras.json").read_text())["frames"] == []
+    report = json.loads((chain / "03_head_pose" / "report.json").read_text())
+    assert report["capture_mode"] == "still_camera"
+    assert report["world_cameras"] == {"fixed_camera": 40}
+
+
+def test_segments_neck_and_frontal_pose_are_measured_on_every_frame(chain):
+    report = json.loads((chain / "03_head_pose" / "report.json").read_text())
+    poses = load_npz(chain / "03_head_pose" / "poses.npz")
+    found = report["found_segments"]
+    assert found.get("neutral", 0) >= 8 and found.get("expression", 0) >= 1, found
+    assert set(np.unique(poses["segment"])) <= {"neutral", "expression", "moving", ""}
+    neck_deg = np.degrees(np.linalg.norm(poses["neck"], axis=1))
+    assert report["neck"]["measured_frames"] == len(neck_deg)
+    assert np.count_nonzero(neck_deg > 0.5) >= 0.5 * len(neck_deg)  # no longer 0 by construction
+    head = report["head_vs_camera_deg"]
+    # She faces the lens most of the clip: the median head pose is near frontal in yaw and roll.
+    # Pitch carries the template's bias against MediaPipe's landmarks (about -10 degrees here,
+    # docs/phone_stages.md); it must at least not be the -32 degrees of a COLMAP model without
+    # a baseline.
+    assert abs(head["yaw_median"]) < 5.0 and abs(head["roll_median"]) < 5.0
+    assert abs(head["pitch_median"]) < 15.0
+
+
 def test_overlays_and_tracking_for_a_person_to_check(chain):
     for path in ("01_landmarks/overlay.png", "03_head_pose/poses.png", "04_mesh_track/overlay.png", "04_mesh_track/loss.png", "05_albedo/albedo_sheet.png", "06_uv/t_mean.png", "06_uv/coverage.png", "07_light_init/comparison.png"):
         assert (chain / path).stat().st_size > 1000, path  # binary masks compress to a few kB
     report = json.loads((chain / "04_mesh_track" / "report.json").read_text())
     assert report["landmark_reprojection_px"]["median"] < 0.02 * json.loads((chain / "00_ingest" / "capture.json").read_text())["width"]
     assert report["silhouette_iou"]["median"] > 0.5
+    # The gates of the stage itself (a rejected mesh would have stopped the chain), and what
+    # they stand for: inside the person, over the face, expressions of millimetres.
+    assert report["gates"]["passed"], report["gates"]["problems"]
+    assert report["mask_agreement"]["outside_median"] < 0.08
+    assert report["mask_agreement"]["face_coverage_median"] > 0.85
+    assert report["expression_offset_mm"]["median"] < 12.0
+    assert report["landmark_reprojection_px"]["p90"] < 0.05 * 512

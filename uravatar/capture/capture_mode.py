@@ -233,11 +233,11 @@ def classify(motion: CaptureMotion, labelled_orbit: bool, settings: CaptureModeS
         return CaptureMode(MODE_ORBIT, f"the room behind the person moves: only {100 * motion.room_still_fraction:.0f}% of its textured patches stay at the same pixels ({room})", motion, settings=s)
     undecided = "the room does not decide" if motion.room_still_fraction is not None else "the room has too little texture to tell"
     undecided += f" ({room})"
+    if labelled_orbit:
+        return CaptureMode(MODE_ORBIT, f"{undecided}; the capture labels a still-head orbit, for COLMAP's baseline to confirm", motion, settings=s)
     if motion.torso_iou_median is not None and motion.torso_iou_median >= s.torso_still_iou:
         return CaptureMode(MODE_STILL_CAMERA, f"{undecided}, and the body below the face stays put (median silhouette IoU {motion.torso_iou_median:.2f} against its median; at least {s.torso_still_iou} for a still camera)", motion, settings=s)
     torso = "no body in view below the face" if motion.torso_iou_median is None else f"the body's silhouette changes (IoU {motion.torso_iou_median:.2f})"
-    if labelled_orbit:
-        return CaptureMode(MODE_ORBIT, f"{undecided} and {torso}; the capture labels a still-head orbit, for COLMAP's baseline to confirm", motion, settings=s)
     return CaptureMode(MODE_STILL_CAMERA, f"{undecided} and {torso}, so the camera's motion cannot be measured and structure from motion could only reconstruct the moving head: taken as a still camera with the head's poses from the face (shoot in front of a textured background for a measured decision)", motion, settings=s)
 
 

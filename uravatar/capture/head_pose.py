@@ -1291,6 +1291,40 @@ def stage_report(inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAn
     }
 
 
+@dataclass(frozen=True)
+class PlausibilityThresholds:
+    """Ground-truth-free checks of 03_head_pose's output; crossing one is a warning in the
+    report, the log and the manifest (the mesh tracker's gates decide whether the chain stops).
+
+    Fields:
+        min_converging_fraction: 0.5 of the frames with both irises must have gaze rays that
+            meet in front of the face (diverging eyes are a wrong eyeball model, not a gaze).
+        max_gaze_to_camera_deg: 30 degrees, median angle between gaze and the ray to the
+            camera: a selfie looks at the screen, a few degrees from the lens.
+        max_median_rms_px: 0.03 of the short side: the landmarks' PnP reprojection.
+    """
+
+    min_converging_fraction: float = 0.5
+    max_gaze_to_camera_deg: float = 30.0
+    max_median_rms_px: float = 0.03
+
+
+def plausibility_warnings(report: dict, width: int, height: int, labelled: bool, thresholds: PlausibilityThresholds = PlausibilityThresholds()) -> list[str]:
+    """The thresholds the report's figures cross, each with its likely cause. The gaze checks
+    apply to plain clips (a selfie looks near the lens); a labelled capture's gaze segment
+    looks around on purpose."""
+    out = []
+    conv = report["gaze"]["convergence"]
+    if not labelled and conv["converging_fraction"] is not None and conv["converging_fraction"] < thresholds.min_converging_fraction:
+        out.append(f"gaze rays meet in front of the face on {100 * conv['converging_fraction']:.0f}% of frames (at least {100 * thresholds.min_converging_fraction:.0f}%): the eyeball centres or the head pose are off (glasses that hide the irises, a poor subject-landmark fit)")
+    if not labelled and conv["to_camera_deg_median"] is not None and conv["to_camera_deg_median"] > thresholds.max_gaze_to_camera_deg:
+        out.append(f"gaze is {conv['to_camera_deg_median']:.0f} degrees from the lens (median; at most {thresholds.max_gaze_to_camera_deg:.0f}): either the subject looked away or the eyeball model is off")
+    rms = report["reprojection"]["median_rms_px"]
+    if rms is not None and rms > thresholds.max_median_rms_px * min(width, height):
+        out.append(f"landmark PnP reprojection {rms:.1f} px median (at most {thresholds.max_median_rms_px * min(width, height):.1f}): the template does not explain the landmarks (a wrong focal length, or the landmarks are poor)")
+    return out
+
+
 def plot_poses(path: Path, inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAndNeck", subject: str) -> None:
     """poses.png: head yaw/pitch/roll relative to a frontal camera, the neck's yaw/pitch/roll
     and both eyes' gaze yaw/pitch, over output frames, static-head frames shaded."""

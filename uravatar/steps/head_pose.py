@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> None:
     tracked = hp.track_head(inputs, template, settings, background)
     measured = measure_gaze_and_neck(inputs, tracked, template, gaze_settings, settings)
     report = hp.stage_report(inputs, tracked, measured, template)
+    report["warnings"] = hp.plausibility_warnings(report, inputs.width, inputs.height, inputs.labelled)
+    for warning in report["warnings"]:
+        log.warning("%s: %s", args.subject, warning)
 
     with atomic_directory(args.out) as tmp:
         save_npz(tmp / "poses.npz", **hp.pose_arrays(tracked, measured))
@@ -85,6 +88,11 @@ def main(argv: list[str] | None = None) -> None:
             median_reprojection_px=report["reprojection"]["median_rms_px"],
             consistency=report["consistency"]["subject_pnp_vs_colmap"],
             world_cameras=report["world_cameras"],
+            capture_mode=report["capture_mode"],
+            found_segments=report["found_segments"],
+            head_vs_camera_deg=report["head_vs_camera_deg"],
+            gaze_convergence=report["gaze"]["convergence"],
+            warnings=report["warnings"],
         )
         for name in ("poses.npz", "report.json", "poses.png"):
             run.add_output(name, tmp / name)
