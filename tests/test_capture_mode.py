@@ -107,7 +107,9 @@ def test_gaze_convergence_tells_converging_eyes_from_diverging_ones():
     bad = gaze_convergence(diverging, R, t, centres, valid)
     assert good["to_camera_deg_median"] < 1e-6 and good["converging_fraction"] == 1.0
     assert abs(good["convergence_distance_m_median"] - np.linalg.norm(origin[0])) < 1e-6
+    assert good["vergence_deg_median"] > 8.0  # 6 cm apart, 0.4 m away: 2 atan(0.03 / 0.4)
     assert bad["converging_fraction"] == 0.0 and bad["to_camera_deg_median"] > 19.0
+    assert bad["vergence_deg_median"] < -20.0
 
 
 def _report(median: float, p90: float, outside: float, coverage: float, offsets: float) -> dict:

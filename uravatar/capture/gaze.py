@@ -242,9 +242,9 @@ def gaze_from_yaw_pitch(yaw_pitch: np.ndarray) -> np.ndarray:
 def gaze_convergence(gaze: np.ndarray, R_head_cam: np.ndarray, t_head_cam: np.ndarray, centres: np.ndarray, valid: np.ndarray) -> dict:
     """Ground-truth-free plausibility of binocular gaze, in each frame's camera frame: the
     angle between each eye's gaze and its ray to the camera (a selfie looks at or near the
-    lens), the vergence angle between the eyes, and the share of frames whose rays meet in front
-    of the face (closest approach at positive distance along both rays and nearer than 3 m:
-    diverging or crossed-behind rays are not a gaze)."""
+    lens); the signed vergence (positive where the rays turn toward each other, as eyes fixing
+    a point in front do; negative where they diverge); the share of frames that converge; and
+    the median distance at which converging rays pass closest."""
     both = valid.all(1)
     if not both.any():
         return {"frames": 0, "to_camera_deg_median": None, "vergence_deg_median": None, "converging_fraction": None, "convergence_distance_m_median": None}
@@ -253,19 +253,19 @@ def gaze_convergence(gaze: np.ndarray, R_head_cam: np.ndarray, t_head_cam: np.nd
     to_camera = -origin / np.linalg.norm(origin, axis=-1, keepdims=True)
     off = np.degrees(np.arccos(np.clip((direction * to_camera).sum(-1), -1.0, 1.0)))[both]
     d0, d1 = direction[both, 0], direction[both, 1]
-    vergence = np.degrees(np.arccos(np.clip((d0 * d1).sum(-1), -1.0, 1.0)))
-    w = origin[both, 0] - origin[both, 1]
+    w = origin[both, 0] - origin[both, 1]  # from the right eye to the left
+    angle = np.degrees(np.arccos(np.clip((d0 * d1).sum(-1), -1.0, 1.0)))
+    signed = np.where(((d0 - d1) * w).sum(-1) < 0, angle, -angle)
     a, b, c = (d0 * d0).sum(-1), (d0 * d1).sum(-1), (d1 * d1).sum(-1)
     d, e = (d0 * w).sum(-1), (d1 * w).sum(-1)
-    den = a * c - b * b
-    s0 = np.where(den > 1e-9, (b * e - c * d) / np.maximum(den, 1e-12), np.inf)
-    s1 = np.where(den > 1e-9, (a * e - b * d) / np.maximum(den, 1e-12), np.inf)
-    meet = (s0 > 0) & (s1 > 0) & (s0 < 3.0) & (s1 < 3.0)
+    den = np.maximum(a * c - b * b, 1e-12)
+    s0, s1 = (b * e - c * d) / den, (a * e - b * d) / den
+    meet = (signed > 0) & (s0 > 0) & (s1 > 0)
     return {
         "frames": int(both.sum()),
         "to_camera_deg_median": float(np.median(off)),
-        "vergence_deg_median": float(np.median(vergence)),
-        "converging_fraction": float(meet.mean()),
+        "vergence_deg_median": float(np.median(signed)),
+        "converging_fraction": float((signed > 0).mean()),
         "convergence_distance_m_median": float(np.median(0.5 * (s0[meet] + s1[meet]))) if meet.any() else None,
     }
 

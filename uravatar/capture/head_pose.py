@@ -603,6 +603,10 @@ def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray
     moving_eyes = np.array([bool(re.search(settings.gaze_segment_pattern, n, re.IGNORECASE)) for n in inputs.segment]) if settings.gaze_segment_pattern else np.zeros(inputs.count, bool)
     observed[np.ix_(moving_eyes, IRISES)] = False
     observed[:, IRISES] &= inputs.confidence[:, IRISES] > settings.iris_min_confidence
+    if settings.exclude_jaw_contour:
+        # A detector's jaw contour is the silhouette, a different skin line in every view: not
+        # one 3D point to triangulate (on the real selfie it pulled the jaw 30 mm off).
+        observed[:, list(layouts.JAW)] = False
     static = np.flatnonzero(inputs.rigid_frames & inputs.valid)
     sigma = _scale_px(settings.landmark_sigma_px, inputs.width, inputs.height)
     huber = _scale_px(settings.huber_px, inputs.width, inputs.height)
@@ -704,6 +708,18 @@ def focal_search(inputs: HeadPoseInputs, template_landmarks: np.ndarray, setting
     best_x = min(cache, key=cache.get)
     search = sorted((float(np.exp(x)), float(v)) for x, v in cache.items())
     return Intrinsics(centred_intrinsics(float(np.exp(best_x)), inputs.width, inputs.height), np.zeros(5), INTRINSICS_ESTIMATED, search)
+
+
+def focal_interval(search: list[tuple[float, float]], long_side: int, tolerance: float = 0.02) -> list[float] | None:
+    """The focal lengths (over the long side) whose fitting cost lies within ``tolerance`` of the
+    best: the estimate's uncertainty (a clip that turns little constrains the focal length
+    little, and the interval says so). None when the focal length was not estimated."""
+    if not search:
+        return None
+    focals = np.array([f for f, _ in search])
+    costs = np.array([c for _, c in search])
+    near = focals[costs <= costs.min() * (1.0 + tolerance)]
+    return [float(near.min() / long_side), float(near.max() / long_side)]
 
 
 def choose_intrinsics(inputs: HeadPoseInputs, template_landmarks: np.ndarray, settings: HeadPoseSettings) -> Intrinsics:
@@ -1256,6 +1272,7 @@ def stage_report(inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAn
             "dist": np.asarray(tracked.intrinsics.dist).tolist(),
             "focal_over_long_side": float(tracked.intrinsics.K[0, 0] / max(inputs.width, inputs.height)),
             "focal_search": tracked.intrinsics.search,
+            "focal_interval_over_long_side": focal_interval(tracked.intrinsics.search, max(inputs.width, inputs.height)),
         },
         "reprojection": {
             "median_rms_px": float(np.median(rms)) if len(rms) else None,
@@ -1297,14 +1314,16 @@ class PlausibilityThresholds:
     report, the log and the manifest (the mesh tracker's gates decide whether the chain stops).
 
     Fields:
-        min_converging_fraction: 0.5 of the frames with both irises must have gaze rays that
-            meet in front of the face (diverging eyes are a wrong eyeball model, not a gaze).
+        min_vergence_deg: -4 degrees, median signed vergence of a plain clip: eyes fixing a
+            point converge (positive), and cannot diverge by more than a few degrees (the
+            divergent fusional amplitude of human eyes is about 2 degrees at distance; the
+            rest is measurement noise). Below it the eyeball model or the head pose is off.
         max_gaze_to_camera_deg: 30 degrees, median angle between gaze and the ray to the
             camera: a selfie looks at the screen, a few degrees from the lens.
         max_median_rms_px: 0.03 of the short side: the landmarks' PnP reprojection.
     """
 
-    min_converging_fraction: float = 0.5
+    min_vergence_deg: float = -4.0
     max_gaze_to_camera_deg: float = 30.0
     max_median_rms_px: float = 0.03
 
@@ -1315,8 +1334,8 @@ def plausibility_warnings(report: dict, width: int, height: int, labelled: bool,
     looks around on purpose."""
     out = []
     conv = report["gaze"]["convergence"]
-    if not labelled and conv["converging_fraction"] is not None and conv["converging_fraction"] < thresholds.min_converging_fraction:
-        out.append(f"gaze rays meet in front of the face on {100 * conv['converging_fraction']:.0f}% of frames (at least {100 * thresholds.min_converging_fraction:.0f}%): the eyeball centres or the head pose are off (glasses that hide the irises, a poor subject-landmark fit)")
+    if not labelled and conv["vergence_deg_median"] is not None and conv["vergence_deg_median"] < thresholds.min_vergence_deg:
+        out.append(f"the eyes diverge by {-conv['vergence_deg_median']:.1f} degrees (median signed vergence; at least {thresholds.min_vergence_deg:.0f}): the eyeball centres or the head pose are off (glasses that hide the irises, a poor subject-landmark fit)")
     if not labelled and conv["to_camera_deg_median"] is not None and conv["to_camera_deg_median"] > thresholds.max_gaze_to_camera_deg:
         out.append(f"gaze is {conv['to_camera_deg_median']:.0f} degrees from the lens (median; at most {thresholds.max_gaze_to_camera_deg:.0f}): either the subject looked away or the eyeball model is off")
     rms = report["reprojection"]["median_rms_px"]
