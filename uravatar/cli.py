@@ -6,6 +6,7 @@
     uravatar status                       # subject × stage: done, stale, failed, pending
     uravatar dag [--rulegraph] > dag.dot  # Snakemake's DAG (or rule graph) as dot
     uravatar clean demo --stage 04_mesh_track
+    uravatar check VIDEO|FOLDER           # can this capture make an avatar? (seconds)
 
 Every command runs in the current directory (the workflow's working directory: config/,
 results/, logs/); ``--snakefile`` points at the workflow (default: the package's checkout).
@@ -190,6 +191,17 @@ def cmd_clean(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_check(args: argparse.Namespace) -> int:
+    from uravatar.capture.preflight import preflight
+
+    usable = True
+    for path in args.paths:
+        found = preflight(Path(path), max_frames=args.max_frames, working_pixels=args.working_pixels)
+        print("\n".join(found.lines()))
+        usable &= found.usable
+    return 0 if usable else 1
+
+
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(prog="uravatar", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     top.add_argument("--snakefile", type=Path, default=CHECKOUT / "Snakefile", help="the workflow's Snakefile (default: %(default)s)")
@@ -214,6 +226,11 @@ def parser() -> argparse.ArgumentParser:
     clean.add_argument("subject")
     clean.add_argument("--stage", required=True, help="a stage folder name, e.g. 04_mesh_track or 01_track")
     clean.set_defaults(func=cmd_clean)
+    check = sub.add_parser("check", help="can this capture make an avatar? the ingest checks, crop and capture mode, in seconds; exit status 1 when not")
+    check.add_argument("paths", nargs="+", help="video files or frame folders")
+    check.add_argument("--max-frames", type=int, default=60, help="frames selected and checked (the tiny preset's ingest_max_frames)")
+    check.add_argument("--working-pixels", type=int, default=57600, help="pixel budget of the face crop (the preset's phone_width x phone_height)")
+    check.set_defaults(func=cmd_check)
     return top
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from uravatar.capture import capture_check as check
 from uravatar.capture.frame_sources import (
     DNG,
     EXR,
@@ -52,6 +53,7 @@ from uravatar.capture.video import STAGE, VideoSettings, regularise_timestamps
 from uravatar.io.arrays import load_npz, save_npz
 from uravatar.io.atomic import atomic_write_json, atomic_write_text
 from uravatar.io.errors import StageInputError
+from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.images import write_exr, write_png
 
 LOG = logging.getLogger(__name__)
@@ -291,6 +293,42 @@ def select_capture(capture: Capture, analysis: Analysis, settings: SelectionSett
     return decisions
 
 
+# --------------------------------------------------------------------- checks and the face crop
+
+
+def needs_assessment(capture: Capture) -> bool:
+    """Plain captures (a video, a stills folder) are checked and cropped; bundles that carry
+    their own landmarks or masks keep their frames as they are (the annotations index them)."""
+    return capture.landmarks is None and capture.masks is None and capture.bundle is None
+
+
+def assess_capture(capture: Capture, analysis: Analysis, decisions: Sequence[FrameDecision], check_settings: check.CheckSettings, crop_settings: check.CropSettings) -> check.Assessment:
+    """Face Mesh on the selected frames, the capture checks (uravatar.capture.capture_check)
+    and the working crop. The caller decides what a failure means."""
+    from uravatar.capture.face_detection import face_mesh_detector
+
+    selected = [d.index for d in decisions if d.selected]
+    images, results = [], []
+    detector = face_mesh_detector()
+    for frame in capture.source.frames_at(selected):
+        if frame.srgb is None:
+            continue
+        images.append(frame.srgb)
+        results.append(detector.detect(frame.srgb))
+    times = [s.timestamp_s for s in analysis.stats if math.isfinite(s.timestamp_s)]
+    duration = (max(times) - min(times) + (1.0 / capture.fps if capture.fps else 0.0)) if len(times) > 1 else None
+    assessment = check.assess(images, results, duration, capture.fps, check_settings)
+    assessment.crop = check.plan_crop(assessment.boxes, analysis.width, analysis.height, crop_settings)
+    return assessment
+
+
+def require_usable(capture: Capture, assessment: check.Assessment) -> None:
+    """StageInputError naming every failed check and what to reshoot."""
+    failed = assessment.failures()
+    if failed:
+        raise StageInputError(STAGE, capture.subject, "this capture cannot make an avatar: " + "; ".join(c.message for c in failed), "; ".join(dict.fromkeys(c.fix for c in failed)))
+
+
 # --------------------------------------------------------------------- annotations and segments
 
 
@@ -388,15 +426,20 @@ def frames_table(analysis: Analysis, decisions: Sequence[FrameDecision], segment
     return pd.DataFrame(rows, columns=list(CSV_COLUMNS))
 
 
-def _write_frames(out_dir: Path, capture: Capture, decisions: Sequence[FrameDecision]) -> None:
+def _write_frames(out_dir: Path, capture: Capture, decisions: Sequence[FrameDecision], crop: check.CropPlan | None = None) -> None:
     outputs = {d.index: d.output for d in decisions if d.selected}
     written = 0
     for frame in capture.source.frames_at(sorted(outputs)):
         if frame.srgb is None:
             raise StageInputError(STAGE, capture.subject, f"frame {frame.index} ({frame.name}) became unreadable during ingest", "rerun the stage on unchanged input")
         name = FRAME_NAME.format(k=outputs[frame.index])
-        write_png(out_dir / FRAMES_DIR / f"{name}.png", frame.srgb)
-        write_exr(out_dir / LINEAR_DIR / f"{name}.exr", frame.linear_rgb(), half=LINEAR_HALF)
+        linear, srgb = frame.linear_rgb(), frame.srgb
+        if crop is not None:
+            # resampled in linear light, the PNG encoded from it, so both files hold one image
+            linear = check.apply_crop(linear, crop)
+            srgb = linear_to_srgb_uint8(linear)
+        write_png(out_dir / FRAMES_DIR / f"{name}.png", srgb)
+        write_exr(out_dir / LINEAR_DIR / f"{name}.exr", linear, half=LINEAR_HALF)
         written += 1
     if written != len(outputs):
         raise StageInputError(STAGE, capture.subject, f"wrote {written} of {len(outputs)} selected frames", "rerun the stage on unchanged input")
@@ -428,9 +471,15 @@ def capture_record(
     decisions: Sequence[FrameDecision],
     subsets: dict[str, dict[str, np.ndarray]],
     settings: SelectionSettings,
+    assessment: check.Assessment | None = None,
 ) -> dict:
-    """The stage's capture.json content."""
+    """The stage's capture.json content (width and height of the written, possibly cropped
+    frames; ``source_width`` / ``source_height`` of the decoded ones)."""
     info = capture.source.info
+    crop = assessment.crop if assessment is not None else None
+    intrinsics = (capture.bundle or {}).get("provided_intrinsics")
+    if crop is not None and intrinsics and all(k in intrinsics for k in ("fx", "fy", "cx", "cy")):
+        intrinsics = check.crop_intrinsics(intrinsics, crop, analysis.width, analysis.height)
     return {
         "format": INGEST_FORMAT,
         "version": INGEST_VERSION,
@@ -440,8 +489,12 @@ def capture_record(
         "source": info.to_record(),
         "codec": info.codec,
         "fps": capture.fps,
-        "width": analysis.width,
-        "height": analysis.height,
+        "width": crop.width if crop else analysis.width,
+        "height": crop.height if crop else analysis.height,
+        "source_width": analysis.width,
+        "source_height": analysis.height,
+        "crop": crop.record() if crop else None,
+        "assessment": assessment.record() if assessment is not None else None,
         "rotation_deg": info.rotation_deg,
         "source_frame_count": analysis.frame_count,
         "container_frame_count": info.container_frame_count,
@@ -456,7 +509,7 @@ def capture_record(
         "linear": f"{LINEAR_DIR}/{FRAME_NAME}.exr",
         "table": FRAMES_CSV,
         # calibration an importer read (e.g. Goliath calib.txt): passed on for COLMAP
-        "provided_intrinsics": (capture.bundle or {}).get("provided_intrinsics"),
+        "provided_intrinsics": intrinsics,
     }
 
 
@@ -467,16 +520,17 @@ def write_ingest(
     decisions: Sequence[FrameDecision],
     subsets: dict[str, dict[str, np.ndarray]],
     settings: SelectionSettings,
+    assessment: check.Assessment | None = None,
 ) -> dict:
     """Write the 00_ingest outputs (module docstring) into ``out_dir``; returns capture.json."""
     out_dir = Path(out_dir)
-    _write_frames(out_dir, capture, decisions)
+    _write_frames(out_dir, capture, decisions, assessment.crop if assessment is not None else None)
     table = frames_table(analysis, decisions, capture.segments)
     atomic_write_text(out_dir / FRAMES_CSV, table.to_csv(index=False, float_format=CSV_FLOAT_FORMAT))
     if "landmarks" in subsets:
         save_npz(out_dir / LANDMARKS_OUT, **subsets["landmarks"])
     if "masks" in subsets:
         save_npz(out_dir / MASKS_OUT, **subsets["masks"])
-    record = capture_record(capture, analysis, decisions, subsets, settings)
+    record = capture_record(capture, analysis, decisions, subsets, settings, assessment)
     atomic_write_json(out_dir / CAPTURE_JSON, record)
     return record

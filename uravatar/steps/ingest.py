@@ -17,6 +17,7 @@ from pathlib import Path
 
 import cv2
 
+from uravatar.capture.capture_check import CheckSettings, CropSettings
 from uravatar.capture.ingest import (
     CAPTURE_JSON,
     FRAMES_CSV,
@@ -25,6 +26,9 @@ from uravatar.capture.ingest import (
     SOURCE_KINDS,
     STAGE,
     analyse_capture,
+    assess_capture,
+    needs_assessment,
+    require_usable,
     check_settings,
     open_capture,
     select_capture,
@@ -49,6 +53,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--fps", type=float, default=None, help="frame rate of a stills folder (sets timestamps); videos and bundles carry their own")
     parser.add_argument("--blur-fraction", type=float, default=DEFAULTS["blur_fraction"], help="blurry below this fraction of the median sharpness")
     parser.add_argument("--duplicate-threshold", type=float, default=DEFAULTS["duplicate_threshold"], help="thumbnail distance below which a frame repeats the last kept one")
+    parser.add_argument("--working-pixels", type=int, default=CropSettings().working_pixels, help="pixel budget of the face-centred crop of a plain capture (the preset's phone_width x phone_height)")
+    parser.add_argument("--no-check", action="store_true", help="skip the capture checks and the face crop of a plain capture")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, STAGE)
@@ -68,15 +74,24 @@ def main(argv: list[str] | None = None) -> None:
     decisions = select_capture(capture, analysis, settings)
     subsets = subset_annotations(capture, analysis, decisions)
     run.add_input("source", args.source)
+    assessment = None
+    if needs_assessment(capture) and not args.no_check:
+        assessment = assess_capture(capture, analysis, decisions, CheckSettings(), CropSettings(working_pixels=args.working_pixels))
+        run.params.update(checks=CheckSettings(), crop=CropSettings(working_pixels=args.working_pixels))
+        for c in assessment.checks:
+            log.info("check %s: %s%s", c.name, c.message, "" if c.passed else " FAILED")
+        require_usable(capture, assessment)
 
     with atomic_directory(args.out) as tmp:
-        record = write_ingest(tmp, capture, analysis, decisions, subsets, settings)
+        record = write_ingest(tmp, capture, analysis, decisions, subsets, settings, assessment)
         run.figures.update(
             source_frames=record["source_frame_count"],
             selected=record["selected_count"],
             rotation_deg=record["rotation_deg"],
             codec=record["codec"],
             reasons=record["reasons"],
+            crop=record["crop"],
+            checks={c.name: c.value for c in assessment.checks} if assessment is not None else None,
         )
         for name in (FRAMES_DIR, LINEAR_DIR, FRAMES_CSV, CAPTURE_JSON):
             run.add_output(name, tmp / name)

@@ -15,6 +15,7 @@ rule ingest:
         source=get_ingest_source_path,
         max_frames=PRESET.ingest_max_frames,
         min_frames=lookup(dpath="ingest/min_frames", within=config),
+        working_pixels=PRESET.phone_width * PRESET.phone_height,
     log:
         "logs/ingest/{subject}.log",
     benchmark:
@@ -25,4 +26,4 @@ rule ingest:
     shell:
         "{params.step} --subject {wildcards.subject} --source-kind {params.kind} "
         "--source {params.source:q} --max-frames {params.max_frames} "
-        "--min-frames {params.min_frames} --out {output.ingest} --threads {threads} 2> {log}"
+        "--min-frames {params.min_frames} --working-pixels {params.working_pixels} --out {output.ingest} --threads {threads} 2> {log}"

@@ -1,0 +1,241 @@
+"""Can this capture make an avatar? Cheap checks of a plain video or stills folder, and the
+face-centred crop every later stage works on.
+
+Used by 00_ingest (a capture that cannot work fails there, in seconds, before any long stage)
+and by ``uravatar check VIDEO|FOLDER`` (the same checks, printed, plus the capture mode).
+
+Checks (:class:`CheckSettings`), each with what to reshoot when it fails:
+
+- duration and frame rate of the clip;
+- a face (MediaPipe Face Mesh) on enough of the selected frames;
+- the face's size in pixels (the median face-box height): landmarks, masks and textures need
+  pixels;
+- sharpness of the face: the no-reference blur metric of Crété-Roffet et al. ("The blur effect:
+  perception and estimation with a new no-reference perceptual blur metric", SPIE 2007) on the
+  face box resized to a fixed height; 0 is sharp, 1 is flat. It compares the image's
+  neighbouring-pixel variations with those left after a strong blur of its own, so it needs no
+  reference and does not depend on the face's contrast;
+- exposure: the share of face pixels clipped at black or white.
+
+The crop (:func:`plan_crop`): one square around the union of the face boxes over the clip,
+grown by ``margin`` face sizes on each side (hair, chin, neck), kept inside the frame, then
+resampled (area filter) to the preset's pixel budget when larger. Every stage after ingest then
+sees the face at the working resolution the preset is sized for, whatever the phone recorded: a
+1280x720 clip with a small face and a 512x512 close-up cost the same downstream.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+
+from uravatar.capture.face_detection import FaceMeshResult
+
+
+@dataclass(frozen=True)
+class CheckSettings:
+    """Thresholds of the capture checks.
+
+    Fields:
+        min_duration_s: 3 s: shorter clips hold too few distinct frames of the face.
+        min_fps: 10 frames/s (when the container says).
+        min_face_fraction: 0.6 of the selected frames must show a face.
+        min_face_px: 96 px median face-box height (the brows to the chin): smaller faces give
+            MediaPipe too few pixels for stable landmarks and the texture too few texels.
+        max_blur: 0.7 on the blur metric (0 sharp, 1 flat), set on the real portrait
+            (../shared/data/real/portrait.jpg, the validation image: 0.56 sharp, 0.66 under a
+            Gaussian blur of σ 1 px at 128 px face height, 0.78 at σ 2 px); the clips (tested,
+            not tuned on) measure 0.40-0.55 as recorded and 0.72-0.81 blurred by σ 4 px at
+            their 220-275 px faces.
+        max_clipped: 0.25 of face pixels at 0-4 or 251-255 in any channel.
+        blur_height: 128 px, the face-box height the blur metric works at.
+    """
+
+    min_duration_s: float = 3.0
+    min_fps: float = 10.0
+    min_face_fraction: float = 0.6
+    min_face_px: float = 96.0
+    max_blur: float = 0.7
+    max_clipped: float = 0.25
+    blur_height: int = 128
+
+
+@dataclass(frozen=True)
+class CropSettings:
+    """The face-centred working crop.
+
+    Fields:
+        margin: 0.6 face sizes added on each side of the union of face boxes (a face box spans
+            brows to chin; the hair above and the neck below need about that much).
+        working_pixels: 57600 (the tiny preset's 180x320 phone frames): the crop is resampled to
+            at most this many pixels. The rule passes phone_width x phone_height of the preset.
+    """
+
+    margin: float = 0.6
+    working_pixels: int = 57600
+
+
+@dataclass
+class Check:
+    name: str
+    value: float | None
+    threshold: float
+    passed: bool
+    message: str
+    fix: str = ""
+
+
+@dataclass
+class CropPlan:
+    """Source box [x0, y0, x1, y1) in pixels and the output size; scale = output / source."""
+
+    box: tuple[int, int, int, int]
+    width: int
+    height: int
+    scale: float
+
+    def record(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Assessment:
+    checks: list[Check]
+    boxes: np.ndarray  # [K, 4] face boxes of the selected frames (NaN where none)
+    crop: CropPlan | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+    def failures(self) -> list[Check]:
+        return [c for c in self.checks if not c.passed]
+
+    def record(self) -> dict:
+        return {"passed": self.passed, "checks": [asdict(c) for c in self.checks], "crop": self.crop.record() if self.crop else None, **self.extra}
+
+
+# MediaPipe's mesh indices of the face box: brows' top (10, forehead centre sits above the brows,
+# so the brow line 105/334 is used), chin 152, cheek extremes 234 / 454.
+_TOP, _CHIN, _RIGHT, _LEFT = (105, 334), 152, 234, 454
+
+
+def face_box(result: FaceMeshResult | None) -> np.ndarray:
+    """[x0, y0, x1, y1] from brows to chin and cheek to cheek; NaN without a face."""
+    if result is None:
+        return np.full(4, np.nan)
+    p = result.points
+    top = min(p[_TOP[0], 1], p[_TOP[1], 1])
+    return np.array([p[_RIGHT, 0], top, p[_LEFT, 0], p[_CHIN, 1]], np.float64)
+
+
+def blur_metric(grey: np.ndarray) -> float:
+    """Crété-Roffet et al. 2007 no-reference blur (0 sharp .. 1 flat) of a float image in [0, 255]."""
+    image = np.asarray(grey, np.float64)
+    kernel = np.ones(9) / 9.0
+    values = []
+    for axis in (0, 1):
+        blurred = cv2.filter2D(image, -1, kernel[None, :] if axis == 1 else kernel[:, None], borderType=cv2.BORDER_REFLECT)
+        d_image = np.abs(np.diff(image, axis=axis))
+        d_blur = np.abs(np.diff(blurred, axis=axis))
+        lost = np.maximum(0.0, d_image - d_blur)
+        total = d_image.sum()
+        values.append((total - lost.sum()) / total if total > 0 else 1.0)
+    return float(max(values))
+
+
+def face_quality(image: np.ndarray, box: np.ndarray, settings: CheckSettings) -> tuple[float, float]:
+    """(blur metric, clipped fraction) of the face box of an sRGB uint8 image."""
+    h, w = image.shape[:2]
+    x0, y0, x1, y1 = [int(round(v)) for v in box]
+    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return 1.0, 1.0
+    patch = image[y0:y1, x0:x1]
+    clipped = float(((patch <= 4) | (patch >= 251)).any(axis=-1).mean())
+    grey = cv2.cvtColor(patch, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    scale = settings.blur_height / grey.shape[0]
+    grey = cv2.resize(grey, (max(4, round(grey.shape[1] * scale)), settings.blur_height), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    return blur_metric(grey), clipped
+
+
+def assess(images: list[np.ndarray], results: list[FaceMeshResult | None], duration_s: float | None, fps: float | None, settings: CheckSettings = CheckSettings()) -> Assessment:
+    """The checks of the module docstring on the selected frames (sRGB uint8) and their
+    Face Mesh results."""
+    checks: list[Check] = []
+    if duration_s is not None:
+        checks.append(Check("duration_s", duration_s, settings.min_duration_s, duration_s >= settings.min_duration_s,
+                            f"the clip lasts {duration_s:.1f} s (at least {settings.min_duration_s:.0f} s)", "record at least 5 seconds: the head turning slowly left and right, then talking"))
+    if fps:
+        checks.append(Check("fps", fps, settings.min_fps, fps >= settings.min_fps, f"{fps:.1f} frames/s (at least {settings.min_fps:.0f})", "record video at 24 frames/s or more"))
+    boxes = np.stack([face_box(r) for r in results]) if results else np.zeros((0, 4))
+    found = np.isfinite(boxes).all(1)
+    fraction = float(found.mean()) if len(found) else 0.0
+    checks.append(Check("face_fraction", fraction, settings.min_face_fraction, fraction >= settings.min_face_fraction,
+                        f"a face was found on {found.sum()} of {len(found)} selected frames ({100 * fraction:.0f}%, at least {100 * settings.min_face_fraction:.0f}%)",
+                        "keep one face in the frame, unobstructed, for the whole clip"))
+    if found.any():
+        heights = boxes[found, 3] - boxes[found, 1]
+        size = float(np.median(heights))
+        checks.append(Check("face_px", size, settings.min_face_px, size >= settings.min_face_px,
+                            f"the face is {size:.0f} px from brows to chin (median; at least {settings.min_face_px:.0f})",
+                            "hold the phone closer: the face should fill a third of the frame's height or more"))
+        quality = np.array([face_quality(images[k], boxes[k], settings) for k in np.flatnonzero(found)])
+        blur, clipped = float(np.median(quality[:, 0])), float(np.median(quality[:, 1]))
+        checks.append(Check("blur", blur, settings.max_blur, blur <= settings.max_blur,
+                            f"the face's blur metric is {blur:.2f} (median; 0 sharp, 1 flat; at most {settings.max_blur})",
+                            "hold the phone steady, focus on the face (tap it), and film in more light"))
+        checks.append(Check("clipped", clipped, settings.max_clipped, clipped <= settings.max_clipped,
+                            f"{100 * clipped:.0f}% of the face's pixels are clipped to black or white (median; at most {100 * settings.max_clipped:.0f}%)",
+                            "film in even light, out of direct sun, with the exposure locked on the face"))
+    return Assessment(checks, boxes)
+
+
+def plan_crop(boxes: np.ndarray, width: int, height: int, settings: CropSettings = CropSettings()) -> CropPlan:
+    """The working crop of the module docstring (the whole frame without any face box)."""
+    found = np.isfinite(boxes).all(1)
+    if not found.any():
+        side_w, side_h, x0, y0 = width, height, 0, 0
+    else:
+        lo = np.percentile(boxes[found, :2], 2, axis=0)
+        hi = np.percentile(boxes[found, 2:], 98, axis=0)
+        face = float(np.median(boxes[found, 3] - boxes[found, 1]))
+        grow = settings.margin * face
+        side = int(math.ceil(max(hi[0] - lo[0], hi[1] - lo[1]) + 2 * grow))
+        side_w, side_h = min(side, width), min(side, height)
+        cx, cy = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])
+        x0 = int(round(min(max(cx - side_w / 2, 0), width - side_w)))
+        y0 = int(round(min(max(cy - side_h / 2, 0), height - side_h)))
+    scale = min(1.0, math.sqrt(settings.working_pixels / float(side_w * side_h)))
+    out_w, out_h = max(8, int(round(side_w * scale))), max(8, int(round(side_h * scale)))
+    return CropPlan((x0, y0, x0 + side_w, y0 + side_h), out_w, out_h, out_w / side_w)
+
+
+def apply_crop(image: np.ndarray, plan: CropPlan) -> np.ndarray:
+    """The crop of an [H, W, C] image (uint8 or float), resampled with an area filter."""
+    x0, y0, x1, y1 = plan.box
+    patch = np.ascontiguousarray(image[y0:y1, x0:x1])
+    if (plan.width, plan.height) == (patch.shape[1], patch.shape[0]):
+        return patch
+    return cv2.resize(patch, (plan.width, plan.height), interpolation=cv2.INTER_AREA)
+
+
+def crop_intrinsics(intrinsics: dict, plan: CropPlan, width: int, height: int) -> dict:
+    """provided_intrinsics (fx, fy, cx, cy at its own width x height, else the frames'
+    ``width`` x ``height``) of the cropped, resampled frames."""
+    sx = width / float(intrinsics.get("width") or width)
+    sy = height / float(intrinsics.get("height") or height)
+    x0, y0 = plan.box[:2]
+    out = dict(intrinsics)
+    out["fx"], out["fy"] = float(intrinsics["fx"]) * sx * plan.scale, float(intrinsics["fy"]) * sy * plan.scale
+    out["cx"] = ((float(intrinsics["cx"]) + 0.5) * sx - 0.5 - x0 + 0.5) * plan.scale - 0.5
+    out["cy"] = ((float(intrinsics["cy"]) + 0.5) * sy - 0.5 - y0 + 0.5) * plan.scale - 0.5
+    out["width"], out["height"] = plan.width, plan.height
+    return out
+
+
+__all__ = ["CheckSettings", "CropSettings", "Check", "CropPlan", "Assessment", "face_box", "blur_metric", "face_quality", "assess", "plan_crop", "apply_crop", "crop_intrinsics"]
