@@ -85,20 +85,23 @@ def fit_eyeball_centres(template_centres: np.ndarray, iris_centres: np.ndarray |
 EYE_CORNERS = ((42, 45), (36, 39))  # (left eye, right eye) corner pairs of uravatar-70
 
 
-def corner_anchored_centres(template_landmarks: np.ndarray, template_centres: np.ndarray, subject_landmarks: np.ndarray, settings: GazeSettings) -> tuple[np.ndarray, np.ndarray]:
+def corner_anchored_centres(template_landmarks: np.ndarray, template_centres: np.ndarray, subject_landmarks: np.ndarray, settings: GazeSettings, detector: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Eyeball centres [2, 3] placed where the template has them relative to the midpoint of
     each eye's corners, on the subject's triangulated corners, and whether each was moved [2].
     Needs no assumption on where the subject looked (a plain clip has no gaze-forward segment);
     a shift beyond max_centre_shift_m keeps the template's centre.
 
-    Only the depth of the template's centre behind the corners is kept, not its sideways
-    offset: a real eye at rest has its iris in the middle of the opening between the corners,
-    where a detector's corners put it, while the synthetic template's corners sit 4 mm to the
-    side of its eyeball (kept, the eyes would diverge by about 2 asin(4/12) = 39 degrees)."""
+    With a detector's landmarks (``detector``) only the depth of the template's centre behind
+    the corners is kept, not its sideways offset: a real eye at rest has its iris in the middle
+    of the opening between the corners, where a detector's corners put it, while the synthetic
+    template's corners sit 4 mm to the side of its eyeball (kept, the eyes would diverge by
+    about 2 asin(4/12) = 39 degrees). Landmarks in the template's own layout (the synthetic
+    world's) keep the whole offset."""
     centres = template_centres.astype(np.float64).copy()
     moved = np.zeros(2, bool)
     for e, (a, b) in enumerate(EYE_CORNERS):
-        behind = np.array([0.0, 0.0, template_centres[e, 2] - 0.5 * (template_landmarks[a, 2] + template_landmarks[b, 2])])
+        offset = template_centres[e] - 0.5 * (template_landmarks[a] + template_landmarks[b])
+        behind = np.array([0.0, 0.0, offset[2]]) if detector else offset
         candidate = 0.5 * (subject_landmarks[a] + subject_landmarks[b]) + behind
         if np.isfinite(candidate).all() and np.linalg.norm(candidate - template_centres[e]) <= settings.max_centre_shift_m:
             centres[e], moved[e] = candidate, True
@@ -290,7 +293,7 @@ def measure_gaze_and_neck(inputs: HeadPoseInputs, tracked: TrackedHead, template
     iris = tracked.subject.landmarks[IRISES] if tracked.subject.source in (SOURCE_COLMAP, SOURCE_PNP) and inputs.labelled else None
     centres, fitted = fit_eyeball_centres(template.eye_centres, iris, template.eye_radius, settings)
     if iris is None and tracked.subject.source in (SOURCE_COLMAP, SOURCE_PNP):
-        centres, fitted = corner_anchored_centres(template.landmarks, template.eye_centres, tracked.subject.landmarks, settings)
+        centres, fitted = corner_anchored_centres(template.landmarks, template.eye_centres, tracked.subject.landmarks, settings, detector=pose_settings.detector_landmarks)
     observed = (inputs.confidence[:, IRISES] > settings.min_confidence) & inputs.valid[:, None] & tracked.track.valid[:, None]
     # Each frame's own PnP pose, not the smoothed or COLMAP one: the eyeball must sit where
     # this frame's landmarks put it (a millimetre off is about 5 degrees of gaze).

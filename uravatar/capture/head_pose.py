@@ -132,6 +132,8 @@ class HeadPoseSettings:
         static_segment_pattern: "neutral"; segments whose name matches (case-insensitive)
             hold a still head (the neutral orbit; Goliath's NeutralScan). A capture without
             segments counts as one static-head orbit.
+        detector_landmarks: False; True for a face detector's landmarks (set by
+            for_landmark_source): their eye corners bracket the iris at rest.
         gaze_segment_pattern: "gaze"; static-head segments whose name also matches have the
             eyes moving (Goliath's NeutralScanGaze): their iris centres are not triangulated
             (the eyeball fit assumes the eyes look straight ahead, uravatar.capture.gaze).
@@ -164,6 +166,7 @@ class HeadPoseSettings:
     outlier_translation: float = 0.04
     static_segment_pattern: str = "neutral"
     gaze_segment_pattern: str = "gaze"
+    detector_landmarks: bool = False
 
     def for_landmark_source(self, source: str) -> "HeadPoseSettings":
         """The settings for landmarks from `source` (01_landmarks' `source`): detector landmarks
@@ -171,7 +174,7 @@ class HeadPoseSettings:
         tightly, so PnP drops the contour and widens its inlier threshold."""
         if source != "mediapipe":
             return self
-        return replace(self, exclude_jaw_contour=True, ransac_threshold=self.detector_ransac_threshold)
+        return replace(self, exclude_jaw_contour=True, ransac_threshold=self.detector_ransac_threshold, detector_landmarks=True)
 
 
 @dataclass(frozen=True)

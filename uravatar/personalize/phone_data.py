@@ -70,17 +70,27 @@ def face_region_mask(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray,
 def load_phone_subject(
     subject: str, ingest: Path, landmarks: Path, head_pose: Path, mesh_track: Path, uv: Path, lights: Path,
     template: HeadTemplate, map_size: int, delta_size: int, max_frames: int, stage: str, neutral_only: bool = True, image_scale: float = 1.0,
+    exclude: np.ndarray | None = None, frame_ids: np.ndarray | None = None,
 ) -> tuple[SubjectData, np.ndarray, np.ndarray]:
     """(the subject's frames as prior samples, face-region masks [N, H, W], the 00_ingest ids of
     the frames [N]). The samples carry 07_light_init's lights as their light. ``image_scale`` < 1
-    resamples frames and masks (area filter) and scales the intrinsics to match."""
+    resamples frames and masks (area filter) and scales the intrinsics to match. ``exclude``
+    [K] bool: frames never taken (the self-reenactment hold-out, uravatar.evaluation.
+    reenactment); ``frame_ids``: exactly these frames instead of a selection."""
     track = _load(mesh_track / "tracking.npz", stage, subject, "04_mesh_track")
     poses = _load(head_pose / "poses.npz", stage, subject, "03_head_pose")
     delta = _load(uv / "prior" / "delta_g.npz", stage, subject, "06_uv")
     init = _load(lights / "lights_init.npz", stage, subject, "07_light_init")
     t_mean, g_mean = read_prior_maps(uv, subject, stage)
     delta_frames = np.asarray(delta["frame"], np.int64)
-    frames = select_frames(delta_frames, np.asarray(track["static"], bool), max_frames, neutral_only)
+    if frame_ids is not None:
+        missing = np.setdiff1d(frame_ids, delta_frames)
+        if missing.size:
+            raise StageInputError(stage, subject, f"06_uv has no ΔG of frames {missing.tolist()}", "rerun uv_unwrap on the current 04_mesh_track")
+        frames = np.asarray(frame_ids, np.int64)
+    else:
+        pool = delta_frames if exclude is None else delta_frames[~np.asarray(exclude, bool)[delta_frames]]
+        frames = select_frames(pool, np.asarray(track["static"], bool), max_frames, neutral_only)
     rows = np.searchsorted(delta_frames, frames)
     neck, gaze = np.asarray(poses["neck"], np.float64)[frames], np.asarray(poses["gaze"], np.float64)[frames]
     cam_R, cam_t = body_to_world(track["head_R"][frames], track["head_t"][frames], neck)  # body → camera

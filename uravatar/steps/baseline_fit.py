@@ -38,6 +38,7 @@ from uravatar.io.atomic import atomic_directory  # noqa: E402
 from uravatar.io.color import linear_to_srgb_uint8  # noqa: E402
 from uravatar.io.images import contact_sheet, write_exr, write_png  # noqa: E402
 from uravatar.io.manifest import MANIFEST_NAME, StageRun  # noqa: E402
+from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.personalize.phone_data import load_phone_subject  # noqa: E402
 from uravatar.steps._common import base_parser, run_cli, start_single_threaded  # noqa: E402
 
@@ -72,6 +73,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eye-segments", type=int, required=True)
     parser.add_argument("--iterations", type=int, default=FlareSettings().iterations)
     parser.add_argument("--texture-size", type=int, default=FlareSettings().texture_size)
+    parser.add_argument("--hold-out-reenactment", action="store_true", help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)")
     parser.add_argument("--frames", type=int, default=16, help="neutral-orbit frames fitted (spread over the orbit)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
@@ -80,10 +82,11 @@ def main(argv: list[str] | None = None) -> None:
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
     subject, face_masks, frames = load_phone_subject(
         args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init, template, MAP_SIZE, MAP_SIZE, args.frames, STAGE,
+        exclude=tracked_split(args.mesh_track) if args.hold_out_reenactment else None,
     )
     init = load_npz(args.light_init / "lights_init.npz")
     settings = FlareSettings(iterations=args.iterations, texture_size=args.texture_size)
-    run = StageRun(stage=STAGE, subject=args.subject, params={"settings": settings_dict(settings), "frames": args.frames})
+    run = StageRun(stage=STAGE, subject=args.subject, params={"settings": settings_dict(settings), "frames": args.frames, "hold_out_reenactment": args.hold_out_reenactment})
     for name, path in (("lights_init", args.light_init / "lights_init.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("poses", args.head_pose / "poses.npz")):
         run.add_input(name, path)
 

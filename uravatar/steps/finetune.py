@@ -33,6 +33,7 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.model import LossWeights
 from uravatar.personalize.finetune import FREEZABLE, FinetuneTask, FinetuneWeights, load_vgg
+from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.personalize.phone_data import load_phone_subject
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.model.checkpoint import load_prior
@@ -52,6 +53,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch-size", type=int, required=True)
     parser.add_argument("--lr", type=float, required=True)
     parser.add_argument("--checkpoint-every", type=int, required=True)
+    parser.add_argument("--hold-out-reenactment", action="store_true", help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)")
     parser.add_argument("--frames", type=int, default=24, help="frames trained on (spread over the scan)")
     parser.add_argument("--image-scale", type=float, default=0.5, help="frames are resampled by this for training (0.5: a quarter of the pixels)")
     parser.add_argument("--vgg-weights", type=Path, default=None, help="a local VGG-16 state dict (torchvision names); never downloaded")
@@ -72,6 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     subject, _, frames = load_phone_subject(
         args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init,
         template, prior.config.gaussian_map_size, prior.config.expression_input_size, args.frames, STAGE, neutral_only=False, image_scale=args.image_scale,
+        exclude=tracked_split(args.mesh_track) if args.hold_out_reenactment else None,
     )
     lights = torch.as_tensor(np.broadcast_to(fitted["intensities"], (subject.count, *fitted["intensities"].shape)).copy(), dtype=torch.float32)
     subject = replace(subject, light_directions=torch.as_tensor(np.broadcast_to(fitted["directions"], lights.shape).copy(), dtype=torch.float32), light_irradiance=lights)
@@ -86,7 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     result = train(task, settings, args.work, signature=signature)
     l1_after = task.frame_l1(result.model)
 
-    run = StageRun(stage=STAGE, subject=args.subject, params={"image_scale": args.image_scale, "settings": settings, "loss_weights": weights, "finetune_weights": FinetuneWeights(), "perceptual": task.perceptual_kind, "frozen": list(args.freeze), "frames": frames.tolist()})
+    run = StageRun(stage=STAGE, subject=args.subject, params={"image_scale": args.image_scale, "settings": settings, "loss_weights": weights, "finetune_weights": FinetuneWeights(), "perceptual": task.perceptual_kind, "frozen": list(args.freeze), "frames": frames.tolist(), "hold_out_reenactment": args.hold_out_reenactment})
     for name, path in (("prior", args.prior / MODEL_NAME), ("lights", args.light_fit / "lights.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("maps", args.uv / "prior")):
         run.add_input(name, path)
     with atomic_directory(args.out) as tmp:

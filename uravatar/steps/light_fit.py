@@ -38,6 +38,7 @@ from uravatar.io.color import linear_to_srgb_uint8  # noqa: E402
 from uravatar.io.images import contact_sheet, write_exr, write_png  # noqa: E402
 from uravatar.io.manifest import MANIFEST_NAME, StageRun  # noqa: E402
 from uravatar.personalize.light_fit import LightFitSettings, fit_lights  # noqa: E402
+from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.personalize.phone_data import load_phone_subject  # noqa: E402
 from uravatar.render.lighting import DistantLights  # noqa: E402
 from uravatar.steps._common import base_parser, run_cli, start  # noqa: E402
@@ -64,6 +65,7 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init"):
         parser.add_argument(f"--{name}", type=Path, required=True)
     parser.add_argument("--iterations", type=int, default=LightFitSettings().iterations)
+    parser.add_argument("--hold-out-reenactment", action="store_true", help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)")
     parser.add_argument("--frames", type=int, default=16, help="neutral-orbit frames fitted (spread over the orbit)")
     parser.add_argument("--reference-environment", type=Path, default=None)
     parser.add_argument("--out", type=Path, required=True)
@@ -75,9 +77,10 @@ def main(argv: list[str] | None = None) -> None:
     subject, face_masks, frames = load_phone_subject(
         args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init, template,
         model.config.gaussian_map_size, model.config.expression_input_size, args.frames, STAGE,
+        exclude=tracked_split(args.mesh_track) if args.hold_out_reenactment else None,
     )
     settings = LightFitSettings(iterations=args.iterations)
-    run = StageRun(stage=STAGE, subject=args.subject, params={"settings": settings, "frames": args.frames})
+    run = StageRun(stage=STAGE, subject=args.subject, params={"settings": settings, "frames": args.frames, "hold_out_reenactment": args.hold_out_reenactment})
     for name, path in (("prior", args.prior / "model.pt"), ("lights_init", args.light_init / "lights_init.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("maps", args.uv / "prior")):
         run.add_input(name, path)
     if args.reference_environment is not None:

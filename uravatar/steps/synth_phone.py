@@ -24,7 +24,7 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_linear_image, write_exr
 from uravatar.io.manifest import StageRun
 from uravatar.steps._common import add_preset_argument, base_parser, preset_from, run_cli, start
-from uravatar.synth.phone_scan import PhoneScanSettings, render_heldout, render_phone_scan
+from uravatar.synth.phone_scan import CAPTURE_ORBIT, CAPTURES, PhoneScanSettings, render_heldout, render_phone_scan
 from uravatar.synth.subject import build_subject
 from uravatar.synth.writers import subject_record, write_contact_sheet, write_heldout, write_phone_capture
 
@@ -57,12 +57,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, required=True)
     parser.add_argument("--environment", type=_named_path, required=True, help="NAME=PATH of the scan's lighting")
     parser.add_argument("--heldout", type=_named_path, action="append", default=[], help="NAME=PATH, repeatable")
+    parser.add_argument("--capture", choices=CAPTURES, default=CAPTURE_ORBIT, help="orbit: the phone orbits a still head, then expressions; still_camera: a still phone, the head turns and talks (no segment labels)")
     parser.add_argument("--out", type=Path, required=True)
     add_preset_argument(parser)
     args = parser.parse_args(argv)
     log = start(args, STAGE)
     preset = preset_from(args)
-    settings = PhoneScanSettings()
+    settings = PhoneScanSettings(capture=args.capture)
     env_name, env_path = args.environment
     run = StageRun(stage=STAGE, subject=args.subject, params={"seed": args.seed, "environment": env_name, "heldout": [n for n, _ in args.heldout], "preset": preset, "settings": settings})
     env = _load_environment(args.subject, env_name, env_path)

@@ -1,4 +1,6 @@
-"""Synthetic phone scans: a hand-held orbit around a still head, then an expression segment.
+"""Synthetic phone scans: a hand-held orbit around a still head, then an expression segment
+(``orbit``, the paper's protocol); or a phone held still in front of a head that turns, talks and
+looks around (``still_camera``, most selfie videos), with no segment labels, as a real clip.
 
 What a phone records goes to the capture bundle (an mp4, provided noisy landmarks and masks,
 capture.json without any camera calibration); what the world knows goes to ground truth
@@ -24,6 +26,8 @@ from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings
 from uravatar.synth.subject import Subject, auto_exposure, project_landmarks
 
 HEAD_CENTRE = np.array([0.0, 0.0, 0.01])
+CAPTURE_ORBIT, CAPTURE_STILL = "orbit", "still_camera"
+CAPTURES = (CAPTURE_ORBIT, CAPTURE_STILL)
 
 
 @dataclass(frozen=True)
@@ -41,6 +45,7 @@ class PhoneScanSettings:
         landmark_noise_px: σ of the provided landmarks at 180 px frame width (scales with
             width), as a detector would have.
         room_texture_size: wall texture resolution.
+        capture: "orbit" or "still_camera" (CAPTURES).
     """
 
     fov_y_deg: float = 62.0
@@ -52,6 +57,7 @@ class PhoneScanSettings:
     shot_noise: float = 0.006
     landmark_noise_px: float = 0.8
     room_texture_size: int = 512
+    capture: str = "orbit"
 
 
 def _smooth_noise(rng: np.random.Generator, n: int, knots: int) -> np.ndarray:
@@ -82,6 +88,36 @@ def orbit_cameras(preset: ScalePreset, settings: PhoneScanSettings, rng: np.rand
         up = np.array([np.sin(jitter[2, i]), np.cos(jitter[2, i]), 0.0])
         cams.append(PinholeCamera.look_at(eye, target, up, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), preset.phone_width, preset.phone_height, dtype=torch.float64))
     return cams
+
+
+def still_cameras(preset: ScalePreset, settings: PhoneScanSettings) -> list[PinholeCamera]:
+    """One camera for every frame: in front of the head, 5° above it, on a stand."""
+    n = preset.neutral_frames + preset.expression_frames
+    K = intrinsics_from_fov(settings.fov_y_deg, preset.phone_width, preset.phone_height, dtype=torch.float64)
+    pitch = np.radians(5.0)
+    eye = HEAD_CENTRE + settings.distance * np.array([0.0, np.sin(pitch), np.cos(pitch)])
+    cam = PinholeCamera.look_at(eye, HEAD_CENTRE, np.array([0.0, 1.0, 0.0]), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), preset.phone_width, preset.phone_height, dtype=torch.float64)
+    return [cam] * n
+
+
+def talking_poses(count: int) -> list[Pose]:
+    """A head turning both ways (±29° yaw, ±9° pitch, a little roll, each a whole number of
+    periods, so the clip's mean neck rotation is about zero), talking (jaw bumps), smiling and
+    raising the brows between still neutral spans, blinking, and looking at the lens (the eyes
+    counter-rotate most of the neck's turn) with one gaze sweep away from it."""
+    poses = []
+    for t in np.linspace(0.0, 1.0, count, endpoint=False):
+        expr = np.zeros(len(EXPRESSIONS))
+        expr[0] = sum(0.6 * _bump(t, c, 0.02) for c in (0.12, 0.18, 0.46, 0.52, 0.80))
+        expr[1] = 0.7 * _bump(t, 0.30, 0.04)
+        expr[2] = 0.8 * _bump(t, 0.66, 0.03)
+        expr[3] = _bump(t, 0.40, 0.01) + _bump(t, 0.90, 0.01)
+        expr[4] = _bump(t, 0.40, 0.01)
+        neck = np.array([0.5 * np.sin(2.0 * np.pi * t), 0.15 * np.sin(4.0 * np.pi * t + 0.5), 0.05 * np.sin(2.0 * np.pi * t + 1.0)])
+        sweep = 0.3 * np.sin(2.0 * np.pi * (t - 0.55) / 0.2) * (0.55 < t < 0.75)
+        gaze_one = np.array([-0.8 * neck[0] + sweep, -0.8 * neck[1]])
+        poses.append(Pose(np.clip(expr, 0.0, 1.0), np.stack([gaze_one, gaze_one]), neck))
+    return poses
 
 
 def _bump(t: np.ndarray, centre: float, width: float) -> np.ndarray:
@@ -132,15 +168,18 @@ class PhoneFrame:
 def render_phone_scan(subject: Subject, env: np.ndarray, preset: ScalePreset, settings: PhoneScanSettings, seed: int) -> Iterator[PhoneFrame]:
     """Yields the phone scan's frames in order (so callers can stream them to a video)."""
     rng = np.random.default_rng(seed * 4099 + 11)
-    cams = orbit_cameras(preset, settings, rng)
-    poses = expression_poses(preset.neutral_frames, preset.expression_frames)
+    if settings.capture not in CAPTURES:
+        raise ValueError(f"capture must be one of {CAPTURES}, got {settings.capture!r}")
+    still = settings.capture == CAPTURE_STILL
+    cams = still_cameras(preset, settings) if still else orbit_cameras(preset, settings, rng)
+    poses = talking_poses(len(cams)) if still else expression_poses(preset.neutral_frames, preset.expression_frames)
     lights = environment_lights(env, preset.environment_lights)
     renderer = GroundTruthRenderer(subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size))
     room = build_room(seed, settings.room_texture_size, brightness=np.median(env.reshape(-1, 3), axis=0) * 1.5)
     exposure = None
     lit = None
     for i, (cam, pose) in enumerate(zip(cams, poses)):
-        neutral = i < preset.neutral_frames
+        neutral = i < preset.neutral_frames and not still
         if lit is None or not neutral:
             mesh, landmarks3d = subject.scene(pose)
             lit = renderer.light(mesh, lights)
@@ -148,7 +187,8 @@ def render_phone_scan(subject: Subject, env: np.ndarray, preset: ScalePreset, se
         if exposure is None:
             exposure = auto_exposure(result.rgb, result.alpha, settings.exposure_target)
         lm, vis = project_landmarks(lit.mesh, landmarks3d, cam)
-        yield PhoneFrame(i, "neutral_orbit" if neutral else "expression", result.rgb * exposure, result.alpha, cam, pose, lm, vis, lit.mesh.vertices)
+        label = "" if still else ("neutral_orbit" if neutral else "expression")
+        yield PhoneFrame(i, label, result.rgb * exposure, result.alpha, cam, pose, lm, vis, lit.mesh.vertices)
 
 
 def sensor_noise(rgb: np.ndarray, settings: PhoneScanSettings, rng: np.random.Generator) -> np.ndarray:
@@ -205,4 +245,4 @@ def render_heldout(subject: Subject, env: np.ndarray, preset: ScalePreset, expos
     return frames, float(exposure if exposure is not None else 1.0)
 
 
-__all__ = ["PhoneScanSettings", "render_phone_scan", "render_heldout", "sensor_noise", "Room"]
+__all__ = ["CAPTURES", "CAPTURE_ORBIT", "CAPTURE_STILL", "still_cameras", "talking_poses", "PhoneScanSettings", "render_phone_scan", "render_heldout", "sensor_noise", "Room"]

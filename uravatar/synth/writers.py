@@ -125,7 +125,7 @@ def write_phone_capture(capture_dir: Path, truth_dir: Path, subject_id: str, sub
             writer.release()
 
     n = len(cameras)
-    seg_names = list(dict.fromkeys(segments))
+    seg_names = [name for name in dict.fromkeys(segments) if name]  # a still-camera clip has no labels
     seg_ranges = [
         {"name": s, "start": segments.index(s), "end": len(segments) - 1 - segments[::-1].index(s)} for s in seg_names
     ]

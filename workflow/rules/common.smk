@@ -153,6 +153,18 @@ def synthetic_phone_subjects():
     return SUBJECTS.index[SUBJECTS["source"] == "synthetic"].tolist()
 
 
+def real_phone_subjects():
+    """Phone subjects with no ground truth (videos, stills, imports): self-reenactment evaluates them."""
+    return SUBJECTS.index[SUBJECTS["source"] != "synthetic"].tolist()
+
+
+def hold_out_reenactment(wildcards):
+    """The flag that leaves a real subject's self-reenactment frames out of light fit, finetune and
+    the baseline (uravatar.evaluation.reenactment); synthetic subjects are evaluated on held-out
+    relighting captures instead and train on every frame."""
+    return "" if SUBJECTS.loc[wildcards.subject, "source"] == "synthetic" else "--hold-out-reenactment"
+
+
 def synthetic_studio_subjects():
     return STUDIO.index[STUDIO["source"] == "synthetic"].tolist()
 
@@ -246,6 +258,8 @@ def get_final_output():
     )
     # Table 1 needs held-out relighting captures with ground truth: synthetic subjects with some.
     targets.extend(f"results/subjects/{subject}/eval" for subject in synthetic_phone_subjects() if _heldout_specs(subject))
+    # Real captures have no ground truth: self-reenactment on frames held out of the avatar.
+    targets.extend(f"results/subjects/{subject}/eval_real" for subject in real_phone_subjects())
     # The studio corpus is reached through the prior's evaluation (which needs every subject's
     # chain); listing 342 synth manifests as targets too made the corpus dry run 10 % slower.
     targets.append("results/prior/evaluation")

@@ -26,6 +26,7 @@ rule light_fit:
         step=step_command("light_fit"),
         iterations=lookup(dpath="light_fit/iterations", within=config),
         frames=lookup(dpath="light_fit/frames", within=config),
+        hold_out=hold_out_reenactment,
         reference=get_reference_environment_arg,
     log:
         "logs/light_fit/{subject}.log",
@@ -38,7 +39,7 @@ rule light_fit:
         "{params.step} --subject {wildcards.subject} --prior {input.prior} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "
         "--uv {input.uv} --light-init {input.light_init} --iterations {params.iterations} "
-        "--frames {params.frames} {params.reference} --out {output.light_fit} --threads {threads} 2> {log}"
+        "--frames {params.frames} {params.hold_out} {params.reference} --out {output.light_fit} --threads {threads} 2> {log}"
 
 
 rule finetune:
@@ -66,6 +67,7 @@ rule finetune:
         lr=lookup(dpath="finetune/lr", within=config),
         checkpoint_every=lookup(dpath="finetune/checkpoint_every", within=config),
         frames=lookup(dpath="finetune/frames", within=config),
+        hold_out=hold_out_reenactment,
         image_scale=lookup(dpath="finetune/image_scale", within=config),
         ssim_weight=lookup(dpath="finetune/ssim_weight", within=config),
         freeze=get_finetune_freeze_arg,
@@ -83,6 +85,6 @@ rule finetune:
         "{params.step} --subject {wildcards.subject} --prior {input.prior} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "
         "--uv {input.uv} --light-init {input.light_init} --light-fit {input.light_fit} --steps {params.steps} --batch-size {params.batch_size} "
-        "--lr {params.lr} --checkpoint-every {params.checkpoint_every} --frames {params.frames} "
+        "--lr {params.lr} --checkpoint-every {params.checkpoint_every} --frames {params.frames} {params.hold_out} "
         "--image-scale {params.image_scale} --ssim-weight {params.ssim_weight} {params.freeze} {params.vgg} --work {params.work} --out {output.finetune} "
         "--threads {threads} 2> {log}"

@@ -41,6 +41,7 @@ rule synth_phone:
     params:
         step=step_command("synth_phone"),
         seed=get_synthetic_seed(SUBJECTS),
+        capture=lambda wildcards: SUBJECTS.loc[wildcards.subject, "capture"],
         environment=get_phone_environment_arg,
         heldout=get_heldout_args,
         preset=PRESET_JSON,
@@ -53,7 +54,7 @@ rule synth_phone:
         ENV
     threads: config["threads"]
     shell:
-        "{params.step} --subject {wildcards.subject} --seed {params.seed} "
+        "{params.step} --subject {wildcards.subject} --seed {params.seed} --capture {params.capture} "
         "--environment {params.environment} {params.heldout} --preset-json {params.preset:q} "
         "--out {params.out} --threads {threads} 2> {log}"
 

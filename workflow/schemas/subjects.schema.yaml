@@ -35,3 +35,8 @@ properties:
     type: string
     pattern: "^((sky_sun|indoor_window|studio_colored|[^,]+\\.(exr|hdr|EXR|HDR))(,(sky_sun|indoor_window|studio_colored|[^,]+\\.(exr|hdr|EXR|HDR)))*)?$"
     default: ""
+  capture:
+    description: "how a synthetic subject is scanned: orbit (the phone orbits the still head, then an expression segment; the paper's protocol) or still_camera (a still phone, the head turns, talks and looks around, no segment labels, as a selfie video)"
+    type: string
+    enum: [orbit, still_camera]
+    default: orbit

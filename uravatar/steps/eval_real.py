@@ -1,0 +1,132 @@
+"""Step eval_real: self-reenactment of a real capture, ours against the FLARE-style baseline
+(uravatar.evaluation.reenactment; docs/evaluate.md).
+
+    python -m uravatar.steps.eval_real --subject S --model results/subjects/S/09_finetune \
+        [--zero-shot-model results/prior/train] --baseline results/subjects/S/baseline_flare \
+        --ingest results/subjects/S/00_ingest --landmarks results/subjects/S/01_landmarks \
+        --head-pose results/subjects/S/03_head_pose --mesh-track results/subjects/S/04_mesh_track \
+        --uv results/subjects/S/06_uv --light-init results/subjects/S/07_light_init \
+        --light-fit results/subjects/S/08_light_fit --out results/subjects/S/eval_real
+
+The held-out frames (a contiguous tail and a spread sample) were left out of light_fit,
+finetune and baseline_fit (their --hold-out-reenactment); each is rendered here from its own
+tracked pose, expression, gaze and neck under the scan's fitted lights and compared with the real
+frame on the face region. Reads no ground truth (there is none). Writes <out>/metrics.csv (per
+frame and method), <out>/table.csv, <out>/table.md, <out>/comparison.png (real | ours |
+baseline per held-out frame, face region outlined) and <out>/manifest.json; the folder appears
+atomically. No held-out frame (a clip too short to spare any): exit status 2, nothing written.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from uravatar.appearance.screen import camera_from_pose
+from uravatar.avatar.avatar import Avatar
+from uravatar.evaluation import reenactment as re
+from uravatar.evaluation.flare_baseline import head_faces, load_flare, mesh_pixels
+from uravatar.io.atomic import atomic_directory, atomic_write_text
+from uravatar.io.errors import StageInputError
+from uravatar.io.images import contact_sheet, write_png
+from uravatar.io.manifest import MANIFEST_NAME, StageRun
+from uravatar.personalize.phone_data import load_phone_subject
+from uravatar.steps._common import base_parser, run_cli, start
+from uravatar.steps.evaluate import outline
+
+STAGE = "eval_real"
+OURS, ZERO_SHOT, BASELINE = "Ours", "Ours (zero-shot prior, no finetune)", "FLARE-style baseline"
+TILE_LABELS = {OURS: "ours", ZERO_SHOT: "ours zero-shot", BASELINE: "FLARE-style"}
+OUTPUTS = ("metrics.csv", "table.csv", "table.md", "comparison.png")
+CAPTION = "Self-reenactment of the real capture {subject}: {n} held-out frames ({tail} of the tail, {spread} spread), face region, sRGB, no gain (docs/evaluate.md)."
+
+
+def render_ours(avatar: Avatar, subject, width: int, height: int) -> list[np.ndarray]:
+    """Each held-out sample from its own ΔG, gaze, neck and camera, under the fitted lights."""
+    codes = avatar.expression_code(subject.delta_g.permute(0, 2, 3, 1).numpy())
+    out = []
+    for i in range(subject.count):
+        camera = camera_from_pose(subject.camera_R[i].numpy(), subject.camera_t[i].numpy(), subject.camera_K[i].numpy(), width, height)
+        frame = avatar.render(codes[i], subject.gaze[i], subject.neck[i], camera.to(dtype=torch.float32))
+        out.append(frame.image.numpy().astype(np.float64))
+    return out
+
+
+def render_baseline(baseline, subject, template, width: int, height: int) -> list[np.ndarray]:
+    faces = head_faces(template)
+    out = []
+    for i in range(subject.count):
+        camera = camera_from_pose(subject.camera_R[i].numpy(), subject.camera_t[i].numpy(), subject.camera_K[i].numpy(), width, height)
+        out.append(baseline.render(mesh_pixels(subject.tracked[i].numpy(), faces, template.uv, camera, weld=template.rig.weld)).astype(np.float64))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = base_parser(__doc__)
+    parser.add_argument("--subject", required=True)
+    parser.add_argument("--model", type=Path, required=True, help="the avatar's model folder (09_finetune)")
+    parser.add_argument("--zero-shot-model", type=Path, default=None, help="also evaluate this model folder (the prior) as the zero-shot row")
+    parser.add_argument("--baseline", type=Path, required=True, help="the baseline_fit output folder")
+    for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init", "light-fit"):
+        parser.add_argument(f"--{name}", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    log = start(args, STAGE)
+
+    held = re.tracked_split(args.mesh_track)
+    kinds = re.split_kind(len(held))
+    if not held.any():
+        raise StageInputError(STAGE, args.subject, f"the capture has {len(held)} frames, too few to hold any out for self-reenactment", "capture a longer clip (at least 20 selected frames)")
+    models = [(OURS, args.model)] + ([(ZERO_SHOT, args.zero_shot_model)] if args.zero_shot_model is not None else [])
+    avatars = {name: Avatar.from_stages(path, args.uv, args.light_fit, args.subject, STAGE) for name, path in models}
+    avatar = avatars[OURS]
+    frames = np.flatnonzero(held)
+    subject, face_masks, frames = load_phone_subject(
+        args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init, avatar.template,
+        avatar.model.config.gaussian_map_size, avatar.model.config.expression_input_size, len(frames), STAGE, frame_ids=frames,
+    )
+    height, width = subject.images.shape[1:3]
+    renders = {name: render_ours(a, subject, width, height) for name, a in avatars.items()}
+    renders[BASELINE] = render_baseline(load_flare(args.baseline, STAGE, args.subject), subject, avatar.template, width, height)
+    targets = [subject.images[i].numpy().astype(np.float64) for i in range(subject.count)]
+
+    order = [BASELINE] + [name for name, _ in models][::-1]
+    rows = []
+    for name in order:
+        for i, k in enumerate(frames):
+            rows.append({"frame": int(k), "split": str(kinds[k]), "method": name, **re.frame_metrics(renders[name][i], targets[i], face_masks[i]), "face_pixels": int(face_masks[i].sum())})
+    per_frame = pd.DataFrame(rows)
+    table = re.summary(per_frame, order)
+
+    run = StageRun(stage=STAGE, subject=args.subject, params={"protocol": "self-reenactment, face region, sRGB [0, 1], no gain", "split": re.ReenactmentSettings(), "frames": [int(k) for k in frames]})
+    for name, path in models:
+        run.add_input(f"model_{name}", path / "model.pt")
+    for name, path in (("baseline", args.baseline / "flare.pt"), ("lights", args.light_fit / "lights.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("poses", args.head_pose / "poses.npz"), ("maps", args.uv / "prior")):
+        run.add_input(name, path)
+    with atomic_directory(args.out) as tmp:
+        caption = CAPTION.format(subject=args.subject, n=len(frames), tail=int((kinds == "tail").sum()), spread=int((kinds == "spread").sum()))
+        per_frame.to_csv(tmp / "metrics.csv", index=False, float_format="%.6g")
+        table.to_csv(tmp / "table.csv", index=False, float_format="%.6g")
+        atomic_write_text(tmp / "table.md", re.markdown(table, caption))
+        tiles, labels = [], []
+        for i, k in enumerate(frames):
+            for name in [None, *order[::-1]]:
+                shown = re.to_srgb(targets[i] if name is None else renders[name][i])
+                tiles.append(outline((shown * 255).round().astype(np.uint8), face_masks[i]))
+                labels.append(f"real {k} ({kinds[k]})" if name is None else TILE_LABELS[name])
+        write_png(tmp / "comparison.png", contact_sheet(tiles, len(order) + 1, labels))
+        for _, row in table.iterrows():
+            key = {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}[row["Method"]]
+            run.figures.update({f"{key}_psnr": float(row["PSNR"]), f"{key}_ssim": float(row["SSIM"]), f"{key}_l1": float(row["L1"])})
+        run.figures.update(frames=len(frames), ours_beats_baseline_psnr=bool(table.set_index("Method").loc[OURS, "PSNR"] > table.set_index("Method").loc[BASELINE, "PSNR"]))
+        for name in OUTPUTS:
+            run.add_output(name, tmp / name)
+        run.write(tmp / MANIFEST_NAME)
+    log.info("wrote %s:\n%s", args.out, table.to_string(index=False))
+
+
+if __name__ == "__main__":
+    run_cli(main)
