@@ -97,11 +97,11 @@ def test_segments_neck_and_frontal_pose_are_measured_on_every_frame(chain):
     assert np.count_nonzero(neck_deg > 0.5) >= 0.5 * len(neck_deg)  # no longer 0 by construction
     head = report["head_vs_camera_deg"]
     # She faces the lens most of the clip: the median head pose is near frontal in yaw and roll.
-    # Pitch carries the template's bias against MediaPipe's landmarks (about -10 degrees here,
-    # docs/phone_stages.md); it must at least not be the -32 degrees of a COLMAP model without
-    # a baseline.
-    assert abs(head["yaw_median"]) < 5.0 and abs(head["roll_median"]) < 5.0
-    assert abs(head["pitch_median"]) < 15.0
+    assert abs(head["yaw_median"]) < 5.0 and abs(head["roll_median"]) < 5.0 and abs(head["pitch_median"]) < 5.0
+    # She looks at the phone: gaze near the lens, the eyes not diverging (docs/phone_stages.md).
+    assert report["gaze"]["convergence"]["to_camera_deg_median"] < 30.0
+    assert report["gaze"]["convergence"]["vergence_deg_median"] > -4.0
+    assert report["warnings"] == []
 
 
 def test_overlays_and_tracking_for_a_person_to_check(chain):
@@ -109,6 +109,7 @@ def test_overlays_and_tracking_for_a_person_to_check(chain):
         assert (chain / path).stat().st_size > 1000, path  # binary masks compress to a few kB
     report = json.loads((chain / "04_mesh_track" / "report.json").read_text())
     assert report["landmark_reprojection_px"]["median"] < 0.02 * json.loads((chain / "00_ingest" / "capture.json").read_text())["width"]
+    assert json.loads((chain / "00_ingest" / "capture.json").read_text())["assessment"]["passed"]
     assert report["silhouette_iou"]["median"] > 0.5
     # The gates of the stage itself (a rejected mesh would have stopped the chain), and what
     # they stand for: inside the person, over the face, expressions of millimetres.
@@ -116,4 +117,5 @@ def test_overlays_and_tracking_for_a_person_to_check(chain):
     assert report["mask_agreement"]["outside_median"] < 0.08
     assert report["mask_agreement"]["face_coverage_median"] > 0.85
     assert report["expression_offset_mm"]["median"] < 12.0
-    assert report["landmark_reprojection_px"]["p90"] < 0.05 * 512
+    width = json.loads((chain / "00_ingest" / "capture.json").read_text())["width"]
+    assert report["landmark_reprojection_px"]["p90"] < 0.05 * width
