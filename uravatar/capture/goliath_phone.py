@@ -13,12 +13,21 @@ Output (docs/phone_stages.md, "Capture bundle"): `capture.json` (kind `phone_fra
 one's inclusive index range), `landmarks.npz` / `masks.npz` when every frame has them,
 `provided_intrinsics` in capture.json when a calib.txt parses, and `source_frames.csv`
 (output index → segment, source entry). Frames stream to disk; masks are held in memory until written (N×H×W bytes).
+
+Every guess is checked where the data allows it: segmentation PNGs are told apart from
+visualizations by name and content and paired with frames by frame number; keypoint entries
+must have a suffix we read; a 70-point file must look like iBUG-68 plus irises; calib.txt's
+intrinsics are matched to one of the image sizes it lists; rgb.mov's frame rate is checked
+against rgb.zip's frame count. A check that fails is a StageInputError, or a warning (logged,
+and kept in capture.json `goliath.warnings`, in the StageInputError message format) where
+the import can go on without the guessed part.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import logging
 import re
 import zipfile
 from collections.abc import Iterator
@@ -32,7 +41,7 @@ import pandas as pd
 from uravatar.capture import landmark_layouts as layouts
 from uravatar.io.arrays import save_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json, atomic_write_text
-from uravatar.io.errors import StageInputError
+from uravatar.io.errors import MESSAGE_FORMAT, StageInputError
 from uravatar.io.images import write_png
 from uravatar.io.manifest import StageRun
 
@@ -42,6 +51,7 @@ CAPTURE_VERSION = 1
 SOURCE = "goliath_phone"
 FRAME_NAME = "{i:06d}.png"
 DEFAULT_SEGMENTS = ("NeutralScan", "Expression")
+LOG = logging.getLogger(__name__)
 
 
 # ----------------------------------------------------------------------------- assumptions
@@ -64,33 +74,58 @@ class GoliathPhoneAssumptions:
             so AVIF is accepted next to PNG/JPEG.
         frame_number_pattern: the frame number is the last run of digits in an entry's stem
             ("000123.png", "rgb/frame_123.jpg"). UNDOCUMENTED; the studio captures name frames
-            `{frame:06d}`. Entries sort by that number; annotations are matched to frames by
-            it, and by order when the numbers do not match but the counts do.
-        keypoint_dtype, keypoint_stride: each keypoints_2d.zip entry is float32 (x, y,
-            confidence) triples, one entry per frame (hand loader). `.npy`, `.txt`/`.csv` and
-            `.json` entries are read as arrays of rows (x, y[, confidence]); any other entry
-            as raw bytes. One single entry holding every frame is split evenly.
+            `{frame:06d}`. Entries sort by that number. Keypoints are matched to frames by it,
+            and by order when the numbers do not match but the counts do; masks only by it
+            (frames read from rgb.mov are numbered 0, 1, … in video order).
+        keypoint_dtype, keypoint_stride, keypoint_raw_suffixes: `keypoints_2d/{frame:06d}.bin`
+            entries are float32 (x, y, confidence) triples, one entry per frame (hand loader).
+            `.npy`, `.txt`/`.csv` and `.json` entries are read as arrays of rows
+            (x, y[, confidence]); an entry with any other suffix is refused (or skipped with a
+            warning when the readable entries cover every frame), never read as raw floats.
+            One single entry holding every frame is split evenly.
         keypoint_min_confidence: 0.1; a keypoint is valid above it (hand loader). Invalid
             keypoints are stored with confidence 0.
         keypoints_normalised_max: 1.5; when every valid coordinate is at most this, keypoints
             are taken as normalised to [0, 1] and scaled by the frame size. UNDOCUMENTED
             (pixels are assumed otherwise).
         keypoint_layouts: the point count → layout guess: 478 MediaPipe, 68 iBUG, 70 ours.
-            UNDOCUMENTED; any other count is kept raw as layout `goliath-unknown`.
+            UNDOCUMENTED; any other count is kept raw as layout `goliath-unknown`. A 70-point
+            file is taken as iBUG-68 + irises only when it looks so (check_ibug70_layout) on
+            at least `keypoint_layout_min_pass` of the frames where all its points are valid,
+            the irises within `keypoint_eye_box_margin` eye widths of their eye's corner box;
+            else it is kept raw as `goliath-unknown`, with a warning.
         mask_suffixes, mask_foreground: segmentation entries are PNGs, foreground where
             value / max > 0.5 (hand loader: "/255"; 16-bit PNGs are divided by 65535).
             Multi-channel masks use their first channel. UNDOCUMENTED: masks at another size
             than the frames are resized to them (same field of view assumed).
+        mask_visualization_words, mask_channel_tolerance, mask_colour_share, mask_max_levels,
+            mask_binary_share: the datasheet says segmentations_fgbg.zip holds segmentations
+            *and visualizations*, without naming either. A PNG whose path has one of the words
+            is a visualization; else by content (classify_segmentation): colour (more than
+            `mask_colour_share` of the pixels with channels more than `mask_channel_tolerance`
+            apart) with more than `mask_max_levels` colours is a visualization; grey with at
+            most `mask_max_levels` levels, or whose two commonest values cover
+            `mask_binary_share` of it, is a mask; anything else is unclear and not used.
         calib_formats: calib.txt line layout is UNDOCUMENTED. Accepted, in this order:
             `key: value` / `key = value` pairs (fx, fy, cx, cy, width, height); a 3×3 K
             matrix anywhere among the numbers (9 numbers with last row 0 0 1), the file's two
             remaining integers read as width height; a COLMAP camera line
             (`id MODEL width height fx [fy] cx cy …`); a line of exactly four numbers
             fx fy cx cy (with a line of two integers width height, if any).
+        calib_centre_tolerance: when calib.txt lists several image sizes (RGB and depth), the
+            intrinsics are for the one whose centre the principal point is within this
+            fraction of the size from (and the only one); none or several is a warning and
+            the intrinsics are marked implausible.
         calib_pixel_centre: intrinsics given for another image size are rescaled as the
             studio ones are (c' = (c + 0.5)·s − 0.5, GOLIATH.md).
-        default_fps: 30.0; used when no rgb.mov tells (Goliath's studio rate; phone rate
-            UNDOCUMENTED).
+        timestamp_word, timestamp_suffixes, fps_range: frame times that belong to rgb.zip's
+            frames (UNDOCUMENTED; none is known to ship): an rgb.zip entry or segment file
+            whose name has "timestamp" and one of the suffixes, one time per frame (the last
+            number of each line); seconds, ms, µs or ns, whichever puts the rate in fps_range.
+        default_fps: 30.0; used when neither timestamps nor rgb.mov tell (Goliath's studio
+            rate; phone rate UNDOCUMENTED). rgb.mov's rate is used for rgb.zip's frames with a
+            warning when the two frame counts differ; capture.json `goliath.fps` says where
+            the rate came from.
     """
 
     heads_folder: str = "Heads"
@@ -104,6 +139,7 @@ class GoliathPhoneAssumptions:
     frame_number_pattern: str = r"(\d+)(?!.*\d)"
     keypoint_dtype: str = "float32"
     keypoint_stride: int = 3
+    keypoint_raw_suffixes: tuple[str, ...] = (".bin",)
     keypoint_min_confidence: float = 0.1
     keypoints_normalised_max: float = 1.5
     keypoint_layouts: tuple[tuple[int, str], ...] = (
@@ -112,10 +148,24 @@ class GoliathPhoneAssumptions:
         (layouts.URAVATAR_POINTS, layouts.URAVATAR_70),
     )
     unknown_layout: str = layouts.UNKNOWN_LAYOUT_PREFIX
+    keypoint_layout_min_pass: float = 0.9
+    keypoint_eye_box_margin: float = 0.25
     mask_suffixes: tuple[str, ...] = (".png",)
     mask_foreground: float = 0.5
+    mask_visualization_words: tuple[str, ...] = (
+        "vis", "viz", "visual", "visuals", "visualization", "visualizations", "visualisation", "visualisations",
+        "overlay", "overlays", "preview", "previews", "debug",
+    )
+    mask_channel_tolerance: int = 2
+    mask_colour_share: float = 0.01
+    mask_max_levels: int = 32
+    mask_binary_share: float = 0.9
     calib_formats: tuple[str, ...] = ("key_value", "matrix", "colmap", "four_numbers")
+    calib_centre_tolerance: float = 0.1
     calib_pixel_centre: float = 0.5
+    timestamp_word: str = "timestamp"
+    timestamp_suffixes: tuple[str, ...] = (".txt", ".csv", ".json")
+    fps_range: tuple[float, float] = (1.0, 1000.0)
     default_fps: float = 30.0
 
 
