@@ -19,6 +19,8 @@ from conftest import REPO, make_workdir, run_snakemake
 from uravatar.io.manifest import read_manifest
 
 pytestmark = pytest.mark.workflow
+REAL_SUBJECT = "selfie"
+REAL_CLIP = REPO.parent / "shared" / "data" / "real" / "selfie_turns.mp4"
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +39,10 @@ def finished_run(tmp_path_factory):
     presets = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["presets"]
     presets["tiny"]["supersample"] = 1
     changes["presets"] = presets
-    work = make_workdir(tmp_path_factory.mktemp("e2e"), changes, studio=studio)
+    subjects = (REPO / "config" / "subjects.tsv").read_text()
+    if REAL_CLIP.is_file():  # a real selfie video beside the synthetic demo, as an operator adds one
+        subjects = subjects.rstrip("\n") + f"\n{REAL_SUBJECT}\tvideo\t{REAL_CLIP}\t0\tsky_sun\t\n"
+    work = make_workdir(tmp_path_factory.mktemp("e2e"), changes, subjects=subjects, studio=studio)
     result = run_snakemake(work, "--cores", "2")
     assert result.returncode == 0, result.stderr[-4000:]
     return work
@@ -183,3 +188,35 @@ def test_report_has_the_captioned_figures_and_the_metrics_table(finished_run):
     html = (finished_run / "report.html").read_text(errors="replace")
     for fragment in ("Light fit (08_light_fit", "Finetuning (09_finetune", "The exported avatar (10_export)", "Environment relighting of the phone-captured subject", "T_mean (06_uv)", "PiCA-style", "relit.png", "table.csv"):
         assert fragment in html, fragment
+
+
+@pytest.mark.skipif(not REAL_CLIP.is_file(), reason=f"{REAL_CLIP} is absent")
+def test_a_real_clip_reaches_export_and_eval_real_with_its_figures_in_bounds(finished_run):
+    """The real selfie video through the DAG the workflow builds for any video subject: the
+    capture checks and crop, the still-camera mode (no COLMAP), head poses from the face with the
+    neck measured, the gated mesh tracker, the avatar, its export and self-reenactment against
+    the baseline. With this run's 6-step prior the reenactment figures are a wiring check, not a
+    quality claim (the trained prior's are in benchmarks/RESULTS.md)."""
+    subject = finished_run / "results" / "subjects" / REAL_SUBJECT
+    capture = json.loads((subject / "00_ingest" / "capture.json").read_text())
+    assert capture["assessment"]["passed"] and capture["width"] * capture["height"] <= 180 * 320 * 1.02
+    mode = json.loads((subject / "02_colmap" / "capture_mode.json").read_text())
+    assert mode["mode"] == "still_camera" and not (subject / "02_colmap" / "model").exists()
+    head = json.loads((subject / "03_head_pose" / "report.json").read_text())
+    assert abs(head["head_vs_camera_deg"]["yaw_median"]) < 5.0 and abs(head["head_vs_camera_deg"]["pitch_median"]) < 5.0
+    assert head["neck"]["measured_frames"] == head["frames"]["count"] and head["neck"]["max_deg"] > 3.0
+    assert head["gaze"]["convergence"]["vergence_deg_median"] > -4.0 and head["gaze"]["convergence"]["to_camera_deg_median"] < 30.0
+    track = json.loads((subject / "04_mesh_track" / "report.json").read_text())
+    assert track["gates"]["passed"], track["gates"]["problems"]
+    for name in ("bundle/bundle.json", "avatar.ply", "relit.png", "turntable.mp4", "driving.mp4"):
+        assert (subject / "10_export" / name).is_file(), f"10_export/{name}"
+    for stage in ("08_light_fit", "09_finetune", "baseline_flare"):
+        assert read_manifest(subject / stage / "manifest.json")["params"]["hold_out_reenactment"] is True, stage
+    figures = read_manifest(subject / "eval_real" / "manifest.json")["figures"]
+    assert figures["frames"] >= 8
+    for key in ("ours_psnr", "baseline_psnr", "zero_shot_psnr"):
+        assert 5.0 < figures[key] < 60.0, (key, figures[key])
+    table = (subject / "eval_real" / "table.md").read_text()
+    assert "| Ours |" in table and "| FLARE-style baseline |" in table
+    assert (subject / "eval_real" / "comparison.png").stat().st_size > 10_000
+    assert not (finished_run / "results" / "subjects" / "demo" / "eval_real").exists()  # synthetic: Table 1 instead

@@ -1,4 +1,5 @@
-# 02_colmap: structure from motion over the ingested frames (pycolmap), person masks from
+# 02_colmap: the capture mode first (orbit, still_camera, handheld: uravatar.capture.capture_mode;
+# a still camera skips COLMAP), then structure from motion over the ingested frames (pycolmap), person masks from
 # 01_landmarks per colmap.mask_mode, and the similarity into the metric head frame found from
 # the triangulated neutral-orbit landmarks. One directory output written atomically by the
 # step: model/ (COLMAP binary), alignment.json, cameras.json, report.json, preview.png,
@@ -10,7 +11,13 @@ rule colmap:
         ingest="results/subjects/{subject}/00_ingest",
         landmarks="results/subjects/{subject}/01_landmarks",
     output:
-        colmap=directory("results/subjects/{subject}/02_colmap"),
+        colmap=report(
+            directory("results/subjects/{subject}/02_colmap"),
+            patterns=["{figure,preview}.png"],
+            caption="../report/capture_mode.rst",
+            category="Phone scan",
+            subcategory="{subject}",
+        ),
     params:
         step=step_command("colmap"),
         mask_mode=lookup(dpath="colmap/mask_mode", within=config),
