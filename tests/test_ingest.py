@@ -50,7 +50,9 @@ BUNDLE_MIN_FRAMES = 4
 
 
 def _run_ingest(kind: str, source: Path, out: Path, max_frames: int, min_frames: int, *extra: str, subject: str = SUBJECT) -> dict:
-    ingest.main(["--subject", subject, "--source-kind", kind, "--source", str(source), "--max-frames", str(max_frames), "--min-frames", str(min_frames), "--out", str(out), "--threads", "1", *extra])
+    # Decoding and selection are tested here on faceless test patterns: the capture checks and the
+    # face crop (tests/test_capture_check.py) are skipped.
+    ingest.main(["--subject", subject, "--source-kind", kind, "--source", str(source), "--max-frames", str(max_frames), "--min-frames", str(min_frames), "--out", str(out), "--threads", "1", "--no-check", *extra])
     return json.loads((out / "capture.json").read_text())
 
 

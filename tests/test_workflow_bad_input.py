@@ -1,6 +1,8 @@
 """Bad phone input through the workflow: the failing job names subject, stage and cause, exits
 non-zero, and leaves no stage output that a rerun would trust; other subjects are unaffected
-with --keep-going."""
+with --keep-going. A faceless clip stops at 00_ingest, the first stage (its capture checks);
+the good subject beside the bad ones is the real selfie clip of ../shared/data/real (the tests
+that need a finished subject skip where it is absent)."""
 
 from __future__ import annotations
 
@@ -11,7 +13,10 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import make_workdir, run_snakemake
+from conftest import REPO, make_workdir, run_snakemake
+
+GOOD_CLIP = REPO.parent / "shared" / "data" / "real" / "selfie_turns.mp4"
+needs_good = pytest.mark.skipif(not GOOD_CLIP.is_file(), reason=f"{GOOD_CLIP} is absent")
 
 pytestmark = pytest.mark.workflow
 
@@ -37,18 +42,19 @@ def failed_run(tmp_path_factory):
     two.mkdir()
     for i in range(2):
         cv2.imwrite(str(two / f"{i}.png"), np.full((64, 48, 3), 40 * (i + 1), np.uint8))
-    sheet = "subject_id\tsource\tpath\tseed\tenvironment\theldout_environments\n" + "".join(
-        f"{name}\t{kind}\t{path}\t0\tsky_sun\t\n" for name, kind, path in (("faceless", "video", faceless), ("truncated", "video", truncated), ("two_frames", "frames", two))
-    )
+    subjects = [("faceless", "video", faceless), ("truncated", "video", truncated), ("two_frames", "frames", two)]
+    if GOOD_CLIP.is_file():
+        subjects.append(("good", "video", GOOD_CLIP))
+    sheet = "subject_id\tsource\tpath\tseed\tenvironment\theldout_environments\n" + "".join(f"{name}\t{kind}\t{path}\t0\tsky_sun\t\n" for name, kind, path in subjects)
     work = make_workdir(root, subjects=sheet)
-    targets = [f"results/subjects/{s}/01_landmarks" for s in ("faceless", "truncated", "two_frames")]
+    targets = [f"results/subjects/{s}/01_landmarks" for s, _, _ in subjects]
     result = run_snakemake(work, "--cores", "2", "--keep-going", *targets)
     return work, result
 
 
 @pytest.mark.parametrize(
     "subject, stage, cause",
-    [("faceless", "landmarks", "face"), ("truncated", "ingest", "cannot open"), ("two_frames", "ingest", "only 2 usable frames")],
+    [("faceless", "ingest", "a face was found on 0 of"), ("truncated", "ingest", "cannot open"), ("two_frames", "ingest", "only 2 usable frames")],
 )
 def test_each_bad_subject_fails_with_its_stage_and_cause(failed_run, subject, stage, cause):
     work, result = failed_run
@@ -62,22 +68,26 @@ def test_each_bad_subject_fails_with_its_stage_and_cause(failed_run, subject, st
         assert not [p for p in folder.iterdir() if stage_dir in p.name], "a partial stage folder was left"
 
 
+@needs_good
 def test_rerun_retries_only_the_failed_jobs(failed_run):
     work, _ = failed_run
-    dry = run_snakemake(work, "-n", "--cores", "2", "results/subjects/faceless/01_landmarks")
+    dry = run_snakemake(work, "-n", "--cores", "2", "results/subjects/good/01_landmarks", "results/subjects/faceless/01_landmarks")
     text = dry.stdout + dry.stderr
-    assert dry.returncode == 0 and "rule landmarks" in text and "rule ingest" not in text, text[-1500:]
+    assert dry.returncode == 0, text[-1500:]
+    # the failed subject's chain is planned again from its failed job; the good one's not at all
+    assert "faceless" in text and "results/subjects/good" not in text, text[-1500:]
 
 
 def test_the_run_ends_with_a_per_subject_failure_summary(failed_run):
     _, result = failed_run
     text = result.stderr
     assert "uravatar: 3 job(s) failed for 3 subject(s):" in text, text[-2000:]
-    assert "  faceless: landmarks: [landmarks] subject 'faceless'" in text
+    assert "  faceless: ingest: [ingest] subject 'faceless'" in text and "cannot make an avatar" in text
     assert "  truncated: ingest: [ingest] subject 'truncated'" in text and "cannot open" in text
     assert "  two_frames: ingest: [ingest] subject 'two_frames'" in text
 
 
+@needs_good
 def test_status_shows_done_failed_and_pending_stages_then_stale_after_a_parameter_change(failed_run, repo):
     import subprocess
     import sys
@@ -98,8 +108,9 @@ def test_status_shows_done_failed_and_pending_stages_then_stale_after_a_paramete
         return rows
 
     rows = status()
-    assert rows[("faceless", "00_ingest")][0] == "done"
-    assert rows[("faceless", "01_landmarks")] == ("failed", rows[("faceless", "01_landmarks")][1]) and "face" in rows[("faceless", "01_landmarks")][1]
+    assert rows[("good", "00_ingest")][0] == "done" and rows[("good", "01_landmarks")][0] == "done"
+    assert rows[("faceless", "00_ingest")][0] == "failed" and "face" in rows[("faceless", "00_ingest")][1]
+    assert rows[("faceless", "01_landmarks")][0] == "pending"
     assert rows[("truncated", "00_ingest")][0] == "failed" and "cannot open" in rows[("truncated", "00_ingest")][1]
     assert rows[("truncated", "01_landmarks")][0] == "pending"
     config = work / "config" / "config.yaml"
@@ -108,6 +119,6 @@ def test_status_shows_done_failed_and_pending_stages_then_stale_after_a_paramete
     cfg["ingest"]["min_frames"] = 9
     config.write_text(yaml.safe_dump(cfg))
     try:
-        assert status()[("faceless", "00_ingest")][0] == "stale"
+        assert status()[("good", "00_ingest")][0] == "stale"
     finally:
         config.write_text(original)
