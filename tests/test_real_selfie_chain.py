@@ -117,5 +117,7 @@ def test_overlays_and_tracking_for_a_person_to_check(chain):
     assert report["mask_agreement"]["outside_median"] < 0.08
     assert report["mask_agreement"]["face_coverage_median"] > 0.85
     assert report["expression_offset_mm"]["median"] < 12.0
+    held = report["heldout_landmark_reprojection_px"]  # landmarks the fit never saw
+    assert len(held["landmarks"]) == 10 and held["median"] < 0.03 * json.loads((chain / "00_ingest" / "capture.json").read_text())["width"]
     width = json.loads((chain / "00_ingest" / "capture.json").read_text())["width"]
     assert report["landmark_reprojection_px"]["p90"] < 0.05 * width

@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     run.add_input("linear_frames", args.ingest / "linear")
 
     result = track_mesh(inputs, template, settings)
-    report = tracking_report(result, template, inputs)
+    report = tracking_report(result, template, inputs, settings.heldout_landmarks)
     problems = gate_problems(report, inputs.width)
     report["gates"] = {"passed": not problems, "problems": problems, "thresholds": asdict(TrackingGates())}
     rejected = args.out.parent / f"{args.out.name}.rejected"
@@ -102,6 +102,10 @@ def main(argv: list[str] | None = None) -> None:
             frames=inputs.count, tracked=report["frames"]["tracked"], overlay_frames=picks,
             landmark_reprojection_median_px=report["landmark_reprojection_px"]["median"],
             silhouette_iou_median=report["silhouette_iou"]["median"],
+            heldout_landmark_reprojection_median_px=report["heldout_landmark_reprojection_px"]["median"],
+            mask_agreement=report["mask_agreement"],
+            expression_offset_median_mm=report["expression_offset_mm"]["median"],
+            gates_passed=report["gates"]["passed"],
         )
         for name in ("tracking.npz", "neutral.glb", "texture.png", "overlay.png", "loss.png", "loss.csv", "report.json"):
             run.add_output(name, tmp / name)

@@ -31,6 +31,8 @@ from uravatar.tracking.inputs import MeshTrackInputs
 from uravatar.tracking.position_maps import PositionMapSettings
 
 STAGES = ("rigid", "identity", "expression")
+# One point in each region of the face (brows, eyes, nose, mouth outline and opening): 10 of 68.
+HELDOUT_LANDMARKS = (19, 24, 29, 33, 37, 44, 50, 58, 62, 66)
 _LOG = logging.getLogger("mesh_track")
 
 
@@ -68,6 +70,9 @@ class MeshTrackSettings:
             expression_free_mm (8 mm: a wide-open jaw moves the chin by about that much at the
             tiny template's scale). Real clips set it (for_landmark_source): without it the
             decoder explains pose and hair with centimetres of offset.
+        heldout_landmarks: () uravatar-70 indices left out of the landmark term, so their
+            reprojection measures the fit without having been fitted; real clips hold out
+            HELDOUT_LANDMARKS (they have no ground truth to check the mesh against).
     """
 
     stages: tuple[str, ...] = STAGES
@@ -100,6 +105,7 @@ class MeshTrackSettings:
     contour_one_sided: bool = False
     w_expression_prior: float = 0.0
     expression_free_mm: float = 8.0
+    heldout_landmarks: tuple[int, ...] = ()
 
     def for_landmark_source(self, source: str) -> "MeshTrackSettings":
         """Detector landmarks (01_landmarks' ``mediapipe``) mean a real person: hair and glasses
@@ -107,7 +113,7 @@ class MeshTrackSettings:
         w_expression_prior)."""
         if source != "mediapipe":
             return self
-        return replace(self, contour_one_sided=True, w_expression_prior=0.5)
+        return replace(self, contour_one_sided=True, w_expression_prior=0.5, heldout_landmarks=HELDOUT_LANDMARKS)
 
     def __post_init__(self) -> None:
         if tuple(self.stages) != STAGES[: len(self.stages)] or not self.stages:
@@ -139,6 +145,7 @@ class _Targets:
         self.points = torch.as_tensor(inputs.points)
         weights = inputs.confidence * (inputs.confidence >= settings.min_confidence)
         weights[:, :17] *= settings.w_contour_landmarks
+        weights[:, list(settings.heldout_landmarks)] = 0.0  # measured, never fitted
         weights *= inputs.usable[:, None]
         self.landmark_weights = torch.as_tensor(weights, dtype=torch.float32)
         self.sdf = torch.as_tensor(np.stack([L.signed_distance(m) for m in inputs.masks]))[:, None]

@@ -91,6 +91,9 @@ class TrackingGates:
         max_outside_median: 0.08: the share of the rendered head outside the person mask.
         min_face_coverage: 0.85: the share of the landmarks' face hull under the mesh.
         max_expression_offset_median_mm: 12 mm: expression moves most of the head by a few mm.
+        max_heldout_landmark_median: 0.03 of the width for the landmarks left out of the fit
+            (looser than the fitted ones': the template's landmark vertices match a detector's
+            points only to a few millimetres).
     """
 
     max_landmark_median: float = 0.02
@@ -98,6 +101,7 @@ class TrackingGates:
     max_outside_median: float = 0.08
     min_face_coverage: float = 0.85
     max_expression_offset_median_mm: float = 12.0
+    max_heldout_landmark_median: float = 0.03
 
 
 def gate_problems(report: dict, width: int, gates: TrackingGates = TrackingGates()) -> list[str]:
@@ -108,6 +112,9 @@ def gate_problems(report: dict, width: int, gates: TrackingGates = TrackingGates
         problems.append(f"landmark reprojection median {lm['median']:.1f} px (at most {gates.max_landmark_median * width:.1f}): the head pose or the template's fit is off")
     if lm["p90"] is not None and lm["p90"] > gates.max_landmark_p90 * width:
         problems.append(f"landmark reprojection p90 {lm['p90']:.1f} px (at most {gates.max_landmark_p90 * width:.1f}): part of the mesh left the face it tracks (a fold, a tear or a wrong pose)")
+    held = report.get("heldout_landmark_reprojection_px", {}).get("median")
+    if held is not None and held > gates.max_heldout_landmark_median * width:
+        problems.append(f"landmarks left out of the fit reproject {held:.1f} px off (median; at most {gates.max_heldout_landmark_median * width:.1f}): the mesh fits the fitted points but not the face between them (over-fitting, or a wrong shape)")
     agree = report["mask_agreement"]
     if agree["outside_median"] is not None and agree["outside_median"] > gates.max_outside_median:
         problems.append(f"{100 * agree['outside_median']:.0f}% of the rendered head lies outside the person mask (at most {100 * gates.max_outside_median:.0f}%): the mesh sticks out of the person (a flap, a cone over the crown)")
@@ -119,12 +126,16 @@ def gate_problems(report: dict, width: int, gates: TrackingGates = TrackingGates
     return problems
 
 
-def tracking_report(result: TrackingResult, template: HeadTemplate, inputs: MeshTrackInputs) -> dict:
+def tracking_report(result: TrackingResult, template: HeadTemplate, inputs: MeshTrackInputs, settings_heldout: tuple[int, ...] = ()) -> dict:
     usable = inputs.usable
     projected = projected_landmarks(result, template, inputs)
     observed = inputs.points[:, :68]
     seen = (inputs.confidence[:, :68] >= 0.3) & usable[:, None]
-    errors = np.linalg.norm(projected - observed, axis=-1)[seen]
+    heldout = np.zeros(68, bool)
+    heldout[list(settings_heldout)] = True
+    distances = np.linalg.norm(projected - observed, axis=-1)
+    errors = distances[seen & ~heldout[None]]
+    heldout_errors = distances[seen & heldout[None]]
     iou = silhouette_iou(result, template, inputs)
     outside, coverage = mask_agreement(result, template, inputs)
     n_head = template.num_head_vertices
@@ -137,6 +148,7 @@ def tracking_report(result: TrackingResult, template: HeadTemplate, inputs: Mesh
     return {
         "frames": {"total": inputs.count, "tracked": int(usable.sum()), "static": int((inputs.static & usable).sum())},
         "landmark_reprojection_px": {"median": float(np.median(errors)) if errors.size else None, "p90": float(np.percentile(errors, 90)) if errors.size else None},
+        "heldout_landmark_reprojection_px": {"landmarks": list(settings_heldout), "median": float(np.median(heldout_errors)) if heldout_errors.size else None, "p90": float(np.percentile(heldout_errors, 90)) if heldout_errors.size else None},
         "silhouette_iou": {"median": float(np.nanmedian(iou)) if np.isfinite(iou).any() else None, "min": float(np.nanmin(iou)) if np.isfinite(iou).any() else None},
         "mask_agreement": {
             "outside_median": float(np.nanmedian(outside)) if np.isfinite(outside).any() else None,
