@@ -114,3 +114,31 @@ def test_crop_centres_the_faces_and_keeps_inside_the_frame():
     out = cc.crop_intrinsics(K, plan, 1024, 768)
     # the principal point moves with the crop and scales with it
     assert abs(out["cx"] - ((511.5 + 0.5 - x0) * plan.scale - 0.5)) < 1e-9 and abs(out["fx"] - 800.0 * plan.scale) < 1e-9
+
+
+@needs_real
+def test_exif_focal_length_of_stills_becomes_the_intrinsics_moved_with_the_crop(tmp_path):
+    """Stills carrying FocalLengthIn35mmFilm (as phones write): f_px = f35 / 43.27 × diagonal,
+    then moved with the face crop; 03_head_pose takes them as provided intrinsics."""
+    from PIL import Image
+
+    from uravatar.capture.exif_intrinsics import FULL_FRAME_DIAGONAL_MM
+    from uravatar.steps import ingest
+
+    folder = tmp_path / "stills"
+    folder.mkdir()
+    reader = cv2.VideoCapture(str(REAL / "glasses_talking.mp4"))
+    for i in range(100):
+        ok, frame = reader.read()
+        assert ok
+        exif = Image.Exif()
+        exif.get_ifd(0x8769)[0xA405] = 26  # a phone's main camera
+        Image.fromarray(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)).save(folder / f"{i:04d}.jpg", exif=exif, quality=95)
+    reader.release()
+    out = tmp_path / "00_ingest"
+    ingest.main(["--subject", "stills", "--source-kind", "frames", "--source", str(folder), "--fps", "25", "--max-frames", "24", "--min-frames", "8", "--out", str(out)])
+    capture = json.loads((out / "capture.json").read_text())
+    k = capture["provided_intrinsics"]
+    expected = 26 / FULL_FRAME_DIAGONAL_MM * np.hypot(512, 512) * capture["crop"]["scale"]
+    assert k["source"].startswith("exif") and k["plausible"] and abs(k["fx"] - expected) < 1e-6
+    assert (k["width"], k["height"]) == (capture["width"], capture["height"])

@@ -1274,6 +1274,7 @@ def stage_report(inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAn
             "K": tracked.intrinsics.K.tolist(),
             "dist": np.asarray(tracked.intrinsics.dist).tolist(),
             "focal_over_long_side": float(tracked.intrinsics.K[0, 0] / max(inputs.width, inputs.height)),
+            "provided": inputs.provided_intrinsics,
             "focal_search": tracked.intrinsics.search,
             "focal_interval_over_long_side": focal_interval(tracked.intrinsics.search, max(inputs.width, inputs.height)),
         },

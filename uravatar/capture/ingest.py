@@ -28,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from uravatar.capture import capture_check as check
+from uravatar.capture.exif_intrinsics import exif_intrinsics
 from uravatar.capture.frame_sources import (
     DNG,
     EXR,
@@ -478,6 +479,11 @@ def capture_record(
     info = capture.source.info
     crop = assessment.crop if assessment is not None else None
     intrinsics = (capture.bundle or {}).get("provided_intrinsics")
+    if intrinsics is None and capture.kind in (FRAMES, DNG):
+        first = next((d.index for d in decisions if d.selected), None)
+        files = capture.source.info.files or ()
+        if first is not None and first < len(files):
+            intrinsics = exif_intrinsics(capture.source.info.path / files[first], analysis.width, analysis.height)
     if crop is not None and intrinsics and all(k in intrinsics for k in ("fx", "fy", "cx", "cy")):
         intrinsics = check.crop_intrinsics(intrinsics, crop, analysis.width, analysis.height)
     return {
