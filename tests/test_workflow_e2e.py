@@ -6,7 +6,13 @@ is planned by tests/test_workflow_config.py and measured end to end in benchmark
 with one thread per job so that the studio and phone branches run side by side on the suite's
 two cores: the run stays a wiring test inside the suite's time; the full corpus and training are
 measured by the main job itself (benchmarks/RESULTS.md) and their quality by
-tests/test_studio_prior.py."""
+tests/test_studio_prior.py.
+
+A real selfie video (../shared/data/real/selfie_turns.mp4: a still camera, a woman turning her
+head and making expressions in front of a plain wall) goes in the subject sheet beside the demo
+as `source: video`, and the same run takes it through every stage a video subject goes through,
+to 10_export and eval_real; its tests assert the ground-truth-free figures against their
+thresholds (they skip where the clip is absent)."""
 
 from __future__ import annotations
 
@@ -220,3 +226,63 @@ def test_a_real_clip_reaches_export_and_eval_real_with_its_figures_in_bounds(fin
     assert "| Ours |" in table and "| FLARE-style baseline |" in table
     assert (subject / "eval_real" / "comparison.png").stat().st_size > 10_000
     assert not (finished_run / "results" / "subjects" / "demo" / "eval_real").exists()  # synthetic: Table 1 instead
+
+
+def _yaw_deg(head_R):
+    """Yaw of the head about its own vertical axis as the camera sees it (OpenCV camera: the
+    head frame's +z, out of the face, points toward the camera, -z_cam, when frontal)."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    flip = np.diag([1.0, -1.0, -1.0])  # head frame (y up, z out) → camera-facing convention
+    return Rotation.from_matrix(np.einsum("ij,kjl->kil", flip, head_R)).as_euler("YXZ", degrees=True)[:, 0]
+
+
+@pytest.mark.skipif(not REAL_CLIP.is_file(), reason=f"{REAL_CLIP} is absent")
+def test_the_real_clips_yaw_track_turns_both_ways_in_a_few_monotone_stretches(finished_run, capsys):
+    """No ground truth: the yaw track turns both ways by tens of degrees, agrees in sign and
+    timing with an image-only cue (the nose between the jaw ends), and is made of a few monotone
+    stretches rather than jitter."""
+    import numpy as np
+    from scipy.ndimage import median_filter
+
+    from uravatar.capture import landmarks as lm
+    from uravatar.io.arrays import load_npz
+
+    subject = finished_run / "results" / "subjects" / REAL_SUBJECT
+    poses = load_npz(subject / "03_head_pose" / "poses.npz")
+    marks = load_npz(subject / "01_landmarks" / "landmarks.npz")
+    valid = poses["valid"] & marks["valid"]
+    assert valid.sum() >= 0.8 * len(valid)
+    yaw = _yaw_deg(poses["head_R"])[valid]
+    cue = np.array([lm.yaw_proxy(p) for p in marks["points"][valid]])
+    correlation = float(np.corrcoef(yaw, cue)[0, 1])
+    smooth = median_filter(yaw, size=3, mode="nearest")
+    steps = np.diff(smooth)
+    big = steps[np.abs(steps) > 1.0]
+    reversals = int(np.sum(np.diff(np.sign(big)) != 0))
+    jitter = float(np.median(np.abs(yaw - smooth)))
+    with capsys.disabled():
+        print(f"\nreal selfie yaw track ({valid.sum()} frames): {np.round(yaw).astype(int).tolist()}")
+        print(f"  range {yaw.min():.1f}..{yaw.max():.1f} deg, |corr| with the nose cue {abs(correlation):.3f}, direction reversals {reversals}, jitter {jitter:.2f} deg")
+    assert yaw.max() - yaw.min() > 15.0 and yaw.min() < -3.0 and yaw.max() > 8.0
+    assert abs(correlation) > 0.85
+    assert reversals <= 8 and jitter < 3.0
+
+
+@pytest.mark.skipif(not REAL_CLIP.is_file(), reason=f"{REAL_CLIP} is absent")
+def test_the_real_clips_stages_write_figures_for_a_person_to_check(finished_run):
+    """Overlays and sheets of every stage of the real clip, and the tracked mesh's own figures:
+    inside the person, over the face, expressions of millimetres, held-out landmarks close."""
+    subject = finished_run / "results" / "subjects" / REAL_SUBJECT
+    for path in ("01_landmarks/overlay.png", "02_colmap/preview.png", "03_head_pose/poses.png", "04_mesh_track/overlay.png", "04_mesh_track/loss.png", "05_albedo/albedo_sheet.png", "06_uv/t_mean.png", "06_uv/coverage.png", "07_light_init/comparison.png", "08_light_fit/renders.png", "10_export/relit.png", "eval_real/comparison.png"):
+        assert (subject / path).stat().st_size > 1000, path  # binary masks compress to a few kB
+    width = json.loads((subject / "00_ingest" / "capture.json").read_text())["width"]
+    report = json.loads((subject / "04_mesh_track" / "report.json").read_text())
+    assert report["landmark_reprojection_px"]["median"] < 0.02 * width and report["landmark_reprojection_px"]["p90"] < 0.05 * width
+    assert report["heldout_landmark_reprojection_px"]["median"] < 0.03 * width
+    assert report["silhouette_iou"]["median"] > 0.5  # of a mask that holds her hair
+    assert report["mask_agreement"]["outside_median"] < 0.08 and report["mask_agreement"]["face_coverage_median"] > 0.85
+    assert report["expression_offset_mm"]["median"] < 12.0
+    head = json.loads((subject / "03_head_pose" / "report.json").read_text())
+    assert head["found_segments"].get("neutral", 0) >= 8 and head["warnings"] == []
