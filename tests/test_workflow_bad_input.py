@@ -75,7 +75,7 @@ def test_rerun_retries_only_the_failed_jobs(failed_run):
     text = dry.stdout + dry.stderr
     assert dry.returncode == 0, text[-1500:]
     # the failed subject's chain is planned again from its failed job; the good one's not at all
-    assert "faceless" in text and "results/subjects/good" not in text, text[-1500:]
+    assert "wildcards: subject=faceless" in text and "wildcards: subject=good" not in text, text[-1500:]
 
 
 def test_the_run_ends_with_a_per_subject_failure_summary(failed_run):
