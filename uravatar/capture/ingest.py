@@ -240,7 +240,7 @@ def _too_few(subject: str, count: int, settings: SelectionSettings, detail: str)
         STAGE,
         subject,
         f"only {count} usable frames ({detail}); at least {settings.min_frames} are needed",
-        "record a longer, steadier sweep around the head (or lower ingest.min_frames in the config)",
+        "record a longer clip (5 to 30 seconds of the face: turning slowly left and right, talking; or an orbit of the phone around the still head), or lower ingest.min_frames in the config",
     )
 
 

@@ -24,6 +24,7 @@ from uravatar.capture.selection import SelectionSettings
 from uravatar.io.errors import StageInputError
 
 SUBJECT = "check"
+STILL_SUFFIXES = (".jpg", ".jpeg", ".png", ".heic", ".dng", ".exr", ".hdr", ".tif", ".tiff")
 
 
 @dataclass
@@ -74,6 +75,8 @@ def preflight(path: Path, max_frames: int = 60, working_pixels: int = check.Crop
     from uravatar.capture.face_detection import face_mesh_detector, person_segmenter
 
     path = Path(path)
+    if path.is_file() and path.suffix.lower() in STILL_SUFFIXES:
+        return Preflight(path, None, None, None, f"{path.name} is a single photo; an avatar needs a video (or a folder of stills). Fix: record 5 to 30 seconds of the face: turning slowly left and right, then talking")
     try:
         capture = open_capture(SUBJECT, source_kind(path), path, fps=fps)
         settings = SelectionSettings(max_frames=max_frames, min_frames=8)
