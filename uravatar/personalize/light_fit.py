@@ -53,6 +53,14 @@ class LightFitResult:
     l1_final: float
     renders_initial: np.ndarray
     renders_final: np.ndarray
+    l1_flat: float = float("nan")
+
+    @property
+    def flat_ratio(self) -> float:
+        """l1_final over the L1 of each frame's face painted in its own mean colour: a render
+        that explains the face no better than a flat colour (a blob, a face in the wrong place)
+        comes near 1 whatever its L1 fell from."""
+        return self.l1_final / self.l1_flat if self.l1_flat > 0 else float("nan")
 
 
 @torch.no_grad()
@@ -77,6 +85,16 @@ def _masked_l1(image: Tensor, target: Tensor, mask: Tensor) -> Tensor:
 
 def _render(gaussians: PriorGaussians, camera: PinholeCamera, lights: DistantLights) -> Tensor:
     return render_prior(gaussians, [camera], [lights]).image[0]
+
+
+def flat_l1(targets: Tensor, masks: Tensor) -> float:
+    """Mean over frames of the face-region L1 between each frame and its face's mean colour."""
+    losses = []
+    for target, mask in zip(targets, masks):
+        weight = mask[..., None].to(target)
+        mean = (target * weight).sum((0, 1)) / weight.sum().clamp_min(1.0)
+        losses.append(float(_masked_l1(mean.expand_as(target), target, mask)))
+    return float(np.mean(losses)) if losses else float("nan")
 
 
 def fit_lights(model: UniversalPrior, subject: SubjectData, face_masks: np.ndarray, settings: LightFitSettings = LightFitSettings()) -> LightFitResult:
@@ -112,4 +130,4 @@ def fit_lights(model: UniversalPrior, subject: SubjectData, face_masks: np.ndarr
         history.append({"step": step, "l1": float(loss)})
     l1_final, renders_final = all_l1(intensity)
     _LOG.info("light fit: %d steps, face-region L1 %.5f -> %.5f", settings.iterations, l1_initial, l1_final)
-    return LightFitResult(directions.numpy(), intensity.detach().numpy(), initial.numpy(), history, l1_initial, l1_final, renders_initial, renders_final)
+    return LightFitResult(directions.numpy(), intensity.detach().numpy(), initial.numpy(), history, l1_initial, l1_final, renders_initial, renders_final, flat_l1(targets, masks))

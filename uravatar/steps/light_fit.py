@@ -45,6 +45,8 @@ from uravatar.steps._common import base_parser, run_cli, start  # noqa: E402
 from uravatar.model.checkpoint import load_prior  # noqa: E402
 
 STAGE = "light_fit"
+# A render must explain the face better than its mean colour does (fraction of that L1).
+MAX_FLAT_RATIO = 0.9
 OUTPUTS = ("lights.npz", "lights.exr", "comparison.png", "renders.png", "loss.csv", "loss.png")
 PREVIEW_HEIGHT = 64
 
@@ -106,7 +108,12 @@ def main(argv: list[str] | None = None) -> None:
         write_png(tmp / "renders.png", contact_sheet(tiles, 3, labels))
         pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
         _loss_plot(tmp / "loss.png", result.history, args.subject)
-        run.figures.update(frames=int(subject.count), lights=int(len(result.directions)), l1_initial=result.l1_initial, l1_final=result.l1_final, reference_shown=reference is not None)
+        warnings = []
+        if not result.flat_ratio < MAX_FLAT_RATIO:
+            warnings.append(f"the fitted renders' face-region L1 {result.l1_final:.4f} is {result.flat_ratio:.2f} of a flat colour's ({result.l1_flat:.4f}; at most {MAX_FLAT_RATIO}): the prior conditioned on this scan does not draw its face (look at renders.png; likely the tracked geometry or 06_uv's maps)")
+        for warning in warnings:
+            log.warning("%s: %s", args.subject, warning)
+        run.figures.update(frames=int(subject.count), lights=int(len(result.directions)), l1_initial=result.l1_initial, l1_final=result.l1_final, l1_flat=result.l1_flat, flat_ratio=result.flat_ratio, warnings=warnings, reference_shown=reference is not None)
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
