@@ -35,7 +35,7 @@ from uravatar.provenance import write_provenance
 CHECKOUT = Path(__file__).resolve().parents[1]
 # Headline figures shown per stage (the first ones present in its manifest).
 HEADLINES = (
-    "selected_count", "frames", "registered", "tracked", "landmark_reprojection_median_px", "silhouette_iou_median",
+    "capture_mode", "gates_passed", "ours_psnr", "baseline_psnr", "selected_count", "frames", "registered", "tracked", "landmark_reprojection_median_px", "silhouette_iou_median",
     "coverage_face", "lights", "samples", "steps", "final_loss", "prior_mae",
 )
 
