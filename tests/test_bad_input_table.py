@@ -32,7 +32,7 @@ def _sheet_error(tmp_path, text: str) -> str:
         ("source\tseed\nsynthetic\t1\n", ["line 2 (subject_id '?')", "column 'subject_id' is required but missing"]),
         ("subject_id\tsource\nclip\tvideo\n", ["line 2 (subject_id 'clip')", "column 'path' is required but missing"]),
         ("subject_id\tsource\na\tsynthetic\na\tsynthetic\n", ["subject_id 'a' appears more than once"]),
-        ("subject_id\tsource\tsplit\na\tsynthetic\ttrain\n", ["unknown key(s): 'split'", "allowed keys: environment"]),
+        ("subject_id\tsource\tsplit\na\tsynthetic\ttrain\n", ["unknown key(s): 'split'", "allowed keys: capture, environment"]),
         ("subject_id\tsource\tpath\na\tcamera\t/x.mp4\n", ["column 'source' 'camera' is not allowed", "'goliath_phone'"]),
         ("subject_id\tsource\tenvironment\na\tsynthetic\troom.png\n", ["column 'environment' 'room.png' is not allowed", ".exr/.hdr"]),
         ("subject_id\tsource\n", ["lists no subjects"]),
