@@ -185,6 +185,8 @@ def test_changing_one_parameter_plans_only_that_stage_and_what_depends_on_it(fin
     finally:
         path.write_text(original)
     assert result.returncode == 0, result.stderr[-2000:]
+    if REAL_CLIP.is_file() and "finetune" in expected:
+        expected = expected | {"eval_real"}  # the real subject's avatar is evaluated too
     assert set(_planned_jobs(result.stdout + result.stderr)) == expected
 
 
