@@ -93,7 +93,8 @@ def main(argv: list[str] | None = None) -> None:
     run.add_input("masks", args.landmarks / "masks")
 
     images = [read_png(args.ingest / "frames" / name) for name in frames.names]
-    mode = cm.classify(cm.measure_capture_motion(images, landmarks.masks, landmarks.points, landmarks.valid), labelled_orbit=frames.labels_orbit(neutral_segments))
+    labelled = frames.labels_orbit(neutral_segments)
+    mode = cm.classify(cm.measure_capture_motion(images, landmarks.masks, landmarks.points, landmarks.valid), labelled_orbit=labelled)
     run.params["capture_mode"] = mode.settings
     log.info("capture mode %s: %s", mode.mode, mode.reason)
     if mode.mode == cm.MODE_STILL_CAMERA:
@@ -113,7 +114,6 @@ def main(argv: list[str] | None = None) -> None:
             sfm.write_colmap_masks(mask_dir, frames, landmarks.masks, args.mask_mode, settings.mask_margin, neutral_segments)
         result = sfm.run_sfm(args.ingest / "frames", frames, mask_dir, work, settings, args.threads, capture.get("provided_intrinsics"))
         registered = sfm.registered_frames(result.reconstruction, frames)
-        labelled = frames.labels_orbit(neutral_segments)
         if not labelled and not sfm.enough_registered(registered, neutral, settings):
             # An unlabelled clip whose moving camera COLMAP cannot follow (a hand-held selfie,
             # a blurred room): the face still gives the head's poses.

@@ -44,24 +44,20 @@ OUTPUTS = ("metrics.csv", "table.csv", "table.md", "comparison.png")
 CAPTION = "Self-reenactment of the real capture {subject}: {n} held-out frames ({tail} of the tail, {spread} spread), face region, sRGB, no gain (docs/evaluate.md)."
 
 
-def render_ours(avatar: Avatar, subject, width: int, height: int) -> list[np.ndarray]:
+def sample_cameras(subject, width: int, height: int) -> list:
+    """Each held-out sample's body → camera pinhole (shared by ours and the baseline)."""
+    return [camera_from_pose(subject.camera_R[i].numpy(), subject.camera_t[i].numpy(), subject.camera_K[i].numpy(), width, height) for i in range(subject.count)]
+
+
+def render_ours(avatar: Avatar, subject, cameras: list) -> list[np.ndarray]:
     """Each held-out sample from its own ΔG, gaze, neck and camera, under the fitted lights."""
     codes = avatar.expression_code(subject.delta_g.permute(0, 2, 3, 1).numpy())
-    out = []
-    for i in range(subject.count):
-        camera = camera_from_pose(subject.camera_R[i].numpy(), subject.camera_t[i].numpy(), subject.camera_K[i].numpy(), width, height)
-        frame = avatar.render(codes[i], subject.gaze[i], subject.neck[i], camera.to(dtype=torch.float32))
-        out.append(frame.image.numpy().astype(np.float64))
-    return out
+    return [avatar.render(codes[i], subject.gaze[i], subject.neck[i], cam.to(dtype=torch.float32)).image.numpy().astype(np.float64) for i, cam in enumerate(cameras)]
 
 
-def render_baseline(baseline, subject, template, width: int, height: int) -> list[np.ndarray]:
+def render_baseline(baseline, subject, template, cameras: list) -> list[np.ndarray]:
     faces = head_faces(template)
-    out = []
-    for i in range(subject.count):
-        camera = camera_from_pose(subject.camera_R[i].numpy(), subject.camera_t[i].numpy(), subject.camera_K[i].numpy(), width, height)
-        out.append(baseline.render(mesh_pixels(subject.tracked[i].numpy(), faces, template.uv, camera, weld=template.rig.weld)).astype(np.float64))
-    return out
+    return [baseline.render(mesh_pixels(subject.tracked[i].numpy(), faces, template.uv, cam, weld=template.rig.weld)).astype(np.float64) for i, cam in enumerate(cameras)]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -89,8 +85,9 @@ def main(argv: list[str] | None = None) -> None:
         avatar.model.config.gaussian_map_size, avatar.model.config.expression_input_size, len(frames), STAGE, frame_ids=frames,
     )
     height, width = subject.images.shape[1:3]
-    renders = {name: render_ours(a, subject, width, height) for name, a in avatars.items()}
-    renders[BASELINE] = render_baseline(load_flare(args.baseline, STAGE, args.subject), subject, avatar.template, width, height)
+    cameras = sample_cameras(subject, width, height)
+    renders = {name: render_ours(a, subject, cameras) for name, a in avatars.items()}
+    renders[BASELINE] = render_baseline(load_flare(args.baseline, STAGE, args.subject), subject, avatar.template, cameras)
     targets = [subject.images[i].numpy().astype(np.float64) for i in range(subject.count)]
 
     order = [BASELINE] + [name for name, _ in models][::-1]
