@@ -31,6 +31,7 @@ from uravatar.model.checkpoint import model_description
 from uravatar.model.config import from_preset_name
 from uravatar.model.prior import UniversalPrior
 from uravatar.model.template import PriorTemplate
+from uravatar.personalize.personal_texture import PARAMETER, PersonalizedPrior, split_personal_state, write_personal_texture
 from uravatar.render.lighting import DistantLights
 from uravatar.steps import export as export_step
 
@@ -218,3 +219,28 @@ def test_demo_export_loads_and_its_ply_is_the_avatar(tmp_path):
     assert count_mp4_frames(DEMO_EXPORT / "turntable.mp4") == manifest["figures"]["turntable_frames"]
     assert count_mp4_frames(DEMO_EXPORT / "driving.mp4") == manifest["figures"]["driving_frames"]
     assert len(trimesh.load(DEMO_EXPORT / "guide_mesh.glb", force="mesh", process=False).faces) == len(avatar.template.faces)
+
+
+def test_a_finetuned_texture_beside_the_model_replaces_06_uv_t_mean(sources, tmp_path):
+    """finetune with a trained T_mean writes a UniversalPrior state dict plus t_mean.exr; the
+    avatar of that folder uses the finetuned map, the prior's folder keeps 06_uv's."""
+    root, avatar = sources["root"], sources["avatar"]
+    template = PriorTemplate(sources["template"], avatar.model.config)
+    personal = PersonalizedPrior(avatar.model.config, template, torch.as_tensor(avatar.t_mean.transpose(2, 0, 1).copy()))
+    assert set(personal.load_state_dict(avatar.model.state_dict(), strict=False).missing_keys) == {PARAMETER}
+    with torch.no_grad():
+        personal.personal_t_mean.mul_(0.5)  # a visibly different albedo, as training would leave it
+    state, t_mean = split_personal_state(personal.state_dict())
+    folder = tmp_path / "09_finetune"
+    folder.mkdir()
+    torch.save(state, folder / "model.pt")
+    (folder / "model.json").write_bytes((sources["model_dir"] / "model.json").read_bytes())
+    write_personal_texture(folder, t_mean)
+
+    finetuned = Avatar.from_stages(folder, root / "uv", root / "light_fit", "tiny_subject", "export")
+    prior = Avatar.from_stages(sources["model_dir"], root / "uv", root / "light_fit", "tiny_subject", "export")
+    assert np.allclose(finetuned.t_mean, 0.5 * avatar.t_mean, atol=1e-6)
+    assert np.array_equal(prior.t_mean, avatar.t_mean)
+    # half the albedo renders a darker head
+    dark = prior.render(*_neutral(prior), orbit_camera(0.0, SIZE)).image
+    assert float(finetuned.render(*_neutral(finetuned), orbit_camera(0.0, SIZE)).image.mean()) < 0.9 * float(dark.mean())

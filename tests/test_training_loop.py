@@ -182,3 +182,30 @@ def test_two_ddp_processes_match_one(tmp_path):
     for key in wa:
         torch.testing.assert_close(wb[key], wa[key], atol=1e-6, rtol=0.0)
     assert torch.load(tmp_path / "two" / CHECKPOINT_NAME, weights_only=True)["world_size"] == 2
+
+
+class _TwoRateToy(ToyTask):
+    """The toy with its output layer at ten times the schedule's learning rate."""
+
+    def parameter_groups(self, model):
+        head = list(model[2].parameters())
+        return [{"params": list(model[0].parameters())}, {"params": head, "lr_scale": 10.0}]
+
+
+def test_parameter_groups_train_at_their_own_rate_and_keep_it_on_resume(tmp_path):
+    """Adam's first step moves each weight by about its group's lr, so the scaled group moves ten
+    times as far; a resumed run keeps the scale and matches an uninterrupted one."""
+    task = _TwoRateToy()
+    torch.manual_seed(0)
+    start = task.build_model().state_dict()
+    one = train(task, _settings(steps=1, lr=1e-3), tmp_path / "one", context=CPU).model.state_dict()
+    moved = {name: float((one[name] - start[name]).abs().max()) for name in ("0.weight", "2.weight")}
+    assert moved["0.weight"] == pytest.approx(1e-3, rel=0.05)
+    assert moved["2.weight"] == pytest.approx(1e-2, rel=0.05)
+
+    whole = train(_TwoRateToy(), _settings(steps=20, checkpoint_every=5), tmp_path / "whole", context=CPU).model
+    train(_TwoRateToy(), _settings(steps=10, checkpoint_every=5), tmp_path / "parts", context=CPU)
+    resumed = train(_TwoRateToy(), _settings(steps=20, checkpoint_every=5), tmp_path / "parts", context=CPU)
+    assert resumed.resumed_from == 10
+    for name, value in whole.state_dict().items():
+        assert torch.equal(value, resumed.model.state_dict()[name]), name

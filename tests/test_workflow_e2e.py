@@ -38,7 +38,7 @@ def finished_run(tmp_path_factory):
         "mesh_track": {"iterations_scale": 0.25},
         "threads": 1,
         "light_fit": {"iterations": 40, "frames": 4},
-        "finetune": {"steps": 6, "batch_size": 2, "lr": 3e-4, "checkpoint_every": 3, "frames": 4, "image_scale": 0.5, "ssim_weight": 0.2, "freeze": ["expression_encoder"], "vgg_weights": ""},
+        "finetune": {"steps": 6, "batch_size": 2, "lr": 3e-4, "checkpoint_every": 3, "frames": 4, "image_scale": 0.5, "ssim_weight": 0.2, "freeze": ["expression_encoder"], "vgg_weights": "", "texture_lr_scale": 50},
         "baseline_fit": {"iterations": 40, "frames": 4},
         "export": {"environments": ["sky_sun"], "size": 64, "turntable_frames": 4, "sweep_frames": 2},
     }
@@ -102,6 +102,7 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     finetune = read_manifest(subject / "09_finetune" / "manifest.json")["figures"]
     assert finetune["steps"] == 6 and finetune["perceptual"].startswith("gradient L1")
     assert (subject / "09_finetune" / "model.pt").is_file() and (subject / "09_finetune" / "preview.png").is_file()
+    assert finetune["t_mean_change"] > 0.0 and (subject / "09_finetune" / "t_mean.exr").is_file()  # the personal texture trained
     assert (finished_run / "results" / "cache" / "finetune" / "demo" / "checkpoint.pt").is_file()
     for name in ("bundle/bundle.json", "avatar.ply", "guide_mesh.glb", "environment.exr", "relit.png", "turntable.mp4", "driving.mp4", "driving.png"):
         assert (subject / "10_export" / name).is_file(), f"10_export/{name}"

@@ -23,6 +23,7 @@ from uravatar.io.errors import StageInputError
 from uravatar.model.assembly import PriorGaussians
 from uravatar.model.checkpoint import load_prior
 from uravatar.personalize.phone_data import read_prior_maps
+from uravatar.personalize.personal_texture import read_personal_texture
 from uravatar.training.prior_data import resize_map_array
 from uravatar.model.expression_encoder import ExpressionCode
 from uravatar.model.prior import IdentityCode, PriorOutput, UniversalPrior
@@ -76,10 +77,13 @@ class Avatar:
     @classmethod
     def from_stages(cls, model_dir: Path, uv_dir: Path, light_fit_dir: Path, subject: str, stage: str) -> Avatar:
         """The avatar of a run: a model folder (09_finetune, or prior_train's for the zero-shot
-        avatar), 06_uv/prior's maps and 08_light_fit's lights. Missing inputs are a
+        avatar), 06_uv/prior's maps (T_mean replaced by the model folder's t_mean.exr where
+        finetuning trained it) and 08_light_fit's lights. Missing inputs are a
         ``StageInputError`` of ``stage``."""
         model, template, _ = load_prior(model_dir, subject, stage)
         t_mean, g_mean = read_prior_maps(Path(uv_dir), subject, stage)
+        personal = read_personal_texture(model_dir)
+        t_mean = t_mean if personal is None else personal
         try:
             fitted = load_npz(Path(light_fit_dir) / "lights.npz")
         except (OSError, ValueError) as exc:

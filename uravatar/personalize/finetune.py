@@ -32,6 +32,7 @@ from uravatar.io.images import write_png
 from uravatar.model import LossWeights, PriorTemplate, UniversalPrior
 from uravatar.model.config import ModelConfig
 from uravatar.model.losses import ssim_loss
+from uravatar.personalize.personal_texture import PARAMETER, PersonalizedPrior
 from uravatar.render.appearance import prefilter_environment
 from uravatar.render.lighting import DistantLights
 from uravatar.training.loop import TrainTask, unwrap_model
@@ -50,6 +51,30 @@ class FinetuneWeights:
 
     alpha: float = 1.0
     perceptual: float = 0.1
+
+
+@dataclass(frozen=True)
+class PersonalRates:
+    """Learning rates of the subject-specific parts, as multiples of the networks' (finetune.lr).
+    The paper finetunes everything at 1e-4 for 10k steps; a budget of a hundred-odd steps moves
+    the identity only if its own parts learn faster.
+
+    Fields:
+        texture: 0 (off). The subject's T_mean as a parameter
+            (``uravatar.personalize.personal_texture``); 0 keeps T_mean fixed, as the paper.
+            (Training E_id itself 10x faster gained nothing on the validation clip:
+            docs/personalize.md.)
+    """
+
+    texture: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.texture < 0:
+            raise ValueError(f"PersonalRates.texture must be >= 0, got {self.texture}")
+
+    @property
+    def trains_texture(self) -> bool:
+        return self.texture > 0.0
 
 
 class VGG16Features(nn.Module):
@@ -109,12 +134,12 @@ class FinetuneTask(TrainTask):
     """Args: the subject's frames (one ``SubjectData`` carrying the fitted lights), the prior's
     state dict and config, the template, loss weights, an optional local VGG-16."""
 
-    def __init__(self, corpus: PriorCorpus, prior_state: dict, config: ModelConfig, template, weights: LossWeights = LossWeights(), extra: FinetuneWeights = FinetuneWeights(), vgg: VGG16Features | None = None, frozen: tuple[str, ...] = ()) -> None:
+    def __init__(self, corpus: PriorCorpus, prior_state: dict, config: ModelConfig, template, weights: LossWeights = LossWeights(), extra: FinetuneWeights = FinetuneWeights(), vgg: VGG16Features | None = None, frozen: tuple[str, ...] = (), rates: PersonalRates = PersonalRates()) -> None:
         unknown = [name for name in frozen if name not in FREEZABLE]
         if unknown:
             raise ValueError(f"cannot freeze {unknown}: the prior's parts are {', '.join(FREEZABLE)}")
         self.corpus, self.prior_state, self.config, self.template, self.frozen = corpus, prior_state, config, template, tuple(frozen)
-        self.weights, self.extra, self.vgg = weights, extra, vgg
+        self.weights, self.extra, self.vgg, self.rates = weights, extra, vgg, rates
         self.num_samples = corpus.count
         self.step = 0
         self.preview = np.unique(np.linspace(0, corpus.count - 1, min(4, corpus.count)).round().astype(int))
@@ -127,12 +152,25 @@ class FinetuneTask(TrainTask):
         return "vgg16 (local weights)" if self.vgg is not None else SUBSTITUTE
 
     def build_model(self) -> nn.Module:
-        model = UniversalPrior(self.config, PriorTemplate(self.template, self.config))
-        model.load_state_dict(self.prior_state)
+        template = PriorTemplate(self.template, self.config)
+        if self.rates.trains_texture:
+            model: UniversalPrior = PersonalizedPrior(self.config, template, self.corpus.subjects[0].t_mean)
+            result = model.load_state_dict(self.prior_state, strict=False)
+            if result.unexpected_keys or set(result.missing_keys) != {PARAMETER}:
+                raise RuntimeError(f"the prior's state does not fit the network: missing {result.missing_keys}, unexpected {result.unexpected_keys}")
+        else:
+            model = UniversalPrior(self.config, template)
+            model.load_state_dict(self.prior_state)
         for name in self.frozen:
             for p in getattr(model, name).parameters():
                 p.requires_grad_(False)
         return model
+
+    def parameter_groups(self, model: nn.Module) -> list[dict]:
+        """The networks at finetune.lr; the personal T_mean, when trained, at its rate."""
+        texture = [p for name, p in model.named_parameters() if name == PARAMETER]
+        networks = [p for name, p in model.named_parameters() if name != PARAMETER and p.requires_grad]
+        return [{"params": networks}] + ([{"params": texture, "lr_scale": self.rates.texture}] if texture else [])
 
     def begin_step(self, step: int) -> None:
         self.step = step

@@ -13,8 +13,10 @@ Every encoder and decoder trains on the scan's frames (neutral orbit and express
 fitted lights frozen: L_rec + L_reg + λ_kl L_kl + L_alpha + L_perc
 (``uravatar.personalize.finetune``; L_perc is a VGG-16 feature loss only with --vgg-weights, a
 local file, else a documented substitute, recorded in the manifest). Checkpoints go to --work so
-a killed run resumes. <out>/ appears atomically with model.pt, model.json, lights.npz (the
-frozen lights), loss.csv, loss.png, preview.png and manifest.json.
+a killed run resumes. With --texture-lr-scale above 0 the subject's T_mean is trained too
+(``uravatar.personalize.personal_texture``) and written as <out>/t_mean.exr, which the avatar
+reads in place of 06_uv's. <out>/ appears atomically with model.pt, model.json, lights.npz (the
+frozen lights), [t_mean.exr,] loss.csv, loss.png, preview.png and manifest.json.
 """
 
 from __future__ import annotations
@@ -32,11 +34,13 @@ from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.model import LossWeights
-from uravatar.personalize.finetune import FREEZABLE, FinetuneTask, FinetuneWeights, load_vgg
+from uravatar.personalize.finetune import FREEZABLE, FinetuneTask, FinetuneWeights, PersonalRates, load_vgg
+from uravatar.personalize.personal_texture import split_personal_state, texture_difference, write_personal_texture
 from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.personalize.phone_data import load_phone_subject
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.model.checkpoint import load_prior
+from uravatar.training.loop import unwrap_model
 from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, train
 from uravatar.training.prior_data import PriorCorpus
 
@@ -59,6 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--vgg-weights", type=Path, default=None, help="a local VGG-16 state dict (torchvision names); never downloaded")
     parser.add_argument("--ssim-weight", type=float, default=LossWeights().ssim, help="weight of 1 - SSIM in L_rec (prior_train.ssim_weight)")
     parser.add_argument("--freeze", nargs="*", default=[], choices=FREEZABLE, help="parts of the prior kept frozen (default: none, as the paper)")
+    parser.add_argument("--texture-lr-scale", type=float, default=PersonalRates().texture, help="train the subject's T_mean at this multiple of --lr (0: T_mean fixed, as the paper)")
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
@@ -82,18 +87,28 @@ def main(argv: list[str] | None = None) -> None:
         raise StageInputError(STAGE, args.subject, f"--vgg-weights {args.vgg_weights} does not exist", "give a local VGG-16 state dict or leave the option out (a substitute loss is used)")
     vgg = load_vgg(args.vgg_weights) if args.vgg_weights is not None else None
     weights = replace(LossWeights(), ssim=args.ssim_weight)
-    task = FinetuneTask(PriorCorpus([subject]), prior.state_dict(), prior.config, template, weights, FinetuneWeights(), vgg, frozen=tuple(args.freeze))
+    if args.texture_lr_scale < 0:
+        raise StageInputError(STAGE, args.subject, f"--texture-lr-scale {args.texture_lr_scale} is negative", "set finetune.texture_lr_scale to 0 (T_mean fixed) or a positive multiple of finetune.lr")
+    rates = PersonalRates(texture=args.texture_lr_scale)
+    task = FinetuneTask(PriorCorpus([subject]), prior.state_dict(), prior.config, template, weights, FinetuneWeights(), vgg, frozen=tuple(args.freeze), rates=rates)
     settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr, checkpoint_every=args.checkpoint_every, threads=max(1, args.threads))
-    signature = {"prior": description, "subject": args.subject, "frames": frames.tolist(), "perceptual": task.perceptual_kind, "frozen": list(args.freeze)}
+    signature = {"prior": description, "subject": args.subject, "frames": frames.tolist(), "perceptual": task.perceptual_kind, "frozen": list(args.freeze), "texture_lr_scale": rates.texture}
     l1_before = task.frame_l1(task.build_model())
     result = train(task, settings, args.work, signature=signature)
     l1_after = task.frame_l1(result.model)
 
-    run = StageRun(stage=STAGE, subject=args.subject, params={"image_scale": args.image_scale, "settings": settings, "loss_weights": weights, "finetune_weights": FinetuneWeights(), "perceptual": task.perceptual_kind, "frozen": list(args.freeze), "frames": frames.tolist(), "hold_out_reenactment": args.hold_out_reenactment})
+    run = StageRun(stage=STAGE, subject=args.subject, params={"image_scale": args.image_scale, "settings": settings, "loss_weights": weights, "finetune_weights": FinetuneWeights(), "perceptual": task.perceptual_kind, "frozen": list(args.freeze), "rates": rates, "frames": frames.tolist(), "hold_out_reenactment": args.hold_out_reenactment})
     for name, path in (("prior", args.prior / MODEL_NAME), ("lights", args.light_fit / "lights.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("maps", args.uv / "prior")):
         run.add_input(name, path)
     with atomic_directory(args.out) as tmp:
-        for name in (MODEL_NAME, LOSS_CSV_NAME, LOSS_PNG_NAME, "preview.png"):
+        # model.pt stays a UniversalPrior state dict; a trained T_mean goes beside it as t_mean.exr
+        prior_state, personal_t_mean = split_personal_state(unwrap_model(result.model).state_dict())
+        torch.save(prior_state, tmp / MODEL_NAME)
+        run.add_output(MODEL_NAME, tmp / MODEL_NAME)
+        if personal_t_mean is not None:
+            run.add_output("t_mean.exr", write_personal_texture(tmp, personal_t_mean))
+            run.figures.update(t_mean_change=texture_difference(subject.t_mean.numpy().transpose(1, 2, 0), personal_t_mean))
+        for name in (LOSS_CSV_NAME, LOSS_PNG_NAME, "preview.png"):
             if (args.work / name).is_file():
                 shutil.copy2(args.work / name, tmp / name)
                 run.add_output(name, tmp / name)

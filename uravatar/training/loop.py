@@ -144,6 +144,12 @@ class TrainTask(ABC):
         """Optional: write figures of the (unwrapped) model; called on the main rank at every
         checkpoint, under ``torch.no_grad()`` and with the training RNG stream set aside."""
 
+    def parameter_groups(self, model: nn.Module) -> list[dict[str, Any]]:
+        """Optional: Adam parameter groups of the model's trainable parameters, each a dict with
+        ``params`` and an optional ``lr_scale`` (the group's learning rate is the schedule's times
+        it). Default: one group of every parameter that requires grad."""
+        return [{"params": [p for p in model.parameters() if p.requires_grad]}]
+
 
 @dataclass
 class TrainResult:
@@ -396,6 +402,12 @@ def train(task: TrainTask, settings: TrainSettings, out_dir: str | Path, *, cont
         torch.set_num_threads(previous_threads)
 
 
+def _parameter_groups(task: Any, module: nn.Module) -> list[dict[str, Any]]:
+    if hasattr(task, "parameter_groups"):
+        return [dict(group, params=list(group["params"])) for group in task.parameter_groups(module)]
+    return TrainTask.parameter_groups(task, module)
+
+
 def _train(task: Any, settings: TrainSettings, out_dir: Path, context: DistributedContext, num_samples: int, signature: Any) -> TrainResult:
     checkpoint_path = out_dir / CHECKPOINT_NAME
     state = _resumable_checkpoint(checkpoint_path, settings, num_samples, signature)
@@ -403,10 +415,11 @@ def _train(task: Any, settings: TrainSettings, out_dir: Path, context: Distribut
     torch.manual_seed(settings.seed)
     module = task.build_model().to(context.device)
     module.train()
-    parameters = [p for p in module.parameters() if p.requires_grad]
+    groups = [dict(group, lr_scale=float(group.get("lr_scale", 1.0))) for group in _parameter_groups(task, module) if group["params"]]
+    parameters = [p for group in groups for p in group["params"]]
     if not parameters:
         raise ValueError("the task's model has no parameters that require grad")
-    optimizer = torch.optim.Adam(parameters, lr=settings.lr, betas=tuple(settings.betas))
+    optimizer = torch.optim.Adam(groups, lr=settings.lr, betas=tuple(settings.betas))
     resumed_from = None if state is None else int(state["step"])
     if state is None:
         start, history, seconds_before = 0, [], 0.0
@@ -415,6 +428,8 @@ def _train(task: Any, settings: TrainSettings, out_dir: Path, context: Distribut
         try:
             module.load_state_dict(state["model"])
             optimizer.load_state_dict(state["optimizer"])
+            for group, wanted in zip(optimizer.param_groups, groups):
+                group["lr_scale"] = wanted["lr_scale"]  # this run's scales, whatever the checkpoint held
         except (RuntimeError, ValueError, KeyError) as exc:
             raise CheckpointError(
                 f"training checkpoint {checkpoint_path} does not fit this task's model ({exc}). "
@@ -442,7 +457,7 @@ def _train(task: Any, settings: TrainSettings, out_dir: Path, context: Distribut
         for step in range(start + 1, settings.steps + 1):
             lr = learning_rate(settings, step)
             for group in optimizer.param_groups:
-                group["lr"] = lr
+                group["lr"] = lr * group["lr_scale"]
             indices = rank_indices(settings.seed, step, settings.batch_size, num_samples, context.rank, context.world_size)
             task.begin_step(step)
             batch = task.batch(indices, context.device)

@@ -195,6 +195,11 @@ properties:
         description: "local VGG-16 state dict for the perceptual loss; empty: the documented substitute"
         type: string
         default: ""
+      texture_lr_scale:
+        description: "the subject's T_mean is trained at this multiple of lr (0: kept fixed, as the paper)"
+        type: number
+        minimum: 0
+        default: 0
   baseline_fit:
     description: the FLARE-style baseline the evaluation compares with
     type: object
