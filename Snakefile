@@ -30,7 +30,7 @@ include: "workflow/rules/evaluate.smk"
 
 
 onerror:
-    print(failure_summary(recent_failures(Path("logs"), RUN_STARTED)), file=sys.stderr)
+    print(failure_summary(run_failures(log, Path("logs"), RUN_STARTED)), file=sys.stderr)
 
 
 rule all:

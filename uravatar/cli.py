@@ -1,6 +1,6 @@
 """The operator CLI: ``uravatar run | status | dag | clean``, a thin layer over Snakemake.
 
-    uravatar run demo                     # one subject's chain (its final stages)
+    uravatar run demo                     # one subject's chain (to 10_export and its evaluation)
     uravatar run --all --cores 8          # every target of the config
     uravatar run demo -n                  # the plan only
     uravatar status                       # subject × stage: done, stale, failed, pending
@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
+import yaml
 
 from uravatar.io.manifest import MANIFEST_NAME
 from uravatar.provenance import write_provenance
@@ -53,20 +54,39 @@ def snakemake_command(snakefile: Path, extra: list[str]) -> list[str]:
 
 
 def subject_targets(subject: str, workdir: Path) -> list[str]:
-    """The final stage folders of one subject, phone or studio."""
-    phone = _sheet(workdir / "config" / "subjects.tsv")
-    studio = _sheet(workdir / "config" / "studio.tsv")
-    if subject in phone:
-        return [f"results/subjects/{subject}/06_uv", f"results/subjects/{subject}/07_light_init"]
-    if subject in studio:
+    """The final outputs of one subject's chain, from the sheets config/config.yaml names: a
+    phone subject's 10_export and its evaluation (eval for a synthetic subject with held-out
+    environments, eval_real for a real capture), a studio subject's 02_uv."""
+    phone_sheet, studio_sheet = _sheet_paths(workdir)
+    phone = _sheet(phone_sheet)
+    studio = _sheet(studio_sheet)
+    if subject in phone.index:
+        row = phone.loc[subject]
+        targets = [f"results/subjects/{subject}/10_export"]
+        if row.get("source", "synthetic") != "synthetic":
+            targets.append(f"results/subjects/{subject}/eval_real")
+        elif str(row.get("heldout_environments", "")).strip():
+            targets.append(f"results/subjects/{subject}/eval")
+        return targets
+    if subject in studio.index:
         return [f"results/studio/{subject}/02_uv"]
-    raise SystemExit(f"error: subject '{subject}' is in neither config/subjects.tsv nor config/studio.tsv")
+    raise SystemExit(f"error: subject '{subject}' is in neither {phone_sheet} nor {studio_sheet}")
 
 
-def _sheet(path: Path) -> list[str]:
+def _sheet_paths(workdir: Path) -> tuple[Path, Path]:
+    """The phone and studio subject sheets config/config.yaml names (its defaults otherwise)."""
+    names = {"subjects": "config/subjects.tsv", "studio": "config/studio.tsv"}
+    config_path = workdir / "config" / "config.yaml"
+    if config_path.is_file():
+        loaded = yaml.safe_load(config_path.read_text()) or {}
+        names.update({key: str(loaded[key]) for key in names if loaded.get(key)})
+    return workdir / names["subjects"], workdir / names["studio"]
+
+
+def _sheet(path: Path) -> pd.DataFrame:
     if not path.is_file():
-        return []
-    return pd.read_csv(path, sep="\t", dtype=str, keep_default_na=False)["subject_id"].tolist()
+        return pd.DataFrame(columns=["subject_id"]).set_index("subject_id")
+    return pd.read_csv(path, sep="\t", dtype=str, keep_default_na=False).set_index("subject_id", drop=False)
 
 
 def read_summary(snakefile: Path, workdir: Path) -> pd.DataFrame:

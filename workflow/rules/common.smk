@@ -8,7 +8,7 @@ from pathlib import Path
 sys.path.insert(0, workflow.basedir)
 
 from uravatar.config import ScalePreset, prior_map_size
-from uravatar.failures import failure_summary, recent_failures
+from uravatar.failures import failure_summary, run_failures
 from uravatar.synth.environments import PROCEDURAL_ENVIRONMENTS
 from uravatar.workflow_validation import ConfigurationError, read_sheet, validate_config
 
