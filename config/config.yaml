@@ -66,9 +66,12 @@ light_fit:
 # scan (orbit and expressions), resampled by image_scale; freeze keeps parts of the prior frozen
 # (the expression encoder by default, so driving codes keep their meaning; docs/personalize.md
 # has the measurements behind steps, lr and freeze); vgg_weights: a local VGG-16 state dict
-# (torchvision names) for L_perc, empty for the documented substitute.
+# (torchvision names) for L_perc, empty for the documented substitute. texture_lr_scale trains
+# the subject's T_mean at that multiple of lr (0: fixed, as the paper); 50 and 150 steps were
+# chosen on the validation clip glasses_talking (self-reenactment 20.92 -> 23.06 dB) and the
+# validation subject val_a (held-out relighting SSIM 0.768 -> 0.799; docs/personalize.md).
 finetune:
-  steps: 60
+  steps: 150
   batch_size: 2
   lr: 1.0e-4
   checkpoint_every: 20
@@ -77,6 +80,7 @@ finetune:
   ssim_weight: 0.2
   freeze: [expression_encoder]
   vgg_weights: ""
+  texture_lr_scale: 50
 
 # The FLARE-style baseline of the evaluation (a mesh with a fitted albedo texture, Lambertian +
 # Cook-Torrance under 512 distant lights, no learned transfer): Adam steps, neutral-orbit frames.

@@ -60,13 +60,14 @@ class PersonalRates:
     the identity only if its own parts learn faster.
 
     Fields:
-        texture: 0 (off). The subject's T_mean as a parameter
-            (``uravatar.personalize.personal_texture``); 0 keeps T_mean fixed, as the paper.
+        texture: 50 (chosen on the validation clip, docs/personalize.md). The subject's T_mean
+            as a parameter (``uravatar.personalize.personal_texture``); 0 keeps T_mean fixed,
+            as the paper.
             (Training E_id itself 10x faster gained nothing on the validation clip:
             docs/personalize.md.)
     """
 
-    texture: float = 0.0
+    texture: float = 50.0
 
     def __post_init__(self) -> None:
         if self.texture < 0:

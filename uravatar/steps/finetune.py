@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--vgg-weights", type=Path, default=None, help="a local VGG-16 state dict (torchvision names); never downloaded")
     parser.add_argument("--ssim-weight", type=float, default=LossWeights().ssim, help="weight of 1 - SSIM in L_rec (prior_train.ssim_weight)")
     parser.add_argument("--freeze", nargs="*", default=[], choices=FREEZABLE, help="parts of the prior kept frozen (default: none, as the paper)")
-    parser.add_argument("--texture-lr-scale", type=float, default=PersonalRates().texture, help="train the subject's T_mean at this multiple of --lr (0: T_mean fixed, as the paper)")
+    parser.add_argument("--texture-lr-scale", type=float, default=PersonalRates().texture, help="train the subject's T_mean at this multiple of --lr (finetune.texture_lr_scale; 0: T_mean fixed, as the paper)")
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)

@@ -154,7 +154,7 @@ properties:
         description: "training steps (the paper's 10k)"
         type: integer
         minimum: 1
-        default: 60
+        default: 150
       batch_size:
         description: "frames per step"
         type: integer
@@ -199,7 +199,7 @@ properties:
         description: "the subject's T_mean is trained at this multiple of lr (0: kept fixed, as the paper)"
         type: number
         minimum: 0
-        default: 0
+        default: 50
   baseline_fit:
     description: the FLARE-style baseline the evaluation compares with
     type: object
