@@ -33,7 +33,7 @@ REAL_CLIP = REPO.parent / "shared" / "data" / "real" / "selfie_turns.mp4"
 def finished_run(tmp_path_factory):
     studio = "subject_id\tsource\tpath\tseed\tsplit\nstudio_000\tsynthetic\t\t1000\ttrain\nstudio_006\tsynthetic\t\t1006\theldout\n"
     changes = {
-        "prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "lr_final_fraction": 0.05, "ssim_weight": 0.2, "processes": 1, "gpus": 0},
+        "prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "lr_final_fraction": 0.05, "ssim_weight": 0.2, "processes": 1, "gpus": 0, "gaussian_map_size": None},
         "studio_track": {"iterations_scale": 0.25},
         "mesh_track": {"iterations_scale": 0.25},
         "threads": 1,

@@ -35,7 +35,7 @@ def _workdir(tmp_path: Path) -> Path:
     changes = {
         "presets": presets,
         "studio_track": {"iterations_scale": 0.1},
-        "prior_train": {"steps": 60, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 5, "lr_final_fraction": 0.05, "ssim_weight": 0.2, "processes": 1, "gpus": 0},
+        "prior_train": {"steps": 60, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 5, "lr_final_fraction": 0.05, "ssim_weight": 0.2, "processes": 1, "gpus": 0, "gaussian_map_size": None},
     }
     return make_workdir(tmp_path, changes, studio=STUDIO)
 

@@ -112,17 +112,17 @@ properties:
         description: "weight of 1 - SSIM in the reconstruction loss (RGCA's 0.2)"
         type: number
         minimum: 0
-        default: 0.2
+        default: 2.0
       gaussian_map_size:
         description: "side of the face Gaussian maps instead of the scale preset's (null); studio_uv and uv_unwrap make the prior's maps at least this size"
         type: [integer, "null"]
         enum: [null, 16, 32, 64, 128, 256, 512, 1024, 2048]
-        default: null
+        default: 128
       processes:
         description: "data-parallel worker processes (torchrun; must divide batch_size)"
         type: integer
         minimum: 1
-        default: 1
+        default: 2
       gpus:
         description: "GPUs the rule asks for (the 'gpu' resource; 0 trains on CPU)"
         type: integer
