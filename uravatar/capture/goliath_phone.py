@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from uravatar.io.capture_format import CAPTURE_FORMAT, CAPTURE_VERSION
 from uravatar.capture import landmark_layouts as layouts
 from uravatar.io.arrays import save_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json, atomic_write_text
@@ -46,8 +47,6 @@ from uravatar.io.images import write_png
 from uravatar.io.manifest import StageRun
 
 STAGE = "import_goliath_phone"
-CAPTURE_FORMAT = "uravatar-capture"
-CAPTURE_VERSION = 1
 SOURCE = "goliath_phone"
 FRAME_NAME = "{i:06d}.png"
 DEFAULT_SEGMENTS = ("NeutralScan", "Expression")

@@ -38,6 +38,7 @@ import pandas as pd
 import torch
 from PIL import Image, UnidentifiedImageError
 
+from uravatar.io.capture_format import CAPTURE_FORMAT, CAPTURE_VERSION
 from uravatar.capture import landmark_layouts as layouts
 from uravatar.capture import landmarks as lm
 from uravatar.capture.face_detection import face_mesh_detector
@@ -50,8 +51,6 @@ from uravatar.io.images import contact_sheet, write_exr, write_png
 from uravatar.io.manifest import StageRun
 
 STAGE = "import_goliath_studio"
-CAPTURE_FORMAT = "uravatar-capture"
-CAPTURE_VERSION = 1
 SOURCE = "goliath_studio"
 CONVENTION = "opencv world->camera, x_cam = R x + t"
 HEAD_POSE_CONVENTION = "head->world, x_world = R x_head + t (Goliath head_pose), metres"

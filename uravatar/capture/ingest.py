@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from uravatar.io.capture_format import CAPTURE_FORMAT
 from uravatar.capture import capture_check as check
 from uravatar.capture.exif_intrinsics import exif_intrinsics
 from uravatar.capture.frame_sources import (
@@ -64,7 +65,6 @@ BUNDLE = "bundle"
 BUNDLE_KINDS = (SYNTHETIC, BUNDLE)
 SOURCE_KINDS = (SYNTHETIC, BUNDLE, VIDEO, FRAMES, DNG, EXR)
 
-CAPTURE_FORMAT = "uravatar-capture"  # the bundle format uravatar/synth/writers.py writes
 CAPTURE_JSON = "capture.json"
 BUNDLE_VIDEO_KEY = "video"
 BUNDLE_FRAMES_KEY = "frames"

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from uravatar.io.capture_format import CAPTURE_FORMAT, CAPTURE_VERSION
 from uravatar.io.arrays import save_npz
 from uravatar.io.atomic import atomic_path, atomic_write_json, atomic_write_text
 from uravatar.io.color import linear_to_srgb_uint8
@@ -31,8 +32,6 @@ from uravatar.synth.studio import StudioCapture
 from uravatar.synth.subject import Subject
 from uravatar.synth.textures import MaterialMaps
 
-CAPTURE_FORMAT = "uravatar-capture"
-CAPTURE_VERSION = 1
 LANDMARK_LAYOUT = "uravatar-70"
 VIDEO_FOURCC = "mp4v"
 CONTACT_SHEET_FRAMES = 8
