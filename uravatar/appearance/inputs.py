@@ -13,8 +13,8 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
+from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.appearance.uv_atlas import UVAtlas, UVAtlasSettings, atlas_key, load_uv_atlas
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
@@ -127,14 +127,10 @@ def check_template(tracking: Tracking, template, subject: str, stage: str) -> No
 
 def check_ingest_frames(ingest_dir: str | Path, tracking: Tracking, subject: str, stage: str) -> None:
     """00_ingest's ``frames.csv`` must list as many selected frames as 04_mesh_track tracked."""
-    path = Path(ingest_dir) / "frames.csv"
-    if not path.is_file():
-        raise _fail(stage, subject, f"{path} does not exist", "00_ingest")
-    try:
-        table = pd.read_csv(path, keep_default_na=False, na_values=[""])
-        selected = int((table["output"] >= 0).sum())
-    except (OSError, ValueError, KeyError, pd.errors.ParserError) as exc:
-        raise _fail(stage, subject, f"{path} is unreadable ({exc})", "00_ingest") from exc
+    ingested = read_ingested_frames(ingest_dir, subject, stage)
+    if ingested is None:
+        raise _fail(stage, subject, f"{Path(ingest_dir) / FRAMES_CSV} does not exist", "00_ingest")
+    selected = ingested.count
     if selected != tracking.count:
         raise StageInputError(stage, subject, f"00_ingest selected {selected} frames but 04_mesh_track has {tracking.count}", _rerun(subject, "04_mesh_track"))
 

@@ -47,9 +47,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pandas as pd
 import pycolmap
 
+from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.capture import triangulation as tri
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
@@ -262,14 +262,11 @@ def read_frame_set(subject: str, ingest_dir: Path) -> FrameSet:
     if names != [f"{k:05d}.png" for k in range(len(names))]:
         raise _input_error(subject, f"{frames_dir} does not hold frames named 00000.png..{len(names) - 1:05d}.png", rerun)
     segments = [NO_SEGMENT] * len(names)
-    table_path = ingest_dir / "frames.csv"
-    if table_path.is_file():
-        table = pd.read_csv(table_path, keep_default_na=False, dtype={"segment": str})
-        selected = table[table["output"].astype(int) >= 0]
-        if sorted(selected["output"].astype(int)) != list(range(len(names))):
-            raise _input_error(subject, f"{table_path} lists outputs that do not match the {len(names)} frames", rerun)
-        for k, segment in zip(selected["output"].astype(int), selected["segment"]):
-            segments[k] = str(segment)
+    ingested = read_ingested_frames(ingest_dir, subject, STAGE)
+    if ingested is not None:
+        if ingested.count != len(names):
+            raise _input_error(subject, f"{ingest_dir / FRAMES_CSV} lists {ingested.count} written frames but {frames_dir} holds {len(names)}", rerun)
+        segments = [str(segment) for segment in ingested.segment]
     first = read_png(frames_dir / names[0])
     return FrameSet(names=names, segments=segments, width=int(first.shape[1]), height=int(first.shape[0]))
 

@@ -52,9 +52,9 @@ from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import pandas as pd
 from scipy.spatial.transform import Rotation, Slerp
 
+from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.capture import landmark_layouts as layouts
 from uravatar.capture import segments as seg
 from uravatar.capture.capture_mode import MODE_FILE, MODE_HANDHELD, MODE_STILL_CAMERA
@@ -327,15 +327,12 @@ def read_inputs(ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, 
 
     timestamps = np.arange(count, dtype=float)
     segment = np.array([""] * count, dtype=object)
-    table_path = ingest_dir / "frames.csv"
-    if table_path.is_file():
-        table = pd.read_csv(table_path, keep_default_na=False, na_values=[""])
-        table = table[table["output"] >= 0].sort_values("output")
-        if len(table) != count:
-            raise _fail(subject, f"{table_path} selects {len(table)} frames but {lm_path} has {count}", "rerun 01_landmarks on the current 00_ingest")
-        if table["timestamp_s"].notna().all() and np.all(np.diff(table["timestamp_s"].to_numpy(float)) > 0):
-            timestamps = table["timestamp_s"].to_numpy(float)
-        segment = table["segment"].astype("string").fillna("").astype(str).to_numpy(dtype=object)
+    ingested = read_ingested_frames(ingest_dir, subject, STAGE)
+    if ingested is not None:
+        if ingested.count != count:
+            raise _fail(subject, f"{ingest_dir / FRAMES_CSV} selects {ingested.count} frames but {lm_path} has {count}", "rerun 01_landmarks on the current 00_ingest")
+        timestamps = ingested.times_or_indices()
+        segment = ingested.segment
     else:
         for seg in capture.get("segments") or []:
             if seg.get("start") is not None:

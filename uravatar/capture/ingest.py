@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from uravatar.capture.ingest_frames import FRAMES_CSV
 from uravatar.io.capture_format import CAPTURE_FORMAT
 from uravatar.capture import capture_check as check
 from uravatar.capture.exif_intrinsics import exif_intrinsics
@@ -74,7 +75,6 @@ INGEST_VERSION = 1
 FRAMES_DIR = "frames"
 LINEAR_DIR = "linear"
 FRAME_NAME = "{k:05d}"
-FRAMES_CSV = "frames.csv"
 LANDMARKS_OUT = "provided_landmarks.npz"
 MASKS_OUT = "provided_masks.npz"
 CSV_FLOAT_FORMAT = "%.6f"

@@ -21,6 +21,7 @@ import pandas as pd
 import torch
 from scipy.spatial.transform import Rotation
 
+from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.appearance.geometry_maps import position_maps
 from uravatar.appearance.uv_atlas import atlas_texels
 from uravatar.geometry.camera import PinholeCamera
@@ -79,12 +80,13 @@ def phone_alignment(mesh_track: Path, ingest: Path, truth: Path, subject: str, s
     ground_truth/cameras.json, matched through 00_ingest/frames.csv). Returns it and figures."""
     try:
         track = load_npz(Path(mesh_track) / "tracking.npz")
-        table = pd.read_csv(Path(ingest) / "frames.csv")
         cameras = json.loads((Path(truth) / "cameras.json").read_text())["frames"]
     except (OSError, ValueError, KeyError) as exc:
         raise _fail(stage, subject, f"alignment inputs are missing or unreadable ({exc})", "rerun ingest / mesh_track, or regenerate the synthetic subject") from exc
-    selected = table[table["selected"].astype(bool)].sort_values("output")
-    video_index = selected["index"].to_numpy(np.int64)
+    ingested = read_ingested_frames(ingest, subject, stage)
+    if ingested is None:
+        raise _fail(stage, subject, f"{Path(ingest) / FRAMES_CSV} does not exist", "rerun ingest")
+    video_index = ingested.source_index
     by_frame = {int(c["frame"]): c for c in cameras}
     static = np.asarray(track["static"], bool)
     usable = static & np.asarray(track.get("valid", np.ones_like(static)), bool)

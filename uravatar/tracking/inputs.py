@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
+from uravatar.capture.ingest_frames import read_ingested_frames
 from uravatar.capture.head_pose import static_flags
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
@@ -115,14 +115,11 @@ def read_inputs(ingest_dir: Path, landmarks_dir: Path, head_pose_dir: Path, subj
 
     timestamps = np.arange(count, dtype=float)
     segment = np.array([""] * count, dtype=object)
-    table_path = ingest_dir / "frames.csv"
-    if table_path.is_file():
-        table = pd.read_csv(table_path, keep_default_na=False, na_values=[""])
-        table = table[table["output"] >= 0].sort_values("output")
-        if len(table) == count:
-            if table["timestamp_s"].notna().all():
-                timestamps = table["timestamp_s"].to_numpy(float)
-            segment = table["segment"].astype("string").fillna("").astype(str).to_numpy(dtype=object)
+    ingested = read_ingested_frames(ingest_dir, subject, STAGE)
+    if ingested is not None and ingested.count == count:
+        if np.isfinite(ingested.timestamp_s).all():
+            timestamps = ingested.timestamp_s
+        segment = ingested.segment
 
     return MeshTrackInputs(
         frames=frames_arr, masks=masks_arr,
