@@ -106,6 +106,33 @@ def summary(per_frame: pd.DataFrame, order: list[str]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+@dataclass(frozen=True)
+class ReenactmentThresholds:
+    """When eval_real warns (docs/evaluate.md).
+
+    Fields:
+        min_psnr_db: 20.0: below it the avatar does not reproduce its own clip's face (the
+            zero-shot prior scored 19.9 dB on the validation clip glasses_talking).
+        baseline_margin_db: 0.0: ours trailing the FLARE-style baseline by more than this.
+    """
+
+    min_psnr_db: float = 20.0
+    baseline_margin_db: float = 0.0
+
+
+def reenactment_warnings(table: pd.DataFrame, ours: str, baseline: str, zero_shot: str | None, subject: str, thresholds: ReenactmentThresholds = ReenactmentThresholds()) -> list[str]:
+    """The figures of ``summary``'s table that cross their thresholds, each with the likely cause."""
+    psnr = table.set_index("Method")["PSNR"]
+    out = []
+    if psnr[ours] < thresholds.min_psnr_db:
+        out.append(f"{subject}: the avatar reproduces its own held-out frames at {psnr[ours]:.2f} dB face PSNR (under {thresholds.min_psnr_db} dB): look at comparison.png; likely mis-tracked geometry (04_mesh_track/overlay.png) or lights that do not explain the clip (08_light_fit/renders.png)")
+    if psnr[ours] < psnr[baseline] - thresholds.baseline_margin_db:
+        out.append(f"{subject}: the avatar trails the FLARE-style baseline by {psnr[baseline] - psnr[ours]:.2f} dB face PSNR ({psnr[ours]:.2f} vs {psnr[baseline]:.2f}): the universal prior draws this face less sharply than a texture fitted to the clip; a larger model preset or a longer finetune (finetune.steps) narrows it")
+    if zero_shot is not None and zero_shot in psnr and psnr[ours] < psnr[zero_shot]:
+        out.append(f"{subject}: finetuning lowered the held-out PSNR ({psnr[zero_shot]:.2f} -> {psnr[ours]:.2f} dB): it over-fits the training frames; fewer finetune steps or a lower finetune.texture_lr_scale")
+    return out
+
+
 def markdown(table: pd.DataFrame, caption: str) -> str:
     lines = [caption, "", "| method | frames | PSNR (dB) | SSIM | L1 | PSNR tail | PSNR spread |", "|---|---:|---:|---:|---:|---:|---:|"]
     for _, r in table.iterrows():
@@ -113,4 +140,4 @@ def markdown(table: pd.DataFrame, caption: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["ReenactmentSettings", "reenactment_split", "tracked_split", "split_kind", "frame_metrics", "summary", "markdown", "to_srgb"]
+__all__ = ["ReenactmentSettings", "ReenactmentThresholds", "reenactment_warnings", "reenactment_split", "tracked_split", "split_kind", "frame_metrics", "summary", "markdown", "to_srgb"]

@@ -118,7 +118,10 @@ def main(argv: list[str] | None = None) -> None:
         for _, row in table.iterrows():
             key = {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}[row["Method"]]
             run.figures.update({f"{key}_psnr": float(row["PSNR"]), f"{key}_ssim": float(row["SSIM"]), f"{key}_l1": float(row["L1"])})
-        run.figures.update(frames=len(frames), ours_beats_baseline_psnr=bool(table.set_index("Method").loc[OURS, "PSNR"] > table.set_index("Method").loc[BASELINE, "PSNR"]))
+        warnings = re.reenactment_warnings(table, OURS, BASELINE, ZERO_SHOT if args.zero_shot_model is not None else None, args.subject)
+        for warning in warnings:
+            log.warning(warning)
+        run.figures.update(frames=len(frames), ours_beats_baseline_psnr=bool(table.set_index("Method").loc[OURS, "PSNR"] > table.set_index("Method").loc[BASELINE, "PSNR"]), warnings=warnings)
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
