@@ -127,7 +127,7 @@ def reenactment_warnings(table: pd.DataFrame, ours: str, baseline: str, zero_sho
     if psnr[ours] < thresholds.min_psnr_db:
         out.append(f"{subject}: the avatar reproduces its own held-out frames at {psnr[ours]:.2f} dB face PSNR (under {thresholds.min_psnr_db} dB): look at comparison.png; likely mis-tracked geometry (04_mesh_track/overlay.png) or lights that do not explain the clip (08_light_fit/renders.png)")
     if psnr[ours] < psnr[baseline] - thresholds.baseline_margin_db:
-        out.append(f"{subject}: the avatar trails the FLARE-style baseline by {psnr[baseline] - psnr[ours]:.2f} dB face PSNR ({psnr[ours]:.2f} vs {psnr[baseline]:.2f}): the universal prior draws this face less sharply than a texture fitted to the clip; a larger model preset or a longer finetune (finetune.steps) narrows it")
+        out.append(f"{subject}: the avatar trails the FLARE-style baseline by {psnr[baseline] - psnr[ours]:.2f} dB face PSNR ({psnr[ours]:.2f} vs {psnr[baseline]:.2f}): the universal prior draws this face less sharply than a texture fitted to the clip (its Gaussians are wider than the face's detail; more finetune steps did not narrow it on the validation clip): a larger model preset, or a prior trained on a larger corpus")
     if zero_shot is not None and zero_shot in psnr and psnr[ours] < psnr[zero_shot]:
         out.append(f"{subject}: finetuning lowered the held-out PSNR ({psnr[zero_shot]:.2f} -> {psnr[ours]:.2f} dB): it over-fits the training frames; fewer finetune steps or a lower finetune.texture_lr_scale")
     return out
