@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 
+import pandas as pd
 import pytest
 import yaml
 
@@ -110,8 +111,10 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     for name in ("albedo.exr", "renders.png", "loss.png"):
         assert (subject / "baseline_flare" / name).is_file(), f"baseline_flare/{name}"
     table = (subject / "eval" / "table.md").read_text()
-    for row in ("| FLARE-style baseline |", "| Ours (zero-shot prior, no finetune) |", "| Ours |"):
+    for row in ("| FLARE-style baseline |", "| Ours (zero-shot prior, no finetune) |", "| Ours |", "| Ours − FLARE-style baseline | MAE |", "MAE ratio ours / baseline"):
         assert row in table, row
+    differences = pd.read_csv(subject / "eval" / "differences.csv")
+    assert len(differences) == 9 and (differences["ci_low"] <= differences["mean_difference"]).all() and (differences["mean_difference"] <= differences["ci_high"]).all()
     for rule in ("synth_phone", "synth_studio", "synth_environment", "ingest", "landmarks", "colmap", "head_pose", "mesh_track", "albedo", "uv_atlas", "uv_unwrap", "light_init", "studio_track", "studio_uv", "prior_train", "prior_evaluate", "light_fit", "finetune", "export", "baseline_fit", "evaluate"):
         assert any((finished_run / "logs" / rule).iterdir()), f"{rule} wrote no log"
 
@@ -226,7 +229,8 @@ def test_a_real_clip_reaches_export_and_eval_real_with_its_figures_in_bounds(fin
     for key in ("ours_psnr", "baseline_psnr", "zero_shot_psnr"):
         assert 5.0 < figures[key] < 60.0, (key, figures[key])
     table = (subject / "eval_real" / "table.md").read_text()
-    assert "| Ours |" in table and "| FLARE-style baseline |" in table
+    assert "| Ours |" in table and "| FLARE-style baseline |" in table and "| Ours − FLARE-style baseline | PSNR |" in table
+    assert "ci95" in figures["ours_minus_baseline_psnr"]
     assert (subject / "eval_real" / "comparison.png").stat().st_size > 10_000
     assert not (finished_run / "results" / "subjects" / "demo" / "eval_real").exists()  # synthetic: Table 1 instead
 

@@ -12,7 +12,8 @@ The held-out frames (a contiguous tail and a spread sample) were left out of lig
 finetune and baseline_fit (their --hold-out-reenactment); each is rendered here from its own
 tracked pose, expression, gaze and neck under the scan's fitted lights and compared with the real
 frame on the face region. Reads no ground truth (there is none). Writes <out>/metrics.csv (per
-frame and method), <out>/table.csv, <out>/table.md, <out>/comparison.png (real | ours |
+frame and method), <out>/table.csv, <out>/table.md (with the paired per-frame differences and
+their 95 % bootstrap intervals, also in <out>/differences.csv), <out>/comparison.png (real | ours |
 baseline per held-out frame, face region outlined) and <out>/manifest.json; the folder appears
 atomically. No held-out frame (a clip too short to spare any): exit status 2, nothing written.
 """
@@ -29,6 +30,7 @@ from uravatar.appearance.screen import camera_from_pose
 from uravatar.avatar.avatar import Avatar
 from uravatar.evaluation import reenactment as re
 from uravatar.evaluation.flare_baseline import head_faces, load_flare, mesh_pixels
+from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
 from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, write_png
@@ -40,7 +42,7 @@ from uravatar.steps.evaluate import outline
 STAGE = "eval_real"
 OURS, ZERO_SHOT, BASELINE = "Ours", "Ours (zero-shot prior, no finetune)", "FLARE-style baseline"
 TILE_LABELS = {OURS: "ours", ZERO_SHOT: "ours zero-shot", BASELINE: "FLARE-style"}
-OUTPUTS = ("metrics.csv", "table.csv", "table.md", "comparison.png")
+OUTPUTS = ("metrics.csv", "table.csv", "table.md", "differences.csv", "comparison.png")
 CAPTION = "Self-reenactment of the real capture {subject}: {n} held-out frames ({tail} of the tail, {spread} spread), face region, sRGB, no gain (docs/evaluate.md)."
 
 
@@ -107,7 +109,9 @@ def main(argv: list[str] | None = None) -> None:
         caption = CAPTION.format(subject=args.subject, n=len(frames), tail=int((kinds == "tail").sum()), spread=int((kinds == "spread").sum()))
         per_frame.to_csv(tmp / "metrics.csv", index=False, float_format="%.6g")
         table.to_csv(tmp / "table.csv", index=False, float_format="%.6g")
-        atomic_write_text(tmp / "table.md", re.markdown(table, caption))
+        differences = compare_methods(per_frame, [(OURS, BASELINE), (ZERO_SHOT, BASELINE), (OURS, ZERO_SHOT)], ("PSNR", "SSIM", "L1"), ("frame",))
+        differences_frame(differences).to_csv(tmp / "differences.csv", index=False, float_format="%.6g")
+        atomic_write_text(tmp / "table.md", re.markdown(table, caption) + "\n" + differences_markdown(differences))
         tiles, labels = [], []
         for i, k in enumerate(frames):
             for name in [None, *order[::-1]]:
@@ -121,6 +125,8 @@ def main(argv: list[str] | None = None) -> None:
         warnings = re.reenactment_warnings(table, OURS, BASELINE, ZERO_SHOT if args.zero_shot_model is not None else None, args.subject)
         for warning in warnings:
             log.warning(warning)
+        keys = {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}
+        run.figures.update({f"{keys[d.first]}_minus_{keys[d.second]}_{d.metric.lower()}": {"mean": d.mean, "ci95": [d.low, d.high], "favours": d.verdict} for d in differences})
         run.figures.update(frames=len(frames), ours_beats_baseline_psnr=bool(table.set_index("Method").loc[OURS, "PSNR"] > table.set_index("Method").loc[BASELINE, "PSNR"]), warnings=warnings)
         for name in OUTPUTS:
             run.add_output(name, tmp / name)

@@ -14,7 +14,9 @@ cameras in the held-out state (the ground-truth mesh's expression as ΔG, the ne
 forward), then compared with the captures on the face region after one least-squares gain per
 method and channel. Evaluation may read ground truth (the alignment of the world with the body
 frame, the environments, meshes, mattes). Writes <out>/metrics.csv (per image and method),
-<out>/table.csv, <out>/table.md (Table 1 shape), <out>/comparison.png (GT | ours | baseline per
+<out>/table.csv, <out>/table.md (Table 1 shape, the MAE ratio and the paired differences),
+<out>/differences.csv (per pair of methods and metric: the mean per-image difference and its 95 %
+bootstrap interval, ``uravatar.evaluation.paired_differences``), <out>/comparison.png (GT | ours | baseline per
 held-out image, face region outlined), <out>/alignment.png (ours with the GT matte's outline) and
 <out>/manifest.json; the folder appears atomically.
 """
@@ -32,7 +34,8 @@ from uravatar.avatar.avatar import Avatar
 from uravatar.evaluation.flare_baseline import PixelSet, head_faces, load_flare, mesh_pixels
 from uravatar.evaluation.heldout import HeldoutImage, phone_alignment, prior_delta_g, read_heldout
 from uravatar.evaluation.relighting import MethodRenders, evaluate_methods, to_compared, write_tables
-from uravatar.io.atomic import atomic_directory
+from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
+from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
@@ -41,10 +44,14 @@ from uravatar.render.lighting import DistantLights, envmap_to_lights
 from uravatar.steps._common import base_parser, run_cli, start
 
 STAGE = "evaluate"
-OUTPUTS = ("metrics.csv", "table.csv", "table.md", "comparison.png", "alignment.png")
+OUTPUTS = ("metrics.csv", "table.csv", "table.md", "differences.csv", "comparison.png", "alignment.png")
 OURS, ZERO_SHOT, BASELINE = "Ours", "Ours (zero-shot prior, no finetune)", "FLARE-style baseline"
 TILE_LABELS = {OURS: "ours", ZERO_SHOT: "ours zero-shot", BASELINE: "FLARE-style"}  # fit a 128-px tile
 CAPTION = "Environment relighting of the phone-captured subject {subject} on held-out environments ({envs}); face region, {n} images (URAvatar Table 1 protocol, docs/evaluate.md)."
+
+
+def _figure_key(method: str) -> str:
+    return {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}[method]
 
 
 def face_mask(image: HeldoutImage, template) -> np.ndarray:
@@ -128,6 +135,11 @@ def main(argv: list[str] | None = None) -> None:
     with atomic_directory(args.out) as tmp:
         caption = CAPTION.format(subject=args.subject, envs=", ".join(e.name for e in environments), n=len(images))
         table = write_tables(per_image, order, tmp, caption)
+        differences = compare_methods(per_image, [(OURS, BASELINE), (ZERO_SHOT, BASELINE), (OURS, ZERO_SHOT)], ("MAE", "MSE", "SSIM"), ("environment", "view", "frame"))
+        differences_frame(differences).to_csv(tmp / "differences.csv", index=False, float_format="%.6g")
+        means = table.set_index("Method")
+        mae_ratio = float(means.loc[OURS, "MAE"] / means.loc[BASELINE, "MAE"])
+        atomic_write_text(tmp / "table.md", (tmp / "table.md").read_text() + f"\nMAE ratio ours / baseline: {mae_ratio:.3f} (the paper's Table 1: 0.42 against FLARE).\n\n" + differences_markdown(differences))
         tiles, labels, checks = [], [], []
         for k, im in enumerate(images):
             for name in [None, *order[::-1]]:
@@ -141,7 +153,8 @@ def main(argv: list[str] | None = None) -> None:
         for _, row in table.iterrows():
             key = row["Method"].split(" (")[0].lower().replace(" ", "_").replace("-", "_") + ("_zero_shot" if "zero-shot" in row["Method"] else "")
             run.figures.update({f"{key}_mae": float(row["MAE"]), f"{key}_mse": float(row["MSE"]), f"{key}_ssim": float(row["SSIM"])})
-        run.figures.update(alignment, images=len(images), lpips="unavailable", gains=gains)
+        run.figures.update(alignment, images=len(images), lpips="unavailable", gains=gains, mae_ratio_ours_to_baseline=mae_ratio)
+        run.figures.update({f"{_figure_key(d.first)}_minus_{_figure_key(d.second)}_{d.metric.lower()}": {"mean": d.mean, "ci95": [d.low, d.high], "favours": d.verdict} for d in differences})
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
