@@ -98,6 +98,13 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     assert (prior / "train" / "model.pt").is_file() and (prior / "train" / "loss.png").is_file()
     assert (finished_run / "results" / "cache" / "prior_train" / "checkpoint.pt").is_file()
     assert "| all | prior |" in (prior / "evaluation" / "summary.md").read_text()
+    # Quality, not only presence: on the held-out studio subject the identity conditioning must
+    # carry the identity. Measured on this run: prior MAE 0.074 / SSIM 0.555 against 0.110 / 0.309
+    # with the identity zeroed. (The Lambertian mesh, 0.046, still leads a prior trained this
+    # briefly; the main job's prior beats it: benchmarks/RESULTS.md.)
+    overall = pd.read_csv(prior / "evaluation" / "summary.csv").query("lighting == 'all'").set_index("method")
+    assert overall.loc["prior", "mae"] < 0.85 * overall.loc["prior_no_identity", "mae"], overall
+    assert overall.loc["prior", "ssim"] > overall.loc["prior_no_identity", "ssim"] + 0.1, overall
     for name in ("lights.npz", "lights.exr", "comparison.png", "renders.png", "loss.png"):
         assert (subject / "08_light_fit" / name).is_file(), f"08_light_fit/{name}"
     finetune = read_manifest(subject / "09_finetune" / "manifest.json")["figures"]

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
@@ -13,6 +15,8 @@ from uravatar.config import ScalePreset
 from uravatar.io.errors import StageInputError
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+# Set to a folder, every step run writes a cProfile of its main there (benchmarks/profile_main_job.py).
+PROFILE_ENV = "URAVATAR_PROFILE_DIR"
 
 
 def base_parser(description: str) -> argparse.ArgumentParser:
@@ -54,7 +58,30 @@ def run_cli(main: Callable[[], None]) -> None:
     """Runs a step's main; bad input ends the process with its one-line message and exit
     status 2 instead of a traceback (the step has written nothing by then)."""
     try:
-        main()
+        _profiled(main)
     except StageInputError as error:
         print(f"error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+def _profile_name() -> str:
+    """<step>[-<subject>]-<pid>: the step module's name (``python -m uravatar.steps.<step>``) and
+    its --subject, so a run's profiles can be grouped per stage and job."""
+    step = Path(sys.argv[0]).stem
+    subject = next((sys.argv[i + 1] for i, a in enumerate(sys.argv[:-1]) if a == "--subject"), None)
+    return "-".join(part for part in (step, subject, str(os.getpid())) if part)
+
+
+def _profiled(main: Callable[[], None]) -> None:
+    folder = os.environ.get(PROFILE_ENV)
+    if not folder:
+        main()
+        return
+    import cProfile
+
+    profile = cProfile.Profile()
+    try:
+        profile.runcall(main)
+    finally:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        profile.dump_stats(str(Path(folder) / f"{_profile_name()}.prof"))
