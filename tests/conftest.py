@@ -28,6 +28,16 @@ MICRO_PRESET = dict(
 )
 
 
+# The longest test files (their fixtures run the workflow or a cluster), started first so that
+# side-by-side workers (bin/run-tests, pytest-xdist --dist loadfile) do not end on one of them.
+LONGEST_FIRST = ("test_workflow_e2e.py", "test_slurm_cluster.py", "test_workflow_resume.py", "test_studio_prior.py", "test_mesh_track.py", "test_colmap.py", "test_workflow_bad_input.py")
+
+
+def pytest_collection_modifyitems(session, config, items) -> None:
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept otherwise
+
+
 @pytest.fixture(scope="session")
 def repo() -> Path:
     return REPO
