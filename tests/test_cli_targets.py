@@ -23,3 +23,69 @@ def test_run_targets_export_and_the_evaluation_of_each_kind_of_subject(tmp_path)
     assert subject_targets("studio000", tmp_path) == ["results/studio/studio000/02_uv"]
     with pytest.raises(SystemExit, match="neither .*sheets/phone.tsv nor .*sheets/studio.tsv"):
         subject_targets("nobody", tmp_path)
+
+
+def _clean_workdir(tmp_path):
+    from pathlib import Path
+
+    work = Path(tmp_path) / "work"
+    (work / "config").mkdir(parents=True)
+    (work / "config" / "subjects.tsv").write_text(HEADER + "demo\tsynthetic\t\t7\tsky_sun\tindoor_window\n")
+    (work / "config" / "studio.tsv").write_text("subject_id\tsource\tseed\nstudio000\tsynthetic\t1\n")
+    for stage in ("results/subjects/demo/04_mesh_track", "results/subjects/demo/05_albedo", "results/studio/studio000/01_track"):
+        (work / stage).mkdir(parents=True)
+        (work / stage / "manifest.json").write_text("{}")
+    outside = Path(tmp_path) / "precious"
+    outside.mkdir()
+    (outside / "keep.txt").write_text("not the workflow's")
+    return work, outside
+
+
+def test_clean_deletes_one_known_stage_folder_of_a_subject_in_a_sheet(tmp_path, monkeypatch, capsys):
+    from uravatar.cli import main
+
+    work, outside = _clean_workdir(tmp_path)
+    monkeypatch.chdir(work)
+    assert main(["clean", "demo", "--stage", "04_mesh_track"]) == 0
+    assert not (work / "results/subjects/demo/04_mesh_track").exists() and (work / "results/subjects/demo/05_albedo").is_dir()
+    assert main(["clean", "studio000", "--stage", "01_track"]) == 0 and not (work / "results/studio/studio000/01_track").exists()
+    assert main(["clean", "demo", "--stage", "06_uv"]) == 0 and "nothing to clean" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("subject,stage,reason", [
+    ("demo", "../../../../precious", "is not a stage"),
+    ("demo", "04_mesh_track/../../../../precious", "is not a stage"),
+    ("demo", "/tmp", "is not a stage"),
+    ("demo", "01_track", "is not a stage"),  # a studio stage asked of a phone subject
+    ("../../precious", "04_mesh_track", "in neither"),
+    ("nobody", "04_mesh_track", "in neither"),
+])
+def test_clean_refuses_traversal_absolute_paths_unknown_stages_and_subjects(tmp_path, monkeypatch, capsys, subject, stage, reason):
+    from uravatar.cli import main
+
+    work, outside = _clean_workdir(tmp_path)
+    monkeypatch.chdir(work)
+    assert main(["clean", subject, "--stage", stage]) == 2
+    assert reason in capsys.readouterr().err
+    assert (outside / "keep.txt").read_text() == "not the workflow's"
+    assert (work / "results/subjects/demo/04_mesh_track/manifest.json").is_file()
+
+
+def test_clean_refuses_a_stage_folder_that_links_outside_results(tmp_path, monkeypatch, capsys):
+    import shutil
+
+    from uravatar.cli import main
+
+    work, outside = _clean_workdir(tmp_path)
+    shutil.rmtree(work / "results/subjects/demo/05_albedo")
+    (work / "results/subjects/demo/05_albedo").symlink_to(outside, target_is_directory=True)
+    monkeypatch.chdir(work)
+    assert main(["clean", "demo", "--stage", "05_albedo"]) == 2
+    assert "outside the subject's results folder" in capsys.readouterr().err
+    assert (outside / "keep.txt").is_file()
+    # a subject folder that is itself a link out of results/ is refused too
+    shutil.rmtree(work / "results/studio/studio000")
+    (work / "results/studio/studio000").symlink_to(outside, target_is_directory=True)
+    (outside / "01_track").mkdir()
+    assert main(["clean", "studio000", "--stage", "01_track"]) == 2
+    assert (outside / "01_track").is_dir()

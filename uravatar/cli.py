@@ -41,6 +41,15 @@ HEADLINES = (
 )
 
 
+# The stage folders ``clean`` may delete, per kind of subject (the workflow's rules write these).
+PHONE_STAGES = ("00_ingest", "01_landmarks", "02_colmap", "03_head_pose", "04_mesh_track", "05_albedo", "06_uv", "07_light_init", "08_light_fit", "09_finetune", "10_export", "baseline_flare", "eval", "eval_real")
+STUDIO_STAGES = ("01_track", "02_uv")
+
+
+class CleanRefused(ValueError):
+    """``uravatar clean`` was asked for something outside a known subject's stage folders."""
+
+
 @dataclass(frozen=True)
 class StageStatus:
     subject: str
@@ -198,16 +207,41 @@ def cmd_dag(args: argparse.Namespace) -> int:
     return subprocess.call(snakemake_command(args.snakefile, ["-d", str(Path.cwd()), "--rulegraph" if args.rulegraph else "--dag", "--quiet", "all"]))
 
 
+def clean_target(subject: str, stage: str, workdir: Path) -> Path:
+    """The one folder ``uravatar clean SUBJECT --stage STAGE`` may delete: SUBJECT must be in a
+    sheet, STAGE a stage name of its kind of subject, and the folder, links resolved, inside the
+    subject's results folder inside ``workdir``/results. Anything else is ``CleanRefused``."""
+    phone_sheet, studio_sheet = _sheet_paths(workdir)
+    if subject in _sheet(phone_sheet).index:
+        root, known = workdir / "results" / "subjects" / subject, PHONE_STAGES
+    elif subject in _sheet(studio_sheet).index:
+        root, known = workdir / "results" / "studio" / subject, STUDIO_STAGES
+    else:
+        raise CleanRefused(f"subject '{subject}' is in neither {phone_sheet} nor {studio_sheet}; nothing was deleted")
+    if stage not in known:
+        raise CleanRefused(f"'{stage}' is not a stage of subject '{subject}'; its stages are {', '.join(known)}; nothing was deleted")
+    results = (workdir / "results").resolve()
+    folder = root / stage
+    for path in (root, folder):
+        if path.exists() or path.is_symlink():
+            resolved = path.resolve()
+            if not resolved.is_relative_to(results) or (path is folder and not resolved.is_relative_to(root.resolve())):
+                raise CleanRefused(f"{path.relative_to(workdir)} resolves to {resolved}, outside the subject's results folder (a link?); remove it by hand; nothing was deleted")
+    return folder
+
+
 def cmd_clean(args: argparse.Namespace) -> int:
     workdir = Path.cwd()
-    roots = [workdir / "results" / "subjects" / args.subject, workdir / "results" / "studio" / args.subject]
-    folders = [root / args.stage for root in roots if (root / args.stage).exists()]
-    if not folders:
-        print(f"nothing to clean: no stage '{args.stage}' of subject '{args.subject}' under results/")
+    try:
+        folder = clean_target(args.subject, args.stage, workdir)
+    except CleanRefused as refused:
+        print(f"error: uravatar clean: {refused}", file=sys.stderr)
+        return 2
+    if not folder.exists():
+        print(f"nothing to clean: {folder.relative_to(workdir)} does not exist")
         return 0
-    for folder in folders:
-        shutil.rmtree(folder) if folder.is_dir() else folder.unlink()
-        print(f"removed {folder.relative_to(workdir)}")
+    shutil.rmtree(folder) if folder.is_dir() else folder.unlink()
+    print(f"removed {folder.relative_to(workdir)}")
     return 0
 
 
@@ -242,7 +276,7 @@ def parser() -> argparse.ArgumentParser:
     dag = sub.add_parser("dag", help="print the job DAG (or --rulegraph) as dot")
     dag.add_argument("--rulegraph", action="store_true")
     dag.set_defaults(func=cmd_dag)
-    clean = sub.add_parser("clean", help="delete one stage folder of a subject (it reruns next time)")
+    clean = sub.add_parser("clean", help="delete one stage folder of a subject in a sheet (it reruns next time); nothing outside results/")
     clean.add_argument("subject")
     clean.add_argument("--stage", required=True, help="a stage folder name, e.g. 04_mesh_track or 01_track")
     clean.set_defaults(func=cmd_clean)
