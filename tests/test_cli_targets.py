@@ -89,3 +89,42 @@ def test_clean_refuses_a_stage_folder_that_links_outside_results(tmp_path, monke
     (outside / "01_track").mkdir()
     assert main(["clean", "studio000", "--stage", "01_track"]) == 2
     assert (outside / "01_track").is_dir()
+
+
+def test_status_tells_a_running_job_from_a_pending_and_an_interrupted_one(tmp_path):
+    """A real Snakemake run of a slow rule: while it runs, its output is 'running'; the other,
+    not started, 'pending'; once the run is gone but the marker stays, 'interrupted'."""
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import pandas as pd
+
+    from uravatar.cli import stage_statuses, started_outputs, workflow_locked
+
+    (tmp_path / "Snakefile").write_text(
+        'rule all:\n    input: "results/subjects/demo/04_mesh_track", "results/subjects/demo/05_albedo"\n'
+        'rule slow:\n    output: directory("results/subjects/demo/04_mesh_track")\n    shell: "sleep 30 && mkdir -p {output}"\n'
+        'rule after:\n    input: "results/subjects/demo/04_mesh_track"\n    output: directory("results/subjects/demo/05_albedo")\n    shell: "mkdir -p {output}"\n'
+    )
+    proc = subprocess.Popen([sys.executable, "-m", "snakemake", "-s", str(tmp_path / "Snakefile"), "-d", str(tmp_path), "--cores", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while "results/subjects/demo/04_mesh_track" not in started_outputs(tmp_path) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert "results/subjects/demo/04_mesh_track" in started_outputs(tmp_path) and workflow_locked(tmp_path)
+        summary = pd.DataFrame(
+            [["results/subjects/demo/04_mesh_track", "-", "slow", "", "missing", "update pending"], ["results/subjects/demo/05_albedo", "-", "after", "", "missing", "update pending"]],
+            columns=["output_file", "date", "rule", "log-file(s)", "status", "plan"],
+        )
+        states = {s.stage: s.state for s in stage_statuses(summary, tmp_path)}
+        assert states == {"04_mesh_track": "running", "05_albedo": "pending"}
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # Snakemake, as a crash would leave it
+        proc.wait()
+        subprocess.run(["pkill", "-f", "sleep 30 && mkdir -p results/subjects/demo/04_mesh_track"], check=False)  # the job's shell, in its own group
+    shutil.rmtree(tmp_path / ".snakemake" / "locks", ignore_errors=True)  # as --unlock does after a killed run
+    assert {s.stage: s.state for s in stage_statuses(summary, tmp_path)}["04_mesh_track"] == "interrupted"

@@ -3,7 +3,7 @@
     uravatar run demo                     # one subject's chain (to 10_export and its evaluation)
     uravatar run --all --cores 8          # every target of the config
     uravatar run demo -n                  # the plan only
-    uravatar status                       # subject × stage: done, stale, failed, pending
+    uravatar status                       # subject × stage: done, stale, running, interrupted, failed, pending
     uravatar dag [--rulegraph] > dag.dot  # Snakemake's DAG (or rule graph) as dot
     uravatar clean demo --stage 04_mesh_track
     uravatar check VIDEO|FOLDER           # can this capture make an avatar? (seconds)
@@ -20,6 +20,7 @@ log ends in a step's ``error:`` line is failed, with that line as the reason.
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import shutil
 import subprocess
@@ -138,9 +139,34 @@ def _headline(folder: Path) -> str:
     return ", ".join(shown[:3])
 
 
+def started_outputs(workdir: Path) -> set[str]:
+    """Outputs whose job has started and not finished: Snakemake's incomplete markers
+    (.snakemake/incomplete/, one file per output, named by the urlsafe base64 of its path, split
+    into '@'-prefixed parts where it exceeds a file name's length)."""
+    root = workdir / ".snakemake" / "incomplete"
+    found = set()
+    for path in root.rglob("*") if root.is_dir() else ():
+        if path.is_file() and path.name != "migration_underway":
+            encoded = "".join(part.lstrip("@") for part in path.relative_to(root).parts)
+            try:
+                found.add(base64.urlsafe_b64decode(encoded).decode())
+            except (ValueError, UnicodeDecodeError):
+                continue
+    return found
+
+
+def workflow_locked(workdir: Path) -> bool:
+    """A Snakemake process holds the working directory (its lock files exist)."""
+    locks = workdir / ".snakemake" / "locks"
+    return locks.is_dir() and any(locks.glob("*.lock"))
+
+
 def stage_statuses(summary: pd.DataFrame, workdir: Path) -> list[StageStatus]:
-    """One row per stage folder the workflow knows (subjects, studio subjects, the prior)."""
+    """One row per stage folder the workflow knows (subjects, studio subjects, the prior).
+    States: done, stale, running (its job started and a Snakemake process holds the directory),
+    interrupted (started, no Snakemake running: rerun with --rerun-incomplete), failed, pending."""
     out = []
+    started, locked = started_outputs(workdir), workflow_locked(workdir)
     for output_file, _, _, logs, status, plan, *_ in summary.itertuples(index=False, name=None):
         where = _stage_of(output_file)
         if where is None:
@@ -148,7 +174,9 @@ def stage_statuses(summary: pd.DataFrame, workdir: Path) -> list[StageStatus]:
         subject, stage = where
         folder = workdir / output_file
         status, plan = str(status), str(plan)
-        if status == "ok" and plan == "no update":
+        if str(output_file) in started:
+            state, detail = ("running", "its job has started (a killed run leaves its lock: uravatar run --unlock)") if locked else ("interrupted", "started, no Snakemake running: uravatar run --rerun-incomplete")
+        elif status == "ok" and plan == "no update":
             state, detail = "done", _headline(folder)
         elif folder.exists():
             state, detail = "stale", f"{status}; {plan}"
@@ -270,7 +298,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--cores", default="all")
     run.add_argument("--profile", default=None)
     run.set_defaults(func=cmd_run)
-    status = sub.add_parser("status", help="subject × stage: done, stale, failed, pending")
+    status = sub.add_parser("status", help="subject × stage: done, stale, running, interrupted, failed, pending")
     status.add_argument("subject", nargs="?")
     status.set_defaults(func=cmd_status)
     dag = sub.add_parser("dag", help="print the job DAG (or --rulegraph) as dot")
