@@ -27,7 +27,7 @@ from uravatar.render import appearance  # noqa: E402
 from uravatar.render.appearance import PrefilterConfig, _env_to_block_lights, _LOG_FLOOR  # noqa: E402
 from uravatar.render.latlong import latlong_directions  # noqa: E402
 from uravatar.render.lighting import DistantLights, sg_sharpness_from_roughness  # noqa: E402
-from uravatar.synth.environments import procedural_environment  # noqa: E402
+from uravatar.render.environments import procedural_environment  # noqa: E402
 
 PREVIOUS_CHUNK = 4096  # the previous PrefilterConfig.chunk_pixels
 

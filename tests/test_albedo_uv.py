@@ -47,8 +47,8 @@ from uravatar.geometry.head_template import head_template
 from uravatar.io.color import linear_to_srgb_uint8, srgb_uint8_to_linear
 from uravatar.io.images import read_exr
 from uravatar.render.lighting import fibonacci_sphere, project_envmap_to_sh, sh_irradiance
-from uravatar.synth.environments import procedural_environment
-from uravatar.synth.head import Pose
+from uravatar.render.environments import procedural_environment
+from uravatar.headmodel.rig import Pose
 from uravatar.synth.phone_scan import HEAD_CENTRE, PhoneScanSettings, environment_lights, sensor_noise
 from uravatar.synth.render_gt import GroundTruthRenderer, RenderSettings
 from uravatar.synth.subject import auto_exposure, build_subject

@@ -35,7 +35,7 @@ from uravatar.render.lighting import (
     sg_point_lights,
     sg_sharpness_from_roughness,
 )
-from uravatar.synth.environments import procedural_environment
+from uravatar.render.environments import procedural_environment
 
 F64 = torch.float64
 

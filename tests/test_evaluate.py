@@ -16,8 +16,8 @@ from uravatar.evaluation.heldout import Rigid, body_camera, mean_rigid, neck_axi
 from uravatar.evaluation.relighting import LPIPS_UNAVAILABLE, face_metrics, least_squares_gain, markdown_table, summary_table
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.render.lighting import DistantLights
-from uravatar.synth import template as tpl
-from uravatar.synth.head import neck_rotation
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import neck_rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -100,7 +100,7 @@ def test_neck_convention_matches_the_synthetic_rig():
     np.testing.assert_allclose(Rotation.from_rotvec(neck_axis_angle(ypr)).as_matrix(), N, atol=1e-12)
     pivot = np.asarray(tpl.NECK_PIVOT)
     head = np.random.default_rng(3).normal(size=(4, 3))
-    posed = (head - pivot) @ N.T + pivot  # uravatar.synth.head.pose_rig
+    posed = (head - pivot) @ N.T + pivot  # uravatar.headmodel.rig.pose_rig
     np.testing.assert_allclose(unpose_neck(posed, ypr), head, atol=1e-12)
     A = Rotation.from_rotvec([0.0, 0.3, 0.0]).as_matrix()
     np.testing.assert_allclose(Rotation.from_rotvec(neck_axis_angle(ypr, A)).as_matrix(), A @ N @ A.T, atol=1e-12)

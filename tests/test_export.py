@@ -21,7 +21,7 @@ from uravatar.avatar.bake import bake_gaussians, baked_ply_error, write_baked_pl
 from uravatar.avatar.bundle import BUNDLE_FILE, BundleError, load_bundle, write_bundle
 from uravatar.avatar.guide_export import guide_mesh, write_guide_mesh
 from uravatar.avatar.sequences import SequenceSettings, driving_states, read_driver_delta_g, render_states, turntable
-from uravatar.avatar.video import count_mp4_frames, write_mp4
+from uravatar.io.mp4 import count_mp4_frames, write_mp4
 from uravatar.avatar.views import orbit_camera
 from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import save_npz

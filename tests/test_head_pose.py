@@ -39,8 +39,8 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import head_pose as head_pose_step
 from uravatar.steps import ingest, landmarks, synth_environment, synth_phone
-from uravatar.synth import template as tpl
-from uravatar.synth.head import EXPRESSIONS, Pose, neck_rotation, pose_rig
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import EXPRESSIONS, Pose, neck_rotation, pose_rig
 
 from conftest import REPO
 

@@ -23,7 +23,7 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_png, write_png
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import landmarks as landmarks_step
-from uravatar.synth import template as tpl
+from uravatar.headmodel import topology as tpl
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "real"

@@ -39,8 +39,8 @@ from uravatar.model.prior import head_view_direction
 from uravatar.model.skinning import axis_angle_to_matrix, gaze_rotation, neck_skinning, rigid_neck
 from uravatar.render.gaussians import quaternion_to_rotation
 from uravatar.render.lighting import DistantLights
-from uravatar.synth.head import Pose, pose_rig
-from uravatar.synth.head import neck_rotation as rig_neck_rotation
+from uravatar.headmodel.rig import Pose, pose_rig
+from uravatar.headmodel.rig import neck_rotation as rig_neck_rotation
 
 F64 = torch.float64
 # Measured parameter counts (docs/model.md quotes these): a change of architecture must update both.

@@ -31,7 +31,7 @@ from uravatar.render.lighting import (
     sh_to_radiance,
 )
 from uravatar.render.sh import MAX_SH_DEGREE, lambert_zonal, sh_basis, sh_count, sh_index
-from uravatar.synth.environments import procedural_environment
+from uravatar.render.environments import procedural_environment
 
 GL_NODES = 24  # Gauss–Legendre in cos θ: exact for polynomials of degree ≤ 47 > 2·8
 PHI_NODES = 48  # uniform φ: exact for trigonometric products up to frequency 47 > 2·8

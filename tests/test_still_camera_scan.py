@@ -26,8 +26,8 @@ from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import load_npz
 from uravatar.steps import colmap, head_pose, ingest, landmarks, synth_environment, synth_phone
-from uravatar.synth import template as tpl
-from uravatar.synth.head import EXPRESSIONS, Pose, neck_rotation, pose_rig
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import EXPRESSIONS, Pose, neck_rotation, pose_rig
 
 from conftest import REPO
 

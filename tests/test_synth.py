@@ -21,10 +21,10 @@ from uravatar.io.arrays import load_npz
 from uravatar.io.images import read_exr, read_png
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import synth_environment, synth_phone, synth_studio
-from uravatar.synth import template as tpl
+from uravatar.headmodel import topology as tpl
 from uravatar.render.latlong import direction_to_latlong, latlong_directions, latlong_solid_angles
-from uravatar.synth.environments import median_cut_lights, procedural_environment
-from uravatar.synth.head import EXPRESSIONS, Pose
+from uravatar.render.environments import median_cut_lights, procedural_environment
+from uravatar.headmodel.rig import EXPRESSIONS, Pose
 from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings, SceneMesh
 from uravatar.synth.subject import build_subject
 from uravatar.synth.textures import MaterialMaps

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from uravatar.geometry.uv_anchors import anchor_frames, anchor_positions, build_uv_anchors
-from uravatar.synth import template as tpl
+from uravatar.headmodel import topology as tpl
 
 
 def _grid(n: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,7 +1,7 @@
 """Relighting previews: the avatar under library environments and its fitted lights, from a few
 views, as one labelled sheet (URAvatar Fig. 1 / Fig. 8: the personalized avatar relit).
 
-Library environments (``uravatar.synth.environments``) are lat-long radiance maps taken to be
+Library environments (``uravatar.render.environments``) are lat-long radiance maps taken to be
 in the body frame. Their absolute scale is arbitrary (a sun thousands of times brighter than its
 sky), so each is scaled to the fitted lights' total power, ∫ L dΩ = Σ_k I_k (mean over RGB,
 colour kept): the sheet then compares the light's shape and colour at the exposure the avatar
@@ -26,7 +26,7 @@ from uravatar.model.render import Lighting
 from uravatar.render.appearance import PrefilterConfig, prefilter_environment
 from uravatar.render.latlong import latlong_solid_angles
 from uravatar.render.lighting import DistantLights
-from uravatar.synth.environments import procedural_environment
+from uravatar.render.environments import procedural_environment
 
 FITTED = "fitted"  # the label of the fitted lights among environments
 LIBRARY_WIDTH = 256  # lat-long width library maps are built at: a 2° sun covers pixels (1.4° each)

@@ -19,7 +19,7 @@ rotation. Both are measured here from the tracked head (uravatar.capture.head_po
   shoulders fixed in the world; its rotation about the template's neck pivot, as an axis-angle
   [3], is what the skinning applies. Zero in the static-head segments by construction.
 
-Angle conventions follow the synthetic world (uravatar.synth.head): gaze yaw/pitch with
+Angle conventions follow the synthetic world (uravatar.headmodel.rig): gaze yaw/pitch with
 direction = R_y(yaw) R_x(−pitch) e_z; neck yaw/pitch/roll with R = R_y(yaw) R_x(−pitch) R_z(roll).
 """
 
@@ -200,7 +200,7 @@ def neck_rotations(R_head_cam: np.ndarray, R_world_cam: np.ndarray, static: np.n
     """Axis-angle [K, 3] of head → world (R_world_camᵀ R_head_cam), zero where `static`.
 
     The rotation part of head → world is the same about any pivot; the skinning applies it
-    about the template's neck pivot (uravatar.synth.template.NECK_PIVOT)."""
+    about the template's neck pivot (uravatar.headmodel.topology.NECK_PIVOT)."""
     rel = np.swapaxes(R_world_cam, -1, -2) @ R_head_cam
     neck = Rotation.from_matrix(rel).as_rotvec()
     neck[static] = 0.0

@@ -10,8 +10,8 @@ is collected in :data:`GOLIATH_STUDIO` below; nothing else in this module hard-c
 Tunables of the import itself (camera and frame subsets, image size, landmark detection) are in
 :class:`StudioImportSettings`.
 
-Output (docs/studio_capture.md, "Goliath relightable captures"): `<out>/capture/` in the layout
-`uravatar.synth.writers.write_studio_capture` writes — `images/cam{id}/{i:06d}.exr` (scene
+Output (docs/studio_capture.md, "Goliath relightable captures"): `<out>/capture/` in the studio
+capture layout (``uravatar.studio.capture``; the synthetic world writes the same) — `images/cam{id}/{i:06d}.exr` (scene
 linear), `masks/cam{id}/{i:06d}.png`, `calibration.json` (metres), `lights.json` (metres),
 `landmarks.npz` (MediaPipe, uravatar-70), `capture.json` (kind `studio`) — plus
 `head_pose.npz`, `views.npz` (which views each frame has) and `source_frames.csv` (output

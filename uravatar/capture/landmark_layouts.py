@@ -1,6 +1,6 @@
 """2D face landmark layouts and the conversions into ours, `uravatar-70`.
 
-`uravatar-70` (`uravatar/synth/template.py`, LANDMARK_ANCHORS): the 68 points of the iBUG-300W
+`uravatar-70` (`uravatar/headmodel/topology.py`, LANDMARK_ANCHORS): the 68 points of the iBUG-300W
 layout in its order (17 jaw, 10 brows, 9 nose, 12 eyes, 20 mouth; points are numbered from the
 subject's right, i.e. image left in a non-mirrored frontal view), then the subject's LEFT iris
 centre (index 68, +x in the head frame, image right) and the subject's RIGHT iris centre
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from uravatar.synth import template as tpl
+from uravatar.headmodel import topology as tpl
 
 URAVATAR_70 = "uravatar-70"
 MEDIAPIPE_478 = "mediapipe-478"

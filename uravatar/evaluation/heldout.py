@@ -30,8 +30,8 @@ from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_exr
 from uravatar.studio.uv_layout import template_uv_atlas
-from uravatar.synth import template as tpl
-from uravatar.synth.head import neck_rotation
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import neck_rotation
 
 NECK_COLUMNS = ("neck_yaw", "neck_pitch", "neck_roll")
 
@@ -128,7 +128,7 @@ class HeldoutEnvironment:
 
 
 def neck_axis_angle(yaw_pitch_roll: np.ndarray, world_to_body: np.ndarray | None = None) -> np.ndarray:
-    """The synthetic neck (yaw, pitch, roll; uravatar.synth.head.neck_rotation, a head → world
+    """The synthetic neck (yaw, pitch, roll; uravatar.headmodel.rig.neck_rotation, a head → world
     rotation about NECK_PIVOT) as our axis-angle [3] (uravatar.capture.gaze.neck_rotations),
     expressed in the body frame when ``world_to_body`` [3, 3] is given (conjugation)."""
     N = neck_rotation(np.asarray(yaw_pitch_roll, np.float64))

@@ -1,7 +1,7 @@
 """The pipeline's generic head template: the synthetic world's average head.
 
 Tracking stages fit this template (like the mean of a morphable model) to any subject; it
-holds no subject's ground truth. Its shape is the average identity of uravatar.synth.head
+holds no subject's ground truth. Its shape is the average identity of uravatar.headmodel.rig
 (every identity multiplier at 1), its topology and UVs those of the template grid, and its
 landmarks the uravatar-70 layout (68 skin points, then the left and right iris centres).
 """
@@ -13,8 +13,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from uravatar.synth import template as tpl
-from uravatar.synth.head import EYEBALL_RADIUS, HeadRig, Identity, Pose, build_rig, landmarks_3d, pose_rig
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import EYEBALL_RADIUS, HeadRig, Identity, Pose, build_rig, landmarks_3d, pose_rig
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 "We further expand the geometry to encompass the shoulder region and use predefined linear
 blend skinning to model neck rotations." The skinning is the template rig's two-bone LBS
-(``uravatar.synth.head.pose_rig``): a fixed shoulder bone and a head bone rotating by R(r_n)
+(``uravatar.headmodel.rig.pose_rig``): a fixed shoulder bone and a head bone rotating by R(r_n)
 about the neck pivot,
 
     v' = (1 − w) v + w (R (v − p) + p),
@@ -42,7 +42,7 @@ def gaze_rotation(direction: Tensor) -> Tensor:
     """Eyeball rotation [..., 3, 3] taking +z to the unit gaze direction [..., 3] without roll.
 
     R = R_y(yaw) R_x(−pitch) with yaw = atan2(x, z), pitch = asin(y): the rig's convention
-    (``uravatar.synth.head``), so posed eyeballs match the synthetic world's.
+    (``uravatar.headmodel.rig``), so posed eyeballs match the synthetic world's.
     """
     d = direction / direction.norm(dim=-1, keepdim=True)
     yaw = torch.atan2(d[..., 0], d[..., 2])

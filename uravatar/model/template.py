@@ -24,7 +24,7 @@ from uravatar.geometry.head_template import HeadTemplate
 from uravatar.geometry.uv_anchors import UVAnchors, anchor_positions, build_uv_anchors
 from uravatar.model.config import ModelConfig
 from uravatar.render.surface_gaussians import SurfaceGaussianSettings, gaussians_on_mesh
-from uravatar.synth import template as rig_template
+from uravatar.headmodel import topology as rig_template
 
 # Base Gaussians: discs at 0.6 texel footprints (surface_gaussians' default), 0.5 mm thick: at
 # RGCA's lower scale bound (0.1 mm) the thickness would be penalised from the start.

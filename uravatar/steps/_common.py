@@ -13,6 +13,7 @@ import torch
 
 from uravatar.config import ScalePreset
 from uravatar.io.errors import StageInputError
+from uravatar.thread_cap import capped_threads
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 # Set to a folder, every step run writes a cProfile of its main there (benchmarks/profile_main_job.py).
@@ -33,7 +34,7 @@ def start(args: argparse.Namespace, name: str) -> logging.Logger:
     """Logging to stderr (Snakemake redirects it to the rule's log), fixed thread count and
     deterministic kernels, so a seed gives byte-identical outputs."""
     logging.basicConfig(level=logging.INFO, format=LOG_FORMAT, stream=sys.stderr)
-    torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(capped_threads(args.threads))
     torch.use_deterministic_algorithms(True)
     return logging.getLogger(name)
 

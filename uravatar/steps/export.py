@@ -30,14 +30,14 @@ from uravatar.avatar.bundle import BUNDLE_FORMAT, BUNDLE_VERSION, load_bundle, w
 from uravatar.avatar.guide_export import guide_mesh, write_guide_mesh
 from uravatar.avatar.relight import FITTED, NamedEnvironment, environment_thumbnail, library_environment, lights_power, relit_sheet
 from uravatar.avatar.sequences import SequenceSettings, driving_states, read_driver_delta_g, render_states, turntable
-from uravatar.avatar.video import write_mp4
+from uravatar.io.mp4 import write_mp4
 from uravatar.avatar.views import orbit_camera
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, write_exr, write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.steps._common import base_parser, run_cli, start
-from uravatar.synth.environments import PROCEDURAL_ENVIRONMENTS
+from uravatar.render.environments import PROCEDURAL_ENVIRONMENTS
 
 STAGE = "export"
 OUTPUTS = ("bundle", "avatar.ply", "avatar_srgb.ply", "guide_mesh.glb", "environment.exr", "relit.png", "environments.png", "turntable.mp4", "driving.mp4", "driving.png")

@@ -11,7 +11,7 @@ from pathlib import Path
 from uravatar.io.images import write_exr, write_preview_png
 from uravatar.io.manifest import StageRun
 from uravatar.steps._common import base_parser, run_cli, start
-from uravatar.synth.environments import PROCEDURAL_ENVIRONMENTS, procedural_environment
+from uravatar.render.environments import PROCEDURAL_ENVIRONMENTS, procedural_environment
 
 PREVIEW_EXPOSURE = 1.0
 

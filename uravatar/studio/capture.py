@@ -1,6 +1,6 @@
 """What the studio chain reads: a calibrated, multi-view, multi-light capture bundle.
 
-The layout is the synthetic world's (``uravatar.synth.writers.write_studio_capture``) and the one
+The layout (docs/studio_capture.md) is the one the synthetic world writes and the one
 ``import_goliath_studio`` converts Goliath captures into (docs/studio_capture.md):
 ``capture.json``, ``calibration.json`` (OpenCV world → camera), ``lights.json`` (light positions
 in metres, RGB intensities, patterns, each frame's pattern), ``landmarks.npz`` (points

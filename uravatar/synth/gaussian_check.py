@@ -21,7 +21,7 @@ from uravatar.render.appearance import GaussianAppearance, RadianceTransferConfi
 from uravatar.render.lighting import DistantLights, project_lights_to_sh
 from uravatar.render.splatting import SplatSettings, splat
 from uravatar.render.surface_gaussians import SurfaceGaussianSettings, gaussians_on_mesh
-from uravatar.synth.head import Pose
+from uravatar.headmodel.rig import Pose
 from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings
 from uravatar.synth.subject import Subject
 

@@ -20,8 +20,8 @@ from uravatar.config import ScalePreset
 from uravatar.geometry.camera import PinholeCamera, intrinsics_from_fov
 from uravatar.synth.background import Room, build_room
 from uravatar.render.latlong import sample_latlong
-from uravatar.synth.environments import DirectionalLights, median_cut_lights
-from uravatar.synth.head import EXPRESSIONS, Pose
+from uravatar.render.environments import DirectionalLights, median_cut_lights
+from uravatar.headmodel.rig import EXPRESSIONS, Pose
 from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings
 from uravatar.synth.subject import Subject, auto_exposure, project_landmarks
 

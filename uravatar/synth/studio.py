@@ -14,7 +14,7 @@ import torch
 
 from uravatar.config import ScalePreset
 from uravatar.geometry.camera import PinholeCamera, intrinsics_from_fov
-from uravatar.synth.head import EXPRESSIONS, Pose
+from uravatar.headmodel.rig import EXPRESSIONS, Pose
 from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings
 from uravatar.synth.subject import Subject, auto_exposure, project_landmarks
 

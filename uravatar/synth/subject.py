@@ -10,8 +10,9 @@ import torch
 from uravatar.config import ScalePreset
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.rasterizer import rasterize
-from uravatar.synth import template as tpl
-from uravatar.synth.head import HeadRig, Identity, Pose, build_rig, landmarks_3d, pose_rig, sample_identity
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import HeadRig, Identity, Pose, build_rig, landmarks_3d, pose_rig
+from uravatar.synth.identities import sample_identity
 from uravatar.synth.render_gt import SceneMesh
 from uravatar.synth.textures import MaterialMaps, build_material_maps
 

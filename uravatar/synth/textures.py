@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from uravatar.synth import template as tpl
-from uravatar.synth.head import Identity
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import Identity
 
 LIGHT_SKIN = np.array([0.62, 0.42, 0.33])
 DARK_SKIN = np.array([0.16, 0.085, 0.055])

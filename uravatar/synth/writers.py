@@ -25,15 +25,15 @@ from uravatar.io.arrays import save_npz
 from uravatar.io.atomic import atomic_path, atomic_write_json, atomic_write_text
 from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.images import contact_sheet, write_exr, write_png
-from uravatar.synth import template as tpl
-from uravatar.synth.head import Pose
+from uravatar.io.mp4 import open_mp4_writer
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import Pose
 from uravatar.synth.phone_scan import HeldoutFrame, PhoneFrame, PhoneScanSettings, sensor_noise
 from uravatar.synth.studio import StudioCapture
 from uravatar.synth.subject import Subject
 from uravatar.synth.textures import MaterialMaps
 
 LANDMARK_LAYOUT = "uravatar-70"
-VIDEO_FOURCC = "mp4v"
 CONTACT_SHEET_FRAMES = 8
 # Confidence a detector would report for visible and occluded points.
 PROVIDED_CONFIDENCE = (0.9, 0.15)
@@ -101,9 +101,7 @@ def write_phone_capture(capture_dir: Path, truth_dir: Path, subject_id: str, sub
     cameras, poses, segments, vertices = [], [], [], []
     lm_true, lm_vis, lm_noisy, lm_conf, alphas, masks, previews = [], [], [], [], [], [], []
     with atomic_path(capture_dir / "video.mp4") as tmp:
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*VIDEO_FOURCC), fps, (width, height))
-        if not writer.isOpened():
-            raise RuntimeError(f"OpenCV cannot write {VIDEO_FOURCC} video; this opencv build lacks FFmpeg")
+        writer = open_mp4_writer(tmp, fps, width, height)
         try:
             for fr in frames:
                 srgb = linear_to_srgb_uint8(sensor_noise(fr.rgb, settings, rng))

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from uravatar.geometry.head_template import HeadTemplate
 from uravatar.model.skinning import axis_angle_to_matrix
-from uravatar.synth import template as tpl
+from uravatar.headmodel import topology as tpl
 from uravatar.tracking.position_maps import PositionMapGeometry, PositionMapSettings
 
 

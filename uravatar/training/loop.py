@@ -33,6 +33,7 @@ from tqdm import tqdm
 from uravatar.io.atomic import atomic_path, to_jsonable
 from uravatar.training.curves import DEFAULT_EMA_ALPHA, LEADING_COLUMNS, TRAILING_COLUMNS, plot_loss, smoothed, write_loss_csv
 from uravatar.training.distributed import DistributedContext, all_gather_objects, all_reduce_mean, barrier, distributed_context
+from uravatar.thread_cap import capped_threads
 
 logger = logging.getLogger("training")
 
@@ -217,9 +218,9 @@ def _stream_seed(seed: int, rank: int, step: int) -> int:
 
 def _threads_per_process(settings: TrainSettings, world_size: int) -> int:
     if settings.threads is not None:
-        return settings.threads
+        return capped_threads(settings.threads)
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cpus // world_size)
+    return capped_threads(max(1, cpus // world_size))
 
 
 def _check_world(settings: TrainSettings, context: DistributedContext) -> None:

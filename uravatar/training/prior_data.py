@@ -29,7 +29,7 @@ from uravatar.io.images import read_exr, read_png
 from uravatar.render.lighting import DistantLights
 from uravatar.studio.capture import IMAGE_PATTERN, MASK_PATTERN
 from uravatar.studio.samples import SAMPLE_KEYS
-from uravatar.synth import template as tpl
+from uravatar.headmodel import topology as tpl
 
 
 @dataclass

@@ -9,7 +9,7 @@ sys.path.insert(0, workflow.basedir)
 
 from uravatar.config import ScalePreset, prior_map_size
 from uravatar.failures import failure_summary, run_failures
-from uravatar.synth.environments import PROCEDURAL_ENVIRONMENTS
+from uravatar.render.environments import PROCEDURAL_ENVIRONMENTS
 from uravatar.workflow_validation import ConfigurationError, read_sheet, validate_config
 
 SCHEMAS = Path(workflow.basedir) / "workflow" / "schemas"

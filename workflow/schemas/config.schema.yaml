@@ -223,7 +223,7 @@ properties:
     default: {}
     properties:
       environments:
-        description: "library environments of relit.png (uravatar.synth.environments)"
+        description: "library environments of relit.png (uravatar.render.environments)"
         type: array
         items: {type: string, enum: [sky_sun, indoor_window, studio_colored]}
         minItems: 1

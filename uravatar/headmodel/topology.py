@@ -1,4 +1,5 @@
-"""The synthetic world's head+neck+shoulders template: topology, UVs, regions, landmarks.
+"""The head+neck+shoulders template: topology, UVs, regions, landmarks (the pipeline's and the
+synthetic world's).
 
 The surface is a cylindrical grid (azimuth around the vertical axis × height), closed at the
 crown and open below the shoulders. The UV seam runs down the back of the head, where hair

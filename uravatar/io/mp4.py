@@ -1,7 +1,7 @@
-"""MP4 previews of rendered frames, written atomically like every other artefact.
+"""MP4 videos written atomically like every other artefact (previews, the synthetic phone videos).
 
-OpenCV's FFmpeg backend with the ``mp4v`` (MPEG-4 Part 2) codec, as the synthetic phone videos
-(``uravatar.synth.writers``): it needs no external encoder and every player and ``cv2`` reads it.
+OpenCV's FFmpeg backend with the ``mp4v`` (MPEG-4 Part 2) codec: it needs no external encoder
+and every player and ``cv2`` reads it.
 """
 
 from __future__ import annotations
@@ -13,7 +13,15 @@ import cv2
 import numpy as np
 
 from uravatar.io.atomic import atomic_path
-from uravatar.synth.writers import VIDEO_FOURCC
+VIDEO_FOURCC = "mp4v"
+
+
+def open_mp4_writer(path: Path, fps: float, width: int, height: int) -> cv2.VideoWriter:
+    """An OpenCV writer of ``path`` (an mp4 of BGR uint8 frames); release it when done."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*VIDEO_FOURCC), fps, (width, height))
+    if not writer.isOpened():
+        raise RuntimeError(f"OpenCV cannot write {VIDEO_FOURCC} video; this opencv build lacks FFmpeg")
+    return writer
 
 
 def write_mp4(path: Path, frames: Sequence[np.ndarray], fps: float) -> Path:
@@ -23,9 +31,7 @@ def write_mp4(path: Path, frames: Sequence[np.ndarray], fps: float) -> Path:
     height, width = frames[0].shape[:2]
     final = Path(path)
     with atomic_path(final) as tmp:
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*VIDEO_FOURCC), fps, (width, height))
-        if not writer.isOpened():
-            raise RuntimeError(f"OpenCV cannot write {VIDEO_FOURCC} video; this opencv build lacks FFmpeg")
+        writer = open_mp4_writer(tmp, fps, width, height)
         try:
             for frame in frames:
                 if frame.shape[:2] != (height, width):
