@@ -64,3 +64,13 @@ def test_no_import_cycles_at_module_level():
         if name not in state:
             visit(name, [])
     assert not cycles, "\n".join(cycles)
+
+
+def test_the_library_never_imports_a_step_and_steps_share_only_their_plumbing():
+    offenders = []
+    for name, path in MODULES.items():
+        steps = {m for m in _imports(path, top_level_only=False) if m in MODULES and m.startswith("uravatar.steps")} - {"uravatar.steps", "uravatar.steps._common"}
+        steps.discard(name)
+        if steps:
+            offenders.append(f"{path.relative_to(REPO)} imports {', '.join(sorted(steps))}")
+    assert not offenders, "\n".join(offenders)

@@ -331,3 +331,11 @@ def contact_sheet(
         left = pad + column * (width + pad)
         sheet[top : top + height, left : left + width] = tile
     return sheet
+
+
+def outline(image_u8: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int] = (255, 255, 0)) -> np.ndarray:
+    """A copy of the uint8 image [H, W, 3] with the outer contours of ``mask`` [H, W] drawn 1 px wide."""
+    out = image_u8.copy()
+    contours, _ = cv2.findContours(np.asarray(mask, np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(out, contours, -1, colour, 1)
+    return out

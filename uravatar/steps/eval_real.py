@@ -33,11 +33,10 @@ from uravatar.evaluation.flare_baseline import head_faces, load_flare, mesh_pixe
 from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
 from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
-from uravatar.io.images import contact_sheet, write_png
+from uravatar.io.images import contact_sheet, outline, write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.personalize.phone_data import load_phone_subject
 from uravatar.steps._common import base_parser, run_cli, start
-from uravatar.steps.evaluate import outline
 
 STAGE = "eval_real"
 OURS, ZERO_SHOT, BASELINE = "Ours", "Ours (zero-shot prior, no finetune)", "FLARE-style baseline"

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -37,7 +36,7 @@ from uravatar.evaluation.relighting import MethodRenders, evaluate_methods, to_c
 from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
 from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
-from uravatar.io.images import contact_sheet, write_png
+from uravatar.io.images import contact_sheet, outline, write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.personalize.phone_data import face_region_mask
 from uravatar.render.lighting import DistantLights, envmap_to_lights
@@ -68,13 +67,6 @@ def relight_lights(directions: np.ndarray, env: np.ndarray, world_to_body: np.nd
     d = np.asarray(directions, np.float64)
     world = envmap_to_lights(env, d @ np.asarray(world_to_body, np.float64))  # rows: Aᵀ d
     return DistantLights(torch.as_tensor(d, dtype=torch.float32), world.intensities.to(torch.float32))
-
-
-def outline(image_u8: np.ndarray, mask: np.ndarray, colour=(255, 255, 0)) -> np.ndarray:
-    out = image_u8.copy()
-    contours, _ = cv2.findContours(np.asarray(mask, np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    cv2.drawContours(out, contours, -1, colour, 1)
-    return out
 
 
 def render_ours(avatar: Avatar, images: list[HeldoutImage], env_lighting: dict, neutral_head: dict) -> list[np.ndarray]:
