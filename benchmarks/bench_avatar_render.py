@@ -39,8 +39,17 @@ TARGET_FPS = 5.0
 def _bundle(path: Path | None, scratch: Path) -> Path:
     if path is not None and (path / "bundle.json").is_file():
         return path
-    sources = Avatar.from_stages(REPO / "results" / "prior" / "train", DEMO / "06_uv", DEMO / "08_light_fit", "demo", "bench")
-    return write_bundle(scratch / "bundle", "demo", REPO / "results" / "prior" / "train", sources.t_mean, sources.g_mean, sources.lights)
+    sources = Avatar.from_stages(
+        REPO / "results" / "prior" / "train", DEMO / "06_uv", DEMO / "08_light_fit", "demo", "bench"
+    )
+    return write_bundle(
+        scratch / "bundle",
+        "demo",
+        REPO / "results" / "prior" / "train",
+        sources.t_mean,
+        sources.g_mean,
+        sources.lights,
+    )
 
 
 def _fps(work, count: int) -> tuple[float, list[float]]:
@@ -54,7 +63,9 @@ def _fps(work, count: int) -> tuple[float, list[float]]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--bundle", type=Path, default=DEMO / "10_export" / "bundle")
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--threads", type=int, default=2)
@@ -72,12 +83,16 @@ def main() -> None:
         full, _ = _fps(lambda k: avatar.render(z, gaze, neck, cameras[k]), args.frames)
         decode, _ = _fps(lambda k: avatar.decode(z, gaze, neck, cameras[k]), args.frames)
         splat_only, _ = _fps(lambda k: render_ply(ply, cameras[k]), args.frames)
-    print(f"bundle: {bundle}  ({ply.count} Gaussians, {args.size}² pixels, {args.threads} threads, median of {args.frames} frames)")
+    print(
+        f"bundle: {bundle}  ({ply.count} Gaussians, {args.size}² pixels, {args.threads} threads, median of {args.frames} frames)"
+    )
     print(f"{'full render (decode+shade+splat)':<36}{full:8.2f} frames/s  {1000 / full:7.1f} ms")
     print(f"{'  of which decode':<36}{decode:8.2f} frames/s  {1000 / decode:7.1f} ms")
     print(f"{'splat only (baked PLY)':<36}{splat_only:8.2f} frames/s  {1000 / splat_only:7.1f} ms")
     print(f"{'ratio splat-only / full':<36}{splat_only / full:8.2f}x")
-    print(f"target ≥ {TARGET_FPS:.0f} frames/s for the full render: {'met' if full >= TARGET_FPS else 'NOT met'}")
+    print(
+        f"target ≥ {TARGET_FPS:.0f} frames/s for the full render: {'met' if full >= TARGET_FPS else 'NOT met'}"
+    )
 
 
 if __name__ == "__main__":

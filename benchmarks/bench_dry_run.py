@@ -32,7 +32,11 @@ from make_studio_sheet import studio_sheet  # noqa: E402
 
 def _dry_run(snakefile: Path, workdir: Path) -> tuple[float, int]:
     start = time.perf_counter()
-    result = subprocess.run([sys.executable, "-m", "snakemake", "-s", str(snakefile), "-d", str(workdir), "-n", "--cores", "2"], capture_output=True, text=True)
+    result = subprocess.run(
+        [sys.executable, "-m", "snakemake", "-s", str(snakefile), "-d", str(workdir), "-n", "--cores", "2"],
+        capture_output=True,
+        text=True,
+    )
     seconds = time.perf_counter() - start
     if result.returncode != 0:
         sys.exit(f"dry run of {snakefile} failed:\n{result.stderr[-3000:]}")
@@ -46,7 +50,7 @@ def bare_snakefile(subjects: int, jobs: int) -> str:
     fillers = jobs - chain - 2  # the gather rule and `all`
     if fillers < 0:
         raise ValueError(f"{jobs} jobs cannot hold a three-rule chain over {subjects} subjects")
-    return f'''SUBJECTS = [f"s{{i:04d}}" for i in range({subjects})]
+    return f"""SUBJECTS = [f"s{{i:04d}}" for i in range({subjects})]
 FILLERS = list(range({fillers}))
 
 rule all:
@@ -74,7 +78,7 @@ rule gather:
 rule filler:
     output: "filler/{{k}}.txt"
     shell: "touch {{output}}"
-'''
+"""
 
 
 def main() -> None:
@@ -99,7 +103,9 @@ def main() -> None:
     if bare[0][1] != jobs:
         sys.exit(f"job counts differ: ours {jobs}, bare {bare[0][1]}")
     ours_s, bare_s = statistics.median(t for t, _ in ours), statistics.median(t for t, _ in bare)
-    print(f"snakemake -n, {args.subjects} studio subjects ({args.heldout} held out), {jobs} jobs, median of {args.repeats}")
+    print(
+        f"snakemake -n, {args.subjects} studio subjects ({args.heldout} held out), {jobs} jobs, median of {args.repeats}"
+    )
     print("| Snakefile | dry run (s) | runs (s) |")
     print("|---|---:|---|")
     print(f"| uravatar workflow | {ours_s:.1f} | {', '.join(f'{t:.1f}' for t, _ in ours)} |")

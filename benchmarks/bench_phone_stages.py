@@ -51,7 +51,18 @@ def _env() -> dict[str, str]:
 
 def run_chain(work: Path, cores: int) -> None:
     shutil.copytree(REPO / "config", work / "config")
-    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"), "--directory", str(work), "--cores", str(cores), *TARGETS]
+    cmd = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        "--snakefile",
+        str(REPO / "Snakefile"),
+        "--directory",
+        str(work),
+        "--cores",
+        str(cores),
+        *TARGETS,
+    ]
     result = subprocess.run(cmd, cwd=work, env=_env(), capture_output=True, text=True)
     if result.returncode != 0:
         raise SystemExit(f"workflow failed:\n{result.stderr[-3000:]}")
@@ -60,9 +71,29 @@ def run_chain(work: Path, cores: int) -> None:
 def rigid_baseline(work: Path, cores: int) -> float:
     s = work / "results" / "subjects" / SUBJECT
     cmd = [
-        sys.executable, "-m", "uravatar.steps.mesh_track", "--subject", SUBJECT, "--ingest", str(s / "00_ingest"),
-        "--landmarks", str(s / "01_landmarks"), "--head-pose", str(s / "03_head_pose"), "--template-columns", "96",
-        "--template-rows", "72", "--eye-segments", "16", "--stages", "rigid", "--out", str(work / "rigid"), "--threads", str(cores),
+        sys.executable,
+        "-m",
+        "uravatar.steps.mesh_track",
+        "--subject",
+        SUBJECT,
+        "--ingest",
+        str(s / "00_ingest"),
+        "--landmarks",
+        str(s / "01_landmarks"),
+        "--head-pose",
+        str(s / "03_head_pose"),
+        "--template-columns",
+        "96",
+        "--template-rows",
+        "72",
+        "--eye-segments",
+        "16",
+        "--stages",
+        "rigid",
+        "--out",
+        str(work / "rigid"),
+        "--threads",
+        str(cores),
     ]
     start = time.perf_counter()
     subprocess.run(cmd, cwd=REPO, env=_env(), check=True, capture_output=True)
@@ -80,18 +111,29 @@ def main() -> None:
     rows = []
     for stage, pattern in STAGES:
         table = pd.read_csv(work / pattern.format(s=SUBJECT), sep="\t")
-        rows.append({"stage": stage, "wall_s": float(table["s"].iloc[-1]), "cpu_s": float(table["cpu_time"].iloc[-1]), "max_rss_mb": float(table["max_rss"].iloc[-1])})
+        rows.append(
+            {
+                "stage": stage,
+                "wall_s": float(table["s"].iloc[-1]),
+                "cpu_s": float(table["cpu_time"].iloc[-1]),
+                "max_rss_mb": float(table["max_rss"].iloc[-1]),
+            }
+        )
     frame = pd.DataFrame(rows)
     frame["share"] = frame["wall_s"] / frame["wall_s"].sum()
     rigid = rigid_baseline(work, args.cores)
-    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, python {platform.python_version()}, cores given {args.cores}")
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} CPUs, python {platform.python_version()}, cores given {args.cores}"
+    )
     print(f"tiny synthetic scan ({SUBJECT}), one run per stage\n")
     print(f"{'stage':12s} {'wall s':>8s} {'cpu s':>8s} {'max RSS MB':>11s} {'share':>6s}")
     for r in frame.itertuples():
         print(f"{r.stage:12s} {r.wall_s:8.1f} {r.cpu_s:8.1f} {r.max_rss_mb:11.0f} {100 * r.share:5.1f}%")
     print(f"{'chain':12s} {frame['wall_s'].sum():8.1f}")
     full = float(frame.loc[frame["stage"] == "mesh_track", "wall_s"].iloc[0])
-    print(f"\nmesh_track full {full:.1f} s vs rigid-only baseline {rigid:.1f} s (process wall, incl. start): {full / rigid:.1f}x")
+    print(
+        f"\nmesh_track full {full:.1f} s vs rigid-only baseline {rigid:.1f} s (process wall, incl. start): {full / rigid:.1f}x"
+    )
     if args.keep is None:
         shutil.rmtree(work, ignore_errors=True)
 

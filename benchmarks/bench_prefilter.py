@@ -24,15 +24,17 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from uravatar.render import appearance  # noqa: E402
-from uravatar.render.appearance import PrefilterConfig, _env_to_block_lights, _LOG_FLOOR  # noqa: E402
+from uravatar.render.appearance import _LOG_FLOOR, PrefilterConfig, _env_to_block_lights  # noqa: E402
+from uravatar.render.environments import procedural_environment  # noqa: E402
 from uravatar.render.latlong import latlong_directions  # noqa: E402
 from uravatar.render.lighting import DistantLights, sg_sharpness_from_roughness  # noqa: E402
-from uravatar.render.environments import procedural_environment  # noqa: E402
 
 PREVIOUS_CHUNK = 4096  # the previous PrefilterConfig.chunk_pixels
 
 
-def previous_level(lights: DistantLights, axes: torch.Tensor, roughness: float, chunk: int) -> tuple[torch.Tensor, torch.Tensor]:
+def previous_level(
+    lights: DistantLights, axes: torch.Tensor, roughness: float, chunk: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The level kernel as it was before (kept here as the baseline)."""
     sharpness = float(sg_sharpness_from_roughness(roughness))
     log_values, log_slopes = [], []
@@ -46,11 +48,15 @@ def previous_level(lights: DistantLights, axes: torch.Tensor, roughness: float, 
         lit = total > 0
         safe_total = torch.where(lit, total, torch.ones_like(total))
         log_values.append(torch.where(lit, torch.log(safe_total) + shift, torch.full_like(total, _LOG_FLOOR)))
-        log_slopes.append(torch.where(lit, -2.0 * sharpness * weighted_gap / safe_total, torch.zeros_like(total)))
+        log_slopes.append(
+            torch.where(lit, -2.0 * sharpness * weighted_gap / safe_total, torch.zeros_like(total))
+        )
     return torch.cat(log_values).clamp_min(_LOG_FLOOR), torch.cat(log_slopes)
 
 
-def ladder(lights: DistantLights, level, chunk: int, config: PrefilterConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def ladder(
+    lights: DistantLights, level, chunk: int, config: PrefilterConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     axes = torch.from_numpy(latlong_directions(config.height, 2 * config.height).reshape(-1, 3))
     levels = [level(lights, axes, float(sigma), chunk) for sigma in config.roughness_ladder()]
     return torch.stack([v for v, _ in levels]), torch.stack([s for _, s in levels])
@@ -66,7 +72,9 @@ def best_time(fn, repeats: int) -> tuple[float, object]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args()
@@ -79,13 +87,22 @@ def main() -> None:
         for name in ("indoor_window", "sky_sun")
     }
     sources["512 random lights"] = DistantLights(
-        torch.from_numpy(random_dirs / np.linalg.norm(random_dirs, axis=1, keepdims=True)), torch.from_numpy(rng.uniform(0, 1, (512, 3)))
+        torch.from_numpy(random_dirs / np.linalg.norm(random_dirs, axis=1, keepdims=True)),
+        torch.from_numpy(rng.uniform(0, 1, (512, 3))),
     )
-    print(f"prefilter, {config.levels} rungs at {config.height}×{2 * config.height}, {args.threads} threads (best of {args.repeats})")
-    print(f"{'source':>20} {'lights':>6} {'previous s':>10} {'current s':>9} {'speed-up':>8} {'max |Δ log F|':>13} {'max |Δ slope|':>13}")
+    print(
+        f"prefilter, {config.levels} rungs at {config.height}×{2 * config.height}, {args.threads} threads (best of {args.repeats})"
+    )
+    print(
+        f"{'source':>20} {'lights':>6} {'previous s':>10} {'current s':>9} {'speed-up':>8} {'max |Δ log F|':>13} {'max |Δ slope|':>13}"
+    )
     for name, lights in sources.items():
-        t_old, (v_old, s_old) = best_time(lambda: ladder(lights, previous_level, PREVIOUS_CHUNK, config), args.repeats)
-        t_new, (v_new, s_new) = best_time(lambda: ladder(lights, appearance._prefilter_level, config.chunk_pixels, config), args.repeats)
+        t_old, (v_old, s_old) = best_time(
+            lambda: ladder(lights, previous_level, PREVIOUS_CHUNK, config), args.repeats
+        )
+        t_new, (v_new, s_new) = best_time(
+            lambda: ladder(lights, appearance._prefilter_level, config.chunk_pixels, config), args.repeats
+        )
         print(
             f"{name:>20} {lights.directions.shape[0]:>6} {t_old:>10.2f} {t_new:>9.2f} {t_old / t_new:>7.1f}x"
             f" {float((v_new - v_old).abs().max()):>13.1e} {float((s_new - s_old).abs().max()):>13.1e}"

@@ -37,10 +37,37 @@ def _subject_args() -> list[str]:
     return args
 
 
-def _run(prefix: list[str], steps: int, batch: int, threads: int, map_size: int | None, scratch: Path) -> tuple[float, float]:
+def _run(
+    prefix: list[str], steps: int, batch: int, threads: int, map_size: int | None, scratch: Path
+) -> tuple[float, float]:
     resize = [] if map_size is None else ["--gaussian-map-size", str(map_size)]
-    args = [*prefix, "--model-preset", "tiny", *resize, *_subject_args(), "--template-columns", "96", "--template-rows", "72", "--eye-segments", "16",
-            "--steps", str(steps), "--batch-size", str(batch), "--lr", "5e-4", "--checkpoint-every", str(steps), "--work", str(scratch / "work"), "--out", str(scratch / "out"), "--threads", str(threads)]
+    args = [
+        *prefix,
+        "--model-preset",
+        "tiny",
+        *resize,
+        *_subject_args(),
+        "--template-columns",
+        "96",
+        "--template-rows",
+        "72",
+        "--eye-segments",
+        "16",
+        "--steps",
+        str(steps),
+        "--batch-size",
+        str(batch),
+        "--lr",
+        "5e-4",
+        "--checkpoint-every",
+        str(steps),
+        "--work",
+        str(scratch / "work"),
+        "--out",
+        str(scratch / "out"),
+        "--threads",
+        str(threads),
+    ]
     # The step sets torch's threads itself (--threads, or cpu_count / processes under torchrun).
     env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS=str(threads))
     start = time.perf_counter()
@@ -56,17 +83,39 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--gaussian-map-size", type=int, default=None, help="prior_train.gaussian_map_size (default: the preset's)")
+    parser.add_argument(
+        "--gaussian-map-size",
+        type=int,
+        default=None,
+        help="prior_train.gaussian_map_size (default: the preset's)",
+    )
     args = parser.parse_args()
     single = [sys.executable, "-m", "uravatar.steps.prior_train"]
-    ddp = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "uravatar.steps.prior_train"]
-    runs = {"1 process, 2 threads": (single, 2), "1 process, 1 thread": (single, 1), "2 processes (DDP, gloo), 1 thread each": (ddp, 1)}
+    ddp = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "uravatar.steps.prior_train",
+    ]
+    runs = {
+        "1 process, 2 threads": (single, 2),
+        "1 process, 1 thread": (single, 1),
+        "2 processes (DDP, gloo), 1 thread each": (ddp, 1),
+    }
     timings = {}
     with tempfile.TemporaryDirectory() as scratch:
         for k, (name, (prefix, threads)) in enumerate(runs.items()):
-            timings[name] = _run(prefix, args.steps, args.batch_size, threads, args.gaussian_map_size, Path(scratch) / str(k))
+            timings[name] = _run(
+                prefix, args.steps, args.batch_size, threads, args.gaussian_map_size, Path(scratch) / str(k)
+            )
     maps = "the preset's" if args.gaussian_map_size is None else f"{args.gaussian_map_size}²"
-    print(f"prior_train, tiny preset, {maps} Gaussian maps, global batch {args.batch_size}, {args.steps} steps, {os.cpu_count()} CPUs")
+    print(
+        f"prior_train, tiny preset, {maps} Gaussian maps, global batch {args.batch_size}, {args.steps} steps, {os.cpu_count()} CPUs"
+    )
     print("| run | s / step | wall incl. start-up (s) | speed-up over 1 process, 2 threads |")
     print("|---|---:|---:|---:|")
     reference = timings["1 process, 2 threads"][0]

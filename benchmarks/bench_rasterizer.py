@@ -87,8 +87,16 @@ def make_camera(dtype: torch.dtype) -> PinholeCamera:
     eye = torch.tensor([0.4, 0.9, -1.0], dtype=torch.float64)
     eye = eye / eye.norm() * CAMERA_DISTANCE
     return PinholeCamera.look_at(
-        eye, (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), float(K[0, 0]), float(K[1, 1]),
-        float(K[0, 2]), float(K[1, 2]), IMAGE_SIZE, IMAGE_SIZE, dtype=dtype,
+        eye,
+        (0.0, 0.0, 0.0),
+        (0.0, 1.0, 0.0),
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        IMAGE_SIZE,
+        IMAGE_SIZE,
+        dtype=dtype,
     )
 
 
@@ -136,8 +144,12 @@ def _rows(frags: Fragments, row0: int, row1: int) -> Fragments:
 
 
 def accuracy_vs_float64(
-    vertices: Tensor, faces: Tensor, fast: Fragments, brute: Fragments,
-    brute_rows: tuple[int, int], rows: int,
+    vertices: Tensor,
+    faces: Tensor,
+    fast: Fragments,
+    brute: Fragments,
+    brute_rows: tuple[int, int],
+    rows: int,
 ) -> dict[str, Agreement]:
     """Compare both float32 results with a float64 brute force on ``rows`` central rows."""
     camera = make_camera(torch.float64)
@@ -155,11 +167,19 @@ def accuracy_vs_float64(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--bruteforce-rows", type=int, default=0,
-                        help="time only N central rows of the brute force and extrapolate (0 = full image)")
+    parser.add_argument(
+        "--bruteforce-rows",
+        type=int,
+        default=0,
+        help="time only N central rows of the brute force and extrapolate (0 = full image)",
+    )
     parser.add_argument("--runs", type=int, default=DEFAULT_RUNS, help="timed runs of the fast path")
-    parser.add_argument("--accuracy-rows", type=int, default=DEFAULT_ACCURACY_ROWS,
-                        help="central rows rendered by a float64 brute force as ground truth")
+    parser.add_argument(
+        "--accuracy-rows",
+        type=int,
+        default=DEFAULT_ACCURACY_ROWS,
+        help="central rows rendered by a float64 brute force as ground truth",
+    )
     args = parser.parse_args()
 
     dtype = torch.float32
@@ -171,24 +191,34 @@ def main() -> None:
     brute_s, brute_full_s, ref, (row0, row1) = time_bruteforce(vertices, faces, camera, rows)
     agreement = compare(_rows(fast, row0, row1), _rows(ref, 0, row1 - row0))
 
-    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"threads {torch.get_num_threads()}, dtype float32")
-    print(f"mesh: {len(vertices)} vertices, {len(faces)} faces; image {camera.width}x{camera.height}; "
-          f"mesh covers {float(fast.mask.double().mean()):.1%} of the image")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"threads {torch.get_num_threads()}, dtype float32"
+    )
+    print(
+        f"mesh: {len(vertices)} vertices, {len(faces)} faces; image {camera.width}x{camera.height}; "
+        f"mesh covers {float(fast.mask.double().mean()):.1%} of the image"
+    )
     brute_note = "measured" if rows == camera.height else f"extrapolated from {rows} rows ({brute_s:.2f} s)"
     print()
-    print(f"| method | time per image (s) | note |")
-    print(f"|---|---|---|")
+    print("| method | time per image (s) | note |")
+    print("|---|---|---|")
     print(f"| rasterize (fast) | {fast_s:.4f} | median of {args.runs} after {WARMUP_RUNS} warm-up |")
     print(f"| rasterize_bruteforce | {brute_full_s:.2f} | {brute_note} |")
     print(f"| speed ratio | {brute_full_s / fast_s:.0f}x | |")
     print()
-    print(f"fast vs brute force (float32, rows {row0}-{row1 - 1}): ids agree on {agreement.id_fraction:.4%} "
-          f"of pixels; where ids agree max |d bary| {agreement.max_bary_error:.2e}, "
-          f"max |d depth| {agreement.max_depth_error:.2e}")
-    for name, value in accuracy_vs_float64(vertices, faces, fast, ref, (row0, row1), args.accuracy_rows).items():
-        print(f"{name} vs float64 brute force: ids agree on {value.id_fraction:.4%}; max |d bary| "
-              f"{value.max_bary_error:.2e}, max |d depth| {value.max_depth_error:.2e}")
+    print(
+        f"fast vs brute force (float32, rows {row0}-{row1 - 1}): ids agree on {agreement.id_fraction:.4%} "
+        f"of pixels; where ids agree max |d bary| {agreement.max_bary_error:.2e}, "
+        f"max |d depth| {agreement.max_depth_error:.2e}"
+    )
+    for name, value in accuracy_vs_float64(
+        vertices, faces, fast, ref, (row0, row1), args.accuracy_rows
+    ).items():
+        print(
+            f"{name} vs float64 brute force: ids agree on {value.id_fraction:.4%}; max |d bary| "
+            f"{value.max_bary_error:.2e}, max |d depth| {value.max_depth_error:.2e}"
+        )
 
 
 if __name__ == "__main__":

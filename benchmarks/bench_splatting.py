@@ -95,7 +95,15 @@ def head_scene(
     focal = FOCAL_PER_PIXEL * size
     centre = (size - 1) / 2.0
     camera = PinholeCamera.look_at(
-        (0.0, 0.0, CAMERA_DISTANCE), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), focal, focal, centre, centre, size, size,
+        (0.0, 0.0, CAMERA_DISTANCE),
+        (0.0, 0.0, 0.0),
+        (0.0, 1.0, 0.0),
+        focal,
+        focal,
+        centre,
+        centre,
+        size,
+        size,
         dtype=dtype,
     )
     return {k: v.to(dtype) for k, v in scene.items()}, camera
@@ -170,19 +178,29 @@ def time_bruteforce(
 def _max_diff(a: SplatOutput, b: SplatOutput, rows: tuple[int, int]) -> float:
     r0, r1 = rows
     return max(
-        float((getattr(a, k)[:, r0:r1].double() - getattr(b, k).double()).abs().max()) for k in ("features", "alpha")
+        float((getattr(a, k)[:, r0:r1].double() - getattr(b, k).double()).abs().max())
+        for k in ("features", "alpha")
     )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--runs", type=int, default=DEFAULT_RUNS, help="timed runs of the fast path per measurement")
-    parser.add_argument("--bruteforce-rows", type=int, default=DEFAULT_BRUTEFORCE_ROWS,
-                        help="central rows the brute force renders (extrapolated); 0 = full image")
+    parser.add_argument(
+        "--runs", type=int, default=DEFAULT_RUNS, help="timed runs of the fast path per measurement"
+    )
+    parser.add_argument(
+        "--bruteforce-rows",
+        type=int,
+        default=DEFAULT_BRUTEFORCE_ROWS,
+        help="central rows the brute force renders (extrapolated); 0 = full image",
+    )
     parser.add_argument("--scene", choices=("blobs", "discs"), default="blobs")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch's default)")
-    parser.add_argument("--cpu-time", action="store_true",
-                        help="time with process CPU time instead of wall clock (implies --threads 1)")
+    parser.add_argument(
+        "--cpu-time",
+        action="store_true",
+        help="time with process CPU time instead of wall clock (implies --threads 1)",
+    )
     args = parser.parse_args()
     if args.cpu_time:
         global _clock  # noqa: PLW0603 - one switch for all timings of the run
@@ -192,11 +210,15 @@ def main() -> None:
         torch.set_num_threads(args.threads)
 
     clock = "process CPU time" if args.cpu_time else "wall clock"
-    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"threads {torch.get_num_threads()}, dtype float32, scene {args.scene}, {clock}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"threads {torch.get_num_threads()}, dtype float32, scene {args.scene}, {clock}"
+    )
     print()
-    print("| image | Gaussians | coverage | ours fwd (s) | ours fwd+bwd (s) | brute fwd (s) | brute fwd+bwd (s) "
-          "| ratio fwd | ratio fwd+bwd | max abs diff |")
+    print(
+        "| image | Gaussians | coverage | ours fwd (s) | ours fwd+bwd (s) | brute fwd (s) | brute fwd+bwd (s) "
+        "| ratio fwd | ratio fwd+bwd | max abs diff |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     renders_per_second = math.nan
     for size, n in CONFIGS:
@@ -207,14 +229,18 @@ def main() -> None:
             fast_out = splat(**scene, cameras=[camera], background=torch.ones(3))
         coverage = float((fast_out.alpha > 0.5).double().mean())
         note = "" if rows == (0, size) else f" (rows {rows[0]}-{rows[1] - 1}, extrapolated)"
-        print(f"| {size}x{size} | {n} | {coverage:.0%} | {ours.forward:.4f} | {ours.forward_backward:.4f} "
-              f"| {brute.forward:.2f}{note} | {brute.forward_backward:.2f} | {brute.forward / ours.forward:.0f}x "
-              f"| {brute.forward_backward / ours.forward_backward:.0f}x | {_max_diff(fast_out, brute_out, rows):.1e} |")
+        print(
+            f"| {size}x{size} | {n} | {coverage:.0%} | {ours.forward:.4f} | {ours.forward_backward:.4f} "
+            f"| {brute.forward:.2f}{note} | {brute.forward_backward:.2f} | {brute.forward / ours.forward:.0f}x "
+            f"| {brute.forward_backward / ours.forward_backward:.0f}x | {_max_diff(fast_out, brute_out, rows):.1e} |"
+        )
         if size == CONFIGS[-1][0]:
             renders_per_second = 1.0 / ours.forward
     print()
-    print(f"renders per second, {CONFIGS[-1][0]}x{CONFIGS[-1][0]} forward with {CONFIGS[-1][1]} Gaussians: "
-          f"{renders_per_second:.1f}")
+    print(
+        f"renders per second, {CONFIGS[-1][0]}x{CONFIGS[-1][0]} forward with {CONFIGS[-1][1]} Gaussians: "
+        f"{renders_per_second:.1f}"
+    )
 
 
 if __name__ == "__main__":

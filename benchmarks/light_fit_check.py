@@ -30,11 +30,21 @@ def main() -> None:
     stage = REPO / "results" / "subjects" / args.subject / "08_light_fit"
     figures = json.loads((stage / "manifest.json").read_text())["figures"]
     lights = np.load(stage / "lights.npz")
-    truth = np.asarray(project_envmap_to_sh(read_exr(REPO / "results" / "synthetic" / "phone" / args.subject / "ground_truth" / "environment.exr")[..., :3].astype(np.float64), 2))
+    truth = np.asarray(
+        project_envmap_to_sh(
+            read_exr(
+                REPO / "results" / "synthetic" / "phone" / args.subject / "ground_truth" / "environment.exr"
+            )[..., :3].astype(np.float64),
+            2,
+        )
+    )
     print(f"{args.subject}: {figures['frames']} neutral-orbit frames, {figures['lights']} lights")
     print("| lights | face-region L1 | SH corr. with the environment (bands 0-2) |")
     print("|---|---:|---:|")
-    for name, key, l1 in (("light_init", "initial_intensities", figures["l1_initial"]), ("light_fit", "intensities", figures["l1_final"])):
+    for name, key, l1 in (
+        ("light_init", "initial_intensities", figures["l1_initial"]),
+        ("light_fit", "intensities", figures["l1_final"]),
+    ):
         sh = lights_sh(DistantLights(lights["directions"], lights[key]), 2)
         print(f"| {name} | {l1:.5f} | {np.corrcoef(sh.ravel(), truth.ravel())[0, 1]:.3f} |")
     print(f"| ratio fit / init | {figures['l1_final'] / figures['l1_initial']:.3f} | |")

@@ -38,7 +38,9 @@ from pathlib import Path
 import pandas as pd
 
 REPO = Path(__file__).resolve().parents[1]
-PROFILE_ENV = "URAVATAR_PROFILE_DIR"  # uravatar.steps._common.PROFILE_ENV (not imported: no torch start-up here)
+PROFILE_ENV = (
+    "URAVATAR_PROFILE_DIR"  # uravatar.steps._common.PROFILE_ENV (not imported: no torch start-up here)
+)
 
 
 def run_workflow(work: Path, cores: int, targets: list[str], config: list[str]) -> float:
@@ -47,7 +49,20 @@ def run_workflow(work: Path, cores: int, targets: list[str], config: list[str]) 
     env = dict(os.environ)
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
     env[PROFILE_ENV] = str(work / "profiles")
-    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"), "--directory", str(work), "--workflow-profile", str(REPO / "workflow" / "profiles" / "default"), "--cores", str(cores), *targets]
+    cmd = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        "--snakefile",
+        str(REPO / "Snakefile"),
+        "--directory",
+        str(work),
+        "--workflow-profile",
+        str(REPO / "workflow" / "profiles" / "default"),
+        "--cores",
+        str(cores),
+        *targets,
+    ]
     if config:
         cmd += ["--config", *config]
     start = time.perf_counter()
@@ -66,11 +81,28 @@ def job_table(work: Path) -> pd.DataFrame:
         table = pd.read_csv(tsv, sep="\t")
         if len(table):
             last = table.iloc[-1]
-            rows.append({"rule": tsv.parent.name, "wall_s": float(last["s"]), "cpu_s": float(last["cpu_time"]), "max_rss_mb": float(last["max_rss"])})
+            rows.append(
+                {
+                    "rule": tsv.parent.name,
+                    "wall_s": float(last["s"]),
+                    "cpu_s": float(last["cpu_time"]),
+                    "max_rss_mb": float(last["max_rss"]),
+                }
+            )
     if not rows:
         return pd.DataFrame(columns=["rule", "jobs", "wall_s", "cpu_s", "max_rss_mb"])
     frame = pd.DataFrame(rows)
-    return frame.groupby("rule").agg(jobs=("wall_s", "size"), wall_s=("wall_s", "sum"), cpu_s=("cpu_s", "sum"), max_rss_mb=("max_rss_mb", "max")).reset_index().sort_values("wall_s", ascending=False)
+    return (
+        frame.groupby("rule")
+        .agg(
+            jobs=("wall_s", "size"),
+            wall_s=("wall_s", "sum"),
+            cpu_s=("cpu_s", "sum"),
+            max_rss_mb=("max_rss_mb", "max"),
+        )
+        .reset_index()
+        .sort_values("wall_s", ascending=False)
+    )
 
 
 def step_profiles(folder: Path) -> dict[str, pstats.Stats]:
@@ -99,20 +131,39 @@ def top_functions(stats: pstats.Stats, count: int) -> list[tuple[str, float, flo
 
 def report(work: Path, top: int, run_wall: float | None) -> str:
     jobs = job_table(work)
-    lines = [f"# Main-job profile: {work}", "", f"machine: {platform.machine()}, {os.cpu_count()} CPUs, python {platform.python_version()}", ""]
+    lines = [
+        f"# Main-job profile: {work}",
+        "",
+        f"machine: {platform.machine()}, {os.cpu_count()} CPUs, python {platform.python_version()}",
+        "",
+    ]
     if run_wall is not None:
-        lines.append(f"workflow wall (Snakemake start to end): {run_wall:.1f} s; sum of job walls: {jobs['wall_s'].sum():.1f} s")
+        lines.append(
+            f"workflow wall (Snakemake start to end): {run_wall:.1f} s; sum of job walls: {jobs['wall_s'].sum():.1f} s"
+        )
         lines.append("")
-    lines += ["## Jobs per rule (Snakemake benchmark files)", "", "| rule | jobs | wall s | CPU s | CPU / wall | peak RSS MB | share of job wall |", "|---|---:|---:|---:|---:|---:|---:|"]
+    lines += [
+        "## Jobs per rule (Snakemake benchmark files)",
+        "",
+        "| rule | jobs | wall s | CPU s | CPU / wall | peak RSS MB | share of job wall |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     total = max(float(jobs["wall_s"].sum()), 1e-9)
     for r in jobs.itertuples():
-        lines.append(f"| {r.rule} | {r.jobs} | {r.wall_s:.1f} | {r.cpu_s:.1f} | {r.cpu_s / max(r.wall_s, 1e-9):.2f} | {r.max_rss_mb:.0f} | {100 * r.wall_s / total:.1f} % |")
+        lines.append(
+            f"| {r.rule} | {r.jobs} | {r.wall_s:.1f} | {r.cpu_s:.1f} | {r.cpu_s / max(r.wall_s, 1e-9):.2f} | {r.max_rss_mb:.0f} | {100 * r.wall_s / total:.1f} % |"
+        )
     profiles = step_profiles(work / "profiles")
     lines += ["", f"## Top {top} functions by own time, per step (cProfile, all of the step's processes)", ""]
     order = sorted(profiles, key=lambda step: -profiles[step].total_tt)  # type: ignore[attr-defined]
     for step in order:
         stats = profiles[step]
-        lines += [f"### {step}: {stats.total_tt:.1f} s profiled", "", "| function | own s | cumulative s | calls |", "|---|---:|---:|---:|"]  # type: ignore[attr-defined]
+        lines += [
+            f"### {step}: {stats.total_tt:.1f} s profiled",
+            "",
+            "| function | own s | cumulative s | calls |",
+            "|---|---:|---:|---:|",
+        ]  # type: ignore[attr-defined]
         for name, own, cumulative, calls in top_functions(stats, top):
             lines.append(f"| `{name}` | {own:.2f} | {cumulative:.2f} | {calls} |")
         lines.append("")
@@ -122,11 +173,25 @@ def report(work: Path, top: int, run_wall: float | None) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--workdir", type=Path, default=None, help="run (or, with --aggregate-only, read) here; default: a new scratch folder, kept")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--workdir",
+        type=Path,
+        default=None,
+        help="run (or, with --aggregate-only, read) here; default: a new scratch folder, kept",
+    )
     parser.add_argument("--cores", type=int, default=2)
-    parser.add_argument("--target", action="append", default=[], help="Snakemake targets (default: the workflow's default target)")
-    parser.add_argument("--config", action="append", default=[], help="KEY=VALUE overrides passed to snakemake --config")
+    parser.add_argument(
+        "--target",
+        action="append",
+        default=[],
+        help="Snakemake targets (default: the workflow's default target)",
+    )
+    parser.add_argument(
+        "--config", action="append", default=[], help="KEY=VALUE overrides passed to snakemake --config"
+    )
     parser.add_argument("--top", type=int, default=8)
     parser.add_argument("--aggregate-only", action="store_true")
     parser.add_argument("--out", type=Path, default=None)

@@ -25,7 +25,21 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-STAGES = ("ingest", "landmarks", "colmap", "head_pose", "mesh_track", "albedo", "uv_unwrap", "light_init", "light_fit", "finetune", "baseline_fit", "export", "eval_real")
+STAGES = (
+    "ingest",
+    "landmarks",
+    "colmap",
+    "head_pose",
+    "mesh_track",
+    "albedo",
+    "uv_unwrap",
+    "light_init",
+    "light_fit",
+    "finetune",
+    "baseline_fit",
+    "export",
+    "eval_real",
+)
 
 
 def _json(path: Path) -> dict | None:
@@ -53,48 +67,88 @@ def _failure(work: Path, subject: str) -> str | None:
 
 def figures(work: Path, subject: str) -> dict:
     s = work / "results" / "subjects" / subject
-    row: dict = {"subject": subject, "stopped": _failure(work, subject), "seconds": {rule: _seconds(work, rule, subject) for rule in STAGES}}
+    row: dict = {
+        "subject": subject,
+        "stopped": _failure(work, subject),
+        "seconds": {rule: _seconds(work, rule, subject) for rule in STAGES},
+    }
     capture = _json(s / "00_ingest" / "capture.json")
     if capture:
         row["frames"] = f"{capture['selected_count']} of {capture['container_frame_count']}"
-        row["size"] = f"{capture['source_width']}x{capture['source_height']} -> {capture['width']}x{capture['height']}"
+        row["size"] = (
+            f"{capture['source_width']}x{capture['source_height']} -> {capture['width']}x{capture['height']}"
+        )
     mode = _json(s / "02_colmap" / "capture_mode.json")
     if mode:
         row["mode"] = mode["mode"]
     head = _json(s / "03_head_pose" / "report.json")
     if head:
-        row.update(head=head["head_vs_camera_deg"], gaze=head["gaze"]["convergence"], neck_max_deg=head["neck"]["max_deg"], neck_frames=head["neck"]["measured_frames"], warnings=head["warnings"], focal=head["intrinsics"]["focal_over_long_side"], focal_interval=head["intrinsics"].get("focal_interval_over_long_side"))
+        row.update(
+            head=head["head_vs_camera_deg"],
+            gaze=head["gaze"]["convergence"],
+            neck_max_deg=head["neck"]["max_deg"],
+            neck_frames=head["neck"]["measured_frames"],
+            warnings=head["warnings"],
+            focal=head["intrinsics"]["focal_over_long_side"],
+            focal_interval=head["intrinsics"].get("focal_interval_over_long_side"),
+        )
     track = _json(s / "04_mesh_track" / "report.json")
     if track:
-        row.update(landmarks=track["landmark_reprojection_px"], heldout=track.get("heldout_landmark_reprojection_px"), iou=track["silhouette_iou"]["median"], agreement=track["mask_agreement"], offsets=track["expression_offset_mm"]["median"], gates=track["gates"]["passed"])
+        row.update(
+            landmarks=track["landmark_reprojection_px"],
+            heldout=track.get("heldout_landmark_reprojection_px"),
+            iou=track["silhouette_iou"]["median"],
+            agreement=track["mask_agreement"],
+            offsets=track["expression_offset_mm"]["median"],
+            gates=track["gates"]["passed"],
+        )
     evaluation = _json(s / "eval_real" / "manifest.json")
     if evaluation:
-        row["reenactment"] = {k: v for k, v in evaluation["figures"].items() if k.endswith(("_psnr", "_ssim", "_l1")) or k in ("frames", "ours_beats_baseline_psnr")}
+        row["reenactment"] = {
+            k: v
+            for k, v in evaluation["figures"].items()
+            if k.endswith(("_psnr", "_ssim", "_l1")) or k in ("frames", "ours_beats_baseline_psnr")
+        }
     row["exported"] = (s / "10_export" / "manifest.json").is_file()
     return row
 
 
 def table(rows: list[dict]) -> str:
-    head = ("| clip | mode | frames | head yaw / pitch / roll (deg) | gaze to lens (deg) | vergence (deg) | neck max (deg) | landmarks fit / held-out p50 (px) | IoU | outside / face cover | expr. (mm) | gates | PSNR ours / zero-shot / baseline | SSIM ours / baseline | export |\n"
-            "|---|---|---|---|---:|---:|---:|---|---:|---|---:|---|---|---|---|")
+    head = (
+        "| clip | mode | frames | head yaw / pitch / roll (deg) | gaze to lens (deg) | vergence (deg) | neck max (deg) | landmarks fit / held-out p50 (px) | IoU | outside / face cover | expr. (mm) | gates | PSNR ours / zero-shot / baseline | SSIM ours / baseline | export |\n"
+        "|---|---|---|---|---:|---:|---:|---|---:|---|---:|---|---|---|---|"
+    )
     lines = [head]
     for r in rows:
         if r.get("stopped") and "mode" not in r:
             lines.append(f"| {r['subject']} | stopped: {r['stopped']} |" + " |" * 14)
             continue
-        h, g, lm, ho, ag, re = r.get("head"), r.get("gaze"), r.get("landmarks"), r.get("heldout"), r.get("agreement"), r.get("reenactment")
+        h, g, lm, ho, ag, re = (
+            r.get("head"),
+            r.get("gaze"),
+            r.get("landmarks"),
+            r.get("heldout"),
+            r.get("agreement"),
+            r.get("reenactment"),
+        )
         cells = [
-            r["subject"], r.get("mode", "-"), r.get("frames", "-"),
+            r["subject"],
+            r.get("mode", "-"),
+            r.get("frames", "-"),
             f"{h['yaw_median']:.1f} / {h['pitch_median']:.1f} / {h['roll_median']:.1f}" if h else "-",
             f"{g['to_camera_deg_median']:.1f}" if g and g.get("to_camera_deg_median") is not None else "-",
             f"{g['vergence_deg_median']:.1f}" if g and g.get("vergence_deg_median") is not None else "-",
             f"{r['neck_max_deg']:.1f}" if "neck_max_deg" in r else "-",
-            f"{lm['median']:.2f} / {ho['median']:.2f}" if lm and ho and ho.get("median") is not None else (f"{lm['median']:.2f} / -" if lm else "-"),
+            f"{lm['median']:.2f} / {ho['median']:.2f}"
+            if lm and ho and ho.get("median") is not None
+            else (f"{lm['median']:.2f} / -" if lm else "-"),
             f"{r['iou']:.2f}" if "iou" in r else "-",
             f"{ag['outside_median']:.3f} / {ag['face_coverage_median']:.2f}" if ag else "-",
             f"{r['offsets']:.1f}" if "offsets" in r else "-",
             str(r.get("gates", "-")),
-            f"{re['ours_psnr']:.2f} / {re.get('zero_shot_psnr', float('nan')):.2f} / {re['baseline_psnr']:.2f}" if re else "-",
+            f"{re['ours_psnr']:.2f} / {re.get('zero_shot_psnr', float('nan')):.2f} / {re['baseline_psnr']:.2f}"
+            if re
+            else "-",
             f"{re['ours_ssim']:.4f} / {re['baseline_ssim']:.4f}" if re else "-",
             "yes" if r.get("exported") else ("stopped: " + r["stopped"] if r.get("stopped") else "no"),
         ]
@@ -105,17 +159,32 @@ def table(rows: list[dict]) -> str:
 def times(rows: list[dict]) -> str:
     lines = ["| clip | " + " | ".join(STAGES) + " |", "|---|" + "---:|" * len(STAGES)]
     for r in rows:
-        lines.append(f"| {r['subject']} | " + " | ".join("-" if r["seconds"][k] is None else f"{r['seconds'][k]:.0f}" for k in STAGES) + " |")
+        lines.append(
+            f"| {r['subject']} | "
+            + " | ".join("-" if r["seconds"][k] is None else f"{r['seconds'][k]:.0f}" for k in STAGES)
+            + " |"
+        )
     return "\n".join(lines)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--real", type=Path, default=REPO.parent / "shared" / "data" / "real")
-    parser.add_argument("--work", type=Path, required=True, help="the workflow's working directory (created; reused when it exists)")
+    parser.add_argument(
+        "--work",
+        type=Path,
+        required=True,
+        help="the workflow's working directory (created; reused when it exists)",
+    )
     parser.add_argument("--clips", default="", help="comma-separated stems (default: every .mp4)")
     parser.add_argument("--cores", default="2")
-    parser.add_argument("--report-only", action="store_true", help="collect the figures of an earlier run without running Snakemake")
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="collect the figures of an earlier run without running Snakemake",
+    )
     args = parser.parse_args()
     wanted = {c for c in args.clips.split(",") if c}
     clips = sorted(p for p in args.real.glob("*.mp4") if not wanted or p.stem in wanted)
@@ -125,10 +194,28 @@ def main() -> None:
     if not args.report_only:
         if not (work / "config").is_dir():
             shutil.copytree(REPO / "config", work / "config")
-        sheet = "subject_id\tsource\tpath\tseed\tenvironment\theldout_environments\n" + "".join(f"{c.stem}\tvideo\t{c.resolve()}\t0\tsky_sun\t\n" for c in clips)
+        sheet = "subject_id\tsource\tpath\tseed\tenvironment\theldout_environments\n" + "".join(
+            f"{c.stem}\tvideo\t{c.resolve()}\t0\tsky_sun\t\n" for c in clips
+        )
         (work / "config" / "subjects.tsv").write_text(sheet)
-        targets = [f"results/subjects/{c.stem}/{stage}" for c in clips for stage in ("10_export", "eval_real")]
-        command = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "-d", str(work), "--workflow-profile", str(REPO / "workflow" / "profiles" / "default"), "--cores", args.cores, "--keep-going", *targets]
+        targets = [
+            f"results/subjects/{c.stem}/{stage}" for c in clips for stage in ("10_export", "eval_real")
+        ]
+        command = [
+            sys.executable,
+            "-m",
+            "snakemake",
+            "-s",
+            str(REPO / "Snakefile"),
+            "-d",
+            str(work),
+            "--workflow-profile",
+            str(REPO / "workflow" / "profiles" / "default"),
+            "--cores",
+            args.cores,
+            "--keep-going",
+            *targets,
+        ]
         print(" ".join(command), flush=True)
         subprocess.call(command)
     rows = [figures(work, c.stem) for c in clips]

@@ -34,16 +34,33 @@ def main() -> None:
     args = parser.parse_args()
     preset = ScalePreset.from_config(yaml.safe_load((REPO / "config" / "config.yaml").read_text()))
     subject = build_subject(args.seed, preset)
-    camera = PinholeCamera.look_at([0.12, 0.03, 0.45], [0.0, -0.01, 0.0], [0.0, 1.0, 0.0], 420.0, 420.0, 95.5, 127.5, 192, 256, dtype=torch.float64)
+    camera = PinholeCamera.look_at(
+        [0.12, 0.03, 0.45],
+        [0.0, -0.01, 0.0],
+        [0.0, 1.0, 0.0],
+        420.0,
+        420.0,
+        95.5,
+        127.5,
+        192,
+        256,
+        dtype=torch.float64,
+    )
     start = time.perf_counter()
     check = relight_check(subject, camera, np.array([0.4, 0.5, 1.0]), 3.0, args.uv_size, args.uv_size // 4)
     seconds = time.perf_counter() - start
     diff = np.repeat(np.abs(check.gaussian - check.truth).mean(-1, keepdims=True) * 4.0, 3, axis=-1)
-    sheet = contact_sheet([linear_to_srgb_uint8(check.gaussian), linear_to_srgb_uint8(check.truth), linear_to_srgb_uint8(diff)], 3, ["gaussians", "ground truth", "|diff| x4"])
+    sheet = contact_sheet(
+        [linear_to_srgb_uint8(check.gaussian), linear_to_srgb_uint8(check.truth), linear_to_srgb_uint8(diff)],
+        3,
+        ["gaussians", "ground truth", "|diff| x4"],
+    )
     write_png(args.out, sheet)
     mean = float(check.truth[check.mask].mean())
     print(f"{check.gaussians} Gaussians, {check.mask.mean():.1%} of pixels compared, {seconds:.1f} s")
-    print(f"masked MAE {check.mae:.4f} ({check.mae / mean:.1%} of the mean {mean:.4f}); flat-grey baseline {check.baseline_mae:.4f}; ratio {check.mae / check.baseline_mae:.2f}")
+    print(
+        f"masked MAE {check.mae:.4f} ({check.mae / mean:.1%} of the mean {mean:.4f}); flat-grey baseline {check.baseline_mae:.4f}; ratio {check.mae / check.baseline_mae:.2f}"
+    )
     print(f"wrote {args.out}")
 
 

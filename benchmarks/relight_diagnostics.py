@@ -52,7 +52,14 @@ def ssim_terms(prediction: np.ndarray, target: np.ndarray) -> dict[str, np.ndarr
     return {k: v[0].permute(1, 2, 0).numpy() for k, v in terms.items()}
 
 
-def summarise(name: str, renders: list[np.ndarray], targets: list[np.ndarray], masks: list[np.ndarray], environments: list[str], gain: bool = True) -> list[dict]:
+def summarise(
+    name: str,
+    renders: list[np.ndarray],
+    targets: list[np.ndarray],
+    masks: list[np.ndarray],
+    environments: list[str],
+    gain: bool = True,
+) -> list[dict]:
     g = least_squares_gain(renders, targets, masks) if gain else None
     rows = []
     for env in [*sorted(set(environments)), "all"]:
@@ -80,10 +87,18 @@ def main() -> None:
     truth = results / "synthetic" / "phone" / subject / "ground_truth"
     world_to_body, _ = phone_alignment(sub / "04_mesh_track", sub / "00_ingest", truth, subject, STAGE)
     heldout = results / "synthetic" / "phone" / subject / "heldout"
-    envs = [read_heldout(d, truth / "heldout" / d.name, world_to_body, subject, STAGE) for d in sorted(heldout.iterdir()) if (d / "calibration.json").is_file()]
+    envs = [
+        read_heldout(d, truth / "heldout" / d.name, world_to_body, subject, STAGE)
+        for d in sorted(heldout.iterdir())
+        if (d / "calibration.json").is_file()
+    ]
     images = [im for env in envs for im in env.images]
-    avatars = {"ours": Avatar.from_stages(sub / "09_finetune", sub / "06_uv", sub / "08_light_fit", subject, STAGE),
-               "ours zero-shot": Avatar.from_stages(results / "prior" / "train", sub / "06_uv", sub / "08_light_fit", subject, STAGE)}
+    avatars = {
+        "ours": Avatar.from_stages(sub / "09_finetune", sub / "06_uv", sub / "08_light_fit", subject, STAGE),
+        "ours zero-shot": Avatar.from_stages(
+            results / "prior" / "train", sub / "06_uv", sub / "08_light_fit", subject, STAGE
+        ),
+    }
     template = avatars["ours"].template
     masks = [face_mask(im, template) for im in images]
     targets = [im.image.astype(np.float64) for im in images]
@@ -94,16 +109,41 @@ def main() -> None:
 
     baseline = load_flare(sub / "baseline_flare", STAGE, subject)
     faces = head_faces(template)
-    lights = {e.name: relight_lights(baseline.light_directions.numpy(), e.env * e.exposure, e.env_rotation) for e in envs}
+    lights = {
+        e.name: relight_lights(baseline.light_directions.numpy(), e.env * e.exposure, e.env_rotation)
+        for e in envs
+    }
     full_texture = baseline.albedo_texture
-    for label, size in (("FLARE-style baseline", None), ("baseline, texture 64²", 64), ("baseline, texture 32²", 32)):
+    for label, size in (
+        ("FLARE-style baseline", None),
+        ("baseline, texture 64²", 64),
+        ("baseline, texture 32²", 32),
+    ):
         if size is not None:
+
             def box_filtered(size: int = size) -> torch.Tensor:
                 texture = full_texture()
-                return F.interpolate(F.interpolate(texture, size=(size, size), mode="area"), size=texture.shape[-2:], mode="nearest")
+                return F.interpolate(
+                    F.interpolate(texture, size=(size, size), mode="area"),
+                    size=texture.shape[-2:],
+                    mode="nearest",
+                )
+
             baseline.albedo_texture = box_filtered
         with torch.no_grad():
-            renders[label] = [baseline.render(mesh_pixels(im.vertices[: template.num_head_vertices], faces, template.uv, im.camera, weld=template.rig.weld), lights[im.environment]).astype(np.float64) for im in images]
+            renders[label] = [
+                baseline.render(
+                    mesh_pixels(
+                        im.vertices[: template.num_head_vertices],
+                        faces,
+                        template.uv,
+                        im.camera,
+                        weld=template.rig.weld,
+                    ),
+                    lights[im.environment],
+                ).astype(np.float64)
+                for im in images
+            ]
         baseline.albedo_texture = full_texture
 
     rows = []
@@ -111,13 +151,21 @@ def main() -> None:
         rows += summarise(name, method_renders, targets, masks, environments)
     for sigma in (1.0, 2.0):
         blurred = [cv2.GaussianBlur(t.astype(np.float32), (0, 0), sigma).astype(np.float64) for t in targets]
-        rows += summarise(f"ground truth blurred σ={sigma:g} px", blurred, targets, masks, environments, gain=False)
+        rows += summarise(
+            f"ground truth blurred σ={sigma:g} px", blurred, targets, masks, environments, gain=False
+        )
     columns = ("SSIM", "luminance", "contrast", "structure", "std_pred", "std_true", "MAE")
-    print(f"{subject}: {len(images)} held-out images, face region, sRGB after each method's gain (docs/evaluate.md)")
+    print(
+        f"{subject}: {len(images)} held-out images, face region, sRGB after each method's gain (docs/evaluate.md)"
+    )
     print("| method | environment | " + " | ".join(columns) + " |")
     print("|---|---|" + "---:|" * len(columns))
     for row in rows:
-        print(f"| {row['method']} | {row['environment']} | " + " | ".join(f"{row[c]:.4f}" for c in columns) + " |")
+        print(
+            f"| {row['method']} | {row['environment']} | "
+            + " | ".join(f"{row[c]:.4f}" for c in columns)
+            + " |"
+        )
 
 
 if __name__ == "__main__":

@@ -18,7 +18,9 @@ def studio_sheet(subjects: int, heldout: int) -> str:
         raise ValueError(f"need 0 <= heldout < subjects, got {heldout} of {subjects}")
     rows = ["subject_id\tsource\tpath\tseed\tsplit"]
     for i in range(subjects):
-        rows.append(f"studio_{i:04d}\tsynthetic\t\t{1000 + i}\t{'heldout' if i >= subjects - heldout else 'train'}")
+        rows.append(
+            f"studio_{i:04d}\tsynthetic\t\t{1000 + i}\t{'heldout' if i >= subjects - heldout else 'train'}"
+        )
     return "\n".join(rows) + "\n"
 
 

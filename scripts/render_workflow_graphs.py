@@ -44,8 +44,18 @@ OUT_DIR = REPO / "docs" / "workflow"
 def snakemake_graph(workdir: Path, *args: str) -> str:
     """stdout of ``snakemake <args>`` on the repository's Snakefile in ``workdir``."""
     cmd = [
-        sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "-d", str(workdir),
-        "--profile", "none", "--workflow-profile", "none", *args,
+        sys.executable,
+        "-m",
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "-d",
+        str(workdir),
+        "--profile",
+        "none",
+        "--workflow-profile",
+        "none",
+        *args,
     ]
     # Snakemake lists the rule graph's edges in set order: fix the hash seed so that the
     # same workflow always gives the same file (and --check can compare byte for byte).
@@ -67,9 +77,9 @@ _ATTR = re.compile(r'(\w+)\s*=\s*"((?:[^"\\]|\\.)*)"')
 class Graph:
     """A directed graph as Snakemake's dot writer emits it: labelled nodes, plain edges."""
 
-    labels: dict[str, list[str]] = field(default_factory=dict)   # node id -> label lines
-    colors: dict[str, str] = field(default_factory=dict)         # node id -> "#rrggbb"
-    dashed: dict[str, bool] = field(default_factory=dict)        # node id -> job still to run
+    labels: dict[str, list[str]] = field(default_factory=dict)  # node id -> label lines
+    colors: dict[str, str] = field(default_factory=dict)  # node id -> "#rrggbb"
+    dashed: dict[str, bool] = field(default_factory=dict)  # node id -> job still to run
     edges: list[tuple[str, str]] = field(default_factory=list)
 
 
@@ -213,7 +223,7 @@ def layout(graph: Graph, style: LayoutStyle = LayoutStyle()) -> Layout:
     rows: list[list[str]] = [[] for _ in range(n_layers)]
     for n in list(width):
         rows[layer[n]].append(n)
-    up: dict[str, list[str]] = {n: [] for n in width}    # neighbours one layer above
+    up: dict[str, list[str]] = {n: [] for n in width}  # neighbours one layer above
     down: dict[str, list[str]] = {n: [] for n in width}  # neighbours one layer below
     for a, b in links:
         hi, lo = (a, b) if layer[a] < layer[b] else (b, a)
@@ -292,13 +302,16 @@ def _edge_path(points: list[tuple[float, float]]) -> str:
             neighbour_y = points[1][1] if i == 0 else points[-2][1]
             tangents.append((0.0, 1.5 * direction * abs(neighbour_y - y)))
         else:
-            tangents.append(((points[i + 1][0] - points[i - 1][0]) / 2, (points[i + 1][1] - points[i - 1][1]) / 2))
+            tangents.append(
+                ((points[i + 1][0] - points[i - 1][0]) / 2, (points[i + 1][1] - points[i - 1][1]) / 2)
+            )
     d = f"M{points[0][0]:.1f},{points[0][1]:.1f}"
     for i in range(n - 1):
         (x0, y0), (x1, y1) = points[i], points[i + 1]
         (tx0, ty0), (tx1, ty1) = tangents[i], tangents[i + 1]
-        d += (f" C{x0 + tx0 / 3:.1f},{y0 + ty0 / 3:.1f} {x1 - tx1 / 3:.1f},{y1 - ty1 / 3:.1f}"
-              f" {x1:.1f},{y1:.1f}")
+        d += (
+            f" C{x0 + tx0 / 3:.1f},{y0 + ty0 / 3:.1f} {x1 - tx1 / 3:.1f},{y1 - ty1 / 3:.1f} {x1:.1f},{y1:.1f}"
+        )
     return d
 
 
@@ -312,8 +325,8 @@ def render_svg(graph: Graph, title: str, style: LayoutStyle = LayoutStyle()) -> 
         f'<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0f}" height="{h:.0f}" '
         f'viewBox="0 0 {w:.1f} {h:.1f}" font-family="sans-serif" font-size="{style.font_size:g}">',
         f"<title>{escape(title)}</title>",
-        "<defs><marker id=\"arrow\" viewBox=\"0 0 10 10\" refX=\"10\" refY=\"5\" markerWidth=\"7\" "
-        "markerHeight=\"7\" orient=\"auto-start-reverse\"><path d=\"M0,0 L10,5 L0,10 z\" fill=\"#9e9e9e\"/>"
+        '<defs><marker id="arrow" viewBox="0 0 10 10" refX="10" refY="5" markerWidth="7" '
+        'markerHeight="7" orient="auto-start-reverse"><path d="M0,0 L10,5 L0,10 z" fill="#9e9e9e"/>'
         "</marker></defs>",
         f'<rect width="{w:.1f}" height="{h:.1f}" fill="white"/>',
         '<g fill="none" stroke="#9e9e9e" stroke-width="2">',
@@ -327,7 +340,7 @@ def render_svg(graph: Graph, title: str, style: LayoutStyle = LayoutStyle()) -> 
     for n, lines in graph.labels.items():
         x0, y0 = lay.x[n] - lay.width[n] / 2, lay.y[n] - lay.height[n] / 2
         dash = ' stroke-dasharray="5,3"' if graph.dashed[n] else ""
-        out.append(f'<g><title>{escape(" / ".join(lines))}</title>')
+        out.append(f"<g><title>{escape(' / '.join(lines))}</title>")
         out.append(
             f'<rect x="{x0:.1f}" y="{y0:.1f}" width="{lay.width[n]:.1f}" height="{lay.height[n]:.1f}" '
             f'rx="6" fill="white" stroke="{graph.colors[n]}" stroke-width="2"{dash}/>'
@@ -349,7 +362,9 @@ def dot_to_svg(dot_text: str, title: str, renderer: str) -> str:
     if renderer == "graphviz" or (renderer == "auto" and dot):
         if not dot:
             raise SystemExit("--renderer graphviz: no `dot` on PATH")
-        return subprocess.run([dot, "-Tsvg"], input=dot_text, capture_output=True, text=True, check=True).stdout
+        return subprocess.run(
+            [dot, "-Tsvg"], input=dot_text, capture_output=True, text=True, check=True
+        ).stdout
     return render_svg(parse_dot(dot_text), title)
 
 
@@ -376,14 +391,23 @@ def build(renderer: str) -> dict[str, str]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=OUT_DIR, help="output folder (default: docs/workflow)")
-    parser.add_argument("--renderer", choices=("auto", "graphviz", "python"), default="auto",
-                        help="SVG renderer: Graphviz dot if on PATH (auto), or the built-in fallback")
-    parser.add_argument("--check", action="store_true",
-                        help="write nothing; exit 1 if any file in --out differs from a fresh render")
+    parser.add_argument(
+        "--renderer",
+        choices=("auto", "graphviz", "python"),
+        default="auto",
+        help="SVG renderer: Graphviz dot if on PATH (auto), or the built-in fallback",
+    )
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="write nothing; exit 1 if any file in --out differs from a fresh render",
+    )
     args = parser.parse_args(argv)
     files = build(args.renderer)
     if args.check:
-        stale = [n for n, t in files.items() if not (args.out / n).is_file() or (args.out / n).read_text() != t]
+        stale = [
+            n for n, t in files.items() if not (args.out / n).is_file() or (args.out / n).read_text() != t
+        ]
         for n in stale:
             print(f"stale: {args.out / n}", file=sys.stderr)
         return 1 if stale else 0

@@ -20,17 +20,43 @@ REAL_DATA = REPO.parent / "shared" / "data" / "real"
 # Smaller than `tiny` so unit tests of the synthetic world take seconds; same code paths.
 MICRO_PRESET = dict(
     ingest_max_frames=16,
-    phone_width=90, phone_height=160, phone_fps=30, neutral_frames=10, expression_frames=6, orbit_yaw_deg=65,
-    studio_subjects=2, studio_views=3, studio_frames=4, studio_width=64, studio_height=64, studio_lights=8,
-    heldout_views=2, heldout_frames=2, template_columns=48, template_rows=40, eye_segments=12,
-    texture_size=128, eye_texture_size=64, environment_width=64, environment_lights=4,
-    shadow_map_size=128, supersample=1,
+    phone_width=90,
+    phone_height=160,
+    phone_fps=30,
+    neutral_frames=10,
+    expression_frames=6,
+    orbit_yaw_deg=65,
+    studio_subjects=2,
+    studio_views=3,
+    studio_frames=4,
+    studio_width=64,
+    studio_height=64,
+    studio_lights=8,
+    heldout_views=2,
+    heldout_frames=2,
+    template_columns=48,
+    template_rows=40,
+    eye_segments=12,
+    texture_size=128,
+    eye_texture_size=64,
+    environment_width=64,
+    environment_lights=4,
+    shadow_map_size=128,
+    supersample=1,
 )
 
 
 # The longest test files (their fixtures run the workflow or a cluster), started first so that
 # side-by-side workers (bin/run-tests, pytest-xdist --dist loadfile) do not end on one of them.
-LONGEST_FIRST = ("test_workflow_e2e.py", "test_slurm_cluster.py", "test_workflow_resume.py", "test_studio_prior.py", "test_mesh_track.py", "test_colmap.py", "test_workflow_bad_input.py")
+LONGEST_FIRST = (
+    "test_workflow_e2e.py",
+    "test_slurm_cluster.py",
+    "test_workflow_resume.py",
+    "test_studio_prior.py",
+    "test_mesh_track.py",
+    "test_colmap.py",
+    "test_workflow_bad_input.py",
+)
 
 
 def pytest_collection_modifyitems(session, config, items) -> None:
@@ -60,7 +86,9 @@ def run_snakemake(workdir: Path, *args: str, timeout: float = 1800) -> subproces
     return subprocess.run(cmd, capture_output=True, text=True, env=snakemake_env(), timeout=timeout)
 
 
-def make_workdir(tmp_path: Path, config_changes: dict | None = None, subjects: str | None = None, studio: str | None = None) -> Path:
+def make_workdir(
+    tmp_path: Path, config_changes: dict | None = None, subjects: str | None = None, studio: str | None = None
+) -> Path:
     """A working directory holding a copy of config/, optionally edited."""
     work = tmp_path / "work"
     shutil.copytree(REPO / "config", work / "config")

@@ -86,7 +86,9 @@ def ensure_installed(timeout: float = INSTALL_TIMEOUT_S) -> None:
             try:
                 result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=left)
             except subprocess.TimeoutExpired:
-                raise ClusterUnavailable(f"{what}; `{' '.join(cmd)}` did not finish in {timeout:.0f} s") from None
+                raise ClusterUnavailable(
+                    f"{what}; `{' '.join(cmd)}` did not finish in {timeout:.0f} s"
+                ) from None
             log.append(f"$ {' '.join(cmd)} -> {result.returncode}\n{result.stderr[-1500:]}")
             if cmd is install and result.returncode == 0:
                 break
@@ -95,7 +97,10 @@ def ensure_installed(timeout: float = INSTALL_TIMEOUT_S) -> None:
             policy.unlink(missing_ok=True)
     still = _missing_programs()
     if still:
-        raise ClusterUnavailable(f"{what}; apt-get install {' '.join(PACKAGES)} failed, still missing {', '.join(still)}:\n" + "\n".join(log))
+        raise ClusterUnavailable(
+            f"{what}; apt-get install {' '.join(PACKAGES)} failed, still missing {', '.join(still)}:\n"
+            + "\n".join(log)
+        )
 
 
 def _free_ports(count: int) -> list[int]:
@@ -141,7 +146,9 @@ class SlurmCluster:
         for name in ("munged.log", "slurmctld.log", "slurmd.log"):
             path = self.root / name
             if path.is_file():
-                parts.append(f"--- {name} (tail)\n" + "\n".join(path.read_text(errors="replace").splitlines()[-40:]))
+                parts.append(
+                    f"--- {name} (tail)\n" + "\n".join(path.read_text(errors="replace").splitlines()[-40:])
+                )
         return "\n".join(parts)
 
     def job(self, jobid: str) -> dict[str, str]:
@@ -182,48 +189,52 @@ def _write_config(root: Path, node: str, cpus: int, memory_mb: int, munge_socket
         (root / sub).mkdir(parents=True, exist_ok=True)
     conf = root / "slurm.conf"
     conf.write_text(
-        "\n".join([
-            "# One-node test cluster (tests/slurm_cluster.py).",
-            "ClusterName=uravatartest",
-            f"SlurmctldHost={node}(127.0.0.1)",
-            "SlurmUser=root",
-            "SlurmdUser=root",
-            f"SlurmctldPort={ctld_port}",
-            f"SlurmdPort={slurmd_port}",
-            "AuthType=auth/munge",
-            "CredType=cred/munge",
-            f"AuthInfo=socket={munge_socket}",
-            f"StateSaveLocation={root / 'state'}",
-            f"SlurmdSpoolDir={root / 'spool'}",
-            f"SlurmctldPidFile={root / 'slurmctld.pid'}",
-            f"SlurmdPidFile={root / 'slurmd.pid'}",
-            f"SlurmctldLogFile={root / 'slurmctld.log'}",
-            f"SlurmdLogFile={root / 'slurmd.log'}",
-            "SlurmctldDebug=info",
-            "SlurmdDebug=info",
-            "ProctrackType=proctrack/linuxproc",
-            "TaskPlugin=task/none",
-            "JobAcctGatherType=jobacct_gather/none",
-            "AccountingStorageType=accounting_storage/none",
-            "JobCompType=jobcomp/none",
-            "MpiDefault=none",
-            "SwitchType=switch/none",
-            "SchedulerType=sched/backfill",
-            "SelectType=select/cons_tres",
-            "SelectTypeParameters=CR_CPU",
-            f"MinJobAge={MIN_JOB_AGE_S}",
-            "ReturnToService=2",
-            "SlurmdTimeout=300",
-            "InactiveLimit=0",
-            "KillWait=5",
-            "MailProg=/bin/true",
-            f"NodeName={node} NodeAddr=127.0.0.1 CPUs={cpus} RealMemory={memory_mb} State=UNKNOWN",
-            f"PartitionName={PARTITION} Nodes={node} Default=YES MaxTime=INFINITE State=UP OverSubscribe=NO",
-            "",
-        ])
+        "\n".join(
+            [
+                "# One-node test cluster (tests/slurm_cluster.py).",
+                "ClusterName=uravatartest",
+                f"SlurmctldHost={node}(127.0.0.1)",
+                "SlurmUser=root",
+                "SlurmdUser=root",
+                f"SlurmctldPort={ctld_port}",
+                f"SlurmdPort={slurmd_port}",
+                "AuthType=auth/munge",
+                "CredType=cred/munge",
+                f"AuthInfo=socket={munge_socket}",
+                f"StateSaveLocation={root / 'state'}",
+                f"SlurmdSpoolDir={root / 'spool'}",
+                f"SlurmctldPidFile={root / 'slurmctld.pid'}",
+                f"SlurmdPidFile={root / 'slurmd.pid'}",
+                f"SlurmctldLogFile={root / 'slurmctld.log'}",
+                f"SlurmdLogFile={root / 'slurmd.log'}",
+                "SlurmctldDebug=info",
+                "SlurmdDebug=info",
+                "ProctrackType=proctrack/linuxproc",
+                "TaskPlugin=task/none",
+                "JobAcctGatherType=jobacct_gather/none",
+                "AccountingStorageType=accounting_storage/none",
+                "JobCompType=jobcomp/none",
+                "MpiDefault=none",
+                "SwitchType=switch/none",
+                "SchedulerType=sched/backfill",
+                "SelectType=select/cons_tres",
+                "SelectTypeParameters=CR_CPU",
+                f"MinJobAge={MIN_JOB_AGE_S}",
+                "ReturnToService=2",
+                "SlurmdTimeout=300",
+                "InactiveLimit=0",
+                "KillWait=5",
+                "MailProg=/bin/true",
+                f"NodeName={node} NodeAddr=127.0.0.1 CPUs={cpus} RealMemory={memory_mb} State=UNKNOWN",
+                f"PartitionName={PARTITION} Nodes={node} Default=YES MaxTime=INFINITE State=UP OverSubscribe=NO",
+                "",
+            ]
+        )
     )
     # Read by slurmd only where a cgroup plugin is configured (none is); kept harmless.
-    (root / "cgroup.conf").write_text("CgroupAutomount=no\nConstrainCores=no\nConstrainRAMSpace=no\nConstrainDevices=no\n")
+    (root / "cgroup.conf").write_text(
+        "CgroupAutomount=no\nConstrainCores=no\nConstrainRAMSpace=no\nConstrainDevices=no\n"
+    )
     return conf
 
 
@@ -231,7 +242,9 @@ def _write_client_wrappers(folder: Path, conf: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     for name in CLIENTS:
         wrapper = folder / name
-        wrapper.write_text(f"#!/bin/sh\nSLURM_CONF={shlex.quote(str(conf))} exec {shlex.quote(_which(name))} \"$@\"\n")
+        wrapper.write_text(
+            f'#!/bin/sh\nSLURM_CONF={shlex.quote(str(conf))} exec {shlex.quote(_which(name))} "$@"\n'
+        )
         wrapper.chmod(0o755)
     return folder
 
@@ -240,7 +253,12 @@ def _make_munge_key(key: Path) -> None:
     mungekey = _which("mungekey")
     made = False
     if mungekey is not None:
-        made = subprocess.run([mungekey, "--create", f"--keyfile={key}"], capture_output=True, timeout=30).returncode == 0
+        made = (
+            subprocess.run(
+                [mungekey, "--create", f"--keyfile={key}"], capture_output=True, timeout=30
+            ).returncode
+            == 0
+        )
     if not made:
         key.write_bytes(os.urandom(1024))
     key.chmod(0o400)
@@ -273,7 +291,9 @@ def start_cluster(root: Path, timeout: float = 90) -> SlurmCluster:
     bin_dir = _write_client_wrappers(root / "bin", conf)
     env = dict(os.environ, SLURM_CONF=str(conf), PATH=f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}")
     # The submitting process must not look like a Slurm job itself.
-    for key in [k for k in env if k.startswith(("SLURM_", "SBATCH_", "SRUN_", "SQUEUE_")) and k != "SLURM_CONF"]:
+    for key in [
+        k for k in env if k.startswith(("SLURM_", "SBATCH_", "SRUN_", "SQUEUE_")) and k != "SLURM_CONF"
+    ]:
         del env[key]
     cluster = SlurmCluster(root, conf, bin_dir, node, cpus, memory_mb, env=env)
     try:
@@ -295,22 +315,47 @@ def _start_daemons(cluster: SlurmCluster, logs: dict, key: Path, munge_socket: P
     root, conf, env, node, procs = cluster.root, cluster.conf, cluster.env, cluster.node, cluster.processes
 
     def start(name: str, *args: str) -> None:
-        procs[name] = subprocess.Popen([_which(name), *args], stdout=logs[name], stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        procs[name] = subprocess.Popen(
+            [_which(name), *args],
+            stdout=logs[name],
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
 
     def failed(name: str, what: str) -> ClusterUnavailable:
         code = procs[name].poll()
         exited = f" (exited with {code})" if code is not None else ""
-        return ClusterUnavailable(f"{name} {what}{exited}:\n{(root / f'{name}.out').read_text(errors='replace')}\n{cluster.logs()}")
+        return ClusterUnavailable(
+            f"{name} {what}{exited}:\n{(root / f'{name}.out').read_text(errors='replace')}\n{cluster.logs()}"
+        )
 
     # --force: munged otherwise refuses a socket folder that not everyone can enter (pytest's
     # temporary folders are 0700); only root uses this one.
-    start("munged", "--foreground", "--force", f"--socket={munge_socket}", f"--key-file={key}",
-          f"--pid-file={root / 'munged.pid'}", f"--log-file={root / 'munged.log'}", f"--seed-file={root / 'munged.seed'}")
-    if not _wait(lambda: munge_socket.exists() or procs["munged"].poll() is not None, 20) or not munge_socket.exists():
+    start(
+        "munged",
+        "--foreground",
+        "--force",
+        f"--socket={munge_socket}",
+        f"--key-file={key}",
+        f"--pid-file={root / 'munged.pid'}",
+        f"--log-file={root / 'munged.log'}",
+        f"--seed-file={root / 'munged.seed'}",
+    )
+    if (
+        not _wait(lambda: munge_socket.exists() or procs["munged"].poll() is not None, 20)
+        or not munge_socket.exists()
+    ):
         raise failed("munged", "did not open its socket")
 
     start("slurmctld", "-D", "-f", str(conf))
-    ping = lambda: procs["slurmctld"].poll() is not None or "UP" in cluster.run("scontrol", "ping", timeout=10).stdout
+
+    def ping() -> bool:
+        return (
+            procs["slurmctld"].poll() is not None
+            or "UP" in cluster.run("scontrol", "ping", timeout=10).stdout
+        )
+
     if not _wait(ping, timeout) or procs["slurmctld"].poll() is not None:
         raise failed("slurmctld", "did not answer `scontrol ping`")
 
@@ -319,7 +364,11 @@ def _start_daemons(cluster: SlurmCluster, logs: dict, key: Path, munge_socket: P
     def idle() -> bool:
         if procs["slurmd"].poll() is not None:
             return True
-        return cluster.run("sinfo", "-h", "-N", "-n", node, "-o", "%t", timeout=10).stdout.strip().startswith("idle")
+        return (
+            cluster.run("sinfo", "-h", "-N", "-n", node, "-o", "%t", timeout=10)
+            .stdout.strip()
+            .startswith("idle")
+        )
 
     if not _wait(idle, timeout) or procs["slurmd"].poll() is not None:
         try:

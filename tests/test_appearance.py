@@ -24,6 +24,7 @@ from uravatar.render.appearance import (
     specular_radiance_prefiltered,
     view_directions,
 )
+from uravatar.render.environments import procedural_environment
 from uravatar.render.latlong import latlong_directions, latlong_solid_angles
 from uravatar.render.lighting import (
     DistantLights,
@@ -35,7 +36,6 @@ from uravatar.render.lighting import (
     sg_point_lights,
     sg_sharpness_from_roughness,
 )
-from uravatar.render.environments import procedural_environment
 
 F64 = torch.float64
 
@@ -81,7 +81,10 @@ def test_lambertian_transfer_reproduces_lambert_shading(sh_degree: int, toleranc
     normals = torch.from_numpy(fibonacci_sphere(600))
     albedo = torch.from_numpy(rng.uniform(0.2, 0.9, size=(600, 3)))
     transfer_color, transfer_mono = lambertian_transfer(normals, config)
-    assert transfer_color.shape == (600, config.num_color, 3) and transfer_mono.shape == (600, config.num_mono)
+    assert transfer_color.shape == (600, config.num_color, 3) and transfer_mono.shape == (
+        600,
+        config.num_mono,
+    )
     shaded = diffuse_radiance(albedo, transfer_color, transfer_mono, project_lights_to_sh(lights, sh_degree))
     exact = albedo / math.pi * ((normals @ lights.directions.T).clamp_min(0) @ lights.intensities)
     # Band-limit error of the clamped cosine: per light a few % of I (largest at the terminator).
@@ -101,7 +104,9 @@ def test_diffuse_colour_and_mono_parts() -> None:
     for n in range(5):
         for c in range(3):
             total = sum(light_sh[i, c] * transfer_color[n, i, c] for i in range(config.num_color))
-            total += sum(light_sh[config.num_color + i, c] * transfer_mono[n, i] for i in range(config.num_mono))
+            total += sum(
+                light_sh[config.num_color + i, c] * transfer_mono[n, i] for i in range(config.num_mono)
+            )
             expected[n, c] = albedo[n, c] * total
     np.testing.assert_allclose(result.numpy(), expected, rtol=1e-12)
     with pytest.raises(ValueError, match="coefficients"):
@@ -117,12 +122,18 @@ def test_reflect_and_normals() -> None:
     mirrored = reflect(view, normal)
     torch.testing.assert_close(mirrored.norm(dim=-1), torch.ones(20, dtype=F64))
     torch.testing.assert_close((mirrored * normal).sum(-1), (view * normal).sum(-1))
-    torch.testing.assert_close(torch.linalg.det(torch.stack([view, normal, mirrored], 1)), torch.zeros(20, dtype=F64))
+    torch.testing.assert_close(
+        torch.linalg.det(torch.stack([view, normal, mirrored], 1)), torch.zeros(20, dtype=F64)
+    )
     offset = torch.from_numpy(rng.normal(scale=0.1, size=(20, 3)))
-    torch.testing.assert_close(specular_normals(normal, offset), (normal + offset) / (normal + offset).norm(dim=-1, keepdim=True))
+    torch.testing.assert_close(
+        specular_normals(normal, offset), (normal + offset) / (normal + offset).norm(dim=-1, keepdim=True)
+    )
     means = torch.from_numpy(rng.normal(size=(20, 3)))
     camera = torch.tensor([0.0, 0.0, 5.0], dtype=F64)
-    torch.testing.assert_close(view_directions(means, camera), (camera - means) / (camera - means).norm(dim=-1, keepdim=True))
+    torch.testing.assert_close(
+        view_directions(means, camera), (camera - means) / (camera - means).norm(dim=-1, keepdim=True)
+    )
 
 
 def test_specular_point_lights_match_brute_force_integration() -> None:
@@ -178,7 +189,8 @@ def test_prefiltered_matches_exact_sum(sky_lights: DistantLights, sky_prefiltere
     torch.testing.assert_close(
         specular_radiance_prefiltered(sky_prefiltered, view, normals, rough, vis),
         specular_radiance_point_lights(sky_lights, view, normals, rough, vis),
-        rtol=0.02, atol=0.0,
+        rtol=0.02,
+        atol=0.0,
     )
 
 
@@ -214,9 +226,13 @@ def test_prefilter_environment_map_source() -> None:
 
 
 def test_prefiltered_black_channel_is_finite() -> None:
-    lights = DistantLights(torch.tensor([[0.0, 1.0, 0.0]], dtype=F64), torch.tensor([[1.0, 0.0, 0.0]], dtype=F64))
+    lights = DistantLights(
+        torch.tensor([[0.0, 1.0, 0.0]], dtype=F64), torch.tensor([[1.0, 0.0, 0.0]], dtype=F64)
+    )
     pre = prefilter_environment(lights, [0.2, 0.5], PrefilterConfig(height=16, sh_degree=1))
-    value = prefiltered_lookup(pre, torch.tensor([[0.0, 1.0, 0.0]], dtype=F64), torch.tensor([0.3], dtype=F64))
+    value = prefiltered_lookup(
+        pre, torch.tensor([[0.0, 1.0, 0.0]], dtype=F64), torch.tensor([0.3], dtype=F64)
+    )
     assert float(value[0, 0]) == pytest.approx(1.0, rel=0.02) and float(value[0, 1:].max()) < 1e-30
 
 
@@ -274,7 +290,9 @@ def test_shade_gaussians_gradcheck_prefiltered() -> None:
     rng = np.random.default_rng(7)
     config = RadianceTransferConfig(sh_degree=2, color_degree=1)
     lights = _random_lights(rng, 6)
-    prefiltered = prefilter_environment(lights, [0.15, 0.3, 0.6, 1.0], PrefilterConfig(height=16, sh_degree=2))
+    prefiltered = prefilter_environment(
+        lights, [0.15, 0.3, 0.6, 1.0], PrefilterConfig(height=16, sh_degree=2)
+    )
     base = _appearance(rng, 3, config)
     fields = [t.clone().requires_grad_(True) for t in base.__dict__.values()]
     means = torch.from_numpy(rng.normal(scale=0.1, size=(3, 3))).requires_grad_(True)
@@ -289,7 +307,9 @@ def test_shade_gaussians_gradcheck_prefiltered() -> None:
 
 def test_float32_shading_runs(sky_lights: DistantLights, sky_prefiltered) -> None:
     rng = np.random.default_rng(8)
-    appearance = GaussianAppearance(*(t.float() for t in _appearance(rng, 16, RadianceTransferConfig()).__dict__.values()))
+    appearance = GaussianAppearance(
+        *(t.float() for t in _appearance(rng, 16, RadianceTransferConfig()).__dict__.values())
+    )
     means, normals = torch.zeros(16, 3), _unit(rng, 16).float()
     camera = torch.tensor([0.0, 0.0, 2.0])
     for lighting in (sky_lights, sky_prefiltered.to(dtype=torch.float32)):

@@ -66,13 +66,28 @@ TARGETS = dict(coverage_face=0.95, delta_e=6.0, light_correlation=0.85, light_di
 # The generated scan when the demo is absent: micro rendering with the tiny preset's frame size,
 # template and a longer orbit (the light estimate needs views; micro's 90x160 and 10 frames
 # give SH correlation 0.85 instead of 0.93).
-FALLBACK_PRESET = MICRO_PRESET | dict(phone_width=180, phone_height=320, neutral_frames=24, expression_frames=8, template_columns=96, template_rows=72, eye_segments=16, environment_width=128, environment_lights=16)
+FALLBACK_PRESET = MICRO_PRESET | dict(
+    phone_width=180,
+    phone_height=320,
+    neutral_frames=24,
+    expression_frames=8,
+    template_columns=96,
+    template_rows=72,
+    eye_segments=16,
+    environment_width=128,
+    environment_lights=16,
+)
 
 _OPENED: list[str] | None = None  # paths the steps touch, while recording
 
 
 def _audit(event: str, args: tuple) -> None:
-    if _OPENED is not None and event in ("open", "os.listdir", "os.scandir") and args and isinstance(args[0], (str, bytes, os.PathLike)):
+    if (
+        _OPENED is not None
+        and event in ("open", "os.listdir", "os.scandir")
+        and args
+        and isinstance(args[0], (str, bytes, os.PathLike))
+    ):
         _OPENED.append(os.fsdecode(args[0]))
 
 
@@ -97,7 +112,11 @@ def _template_args(world: World) -> list[str]:
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> World:
     manifest = DEMO / "manifest.json"
-    if manifest.is_file() and (DEMO / "capture" / "video.mp4").is_file() and (DEMO / "ground_truth" / "meshes.npz").is_file():
+    if (
+        manifest.is_file()
+        and (DEMO / "capture" / "video.mp4").is_file()
+        and (DEMO / "ground_truth" / "meshes.npz").is_file()
+    ):
         params = read_manifest(manifest)["params"]
         env = REPO / "results" / "synthetic" / "environments" / f"{params['environment']}.exr"
         if env.is_file():
@@ -106,8 +125,36 @@ def world(tmp_path_factory) -> World:
     root = tmp_path_factory.mktemp("appearance_world")
     preset = ScalePreset.from_dict("appearance", FALLBACK_PRESET)
     env = root / "sky_sun.exr"
-    synth_environment.main(["--name", "sky_sun", "--width", str(preset.environment_width), "--exr", str(env), "--preview", str(root / "sky_sun.png"), "--manifest", str(root / "sky_sun.json")])
-    synth_phone.main(["--subject", SUBJECT, "--seed", "7", "--environment", f"sky_sun={env}", "--preset-json", preset.to_json(), "--out", str(root / "phone"), "--threads", "1"])
+    synth_environment.main(
+        [
+            "--name",
+            "sky_sun",
+            "--width",
+            str(preset.environment_width),
+            "--exr",
+            str(env),
+            "--preview",
+            str(root / "sky_sun.png"),
+            "--manifest",
+            str(root / "sky_sun.json"),
+        ]
+    )
+    synth_phone.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--seed",
+            "7",
+            "--environment",
+            f"sky_sun={env}",
+            "--preset-json",
+            preset.to_json(),
+            "--out",
+            str(root / "phone"),
+            "--threads",
+            "1",
+        ]
+    )
     return World(root / "phone", env, (preset.template_columns, preset.template_rows, preset.eye_segments))
 
 
@@ -115,7 +162,11 @@ def _picks(segments: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     """Source frame indices (NEUTRAL_PICKS spread over the neutral orbit, and one more, the
     untracked frame; EXPRESSION_PICKS inside the expression segment) and their static flags."""
     seg = {s["name"]: s for s in segments}
-    neutral = np.linspace(seg["neutral_orbit"]["start"], seg["neutral_orbit"]["end"], NEUTRAL_PICKS).round().astype(int)
+    neutral = (
+        np.linspace(seg["neutral_orbit"]["start"], seg["neutral_orbit"]["end"], NEUTRAL_PICKS)
+        .round()
+        .astype(int)
+    )
     expr = seg["expression"]
     expression = np.linspace(expr["start"], expr["end"], EXPRESSION_PICKS + 2)[1:-1].round().astype(int)
     # the untracked frame sits among the neutral ones (output index INVALID)
@@ -142,36 +193,87 @@ def prepared(world, tmp_path_factory) -> Path:
     cams = json.loads((world.root / "ground_truth" / "cameras.json").read_text())["frames"]
     meshes = load_npz(world.root / "ground_truth" / "meshes.npz")
     for k, i in enumerate(picks):
-        write_exr(root / "00_ingest" / "linear" / f"{k:05d}.exr", srgb_uint8_to_linear(np.ascontiguousarray(decoded[i])))
+        write_exr(
+            root / "00_ingest" / "linear" / f"{k:05d}.exr",
+            srgb_uint8_to_linear(np.ascontiguousarray(decoded[i])),
+        )
         if k != INVALID:
             write_png(root / "01_landmarks" / "masks" / f"{k:05d}.png", masks[i])
-    pd.DataFrame({
-        "index": picks, "timestamp_s": picks / capture["fps"], "sharpness": 1.0, "selected": True, "reason": "test", "output": np.arange(len(picks)),
-        "segment": np.where(static, "neutral_orbit", "expression"),
-    }).to_csv(root / "00_ingest" / "frames.csv", index=False)
+    pd.DataFrame(
+        {
+            "index": picks,
+            "timestamp_s": picks / capture["fps"],
+            "sharpness": 1.0,
+            "selected": True,
+            "reason": "test",
+            "output": np.arange(len(picks)),
+            "segment": np.where(static, "neutral_orbit", "expression"),
+        }
+    ).to_csv(root / "00_ingest" / "frames.csv", index=False)
     template = head_template(*world.template)
     vertices = meshes["vertices"][picks].astype(np.float32)
     vertices[INVALID] = np.nan
     valid = np.ones(len(picks), bool)
     valid[INVALID] = False
     save_npz(
-        root / "04_mesh_track" / "tracking.npz", vertices=vertices,
-        head_R=np.array([cams[i]["R"] for i in picks]), head_t=np.array([cams[i]["t"] for i in picks]), K=np.array([cams[i]["K"] for i in picks]),
-        valid=valid, static=static, codes=np.zeros((len(picks), 16), np.float32), neutral=template.vertices.astype(np.float32),
-        faces=meshes["faces"], uv=meshes["uv"], face_material=meshes["face_material"], num_head_vertices=meshes["num_head_vertices"],
-        weld=template.rig.weld.astype(np.int32), landmark_ids=meshes["landmark_ids"],
+        root / "04_mesh_track" / "tracking.npz",
+        vertices=vertices,
+        head_R=np.array([cams[i]["R"] for i in picks]),
+        head_t=np.array([cams[i]["t"] for i in picks]),
+        K=np.array([cams[i]["K"] for i in picks]),
+        valid=valid,
+        static=static,
+        codes=np.zeros((len(picks), 16), np.float32),
+        neutral=template.vertices.astype(np.float32),
+        faces=meshes["faces"],
+        uv=meshes["uv"],
+        face_material=meshes["face_material"],
+        num_head_vertices=meshes["num_head_vertices"],
+        weld=template.rig.weld.astype(np.int32),
+        landmark_ids=meshes["landmark_ids"],
     )
     return root
 
 
 def _albedo_args(subject_dir: Path, world: World, out: Path, *extra: str) -> list[str]:
-    return ["--subject", SUBJECT, "--ingest", str(subject_dir / "00_ingest"), "--landmarks", str(subject_dir / "01_landmarks"),
-            "--mesh-track", str(subject_dir / "04_mesh_track"), *_template_args(world), "--out", str(out), "--threads", "2", *extra]
+    return [
+        "--subject",
+        SUBJECT,
+        "--ingest",
+        str(subject_dir / "00_ingest"),
+        "--landmarks",
+        str(subject_dir / "01_landmarks"),
+        "--mesh-track",
+        str(subject_dir / "04_mesh_track"),
+        *_template_args(world),
+        "--out",
+        str(out),
+        "--threads",
+        "2",
+        *extra,
+    ]
 
 
-def _uv_args(subject_dir: Path, world: World, albedo: Path, atlas: Path, out: Path, size: int = UV_SIZE) -> list[str]:
-    return ["--subject", SUBJECT, "--landmarks", str(subject_dir / "01_landmarks"), "--mesh-track", str(subject_dir / "04_mesh_track"),
-            "--albedo", str(albedo), "--atlas", str(atlas), *_template_args(world), "--uv-size", str(size), "--out", str(out)]
+def _uv_args(
+    subject_dir: Path, world: World, albedo: Path, atlas: Path, out: Path, size: int = UV_SIZE
+) -> list[str]:
+    return [
+        "--subject",
+        SUBJECT,
+        "--landmarks",
+        str(subject_dir / "01_landmarks"),
+        "--mesh-track",
+        str(subject_dir / "04_mesh_track"),
+        "--albedo",
+        str(albedo),
+        "--atlas",
+        str(atlas),
+        *_template_args(world),
+        "--uv-size",
+        str(size),
+        "--out",
+        str(out),
+    ]
 
 
 def _atlas_path(root: Path, world: World, size: int = UV_SIZE) -> Path:
@@ -198,10 +300,58 @@ def stages(world, prepared):
         try:
             for name, run in (
                 ("albedo", lambda: albedo_step.main(_albedo_args(prepared, world, prepared / "05_albedo"))),
-                ("uv_atlas", lambda: uv_atlas_step.main([*_template_args(world), "--size", str(UV_SIZE), "--out", str(atlas), "--manifest", str(atlas.with_suffix(".manifest.json"))])),
-                ("uv_unwrap", lambda: uv_unwrap_step.main(_uv_args(prepared, world, prepared / "05_albedo", atlas, prepared / "06_uv"))),
-                ("light_init", lambda: light_init_step.main(["--subject", SUBJECT, "--albedo", str(prepared / "05_albedo"), "--count", str(LIGHTS), "--reference-environment", str(world.environment), "--out", str(prepared / "07_light_init")])),
-                ("light_init_plain", lambda: light_init_step.main(["--subject", SUBJECT, "--albedo", str(prepared / "05_albedo"), "--count", str(LIGHTS), "--out", str(out / "plain_light_init")])),
+                (
+                    "uv_atlas",
+                    lambda: uv_atlas_step.main(
+                        [
+                            *_template_args(world),
+                            "--size",
+                            str(UV_SIZE),
+                            "--out",
+                            str(atlas),
+                            "--manifest",
+                            str(atlas.with_suffix(".manifest.json")),
+                        ]
+                    ),
+                ),
+                (
+                    "uv_unwrap",
+                    lambda: uv_unwrap_step.main(
+                        _uv_args(prepared, world, prepared / "05_albedo", atlas, prepared / "06_uv")
+                    ),
+                ),
+                (
+                    "light_init",
+                    lambda: light_init_step.main(
+                        [
+                            "--subject",
+                            SUBJECT,
+                            "--albedo",
+                            str(prepared / "05_albedo"),
+                            "--count",
+                            str(LIGHTS),
+                            "--reference-environment",
+                            str(world.environment),
+                            "--out",
+                            str(prepared / "07_light_init"),
+                        ]
+                    ),
+                ),
+                (
+                    "light_init_plain",
+                    lambda: light_init_step.main(
+                        [
+                            "--subject",
+                            SUBJECT,
+                            "--albedo",
+                            str(prepared / "05_albedo"),
+                            "--count",
+                            str(LIGHTS),
+                            "--out",
+                            str(out / "plain_light_init"),
+                        ]
+                    ),
+                ),
             ):
                 started = time.perf_counter()
                 run()
@@ -236,7 +386,9 @@ def test_albedo_stage_uses_valid_frames_and_one_neutral_light(stages):
         np.testing.assert_allclose(light["sh"][k], light["shared_sh"], rtol=1e-10, atol=1e-12)
     manifest = read_manifest(folder)
     assert manifest["stage"] == "albedo" and manifest["subject"] == SUBJECT
-    assert manifest["figures"]["frames"] == len(ids) and manifest["figures"]["neutral_frames"] == int(static.sum())
+    assert manifest["figures"]["frames"] == len(ids) and manifest["figures"]["neutral_frames"] == int(
+        static.sum()
+    )
     assert set(manifest["outputs"]) == set(albedo_step.OUTPUTS)
     assert set(manifest["inputs"]) == {"tracking", "frames_table", "linear_frames", "masks"}
 
@@ -248,7 +400,11 @@ def test_uv_stage_maps_follow_the_contract_and_the_ground_truth(stages, world):
         assert (folder / name).is_file(), name
     t_mean = read_exr(folder / "t_mean.exr")
     g_mean = read_exr(folder / "g_mean.exr")
-    assert t_mean.shape == (UV_SIZE, UV_SIZE, 3) and g_mean.shape == (UV_SIZE, UV_SIZE, 3) and np.isfinite(t_mean).all()
+    assert (
+        t_mean.shape == (UV_SIZE, UV_SIZE, 3)
+        and g_mean.shape == (UV_SIZE, UV_SIZE, 3)
+        and np.isfinite(t_mean).all()
+    )
     delta = load_npz(folder / "delta_g.npz")
     assert delta["delta_g"].shape == (len(ids), UV_SIZE, UV_SIZE, 3) and delta["delta_g"].dtype == np.float16
     np.testing.assert_array_equal(delta["frame"], ids)
@@ -259,18 +415,27 @@ def test_uv_stage_maps_follow_the_contract_and_the_ground_truth(stages, world):
     atlas = load_uv_atlas(folder / "atlas.npz")
     assert atlas.key == load_uv_atlas(stages["atlas"]).key and atlas.size == UV_SIZE
     figures = read_manifest(folder)["figures"]
-    assert figures["atlas_key"] == atlas.key and figures["frames"] == len(ids) and figures["uv_size"] == UV_SIZE
+    assert (
+        figures["atlas_key"] == atlas.key and figures["frames"] == len(ids) and figures["uv_size"] == UV_SIZE
+    )
     # T_mean against the ground-truth albedo on the face (one per-channel gain: the light/albedo
     # colour split is a convention), a check that frames, cameras and atlas were wired together.
     meshes = load_npz(world.root / "ground_truth" / "meshes.npz")
     texels = atlas_texels(atlas)
-    truth = resample_to_atlas(read_exr(world.root / "ground_truth" / "albedo.exr")[..., :3], meshes["uv"], meshes["faces"], texels)
+    truth = resample_to_atlas(
+        read_exr(world.root / "ground_truth" / "albedo.exr")[..., :3], meshes["uv"], meshes["faces"], texels
+    )
     face = read_png(folder / "face_region.png") > 127
     select = face & (read_png(folder / "coverage.png") > 127)
     gain = channel_gain(t_mean[select], truth[select])
     delta_e = float(np.median(delta_e_2000(t_mean[select] * gain, truth[select])))
-    print(f"\n[06_uv] face coverage {figures['coverage_face']:.1%}, T_mean median dE2000 vs ground truth {delta_e:.2f} (gain {np.round(gain, 3).tolist()})")
-    assert figures["coverage_face"] >= TARGETS["coverage_face"] and abs(select.sum() / face.sum() - figures["coverage_face"]) < 1e-9
+    print(
+        f"\n[06_uv] face coverage {figures['coverage_face']:.1%}, T_mean median dE2000 vs ground truth {delta_e:.2f} (gain {np.round(gain, 3).tolist()})"
+    )
+    assert (
+        figures["coverage_face"] >= TARGETS["coverage_face"]
+        and abs(select.sum() / face.sum() - figures["coverage_face"]) < 1e-9
+    )
     assert delta_e <= TARGETS["delta_e"]
 
 
@@ -289,11 +454,15 @@ def test_light_init_matches_the_environment_and_ignores_the_reference(stages, wo
     manifest = read_manifest(folder)
     assert manifest["figures"]["lights"] == LIGHTS and manifest["figures"]["reference_shown"] is True
     # Against the environment's SH (bands 0–2) in the head frame (= the synthetic world frame).
-    truth = project_envmap_to_sh(read_exr(world.root / "ground_truth" / "environment.exr")[..., :3].astype(np.float64), 2)
+    truth = project_envmap_to_sh(
+        read_exr(world.root / "ground_truth" / "environment.exr")[..., :3].astype(np.float64), 2
+    )
     ours = lights_sh(lights, 2)
     correlation = sh_correlation(ours, truth)
     direction = angle_degrees(dominant_direction(ours), dominant_direction(truth))
-    print(f"\n[07_light_init] SH(0-2) correlation with the ground-truth environment {correlation:.3f}, dominant direction error {direction:.1f} deg")
+    print(
+        f"\n[07_light_init] SH(0-2) correlation with the ground-truth environment {correlation:.3f}, dominant direction error {direction:.1f} deg"
+    )
     assert correlation >= TARGETS["light_correlation"] and direction <= TARGETS["light_direction_deg"]
 
 
@@ -302,7 +471,9 @@ def test_light_init_matches_the_environment_and_ignores_the_reference(stages, wo
 
 def test_steps_never_open_ground_truth(stages):
     opened = stages["opened"]
-    assert any(p.endswith("tracking.npz") for p in opened) and any(p.endswith(".exr") and "00_ingest" in p for p in opened), "the recorder saw nothing"
+    assert any(p.endswith("tracking.npz") for p in opened) and any(
+        p.endswith(".exr") and "00_ingest" in p for p in opened
+    ), "the recorder saw nothing"
     assert not [p for p in opened if "ground_truth" in Path(p).parts]
     for stage in ("05_albedo", "06_uv", "07_light_init"):
         paths = read_manifest(stages["subject"] / stage)["params"]["input_paths"].values()
@@ -311,8 +482,21 @@ def test_steps_never_open_ground_truth(stages):
 
 def test_light_init_refuses_a_reference_from_ground_truth(stages, world, tmp_path):
     out = tmp_path / "07_light_init"
-    with pytest.raises(StageInputError, match=r"\[light_init\] subject 'appearance'.*ground_truth.*never read"):
-        light_init_step.main(["--subject", SUBJECT, "--albedo", str(stages["subject"] / "05_albedo"), "--reference-environment", str(world.root / "ground_truth" / "environment.exr"), "--out", str(out)])
+    with pytest.raises(
+        StageInputError, match=r"\[light_init\] subject 'appearance'.*ground_truth.*never read"
+    ):
+        light_init_step.main(
+            [
+                "--subject",
+                SUBJECT,
+                "--albedo",
+                str(stages["subject"] / "05_albedo"),
+                "--reference-environment",
+                str(world.root / "ground_truth" / "environment.exr"),
+                "--out",
+                str(out),
+            ]
+        )
     assert not out.exists()
 
 
@@ -326,7 +510,9 @@ def _copy_inputs(prepared: Path, tmp_path: Path) -> Path:
     return subject
 
 
-def _assert_failed_cleanly(error: pytest.ExceptionInfo, stage: str, problem: str, fix: str, out: Path) -> None:
+def _assert_failed_cleanly(
+    error: pytest.ExceptionInfo, stage: str, problem: str, fix: str, out: Path
+) -> None:
     assert error.value.stage == stage and error.value.subject == SUBJECT
     assert problem in error.value.problem and fix in error.value.fix, str(error.value)
     assert not out.exists() and not list(out.parent.glob(f".{out.name}*")), "a failed step left output behind"
@@ -337,7 +523,9 @@ def test_albedo_without_tracking_names_mesh_track(stages, world, tmp_path):
     (subject / "04_mesh_track" / "tracking.npz").unlink()
     with pytest.raises(StageInputError) as error:
         albedo_step.main(_albedo_args(subject, world, subject / "05_albedo"))
-    _assert_failed_cleanly(error, "albedo", "tracking.npz does not exist", "04_mesh_track", subject / "05_albedo")
+    _assert_failed_cleanly(
+        error, "albedo", "tracking.npz does not exist", "04_mesh_track", subject / "05_albedo"
+    )
 
 
 def test_albedo_with_a_corrupt_frame_names_ingest(stages, world, tmp_path):
@@ -358,13 +546,28 @@ def test_albedo_with_too_few_valid_frames_fails(stages, world, tmp_path):
     save_npz(path, **tracking)
     with pytest.raises(StageInputError) as error:
         albedo_step.main(_albedo_args(subject, world, subject / "05_albedo", "--min-frames", "8"))
-    _assert_failed_cleanly(error, "albedo", f"only 3 of {FRAMES} frames are tracked (need 8)", "min_frames", subject / "05_albedo")
+    _assert_failed_cleanly(
+        error,
+        "albedo",
+        f"only 3 of {FRAMES} frames are tracked (need 8)",
+        "min_frames",
+        subject / "05_albedo",
+    )
 
 
 def test_uv_unwrap_with_an_atlas_of_another_size_names_uv_atlas(stages, world, tmp_path):
     out = tmp_path / "06_uv"
     with pytest.raises(StageInputError) as error:
-        uv_unwrap_step.main(_uv_args(stages["subject"], world, stages["subject"] / "05_albedo", stages["atlas"], out, size=2 * UV_SIZE))
+        uv_unwrap_step.main(
+            _uv_args(
+                stages["subject"],
+                world,
+                stages["subject"] / "05_albedo",
+                stages["atlas"],
+                out,
+                size=2 * UV_SIZE,
+            )
+        )
     _assert_failed_cleanly(error, "uv_unwrap", "was built for another template or UV size", "uv_atlas", out)
 
 
@@ -373,8 +576,22 @@ def test_light_init_cli_with_corrupt_lighting_exits_2(stages, tmp_path):
     albedo.mkdir()
     (albedo / "lighting.npz").write_bytes(b"not an archive")
     out = tmp_path / "07_light_init"
-    cmd = [sys.executable, "-m", "uravatar.steps.light_init", "--subject", SUBJECT, "--albedo", str(albedo), "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "uravatar.steps.light_init",
+        "--subject",
+        SUBJECT,
+        "--albedo",
+        str(albedo),
+        "--out",
+        str(out),
+    ]
     result = subprocess.run(cmd, capture_output=True, text=True, env=snakemake_env(), cwd=REPO, timeout=120)
     assert result.returncode == 2, result.stderr[-2000:]
-    assert "error: [light_init] subject 'appearance'" in result.stderr and "lighting.npz is unreadable" in result.stderr and "05_albedo" in result.stderr
+    assert (
+        "error: [light_init] subject 'appearance'" in result.stderr
+        and "lighting.npz is unreadable" in result.stderr
+        and "05_albedo" in result.stderr
+    )
     assert "Traceback" not in result.stderr and not out.exists()

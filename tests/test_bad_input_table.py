@@ -26,19 +26,48 @@ def _sheet_error(tmp_path, text: str) -> str:
 @pytest.mark.parametrize(
     "sheet, expected",
     [
-        ("subject_id\tsource\nmy subject\tsynthetic\n",
-         ["line 2 (subject_id 'my subject')", "column 'subject_id'", "letters, digits, '_' and '-'"]),
-        ("subject_id\tseed\ndemo\t1\n", ["line 2 (subject_id 'demo')", "column 'source' is required but missing"]),
-        ("source\tseed\nsynthetic\t1\n", ["line 2 (subject_id '?')", "column 'subject_id' is required but missing"]),
-        ("subject_id\tsource\nclip\tvideo\n", ["line 2 (subject_id 'clip')", "column 'path' is required but missing"]),
+        (
+            "subject_id\tsource\nmy subject\tsynthetic\n",
+            ["line 2 (subject_id 'my subject')", "column 'subject_id'", "letters, digits, '_' and '-'"],
+        ),
+        (
+            "subject_id\tseed\ndemo\t1\n",
+            ["line 2 (subject_id 'demo')", "column 'source' is required but missing"],
+        ),
+        (
+            "source\tseed\nsynthetic\t1\n",
+            ["line 2 (subject_id '?')", "column 'subject_id' is required but missing"],
+        ),
+        (
+            "subject_id\tsource\nclip\tvideo\n",
+            ["line 2 (subject_id 'clip')", "column 'path' is required but missing"],
+        ),
         ("subject_id\tsource\na\tsynthetic\na\tsynthetic\n", ["subject_id 'a' appears more than once"]),
-        ("subject_id\tsource\tsplit\na\tsynthetic\ttrain\n", ["unknown key(s): 'split'", "allowed keys: capture, environment"]),
-        ("subject_id\tsource\tpath\na\tcamera\t/x.mp4\n", ["column 'source' 'camera' is not allowed", "'goliath_phone'"]),
-        ("subject_id\tsource\tenvironment\na\tsynthetic\troom.png\n", ["column 'environment' 'room.png' is not allowed", ".exr/.hdr"]),
+        (
+            "subject_id\tsource\tsplit\na\tsynthetic\ttrain\n",
+            ["unknown key(s): 'split'", "allowed keys: capture, environment"],
+        ),
+        (
+            "subject_id\tsource\tpath\na\tcamera\t/x.mp4\n",
+            ["column 'source' 'camera' is not allowed", "'goliath_phone'"],
+        ),
+        (
+            "subject_id\tsource\tenvironment\na\tsynthetic\troom.png\n",
+            ["column 'environment' 'room.png' is not allowed", ".exr/.hdr"],
+        ),
         ("subject_id\tsource\n", ["lists no subjects"]),
     ],
-    ids=["space_in_id", "no_source_column", "no_id_column", "no_path_for_video", "duplicate_id",
-         "unknown_column", "unknown_source", "environment_not_exr", "empty_sheet"],
+    ids=[
+        "space_in_id",
+        "no_source_column",
+        "no_id_column",
+        "no_path_for_video",
+        "duplicate_id",
+        "unknown_column",
+        "unknown_source",
+        "environment_not_exr",
+        "empty_sheet",
+    ],
 )
 def test_sheet_mistakes_are_named(tmp_path, sheet, expected):
     message = _sheet_error(tmp_path, sheet)
@@ -85,5 +114,7 @@ def test_non_finite_environment_is_rejected(tmp_path):
     env = np.ones((8, 16, 3), np.float32)
     env[2, 3] = np.nan
     write_exr(tmp_path / "nan.exr", env)
-    with pytest.raises(StageInputError, match=r"\[synth_phone\] subject 's'.*1 pixels that are NaN or infinite.*Fix:"):
+    with pytest.raises(
+        StageInputError, match=r"\[synth_phone\] subject 's'.*1 pixels that are NaN or infinite.*Fix:"
+    ):
         synth_phone._load_environment("s", "nan", tmp_path / "nan.exr")

@@ -16,10 +16,9 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import REPO
 from uravatar.capture import capture_check as cc
 from uravatar.io.errors import StageInputError
-
-from conftest import REPO
 
 REAL = REPO.parent / "shared" / "data" / "real"
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"{REAL} is absent")
@@ -35,7 +34,9 @@ def _write_clip(source: Path, out: Path, frames: int, transform) -> Path:
             break
         frame = transform(frame)
         if writer is None:
-            writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (frame.shape[1], frame.shape[0]))
+            writer = cv2.VideoWriter(
+                str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (frame.shape[1], frame.shape[0])
+            )
         writer.write(frame)
     reader.release()
     writer.release()
@@ -44,9 +45,19 @@ def _write_clip(source: Path, out: Path, frames: int, transform) -> Path:
 
 BAD_CLIPS = {
     # the room beside the woman of the landscape clip: no face at all
-    "faceless": ("landscape_small_face.mp4", 150, lambda f: np.ascontiguousarray(f[:, :360]), "face_fraction"),
+    "faceless": (
+        "landscape_small_face.mp4",
+        150,
+        lambda f: np.ascontiguousarray(f[:, :360]),
+        "face_fraction",
+    ),
     # the selfie shrunk until the face is about 50 px
-    "tiny_face": ("selfie_turns.mp4", 150, lambda f: cv2.resize(f, (96, 96), interpolation=cv2.INTER_AREA), "face_px"),
+    "tiny_face": (
+        "selfie_turns.mp4",
+        150,
+        lambda f: cv2.resize(f, (96, 96), interpolation=cv2.INTER_AREA),
+        "face_px",
+    ),
     # 2 seconds of the talking man
     "two_seconds": ("glasses_talking.mp4", 50, lambda f: f, "duration_s"),
     # the selfie out of focus
@@ -60,7 +71,12 @@ def test_a_capture_that_cannot_work_is_named_by_check_and_by_ingest(tmp_path, na
     source, frames, transform, failing = BAD_CLIPS[name]
     clip = _write_clip(REAL / source, tmp_path / f"{name}.mp4", frames, transform)
     started = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "uravatar.cli", "check", str(clip)], capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [sys.executable, "-m", "uravatar.cli", "check", str(clip)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     wall = time.perf_counter() - started
     print(f"\n{name}: uravatar check in {wall:.1f} s\n{done.stdout}")
     assert done.returncode == 1, done.stdout + done.stderr
@@ -73,9 +89,28 @@ def test_a_capture_that_cannot_work_is_named_by_check_and_by_ingest(tmp_path, na
 
     out = tmp_path / "00_ingest"
     with pytest.raises(StageInputError) as caught:
-        ingest.main(["--subject", name, "--source-kind", "video", "--source", str(clip), "--max-frames", "60", "--min-frames", "8", "--out", str(out)])
+        ingest.main(
+            [
+                "--subject",
+                name,
+                "--source-kind",
+                "video",
+                "--source",
+                str(clip),
+                "--max-frames",
+                "60",
+                "--min-frames",
+                "8",
+                "--out",
+                str(out),
+            ]
+        )
     assert caught.value.stage == "ingest" and "cannot make an avatar" in caught.value.problem
-    reason = next(line for line in failed if line.strip().startswith(f"FAIL {failing}")).split(": ", 1)[1].split(". Reshoot")[0]
+    reason = (
+        next(line for line in failed if line.strip().startswith(f"FAIL {failing}"))
+        .split(": ", 1)[1]
+        .split(". Reshoot")[0]
+    )
     assert reason in caught.value.problem  # the same words in both places
     assert not out.exists()
 
@@ -85,7 +120,24 @@ def test_a_good_clip_passes_and_is_cropped_to_the_pixel_budget(tmp_path):
     from uravatar.steps import ingest
 
     out = tmp_path / "00_ingest"
-    ingest.main(["--subject", "ok", "--source-kind", "video", "--source", str(REAL / "landscape_small_face.mp4"), "--max-frames", "24", "--min-frames", "8", "--working-pixels", "57600", "--out", str(out)])
+    ingest.main(
+        [
+            "--subject",
+            "ok",
+            "--source-kind",
+            "video",
+            "--source",
+            str(REAL / "landscape_small_face.mp4"),
+            "--max-frames",
+            "24",
+            "--min-frames",
+            "8",
+            "--working-pixels",
+            "57600",
+            "--out",
+            str(out),
+        ]
+    )
     capture = json.loads((out / "capture.json").read_text())
     assert capture["assessment"]["passed"]
     assert capture["source_width"] == 1280 and capture["width"] * capture["height"] <= 57600 * 1.02
@@ -97,7 +149,9 @@ def test_a_good_clip_passes_and_is_cropped_to_the_pixel_budget(tmp_path):
 
 def test_blur_metric_orders_sharp_and_blurred():
     rng = np.random.default_rng(0)
-    sharp = cv2.resize(rng.integers(0, 255, (32, 32)).astype(np.float32), (128, 128), interpolation=cv2.INTER_NEAREST)
+    sharp = cv2.resize(
+        rng.integers(0, 255, (32, 32)).astype(np.float32), (128, 128), interpolation=cv2.INTER_NEAREST
+    )
     values = [cc.blur_metric(cv2.GaussianBlur(sharp, (0, 0), s) if s else sharp) for s in (0, 1, 2, 4)]
     assert values == sorted(values) and values[0] < 0.3 and values[-1] > 0.7
     assert cc.blur_metric(np.full((64, 64), 100.0)) == 1.0
@@ -113,7 +167,10 @@ def test_crop_centres_the_faces_and_keeps_inside_the_frame():
     K = {"fx": 800.0, "fy": 800.0, "cx": 511.5, "cy": 383.5}
     out = cc.crop_intrinsics(K, plan, 1024, 768)
     # the principal point moves with the crop and scales with it
-    assert abs(out["cx"] - ((511.5 + 0.5 - x0) * plan.scale - 0.5)) < 1e-9 and abs(out["fx"] - 800.0 * plan.scale) < 1e-9
+    assert (
+        abs(out["cx"] - ((511.5 + 0.5 - x0) * plan.scale - 0.5)) < 1e-9
+        and abs(out["fx"] - 800.0 * plan.scale) < 1e-9
+    )
 
 
 @needs_real
@@ -133,10 +190,29 @@ def test_exif_focal_length_of_stills_becomes_the_intrinsics_moved_with_the_crop(
         assert ok
         exif = Image.Exif()
         exif.get_ifd(0x8769)[0xA405] = 26  # a phone's main camera
-        Image.fromarray(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)).save(folder / f"{i:04d}.jpg", exif=exif, quality=95)
+        Image.fromarray(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)).save(
+            folder / f"{i:04d}.jpg", exif=exif, quality=95
+        )
     reader.release()
     out = tmp_path / "00_ingest"
-    ingest.main(["--subject", "stills", "--source-kind", "frames", "--source", str(folder), "--fps", "25", "--max-frames", "24", "--min-frames", "8", "--out", str(out)])
+    ingest.main(
+        [
+            "--subject",
+            "stills",
+            "--source-kind",
+            "frames",
+            "--source",
+            str(folder),
+            "--fps",
+            "25",
+            "--max-frames",
+            "24",
+            "--min-frames",
+            "8",
+            "--out",
+            str(out),
+        ]
+    )
     capture = json.loads((out / "capture.json").read_text())
     k = capture["provided_intrinsics"]
     expected = 26 / FULL_FRAME_DIAGONAL_MM * np.hypot(512, 512) * capture["crop"]["scale"]

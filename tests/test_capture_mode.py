@@ -4,18 +4,15 @@ constructed inputs whose answer is known; and the mode of each real clip in ../s
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import REPO
 from uravatar.capture import capture_mode as cm
 from uravatar.capture import segments as seg
 from uravatar.capture.gaze import FRONTAL, gaze_convergence
 from uravatar.tracking.report import TrackingGates, gate_problems
-
-from conftest import REPO
 
 REAL = REPO.parent / "shared" / "data" / "real"
 
@@ -78,7 +75,6 @@ def test_baseline_ratio_separates_an_orbit_from_a_wobble():
 
 
 def test_segments_take_the_least_expressive_still_frames_as_neutral():
-    count = 30
     scores = np.concatenate([np.full(12, 0.02), np.full(12, 0.2), np.full(6, 0.03)])
     speed = np.concatenate([np.full(24, 5.0), np.full(6, 200.0)])
     labels = seg.label_segments(scores, speed, seg.SegmentSettings(neutral_quantile=0.4, min_neutral=8))
@@ -140,13 +136,39 @@ def test_real_still_clips_are_found_still(tmp_path, clip):
     if not source.is_file():
         pytest.skip(f"{source} is absent")
     common = ["--subject", "clip", "--threads", "1"]
-    ingest.main([*common, "--source-kind", "video", "--source", str(source), "--max-frames", "24", "--min-frames", "8", "--out", str(tmp_path / "00_ingest")])
-    landmarks.main([*common, "--ingest", str(tmp_path / "00_ingest"), "--min-frames", "8", "--out", str(tmp_path / "01_landmarks")])
+    ingest.main(
+        [
+            *common,
+            "--source-kind",
+            "video",
+            "--source",
+            str(source),
+            "--max-frames",
+            "24",
+            "--min-frames",
+            "8",
+            "--out",
+            str(tmp_path / "00_ingest"),
+        ]
+    )
+    landmarks.main(
+        [
+            *common,
+            "--ingest",
+            str(tmp_path / "00_ingest"),
+            "--min-frames",
+            "8",
+            "--out",
+            str(tmp_path / "01_landmarks"),
+        ]
+    )
     from uravatar.capture import colmap_sfm as sfm
     from uravatar.io.images import read_png
 
     frames = sfm.read_frame_set("clip", tmp_path / "00_ingest")
     marks = sfm.read_landmark_inputs("clip", tmp_path / "01_landmarks", frames)
     images = [read_png(tmp_path / "00_ingest" / "frames" / name) for name in frames.names]
-    mode = cm.classify(cm.measure_capture_motion(images, marks.masks, marks.points, marks.valid), labelled_orbit=False)
+    mode = cm.classify(
+        cm.measure_capture_motion(images, marks.masks, marks.points, marks.valid), labelled_orbit=False
+    )
     assert mode.mode == cm.MODE_STILL_CAMERA, mode.reason

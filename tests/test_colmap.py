@@ -23,6 +23,7 @@ import pycolmap
 import pytest
 import yaml
 
+from conftest import REPO
 from uravatar.capture import colmap_sfm as sfm
 from uravatar.capture import triangulation as tri
 from uravatar.config import ScalePreset
@@ -34,8 +35,6 @@ from uravatar.io.images import write_png
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import colmap as colmap_step
 from uravatar.steps import ingest, landmarks, synth_environment, synth_phone
-
-from conftest import REPO
 
 SUBJECT = "p1"
 SEED = 5
@@ -54,11 +53,33 @@ def _tiny_preset() -> ScalePreset:
 
 
 def _template_args(preset: ScalePreset) -> list[str]:
-    return ["--template-columns", str(preset.template_columns), "--template-rows", str(preset.template_rows), "--eye-segments", str(preset.eye_segments)]
+    return [
+        "--template-columns",
+        str(preset.template_columns),
+        "--template-rows",
+        str(preset.template_rows),
+        "--eye-segments",
+        str(preset.eye_segments),
+    ]
 
 
-def _colmap_args(subject: str, ingest_dir: Path, landmarks_dir: Path, out: Path, preset: ScalePreset, *extra: str) -> list[str]:
-    return ["--subject", subject, "--ingest", str(ingest_dir), "--landmarks", str(landmarks_dir), "--out", str(out), "--threads", str(COLMAP_THREADS), *_template_args(preset), *extra]
+def _colmap_args(
+    subject: str, ingest_dir: Path, landmarks_dir: Path, out: Path, preset: ScalePreset, *extra: str
+) -> list[str]:
+    return [
+        "--subject",
+        subject,
+        "--ingest",
+        str(ingest_dir),
+        "--landmarks",
+        str(landmarks_dir),
+        "--out",
+        str(out),
+        "--threads",
+        str(COLMAP_THREADS),
+        *_template_args(preset),
+        *extra,
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -71,18 +92,85 @@ def scan(tmp_path_factory, preset) -> dict:
     """The synthetic scan, its 00_ingest / 01_landmarks and the 02_colmap output."""
     root = tmp_path_factory.mktemp("colmap_world")
     env = root / "sky_sun.exr"
-    synth_environment.main(["--name", "sky_sun", "--width", str(preset.environment_width), "--exr", str(env), "--preview", str(root / "sky_sun.png"), "--manifest", str(root / "sky_sun.json")])
-    synth_phone.main(["--subject", SUBJECT, "--seed", str(SEED), "--environment", f"sky_sun={env}", "--preset-json", preset.to_json(), "--out", str(root / "phone"), "--threads", str(THREADS)])
+    synth_environment.main(
+        [
+            "--name",
+            "sky_sun",
+            "--width",
+            str(preset.environment_width),
+            "--exr",
+            str(env),
+            "--preview",
+            str(root / "sky_sun.png"),
+            "--manifest",
+            str(root / "sky_sun.json"),
+        ]
+    )
+    synth_phone.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--seed",
+            str(SEED),
+            "--environment",
+            f"sky_sun={env}",
+            "--preset-json",
+            preset.to_json(),
+            "--out",
+            str(root / "phone"),
+            "--threads",
+            str(THREADS),
+        ]
+    )
     subject_dir = root / "subjects" / SUBJECT
-    ingest_dir, landmarks_dir, out = subject_dir / "00_ingest", subject_dir / "01_landmarks", subject_dir / "02_colmap"
+    ingest_dir, landmarks_dir, out = (
+        subject_dir / "00_ingest",
+        subject_dir / "01_landmarks",
+        subject_dir / "02_colmap",
+    )
     max_frames = getattr(preset, "ingest_max_frames", 60)
-    ingest.main(["--subject", SUBJECT, "--source-kind", "synthetic", "--source", str(root / "phone" / "capture"), "--max-frames", str(max_frames), "--out", str(ingest_dir), "--threads", str(THREADS)])
-    landmarks.main(["--subject", SUBJECT, "--ingest", str(ingest_dir), "--min-frames", "8", "--out", str(landmarks_dir), "--threads", str(THREADS)])
+    ingest.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--source-kind",
+            "synthetic",
+            "--source",
+            str(root / "phone" / "capture"),
+            "--max-frames",
+            str(max_frames),
+            "--out",
+            str(ingest_dir),
+            "--threads",
+            str(THREADS),
+        ]
+    )
+    landmarks.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--ingest",
+            str(ingest_dir),
+            "--min-frames",
+            "8",
+            "--out",
+            str(landmarks_dir),
+            "--threads",
+            str(THREADS),
+        ]
+    )
     started = time.perf_counter()
     colmap_step.main(_colmap_args(SUBJECT, ingest_dir, landmarks_dir, out, preset, "--mask-mode", "static"))
     wall = time.perf_counter() - started
     print(f"\n02_colmap wall time: {wall:.1f} s")
-    return {"root": root, "truth": root / "phone" / "ground_truth", "ingest": ingest_dir, "landmarks": landmarks_dir, "out": out, "wall_s": wall}
+    return {
+        "root": root,
+        "truth": root / "phone" / "ground_truth",
+        "ingest": ingest_dir,
+        "landmarks": landmarks_dir,
+        "out": out,
+        "wall_s": wall,
+    }
 
 
 def _ground_truth(scan: dict) -> tuple[dict[int, dict], dict[int, str]]:
@@ -104,7 +192,9 @@ def _poses(cameras: list[dict], truth: dict[int, dict]) -> tuple[np.ndarray, ...
     return R, t, R_gt, t_gt
 
 
-def _errors(R: np.ndarray, C: np.ndarray, R_gt: np.ndarray, C_gt: np.ndarray, align: tri.Similarity | None) -> tuple[np.ndarray, np.ndarray]:
+def _errors(
+    R: np.ndarray, C: np.ndarray, R_gt: np.ndarray, C_gt: np.ndarray, align: tri.Similarity | None
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-camera rotation error (degrees) and centre error (metres), after mapping the
     estimate by ``align`` (a similarity of its frame onto the GT frame) if given."""
     if align is not None:
@@ -139,7 +229,13 @@ def test_outputs_follow_the_contract(scan):
     assert alignment["residual_rms_m"] == pytest.approx(report["alignment_residual_rms_m"])
     manifest = read_manifest(out)
     assert manifest["stage"] == "colmap" and manifest["figures"]["registered"] == report["registered"]
-    for key in ("mean_reprojection_error_px", "mean_track_length", "points3D", "alignment_residual_rms_m", "registered_neutral"):
+    for key in (
+        "mean_reprojection_error_px",
+        "mean_track_length",
+        "points3D",
+        "alignment_residual_rms_m",
+        "registered_neutral",
+    ):
         assert key in manifest["figures"]
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no scratch or temp left
 
@@ -164,7 +260,9 @@ def test_cameras_match_ground_truth(scan, preset):
     rot_a, centre_a = _errors(R, C, R_gt, C_gt, gt_align)
     rot_m, centre_m = _errors(R, C, R_gt, C_gt, None)
     Re, te, Re_gt, te_gt = _poses(expression, truth)
-    rot_e, centre_e = _errors(Re, tri.camera_centres(Re, te), Re_gt, tri.camera_centres(Re_gt, te_gt), gt_align)
+    rot_e, centre_e = _errors(
+        Re, tri.camera_centres(Re, te), Re_gt, tri.camera_centres(Re_gt, te_gt), gt_align
+    )
     focal_gt = truth[cameras[0]["output"]]["K"][0][0]
     focal = cameras[0]["K"][0][0]
     report = json.loads((out / "report.json").read_text())
@@ -206,7 +304,9 @@ def test_sequential_matching_with_loop_detection(scan, tmp_path):
     R_gt = np.array([truth[f.k]["R"] for f in reg])
     C, C_gt = tri.camera_centres(R, t), tri.camera_centres(R_gt, np.array([truth[f.k]["t"] for f in reg]))
     rot, _ = _errors(R, C, R_gt, C_gt, tri.umeyama(C, C_gt))
-    print(f"\nsequential + loop detection: {result.matched_pairs} pairs matched, {result.loop_pairs} loop pairs, neutral median rotation error {np.median(rot):.3f} deg")
+    print(
+        f"\nsequential + loop detection: {result.matched_pairs} pairs matched, {result.loop_pairs} loop pairs, neutral median rotation error {np.median(rot):.3f} deg"
+    )
     assert np.median(rot) <= 1.5
 
 
@@ -220,7 +320,9 @@ def test_head_mask_mode_maps_the_head_alone(scan, tmp_path):
     result = sfm.run_sfm(scan["ingest"] / "frames", frames, tmp_path / "masks", tmp_path, settings, THREADS)
     registered = sfm.registered_frames(result.reconstruction, frames)
     neutral = frames.neutral()
-    print(f"\nhead mask mode: {sum(neutral[f.k] for f in registered)} of {neutral.sum()} neutral frames registered, {result.reconstruction.num_points3D()} points")
+    print(
+        f"\nhead mask mode: {sum(neutral[f.k] for f in registered)} of {neutral.sum()} neutral frames registered, {result.reconstruction.num_points3D()} points"
+    )
     assert all(neutral[f.k] for f in registered)
     assert sum(neutral[f.k] for f in registered) >= 0.5 * neutral.sum()
 
@@ -233,20 +335,52 @@ def test_bad_capture_fails_without_output(tmp_path, preset):
     for i in range(k):
         write_png(ingest_dir / "frames" / f"{i:05d}.png", blank)
         write_png(landmarks_dir / "masks" / f"{i:05d}.png", np.zeros((height, width), np.uint8))
-    pd.DataFrame({"index": range(k), "timestamp_s": np.arange(k) / 30, "sharpness": 0.0, "selected": True, "reason": "sharpest_in_bin", "output": range(k), "segment": "neutral_orbit"}).to_csv(ingest_dir / "frames.csv", index=False)
+    pd.DataFrame(
+        {
+            "index": range(k),
+            "timestamp_s": np.arange(k) / 30,
+            "sharpness": 0.0,
+            "selected": True,
+            "reason": "sharpest_in_bin",
+            "output": range(k),
+            "segment": "neutral_orbit",
+        }
+    ).to_csv(ingest_dir / "frames.csv", index=False)
     atomic_write_json(ingest_dir / "capture.json", {"width": width, "height": height, "selected_count": k})
-    points = np.tile(np.stack([np.linspace(20, 70, 70), np.linspace(40, 120, 70)], axis=1)[None], (k, 1, 1)).astype(np.float32)
-    save_npz(landmarks_dir / "landmarks.npz", points=points, confidence=np.ones((k, 70), np.float32), valid=np.ones(k, bool), source=np.array("provided"))
+    points = np.tile(
+        np.stack([np.linspace(20, 70, 70), np.linspace(40, 120, 70)], axis=1)[None], (k, 1, 1)
+    ).astype(np.float32)
+    save_npz(
+        landmarks_dir / "landmarks.npz",
+        points=points,
+        confidence=np.ones((k, 70), np.float32),
+        valid=np.ones(k, bool),
+        source=np.array("provided"),
+    )
     out = tmp_path / "02_colmap"
     with pytest.raises(StageInputError) as info:
         colmap_step.main(_colmap_args("blank", ingest_dir, landmarks_dir, out, preset))
-    assert info.value.subject == "blank" and "registered only 0" in info.value.problem and "texture" in info.value.fix
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["00_ingest", "01_landmarks"]  # no output, no scratch
+    assert (
+        info.value.subject == "blank"
+        and "registered only 0" in info.value.problem
+        and "texture" in info.value.fix
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "00_ingest",
+        "01_landmarks",
+    ]  # no output, no scratch
 
     # the command line reports it in one line with exit status 2
-    cmd = [sys.executable, "-m", "uravatar.steps.colmap", *_colmap_args("blank", ingest_dir, landmarks_dir, out, preset)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "uravatar.steps.colmap",
+        *_colmap_args("blank", ingest_dir, landmarks_dir, out, preset),
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=120)
-    assert done.returncode == 2 and "[colmap] subject 'blank'" in done.stderr and "Traceback" not in done.stderr
+    assert (
+        done.returncode == 2 and "[colmap] subject 'blank'" in done.stderr and "Traceback" not in done.stderr
+    )
     assert not out.exists()
 
 
@@ -348,7 +482,11 @@ def test_cameras_follow_the_similarity():
     for Ri, ti in zip(R, t):
         R2, t2 = s.transform_camera(Ri, ti)
         np.testing.assert_allclose(s.apply(X) @ R2.T + t2, s.scale * (X @ Ri.T + ti), atol=1e-12)
-        np.testing.assert_allclose(tri.camera_centres(R2[None], t2[None])[0], s.apply(tri.camera_centres(Ri[None], ti[None]))[0], atol=1e-12)
+        np.testing.assert_allclose(
+            tri.camera_centres(R2[None], t2[None])[0],
+            s.apply(tri.camera_centres(Ri[None], ti[None]))[0],
+            atol=1e-12,
+        )
 
 
 # ----------------------------------------------------------------------------- masks and cameras
@@ -362,10 +500,14 @@ def test_colmap_masks_per_mode():
         assert (sfm.colmap_mask(person, neutral, sfm.MASK_NONE, margin) == 255).all()
     neutral_static = sfm.colmap_mask(person, True, sfm.MASK_STATIC, margin)
     assert neutral_static[50, 30] == 255 and neutral_static[5, 5] == 255  # head and room kept
-    assert neutral_static[50, 20] == 0 and neutral_static[50, 17] == 0 and neutral_static[50, 23] == 0  # silhouette band
+    assert (
+        neutral_static[50, 20] == 0 and neutral_static[50, 17] == 0 and neutral_static[50, 23] == 0
+    )  # silhouette band
     assert (sfm.colmap_mask(person, True, sfm.MASK_STATIC, 0.0) == 255).all()
     static = sfm.colmap_mask(person, False, sfm.MASK_STATIC, margin)
-    assert static[50, 30] == 0 and static[50, 17] == 0 and static[50, 10] == 255 and static[5, 5] == 255  # dilated person ignored
+    assert (
+        static[50, 30] == 0 and static[50, 17] == 0 and static[50, 10] == 255 and static[5, 5] == 255
+    )  # dilated person ignored
     head = sfm.colmap_mask(person, True, sfm.MASK_HEAD, margin)
     assert head[50, 30] == 255 and head[50, 21] == 0 and head[5, 5] == 0  # eroded person kept
     assert (sfm.colmap_mask(person, False, sfm.MASK_HEAD, margin) == 0).all()
@@ -380,13 +522,31 @@ def test_intrinsics_conversions():
     np.testing.assert_allclose(K, [[300.0, 0.0, 90.0], [0.0, 300.0, 159.5], [0.0, 0.0, 1.0]])
     assert dist == [-0.05, 0.0, 0.0, 0.0, 0.0]
     # OpenCV pixel (cx, cy) is the optical axis; a radially distorted point unprojects as OpenCV's would
-    np.testing.assert_allclose(sfm.normalised_points(camera, np.array([[90.0, 159.5]])), [[0.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(
+        sfm.normalised_points(camera, np.array([[90.0, 159.5]])), [[0.0, 0.0]], atol=1e-12
+    )
     normalised = np.array([[0.2, -0.4], [-0.1, 0.3]])
     pixels, _ = cv2.projectPoints(np.c_[normalised, np.ones(2)], np.zeros(3), np.zeros(3), K, np.array(dist))
     np.testing.assert_allclose(sfm.normalised_points(camera, pixels.reshape(-1, 2)), normalised, atol=1e-9)
     assert np.isnan(sfm.normalised_points(camera, np.full((1, 2), np.nan))).all()
-    assert sfm.camera_params_from_intrinsics("SIMPLE_RADIAL", {"fx": 250, "fy": 252, "cx": 89.5, "cy": 159.5, "width": 180, "height": 320, "plausible": True}, 180, 320) == "251.000000,90.000000,160.000000,0.000000"
-    assert sfm.camera_params_from_intrinsics("SIMPLE_RADIAL", {"fx": 250, "fy": 252, "cx": 89.5, "cy": 159.5, "width": 360, "height": 640}, 180, 320) == ""
+    assert (
+        sfm.camera_params_from_intrinsics(
+            "SIMPLE_RADIAL",
+            {"fx": 250, "fy": 252, "cx": 89.5, "cy": 159.5, "width": 180, "height": 320, "plausible": True},
+            180,
+            320,
+        )
+        == "251.000000,90.000000,160.000000,0.000000"
+    )
+    assert (
+        sfm.camera_params_from_intrinsics(
+            "SIMPLE_RADIAL",
+            {"fx": 250, "fy": 252, "cx": 89.5, "cy": 159.5, "width": 360, "height": 640},
+            180,
+            320,
+        )
+        == ""
+    )
     assert sfm.camera_params_from_intrinsics("OPENCV", None, 180, 320) == ""
 
 

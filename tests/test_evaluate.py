@@ -12,12 +12,25 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from uravatar.evaluation.flare_baseline import FlareModel, FlareSettings, PixelSet, cook_torrance, fit_flare
-from uravatar.evaluation.heldout import Rigid, body_camera, mean_rigid, neck_axis_angle, unpose_neck, world_to_head
-from uravatar.evaluation.relighting import LPIPS_UNAVAILABLE, face_metrics, least_squares_gain, markdown_table, summary_table
+from uravatar.evaluation.heldout import (
+    Rigid,
+    body_camera,
+    mean_rigid,
+    neck_axis_angle,
+    unpose_neck,
+    world_to_head,
+)
+from uravatar.evaluation.relighting import (
+    LPIPS_UNAVAILABLE,
+    face_metrics,
+    least_squares_gain,
+    markdown_table,
+    summary_table,
+)
 from uravatar.geometry.camera import PinholeCamera
-from uravatar.render.lighting import DistantLights
 from uravatar.headmodel import topology as tpl
 from uravatar.headmodel.rig import neck_rotation
+from uravatar.render.lighting import DistantLights
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,7 +65,14 @@ def test_least_squares_gain_and_table():
     gain = np.array([2.0, 0.5, 1.25])
     preds = [t / gain for t in targets]
     np.testing.assert_allclose(least_squares_gain(preds, targets, masks), gain, rtol=1e-12)
-    per_image = pd.DataFrame({"method": ["B", "B", "A", "A"], "MAE": [0.2, 0.4, 0.1, 0.1], "MSE": [0.1, 0.1, 0.01, 0.03], "SSIM": [0.5, 0.7, 0.9, 0.8]})
+    per_image = pd.DataFrame(
+        {
+            "method": ["B", "B", "A", "A"],
+            "MAE": [0.2, 0.4, 0.1, 0.1],
+            "MSE": [0.1, 0.1, 0.01, 0.03],
+            "SSIM": [0.5, 0.7, 0.9, 0.8],
+        }
+    )
     table = summary_table(per_image, ["B", "A"])
     assert list(table["Method"]) == ["B", "A"]
     np.testing.assert_allclose(table["MAE"], [0.3, 0.1])
@@ -66,7 +86,9 @@ def test_least_squares_gain_and_table():
 
 def test_alignment_recovers_a_known_rigid_transform():
     rng = np.random.default_rng(1)
-    truth = Rigid(Rotation.from_rotvec([0.1, -0.2, 0.05]).as_matrix(), np.array([0.01, -0.02, 0.03]))  # world → head
+    truth = Rigid(
+        Rotation.from_rotvec([0.1, -0.2, 0.05]).as_matrix(), np.array([0.01, -0.02, 0.03])
+    )  # world → head
     n = 7
     world_R = Rotation.random(n, random_state=2).as_matrix()
     world_t = rng.normal(size=(n, 3))
@@ -85,7 +107,9 @@ def test_alignment_recovers_a_known_rigid_transform():
     point = rng.normal(size=(5, 3))
     K = np.array([[100.0, 0, 32], [0, 100.0, 32], [0, 0, 1]])
     Rw, tw = Rotation.from_rotvec([0.0, 3.0, 0.0]).as_matrix(), np.array([0.0, 0.0, 2.0])
-    world_cam = PinholeCamera(K=torch.as_tensor(K), R=torch.as_tensor(Rw), t=torch.as_tensor(tw), width=64, height=64)
+    world_cam = PinholeCamera(
+        K=torch.as_tensor(K), R=torch.as_tensor(Rw), t=torch.as_tensor(tw), width=64, height=64
+    )
     body_cam = body_camera(Rw, tw, K, 64, 64, exact)
     a = world_cam.project(torch.as_tensor(point))[0]
     b = body_cam.project(torch.as_tensor(exact.apply(point)))[0]
@@ -103,7 +127,9 @@ def test_neck_convention_matches_the_synthetic_rig():
     posed = (head - pivot) @ N.T + pivot  # uravatar.headmodel.rig.pose_rig
     np.testing.assert_allclose(unpose_neck(posed, ypr), head, atol=1e-12)
     A = Rotation.from_rotvec([0.0, 0.3, 0.0]).as_matrix()
-    np.testing.assert_allclose(Rotation.from_rotvec(neck_axis_angle(ypr, A)).as_matrix(), A @ N @ A.T, atol=1e-12)
+    np.testing.assert_allclose(
+        Rotation.from_rotvec(neck_axis_angle(ypr, A)).as_matrix(), A @ N @ A.T, atol=1e-12
+    )
 
 
 # ----------------------------------------------------------------------------- baseline renderer
@@ -151,12 +177,19 @@ def test_baseline_fit_lowers_its_loss_on_a_synthetic_case():
     pixels = _sphere_pixels(3000, view_dir=(0.0, 0.0, 1.0))
     directions = torch.as_tensor(np.random.default_rng(5).normal(size=(32, 3)), dtype=torch.float32)
     directions = directions / directions.norm(dim=1, keepdim=True)
-    truth = FlareModel(directions, torch.rand(32, 3) * 0.5, FlareSettings(texture_size=16, roughness_init=0.3, f0_init=0.05))
+    truth = FlareModel(
+        directions, torch.rand(32, 3) * 0.5, FlareSettings(texture_size=16, roughness_init=0.3, f0_init=0.05)
+    )
     with torch.no_grad():
         truth.levels[-1].copy_(0.3 * torch.rand_like(truth.levels[-1]))
         pixels.target = truth.shade(pixels)
     start = torch.full((32, 3), 0.25)
-    fit = fit_flare(pixels, directions, start, FlareSettings(texture_size=16, iterations=150, batch_pixels=1024, roughness_init=0.5))
+    fit = fit_flare(
+        pixels,
+        directions,
+        start,
+        FlareSettings(texture_size=16, iterations=150, batch_pixels=1024, roughness_init=0.5),
+    )
     assert fit.l1_final < 0.5 * fit.l1_initial
     assert fit.history[-1]["l1"] < fit.history[0]["l1"]
     relit = fit.model.shade(pixels, DistantLights(directions, torch.zeros(32, 3)))
@@ -169,11 +202,16 @@ DEMO = ROOT / "results" / "subjects" / "demo"
 DEMO_TRUTH = ROOT / "results" / "synthetic" / "phone" / "demo" / "ground_truth"
 
 
-@pytest.mark.skipif(not ((DEMO / "04_mesh_track" / "tracking.npz").is_file() and (DEMO_TRUTH / "cameras.json").is_file()), reason="demo artefacts absent")
+@pytest.mark.skipif(
+    not ((DEMO / "04_mesh_track" / "tracking.npz").is_file() and (DEMO_TRUTH / "cameras.json").is_file()),
+    reason="demo artefacts absent",
+)
 def test_demo_alignment_is_consistent():
     from uravatar.evaluation.heldout import phone_alignment
 
-    rigid, figures = phone_alignment(DEMO / "04_mesh_track", DEMO / "00_ingest", DEMO_TRUTH, "demo", "evaluate")
+    rigid, figures = phone_alignment(
+        DEMO / "04_mesh_track", DEMO / "00_ingest", DEMO_TRUTH, "demo", "evaluate"
+    )
     assert figures["alignment_frames"] >= 10
     assert figures["alignment_rotation_deg"] < 5.0 and figures["alignment_translation_mm"] < 30.0
     assert figures["alignment_spread_deg_max"] < 5.0

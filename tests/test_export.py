@@ -20,25 +20,54 @@ from uravatar.avatar.avatar import Avatar
 from uravatar.avatar.bake import bake_gaussians, baked_ply_error, write_baked_ply
 from uravatar.avatar.bundle import BUNDLE_FILE, BundleError, load_bundle, write_bundle
 from uravatar.avatar.guide_export import guide_mesh, write_guide_mesh
-from uravatar.avatar.sequences import SequenceSettings, driving_states, read_driver_delta_g, render_states, turntable
-from uravatar.io.mp4 import count_mp4_frames, write_mp4
+from uravatar.avatar.sequences import (
+    SequenceSettings,
+    driving_states,
+    read_driver_delta_g,
+    render_states,
+    turntable,
+)
 from uravatar.avatar.views import orbit_camera
 from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import save_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import write_exr
+from uravatar.io.mp4 import count_mp4_frames, write_mp4
 from uravatar.model.checkpoint import model_description
 from uravatar.model.config import from_preset_name
 from uravatar.model.prior import UniversalPrior
 from uravatar.model.template import PriorTemplate
-from uravatar.personalize.personal_texture import PARAMETER, PersonalizedPrior, split_personal_state, write_personal_texture
+from uravatar.personalize.personal_texture import (
+    PARAMETER,
+    PersonalizedPrior,
+    split_personal_state,
+    write_personal_texture,
+)
 from uravatar.render.lighting import DistantLights
 from uravatar.steps import export as export_step
 
 REPO = Path(__file__).resolve().parents[1]
 TEMPLATE_GRID = (32, 24, 8)  # a coarse template head: the Gaussians come from the 64² UV map anyway
 SIZE = 48
-STANDARD_3DGS_DEGREE0 = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+STANDARD_3DGS_DEGREE0 = [
+    "x",
+    "y",
+    "z",
+    "nx",
+    "ny",
+    "nz",
+    "f_dc_0",
+    "f_dc_1",
+    "f_dc_2",
+    "opacity",
+    "scale_0",
+    "scale_1",
+    "scale_2",
+    "rot_0",
+    "rot_1",
+    "rot_2",
+    "rot_3",
+]
 DEMO_EXPORT = REPO / "results" / "subjects" / "demo" / "10_export"
 
 # A fresh interpreter: load the bundle, render the neutral frontal view, save the image.
@@ -80,10 +109,19 @@ def sources(tmp_path_factory) -> dict:
     size = config.gaussian_map_size
     t_mean = np.random.default_rng(0).uniform(0.3, 0.7, (size, size, 3)).astype(np.float32)
     g_mean = prior_template.position_map().permute(1, 2, 0).numpy()
-    lights = DistantLights(torch.nn.functional.normalize(torch.tensor([[0.3, 0.4, 1.0], [-0.6, 0.2, 0.5], [0.0, 1.0, 0.0]]), dim=-1), torch.tensor([[2.0, 2.0, 2.0], [0.5, 0.6, 0.7], [0.3, 0.3, 0.3]]))
+    lights = DistantLights(
+        torch.nn.functional.normalize(
+            torch.tensor([[0.3, 0.4, 1.0], [-0.6, 0.2, 0.5], [0.0, 1.0, 0.0]]), dim=-1
+        ),
+        torch.tensor([[2.0, 2.0, 2.0], [0.5, 0.6, 0.7], [0.3, 0.3, 0.3]]),
+    )
     write_exr(root / "uv" / "prior" / "t_mean.exr", t_mean, half=False)
     write_exr(root / "uv" / "prior" / "g_mean.exr", g_mean, half=False)
-    save_npz(root / "light_fit" / "lights.npz", directions=lights.directions.numpy(), intensities=lights.intensities.numpy())
+    save_npz(
+        root / "light_fit" / "lights.npz",
+        directions=lights.directions.numpy(),
+        intensities=lights.intensities.numpy(),
+    )
     delta = (0.003 * np.random.default_rng(1).standard_normal((2, size, size, 3))).astype(np.float32)
     save_npz(root / "driver" / "delta_g.npz", delta_g=delta, frame=np.arange(2))
     avatar = Avatar(model, template, t_mean, g_mean, lights)
@@ -96,7 +134,13 @@ def _neutral(avatar: Avatar) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 
 
 def _render_in_subprocess(bundle: Path, out: Path) -> np.ndarray:
-    subprocess.run([sys.executable, "-c", RENDER_SCRIPT, str(bundle), str(out), str(SIZE)], check=True, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}, timeout=120)
+    subprocess.run(
+        [sys.executable, "-c", RENDER_SCRIPT, str(bundle), str(out), str(SIZE)],
+        check=True,
+        cwd=REPO,
+        env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)},
+        timeout=120,
+    )
     return np.load(out)
 
 
@@ -115,9 +159,19 @@ def test_bundle_loads_in_fresh_processes_and_renders_bit_identically(sources, tm
 
 def test_bundle_records_hashes_and_refuses_unknown_format_version_and_altered_files(sources, tmp_path):
     description = json.loads((sources["bundle"] / BUNDLE_FILE).read_text())
-    assert (description["format"], description["version"], description["subject"]) == ("uravatar-avatar", 1, "tiny_subject")
+    assert (description["format"], description["version"], description["subject"]) == (
+        "uravatar-avatar",
+        1,
+        "tiny_subject",
+    )
     assert description["model"]["model_preset"] == "tiny"
-    assert set(description["provenance"]["sha256"]) == {"model.pt", "model.json", "t_mean.exr", "g_mean.exr", "lights.npz"}
+    assert set(description["provenance"]["sha256"]) == {
+        "model.pt",
+        "model.json",
+        "t_mean.exr",
+        "g_mean.exr",
+        "lights.npz",
+    }
 
     def edited(name: str, change) -> Path:
         folder = tmp_path / name
@@ -135,7 +189,16 @@ def test_bundle_records_hashes_and_refuses_unknown_format_version_and_altered_fi
     with pytest.raises(BundleError, match="format 'uravatar-prior'"):
         load_bundle(edited("other", set_field("format", "uravatar-prior")))
     with pytest.raises(BundleError, match="does not match the sha256"):
-        load_bundle(edited("altered", lambda folder: save_npz(folder / "lights.npz", directions=np.eye(3, dtype=np.float32), intensities=np.ones((3, 3), np.float32))))
+        load_bundle(
+            edited(
+                "altered",
+                lambda folder: save_npz(
+                    folder / "lights.npz",
+                    directions=np.eye(3, dtype=np.float32),
+                    intensities=np.ones((3, 3), np.float32),
+                ),
+            )
+        )
     with pytest.raises(BundleError, match="not an avatar bundle"):
         load_bundle(tmp_path / "nothing")
 
@@ -177,7 +240,9 @@ def test_turntable_and_driving_videos_decode_to_their_frame_counts(sources, tmp_
     # neutral → 2 driver codes → neutral: 3 transitions of 2 frames and the last code, then the sweeps
     assert len(states) == 3 * 2 + 1 + 3 + 2
     assert np.allclose(states[0].z, avatar.neutral_code()) and np.allclose(states[2].z, codes[0])
-    assert np.allclose(states[7].gaze[0].numpy(), [-np.sin(np.radians(25)), 0.0, np.cos(np.radians(25))], atol=1e-6)
+    assert np.allclose(
+        states[7].gaze[0].numpy(), [-np.sin(np.radians(25)), 0.0, np.cos(np.radians(25))], atol=1e-6
+    )
     write_mp4(tmp_path / "driving.mp4", render_states(avatar, states, orbit_camera(0.0, 32)), settings.fps)
     assert count_mp4_frames(tmp_path / "driving.mp4") == len(states)
 
@@ -192,33 +257,82 @@ def test_bad_driver_maps_are_a_stage_input_error(tmp_path):
 
 def test_step_writes_every_output_from_the_bundle(sources, tmp_path):
     root = sources["root"]
-    common = ["--subject", "tiny_subject", "--model", str(sources["model_dir"]), "--uv", str(root / "uv"), "--light-fit", str(root / "light_fit"), "--size", "32", "--turntable-frames", "3", "--sweep-frames", "2"]
+    common = [
+        "--subject",
+        "tiny_subject",
+        "--model",
+        str(sources["model_dir"]),
+        "--uv",
+        str(root / "uv"),
+        "--light-fit",
+        str(root / "light_fit"),
+        "--size",
+        "32",
+        "--turntable-frames",
+        "3",
+        "--sweep-frames",
+        "2",
+    ]
     with pytest.raises(StageInputError, match="unknown preset environments"):
         export_step.main([*common, "--preset-environments", "moon", "--out", str(tmp_path / "bad")])
     assert not (tmp_path / "bad").exists()
     out = tmp_path / "export"
-    export_step.main([*common, "--driver-uv", str(root / "driver"), "--preset-environments", "sky_sun", "--out", str(out)])
+    export_step.main(
+        [*common, "--driver-uv", str(root / "driver"), "--preset-environments", "sky_sun", "--out", str(out)]
+    )
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["outputs"]) == set(export_step.OUTPUTS)
     figures = manifest["figures"]
-    assert figures["ply_max_abs_error"] < 1e-5 and figures["environments"] == ["fitted", "sky_sun"] and figures["driver_codes"] == 2
+    assert (
+        figures["ply_max_abs_error"] < 1e-5
+        and figures["environments"] == ["fitted", "sky_sun"]
+        and figures["driver_codes"] == 2
+    )
     assert (figures["turntable_frames"], figures["driving_frames"]) == (3, 3 * 3 + 1 + 2 + 2)
     assert count_mp4_frames(out / "driving.mp4") == figures["driving_frames"]
-    assert load_bundle(out / "bundle").render(*_neutral(sources["avatar"]), orbit_camera(0.0, SIZE)).image.numpy().tobytes() == sources["avatar"].render(*_neutral(sources["avatar"]), orbit_camera(0.0, SIZE)).image.numpy().tobytes()
+    assert (
+        load_bundle(out / "bundle")
+        .render(*_neutral(sources["avatar"]), orbit_camera(0.0, SIZE))
+        .image.numpy()
+        .tobytes()
+        == sources["avatar"]
+        .render(*_neutral(sources["avatar"]), orbit_camera(0.0, SIZE))
+        .image.numpy()
+        .tobytes()
+    )
 
 
-@pytest.mark.skipif(not (DEMO_EXPORT / "manifest.json").is_file(), reason="no demo export in results/ (run the workflow to export)")
+@pytest.mark.skipif(
+    not (DEMO_EXPORT / "manifest.json").is_file(),
+    reason="no demo export in results/ (run the workflow to export)",
+)
 def test_demo_export_loads_and_its_ply_is_the_avatar(tmp_path):
-    files = {"bundle", "avatar.ply", "avatar_srgb.ply", "guide_mesh.glb", "environment.exr", "relit.png", "environments.png", "turntable.mp4", "driving.mp4", "driving.png", "manifest.json"}
+    files = {
+        "bundle",
+        "avatar.ply",
+        "avatar_srgb.ply",
+        "guide_mesh.glb",
+        "environment.exr",
+        "relit.png",
+        "environments.png",
+        "turntable.mp4",
+        "driving.mp4",
+        "driving.png",
+        "manifest.json",
+    }
     assert files <= {p.name for p in DEMO_EXPORT.iterdir()}
     manifest = json.loads((DEMO_EXPORT / "manifest.json").read_text())
     assert manifest["figures"]["ply_max_abs_error"] < 1e-5
     avatar = load_bundle(DEMO_EXPORT / "bundle")
     vertex = PlyData.read(str(DEMO_EXPORT / "avatar.ply"))["vertex"]
-    assert [p.name for p in vertex.properties] == STANDARD_3DGS_DEGREE0 and vertex.count == manifest["figures"]["gaussians"]
+    assert [p.name for p in vertex.properties] == STANDARD_3DGS_DEGREE0 and vertex.count == manifest[
+        "figures"
+    ]["gaussians"]
     assert count_mp4_frames(DEMO_EXPORT / "turntable.mp4") == manifest["figures"]["turntable_frames"]
     assert count_mp4_frames(DEMO_EXPORT / "driving.mp4") == manifest["figures"]["driving_frames"]
-    assert len(trimesh.load(DEMO_EXPORT / "guide_mesh.glb", force="mesh", process=False).faces) == len(avatar.template.faces)
+    assert len(trimesh.load(DEMO_EXPORT / "guide_mesh.glb", force="mesh", process=False).faces) == len(
+        avatar.template.faces
+    )
 
 
 def test_a_finetuned_texture_beside_the_model_replaces_06_uv_t_mean(sources, tmp_path):
@@ -226,7 +340,9 @@ def test_a_finetuned_texture_beside_the_model_replaces_06_uv_t_mean(sources, tmp
     avatar of that folder uses the finetuned map, the prior's folder keeps 06_uv's."""
     root, avatar = sources["root"], sources["avatar"]
     template = PriorTemplate(sources["template"], avatar.model.config)
-    personal = PersonalizedPrior(avatar.model.config, template, torch.as_tensor(avatar.t_mean.transpose(2, 0, 1).copy()))
+    personal = PersonalizedPrior(
+        avatar.model.config, template, torch.as_tensor(avatar.t_mean.transpose(2, 0, 1).copy())
+    )
     assert set(personal.load_state_dict(avatar.model.state_dict(), strict=False).missing_keys) == {PARAMETER}
     with torch.no_grad():
         personal.personal_t_mean.mul_(0.5)  # a visibly different albedo, as training would leave it
@@ -238,9 +354,13 @@ def test_a_finetuned_texture_beside_the_model_replaces_06_uv_t_mean(sources, tmp
     write_personal_texture(folder, t_mean)
 
     finetuned = Avatar.from_stages(folder, root / "uv", root / "light_fit", "tiny_subject", "export")
-    prior = Avatar.from_stages(sources["model_dir"], root / "uv", root / "light_fit", "tiny_subject", "export")
+    prior = Avatar.from_stages(
+        sources["model_dir"], root / "uv", root / "light_fit", "tiny_subject", "export"
+    )
     assert np.allclose(finetuned.t_mean, 0.5 * avatar.t_mean, atol=1e-6)
     assert np.array_equal(prior.t_mean, avatar.t_mean)
     # half the albedo renders a darker head
     dark = prior.render(*_neutral(prior), orbit_camera(0.0, SIZE)).image
-    assert float(finetuned.render(*_neutral(finetuned), orbit_camera(0.0, SIZE)).image.mean()) < 0.9 * float(dark.mean())
+    assert float(finetuned.render(*_neutral(finetuned), orbit_camera(0.0, SIZE)).image.mean()) < 0.9 * float(
+        dark.mean()
+    )

@@ -53,7 +53,10 @@ def test_every_failed_job_is_counted_a_killed_one_included(tmp_path):
     (tmp_path / "Snakefile").write_text(SNAKEFILE.format(repo=str(REPO), python=sys.executable))
     result = subprocess.run(
         [sys.executable, "-m", "snakemake", "-s", "Snakefile", "--cores", "1", "--keep-going"],
-        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode != 0
     text = result.stderr
@@ -65,14 +68,16 @@ def test_every_failed_job_is_counted_a_killed_one_included(tmp_path):
 
 
 def test_error_blocks_are_read_with_their_logs():
-    log = "\n".join([
-        "Error in rule finetune:",
-        "    jobid: 3",
-        "    output: results/subjects/demo/09_finetune",
-        "    log: logs/finetune/demo.log (check log file(s) for error details)",
-        "Error in rule evaluate:",
-        "    jobid: 4",
-        "Error in rule finetune:",
-        "    log: logs/finetune/demo.log (check log file(s) for error details)",
-    ])
+    log = "\n".join(
+        [
+            "Error in rule finetune:",
+            "    jobid: 3",
+            "    output: results/subjects/demo/09_finetune",
+            "    log: logs/finetune/demo.log (check log file(s) for error details)",
+            "Error in rule evaluate:",
+            "    jobid: 4",
+            "Error in rule finetune:",
+            "    log: logs/finetune/demo.log (check log file(s) for error details)",
+        ]
+    )
     assert failed_job_logs(log) == [("finetune", Path("logs/finetune/demo.log")), ("evaluate", None)]

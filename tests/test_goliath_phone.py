@@ -73,7 +73,9 @@ def _face70(seed: int = 0, swap_irises: bool = False) -> np.ndarray:
 
     right_eye = ring(cx - 0.2 * w, cy - 0.15 * h, 0.08 * w, 0.025 * h, 6)
     left_eye = ring(cx + 0.2 * w, cy - 0.15 * h, 0.08 * w, 0.025 * h, 6)
-    mouth = np.concatenate([ring(cx, cy + 0.2 * h, 0.14 * w, 0.05 * h, 12), ring(cx, cy + 0.2 * h, 0.08 * w, 0.02 * h, 8)])
+    mouth = np.concatenate(
+        [ring(cx, cy + 0.2 * h, 0.14 * w, 0.05 * h, 12), ring(cx, cy + 0.2 * h, 0.08 * w, 0.02 * h, 8)]
+    )
     irises = [left_eye.mean(0), right_eye.mean(0)]
     if swap_irises:
         irises = irises[::-1]
@@ -84,7 +86,9 @@ def _face70(seed: int = 0, swap_irises: bool = False) -> np.ndarray:
 
 def _keypoints(seed: int, count: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    kp = np.stack([rng.uniform(0, WIDTH, count), rng.uniform(0, HEIGHT, count), rng.uniform(0, 1, count)], axis=1)
+    kp = np.stack(
+        [rng.uniform(0, WIDTH, count), rng.uniform(0, HEIGHT, count), rng.uniform(0, 1, count)], axis=1
+    )
     kp[0, 2] = 0.05  # below the validity threshold
     return kp.astype(np.float32)
 
@@ -97,14 +101,25 @@ def _write_zip(path: Path, entries: dict[str, bytes]) -> None:
 
 
 def _write_segment(
-    folder: Path, ids: tuple[int, ...], first_output: int, kp_names: list[str], count: int, calib: str | None, masks: bool = True,
-    visualizations: tuple[str, ...] = (), mask_name: str = "segmentations_fgbg/{i:06d}.png", face: bool = False,
+    folder: Path,
+    ids: tuple[int, ...],
+    first_output: int,
+    kp_names: list[str],
+    count: int,
+    calib: str | None,
+    masks: bool = True,
+    visualizations: tuple[str, ...] = (),
+    mask_name: str = "segmentations_fgbg/{i:06d}.png",
+    face: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One segment folder. `visualizations`: name templates ({i} = frame number) of colour
     overlay PNGs written into segmentations_fgbg.zip beside the masks (interleaved with them);
     `mask_name`: the masks' name template; `face`: plausible iBUG+iris faces as keypoints
     (count must be 70)."""
-    frames = {f"rgb/{i:06d}.png": _png(cv2.cvtColor(_frame(10 * (first_output + n)), cv2.COLOR_RGB2BGR)) for n, i in enumerate(ids)}
+    frames = {
+        f"rgb/{i:06d}.png": _png(cv2.cvtColor(_frame(10 * (first_output + n)), cv2.COLOR_RGB2BGR))
+        for n, i in enumerate(ids)
+    }
     # stored out of order: the reader must sort by frame number
     _write_zip(folder / "rgb.zip", dict(reversed(list(frames.items()))))
     if face:
@@ -117,7 +132,12 @@ def _write_segment(
         entries = {}
         for n, i in enumerate(ids):
             entries[mask_name.format(i=i, n=n)] = _png(mask_values[n])
-            entries.update({template.format(i=i, n=n): _png(_visualization(first_output + n)) for template in visualizations})
+            entries.update(
+                {
+                    template.format(i=i, n=n): _png(_visualization(first_output + n))
+                    for template in visualizations
+                }
+            )
         _write_zip(folder / "segmentations_fgbg.zip", entries)
     if calib is not None:
         (folder / "calib.txt").write_text(calib)
@@ -127,9 +147,25 @@ def _write_segment(
 def _write_capture(root: Path, count: int = 68, **segment) -> tuple[Path, np.ndarray, np.ndarray]:
     """A two-segment capture; `segment` options go to both _write_segment calls."""
     heads = root / "m--20230306--0000--ABC123--pilot--ProjectGoliath--iPhone" / "Heads"
-    kp_n, masks_n = _write_segment(heads / "NeutralScan", NEUTRAL_IDS, 0, [f"keypoints_2d/{i:06d}.bin" for i in NEUTRAL_IDS], count, NEUTRAL_CALIB, **segment)
+    kp_n, masks_n = _write_segment(
+        heads / "NeutralScan",
+        NEUTRAL_IDS,
+        0,
+        [f"keypoints_2d/{i:06d}.bin" for i in NEUTRAL_IDS],
+        count,
+        NEUTRAL_CALIB,
+        **segment,
+    )
     # keypoint entries numbered from 0: matched to the frames by order
-    kp_e, masks_e = _write_segment(heads / "Expression", EXPRESSION_IDS, len(NEUTRAL_IDS), [f"{n}.bin" for n in range(len(EXPRESSION_IDS))], count, EXPRESSION_CALIB, **segment)
+    kp_e, masks_e = _write_segment(
+        heads / "Expression",
+        EXPRESSION_IDS,
+        len(NEUTRAL_IDS),
+        [f"{n}.bin" for n in range(len(EXPRESSION_IDS))],
+        count,
+        EXPRESSION_CALIB,
+        **segment,
+    )
     (heads / "Speech").mkdir()  # present but not asked for
     (heads / "frame_list.txt").write_text("0\n1\n")
     return heads, np.concatenate([kp_n, kp_e]), np.concatenate([masks_n, masks_e])
@@ -138,17 +174,35 @@ def _write_capture(root: Path, count: int = 68, **segment) -> tuple[Path, np.nda
 def test_import_writes_a_capture_bundle(tmp_path):
     heads, keypoints, masks = _write_capture(tmp_path)
     out = tmp_path / "bundle"
-    import_step.main(["--heads", str(heads), "--subject", "ABC", "--out", str(out), "--segments", "NeutralScan,Expression,NeutralScanGaze"])
+    import_step.main(
+        [
+            "--heads",
+            str(heads),
+            "--subject",
+            "ABC",
+            "--out",
+            str(out),
+            "--segments",
+            "NeutralScan,Expression,NeutralScanGaze",
+        ]
+    )
 
     capture = json.loads((out / "capture.json").read_text())
     assert capture["format"] == "uravatar-capture" and capture["version"] == 1
-    assert capture["kind"] == "phone_frames" and capture["source"] == "goliath_phone" and capture["subject"] == "ABC"
+    assert (
+        capture["kind"] == "phone_frames"
+        and capture["source"] == "goliath_phone"
+        and capture["subject"] == "ABC"
+    )
     assert capture["frames"] == "frames" and capture["frame_count"] == 7
     assert (capture["width"], capture["height"]) == (WIDTH, HEIGHT)
     assert capture["fps"] == gp.GOLIATH_PHONE.default_fps
     assert capture["goliath"]["fps"]["source"] == "default"  # no rgb.mov, no frame times: said so
     assert any("30 fps assumed" in w for w in capture["goliath"]["warnings"])
-    assert capture["segments"] == [{"name": "NeutralScan", "start": 0, "end": 3}, {"name": "Expression", "start": 4, "end": 6}]
+    assert capture["segments"] == [
+        {"name": "NeutralScan", "start": 0, "end": 3},
+        {"name": "Expression", "start": 4, "end": 6},
+    ]
     assert any("NeutralScanGaze: skipped" in n for n in capture["goliath"]["notes"])
     assert capture["goliath"]["assumptions"]["keypoint_min_confidence"] == 0.1
 
@@ -160,8 +214,15 @@ def test_import_writes_a_capture_bundle(tmp_path):
 
     # keypoints: iBUG-68 mapped to uravatar-70; invalid points get confidence 0
     assert capture["landmarks"] == {
-        "file": "landmarks.npz", "provided": True, "exact": False, "layout": "uravatar-70", "count": 70,
-        "source_layout": "ibug-68", "source_count": 68, "usable": True, "coordinates": "pixels",
+        "file": "landmarks.npz",
+        "provided": True,
+        "exact": False,
+        "layout": "uravatar-70",
+        "count": 70,
+        "source_layout": "ibug-68",
+        "source_count": 68,
+        "usable": True,
+        "coordinates": "pixels",
     }
     lm = load_npz(out / "landmarks.npz")
     assert lm["points"].shape == (7, 70, 2) and lm["points"].dtype == np.float32
@@ -172,7 +233,13 @@ def test_import_writes_a_capture_bundle(tmp_path):
 
     # masks: resized to the frames, foreground where value/255 > 0.5
     assert capture["masks"] == {"file": "masks.npz", "provided": True, "exact": False}
-    assert capture["goliath"]["segmentations"]["NeutralScan"] == {"masks": 4, "visualizations": 0, "unclear": 0, "frames": 4, "paired_by": "frame number"}
+    assert capture["goliath"]["segmentations"]["NeutralScan"] == {
+        "masks": 4,
+        "visualizations": 0,
+        "unclear": 0,
+        "frames": 4,
+        "paired_by": "frame number",
+    }
     got = load_npz(out / "masks.npz")["masks"]
     assert got.shape == (7, HEIGHT, WIDTH) and got.dtype == np.uint8
     big = np.stack([cv2.resize(m, (WIDTH, HEIGHT), interpolation=cv2.INTER_NEAREST) for m in masks])
@@ -280,7 +347,10 @@ def test_frame_number():
 
 def test_unreadable_keypoints_are_left_out_with_a_note(tmp_path):
     heads, _, _ = _write_capture(tmp_path)
-    _write_zip(heads / "Expression" / "keypoints_2d.zip", {f"{n}.bin": np.zeros(4, np.float32).tobytes() for n in range(3)})
+    _write_zip(
+        heads / "Expression" / "keypoints_2d.zip",
+        {f"{n}.bin": np.zeros(4, np.float32).tobytes() for n in range(3)},
+    )
     capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "s")
     assert "landmarks" not in capture and "masks" in capture
     assert any("keypoints_2d.zip unreadable" in n for n in capture["goliath"]["notes"])
@@ -298,16 +368,31 @@ def _write_video(path: Path, frames: int, fps: float) -> None:
 def test_visualization_pngs_beside_masks_are_skipped(tmp_path, caplog):
     # the datasheet: segmentations_fgbg.zip holds segmentations *and visualizations*; here one
     # colour overlay per frame named so, and one whose name says nothing (told by content)
-    heads, _, masks = _write_capture(tmp_path, visualizations=("segmentations_fgbg/visualization/{i:06d}.png", "segmentations_fgbg/{i:06d}_color.png"))
+    heads, _, masks = _write_capture(
+        tmp_path,
+        visualizations=(
+            "segmentations_fgbg/visualization/{i:06d}.png",
+            "segmentations_fgbg/{i:06d}_color.png",
+        ),
+    )
     with caplog.at_level("WARNING", logger="uravatar.capture.goliath_phone"):
         capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "ABC")
     got = load_npz(tmp_path / "bundle" / "masks.npz")["masks"]
     big = np.stack([cv2.resize(m, (WIDTH, HEIGHT), interpolation=cv2.INTER_NEAREST) for m in masks])
     np.testing.assert_array_equal(got, np.where(big == 200, 255, 0))
-    assert capture["goliath"]["segmentations"]["NeutralScan"] == {"masks": 4, "visualizations": 8, "unclear": 0, "frames": 4, "paired_by": "frame number"}
+    assert capture["goliath"]["segmentations"]["NeutralScan"] == {
+        "masks": 4,
+        "visualizations": 8,
+        "unclear": 0,
+        "frames": 4,
+        "paired_by": "frame number",
+    }
     warned = [w for w in capture["goliath"]["warnings"] if "visualization PNGs" in w]
     assert len(warned) == 2 and "subject 'ABC'" in warned[0]
-    assert "skipped 8 visualization PNGs of segmentations_fgbg.zip (4 by name, 4 by content (colour overlays)" in warned[0]
+    assert (
+        "skipped 8 visualization PNGs of segmentations_fgbg.zip (4 by name, 4 by content (colour overlays)"
+        in warned[0]
+    )
     assert "skipped 6 visualization PNGs" in warned[1]
     assert sum("visualization PNGs" in r.getMessage() for r in caplog.records) == 2
 
@@ -318,20 +403,31 @@ def test_masks_pair_by_frame_number_not_by_order(tmp_path):
     capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "s")
     assert "masks" not in capture and not (tmp_path / "bundle" / "masks.npz").exists()
     warning = next(w for w in capture["goliath"]["warnings"] if "cannot pair" in w)
-    assert "segment NeutralScan" in warning and "4 masks (numbered 0..3), 0 visualizations, for 4 frames of rgb.zip (numbered 10..13)" in warning
+    assert (
+        "segment NeutralScan" in warning
+        and "4 masks (numbered 0..3), 0 visualizations, for 4 frames of rgb.zip (numbered 10..13)" in warning
+    )
     assert "Fix: name each mask by its frame's number" in warning
 
     # half masks, half visualizations: 4 PNGs for 4 frames, which an order pairing would take
     folder = tmp_path / "half" / "NeutralScan"
     _write_segment(folder, NEUTRAL_IDS, 0, [f"{i:06d}.bin" for i in NEUTRAL_IDS], 68, None, masks=False)
-    _write_zip(folder / "segmentations_fgbg.zip", {
-        "fgbg/000010.png": _png(_mask(0)), "fgbg/000011.png": _png(_mask(1)),
-        "fgbg/000012.png": _png(_visualization(2)), "fgbg/000013.png": _png(_visualization(3)),
-    })
+    _write_zip(
+        folder / "segmentations_fgbg.zip",
+        {
+            "fgbg/000010.png": _png(_mask(0)),
+            "fgbg/000011.png": _png(_mask(1)),
+            "fgbg/000012.png": _png(_visualization(2)),
+            "fgbg/000013.png": _png(_visualization(3)),
+        },
+    )
     capture = gp.import_goliath_phone(tmp_path / "half", tmp_path / "bundle2", "s", segments=("NeutralScan",))
     assert "masks" not in capture
     warning = next(w for w in capture["goliath"]["warnings"] if "cannot pair" in w)
-    assert "2 masks (numbered 10..11), 2 visualizations, for 4 frames" in warning and "2 frames have no mask of their number (rgb/000012.png, rgb/000013.png)" in warning
+    assert (
+        "2 masks (numbered 10..11), 2 visualizations, for 4 frames" in warning
+        and "2 frames have no mask of their number (rgb/000012.png, rgb/000013.png)" in warning
+    )
 
 
 def test_classify_segmentation():
@@ -359,7 +455,10 @@ RGB_DEPTH_MATRIX = "rgb 64 80\ndepth 16 20\n{fx} 0.0 {cx}\n0.0 {fy} {cy}\n0.0 0.
         # K for the RGB size (64×80, frames 2× smaller), the depth size listed beside it
         (RGB_DEPTH_MATRIX.format(fx=61.0, fy=62.0, cx=31.5, cy=39.5), [64, 80]),
         # K for the depth size (16×20, frames 2× larger), as width/height keys
-        ("rgb_width: 64\nrgb_height: 80\ndepth_width: 16\ndepth_height: 20\nfx: 15.25\nfy: 15.5\ncx: 7.5\ncy: 9.5\n", [16, 20]),
+        (
+            "rgb_width: 64\nrgb_height: 80\ndepth_width: 16\ndepth_height: 20\nfx: 15.25\nfy: 15.5\ncx: 7.5\ncy: 9.5\n",
+            [16, 20],
+        ),
         # sizes as W x H
         ("color resolution 64x80\ndepth resolution 16x20\n61.0 62.0 31.5 39.5\n", [64, 80]),
     ],
@@ -375,19 +474,32 @@ def test_calib_with_rgb_and_depth_sizes_is_scaled_to_the_rgb_frames(text, calib_
 def test_calib_with_sizes_the_intrinsics_fit_none_or_both_of_is_implausible(tmp_path):
     both = gp.parse_calib("rgb 64 80\ndepth 60 76\n61 62 31 39\n", WIDTH, HEIGHT)
     assert not both["plausible"] and not both["scaled"] and both["calib_size"] is None
-    assert "lists 2 image sizes (64x80 (rgb), 60x76 (depth))" in both["problem"] and "near the centre of 2 of them" in both["problem"]
+    assert (
+        "lists 2 image sizes (64x80 (rgb), 60x76 (depth))" in both["problem"]
+        and "near the centre of 2 of them" in both["problem"]
+    )
     neither = gp.parse_calib("rgb 64 80\ndepth 16 20\n61 62 5 5\n", WIDTH, HEIGHT)
     assert not neither["plausible"] and "near the centre of none of them" in neither["problem"]
 
     heads, _, _ = _write_capture(tmp_path)
-    (heads / "Expression" / "calib.txt").write_text(RGB_DEPTH_MATRIX.format(fx=61.0, fy=62.0, cx=31.5, cy=39.5))
+    (heads / "Expression" / "calib.txt").write_text(
+        RGB_DEPTH_MATRIX.format(fx=61.0, fy=62.0, cx=31.5, cy=39.5)
+    )
     (heads / "NeutralScan" / "calib.txt").write_text("rgb 64 80\ndepth 60 76\n61 62 31 39\n")
     capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "s")
     intr = capture["provided_intrinsics"]
     assert not intr["plausible"]  # NeutralScan's, first: not used downstream
-    assert intr["segments"]["Expression"]["fx"] == pytest.approx(30.5) and intr["segments"]["Expression"]["plausible"]
-    assert any("segment NeutralScan: calib.txt lists 2 image sizes" in w for w in capture["goliath"]["warnings"])
-    assert any("Expression: calib.txt intrinsics taken as for principal point" in n for n in capture["goliath"]["notes"])
+    assert (
+        intr["segments"]["Expression"]["fx"] == pytest.approx(30.5)
+        and intr["segments"]["Expression"]["plausible"]
+    )
+    assert any(
+        "segment NeutralScan: calib.txt lists 2 image sizes" in w for w in capture["goliath"]["warnings"]
+    )
+    assert any(
+        "Expression: calib.txt intrinsics taken as for principal point" in n
+        for n in capture["goliath"]["notes"]
+    )
 
 
 def test_unknown_keypoint_suffix_is_refused(tmp_path):
@@ -399,7 +511,10 @@ def test_unknown_keypoint_suffix_is_refused(tmp_path):
     with pytest.raises(StageInputError) as error:
         gp.import_goliath_phone(heads, tmp_path / "bundle", "s")
     assert error.value.subject == "s"
-    assert "3 entries with suffixes we do not read (.kp: kp/000005.kp, kp/000006.kp, kp/000007.kp)" in error.value.problem
+    assert (
+        "3 entries with suffixes we do not read (.kp: kp/000005.kp, kp/000006.kp, kp/000007.kp)"
+        in error.value.problem
+    )
     assert "we read .bin, .npy, .txt, .csv, .json" in error.value.problem
     assert "keypoint_raw_suffixes" in error.value.fix
     assert not (tmp_path / "bundle").exists()
@@ -407,13 +522,25 @@ def test_unknown_keypoint_suffix_is_refused(tmp_path):
     # the suffix made known: read as raw float32 triples
     raw_kp = gp.GoliathPhoneAssumptions(keypoint_raw_suffixes=(".bin", ".kp"))
     capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "s", assumptions=raw_kp)
-    np.testing.assert_array_equal(load_npz(tmp_path / "bundle" / "landmarks.npz")["points"][:, :68], keypoints[..., :2])
+    np.testing.assert_array_equal(
+        load_npz(tmp_path / "bundle" / "landmarks.npz")["points"][:, :68], keypoints[..., :2]
+    )
 
     # unknown entries beside readable ones that cover every frame: skipped with a warning
-    _write_zip(kp_zip, {**{f"{n}.bin": keypoints[4 + n].tobytes() for n in range(3)}, "readme.md": b"# keypoints", "meta.yaml": b"a: 1"})
+    _write_zip(
+        kp_zip,
+        {
+            **{f"{n}.bin": keypoints[4 + n].tobytes() for n in range(3)},
+            "readme.md": b"# keypoints",
+            "meta.yaml": b"a: 1",
+        },
+    )
     capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "s")
     assert capture["landmarks"]["source_layout"] == "ibug-68"
-    assert any("skipped" in w and "2 entries with suffixes we do not read (.md, .yaml" in w for w in capture["goliath"]["warnings"])
+    assert any(
+        "skipped" in w and "2 entries with suffixes we do not read (.md, .yaml" in w
+        for w in capture["goliath"]["warnings"]
+    )
 
 
 def test_70_points_must_look_like_ibug_plus_irises(tmp_path):
@@ -425,21 +552,40 @@ def test_70_points_must_look_like_ibug_plus_irises(tmp_path):
     np.testing.assert_allclose(points, faces[..., :2])
     swapped = np.stack([_face70(n, swap_irises=True) for n in range(4)])
     _, _, entry = gp.keypoints_to_bundle(swapped, WIDTH, HEIGHT)
-    assert entry["layout"] == "goliath-unknown" and entry["layout_check"]["failed"] == ["irises_in_eyes"] and entry["layout_check"]["irises_swapped"]
+    assert (
+        entry["layout"] == "goliath-unknown"
+        and entry["layout_check"]["failed"] == ["irises_in_eyes"]
+        and entry["layout_check"]["irises_swapped"]
+    )
 
     # a 70-point file of some other layout: kept raw, with a warning naming what failed
     heads, _, _ = _write_capture(tmp_path, count=70)
     for folder, ids in (("NeutralScan", NEUTRAL_IDS), ("Expression", EXPRESSION_IDS)):
         other = np.random.default_rng(len(ids)).uniform(0, WIDTH, (len(ids), 70, 3)).astype(np.float32)
         other[..., 2] = 1
-        _write_zip(heads / folder / "keypoints_2d.zip", {f"{i:06d}.bin": other[n].tobytes() for n, i in enumerate(ids)})
+        _write_zip(
+            heads / folder / "keypoints_2d.zip",
+            {f"{i:06d}.bin": other[n].tobytes() for n, i in enumerate(ids)},
+        )
     capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "s")
     assert capture["landmarks"]["layout"] == "goliath-unknown" and capture["landmarks"]["usable"] is False
     warning = next(w for w in capture["goliath"]["warnings"] if "do not look like iBUG-68 + irises" in w)
-    assert "eyes_above_mouth" in warning and "of the 7 frames with all points valid" in warning and "Fix: check the keypoint layout" in warning
+    assert (
+        "eyes_above_mouth" in warning
+        and "of the 7 frames with all points valid" in warning
+        and "Fix: check the keypoint layout" in warning
+    )
 
     # plausible faces through the importer: taken as uravatar-70
-    _write_segment(tmp_path / "faces" / "NeutralScan", NEUTRAL_IDS, 0, [f"{i:06d}.bin" for i in NEUTRAL_IDS], 70, None, face=True)
+    _write_segment(
+        tmp_path / "faces" / "NeutralScan",
+        NEUTRAL_IDS,
+        0,
+        [f"{i:06d}.bin" for i in NEUTRAL_IDS],
+        70,
+        None,
+        face=True,
+    )
     capture = gp.import_goliath_phone(tmp_path / "faces", tmp_path / "bundle", "s", segments=("NeutralScan",))
     assert capture["landmarks"]["layout"] == "uravatar-70" and capture["landmarks"]["usable"]
 
@@ -451,22 +597,46 @@ def test_frame_rate_of_rgb_mov_is_checked_against_rgb_zip(tmp_path):
 
     _write_video(folder / "rgb.mov", len(NEUTRAL_IDS), 24.0)  # same frames: the rate is taken
     capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "s", segments=("NeutralScan",))
-    assert capture["fps"] == pytest.approx(24.0) and capture["goliath"]["frames_from"] == {"NeutralScan": "rgb.zip"}
+    assert capture["fps"] == pytest.approx(24.0) and capture["goliath"]["frames_from"] == {
+        "NeutralScan": "rgb.zip"
+    }
     record = capture["goliath"]["fps"]["segments"]["NeutralScan"]
-    assert record["source"] == "rgb.mov" and record["checked"] and record["video_frames"] == record["frames"] == 4
+    assert (
+        record["source"] == "rgb.mov"
+        and record["checked"]
+        and record["video_frames"] == record["frames"] == 4
+    )
     assert not any("frame rate" in w for w in capture["goliath"]["warnings"])
 
     _write_video(folder / "rgb.mov", 12, 24.0)  # 12 video frames for rgb.zip's 4
     capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "s", segments=("NeutralScan",))
-    assert capture["fps"] == pytest.approx(24.0) and capture["goliath"]["fps"]["source"] == "NeutralScan: rgb.mov"
+    assert (
+        capture["fps"] == pytest.approx(24.0)
+        and capture["goliath"]["fps"]["source"] == "NeutralScan: rgb.mov"
+    )
     record = capture["goliath"]["fps"]["segments"]["NeutralScan"]
     assert not record["checked"] and record["video_frames"] == 12
     warning = next(w for w in capture["goliath"]["warnings"] if "frame rate" in w)
-    assert "frames come from rgb.zip (4 frames) but the frame rate 24 fps from rgb.mov, which has 12 frames" in warning and "Fix:" in warning
+    assert (
+        "frames come from rgb.zip (4 frames) but the frame rate 24 fps from rgb.mov, which has 12 frames"
+        in warning
+        and "Fix:" in warning
+    )
 
     # frame times of rgb.zip's frames win over rgb.mov (here in ms, 60 fps)
-    _write_zip(folder / "rgb.zip", {**{f"rgb/{i:06d}.png": _png(_frame(n)) for n, i in enumerate(NEUTRAL_IDS)}, "rgb/timestamps.txt": b"frame,time_ms\n10,0\n11,16.667\n12,33.333\n13,50.0\n"})
+    _write_zip(
+        folder / "rgb.zip",
+        {
+            **{f"rgb/{i:06d}.png": _png(_frame(n)) for n, i in enumerate(NEUTRAL_IDS)},
+            "rgb/timestamps.txt": b"frame,time_ms\n10,0\n11,16.667\n12,33.333\n13,50.0\n",
+        },
+    )
     capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "s", segments=("NeutralScan",))
     assert capture["fps"] == pytest.approx(60.0, rel=1e-3)
-    assert capture["goliath"]["fps"]["segments"]["NeutralScan"] == {"fps": pytest.approx(60.0, rel=1e-3), "source": "rgb.zip:rgb/timestamps.txt", "unit": "ms", "checked": True}
+    assert capture["goliath"]["fps"]["segments"]["NeutralScan"] == {
+        "fps": pytest.approx(60.0, rel=1e-3),
+        "source": "rgb.zip:rgb/timestamps.txt",
+        "unit": "ms",
+        "checked": True,
+    }
     assert not any("frame rate" in w for w in capture["goliath"]["warnings"])

@@ -29,27 +29,32 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
+from conftest import REPO
 from uravatar.capture import gaze as gz
 from uravatar.capture import head_pose as hp
 from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import EXPRESSIONS, Pose, neck_rotation, pose_rig
 from uravatar.io.arrays import load_npz, save_npz
 from uravatar.io.atomic import atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import head_pose as head_pose_step
 from uravatar.steps import ingest, landmarks, synth_environment, synth_phone
-from uravatar.headmodel import topology as tpl
-from uravatar.headmodel.rig import EXPRESSIONS, Pose, neck_rotation, pose_rig
-
-from conftest import REPO
 
 SEED = 5
 SUBJECT = "hp1"
 # tiny's sizes, fewer frames, cheaper shading (none of which moves a landmark or a camera)
 PRESET_CHANGES = dict(
-    neutral_frames=16, expression_frames=24, supersample=1, shadow_map_size=64, environment_lights=4,
-    texture_size=128, eye_texture_size=64, environment_width=64,
+    neutral_frames=16,
+    expression_frames=24,
+    supersample=1,
+    shadow_map_size=64,
+    environment_lights=4,
+    texture_size=128,
+    eye_texture_size=64,
+    environment_width=64,
 )
 COLMAP_NOISE = (0.2, 0.001)  # degrees per axis, metres per axis
 TARGETS = dict(rotation_deg=2.0, translation_fraction=0.03, gaze_deg=5.0, neck_deg=3.0)
@@ -81,12 +86,72 @@ class Scan:
 def scan(tmp_path_factory, preset) -> Scan:
     root = tmp_path_factory.mktemp("head_pose_world")
     env = root / "sky_sun.exr"
-    synth_environment.main(["--name", "sky_sun", "--width", str(preset.environment_width), "--exr", str(env), "--preview", str(root / "sky_sun.png"), "--manifest", str(root / "sky_sun.json")])
-    synth_phone.main(["--subject", SUBJECT, "--seed", str(SEED), "--environment", f"sky_sun={env}", "--preset-json", preset.to_json(), "--out", str(root / "phone"), "--threads", "2"])
+    synth_environment.main(
+        [
+            "--name",
+            "sky_sun",
+            "--width",
+            str(preset.environment_width),
+            "--exr",
+            str(env),
+            "--preview",
+            str(root / "sky_sun.png"),
+            "--manifest",
+            str(root / "sky_sun.json"),
+        ]
+    )
+    synth_phone.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--seed",
+            str(SEED),
+            "--environment",
+            f"sky_sun={env}",
+            "--preset-json",
+            preset.to_json(),
+            "--out",
+            str(root / "phone"),
+            "--threads",
+            "2",
+        ]
+    )
     subject_dir = root / "subjects" / SUBJECT
-    ingest.main(["--subject", SUBJECT, "--source-kind", "synthetic", "--source", str(root / "phone" / "capture"), "--max-frames", str(preset.ingest_max_frames), "--min-frames", "8", "--out", str(subject_dir / "00_ingest"), "--threads", "2"])
-    landmarks.main(["--subject", SUBJECT, "--ingest", str(subject_dir / "00_ingest"), "--min-frames", "8", "--out", str(subject_dir / "01_landmarks"), "--threads", "2"])
-    return Scan(root, subject_dir / "00_ingest", subject_dir / "01_landmarks", root / "phone" / "ground_truth")
+    ingest.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--source-kind",
+            "synthetic",
+            "--source",
+            str(root / "phone" / "capture"),
+            "--max-frames",
+            str(preset.ingest_max_frames),
+            "--min-frames",
+            "8",
+            "--out",
+            str(subject_dir / "00_ingest"),
+            "--threads",
+            "2",
+        ]
+    )
+    landmarks.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--ingest",
+            str(subject_dir / "00_ingest"),
+            "--min-frames",
+            "8",
+            "--out",
+            str(subject_dir / "01_landmarks"),
+            "--threads",
+            "2",
+        ]
+    )
+    return Scan(
+        root, subject_dir / "00_ingest", subject_dir / "01_landmarks", root / "phone" / "ground_truth"
+    )
 
 
 @dataclasses.dataclass
@@ -143,18 +208,53 @@ def _write_colmap(folder: Path, truth: Truth) -> Path:
     rng = np.random.default_rng(SEED)
     frames = []
     for k in np.flatnonzero(truth.neutral):
-        R = Rotation.from_rotvec(rng.normal(0.0, np.radians(COLMAP_NOISE[0]), 3)).as_matrix() @ truth.world_R[k]
+        R = (
+            Rotation.from_rotvec(rng.normal(0.0, np.radians(COLMAP_NOISE[0]), 3)).as_matrix()
+            @ truth.world_R[k]
+        )
         t = truth.world_t[k] + rng.normal(0.0, COLMAP_NOISE[1], 3)
-        frames.append({"output": int(k), "K": truth.K[k].tolist(), "dist": [], "R": R.tolist(), "t": t.tolist(), "width": truth.size[0], "height": truth.size[1]})
+        frames.append(
+            {
+                "output": int(k),
+                "K": truth.K[k].tolist(),
+                "dist": [],
+                "R": R.tolist(),
+                "t": t.tolist(),
+                "width": truth.size[0],
+                "height": truth.size[1],
+            }
+        )
     atomic_write_json(folder / "cameras.json", {"frames": frames})
     return folder
 
 
-def _run(scan: Scan, out: Path, preset: ScalePreset, landmarks_dir: Path | None = None, colmap: Path | None = None, min_frames: int = 8) -> None:
+def _run(
+    scan: Scan,
+    out: Path,
+    preset: ScalePreset,
+    landmarks_dir: Path | None = None,
+    colmap: Path | None = None,
+    min_frames: int = 8,
+) -> None:
     argv = [
-        "--subject", SUBJECT, "--ingest", str(scan.ingest), "--landmarks", str(landmarks_dir or scan.landmarks),
-        "--template-columns", str(preset.template_columns), "--template-rows", str(preset.template_rows),
-        "--eye-segments", str(preset.eye_segments), "--min-frames", str(min_frames), "--out", str(out), "--threads", "2",
+        "--subject",
+        SUBJECT,
+        "--ingest",
+        str(scan.ingest),
+        "--landmarks",
+        str(landmarks_dir or scan.landmarks),
+        "--template-columns",
+        str(preset.template_columns),
+        "--template-rows",
+        str(preset.template_rows),
+        "--eye-segments",
+        str(preset.eye_segments),
+        "--min-frames",
+        str(min_frames),
+        "--out",
+        str(out),
+        "--threads",
+        "2",
     ]
     if colmap is not None:
         argv += ["--colmap", str(colmap)]
@@ -235,14 +335,22 @@ def test_outputs_follow_the_contract(with_colmap, truth):
     poses = load_npz(with_colmap / "poses.npz")
     count = len(truth.neutral)
     assert poses["head_R"].shape == (count, 3, 3) and poses["head_t"].shape == (count, 3)
-    assert poses["K"].shape == (count, 3, 3) and poses["neck"].shape == (count, 3) and poses["gaze"].shape == (count, 2, 3)
+    assert (
+        poses["K"].shape == (count, 3, 3)
+        and poses["neck"].shape == (count, 3)
+        and poses["gaze"].shape == (count, 2, 3)
+    )
     assert poses["source"].shape == (count,) and poses["valid"].dtype == bool and poses["valid"].all()
-    np.testing.assert_allclose(poses["head_R"] @ np.swapaxes(poses["head_R"], 1, 2), np.tile(np.eye(3), (count, 1, 1)), atol=1e-9)
+    np.testing.assert_allclose(
+        poses["head_R"] @ np.swapaxes(poses["head_R"], 1, 2), np.tile(np.eye(3), (count, 1, 1)), atol=1e-9
+    )
     np.testing.assert_allclose(np.linalg.det(poses["head_R"]), 1.0, atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(poses["gaze"], axis=-1), 1.0, atol=1e-9)
     assert set(poses["source"]) <= set(hp.SOURCES)
     assert (poses["source"][truth.neutral] == hp.SOURCE_COLMAP).all()
-    assert np.mean(poses["source"][~truth.neutral] == hp.SOURCE_PNP) >= 0.9  # the rest: outliers, interpolated
+    assert (
+        np.mean(poses["source"][~truth.neutral] == hp.SOURCE_PNP) >= 0.9
+    )  # the rest: outliers, interpolated
     np.testing.assert_allclose(poses["K"], truth.K, rtol=1e-9)  # COLMAP's shared camera
     assert np.all(poses["neck"][truth.neutral] == 0.0) and np.abs(poses["neck"][~truth.neutral]).max() > 0.05
     assert (poses["head_t"][:, 2] > 0).all()
@@ -252,7 +360,11 @@ def test_outputs_follow_the_contract(with_colmap, truth):
     assert report["frames"]["colmap_registered"] == int(truth.neutral.sum())
     for key in ("template_pnp_vs_colmap", "subject_pnp_vs_colmap"):
         c = report["consistency"][key]
-        assert c["frames"] == int(truth.neutral.sum()) and c["rotation_median_deg"] < 3.0 and c["translation_median_m"] < 0.02
+        assert (
+            c["frames"] == int(truth.neutral.sum())
+            and c["rotation_median_deg"] < 3.0
+            and c["translation_median_m"] < 0.02
+        )
     # fitting the subject's own landmarks brings PnP closer to COLMAP than the average head
     sub, avg = report["consistency"]["subject_pnp_vs_colmap"], report["consistency"]["template_pnp_vs_colmap"]
     assert sub["translation_median_m"] < avg["translation_median_m"]
@@ -284,8 +396,13 @@ def test_without_colmap_the_focal_is_estimated_and_lost_frames_interpolated(with
     FIGURES["focal_error_pct"] = float(100 * (focal / truth.K[0, 0, 0] - 1))
     assert abs(focal / truth.K[0, 0, 0] - 1) < 0.06
     assert report["consistency"]["subject_pnp_vs_colmap"]["frames"] == 0
-    assert set(poses["source"][list(INVALID_FRAMES)]) == {hp.SOURCE_INTERPOLATED} and poses["valid"][list(INVALID_FRAMES)].all()
-    assert (poses["source"][[k for k in range(len(truth.neutral)) if k not in INVALID_FRAMES]] != hp.SOURCE_COLMAP).all()
+    assert (
+        set(poses["source"][list(INVALID_FRAMES)]) == {hp.SOURCE_INTERPOLATED}
+        and poses["valid"][list(INVALID_FRAMES)].all()
+    )
+    assert (
+        poses["source"][[k for k in range(len(truth.neutral)) if k not in INVALID_FRAMES]] != hp.SOURCE_COLMAP
+    ).all()
     assert np.all(poses["neck"][truth.neutral] == 0.0)
 
     errors = _errors(without_colmap, truth, template.size)
@@ -302,13 +419,26 @@ def test_colmap_cameras_of_expression_frames_give_the_world(scan, truth, preset,
     """A COLMAP that registered every frame (on the room): expression frames keep PnP for the
     head but take COLMAP's camera as their world pose, so the neck is head → camera against
     that camera."""
-    cameras = [{"output": int(k), "K": truth.K[k].tolist(), "dist": [], "R": truth.world_R[k].tolist(), "t": truth.world_t[k].tolist(), "width": truth.size[0], "height": truth.size[1]} for k in range(len(truth.neutral))]
+    cameras = [
+        {
+            "output": int(k),
+            "K": truth.K[k].tolist(),
+            "dist": [],
+            "R": truth.world_R[k].tolist(),
+            "t": truth.world_t[k].tolist(),
+            "width": truth.size[0],
+            "height": truth.size[1],
+        }
+        for k in range(len(truth.neutral))
+    ]
     atomic_write_json(tmp_path / "02_colmap" / "cameras.json", {"frames": cameras})
     out = tmp_path / "03_head_pose"
     _run(scan, out, preset, colmap=tmp_path / "02_colmap")
     poses = load_npz(out / "poses.npz")
     assert (poses["world_source"] == hp.WORLD_COLMAP).all()
-    assert (poses["source"][truth.neutral] == hp.SOURCE_COLMAP).all() and hp.SOURCE_COLMAP not in set(poses["source"][~truth.neutral])
+    assert (poses["source"][truth.neutral] == hp.SOURCE_COLMAP).all() and hp.SOURCE_COLMAP not in set(
+        poses["source"][~truth.neutral]
+    )
     neck = _errors(out, truth, template.size)["neck_deg"][~truth.neutral]
     FIGURES["neck_with_colmap_world_deg"] = float(np.median(neck))
     assert np.median(neck) < TARGETS["neck_deg"]
@@ -316,9 +446,22 @@ def test_colmap_cameras_of_expression_frames_give_the_world(scan, truth, preset,
 
 def test_provided_intrinsics_are_rescaled_to_the_frames():
     inputs = hp.HeadPoseInputs(
-        points=np.zeros((1, 70, 2)), confidence=np.ones((1, 70)), valid=np.ones(1, bool), width=180, height=320,
-        timestamps=np.zeros(1), segment=np.array([""]), static=np.ones(1, bool),
-        provided_intrinsics={"fx": 1440.0, "fy": 1440.0, "cx": 539.5, "cy": 959.5, "width": 1080, "height": 1920},
+        points=np.zeros((1, 70, 2)),
+        confidence=np.ones((1, 70)),
+        valid=np.ones(1, bool),
+        width=180,
+        height=320,
+        timestamps=np.zeros(1),
+        segment=np.array([""]),
+        static=np.ones(1, bool),
+        provided_intrinsics={
+            "fx": 1440.0,
+            "fy": 1440.0,
+            "cx": 539.5,
+            "cy": 959.5,
+            "width": 1080,
+            "height": 1920,
+        },
     )
     intrinsics = hp.choose_intrinsics(inputs, np.zeros((70, 3)), hp.HeadPoseSettings())
     assert intrinsics.source == hp.INTRINSICS_PROVIDED
@@ -339,9 +482,25 @@ def test_too_few_valid_frames_fail_without_output(scan, preset, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["01_landmarks"]  # no output, no temp folder
 
     # the command line reports it in one line with exit status 2
-    cmd = [sys.executable, "-m", "uravatar.steps.head_pose", "--subject", SUBJECT, "--ingest", str(scan.ingest), "--landmarks", str(lm_dir),
-           "--template-columns", str(preset.template_columns), "--template-rows", str(preset.template_rows),
-           "--eye-segments", str(preset.eye_segments), "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "uravatar.steps.head_pose",
+        "--subject",
+        SUBJECT,
+        "--ingest",
+        str(scan.ingest),
+        "--landmarks",
+        str(lm_dir),
+        "--template-columns",
+        str(preset.template_columns),
+        "--template-rows",
+        str(preset.template_rows),
+        "--eye-segments",
+        str(preset.eye_segments),
+        "--out",
+        str(out),
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=120)
     assert done.returncode == 2 and "[head_pose]" in done.stderr and "Traceback" not in done.stderr
     assert not out.exists()
@@ -364,7 +523,11 @@ def test_ray_sphere_hits_the_near_side_and_takes_the_closest_point_on_a_miss():
     assert hit.tolist() == [True, False]
     d = directions[1] / np.linalg.norm(directions[1])
     closest = (d @ centres[1]) * d
-    np.testing.assert_allclose(points[1], centres[1] + 0.1 * (closest - centres[1]) / np.linalg.norm(closest - centres[1]), atol=1e-12)
+    np.testing.assert_allclose(
+        points[1],
+        centres[1] + 0.1 * (closest - centres[1]) / np.linalg.norm(closest - centres[1]),
+        atol=1e-12,
+    )
     np.testing.assert_allclose(np.linalg.norm(points - centres, axis=1), 0.1, atol=1e-12)
 
 
@@ -382,9 +545,20 @@ def test_gaze_and_pnp_are_exact_on_noise_free_projections(template):
         R = gz.FRONTAL @ Rotation.from_rotvec(rng.normal(0, 0.3, 3)).as_matrix()
         t = np.array([rng.normal(0, 0.02), rng.normal(0, 0.02), rng.uniform(0.35, 0.5)])
         uv = hp.project(model, R, t, K)
-        pose = hp.solve_frame_pnp(uv[hp.SKIN], np.ones(68, bool), template.landmarks[hp.SKIN], K, 3.0, settings)
+        pose = hp.solve_frame_pnp(
+            uv[hp.SKIN], np.ones(68, bool), template.landmarks[hp.SKIN], K, 3.0, settings
+        )
         assert pose.ok and hp.rotation_angle_deg(pose.R, R) < 1e-4 and np.linalg.norm(pose.t - t) < 1e-6
-        gaze, valid, spread = gz.gaze_directions(uv[None, hp.IRISES], np.ones((1, 2), bool), R[None], t[None], K, np.zeros(0), template.eye_centres, template.eye_radius)
+        gaze, valid, spread = gz.gaze_directions(
+            uv[None, hp.IRISES],
+            np.ones((1, 2), bool),
+            R[None],
+            t[None],
+            K,
+            np.zeros(0),
+            template.eye_centres,
+            template.eye_radius,
+        )
         truth = (irises - template.eye_centres) / template.eye_radius
         np.testing.assert_allclose(gaze[0], truth, atol=1e-6)
         assert valid.all() and np.all(spread > 0)
@@ -437,9 +611,13 @@ def test_background_alignment_recovers_a_camera_rotation():
     texture = (texture - texture.min()) / np.ptp(texture)
     R_true = Rotation.from_rotvec(np.radians([1.5, -4.0, 1.0])).as_matrix()
     H = K @ R_true @ np.linalg.inv(K)  # reference pixel → target pixel
-    target = cv2.warpPerspective(texture, H, (160, 200), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    target = cv2.warpPerspective(
+        texture, H, (160, 200), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+    )
     settings = hp.BackgroundSettings()
     mask = np.ones(texture.shape, bool)
     mask[60:140, 50:110] = False  # a "person" in the middle
-    R, pixels, rms = hp.align_rotation(hp._pyramid(texture, mask, settings), hp._pyramid(target, mask, settings), K, np.eye(3), settings)
+    R, pixels, rms = hp.align_rotation(
+        hp._pyramid(texture, mask, settings), hp._pyramid(target, mask, settings), K, np.eye(3), settings
+    )
     assert hp.rotation_angle_deg(R, R_true) < 0.1 and pixels > 1000 and rms < 0.02

@@ -24,7 +24,12 @@ def _imports(path: Path, top_level_only: bool) -> set[str]:
     for node in nodes:
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names if alias.name.startswith("uravatar"))
-        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("uravatar") and node.level == 0:
+        elif (
+            isinstance(node, ast.ImportFrom)
+            and node.module
+            and node.module.startswith("uravatar")
+            and node.level == 0
+        ):
             found.add(node.module)
             found.update(f"{node.module}.{alias.name}" for alias in node.names)
     return found
@@ -38,14 +43,21 @@ def test_only_the_synthetic_world_and_its_steps_import_it():
     for name, path in MODULES.items():
         if name.startswith("uravatar.synth") or name.split(".")[-1] in SYNTHETIC_STEPS:
             continue
-        used = sorted(m for m in _imports(path, top_level_only=False) if m == "uravatar.synth" or m.startswith("uravatar.synth."))
+        used = sorted(
+            m
+            for m in _imports(path, top_level_only=False)
+            if m == "uravatar.synth" or m.startswith("uravatar.synth.")
+        )
         if used:
             offenders.append(f"{path.relative_to(REPO)} imports {', '.join(used)}")
     assert not offenders, "\n".join(offenders)
 
 
 def test_no_import_cycles_at_module_level():
-    graph = {name: {m for m in _imports(path, top_level_only=True) if m in MODULES and m != name} for name, path in MODULES.items()}
+    graph = {
+        name: {m for m in _imports(path, top_level_only=True) if m in MODULES and m != name}
+        for name, path in MODULES.items()
+    }
     state: dict[str, int] = {}  # 1 on the stack, 2 done
     cycles = []
 
@@ -54,7 +66,7 @@ def test_no_import_cycles_at_module_level():
         stack.append(name)
         for dep in sorted(graph[name]):
             if state.get(dep) == 1:
-                cycles.append(" -> ".join(stack[stack.index(dep):] + [dep]))
+                cycles.append(" -> ".join(stack[stack.index(dep) :] + [dep]))
             elif dep not in state:
                 visit(dep, stack)
         stack.pop()
@@ -69,7 +81,9 @@ def test_no_import_cycles_at_module_level():
 def test_the_library_never_imports_a_step_and_steps_share_only_their_plumbing():
     offenders = []
     for name, path in MODULES.items():
-        steps = {m for m in _imports(path, top_level_only=False) if m in MODULES and m.startswith("uravatar.steps")} - {"uravatar.steps", "uravatar.steps._common"}
+        steps = {
+            m for m in _imports(path, top_level_only=False) if m in MODULES and m.startswith("uravatar.steps")
+        } - {"uravatar.steps", "uravatar.steps._common"}
         steps.discard(name)
         if steps:
             offenders.append(f"{path.relative_to(REPO)} imports {', '.join(sorted(steps))}")

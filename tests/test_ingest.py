@@ -23,6 +23,7 @@ import pandas as pd
 import pytest
 import rawpy
 
+from conftest import REAL_DATA, REPO
 from uravatar.capture.frame_sources import VideoSource
 from uravatar.capture.ingest import CSV_COLUMNS
 from uravatar.capture.selection import (
@@ -41,18 +42,37 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_exr, read_png, write_exr, write_png
 from uravatar.steps import ingest, synth_environment, synth_phone
 
-from conftest import REAL_DATA, REPO
-
 SEED = 5
 SUBJECT = "p1"
 BUNDLE_MAX_FRAMES = 8
 BUNDLE_MIN_FRAMES = 4
 
 
-def _run_ingest(kind: str, source: Path, out: Path, max_frames: int, min_frames: int, *extra: str, subject: str = SUBJECT) -> dict:
+def _run_ingest(
+    kind: str, source: Path, out: Path, max_frames: int, min_frames: int, *extra: str, subject: str = SUBJECT
+) -> dict:
     # Decoding and selection are tested here on faceless test patterns: the capture checks and the
     # face crop (tests/test_capture_check.py) are skipped.
-    ingest.main(["--subject", subject, "--source-kind", kind, "--source", str(source), "--max-frames", str(max_frames), "--min-frames", str(min_frames), "--out", str(out), "--threads", "1", "--no-check", *extra])
+    ingest.main(
+        [
+            "--subject",
+            subject,
+            "--source-kind",
+            kind,
+            "--source",
+            str(source),
+            "--max-frames",
+            str(max_frames),
+            "--min-frames",
+            str(min_frames),
+            "--out",
+            str(out),
+            "--threads",
+            "1",
+            "--no-check",
+            *extra,
+        ]
+    )
     return json.loads((out / "capture.json").read_text())
 
 
@@ -80,8 +100,36 @@ def _decode_all(path: Path) -> list[np.ndarray]:
 def bundle(tmp_path_factory, micro_preset) -> Path:
     root = tmp_path_factory.mktemp("ingest_world")
     env = root / "sky_sun.exr"
-    synth_environment.main(["--name", "sky_sun", "--width", str(micro_preset.environment_width), "--exr", str(env), "--preview", str(root / "sky_sun.png"), "--manifest", str(root / "sky_sun.json")])
-    synth_phone.main(["--subject", SUBJECT, "--seed", str(SEED), "--environment", f"sky_sun={env}", "--preset-json", micro_preset.to_json(), "--out", str(root / "phone"), "--threads", "2"])
+    synth_environment.main(
+        [
+            "--name",
+            "sky_sun",
+            "--width",
+            str(micro_preset.environment_width),
+            "--exr",
+            str(env),
+            "--preview",
+            str(root / "sky_sun.png"),
+            "--manifest",
+            str(root / "sky_sun.json"),
+        ]
+    )
+    synth_phone.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--seed",
+            str(SEED),
+            "--environment",
+            f"sky_sun={env}",
+            "--preset-json",
+            micro_preset.to_json(),
+            "--out",
+            str(root / "phone"),
+            "--threads",
+            "2",
+        ]
+    )
     return root / "phone" / "capture"
 
 
@@ -104,11 +152,18 @@ def test_bundle_ingest_writes_the_contract(bundle, ingested, micro_preset):
     assert selected["output"].tolist() == list(range(k))  # time order
     assert (table.loc[~table["selected"], "output"] == -1).all()
     assert set(table["reason"]) <= set(REASONS)
-    assert (selected["reason"] == REASON_SELECTED).all() and (table.loc[~table["selected"], "reason"] != REASON_SELECTED).all()
+    assert (selected["reason"] == REASON_SELECTED).all() and (
+        table.loc[~table["selected"], "reason"] != REASON_SELECTED
+    ).all()
     assert record["width"] == micro_preset.phone_width and record["height"] == micro_preset.phone_height
     assert record["rotation_deg"] == 0 and record["fps"] == micro_preset.phone_fps and record["codec"]
-    assert record["source_kind"] == "synthetic" and record["selected_source_indices"] == selected["index"].tolist()
-    np.testing.assert_allclose(table["timestamp_s"], np.arange(len(table)) / micro_preset.phone_fps, atol=1e-3)
+    assert (
+        record["source_kind"] == "synthetic"
+        and record["selected_source_indices"] == selected["index"].tolist()
+    )
+    np.testing.assert_allclose(
+        table["timestamp_s"], np.arange(len(table)) / micro_preset.phone_fps, atol=1e-3
+    )
     assert (ingested / "manifest.json").is_file()
 
     decoded = _decode_all(bundle / source["video"])
@@ -130,7 +185,10 @@ def test_bundle_annotations_and_segments_follow_the_selection(bundle, ingested):
     assert str(landmarks["layout"]) == source["landmarks"]["layout"]
     masks = load_npz(ingested / "provided_masks.npz")["masks"]
     np.testing.assert_array_equal(masks, load_npz(bundle / "masks.npz")["masks"][picks])
-    assert record["provided"]["landmarks"]["file"] == "provided_landmarks.npz" and record["provided"]["masks"]["exact"] is False
+    assert (
+        record["provided"]["landmarks"]["file"] == "provided_landmarks.npz"
+        and record["provided"]["masks"]["exact"] is False
+    )
 
     table = _table(ingested)
     for segment, mapped in zip(source["segments"], record["segments"]):
@@ -148,8 +206,13 @@ def test_bundle_annotations_and_segments_follow_the_selection(bundle, ingested):
 def _orbit_sequence(count: int, height: int = 60, width: int = 80, seed: int = 0) -> list[np.ndarray]:
     """A textured scene panning sideways over time, as a head does in an orbit scan."""
     rng = np.random.default_rng(seed)
-    texture = cv2.GaussianBlur(rng.uniform(0, 255, (height, width + 4 * count)).astype(np.float32), (0, 0), 1.0)
-    return [cv2.cvtColor(np.clip(texture[:, 4 * i : 4 * i + width], 0, 255).astype(np.uint8), cv2.COLOR_GRAY2RGB) for i in range(count)]
+    texture = cv2.GaussianBlur(
+        rng.uniform(0, 255, (height, width + 4 * count)).astype(np.float32), (0, 0), 1.0
+    )
+    return [
+        cv2.cvtColor(np.clip(texture[:, 4 * i : 4 * i + width], 0, 255).astype(np.uint8), cv2.COLOR_GRAY2RGB)
+        for i in range(count)
+    ]
 
 
 def _stats(frames: list[np.ndarray], settings: SelectionSettings, fps: float = 30.0):
@@ -171,7 +234,11 @@ def test_selection_keeps_the_sharpest_frame_of_each_bin_across_the_sweep():
     chosen = [d for d in decisions if d.selected]
     assert len(chosen) == bins
     for d in chosen:
-        in_bin = [s.sharpness for s, e in zip(stats, decisions) if e.time_bin == d.time_bin and e.reason != REASON_BLURRY]
+        in_bin = [
+            s.sharpness
+            for s, e in zip(stats, decisions)
+            if e.time_bin == d.time_bin and e.reason != REASON_BLURRY
+        ]
         assert stats[d.index].sharpness == max(in_bin)
     assert {d.time_bin for d in chosen} == set(range(bins))  # first and last bins represented
     per_bin = count // bins
@@ -199,7 +266,10 @@ def test_sharpness_does_not_depend_on_resolution():
     scene = np.clip((scene - scene.mean()) * 4 + 128, 0, 255).astype(np.uint8)
     smaller = cv2.resize(scene, (960, 720), interpolation=cv2.INTER_AREA)  # same scene, 3/4 resolution
     settings = SelectionSettings()
-    big_s, small_s = (measure_frame(0, 0.0, cv2.cvtColor(im, cv2.COLOR_GRAY2RGB), settings).sharpness for im in (scene, smaller))
+    big_s, small_s = (
+        measure_frame(0, 0.0, cv2.cvtColor(im, cv2.COLOR_GRAY2RGB), settings).sharpness
+        for im in (scene, smaller)
+    )
     assert small_s == pytest.approx(big_s, rel=0.05)
     raw = [cv2.Laplacian(im.astype(np.float32) / 255, cv2.CV_32F, ksize=1).var() for im in (scene, smaller)]
     assert raw[1] > 2 * raw[0]  # without the resampling the score would follow the resolution
@@ -287,7 +357,13 @@ def test_video_rotation_metadata_is_applied_exactly_once(tmp_path):
     raw = _decode_all(video)
     _set_mp4_rotation(video, 90)
     info = probe_video(video, "rot")
-    assert (info.rotation_deg, info.coded_width, info.coded_height, info.width, info.height) == (90, 64, 48, 48, 64)
+    assert (info.rotation_deg, info.coded_width, info.coded_height, info.width, info.height) == (
+        90,
+        64,
+        48,
+        48,
+        64,
+    )
     ours = [f.srgb for f in VideoSource(video, "rot").frames()]
     opencv_auto = _decode_all(video)  # OpenCV 4.12 rotates by itself by default
     assert len(ours) == len(raw) == 20
@@ -362,7 +438,13 @@ def _write_dng(path: Path, cfa: np.ndarray) -> None:
             fields.append(value)
     fields = [struct.pack("<I", cursor) if f is None else f.ljust(4, b"\0") for f in fields]
     entries = b"".join(struct.pack("<HHI", t, k, c) + f for (t, k, c, _), f in zip(tags, fields))
-    header = b"II*\0" + struct.pack("<I", ifd_offset) + struct.pack("<H", len(tags)) + entries + struct.pack("<I", 0)
+    header = (
+        b"II*\0"
+        + struct.pack("<I", ifd_offset)
+        + struct.pack("<H", len(tags))
+        + entries
+        + struct.pack("<I", 0)
+    )
     path.write_bytes(header + b"".join(blobs) + pixels)
 
 
@@ -387,7 +469,9 @@ def test_dng_stills_ingest_as_linear(tmp_path):
     for i, scene in enumerate(scenes):
         _write_dng(folder / f"IMG_{i:04d}.DNG", _mosaic(scene))
     with rawpy.imread(str(folder / "IMG_0000.DNG")) as raw:
-        assert raw.raw_image.shape == (48, 64) and raw.camera_whitebalance[:3] == pytest.approx([2.0, 1.0, 1.25])
+        assert raw.raw_image.shape == (48, 64) and raw.camera_whitebalance[:3] == pytest.approx(
+            [2.0, 1.0, 1.25]
+        )
     out = tmp_path / "out"
     record = _run_ingest("dng", folder, out, 4, 3, "--fps", "2", subject="dng")
     assert (record["width"], record["height"], record["source_frame_count"]) == (64, 48, 4)
@@ -406,7 +490,10 @@ def test_dng_stills_ingest_as_linear(tmp_path):
 def test_exr_stills_ingest_unchanged(tmp_path):
     rng = np.random.default_rng(8)
     folder = tmp_path / "exr"
-    frames = [np.repeat(_block_scene(rng, 32, 48, 4)[:, :, None] * 3.0, 3, axis=2).astype(np.float32) for _ in range(5)]
+    frames = [
+        np.repeat(_block_scene(rng, 32, 48, 4)[:, :, None] * 3.0, 3, axis=2).astype(np.float32)
+        for _ in range(5)
+    ]
     for i, image in enumerate(frames):
         write_exr(folder / f"f{i:03d}.exr", image)
     out = tmp_path / "out"
@@ -416,7 +503,9 @@ def test_exr_stills_ingest_unchanged(tmp_path):
     assert table["timestamp_s"].isna().all()  # no clock for stills without --fps
     for k, index in enumerate(table.query("selected")["index"]):
         source = read_exr(folder / f"f{index:03d}.exr")
-        np.testing.assert_array_equal(read_exr(out / "linear" / f"{k:05d}.exr"), source)  # HDR values > 1 kept
+        np.testing.assert_array_equal(
+            read_exr(out / "linear" / f"{k:05d}.exr"), source
+        )  # HDR values > 1 kept
         np.testing.assert_array_equal(read_png(out / "frames" / f"{k:05d}.png"), linear_to_srgb_uint8(source))
 
 
@@ -441,7 +530,9 @@ def test_png_and_jpeg_frames_ingest_in_name_order(tmp_path):
         expected = cv2.cvtColor(cv2.imread(str(name)), cv2.COLOR_BGR2RGB)
         png = read_png(out / "frames" / f"{k:05d}.png")
         np.testing.assert_array_equal(png, expected)
-        np.testing.assert_allclose(read_exr(out / "linear" / f"{k:05d}.exr"), srgb_uint8_to_linear(png), rtol=2e-3, atol=1e-4)
+        np.testing.assert_allclose(
+            read_exr(out / "linear" / f"{k:05d}.exr"), srgb_uint8_to_linear(png), rtol=2e-3, atol=1e-4
+        )
 
 
 def test_unreadable_and_odd_sized_frames_are_skipped_with_a_reason(tmp_path):
@@ -534,8 +625,27 @@ def test_cli_exits_2_with_one_line(tmp_path):
     _, source = _text_as_mp4(tmp_path)
     out = tmp_path / "out"
     result = subprocess.run(
-        [sys.executable, "-m", "uravatar.steps.ingest", "--subject", "bad", "--source-kind", "video", "--source", str(source), "--max-frames", "8", "--min-frames", "3", "--out", str(out)],
-        capture_output=True, text=True, cwd=REPO, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "uravatar.steps.ingest",
+            "--subject",
+            "bad",
+            "--source-kind",
+            "video",
+            "--source",
+            str(source),
+            "--max-frames",
+            "8",
+            "--min-frames",
+            "3",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
     )
     assert result.returncode == 2
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
@@ -562,9 +672,17 @@ def test_real_selfie_video_ingests(tmp_path, capsys):
     table = _table(out)
     chosen = table.query("selected")
     assert record["selected_count"] == len(chosen) and 6 <= len(chosen) <= cap
-    assert record["source_frame_count"] == len(table) and record["source_frame_count"] >= record["container_frame_count"] - 2
+    assert (
+        record["source_frame_count"] == len(table)
+        and record["source_frame_count"] >= record["container_frame_count"] - 2
+    )
     duration = float(table["timestamp_s"].max())
-    assert chosen["timestamp_s"].min() <= duration / cap and chosen["timestamp_s"].max() >= duration * (cap - 1) / cap
+    assert (
+        chosen["timestamp_s"].min() <= duration / cap
+        and chosen["timestamp_s"].max() >= duration * (cap - 1) / cap
+    )
     assert record["width"] > 0 and record["height"] > 0 and record["codec"]
     with capsys.disabled():
-        print(f"\nreal clip: codec {record['codec']}, {record['fps']:.3f} fps, {record['width']}x{record['height']}, rotation {record['rotation_deg']}, {record['source_frame_count']} frames decoded ({record['container_frame_count']} in container), selected {len(chosen)} spanning {chosen['timestamp_s'].min():.2f}-{chosen['timestamp_s'].max():.2f} s of {duration:.2f} s, reasons {record['reasons']}")
+        print(
+            f"\nreal clip: codec {record['codec']}, {record['fps']:.3f} fps, {record['width']}x{record['height']}, rotation {record['rotation_deg']}, {record['source_frame_count']} frames decoded ({record['container_frame_count']} in container), selected {len(chosen)} spanning {chosen['timestamp_s'].min():.2f}-{chosen['timestamp_s'].max():.2f} s of {duration:.2f} s, reasons {record['reasons']}"
+        )

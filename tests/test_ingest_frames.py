@@ -23,15 +23,26 @@ def test_written_frames_come_in_output_order_with_their_source_index_time_and_se
     assert frames.count == 3
     assert frames.source_index.tolist() == [2, 5, 7]
     assert frames.segment.tolist() == ["neutral_orbit", "expression", ""]
-    assert np.isnan(frames.timestamp_s[2]) and frames.times_or_indices().tolist() == [0.0, 1.0, 2.0]  # a missing time: indices
+    assert np.isnan(frames.timestamp_s[2]) and frames.times_or_indices().tolist() == [
+        0.0,
+        1.0,
+        2.0,
+    ]  # a missing time: indices
     assert read_ingested_frames(tmp_path / "none", "s", "head_pose") is None
 
 
-@pytest.mark.parametrize("rows, problem", [
-    ("0,0.0,1,True,sharpest_in_bin,-1,\n", "selected and output columns disagree"),
-    ("0,0.0,1,True,sharpest_in_bin,1,\n", "numbers its written frames"),
-])
+@pytest.mark.parametrize(
+    "rows, problem",
+    [
+        ("0,0.0,1,True,sharpest_in_bin,-1,\n", "selected and output columns disagree"),
+        ("0,0.0,1,True,sharpest_in_bin,1,\n", "numbers its written frames"),
+    ],
+)
 def test_an_inconsistent_table_names_the_stage_and_the_rerun(tmp_path, rows, problem):
     with pytest.raises(StageInputError, match=problem) as caught:
         read_ingested_frames(_write(tmp_path / "b", rows), "subject_x", "mesh_track")
-    assert "[mesh_track]" in str(caught.value) and "subject_x" in str(caught.value) and "00_ingest" in str(caught.value)
+    assert (
+        "[mesh_track]" in str(caught.value)
+        and "subject_x" in str(caught.value)
+        and "00_ingest" in str(caught.value)
+    )

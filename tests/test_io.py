@@ -72,9 +72,7 @@ def _dir_entries(directory: Path) -> list[str]:
 
 def test_stage_input_error_message_and_pickle():
     err = StageInputError("synth_phone", "demo", "config missing key 'fps'", "add fps to config.yaml")
-    assert str(err) == (
-        "[synth_phone] subject 'demo': config missing key 'fps'. Fix: add fps to config.yaml"
-    )
+    assert str(err) == ("[synth_phone] subject 'demo': config missing key 'fps'. Fix: add fps to config.yaml")
     assert isinstance(err, RuntimeError)
     assert (err.stage, err.subject) == ("synth_phone", "demo")
     clone = pickle.loads(pickle.dumps(err))

@@ -17,13 +17,13 @@ import pytest
 from uravatar.capture import landmark_layouts as layouts
 from uravatar.capture import landmarks as lm
 from uravatar.capture.face_detection import face_mesh_detector
+from uravatar.headmodel import topology as tpl
 from uravatar.io.arrays import load_npz, save_npz
 from uravatar.io.atomic import atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_png, write_png
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import landmarks as landmarks_step
-from uravatar.headmodel import topology as tpl
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "real"
@@ -47,11 +47,16 @@ def _crop(image: np.ndarray, top: int, left: int) -> np.ndarray:
     return np.ascontiguousarray(image[top : top + CROP_SIZE[0], left : left + CROP_SIZE[1]])
 
 
-def _write_ingest(folder: Path, frames: list[np.ndarray], landmarks: dict | None = None, masks: np.ndarray | None = None) -> Path:
+def _write_ingest(
+    folder: Path, frames: list[np.ndarray], landmarks: dict | None = None, masks: np.ndarray | None = None
+) -> Path:
     for k, frame in enumerate(frames):
         write_png(folder / "frames" / f"{k:05d}.png", frame)
     height, width = frames[0].shape[:2]
-    atomic_write_json(folder / "capture.json", {"kind": "frames", "width": width, "height": height, "selected_count": len(frames)})
+    atomic_write_json(
+        folder / "capture.json",
+        {"kind": "frames", "width": width, "height": height, "selected_count": len(frames)},
+    )
     if landmarks is not None:
         save_npz(folder / "provided_landmarks.npz", **landmarks)
     if masks is not None:
@@ -60,7 +65,20 @@ def _write_ingest(folder: Path, frames: list[np.ndarray], landmarks: dict | None
 
 
 def _run(ingest: Path, out: Path, min_frames: int) -> None:
-    landmarks_step.main(["--subject", "t", "--ingest", str(ingest), "--min-frames", str(min_frames), "--out", str(out), "--threads", "1"])
+    landmarks_step.main(
+        [
+            "--subject",
+            "t",
+            "--ingest",
+            str(ingest),
+            "--min-frames",
+            str(min_frames),
+            "--out",
+            str(out),
+            "--threads",
+            "1",
+        ]
+    )
 
 
 def _detect(rgb: np.ndarray) -> lm.FrameLandmarks:
@@ -249,7 +267,11 @@ def test_too_few_frames_fail_without_output(tmp_path, monkeypatch):
     frames = [rng.integers(0, 256, (32, 24, 3), dtype=np.uint8) for _ in range(3)]
     confidence = np.full((3, 70), 0.9, np.float32)
     confidence[1:] = 0.0
-    landmarks = {"points": rng.uniform(0, 24, (3, 70, 2)).astype(np.float32), "confidence": confidence, "layout": np.array("uravatar-70")}
+    landmarks = {
+        "points": rng.uniform(0, 24, (3, 70, 2)).astype(np.float32),
+        "confidence": confidence,
+        "layout": np.array("uravatar-70"),
+    }
     ingest = _write_ingest(tmp_path / "00_ingest", frames, landmarks, np.zeros((3, 32, 24), np.uint8))
     out = tmp_path / "01_landmarks"
     with pytest.raises(StageInputError) as error:
@@ -261,7 +283,19 @@ def test_too_few_frames_fail_without_output(tmp_path, monkeypatch):
 
     # the command line reports it in one line with exit status 2
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    cmd = [sys.executable, "-m", "uravatar.steps.landmarks", "--subject", "t", "--ingest", str(ingest), "--min-frames", "2", "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "uravatar.steps.landmarks",
+        "--subject",
+        "t",
+        "--ingest",
+        str(ingest),
+        "--min-frames",
+        "2",
+        "--out",
+        str(out),
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 2
     assert "error: [landmarks] subject 't': only 1 of 3 frames" in done.stderr
@@ -270,7 +304,11 @@ def test_too_few_frames_fail_without_output(tmp_path, monkeypatch):
 
 def test_unconvertible_provided_layout_falls_back_to_mediapipe(tmp_path):
     frames = [np.full((40, 30, 3), 90, np.uint8)] * 2
-    landmarks = {"points": np.zeros((2, 5, 2), np.float32), "confidence": np.ones((2, 5), np.float32), "layout": np.array("goliath-unknown")}
+    landmarks = {
+        "points": np.zeros((2, 5, 2), np.float32),
+        "confidence": np.ones((2, 5), np.float32),
+        "layout": np.array("goliath-unknown"),
+    }
     inputs = lm.read_ingest(_write_ingest(tmp_path / "00_ingest", frames, landmarks), "t")
     assert inputs.provided_layout == "goliath-unknown"
     assert lm.provided_uravatar70(inputs) is None

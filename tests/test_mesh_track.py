@@ -29,6 +29,7 @@ import trimesh
 import yaml
 from scipy.spatial import cKDTree
 
+from conftest import REPO
 from uravatar.appearance.face_region import template_face_region
 from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
@@ -40,11 +41,17 @@ from uravatar.steps import ingest, landmarks, mesh_track, synth_environment, syn
 from uravatar.tracking import losses as L
 from uravatar.tracking.position_maps import PositionMapGeometry, PositionMapSettings
 
-from conftest import REPO
-
 SEED = 11
 SUBJECT = "mt1"
-PRESET_CHANGES = dict(neutral_frames=24, expression_frames=16, supersample=1, shadow_map_size=64, environment_lights=4, eye_texture_size=64, environment_width=64)
+PRESET_CHANGES = dict(
+    neutral_frames=24,
+    expression_frames=16,
+    supersample=1,
+    shadow_map_size=64,
+    environment_lights=4,
+    eye_texture_size=64,
+    environment_width=64,
+)
 TARGETS = dict(surface_fraction=0.02, landmark_px=2.0)
 FIGURES: dict[str, dict] = {}
 
@@ -61,25 +68,121 @@ def template(preset):
 
 
 def _template_args(preset: ScalePreset) -> list[str]:
-    return ["--template-columns", str(preset.template_columns), "--template-rows", str(preset.template_rows), "--eye-segments", str(preset.eye_segments)]
+    return [
+        "--template-columns",
+        str(preset.template_columns),
+        "--template-rows",
+        str(preset.template_rows),
+        "--eye-segments",
+        str(preset.eye_segments),
+    ]
 
 
 @pytest.fixture(scope="module")
 def scan(tmp_path_factory, preset) -> Path:
     root = tmp_path_factory.mktemp("mesh_track_world")
     env = root / "sky_sun.exr"
-    synth_environment.main(["--name", "sky_sun", "--width", str(preset.environment_width), "--exr", str(env), "--preview", str(root / "sky_sun.png"), "--manifest", str(root / "sky_sun.json")])
-    synth_phone.main(["--subject", SUBJECT, "--seed", str(SEED), "--environment", f"sky_sun={env}", "--preset-json", preset.to_json(), "--out", str(root / "phone"), "--threads", "2"])
+    synth_environment.main(
+        [
+            "--name",
+            "sky_sun",
+            "--width",
+            str(preset.environment_width),
+            "--exr",
+            str(env),
+            "--preview",
+            str(root / "sky_sun.png"),
+            "--manifest",
+            str(root / "sky_sun.json"),
+        ]
+    )
+    synth_phone.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--seed",
+            str(SEED),
+            "--environment",
+            f"sky_sun={env}",
+            "--preset-json",
+            preset.to_json(),
+            "--out",
+            str(root / "phone"),
+            "--threads",
+            "2",
+        ]
+    )
     subject = root / "subjects" / SUBJECT
-    ingest.main(["--subject", SUBJECT, "--source-kind", "synthetic", "--source", str(root / "phone" / "capture"), "--max-frames", str(preset.ingest_max_frames), "--min-frames", "8", "--out", str(subject / "00_ingest"), "--threads", "2"])
-    landmarks.main(["--subject", SUBJECT, "--ingest", str(subject / "00_ingest"), "--min-frames", "8", "--out", str(subject / "01_landmarks"), "--threads", "2"])
-    head_pose_step.main(["--subject", SUBJECT, "--ingest", str(subject / "00_ingest"), "--landmarks", str(subject / "01_landmarks"), *_template_args(preset), "--out", str(subject / "03_head_pose"), "--threads", "2"])
+    ingest.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--source-kind",
+            "synthetic",
+            "--source",
+            str(root / "phone" / "capture"),
+            "--max-frames",
+            str(preset.ingest_max_frames),
+            "--min-frames",
+            "8",
+            "--out",
+            str(subject / "00_ingest"),
+            "--threads",
+            "2",
+        ]
+    )
+    landmarks.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--ingest",
+            str(subject / "00_ingest"),
+            "--min-frames",
+            "8",
+            "--out",
+            str(subject / "01_landmarks"),
+            "--threads",
+            "2",
+        ]
+    )
+    head_pose_step.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--ingest",
+            str(subject / "00_ingest"),
+            "--landmarks",
+            str(subject / "01_landmarks"),
+            *_template_args(preset),
+            "--out",
+            str(subject / "03_head_pose"),
+            "--threads",
+            "2",
+        ]
+    )
     return root
 
 
 def _track(scan: Path, preset: ScalePreset, out: Path, *extra: str) -> Path:
     subject = scan / "subjects" / SUBJECT
-    mesh_track.main(["--subject", SUBJECT, "--ingest", str(subject / "00_ingest"), "--landmarks", str(subject / "01_landmarks"), "--head-pose", str(subject / "03_head_pose"), *_template_args(preset), "--out", str(out), "--threads", "2", *extra])
+    mesh_track.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--ingest",
+            str(subject / "00_ingest"),
+            "--landmarks",
+            str(subject / "01_landmarks"),
+            "--head-pose",
+            str(subject / "03_head_pose"),
+            *_template_args(preset),
+            "--out",
+            str(out),
+            "--threads",
+            "2",
+            *extra,
+        ]
+    )
     return out
 
 
@@ -102,7 +205,9 @@ def _errors(out: Path, scan: Path, template) -> dict[str, np.ndarray]:
     source = table[table["output"] >= 0].sort_values("output")["index"].to_numpy()
     face = template_face_region(template)
     ours = np.einsum("kij,kvj->kvi", track["head_R"], track["vertices"]) + track["head_t"][:, None]
-    theirs = np.stack([meshes["vertices"][s] @ np.asarray(cameras[s]["R"]).T + np.asarray(cameras[s]["t"]) for s in source])
+    theirs = np.stack(
+        [meshes["vertices"][s] @ np.asarray(cameras[s]["R"]).T + np.asarray(cameras[s]["t"]) for s in source]
+    )
     scale = float((ours[:, face] * theirs[:, face]).sum() / (ours[:, face] ** 2).sum())
     skin = meshes["faces"][meshes["face_material"] == 0]
     bary = np.array([[1, 1, 1], [4, 1, 1], [1, 4, 1], [1, 1, 4], [1, 1, 0], [0, 1, 1], [1, 0, 1]], float)
@@ -111,15 +216,22 @@ def _errors(out: Path, scan: Path, template) -> dict[str, np.ndarray]:
     for k, s in enumerate(source):
         points = np.concatenate([theirs[k], np.einsum("bj,fjc->fbc", bary, theirs[k][skin]).reshape(-1, 3)])
         surface.append(cKDTree(points).query(scale * ours[k, face])[0])
-        landmark_3d.append(np.linalg.norm(scale * ours[k, template.landmark_ids] - theirs[k, meshes["landmark_ids"]], axis=1))
+        landmark_3d.append(
+            np.linalg.norm(scale * ours[k, template.landmark_ids] - theirs[k, meshes["landmark_ids"]], axis=1)
+        )
         p = ours[k, template.landmark_ids] @ track["K"][k].T
         visible = gt_landmarks["visible"][s][:68]
-        landmark_2d.append(np.linalg.norm(p[:, :2] / p[:, 2:] - gt_landmarks["points"][s][:68], axis=1)[visible])
+        landmark_2d.append(
+            np.linalg.norm(p[:, :2] / p[:, 2:] - gt_landmarks["points"][s][:68], axis=1)[visible]
+        )
     size = template.size
     expression = ~track["static"]
     return {
-        "scale": scale, "surface": np.stack(surface) / size, "landmark_3d": np.stack(landmark_3d) / size,
-        "landmark_2d": np.concatenate(landmark_2d), "expression": expression,
+        "scale": scale,
+        "surface": np.stack(surface) / size,
+        "landmark_3d": np.stack(landmark_3d) / size,
+        "landmark_2d": np.concatenate(landmark_2d),
+        "expression": expression,
     }
 
 
@@ -144,10 +256,17 @@ def test_outputs_follow_the_contract(tracked, template):
     track = load_npz(tracked / "tracking.npz")
     k = track["vertices"].shape[0]
     assert track["vertices"].shape == (k, len(template.vertices), 3) and track["vertices"].dtype == np.float32
-    assert track["head_R"].shape == (k, 3, 3) and track["head_t"].shape == (k, 3) and track["K"].shape == (k, 3, 3)
+    assert (
+        track["head_R"].shape == (k, 3, 3)
+        and track["head_t"].shape == (k, 3)
+        and track["K"].shape == (k, 3, 3)
+    )
     assert np.allclose(np.einsum("kij,kil->kjl", track["head_R"], track["head_R"]), np.eye(3), atol=1e-5)
     assert track["codes"].shape[0] == k and np.all(track["codes"][track["static"]] == 0)
-    assert np.array_equal(track["faces"], template.faces) and track["neutral"].shape == (len(template.vertices), 3)
+    assert np.array_equal(track["faces"], template.faces) and track["neutral"].shape == (
+        len(template.vertices),
+        3,
+    )
     mesh = trimesh.load(tracked / "neutral.glb", force="mesh")
     assert len(mesh.vertices) > 1000 and len(mesh.faces) == int((template.face_material == 0).sum())
     report = json.loads((tracked / "report.json").read_text())
@@ -193,14 +312,42 @@ def test_too_few_frames_fail_without_output(scan, preset, tmp_path):
     save_npz(poses_dir / "poses.npz", **poses)
     out = tmp_path / "04_mesh_track"
     with pytest.raises(StageInputError, match=r"\[mesh_track\] subject 'mt1'.*only 3 of .* frames"):
-        mesh_track.main(["--subject", SUBJECT, "--ingest", str(subject / "00_ingest"), "--landmarks", str(subject / "01_landmarks"), "--head-pose", str(poses_dir), *_template_args(preset), "--out", str(out)])
+        mesh_track.main(
+            [
+                "--subject",
+                SUBJECT,
+                "--ingest",
+                str(subject / "00_ingest"),
+                "--landmarks",
+                str(subject / "01_landmarks"),
+                "--head-pose",
+                str(poses_dir),
+                *_template_args(preset),
+                "--out",
+                str(out),
+            ]
+        )
     assert not out.exists() and not list(tmp_path.glob(".*04_mesh_track*"))
 
 
 def test_missing_head_pose_names_the_stage_to_rerun(scan, preset, tmp_path):
     subject = scan / "subjects" / SUBJECT
     with pytest.raises(StageInputError, match=r"03_head_pose"):
-        mesh_track.main(["--subject", SUBJECT, "--ingest", str(subject / "00_ingest"), "--landmarks", str(subject / "01_landmarks"), "--head-pose", str(tmp_path / "nothing"), *_template_args(preset), "--out", str(tmp_path / "out")])
+        mesh_track.main(
+            [
+                "--subject",
+                SUBJECT,
+                "--ingest",
+                str(subject / "00_ingest"),
+                "--landmarks",
+                str(subject / "01_landmarks"),
+                "--head-pose",
+                str(tmp_path / "nothing"),
+                *_template_args(preset),
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
     assert not (tmp_path / "out").exists()
 
 
@@ -209,7 +356,11 @@ def test_missing_head_pose_names_the_stage_to_rerun(scan, preset, tmp_path):
 
 def test_zero_code_is_exactly_the_identity_shape_and_seams_stay_closed(template):
     n = template.num_head_vertices
-    geometry = PositionMapGeometry(template.uv[:n], template.rig.topology.weld, PositionMapSettings(map_size=16, identity_size=8, channels=8, code_size=4))
+    geometry = PositionMapGeometry(
+        template.uv[:n],
+        template.rig.topology.weld,
+        PositionMapSettings(map_size=16, identity_size=8, channels=8, code_size=4),
+    )
     with torch.no_grad():
         geometry.identity_map.normal_()
         for p in geometry.decoder.parameters():

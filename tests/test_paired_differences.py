@@ -4,12 +4,21 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from uravatar.evaluation.paired_differences import BootstrapSettings, bootstrap_mean_interval, compare_methods, differences_frame, differences_markdown, paired_differences
+from uravatar.evaluation.paired_differences import (
+    BootstrapSettings,
+    bootstrap_mean_interval,
+    compare_methods,
+    differences_frame,
+    differences_markdown,
+    paired_differences,
+)
 
 
 def _per_image(first: np.ndarray, second: np.ndarray, metric: str = "MAE") -> pd.DataFrame:
     rows = [{"frame": k, "method": "A", metric: v} for k, v in enumerate(first)]
-    rows += [{"frame": k, "method": "B", metric: v} for k, v in reversed(list(enumerate(second)))]  # another order: pairing is by key
+    rows += [
+        {"frame": k, "method": "B", metric: v} for k, v in reversed(list(enumerate(second)))
+    ]  # another order: pairing is by key
     return pd.DataFrame(rows)
 
 
@@ -39,7 +48,9 @@ def test_noise_around_zero_favours_neither_and_the_table_says_so():
     rng = np.random.default_rng(1)
     b = rng.uniform(20, 30, 20)
     a = b + rng.normal(0, 1.0, 20) - 0.05
-    differences = compare_methods(_per_image(a, b, "PSNR"), [("A", "B"), ("A", "missing")], ("PSNR",), ("frame",))
+    differences = compare_methods(
+        _per_image(a, b, "PSNR"), [("A", "B"), ("A", "missing")], ("PSNR",), ("frame",)
+    )
     assert len(differences) == 1 and differences[0].verdict == "neither"
     assert "neither (interval spans 0)" in differences_markdown(differences)
     assert differences_frame(differences)["favours"].tolist() == ["neither"]
@@ -47,6 +58,8 @@ def test_noise_around_zero_favours_neither_and_the_table_says_so():
 
 def test_the_interval_is_reproducible_and_needs_images():
     values = np.random.default_rng(2).normal(size=12)
-    assert bootstrap_mean_interval(values, BootstrapSettings(seed=5)) == bootstrap_mean_interval(values, BootstrapSettings(seed=5))
+    assert bootstrap_mean_interval(values, BootstrapSettings(seed=5)) == bootstrap_mean_interval(
+        values, BootstrapSettings(seed=5)
+    )
     with pytest.raises(ValueError, match="no paired images"):
         bootstrap_mean_interval(np.array([]))

@@ -44,7 +44,10 @@ def test_perceptual_substitute_is_zero_for_equal_images_and_grows_with_blur():
 
 def test_vgg_trunk_uses_torchvision_parameter_names():
     names = [k for k in VGG16Features().state_dict()]
-    assert names[:2] == ["features.0.weight", "features.0.bias"] and names[-2:] == ["features.21.weight", "features.21.bias"]  # conv4_3, the last before relu4_3
+    assert names[:2] == ["features.0.weight", "features.0.bias"] and names[-2:] == [
+        "features.21.weight",
+        "features.21.bias",
+    ]  # conv4_3, the last before relu4_3
 
 
 def test_missing_prior_layout_maps_name_the_stage_to_rerun(tmp_path):
@@ -53,8 +56,25 @@ def test_missing_prior_layout_maps_name_the_stage_to_rerun(tmp_path):
         save_npz(tmp_path / stage / name, static=np.ones(4, bool))
     (tmp_path / "06_uv").mkdir()
     with pytest.raises(StageInputError) as caught:
-        load_phone_subject("demo", tmp_path / "00_ingest", tmp_path / "01_landmarks", tmp_path / "03_head_pose", tmp_path / "04_mesh_track", tmp_path / "06_uv", tmp_path / "07_light_init", None, 64, 64, 4, "light_fit")
-    assert caught.value.stage == "light_fit" and "delta_g.npz" in caught.value.problem and "06_uv" in caught.value.fix
+        load_phone_subject(
+            "demo",
+            tmp_path / "00_ingest",
+            tmp_path / "01_landmarks",
+            tmp_path / "03_head_pose",
+            tmp_path / "04_mesh_track",
+            tmp_path / "06_uv",
+            tmp_path / "07_light_init",
+            None,
+            64,
+            64,
+            4,
+            "light_fit",
+        )
+    assert (
+        caught.value.stage == "light_fit"
+        and "delta_g.npz" in caught.value.problem
+        and "06_uv" in caught.value.fix
+    )
 
 
 def test_gpu_jobs_started_together_get_different_devices(tmp_path):
@@ -67,7 +87,15 @@ def test_gpu_jobs_started_together_get_different_devices(tmp_path):
     env = {**__import__("os").environ, "URAVATAR_GPU_LOCKS": str(tmp_path / "locks")}
     env.pop("CUDA_VISIBLE_DEVICES", None)
     start = time.time()
-    jobs = [subprocess.Popen([sys.executable, "-m", "uravatar.gpu_lease", "--count", "2", "--", sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, env=env) for _ in range(3)]
+    jobs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "uravatar.gpu_lease", "--count", "2", "--", sys.executable, "-c", script],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for _ in range(3)
+    ]
     devices = [job.communicate()[0].strip() for job in jobs]
     assert sorted(devices) in (["0", "0", "1"], ["0", "1", "1"])
     assert time.time() - start >= 2.9, "the third job did not wait for a free GPU"

@@ -51,7 +51,9 @@ def test_round_trip_degree3(tmp_path) -> None:
     back = read_gaussian_ply(path)
     assert isinstance(back, GaussianPly) and back.count == 50 and back.sh_degree == 3
     np.testing.assert_allclose(back.means, g["means"], rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(back.quats, g["quats"] / np.linalg.norm(g["quats"], axis=1, keepdims=True), atol=1e-6)
+    np.testing.assert_allclose(
+        back.quats, g["quats"] / np.linalg.norm(g["quats"], axis=1, keepdims=True), atol=1e-6
+    )
     np.testing.assert_allclose(back.scales, g["scales"], rtol=1e-5)
     np.testing.assert_allclose(back.opacities, g["opacities"], rtol=1e-5)
     np.testing.assert_allclose(back.sh_dc, g["sh_dc"], rtol=1e-6, atol=1e-7)
@@ -82,17 +84,26 @@ def test_independent_parser_sees_3dgs_values(tmp_path) -> None:
     names, columns = _minimal_ply_parse(path)
     assert len(names) == 3 + 3 + 3 + 24 + 1 + 3 + 4
     np.testing.assert_allclose(np.stack([columns[k] for k in "xyz"], 1), g["means"], rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(np.stack([columns[f"f_dc_{c}"] for c in range(3)], 1), g["sh_dc"], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(
+        np.stack([columns[f"f_dc_{c}"] for c in range(3)], 1), g["sh_dc"], rtol=1e-6, atol=1e-7
+    )
     for channel in range(3):  # channel-major: all R, then all G, then all B
         for coefficient in range(8):
             np.testing.assert_allclose(
-                columns[f"f_rest_{channel * 8 + coefficient}"], g["sh_rest"][:, coefficient, channel], rtol=1e-6, atol=1e-7
+                columns[f"f_rest_{channel * 8 + coefficient}"],
+                g["sh_rest"][:, coefficient, channel],
+                rtol=1e-6,
+                atol=1e-7,
             )
     logit = np.log(g["opacities"] / (1 - g["opacities"]))
     np.testing.assert_allclose(columns["opacity"], logit, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(np.stack([columns[f"scale_{i}"] for i in range(3)], 1), np.log(g["scales"]), rtol=1e-6)
+    np.testing.assert_allclose(
+        np.stack([columns[f"scale_{i}"] for i in range(3)], 1), np.log(g["scales"]), rtol=1e-6
+    )
     quats = np.stack([columns[f"rot_{i}"] for i in range(4)], 1)
-    np.testing.assert_allclose(quats, g["quats"] / np.linalg.norm(g["quats"], axis=1, keepdims=True), atol=1e-6)
+    np.testing.assert_allclose(
+        quats, g["quats"] / np.linalg.norm(g["quats"], axis=1, keepdims=True), atol=1e-6
+    )
 
 
 def test_degree0_torch_inputs_and_defaults(tmp_path) -> None:

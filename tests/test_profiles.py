@@ -66,7 +66,9 @@ def test_slurm_resources_grow_with_attempt():
                 first, second, third = (value(table[key], a) for a in (1, 2, 3))
                 assert isinstance(first, int) and 0 < first < second < third, (name, key)
     heavy = profile["set-resources"]
-    assert all(value(heavy[r]["mem_mb"], 1) > value(profile["default-resources"]["mem_mb"], 1) for r in HEAVY_RULES)
+    assert all(
+        value(heavy[r]["mem_mb"], 1) > value(profile["default-resources"]["mem_mb"], 1) for r in HEAVY_RULES
+    )
 
 
 def test_dry_run_with_default_profile(tmp_path):
@@ -95,8 +97,10 @@ def test_slurm_resources_evaluate_in_a_dry_run(tmp_path):
     assert "cpus_per_task=8" in blocks["prior_train"]  # the profile's own value for the GPU rule
 
 
-@pytest.mark.skipif(importlib.util.find_spec("snakemake_executor_plugin_slurm") is None,
-                    reason="snakemake-executor-plugin-slurm is not installed")
+@pytest.mark.skipif(
+    importlib.util.find_spec("snakemake_executor_plugin_slurm") is None,
+    reason="snakemake-executor-plugin-slurm is not installed",
+)
 def test_slurm_profile_dry_run_with_plugin(tmp_path):
     work = make_workdir(tmp_path)
     result = run_snakemake(work, "-n", "--profile", str(SLURM.parent), "--workflow-profile", "none")

@@ -55,10 +55,21 @@ def _single_thread():
 # ---------------------------------------------------------------------------
 
 
-def _camera(eye, target=(0.0, 0.0, 0.0), up=(0.0, -1.0, 0.0), width=WIDTH, height=HEIGHT, dtype=DT) -> PinholeCamera:
+def _camera(
+    eye, target=(0.0, 0.0, 0.0), up=(0.0, -1.0, 0.0), width=WIDTH, height=HEIGHT, dtype=DT
+) -> PinholeCamera:
     K = intrinsics_from_fov(FOV_Y_DEG, width, height, dtype=torch.float64)
     return PinholeCamera.look_at(
-        eye, target, up, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), width, height, dtype=dtype
+        eye,
+        target,
+        up,
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        width,
+        height,
+        dtype=dtype,
     )
 
 
@@ -70,7 +81,9 @@ def _random_camera(gen: torch.Generator, radius: float) -> PinholeCamera:
     return _camera(eye, target, up)
 
 
-def _random_triangles(gen: torch.Generator, num_vertices: int = 240, num_faces: int = 160) -> tuple[Tensor, Tensor]:
+def _random_triangles(
+    gen: torch.Generator, num_vertices: int = 240, num_faces: int = 160
+) -> tuple[Tensor, Tensor]:
     vertices = torch.rand(num_vertices, 3, generator=gen, dtype=DT) * 2.0 - 1.0
     faces = torch.randint(0, num_vertices, (num_faces, 3), generator=gen)
     # Duplicated faces produce exact depth ties, which must go to the smaller id.
@@ -82,14 +95,45 @@ def _icosphere(subdivisions: int) -> tuple[Tensor, Tensor]:
     """Unit icosphere with outward (counter-clockwise seen from outside) faces."""
     phi = (1.0 + math.sqrt(5.0)) / 2.0
     vertices = torch.tensor(
-        [[-1, phi, 0], [1, phi, 0], [-1, -phi, 0], [1, -phi, 0], [0, -1, phi], [0, 1, phi],
-         [0, -1, -phi], [0, 1, -phi], [phi, 0, -1], [phi, 0, 1], [-phi, 0, -1], [-phi, 0, 1]],
+        [
+            [-1, phi, 0],
+            [1, phi, 0],
+            [-1, -phi, 0],
+            [1, -phi, 0],
+            [0, -1, phi],
+            [0, 1, phi],
+            [0, -1, -phi],
+            [0, 1, -phi],
+            [phi, 0, -1],
+            [phi, 0, 1],
+            [-phi, 0, -1],
+            [-phi, 0, 1],
+        ],
         dtype=DT,
     )
     faces = torch.tensor(
-        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
-         [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5],
-         [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+        [
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ]
     )
     for _ in range(subdivisions):
         edges = torch.cat([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).sort(dim=1).values
@@ -98,10 +142,14 @@ def _icosphere(subdivisions: int) -> tuple[Tensor, Tensor]:
         vertices = torch.cat([vertices, vertices[unique].mean(dim=1)])
         a, b, c = faces.T
         m01, m12, m20 = mids
-        faces = torch.cat([
-            torch.stack([a, m01, m20], 1), torch.stack([b, m12, m01], 1),
-            torch.stack([c, m20, m12], 1), torch.stack([m01, m12, m20], 1),
-        ])
+        faces = torch.cat(
+            [
+                torch.stack([a, m01, m20], 1),
+                torch.stack([b, m12, m01], 1),
+                torch.stack([c, m20, m12], 1),
+                torch.stack([m01, m12, m20], 1),
+            ]
+        )
     return vertices / vertices.norm(dim=1, keepdim=True), faces
 
 
@@ -156,7 +204,9 @@ def test_random_triangles_match_bruteforce(seed: int) -> None:
     gen = torch.Generator().manual_seed(seed)
     vertices, faces = _random_triangles(gen)
     camera = _random_camera(gen, radius=4.0)
-    _assert_matches_reference(rasterize(vertices, faces, camera), rasterize_bruteforce(vertices, faces, camera))
+    _assert_matches_reference(
+        rasterize(vertices, faces, camera), rasterize_bruteforce(vertices, faces, camera)
+    )
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -176,7 +226,9 @@ def test_folded_grid_matches_bruteforce(seed: int) -> None:
     gen = torch.Generator().manual_seed(seed)
     vertices, faces = _folded_grid()
     camera = _random_camera(gen, radius=4.0)
-    _assert_matches_reference(rasterize(vertices, faces, camera), rasterize_bruteforce(vertices, faces, camera))
+    _assert_matches_reference(
+        rasterize(vertices, faces, camera), rasterize_bruteforce(vertices, faces, camera)
+    )
 
 
 def test_chunking_does_not_change_result() -> None:
@@ -270,7 +322,9 @@ def test_orthographic_axis_aligned_triangle() -> None:
     vertices = torch.tensor([[0.0, 0.0, 3.0], [1.0, 0.0, 3.0], [0.0, 1.0, 3.0]], dtype=DT)
     frags = rasterize_orthographic(vertices, torch.tensor([[0, 1, 2]]), ORTHO_SIZE, ORTHO_SIZE, ORTHO_PPU)
     centre = (ORTHO_SIZE - 1) / 2
-    v, u = torch.meshgrid(torch.arange(ORTHO_SIZE, dtype=DT), torch.arange(ORTHO_SIZE, dtype=DT), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(ORTHO_SIZE, dtype=DT), torch.arange(ORTHO_SIZE, dtype=DT), indexing="ij"
+    )
     x, y = (u - centre) / ORTHO_PPU, (v - centre) / ORTHO_PPU
     expected = (x >= 0) & (y >= 0) & (x + y <= 1 + 1e-12)
     assert torch.equal(frags.mask, expected)
@@ -288,7 +342,9 @@ def test_orthographic_sloped_plane_depth_is_linear() -> None:
     frags = rasterize_orthographic(vertices, faces, ORTHO_SIZE, ORTHO_SIZE, ORTHO_PPU)
     assert frags.mask.all()  # the plane spans exactly the pixel centres [-1, 1]^2
     centre = (ORTHO_SIZE - 1) / 2
-    v, u = torch.meshgrid(torch.arange(ORTHO_SIZE, dtype=DT), torch.arange(ORTHO_SIZE, dtype=DT), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(ORTHO_SIZE, dtype=DT), torch.arange(ORTHO_SIZE, dtype=DT), indexing="ij"
+    )
     expected = 2.0 + (u - centre) / ORTHO_PPU - 0.5 * (v - centre) / ORTHO_PPU
     assert torch.allclose(frags.depth, expected, atol=1e-12)
 
@@ -313,17 +369,29 @@ COVERAGE_MARGIN = 1e-4
 
 def _gradient_scene() -> tuple[Tensor, Tensor, PinholeCamera]:
     vertices = torch.tensor(
-        [[-0.61, -0.43, 0.1], [0.52, -0.57, 0.3], [0.07, 0.58, -0.2],
-         [-0.23, -0.17, 0.9], [0.81, 0.13, 0.7], [-0.05, 0.71, 1.1]],
+        [
+            [-0.61, -0.43, 0.1],
+            [0.52, -0.57, 0.3],
+            [0.07, 0.58, -0.2],
+            [-0.23, -0.17, 0.9],
+            [0.81, 0.13, 0.7],
+            [-0.05, 0.71, 1.1],
+        ],
         dtype=DT,
     )
     faces = torch.tensor([[0, 1, 2], [3, 4, 5]])
-    return vertices, faces, _camera((0.03, 0.02, -2.5), up=(0.0, -1.0, 0.0), width=GRAD_WIDTH, height=GRAD_HEIGHT)
+    return (
+        vertices,
+        faces,
+        _camera((0.03, 0.02, -2.5), up=(0.0, -1.0, 0.0), width=GRAD_WIDTH, height=GRAD_HEIGHT),
+    )
 
 
 def _min_edge_margin(vertices: Tensor, faces: Tensor, camera: PinholeCamera) -> float:
     uv, _ = camera.project(vertices)
-    v, u = torch.meshgrid(torch.arange(camera.height, dtype=DT), torch.arange(camera.width, dtype=DT), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(camera.height, dtype=DT), torch.arange(camera.width, dtype=DT), indexing="ij"
+    )
     q = torch.stack([u.reshape(-1), v.reshape(-1)], dim=1)
     margins = []
     for face in faces:  # test-only loop over two triangles
@@ -405,7 +473,11 @@ def test_camera_round_trips() -> None:
     assert torch.allclose(camera.R @ camera.R.T, torch.eye(3, dtype=DT), atol=1e-12)
     assert torch.det(camera.R) > 0
     restored = PinholeCamera.from_dict(camera.as_dict(), dtype=DT)
-    assert torch.equal(restored.K, camera.K) and torch.equal(restored.R, camera.R) and torch.equal(restored.t, camera.t)
+    assert (
+        torch.equal(restored.K, camera.K)
+        and torch.equal(restored.R, camera.R)
+        and torch.equal(restored.t, camera.t)
+    )
     assert (restored.width, restored.height) == (camera.width, camera.height)
     assert camera.to(torch.float32).K.dtype == torch.float32
 

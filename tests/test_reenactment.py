@@ -11,7 +11,11 @@ OURS, ZERO, BASE = "Ours", "Zero", "Base"
 
 
 def _table(psnr: dict[str, float]) -> pd.DataFrame:
-    rows = [{"method": m, "split": split, "PSNR": p, "SSIM": 0.8, "L1": 0.03} for m, p in psnr.items() for split in ("tail", "spread")]
+    rows = [
+        {"method": m, "split": split, "PSNR": p, "SSIM": 0.8, "L1": 0.03}
+        for m, p in psnr.items()
+        for split in ("tail", "spread")
+    ]
     return summary(pd.DataFrame(rows), list(psnr))
 
 

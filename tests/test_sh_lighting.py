@@ -10,6 +10,7 @@ import torch
 from scipy.special import eval_legendre, sph_harm_y
 
 from uravatar.io.images import write_exr
+from uravatar.render.environments import procedural_environment
 from uravatar.render.latlong import latlong_directions, latlong_solid_angles
 from uravatar.render.lighting import (
     DistantLights,
@@ -31,7 +32,6 @@ from uravatar.render.lighting import (
     sh_to_radiance,
 )
 from uravatar.render.sh import MAX_SH_DEGREE, lambert_zonal, sh_basis, sh_count, sh_index
-from uravatar.render.environments import procedural_environment
 
 GL_NODES = 24  # Gauss–Legendre in cos θ: exact for polynomials of degree ≤ 47 > 2·8
 PHI_NODES = 48  # uniform φ: exact for trigonometric products up to frequency 47 > 2·8
@@ -90,7 +90,9 @@ def test_sh_basis_matches_scipy() -> None:
     basis = sh_basis(dirs, MAX_SH_DEGREE)
     for l in range(MAX_SH_DEGREE + 1):  # noqa: E741
         for m in range(-l, l + 1):
-            np.testing.assert_allclose(basis[:, sh_index(l, m)], _scipy_real_sh(dirs, l, m), atol=1e-10, err_msg=f"l={l} m={m}")
+            np.testing.assert_allclose(
+                basis[:, sh_index(l, m)], _scipy_real_sh(dirs, l, m), atol=1e-10, err_msg=f"l={l} m={m}"
+            )
 
 
 def test_sh_basis_matches_3dgs_constants() -> None:
@@ -98,7 +100,13 @@ def test_sh_basis_matches_3dgs_constants() -> None:
     dirs = _unit(np.random.default_rng(1), 100)
     x, y, z = dirs.T
     c1 = 0.4886025119029199
-    c2 = [1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396]
+    c2 = [
+        1.0925484305920792,
+        -1.0925484305920792,
+        0.31539156525252005,
+        -1.0925484305920792,
+        0.5462742152960396,
+    ]
     c3 = [-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
           -0.4570457994644658, 1.445305721320277, -0.5900435899266435]  # fmt: skip
     expected = np.stack([
@@ -261,7 +269,11 @@ def test_read_envmap_lights(tmp_path, sky_sun: np.ndarray) -> None:
     small = np.ascontiguousarray(sky_sun[::4, ::4])
     path = write_exr(tmp_path / "env.exr", small, half=False)
     lights = read_envmap_lights(path)
-    np.testing.assert_allclose(lights.intensities.numpy(), envmap_to_lights(small, latlong_light_grid()).intensities.numpy(), rtol=1e-6)
+    np.testing.assert_allclose(
+        lights.intensities.numpy(),
+        envmap_to_lights(small, latlong_light_grid()).intensities.numpy(),
+        rtol=1e-6,
+    )
     assert read_envmap(path).shape == small.shape
     write_exr(tmp_path / "square.exr", small[:, :32], half=False)
     with pytest.raises(ValueError, match="2:1"):

@@ -49,7 +49,9 @@ def cluster(tmp_path_factory):
         running = start_cluster(tmp_path_factory.mktemp("slurm_cluster"))
     except ClusterUnavailable as why:
         pytest.skip(f"no test Slurm cluster: {why}")
-    print(f"\n[slurm] one-node cluster up in {time.monotonic() - started:.1f} s (node {running.node}, {running.cpus} CPUs)")
+    print(
+        f"\n[slurm] one-node cluster up in {time.monotonic() - started:.1f} s (node {running.node}, {running.cpus} CPUs)"
+    )
     yield running
     running.stop()
 
@@ -77,15 +79,17 @@ def _test_profile(folder: Path, cluster: SlurmCluster) -> Path:
     default.update(slurm_partition=f"'{cluster.partition}'", cpus_per_task="threads")
     profile["default-resources"] = default
     profile["set-resources"] = {rule: fit(table) for rule, table in profile.get("set-resources", {}).items()}
-    profile.update({
-        "retries": 0,
-        "latency-wait": 10,
-        "jobs": 10,
-        "slurm-status-command": "squeue",
-        "slurm-init-seconds-before-status-checks": 5,
-        "slurm-no-account": True,
-        "slurm-keep-successful-logs": True,
-    })
+    profile.update(
+        {
+            "retries": 0,
+            "latency-wait": 10,
+            "jobs": 10,
+            "slurm-status-command": "squeue",
+            "slurm-init-seconds-before-status-checks": 5,
+            "slurm-no-account": True,
+            "slurm-keep-successful-logs": True,
+        }
+    )
     folder.mkdir(parents=True)
     (folder / "config.yaml").write_text(yaml.safe_dump(profile, sort_keys=False))
     return folder
@@ -123,9 +127,26 @@ def slurm_run(cluster, tmp_path_factory):
     profile = _test_profile(root / "profile", cluster)
     # The cluster's environment (SLURM_CONF, its client wrappers first on PATH), and this
     # interpreter's bin next so that jobs run the test venv's Snakemake and `python`.
-    env = dict(cluster.env, PATH=os.pathsep.join([str(cluster.bin), str(Path(sys.executable).parent), os.environ.get("PATH", "")]))
-    cmd = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "-d", str(work),
-           "--profile", str(profile), "--workflow-profile", "none", TARGET]
+    env = dict(
+        cluster.env,
+        PATH=os.pathsep.join(
+            [str(cluster.bin), str(Path(sys.executable).parent), os.environ.get("PATH", "")]
+        ),
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "-d",
+        str(work),
+        "--profile",
+        str(profile),
+        "--workflow-profile",
+        "none",
+        TARGET,
+    ]
     started = time.monotonic()
     # cwd=work: the plugin puts its log folder and each job's working directory (sbatch -D)
     # under the directory Snakemake starts in.
@@ -133,10 +154,14 @@ def slurm_run(cluster, tmp_path_factory):
         result = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=900)
     except subprocess.TimeoutExpired as timeout:
         cluster.run("scancel", "--partition", cluster.partition, timeout=10)
-        pytest.fail(f"Slurm run timed out:\n{cluster.run('squeue', '-t', 'all').stdout}\n{cluster.logs()}\n{timeout.stderr}")
+        pytest.fail(
+            f"Slurm run timed out:\n{cluster.run('squeue', '-t', 'all').stdout}\n{cluster.logs()}\n{timeout.stderr}"
+        )
     elapsed = time.monotonic() - started
     output = result.stdout + result.stderr
-    assert result.returncode == 0, f"{output[-6000:]}\n{cluster.run('squeue', '-t', 'all').stdout}\n{cluster.logs()}"
+    assert result.returncode == 0, (
+        f"{output[-6000:]}\n{cluster.run('squeue', '-t', 'all').stdout}\n{cluster.logs()}"
+    )
     print(f"[slurm] Slurm run of {TARGET}: {elapsed:.1f} s")
     return work, output
 

@@ -73,8 +73,16 @@ def _camera(
 ) -> PinholeCamera:
     K = intrinsics_from_fov(FOV_Y_DEG, width, height, dtype=torch.float64)
     return PinholeCamera.look_at(
-        eye, target, (0.0, -1.0, 0.0), float(K[0, 0]), float(K[1, 1]),
-        float(K[0, 2]) + principal_shift[0], float(K[1, 2]) + principal_shift[1], width, height, dtype=dtype,
+        eye,
+        target,
+        (0.0, -1.0, 0.0),
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]) + principal_shift[0],
+        float(K[1, 2]) + principal_shift[1],
+        width,
+        height,
+        dtype=dtype,
     )
 
 
@@ -173,12 +181,16 @@ def test_jacobian_is_evaluated_at_the_clamped_ray():
     far_right = torch.tensor([[4.0 * tan_x * z, 0.1, z]], dtype=DT)  # x/z = 4 tan(fov_x / 2)
     clamped = torch.tensor([[settings.fov_clamp * tan_x * z, 0.1, z]], dtype=DT)
     jac = perspective_jacobian(far_right, camera, settings.fov_clamp)
-    identity = PinholeCamera(camera.K, torch.eye(3, dtype=DT), torch.zeros(3, dtype=DT), camera.width, camera.height)
+    identity = PinholeCamera(
+        camera.K, torch.eye(3, dtype=DT), torch.zeros(3, dtype=DT), camera.width, camera.height
+    )
     torch.testing.assert_close(jac[0], _fd_projection_jacobian(identity, clamped[0]), atol=FD_TOL, rtol=0)
     inside = torch.tensor([[0.2, -0.1, z]], dtype=DT)
     torch.testing.assert_close(
-        perspective_jacobian(inside, camera, settings.fov_clamp)[0], _fd_projection_jacobian(identity, inside[0]),
-        atol=FD_TOL, rtol=0,
+        perspective_jacobian(inside, camera, settings.fov_clamp)[0],
+        _fd_projection_jacobian(identity, inside[0]),
+        atol=FD_TOL,
+        rtol=0,
     )
 
 
@@ -187,12 +199,16 @@ def test_near_plane_culling_and_radius_and_conic():
     settings = SplatSettings(near=0.05)
     # Camera looks along +z from z = -1: camera depth = world z + 1.
     means = torch.tensor([[0.0, 0.0, -0.96], [0.0, 0.0, -0.94], [0.0, 0.0, -2.0], [0.0, 0.0, 0.5]], dtype=DT)
-    cov3d = covariance_3d(torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 4, dtype=DT), torch.full((4, 3), 1e-3, dtype=DT))
+    cov3d = covariance_3d(
+        torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 4, dtype=DT), torch.full((4, 3), 1e-3, dtype=DT)
+    )
     proj = project_gaussians(means, cov3d, camera, settings)
     assert proj.valid.tolist() == [False, True, False, True]
     assert torch.isfinite(proj.cov2d).all() and torch.isfinite(proj.means2d).all()
     eig = np.linalg.eigvalsh(proj.cov2d.numpy())
-    np.testing.assert_allclose(screen_radius(proj.cov2d).numpy(), RADIUS_SIGMAS * np.sqrt(eig[:, -1]), rtol=1e-12)
+    np.testing.assert_allclose(
+        screen_radius(proj.cov2d).numpy(), RADIUS_SIGMAS * np.sqrt(eig[:, -1]), rtol=1e-12
+    )
     conics, det = conic_from_cov2d(proj.cov2d)
     a, b, c = conics.unbind(-1)
     inverse = torch.stack([torch.stack([a, b], -1), torch.stack([b, c], -1)], -2)
@@ -212,7 +228,9 @@ def test_pixel_box_is_inclusive_and_clipped():
 # ---------------------------------------------------------------------------
 
 
-def _loop_composite(alphas: list[float], t_min: float, t_start: float = 1.0) -> tuple[list[float], float, bool]:
+def _loop_composite(
+    alphas: list[float], t_min: float, t_start: float = 1.0
+) -> tuple[list[float], float, bool]:
     """3DGS's per-pixel loop: weights, final T and whether it stopped."""
     t, weights, done = t_start, [], False
     for a in alphas:
@@ -334,9 +352,17 @@ def test_splat_matches_bruteforce_on_mixed_scenes(seed):
     ref = splat_bruteforce(**scene, cameras=cams, background=background)
     # Nearly opaque pixels and far-from-opaque ones both occur.
     assert float(ref.alpha.max()) > 0.999 and float(ref.alpha.min()) < 0.8
-    for settings in (SplatSettings(slab_pairs_per_pixel=1e9), SplatSettings(), SplatSettings(max_pairs_per_chunk=200)):
+    for settings in (
+        SplatSettings(slab_pairs_per_pixel=1e9),
+        SplatSettings(),
+        SplatSettings(max_pairs_per_chunk=200),
+    ):
         out = splat(**scene, cameras=cams, background=background, settings=settings)
-        assert out.features.shape == (2, HEIGHT, WIDTH, 4) and out.alpha.shape == out.depth.shape == (2, HEIGHT, WIDTH)
+        assert out.features.shape == (2, HEIGHT, WIDTH, 4) and out.alpha.shape == out.depth.shape == (
+            2,
+            HEIGHT,
+            WIDTH,
+        )
         assert _max_error(out, ref) < MATCH_TOL
 
 
@@ -385,7 +411,11 @@ def test_empty_and_invisible_scenes_give_background():
     background = torch.tensor([0.25, 0.5], dtype=DT)
     for n in (0, 3):
         means = torch.zeros(n, 3, dtype=DT) + torch.tensor([0.0, 0.0, -5.0], dtype=DT)  # behind the camera
-        quats, scales, opacities = torch.ones(n, 4, dtype=DT), torch.full((n, 3), 0.1, dtype=DT), torch.full((n,), 0.5)
+        quats, scales, opacities = (
+            torch.ones(n, 4, dtype=DT),
+            torch.full((n, 3), 0.1, dtype=DT),
+            torch.full((n,), 0.5),
+        )
         out = splat(means, quats, scales, opacities.to(DT), torch.ones(n, 2, dtype=DT), [camera], background)
         assert float(out.alpha.abs().max()) == 0.0
         torch.testing.assert_close(out.features[0], background.expand(HEIGHT, WIDTH, 2))
@@ -481,7 +511,11 @@ def test_gradients_match_bruteforce_autograd():
     for render in (splat, splat_bruteforce):
         inputs = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
         out = render(**inputs, cameras=cams, background=torch.ones(3, dtype=DT))
-        loss = (out.features * weights[0]).sum() + (out.alpha * weights[1]).sum() + (out.depth * weights[1]).sum()
+        loss = (
+            (out.features * weights[0]).sum()
+            + (out.alpha * weights[1]).sum()
+            + (out.depth * weights[1]).sum()
+        )
         grads.append(torch.autograd.grad(loss, list(inputs.values())))
     for fast, ref in zip(*grads):
         torch.testing.assert_close(fast, ref, atol=1e-8, rtol=1e-6)
@@ -502,7 +536,9 @@ def test_blend_pairs_gradcheck():
     values = torch.rand(num_sources, 3, generator=g, dtype=DT, requires_grad=True)
 
     def blend(w: Tensor, v: Tensor) -> Tensor:
-        return splatting_module._BlendPairs.apply(w, v, pixel, pixel_crow, source, source_crow, pixel_by_source, perm)
+        return splatting_module._BlendPairs.apply(
+            w, v, pixel, pixel_crow, source, source_crow, pixel_by_source, perm
+        )
 
     dense = torch.zeros(num_pixels, num_sources, dtype=DT)
     dense = dense.index_put((pixel.long(), source.long()), weight, accumulate=True)

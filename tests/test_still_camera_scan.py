@@ -21,39 +21,146 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
+from conftest import REPO
 from uravatar.capture import head_pose as hp
 from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
+from uravatar.headmodel.rig import EXPRESSIONS, Pose, neck_rotation, pose_rig
 from uravatar.io.arrays import load_npz
 from uravatar.steps import colmap, head_pose, ingest, landmarks, synth_environment, synth_phone
-from uravatar.headmodel import topology as tpl
-from uravatar.headmodel.rig import EXPRESSIONS, Pose, neck_rotation, pose_rig
-
-from conftest import REPO
 
 SUBJECT, SEED = "still1", 11
 # tiny's geometry, cameras, landmark noise and frame size; cheaper shading; 60 frames (2 s)
-PRESET_CHANGES = dict(neutral_frames=30, expression_frames=30, supersample=1, shadow_map_size=64, environment_lights=4, texture_size=128, eye_texture_size=64, environment_width=64)
+PRESET_CHANGES = dict(
+    neutral_frames=30,
+    expression_frames=30,
+    supersample=1,
+    shadow_map_size=64,
+    environment_lights=4,
+    texture_size=128,
+    eye_texture_size=64,
+    environment_width=64,
+)
 TARGETS = dict(rotation_deg=2.0, gaze_deg=5.0, neck_deg=3.0)
 
 
 @pytest.fixture(scope="module")
 def preset() -> ScalePreset:
-    return dataclasses.replace(ScalePreset.from_config(yaml.safe_load((REPO / "config" / "config.yaml").read_text())), **PRESET_CHANGES)
+    return dataclasses.replace(
+        ScalePreset.from_config(yaml.safe_load((REPO / "config" / "config.yaml").read_text())),
+        **PRESET_CHANGES,
+    )
 
 
 @pytest.fixture(scope="module")
 def scan(tmp_path_factory, preset) -> dict:
     root = tmp_path_factory.mktemp("still_camera")
     env = root / "sky_sun.exr"
-    synth_environment.main(["--name", "sky_sun", "--width", str(preset.environment_width), "--exr", str(env), "--preview", str(root / "sky_sun.png"), "--manifest", str(root / "sky_sun.json")])
-    synth_phone.main(["--subject", SUBJECT, "--seed", str(SEED), "--capture", "still_camera", "--environment", f"sky_sun={env}", "--preset-json", preset.to_json(), "--out", str(root / "phone"), "--threads", "2"])
+    synth_environment.main(
+        [
+            "--name",
+            "sky_sun",
+            "--width",
+            str(preset.environment_width),
+            "--exr",
+            str(env),
+            "--preview",
+            str(root / "sky_sun.png"),
+            "--manifest",
+            str(root / "sky_sun.json"),
+        ]
+    )
+    synth_phone.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--seed",
+            str(SEED),
+            "--capture",
+            "still_camera",
+            "--environment",
+            f"sky_sun={env}",
+            "--preset-json",
+            preset.to_json(),
+            "--out",
+            str(root / "phone"),
+            "--threads",
+            "2",
+        ]
+    )
     s = root / "subjects" / SUBJECT
-    template = ["--template-columns", str(preset.template_columns), "--template-rows", str(preset.template_rows), "--eye-segments", str(preset.eye_segments)]
-    ingest.main(["--subject", SUBJECT, "--source-kind", "synthetic", "--source", str(root / "phone" / "capture"), "--max-frames", str(preset.ingest_max_frames), "--min-frames", "8", "--out", str(s / "00_ingest"), "--threads", "2"])
-    landmarks.main(["--subject", SUBJECT, "--ingest", str(s / "00_ingest"), "--min-frames", "8", "--out", str(s / "01_landmarks"), "--threads", "2"])
-    colmap.main(["--subject", SUBJECT, "--ingest", str(s / "00_ingest"), "--landmarks", str(s / "01_landmarks"), *template, "--out", str(s / "02_colmap"), "--threads", "1"])
-    head_pose.main(["--subject", SUBJECT, "--ingest", str(s / "00_ingest"), "--landmarks", str(s / "01_landmarks"), "--colmap", str(s / "02_colmap"), *template, "--out", str(s / "03_head_pose"), "--threads", "2"])
+    template = [
+        "--template-columns",
+        str(preset.template_columns),
+        "--template-rows",
+        str(preset.template_rows),
+        "--eye-segments",
+        str(preset.eye_segments),
+    ]
+    ingest.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--source-kind",
+            "synthetic",
+            "--source",
+            str(root / "phone" / "capture"),
+            "--max-frames",
+            str(preset.ingest_max_frames),
+            "--min-frames",
+            "8",
+            "--out",
+            str(s / "00_ingest"),
+            "--threads",
+            "2",
+        ]
+    )
+    landmarks.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--ingest",
+            str(s / "00_ingest"),
+            "--min-frames",
+            "8",
+            "--out",
+            str(s / "01_landmarks"),
+            "--threads",
+            "2",
+        ]
+    )
+    colmap.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--ingest",
+            str(s / "00_ingest"),
+            "--landmarks",
+            str(s / "01_landmarks"),
+            *template,
+            "--out",
+            str(s / "02_colmap"),
+            "--threads",
+            "1",
+        ]
+    )
+    head_pose.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--ingest",
+            str(s / "00_ingest"),
+            "--landmarks",
+            str(s / "01_landmarks"),
+            "--colmap",
+            str(s / "02_colmap"),
+            *template,
+            "--out",
+            str(s / "03_head_pose"),
+            "--threads",
+            "2",
+        ]
+    )
     return {"root": root, "subject": s, "truth": root / "phone" / "ground_truth"}
 
 
@@ -67,7 +174,9 @@ def _truth(scan: dict, template) -> dict[str, np.ndarray]:
         N = neck_rotation(np.array([pose.neck_yaw, pose.neck_pitch, pose.neck_roll]))
         out["head_R"].append(np.array(cam["R"]) @ N)
         out["neck"].append(N)
-        gaze = np.array([[pose.gaze_left_yaw, pose.gaze_left_pitch], [pose.gaze_right_yaw, pose.gaze_right_pitch]])
+        gaze = np.array(
+            [[pose.gaze_left_yaw, pose.gaze_left_pitch], [pose.gaze_right_yaw, pose.gaze_right_pitch]]
+        )
         _, irises = pose_rig(template.rig, Pose(np.zeros(len(EXPRESSIONS)), gaze, np.zeros(3)))
         d = irises - template.rig.eye_centres
         out["gaze"].append(d / np.linalg.norm(d, axis=1, keepdims=True))
@@ -83,7 +192,10 @@ def test_the_scan_is_unlabelled_and_the_camera_is_found_still(scan):
     assert not (scan["subject"] / "02_colmap" / "model").exists()
     report = json.loads((scan["subject"] / "03_head_pose" / "report.json").read_text())
     assert report["capture_mode"] == "still_camera" and set(report["world_cameras"]) == {hp.WORLD_FIXED}
-    assert report["found_segments"].get("neutral", 0) >= 8 and report["neck"]["measured_frames"] == report["frames"]["count"]
+    assert (
+        report["found_segments"].get("neutral", 0) >= 8
+        and report["neck"]["measured_frames"] == report["frames"]["count"]
+    )
 
 
 def test_head_pose_gaze_and_neck_meet_the_tolerances(scan, preset, capsys):
@@ -93,12 +205,22 @@ def test_head_pose_gaze_and_neck_meet_the_tolerances(scan, preset, capsys):
     rotation = hp.rotation_angle_deg(truth["head_R"], poses["head_R"])
     neck = hp.rotation_angle_deg(truth["neck"], Rotation.from_rotvec(poses["neck"]).as_matrix())
     gaze = np.degrees(np.arccos(np.clip(np.sum(truth["gaze"] * poses["gaze"], axis=-1), -1.0, 1.0)))
-    figures = {"rotation_median_deg": float(np.median(rotation)), "rotation_max_deg": float(rotation.max()), "neck_median_deg": float(np.median(neck)),
-               "gaze_left_median_deg": float(np.median(gaze[:, 0])), "gaze_right_median_deg": float(np.median(gaze[:, 1])),
-               "truth_neck_range_deg": float(np.degrees(np.linalg.norm(Rotation.from_matrix(truth["neck"]).as_rotvec(), axis=1)).max())}
+    figures = {
+        "rotation_median_deg": float(np.median(rotation)),
+        "rotation_max_deg": float(rotation.max()),
+        "neck_median_deg": float(np.median(neck)),
+        "gaze_left_median_deg": float(np.median(gaze[:, 0])),
+        "gaze_right_median_deg": float(np.median(gaze[:, 1])),
+        "truth_neck_range_deg": float(
+            np.degrees(np.linalg.norm(Rotation.from_matrix(truth["neck"]).as_rotvec(), axis=1)).max()
+        ),
+    }
     with capsys.disabled():
         print(f"\nstill-camera scan against truth: {json.dumps(figures)}")
     assert figures["truth_neck_range_deg"] > 20.0  # the head really turns
     assert figures["rotation_median_deg"] <= TARGETS["rotation_deg"]
     assert figures["neck_median_deg"] <= TARGETS["neck_deg"]
-    assert figures["gaze_left_median_deg"] <= TARGETS["gaze_deg"] and figures["gaze_right_median_deg"] <= TARGETS["gaze_deg"]
+    assert (
+        figures["gaze_left_median_deg"] <= TARGETS["gaze_deg"]
+        and figures["gaze_right_median_deg"] <= TARGETS["gaze_deg"]
+    )

@@ -43,7 +43,13 @@ def _env() -> dict[str, str]:
 
 
 def _step(name: str, *args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    result = subprocess.run([sys.executable, "-m", f"uravatar.steps.{name}", *args], capture_output=True, text=True, env=_env(), cwd=REPO)
+    result = subprocess.run(
+        [sys.executable, "-m", f"uravatar.steps.{name}", *args],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        cwd=REPO,
+    )
     if check:
         assert result.returncode == 0, result.stderr[-3000:]
     return result
@@ -56,15 +62,53 @@ def _template_args() -> list[str]:
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("studio")
-    tiny = ScalePreset.from_config(__import__("yaml").safe_load((REPO / "config" / "config.yaml").read_text()))
+    tiny = ScalePreset.from_config(
+        __import__("yaml").safe_load((REPO / "config" / "config.yaml").read_text())
+    )
     preset = replace(tiny, name="studio-test", studio_views=4, studio_frames=6)
 
     def chain(subject: str, seed: int) -> None:
         # One thread per subject, both subjects at once: the steps scale poorly past one thread.
-        _step("synth_studio", "--subject", subject, "--seed", str(seed), "--preset-json", preset.to_json(), "--out", str(root / "synthetic" / subject), "--threads", "1")
+        _step(
+            "synth_studio",
+            "--subject",
+            subject,
+            "--seed",
+            str(seed),
+            "--preset-json",
+            preset.to_json(),
+            "--out",
+            str(root / "synthetic" / subject),
+            "--threads",
+            "1",
+        )
         capture = root / "synthetic" / subject / "capture"
-        _step("studio_track", "--subject", subject, "--capture", str(capture), *_template_args(), "--out", str(root / subject / "01_track"), "--threads", "1")
-        _step("studio_uv", "--subject", subject, "--capture", str(capture), "--track", str(root / subject / "01_track"), *_template_args(), "--uv-size", UV_SIZE, "--out", str(root / subject / "02_uv"))
+        _step(
+            "studio_track",
+            "--subject",
+            subject,
+            "--capture",
+            str(capture),
+            *_template_args(),
+            "--out",
+            str(root / subject / "01_track"),
+            "--threads",
+            "1",
+        )
+        _step(
+            "studio_uv",
+            "--subject",
+            subject,
+            "--capture",
+            str(capture),
+            "--track",
+            str(root / subject / "01_track"),
+            *_template_args(),
+            "--uv-size",
+            UV_SIZE,
+            "--out",
+            str(root / subject / "02_uv"),
+        )
 
     with ThreadPoolExecutor(len(SUBJECTS)) as pool:
         for done in [pool.submit(chain, subject, seed) for subject, seed in SUBJECTS.items()]:
@@ -75,7 +119,13 @@ def corpus(tmp_path_factory) -> Path:
 def _subject_args(root: Path, *subjects: str) -> list[str]:
     out = []
     for s in subjects:
-        out += ["--subject", s, str(root / "synthetic" / s / "capture"), str(root / s / "01_track"), str(root / s / "02_uv")]
+        out += [
+            "--subject",
+            s,
+            str(root / "synthetic" / s / "capture"),
+            str(root / s / "01_track"),
+            str(root / s / "02_uv"),
+        ]
     return out
 
 
@@ -84,7 +134,10 @@ def _surface_errors(root: Path, subject: str) -> tuple[np.ndarray, np.ndarray]:
     placed at the same head pose, to the ground-truth surface in the world."""
     template = head_template(*(int(x) for x in TEMPLATE))
     face, size = template_face_region(template), template.size
-    track, poses = load_npz(root / subject / "01_track" / "tracking.npz"), load_npz(root / subject / "01_track" / "poses.npz")
+    track, poses = (
+        load_npz(root / subject / "01_track" / "tracking.npz"),
+        load_npz(root / subject / "01_track" / "poses.npz"),
+    )
     truth = load_npz(root / "synthetic" / subject / "ground_truth" / "meshes.npz")
     skin = truth["faces"][truth["face_material"] == 0]
     bary = np.array([[1, 1, 1], [4, 1, 1], [1, 4, 1], [1, 1, 4], [1, 1, 0], [0, 1, 1], [1, 0, 1]], float)
@@ -104,7 +157,9 @@ def _surface_errors(root: Path, subject: str) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("subject", list(SUBJECTS))
 def test_studio_tracking_fits_the_ground_truth_surface_better_than_the_template(corpus, subject):
     tracked, rigid = _surface_errors(corpus, subject)
-    print(f"{subject}: surface median {100 * np.median(tracked):.3f} % (template {100 * np.median(rigid):.3f} %), p90 {100 * np.percentile(tracked, 90):.3f} % ({100 * np.percentile(rigid, 90):.3f} %)")
+    print(
+        f"{subject}: surface median {100 * np.median(tracked):.3f} % (template {100 * np.median(rigid):.3f} %), p90 {100 * np.percentile(tracked, 90):.3f} % ({100 * np.percentile(rigid, 90):.3f} %)"
+    )
     assert np.median(tracked) <= 0.008
     assert np.median(tracked) < np.median(rigid) and np.percentile(tracked, 90) < np.percentile(rigid, 90)
     poses = load_npz(corpus / subject / "01_track" / "poses.npz")
@@ -126,13 +181,18 @@ def test_t_mean_correlates_with_the_ground_truth_albedo(corpus, subject):
 def test_sample_table_covers_every_view_with_the_pattern_lights(corpus):
     table = load_npz(corpus / "studio_a" / "02_uv" / "samples.npz")
     lights = json.loads((corpus / "synthetic" / "studio_a" / "capture" / "lights.json").read_text())
-    exposure = json.loads((corpus / "synthetic" / "studio_a" / "capture" / "capture.json").read_text())["exposure"]
+    exposure = json.loads((corpus / "synthetic" / "studio_a" / "capture" / "capture.json").read_text())[
+        "exposure"
+    ]
     assert table["frame"].size == 6 * 4
     for entry in lights["frames"]:
         lit = set(lights["patterns"][entry["pattern"]]["lights"])
         intensity = table["pattern_intensity"][table["frame_pattern"][entry["frame"]]]
         assert set(np.flatnonzero(intensity.sum(-1) > 0)) == lit
-        np.testing.assert_allclose(intensity[sorted(lit)], np.asarray([lights["lights"][i]["intensity"] for i in sorted(lit)]) * exposure)
+        np.testing.assert_allclose(
+            intensity[sorted(lit)],
+            np.asarray([lights["lights"][i]["intensity"] for i in sorted(lit)]) * exposure,
+        )
     assert table["full_on"][0] and not table["full_on"][1]
 
 
@@ -150,14 +210,43 @@ def test_one_camera_calibration_fails_without_output(corpus, tmp_path):
     calibration = json.loads((capture / "calibration.json").read_text())
     calibration["cameras"] = calibration["cameras"][:1]
     (capture / "calibration.json").write_text(json.dumps(calibration))
-    result = _step("studio_track", "--subject", "studio_a", "--capture", str(capture), *_template_args(), "--out", str(tmp_path / "out"), check=False)
+    result = _step(
+        "studio_track",
+        "--subject",
+        "studio_a",
+        "--capture",
+        str(capture),
+        *_template_args(),
+        "--out",
+        str(tmp_path / "out"),
+        check=False,
+    )
     assert result.returncode == 2
     assert "[studio_track] subject 'studio_a'" in result.stderr and "2 calibrated views" in result.stderr
     assert not (tmp_path / "out").exists()
 
 
 def _train_args(root: Path, work: Path, out: Path, steps: int, batch: int = 2) -> list[str]:
-    return ["--model-preset", "tiny", *_subject_args(root, *SUBJECTS), *_template_args(), "--steps", str(steps), "--batch-size", str(batch), "--lr", "5e-4", "--checkpoint-every", "3", "--work", str(work), "--out", str(out), "--threads", "1"]
+    return [
+        "--model-preset",
+        "tiny",
+        *_subject_args(root, *SUBJECTS),
+        *_template_args(),
+        "--steps",
+        str(steps),
+        "--batch-size",
+        str(batch),
+        "--lr",
+        "5e-4",
+        "--checkpoint-every",
+        "3",
+        "--work",
+        str(work),
+        "--out",
+        str(out),
+        "--threads",
+        "1",
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -179,7 +268,9 @@ def test_training_writes_the_prior_and_its_curves(trained):
 def test_a_killed_training_resumes_from_its_checkpoint_and_ends_identical(corpus, trained, tmp_path):
     work, out = tmp_path / "work", tmp_path / "out"
     args = [sys.executable, "-m", "uravatar.steps.prior_train", *_train_args(corpus, work, out, 9)]
-    process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(), cwd=REPO)
+    process = subprocess.Popen(
+        args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(), cwd=REPO
+    )
     deadline = time.time() + 300
     while not (work / "checkpoint.pt").exists() and process.poll() is None and time.time() < deadline:
         time.sleep(0.2)
@@ -198,7 +289,17 @@ def test_a_killed_training_resumes_from_its_checkpoint_and_ends_identical(corpus
 
 def test_two_process_ddp_follows_the_single_process_trajectory(corpus, trained, tmp_path):
     work, out = tmp_path / "work", tmp_path / "out"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "uravatar.steps.prior_train", *_train_args(corpus, work, out, 9)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "uravatar.steps.prior_train",
+        *_train_args(corpus, work, out, 9),
+    ]
     result = subprocess.run(cmd, capture_output=True, text=True, env=_env(), cwd=REPO)
     assert result.returncode == 0, result.stderr[-3000:]
     assert read_manifest(out / "manifest.json")["figures"]["processes"] == 2
@@ -210,7 +311,14 @@ def test_two_process_ddp_follows_the_single_process_trajectory(corpus, trained, 
 
 def test_evaluation_compares_the_prior_with_both_baselines(corpus, trained, tmp_path):
     out = tmp_path / "evaluation"
-    _step("prior_evaluate", "--prior", str(trained / "out"), *_subject_args(corpus, "studio_b"), "--out", str(out))
+    _step(
+        "prior_evaluate",
+        "--prior",
+        str(trained / "out"),
+        *_subject_args(corpus, "studio_b"),
+        "--out",
+        str(out),
+    )
     summary = pd.read_csv(out / "summary.csv")
     assert set(summary["method"]) == {"prior", "lambertian_mesh", "prior_no_identity"}
     assert set(summary["lighting"]) == {"all", "full_on", "partial"}
@@ -231,8 +339,21 @@ def test_landmarks_that_triangulate_into_no_pose_fail_without_output(corpus, tmp
     capture = _copied_capture(corpus, tmp_path)
     marks = load_npz(capture / "landmarks.npz")
     np.savez(capture / "landmarks.npz", points=marks["points"], confidence=np.zeros_like(marks["confidence"]))
-    result = _step("studio_track", "--subject", "studio_a", "--capture", str(capture), *_template_args(), "--out", str(tmp_path / "out"), check=False)
-    assert result.returncode == 2 and "frames have enough landmarks triangulated for a head pose" in result.stderr
+    result = _step(
+        "studio_track",
+        "--subject",
+        "studio_a",
+        "--capture",
+        str(capture),
+        *_template_args(),
+        "--out",
+        str(tmp_path / "out"),
+        check=False,
+    )
+    assert (
+        result.returncode == 2
+        and "frames have enough landmarks triangulated for a head pose" in result.stderr
+    )
     assert not (tmp_path / "out").exists()
 
 
@@ -241,15 +362,41 @@ def test_a_capture_without_fully_lit_frames_fails_in_studio_uv(corpus, tmp_path)
     lights = json.loads((capture / "lights.json").read_text())
     lights["patterns"][0]["lights"] = lights["patterns"][0]["lights"][1:]
     (capture / "lights.json").write_text(json.dumps(lights))
-    result = _step("studio_uv", "--subject", "studio_a", "--capture", str(capture), "--track", str(corpus / "studio_a" / "01_track"), *_template_args(), "--uv-size", UV_SIZE, "--out", str(tmp_path / "out"), check=False)
+    result = _step(
+        "studio_uv",
+        "--subject",
+        "studio_a",
+        "--capture",
+        str(capture),
+        "--track",
+        str(corpus / "studio_a" / "01_track"),
+        *_template_args(),
+        "--uv-size",
+        UV_SIZE,
+        "--out",
+        str(tmp_path / "out"),
+        check=False,
+    )
     assert result.returncode == 2 and "tracked views have all lights on" in result.stderr
     assert not (tmp_path / "out").exists()
 
 
 def test_evaluating_a_missing_prior_names_the_rule_to_rerun(corpus, tmp_path):
     (tmp_path / "prior").mkdir()
-    result = _step("prior_evaluate", "--prior", str(tmp_path / "prior"), *_subject_args(corpus, "studio_b"), "--out", str(tmp_path / "out"), check=False)
-    assert result.returncode == 2 and "holds no readable trained prior" in result.stderr and "rerun prior_train" in result.stderr
+    result = _step(
+        "prior_evaluate",
+        "--prior",
+        str(tmp_path / "prior"),
+        *_subject_args(corpus, "studio_b"),
+        "--out",
+        str(tmp_path / "out"),
+        check=False,
+    )
+    assert (
+        result.returncode == 2
+        and "holds no readable trained prior" in result.stderr
+        and "rerun prior_train" in result.stderr
+    )
     assert not (tmp_path / "out").exists()
 
 

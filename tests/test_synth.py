@@ -17,14 +17,14 @@ import torch
 from uravatar.config import ScalePreset
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.rasterizer import rasterize
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import EXPRESSIONS, Pose
 from uravatar.io.arrays import load_npz
 from uravatar.io.images import read_exr, read_png
 from uravatar.io.manifest import read_manifest
-from uravatar.steps import synth_environment, synth_phone, synth_studio
-from uravatar.headmodel import topology as tpl
-from uravatar.render.latlong import direction_to_latlong, latlong_directions, latlong_solid_angles
 from uravatar.render.environments import median_cut_lights, procedural_environment
-from uravatar.headmodel.rig import EXPRESSIONS, Pose
+from uravatar.render.latlong import direction_to_latlong, latlong_directions, latlong_solid_angles
+from uravatar.steps import synth_environment, synth_phone, synth_studio
 from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings, SceneMesh
 from uravatar.synth.subject import build_subject
 from uravatar.synth.textures import MaterialMaps
@@ -34,16 +34,59 @@ SEED = 11
 
 def _write_env(folder: Path, name: str, width: int) -> Path:
     exr = folder / f"{name}.exr"
-    synth_environment.main(["--name", name, "--width", str(width), "--exr", str(exr), "--preview", str(folder / f"{name}.png"), "--manifest", str(folder / f"{name}.json")])
+    synth_environment.main(
+        [
+            "--name",
+            name,
+            "--width",
+            str(width),
+            "--exr",
+            str(exr),
+            "--preview",
+            str(folder / f"{name}.png"),
+            "--manifest",
+            str(folder / f"{name}.json"),
+        ]
+    )
     return exr
 
 
 def _generate(root: Path, preset: ScalePreset) -> dict[str, Path]:
     envs = {n: _write_env(root / "envs", n, preset.environment_width) for n in ("sky_sun", "indoor_window")}
     phone = root / "phone" / "p1"
-    synth_phone.main(["--subject", "p1", "--seed", str(SEED), "--environment", f"sky_sun={envs['sky_sun']}", "--heldout", f"indoor_window={envs['indoor_window']}", "--preset-json", preset.to_json(), "--out", str(phone), "--threads", "2"])
+    synth_phone.main(
+        [
+            "--subject",
+            "p1",
+            "--seed",
+            str(SEED),
+            "--environment",
+            f"sky_sun={envs['sky_sun']}",
+            "--heldout",
+            f"indoor_window={envs['indoor_window']}",
+            "--preset-json",
+            preset.to_json(),
+            "--out",
+            str(phone),
+            "--threads",
+            "2",
+        ]
+    )
     studio = root / "studio" / "s1"
-    synth_studio.main(["--subject", "s1", "--seed", str(SEED + 1), "--preset-json", preset.to_json(), "--out", str(studio), "--threads", "2"])
+    synth_studio.main(
+        [
+            "--subject",
+            "s1",
+            "--seed",
+            str(SEED + 1),
+            "--preset-json",
+            preset.to_json(),
+            "--out",
+            str(studio),
+            "--threads",
+            "2",
+        ]
+    )
     return {"root": root, "phone": phone, "studio": studio}
 
 
@@ -53,7 +96,14 @@ def generated(tmp_path_factory, micro_preset):
 
 
 def _all_files(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and "manifest" not in p.name and p.suffix != ".json" or (p.is_file() and p.parent.name != "envs" and p.name != "manifest.json" and p.suffix == ".json")}
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+        and "manifest" not in p.name
+        and p.suffix != ".json"
+        or (p.is_file() and p.parent.name != "envs" and p.name != "manifest.json" and p.suffix == ".json")
+    }
 
 
 def test_same_seed_gives_byte_identical_outputs(generated, tmp_path, micro_preset):
@@ -180,7 +230,18 @@ def test_template_faces_point_outward_and_uvs_are_in_range(micro_preset):
 
 
 def _frontal_camera(width: int = 96, height: int = 128) -> PinholeCamera:
-    return PinholeCamera.look_at([0.0, 0.0, 0.5], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], 300.0, 300.0, (width - 1) / 2, (height - 1) / 2, width, height, dtype=torch.float64)
+    return PinholeCamera.look_at(
+        [0.0, 0.0, 0.5],
+        [0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        300.0,
+        300.0,
+        (width - 1) / 2,
+        (height - 1) / 2,
+        width,
+        height,
+        dtype=torch.float64,
+    )
 
 
 def _eye_pixels(subject, pose: Pose) -> int:
@@ -208,7 +269,10 @@ def test_rig_expressions_gaze_and_neck(micro_preset):
     v0, _ = subject.scene(neutral)
     v1, _ = subject.scene(turned)
     shoulders = v0.vertices[: subject.rig.num_head_vertices, 1] < -0.22
-    assert np.allclose(v0.vertices[: subject.rig.num_head_vertices][shoulders], v1.vertices[: subject.rig.num_head_vertices][shoulders])
+    assert np.allclose(
+        v0.vertices[: subject.rig.num_head_vertices][shoulders],
+        v1.vertices[: subject.rig.num_head_vertices][shoulders],
+    )
     nose = subject.rig.landmark_ids[27 + 3]
     assert v1.vertices[nose, 0] > v0.vertices[nose, 0] + 0.02, "neck yaw turns the face"
 
@@ -242,10 +306,14 @@ def _quad_scene(albedo: float) -> tuple[SceneMesh, MaterialMaps]:
 
 def test_renderer_matches_lambert_and_casts_shadows():
     mesh, maps = _quad_scene(0.5)
-    renderer = GroundTruthRenderer(maps, RenderSettings(supersample=1, shadow_map_size=64), dtype=torch.float64)
+    renderer = GroundTruthRenderer(
+        maps, RenderSettings(supersample=1, shadow_map_size=64), dtype=torch.float64
+    )
     cam = _frontal_camera(32, 32)
     cos = np.cos(np.radians(30.0))
-    lights = Lights("directional", np.array([[0.0, np.sin(np.radians(30.0)), cos]]), np.array([[2.0, 2.0, 2.0]]))
+    lights = Lights(
+        "directional", np.array([[0.0, np.sin(np.radians(30.0)), cos]]), np.array([[2.0, 2.0, 2.0]])
+    )
     out = renderer.render(renderer.light(mesh, lights), cam)
     centre = out.rgb[16, 16]
     assert np.allclose(centre, 0.5 / np.pi * 2.0 * cos, rtol=1e-6)
@@ -253,7 +321,13 @@ def test_renderer_matches_lambert_and_casts_shadows():
     # the centre) casts a shadow there; the quad's corner stays lit.
     tilt = np.array([[0.5, 0.0, 1.0]]) / np.sqrt(1.25)
     blocker = np.array([[0.03, -0.02, 0.1], [0.07, -0.02, 0.1], [0.07, 0.02, 0.1], [0.03, 0.02, 0.1]])
-    scene = SceneMesh(np.concatenate([mesh.vertices, blocker]), np.concatenate([mesh.faces, mesh.faces + 4]), np.concatenate([mesh.uv, mesh.uv]), np.zeros(4, np.int64), np.arange(8))
+    scene = SceneMesh(
+        np.concatenate([mesh.vertices, blocker]),
+        np.concatenate([mesh.faces, mesh.faces + 4]),
+        np.concatenate([mesh.uv, mesh.uv]),
+        np.zeros(4, np.int64),
+        np.arange(8),
+    )
     tilted = Lights("directional", tilt, np.array([[2.0, 2.0, 2.0]]))
     img = renderer.render(renderer.light(scene, tilted), _frontal_camera(64, 64)).rgb
     expected = 0.5 / np.pi * 2.0 * tilt[0, 2]
@@ -269,10 +343,36 @@ def test_bad_environment_fails_clearly_and_leaves_nothing(tmp_path, micro_preset
     write_exr(square, np.ones((16, 16, 3), np.float32))
     out = tmp_path / "phone" / "bad"
     with pytest.raises(StageInputError) as info:
-        synth_phone.main(["--subject", "bad", "--seed", "1", "--environment", f"square={square}", "--preset-json", micro_preset.to_json(), "--out", str(out)])
+        synth_phone.main(
+            [
+                "--subject",
+                "bad",
+                "--seed",
+                "1",
+                "--environment",
+                f"square={square}",
+                "--preset-json",
+                micro_preset.to_json(),
+                "--out",
+                str(out),
+            ]
+        )
     message = str(info.value)
     assert "[synth_phone] subject 'bad'" in message and "lat-long" in message and "Fix:" in message
     assert not out.exists()
     with pytest.raises(StageInputError, match="cannot read environment"):
-        synth_phone.main(["--subject", "bad", "--seed", "1", "--environment", f"gone={tmp_path / 'gone.exr'}", "--preset-json", micro_preset.to_json(), "--out", str(out)])
+        synth_phone.main(
+            [
+                "--subject",
+                "bad",
+                "--seed",
+                "1",
+                "--environment",
+                f"gone={tmp_path / 'gone.exr'}",
+                "--preset-json",
+                micro_preset.to_json(),
+                "--out",
+                str(out),
+            ]
+        )
     assert not out.exists()

@@ -41,7 +41,11 @@ SUBPROCESS_TIMEOUT_S = 300
 
 def _env() -> dict[str, str]:
     """This environment without torchrun's variables, one thread per process (2 busy cores)."""
-    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+    }
     env["OMP_NUM_THREADS"] = "1"
     return env
 
@@ -98,7 +102,9 @@ def test_batch_must_split_evenly_over_processes(tmp_path):
 
 def test_loss_falls_and_outputs_are_written(tmp_path):
     # a small step and a large batch keep the mini-batch noise below the trend
-    result = train(ToyTask(), _settings(steps=60, batch_size=32, lr=0.003, checkpoint_every=20), tmp_path, context=CPU)
+    result = train(
+        ToyTask(), _settings(steps=60, batch_size=32, lr=0.003, checkpoint_every=20), tmp_path, context=CPU
+    )
     for name in (CHECKPOINT_NAME, MODEL_NAME, LOSS_CSV_NAME, LOSS_PNG_NAME):
         assert (tmp_path / name).is_file(), name
     rows = read_loss_csv(tmp_path / LOSS_CSV_NAME)
@@ -121,8 +127,15 @@ def test_killed_run_resumes_to_identical_weights(tmp_path):
 
     b_dir = tmp_path / "b"
     process = subprocess.Popen(
-        [sys.executable, str(TOY_SCRIPT), *_toy_args(b_dir, steps, checkpoint_every=every, step_sleep=0.05, **toy)],
-        env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            str(TOY_SCRIPT),
+            *_toy_args(b_dir, steps, checkpoint_every=every, step_sleep=0.05, **toy),
+        ],
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     deadline = time.monotonic() + SUBPROCESS_TIMEOUT_S
     try:
@@ -167,8 +180,16 @@ def test_two_ddp_processes_match_one(tmp_path):
         pytest.skip("torch.distributed with gloo is not available in this torch build")
     steps = 20
     single = train(ToyTask(), _settings(steps=steps, batch_size=8), tmp_path / "one", context=CPU)
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-               str(TOY_SCRIPT), *_toy_args(tmp_path / "two", steps, batch=8, checkpoint_every=10)]
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        str(TOY_SCRIPT),
+        *_toy_args(tmp_path / "two", steps, batch=8, checkpoint_every=10),
+    ]
     done = subprocess.run(command, env=_env(), capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
     assert done.returncode == 0, done.stderr[-4000:]
     report = json.loads(done.stdout.strip().splitlines()[-1])
@@ -203,7 +224,9 @@ def test_parameter_groups_train_at_their_own_rate_and_keep_it_on_resume(tmp_path
     assert moved["0.weight"] == pytest.approx(1e-3, rel=0.05)
     assert moved["2.weight"] == pytest.approx(1e-2, rel=0.05)
 
-    whole = train(_TwoRateToy(), _settings(steps=20, checkpoint_every=5), tmp_path / "whole", context=CPU).model
+    whole = train(
+        _TwoRateToy(), _settings(steps=20, checkpoint_every=5), tmp_path / "whole", context=CPU
+    ).model
     train(_TwoRateToy(), _settings(steps=10, checkpoint_every=5), tmp_path / "parts", context=CPU)
     resumed = train(_TwoRateToy(), _settings(steps=20, checkpoint_every=5), tmp_path / "parts", context=CPU)
     assert resumed.resumed_from == 10

@@ -26,15 +26,23 @@ def test_plane_anchors_sit_at_their_texel_centres():
     assert torch.allclose(pos[:, 0], 2 * (cols + 0.5) / size, atol=1e-9)
     assert torch.allclose(pos[:, 1], -2 * (rows + 0.5) / size, atol=1e-9)
     frames = anchor_frames(anchors, vertices, faces, uv)
-    assert torch.allclose(frames[:, :, 0], torch.tensor([1.0, 0.0, 0.0], dtype=frames.dtype).expand(anchors.count, 3), atol=1e-9)
-    assert torch.allclose(frames.transpose(1, 2) @ frames, torch.eye(3, dtype=frames.dtype).expand(anchors.count, 3, 3), atol=1e-9)
+    assert torch.allclose(
+        frames[:, :, 0], torch.tensor([1.0, 0.0, 0.0], dtype=frames.dtype).expand(anchors.count, 3), atol=1e-9
+    )
+    assert torch.allclose(
+        frames.transpose(1, 2) @ frames,
+        torch.eye(3, dtype=frames.dtype).expand(anchors.count, 3, 3),
+        atol=1e-9,
+    )
     values = torch.arange(anchors.count, dtype=torch.float64)[:, None]
     assert torch.equal(anchors.gather(anchors.scatter(values)), values)
 
 
 def test_positions_follow_deformation_differentiably():
     uv, faces = _grid(4)
-    vertices = torch.stack([uv[:, 0], uv[:, 1], torch.zeros(len(uv), dtype=uv.dtype)], -1).requires_grad_(True)
+    vertices = torch.stack([uv[:, 0], uv[:, 1], torch.zeros(len(uv), dtype=uv.dtype)], -1).requires_grad_(
+        True
+    )
     anchors = build_uv_anchors(uv, faces, 8)
     anchor_positions(anchors, vertices, faces)[:, 2].sum().backward()
     # Each anchor's barycentrics sum to one, so the gradient totals the anchor count.

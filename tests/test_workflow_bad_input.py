@@ -6,7 +6,6 @@ that need a finished subject skip where it is absent)."""
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import cv2
@@ -42,10 +41,16 @@ def failed_run(tmp_path_factory):
     two.mkdir()
     for i in range(2):
         cv2.imwrite(str(two / f"{i}.png"), np.full((64, 48, 3), 40 * (i + 1), np.uint8))
-    subjects = [("faceless", "video", faceless), ("truncated", "video", truncated), ("two_frames", "frames", two)]
+    subjects = [
+        ("faceless", "video", faceless),
+        ("truncated", "video", truncated),
+        ("two_frames", "frames", two),
+    ]
     if GOOD_CLIP.is_file():
         subjects.append(("good", "video", GOOD_CLIP))
-    sheet = "subject_id\tsource\tpath\tseed\tenvironment\theldout_environments\n" + "".join(f"{name}\t{kind}\t{path}\t0\tsky_sun\t\n" for name, kind, path in subjects)
+    sheet = "subject_id\tsource\tpath\tseed\tenvironment\theldout_environments\n" + "".join(
+        f"{name}\t{kind}\t{path}\t0\tsky_sun\t\n" for name, kind, path in subjects
+    )
     work = make_workdir(root, subjects=sheet)
     targets = [f"results/subjects/{s}/01_landmarks" for s, _, _ in subjects]
     result = run_snakemake(work, "--cores", "2", "--keep-going", *targets)
@@ -54,7 +59,11 @@ def failed_run(tmp_path_factory):
 
 @pytest.mark.parametrize(
     "subject, stage, cause",
-    [("faceless", "ingest", "a face was found on 0 of"), ("truncated", "ingest", "cannot open"), ("two_frames", "ingest", "only 2 usable frames")],
+    [
+        ("faceless", "ingest", "a face was found on 0 of"),
+        ("truncated", "ingest", "cannot open"),
+        ("two_frames", "ingest", "only 2 usable frames"),
+    ],
 )
 def test_each_bad_subject_fails_with_its_stage_and_cause(failed_run, subject, stage, cause):
     work, result = failed_run
@@ -71,7 +80,14 @@ def test_each_bad_subject_fails_with_its_stage_and_cause(failed_run, subject, st
 @needs_good
 def test_rerun_retries_only_the_failed_jobs(failed_run):
     work, _ = failed_run
-    dry = run_snakemake(work, "-n", "--cores", "2", "results/subjects/good/01_landmarks", "results/subjects/faceless/01_landmarks")
+    dry = run_snakemake(
+        work,
+        "-n",
+        "--cores",
+        "2",
+        "results/subjects/good/01_landmarks",
+        "results/subjects/faceless/01_landmarks",
+    )
     text = dry.stdout + dry.stderr
     assert dry.returncode == 0, text[-1500:]
     # the failed subject's chain is planned again from its failed job; the good one's not at all
@@ -99,7 +115,13 @@ def test_status_shows_done_failed_and_pending_stages_then_stale_after_a_paramete
     work, _ = failed_run
 
     def status() -> dict[tuple[str, str], tuple[str, str]]:
-        result = subprocess.run([sys.executable, "-m", "uravatar.cli", "--snakefile", str(repo / "Snakefile"), "status"], capture_output=True, text=True, cwd=work, env=snakemake_env())
+        result = subprocess.run(
+            [sys.executable, "-m", "uravatar.cli", "--snakefile", str(repo / "Snakefile"), "status"],
+            capture_output=True,
+            text=True,
+            cwd=work,
+            env=snakemake_env(),
+        )
         rows = {}
         for line in result.stdout.splitlines()[1:]:
             subject, stage, state, *detail = line.split(None, 3)
@@ -111,7 +133,10 @@ def test_status_shows_done_failed_and_pending_stages_then_stale_after_a_paramete
     assert rows[("good", "00_ingest")][0] == "done" and rows[("good", "01_landmarks")][0] == "done"
     assert rows[("faceless", "00_ingest")][0] == "failed" and "face" in rows[("faceless", "00_ingest")][1]
     assert rows[("faceless", "01_landmarks")][0] == "pending"
-    assert rows[("truncated", "00_ingest")][0] == "failed" and "cannot open" in rows[("truncated", "00_ingest")][1]
+    assert (
+        rows[("truncated", "00_ingest")][0] == "failed"
+        and "cannot open" in rows[("truncated", "00_ingest")][1]
+    )
     assert rows[("truncated", "01_landmarks")][0] == "pending"
     config = work / "config" / "config.yaml"
     original = config.read_text()

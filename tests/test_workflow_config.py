@@ -28,7 +28,9 @@ def test_dry_run_plans_demo_subject_and_studio_corpus(tmp_path):
 
 
 def test_resized_gaussian_maps_reach_prior_train_and_the_prior_map_makers(tmp_path):
-    prior_train = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["prior_train"]
+    prior_train = yaml.safe_load(
+        (Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text()
+    )["prior_train"]
     work = make_workdir(tmp_path, {"prior_train": {**prior_train, "gaussian_map_size": 128}})
     result = run_snakemake(work, "-n", "-p", "--cores", "2")
     assert result.returncode == 0, result.stderr + result.stdout
@@ -36,7 +38,12 @@ def test_resized_gaussian_maps_reach_prior_train_and_the_prior_map_makers(tmp_pa
     assert plan.count("--gaussian-map-size 128") == 1  # prior_train only: later stages read model.json
     assert plan.count("studio_uv --subject") == plan.count("--uv-size 128 ") == 10
     assert "--prior-uv-size 128" in plan
-    rejected = run_snakemake(make_workdir(tmp_path / "bad", {"prior_train": {**prior_train, "gaussian_map_size": 96}}), "-n", "--cores", "1")
+    rejected = run_snakemake(
+        make_workdir(tmp_path / "bad", {"prior_train": {**prior_train, "gaussian_map_size": 96}}),
+        "-n",
+        "--cores",
+        "1",
+    )
     assert rejected.returncode != 0 and "gaussian_map_size" in rejected.stderr + rejected.stdout
 
 

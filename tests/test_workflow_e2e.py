@@ -34,12 +34,33 @@ REAL_CLIP = REPO.parent / "shared" / "data" / "real" / "selfie_turns.mp4"
 def finished_run(tmp_path_factory):
     studio = "subject_id\tsource\tpath\tseed\tsplit\nstudio_000\tsynthetic\t\t1000\ttrain\nstudio_006\tsynthetic\t\t1006\theldout\n"
     changes = {
-        "prior_train": {"steps": 6, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 3, "lr_final_fraction": 0.05, "ssim_weight": 0.2, "processes": 1, "gpus": 0, "gaussian_map_size": None},
+        "prior_train": {
+            "steps": 6,
+            "batch_size": 2,
+            "lr": 5e-4,
+            "checkpoint_every": 3,
+            "lr_final_fraction": 0.05,
+            "ssim_weight": 0.2,
+            "processes": 1,
+            "gpus": 0,
+            "gaussian_map_size": None,
+        },
         "studio_track": {"iterations_scale": 0.25},
         "mesh_track": {"iterations_scale": 0.25},
         "threads": 1,
         "light_fit": {"iterations": 40, "frames": 4},
-        "finetune": {"steps": 6, "batch_size": 2, "lr": 3e-4, "checkpoint_every": 3, "frames": 4, "image_scale": 0.5, "ssim_weight": 0.2, "freeze": ["expression_encoder"], "vgg_weights": "", "texture_lr_scale": 50},
+        "finetune": {
+            "steps": 6,
+            "batch_size": 2,
+            "lr": 3e-4,
+            "checkpoint_every": 3,
+            "frames": 4,
+            "image_scale": 0.5,
+            "ssim_weight": 0.2,
+            "freeze": ["expression_encoder"],
+            "vgg_weights": "",
+            "texture_lr_scale": 50,
+        },
         "baseline_fit": {"iterations": 40, "frames": 4},
         "export": {"environments": ["sky_sun"], "size": 64, "turntable_frames": 4, "sweep_frames": 2},
     }
@@ -57,7 +78,14 @@ def finished_run(tmp_path_factory):
 
 def test_main_job_writes_every_target_with_manifests(finished_run):
     phone = finished_run / "results" / "synthetic" / "phone" / "demo"
-    for name in ("capture/video.mp4", "capture/capture.json", "ground_truth/meshes.npz", "heldout/indoor_window/calibration.json", "heldout/studio_colored/calibration.json", "contact_sheet.png"):
+    for name in (
+        "capture/video.mp4",
+        "capture/capture.json",
+        "ground_truth/meshes.npz",
+        "heldout/indoor_window/calibration.json",
+        "heldout/studio_colored/calibration.json",
+        "contact_sheet.png",
+    ):
         assert (phone / name).is_file(), name
     manifest = read_manifest(phone / "manifest.json")
     assert manifest["params"]["preset"]["name"] == "tiny" and manifest["figures"]["frames"] == 90
@@ -75,13 +103,25 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     landmarks = finished_run / "results" / "subjects" / "demo" / "01_landmarks"
     assert (landmarks / "landmarks.npz").is_file() and (landmarks / "overlay.png").is_file()
     subject = finished_run / "results" / "subjects" / "demo"
-    for stage, name in (("02_colmap", "cameras.json"), ("03_head_pose", "poses.npz"), ("04_mesh_track", "tracking.npz"), ("04_mesh_track", "overlay.png")):
+    for stage, name in (
+        ("02_colmap", "cameras.json"),
+        ("03_head_pose", "poses.npz"),
+        ("04_mesh_track", "tracking.npz"),
+        ("04_mesh_track", "overlay.png"),
+    ):
         assert (subject / stage / name).is_file(), f"{stage}/{name}"
     assert read_manifest(subject / "04_mesh_track" / "manifest.json")["figures"]["tracked"] >= 8
     for stage, name in (
-        ("05_albedo", "lighting.npz"), ("05_albedo", "vertex_albedo.npz"), ("05_albedo", "albedo_sheet.png"),
-        ("06_uv", "t_mean.exr"), ("06_uv", "coverage.png"), ("06_uv", "g_mean.exr"), ("06_uv", "delta_g.npz"),
-        ("07_light_init", "lights_init.npz"), ("07_light_init", "lights.exr"), ("07_light_init", "comparison.png"),
+        ("05_albedo", "lighting.npz"),
+        ("05_albedo", "vertex_albedo.npz"),
+        ("05_albedo", "albedo_sheet.png"),
+        ("06_uv", "t_mean.exr"),
+        ("06_uv", "coverage.png"),
+        ("06_uv", "g_mean.exr"),
+        ("06_uv", "delta_g.npz"),
+        ("07_light_init", "lights_init.npz"),
+        ("07_light_init", "lights.exr"),
+        ("07_light_init", "comparison.png"),
     ):
         assert (subject / stage / name).is_file(), f"{stage}/{name}"
     assert (finished_run / "results" / "resources" / "uv_atlas_96x72x16_512.npz").is_file()
@@ -91,8 +131,15 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     light = read_manifest(subject / "07_light_init")["figures"]
     assert light["lights"] == 512 and light["reference_shown"] is True
     for studio_subject in ("studio_000", "studio_006"):
-        for stage, name in (("01_track", "tracking.npz"), ("01_track", "overlay.png"), ("02_uv", "t_mean.exr"), ("02_uv", "samples.npz")):
-            assert (finished_run / "results" / "studio" / studio_subject / stage / name).is_file(), f"{studio_subject}/{stage}/{name}"
+        for stage, name in (
+            ("01_track", "tracking.npz"),
+            ("01_track", "overlay.png"),
+            ("02_uv", "t_mean.exr"),
+            ("02_uv", "samples.npz"),
+        ):
+            assert (finished_run / "results" / "studio" / studio_subject / stage / name).is_file(), (
+                f"{studio_subject}/{stage}/{name}"
+            )
     prior = finished_run / "results" / "prior"
     assert read_manifest(prior / "train" / "manifest.json")["figures"]["steps"] == 6
     assert (prior / "train" / "model.pt").is_file() and (prior / "train" / "loss.png").is_file()
@@ -109,20 +156,65 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
         assert (subject / "08_light_fit" / name).is_file(), f"08_light_fit/{name}"
     finetune = read_manifest(subject / "09_finetune" / "manifest.json")["figures"]
     assert finetune["steps"] == 6 and finetune["perceptual"].startswith("gradient L1")
-    assert (subject / "09_finetune" / "model.pt").is_file() and (subject / "09_finetune" / "preview.png").is_file()
-    assert finetune["t_mean_change"] > 0.0 and (subject / "09_finetune" / "t_mean.exr").is_file()  # the personal texture trained
+    assert (subject / "09_finetune" / "model.pt").is_file() and (
+        subject / "09_finetune" / "preview.png"
+    ).is_file()
+    assert (
+        finetune["t_mean_change"] > 0.0 and (subject / "09_finetune" / "t_mean.exr").is_file()
+    )  # the personal texture trained
     assert (finished_run / "results" / "cache" / "finetune" / "demo" / "checkpoint.pt").is_file()
-    for name in ("bundle/bundle.json", "avatar.ply", "guide_mesh.glb", "environment.exr", "relit.png", "turntable.mp4", "driving.mp4", "driving.png"):
+    for name in (
+        "bundle/bundle.json",
+        "avatar.ply",
+        "guide_mesh.glb",
+        "environment.exr",
+        "relit.png",
+        "turntable.mp4",
+        "driving.mp4",
+        "driving.png",
+    ):
         assert (subject / "10_export" / name).is_file(), f"10_export/{name}"
     assert read_manifest(subject / "10_export" / "manifest.json")["figures"]["ply_max_abs_error"] < 1e-4
     for name in ("albedo.exr", "renders.png", "loss.png"):
         assert (subject / "baseline_flare" / name).is_file(), f"baseline_flare/{name}"
     table = (subject / "eval" / "table.md").read_text()
-    for row in ("| FLARE-style baseline |", "| Ours (zero-shot prior, no finetune) |", "| Ours |", "| Ours − FLARE-style baseline | MAE |", "MAE ratio ours / baseline"):
+    for row in (
+        "| FLARE-style baseline |",
+        "| Ours (zero-shot prior, no finetune) |",
+        "| Ours |",
+        "| Ours − FLARE-style baseline | MAE |",
+        "MAE ratio ours / baseline",
+    ):
         assert row in table, row
     differences = pd.read_csv(subject / "eval" / "differences.csv")
-    assert len(differences) == 9 and (differences["ci_low"] <= differences["mean_difference"]).all() and (differences["mean_difference"] <= differences["ci_high"]).all()
-    for rule in ("synth_phone", "synth_studio", "synth_environment", "ingest", "landmarks", "colmap", "head_pose", "mesh_track", "albedo", "uv_atlas", "uv_unwrap", "light_init", "studio_track", "studio_uv", "prior_train", "prior_evaluate", "light_fit", "finetune", "export", "baseline_fit", "evaluate"):
+    assert (
+        len(differences) == 9
+        and (differences["ci_low"] <= differences["mean_difference"]).all()
+        and (differences["mean_difference"] <= differences["ci_high"]).all()
+    )
+    for rule in (
+        "synth_phone",
+        "synth_studio",
+        "synth_environment",
+        "ingest",
+        "landmarks",
+        "colmap",
+        "head_pose",
+        "mesh_track",
+        "albedo",
+        "uv_atlas",
+        "uv_unwrap",
+        "light_init",
+        "studio_track",
+        "studio_uv",
+        "prior_train",
+        "prior_evaluate",
+        "light_fit",
+        "finetune",
+        "export",
+        "baseline_fit",
+        "evaluate",
+    ):
         assert any((finished_run / "logs" / rule).iterdir()), f"{rule} wrote no log"
 
 
@@ -139,11 +231,18 @@ def test_light_fit_lowers_the_face_l1_and_its_sh_matches_the_environment(finishe
     from uravatar.io.images import read_exr
     from uravatar.render.lighting import DistantLights, project_envmap_to_sh
 
-    figures = read_manifest(finished_run / "results" / "subjects" / "demo" / "08_light_fit" / "manifest.json")["figures"]
+    figures = read_manifest(
+        finished_run / "results" / "subjects" / "demo" / "08_light_fit" / "manifest.json"
+    )["figures"]
     print(f"face-region L1: light_init {figures['l1_initial']:.5f}, light_fit {figures['l1_final']:.5f}")
     assert figures["l1_final"] < figures["l1_initial"]
     lights = np.load(finished_run / "results" / "subjects" / "demo" / "08_light_fit" / "lights.npz")
-    truth = project_envmap_to_sh(read_exr(finished_run / "results" / "synthetic" / "phone" / "demo" / "ground_truth" / "environment.exr")[..., :3].astype(np.float64), 2)
+    truth = project_envmap_to_sh(
+        read_exr(
+            finished_run / "results" / "synthetic" / "phone" / "demo" / "ground_truth" / "environment.exr"
+        )[..., :3].astype(np.float64),
+        2,
+    )
     fitted = lights_sh(DistantLights(lights["directions"], lights["intensities"]), 2)
     correlation = float(np.corrcoef(fitted.ravel(), np.asarray(truth).ravel())[0, 1])
     print(f"SH correlation of the fitted lights with the environment: {correlation:.3f}")
@@ -160,10 +259,35 @@ def test_exported_ply_has_the_standard_3dgs_attributes(finished_run):
     """The PLY a 3DGS viewer reads (plyfile, the reference implementation's names, degree 0)."""
     from plyfile import PlyData
 
-    vertex = PlyData.read(str(finished_run / "results" / "subjects" / "demo" / "10_export" / "avatar.ply"))["vertex"]
+    vertex = PlyData.read(str(finished_run / "results" / "subjects" / "demo" / "10_export" / "avatar.ply"))[
+        "vertex"
+    ]
     names = [p.name for p in vertex.properties]
-    assert names == ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
-    assert vertex.count == read_manifest(finished_run / "results" / "subjects" / "demo" / "10_export" / "manifest.json")["figures"]["gaussians"]
+    assert names == [
+        "x",
+        "y",
+        "z",
+        "nx",
+        "ny",
+        "nz",
+        "f_dc_0",
+        "f_dc_1",
+        "f_dc_2",
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+    ]
+    assert (
+        vertex.count
+        == read_manifest(finished_run / "results" / "subjects" / "demo" / "10_export" / "manifest.json")[
+            "figures"
+        ]["gaussians"]
+    )
 
 
 def _planned_jobs(output: str) -> dict[str, int]:
@@ -185,7 +309,9 @@ def _planned_jobs(output: str) -> dict[str, int]:
         ("light_fit", "iterations", 41, {"light_fit", "finetune", "export", "evaluate", "all"}),
     ],
 )
-def test_changing_one_parameter_plans_only_that_stage_and_what_depends_on_it(finished_run, block, key, value, expected):
+def test_changing_one_parameter_plans_only_that_stage_and_what_depends_on_it(
+    finished_run, block, key, value, expected
+):
     path = finished_run / "config" / "config.yaml"
     original = path.read_text()
     config = yaml.safe_load(original)
@@ -205,7 +331,16 @@ def test_report_has_the_captioned_figures_and_the_metrics_table(finished_run):
     result = run_snakemake(finished_run, "--report", "report.html")
     assert result.returncode == 0, result.stderr[-2000:]
     html = (finished_run / "report.html").read_text(errors="replace")
-    for fragment in ("Light fit (08_light_fit", "Finetuning (09_finetune", "The exported avatar (10_export)", "Environment relighting of the phone-captured subject", "T_mean (06_uv)", "PiCA-style", "relit.png", "table.csv"):
+    for fragment in (
+        "Light fit (08_light_fit",
+        "Finetuning (09_finetune",
+        "The exported avatar (10_export)",
+        "Environment relighting of the phone-captured subject",
+        "T_mean (06_uv)",
+        "PiCA-style",
+        "relit.png",
+        "table.csv",
+    ):
         assert fragment in html, fragment
 
 
@@ -222,24 +357,38 @@ def test_a_real_clip_reaches_export_and_eval_real_with_its_figures_in_bounds(fin
     mode = json.loads((subject / "02_colmap" / "capture_mode.json").read_text())
     assert mode["mode"] == "still_camera" and not (subject / "02_colmap" / "model").exists()
     head = json.loads((subject / "03_head_pose" / "report.json").read_text())
-    assert abs(head["head_vs_camera_deg"]["yaw_median"]) < 5.0 and abs(head["head_vs_camera_deg"]["pitch_median"]) < 5.0
+    assert (
+        abs(head["head_vs_camera_deg"]["yaw_median"]) < 5.0
+        and abs(head["head_vs_camera_deg"]["pitch_median"]) < 5.0
+    )
     assert head["neck"]["measured_frames"] == head["frames"]["count"] and head["neck"]["max_deg"] > 3.0
-    assert head["gaze"]["convergence"]["vergence_deg_median"] > -4.0 and head["gaze"]["convergence"]["to_camera_deg_median"] < 30.0
+    assert (
+        head["gaze"]["convergence"]["vergence_deg_median"] > -4.0
+        and head["gaze"]["convergence"]["to_camera_deg_median"] < 30.0
+    )
     track = json.loads((subject / "04_mesh_track" / "report.json").read_text())
     assert track["gates"]["passed"], track["gates"]["problems"]
     for name in ("bundle/bundle.json", "avatar.ply", "relit.png", "turntable.mp4", "driving.mp4"):
         assert (subject / "10_export" / name).is_file(), f"10_export/{name}"
     for stage in ("08_light_fit", "09_finetune", "baseline_flare"):
-        assert read_manifest(subject / stage / "manifest.json")["params"]["hold_out_reenactment"] is True, stage
+        assert read_manifest(subject / stage / "manifest.json")["params"]["hold_out_reenactment"] is True, (
+            stage
+        )
     figures = read_manifest(subject / "eval_real" / "manifest.json")["figures"]
     assert figures["frames"] >= 8
     for key in ("ours_psnr", "baseline_psnr", "zero_shot_psnr"):
         assert 5.0 < figures[key] < 60.0, (key, figures[key])
     table = (subject / "eval_real" / "table.md").read_text()
-    assert "| Ours |" in table and "| FLARE-style baseline |" in table and "| Ours − FLARE-style baseline | PSNR |" in table
+    assert (
+        "| Ours |" in table
+        and "| FLARE-style baseline |" in table
+        and "| Ours − FLARE-style baseline | PSNR |" in table
+    )
     assert "ci95" in figures["ours_minus_baseline_psnr"]
     assert (subject / "eval_real" / "comparison.png").stat().st_size > 10_000
-    assert not (finished_run / "results" / "subjects" / "demo" / "eval_real").exists()  # synthetic: Table 1 instead
+    assert not (
+        finished_run / "results" / "subjects" / "demo" / "eval_real"
+    ).exists()  # synthetic: Table 1 instead
 
 
 def _yaw_deg(head_R):
@@ -278,7 +427,9 @@ def test_the_real_clips_yaw_track_turns_both_ways_in_a_few_monotone_stretches(fi
     jitter = float(np.median(np.abs(yaw - smooth)))
     with capsys.disabled():
         print(f"\nreal selfie yaw track ({valid.sum()} frames): {np.round(yaw).astype(int).tolist()}")
-        print(f"  range {yaw.min():.1f}..{yaw.max():.1f} deg, |corr| with the nose cue {abs(correlation):.3f}, direction reversals {reversals}, jitter {jitter:.2f} deg")
+        print(
+            f"  range {yaw.min():.1f}..{yaw.max():.1f} deg, |corr| with the nose cue {abs(correlation):.3f}, direction reversals {reversals}, jitter {jitter:.2f} deg"
+        )
     assert yaw.max() - yaw.min() > 15.0 and yaw.min() < -3.0 and yaw.max() > 8.0
     assert abs(correlation) > 0.85
     assert reversals <= 8 and jitter < 3.0
@@ -289,14 +440,33 @@ def test_the_real_clips_stages_write_figures_for_a_person_to_check(finished_run)
     """Overlays and sheets of every stage of the real clip, and the tracked mesh's own figures:
     inside the person, over the face, expressions of millimetres, held-out landmarks close."""
     subject = finished_run / "results" / "subjects" / REAL_SUBJECT
-    for path in ("01_landmarks/overlay.png", "02_colmap/preview.png", "03_head_pose/poses.png", "04_mesh_track/overlay.png", "04_mesh_track/loss.png", "05_albedo/albedo_sheet.png", "06_uv/t_mean.png", "06_uv/coverage.png", "07_light_init/comparison.png", "08_light_fit/renders.png", "10_export/relit.png", "eval_real/comparison.png"):
+    for path in (
+        "01_landmarks/overlay.png",
+        "02_colmap/preview.png",
+        "03_head_pose/poses.png",
+        "04_mesh_track/overlay.png",
+        "04_mesh_track/loss.png",
+        "05_albedo/albedo_sheet.png",
+        "06_uv/t_mean.png",
+        "06_uv/coverage.png",
+        "07_light_init/comparison.png",
+        "08_light_fit/renders.png",
+        "10_export/relit.png",
+        "eval_real/comparison.png",
+    ):
         assert (subject / path).stat().st_size > 1000, path  # binary masks compress to a few kB
     width = json.loads((subject / "00_ingest" / "capture.json").read_text())["width"]
     report = json.loads((subject / "04_mesh_track" / "report.json").read_text())
-    assert report["landmark_reprojection_px"]["median"] < 0.02 * width and report["landmark_reprojection_px"]["p90"] < 0.05 * width
+    assert (
+        report["landmark_reprojection_px"]["median"] < 0.02 * width
+        and report["landmark_reprojection_px"]["p90"] < 0.05 * width
+    )
     assert report["heldout_landmark_reprojection_px"]["median"] < 0.03 * width
     assert report["silhouette_iou"]["median"] > 0.5  # of a mask that holds her hair
-    assert report["mask_agreement"]["outside_median"] < 0.08 and report["mask_agreement"]["face_coverage_median"] > 0.85
+    assert (
+        report["mask_agreement"]["outside_median"] < 0.08
+        and report["mask_agreement"]["face_coverage_median"] > 0.85
+    )
     assert report["expression_offset_mm"]["median"] < 12.0
     head = json.loads((subject / "03_head_pose" / "report.json").read_text())
     assert head["found_segments"].get("neutral", 0) >= 8 and head["warnings"] == []

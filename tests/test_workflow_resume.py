@@ -35,15 +35,37 @@ def _workdir(tmp_path: Path) -> Path:
     changes = {
         "presets": presets,
         "studio_track": {"iterations_scale": 0.1},
-        "prior_train": {"steps": 60, "batch_size": 2, "lr": 5e-4, "checkpoint_every": 5, "lr_final_fraction": 0.05, "ssim_weight": 0.2, "processes": 1, "gpus": 0, "gaussian_map_size": None},
+        "prior_train": {
+            "steps": 60,
+            "batch_size": 2,
+            "lr": 5e-4,
+            "checkpoint_every": 5,
+            "lr_final_fraction": 0.05,
+            "ssim_weight": 0.2,
+            "processes": 1,
+            "gpus": 0,
+            "gaussian_map_size": None,
+        },
     }
     return make_workdir(tmp_path, changes, studio=STUDIO)
 
 
 def _kill_when(work: Path, target: str, ready, timeout: float = 600.0) -> None:
     """Start Snakemake on ``target``, SIGKILL its whole process group once ``ready()`` holds."""
-    cmd = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "-d", str(work), *PROFILE, target]
-    process = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=snakemake_env(), start_new_session=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "-d",
+        str(work),
+        *PROFILE,
+        target,
+    ]
+    process = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=snakemake_env(), start_new_session=True
+    )
     deadline = time.time() + timeout
     try:
         while not ready():
@@ -77,7 +99,9 @@ def work(tmp_path_factory) -> Path:
     return _workdir(tmp_path_factory.mktemp("resume"))
 
 
-@pytest.mark.parametrize("subject, stage, folder", [("studio_a", "studio_track", "01_track"), ("studio_b", "studio_uv", "02_uv")])
+@pytest.mark.parametrize(
+    "subject, stage, folder", [("studio_a", "studio_track", "01_track"), ("studio_b", "studio_uv", "02_uv")]
+)
 def test_a_killed_stage_restarts_and_earlier_stages_are_kept(work, subject, stage, folder):
     """The kill lands while the step writes its output (its temp folder exists)."""
     target = f"results/studio/{subject}/02_uv"
@@ -101,11 +125,17 @@ def test_a_killed_stage_restarts_and_earlier_stages_are_kept(work, subject, stag
 def test_a_killed_training_resumes_from_its_last_checkpoint(work):
     target = "results/prior/train"
     checkpoint = work / "results" / "cache" / "prior_train" / "checkpoint.pt"
-    tracks = {s: (work / "results" / "studio" / s / "02_uv").stat().st_mtime_ns for s in ("studio_a", "studio_b") if (work / "results" / "studio" / s / "02_uv").exists()}
+    tracks = {
+        s: (work / "results" / "studio" / s / "02_uv").stat().st_mtime_ns
+        for s in ("studio_a", "studio_b")
+        if (work / "results" / "studio" / s / "02_uv").exists()
+    }
     _kill_when(work, target, checkpoint.is_file)
     assert not (work / target).exists(), "the killed training left its output folder"
     _rerun(work, target)
     figures = read_manifest(work / target / "manifest.json")["figures"]
     assert figures["steps"] == 60 and figures["resumed_from"] is not None and figures["resumed_from"] >= 5
     for subject, mtime in tracks.items():
-        assert (work / "results" / "studio" / subject / "02_uv").stat().st_mtime_ns == mtime, f"{subject} was recomputed"
+        assert (work / "results" / "studio" / subject / "02_uv").stat().st_mtime_ns == mtime, (
+            f"{subject} was recomputed"
+        )

@@ -53,7 +53,9 @@ class ToyTask(TrainTask):
         index = torch.as_tensor(indices)
         return self.x[index].to(device), self.y[index].to(device)
 
-    def loss(self, model: nn.Module, batch: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss(
+        self, model: nn.Module, batch: tuple[torch.Tensor, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         x, y = batch
         if self.noise:
             x = x + self.noise * torch.randn_like(x)
@@ -85,10 +87,25 @@ def main(argv: list[str] | None = None) -> None:
     context = distributed_context(use_cuda=False)
     try:
         task = ToyTask(args.samples, args.noise, args.step_sleep)
-        settings = TrainSettings(steps=args.steps, batch_size=args.batch, lr=args.lr, checkpoint_every=args.checkpoint_every, seed=args.seed, threads=1)
+        settings = TrainSettings(
+            steps=args.steps,
+            batch_size=args.batch,
+            lr=args.lr,
+            checkpoint_every=args.checkpoint_every,
+            seed=args.seed,
+            threads=1,
+        )
         result = train(task, settings, args.out, context=context)
         if context.is_main:
-            print(json.dumps({"resumed_from": result.resumed_from, "final_loss": result.final_loss, "world_size": context.world_size}))
+            print(
+                json.dumps(
+                    {
+                        "resumed_from": result.resumed_from,
+                        "final_loss": result.final_loss,
+                        "world_size": context.world_size,
+                    }
+                )
+            )
     finally:
         cleanup_distributed()
 

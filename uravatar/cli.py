@@ -37,13 +37,42 @@ from uravatar.provenance import write_provenance
 CHECKOUT = Path(__file__).resolve().parents[1]
 # Headline figures shown per stage (the first ones present in its manifest).
 HEADLINES = (
-    "capture_mode", "gates_passed", "ours_psnr", "baseline_psnr", "selected_count", "frames", "registered", "tracked", "landmark_reprojection_median_px", "silhouette_iou_median",
-    "coverage_face", "lights", "samples", "steps", "final_loss", "prior_mae",
+    "capture_mode",
+    "gates_passed",
+    "ours_psnr",
+    "baseline_psnr",
+    "selected_count",
+    "frames",
+    "registered",
+    "tracked",
+    "landmark_reprojection_median_px",
+    "silhouette_iou_median",
+    "coverage_face",
+    "lights",
+    "samples",
+    "steps",
+    "final_loss",
+    "prior_mae",
 )
 
 
 # The stage folders ``clean`` may delete, per kind of subject (the workflow's rules write these).
-PHONE_STAGES = ("00_ingest", "01_landmarks", "02_colmap", "03_head_pose", "04_mesh_track", "05_albedo", "06_uv", "07_light_init", "08_light_fit", "09_finetune", "10_export", "baseline_flare", "eval", "eval_real")
+PHONE_STAGES = (
+    "00_ingest",
+    "01_landmarks",
+    "02_colmap",
+    "03_head_pose",
+    "04_mesh_track",
+    "05_albedo",
+    "06_uv",
+    "07_light_init",
+    "08_light_fit",
+    "09_finetune",
+    "10_export",
+    "baseline_flare",
+    "eval",
+    "eval_real",
+)
 STUDIO_STAGES = ("01_track", "02_uv")
 
 
@@ -101,7 +130,11 @@ def _sheet(path: Path) -> pd.DataFrame:
 
 def read_summary(snakefile: Path, workdir: Path) -> pd.DataFrame:
     """``snakemake --summary`` as a table (output_file, date, rule, log-file(s), status, plan)."""
-    result = subprocess.run(snakemake_command(snakefile, ["-d", str(workdir), "--summary", "--nolock", "--quiet"]), capture_output=True, text=True)
+    result = subprocess.run(
+        snakemake_command(snakefile, ["-d", str(workdir), "--summary", "--nolock", "--quiet"]),
+        capture_output=True,
+        text=True,
+    )
     if result.returncode != 0:
         raise SystemExit(f"error: snakemake --summary failed:\n{result.stderr[-2000:]}")
     lines = [line for line in result.stdout.splitlines() if "\t" in line]
@@ -124,9 +157,11 @@ def _failure(workdir: Path, logs: str) -> str | None:
     for log in (s.strip() for s in logs.split(",")):
         path = workdir / log
         if log and path.is_file():
-            errors = [line for line in path.read_text(errors="replace").splitlines() if line.startswith("error:")]
+            errors = [
+                line for line in path.read_text(errors="replace").splitlines() if line.startswith("error:")
+            ]
             if errors:
-                return errors[-1][len("error:"):].strip()
+                return errors[-1][len("error:") :].strip()
     return None
 
 
@@ -135,7 +170,11 @@ def _headline(folder: Path) -> str:
     if not manifest.is_file():
         return ""
     figures = json.loads(manifest.read_text()).get("figures", {})
-    shown = [f"{k}={figures[k]:.4g}" if isinstance(figures[k], float) else f"{k}={figures[k]}" for k in HEADLINES if k in figures and not isinstance(figures[k], (list, dict))]
+    shown = [
+        f"{k}={figures[k]:.4g}" if isinstance(figures[k], float) else f"{k}={figures[k]}"
+        for k in HEADLINES
+        if k in figures and not isinstance(figures[k], (list, dict))
+    ]
     return ", ".join(shown[:3])
 
 
@@ -175,7 +214,11 @@ def stage_statuses(summary: pd.DataFrame, workdir: Path) -> list[StageStatus]:
         folder = workdir / output_file
         status, plan = str(status), str(plan)
         if str(output_file) in started:
-            state, detail = ("running", "its job has started (a killed run leaves its lock: uravatar run --unlock)") if locked else ("interrupted", "started, no Snakemake running: uravatar run --rerun-incomplete")
+            state, detail = (
+                ("running", "its job has started (a killed run leaves its lock: uravatar run --unlock)")
+                if locked
+                else ("interrupted", "started, no Snakemake running: uravatar run --rerun-incomplete")
+            )
         elif status == "ok" and plan == "no update":
             state, detail = "done", _headline(folder)
         elif folder.exists():
@@ -190,11 +233,19 @@ def stage_statuses(summary: pd.DataFrame, workdir: Path) -> list[StageStatus]:
 def status_table(statuses: list[StageStatus]) -> str:
     if not statuses:
         return "no stages found (is this the workflow's working directory?)"
-    frame = pd.DataFrame([s.__dict__ for s in statuses]).drop_duplicates(["subject", "stage"]).sort_values(["subject", "stage"], kind="stable")
+    frame = (
+        pd.DataFrame([s.__dict__ for s in statuses])
+        .drop_duplicates(["subject", "stage"])
+        .sort_values(["subject", "stage"], kind="stable")
+    )
     width = {c: max(len(c), frame[c].astype(str).str.len().max()) for c in ("subject", "stage", "state")}
-    lines = [f"{'subject':<{width['subject']}}  {'stage':<{width['stage']}}  {'state':<{width['state']}}  detail"]
+    lines = [
+        f"{'subject':<{width['subject']}}  {'stage':<{width['stage']}}  {'state':<{width['state']}}  detail"
+    ]
     for s in frame.itertuples(index=False):
-        lines.append(f"{s.subject:<{width['subject']}}  {s.stage:<{width['stage']}}  {s.state:<{width['state']}}  {s.detail}")
+        lines.append(
+            f"{s.subject:<{width['subject']}}  {s.stage:<{width['stage']}}  {s.state:<{width['state']}}  {s.detail}"
+        )
     return "\n".join(lines)
 
 
@@ -202,7 +253,14 @@ def _passthrough(args: argparse.Namespace) -> list[str]:
     extra = []
     for flag in ("dry_run", "unlock", "rerun_incomplete", "keep_going"):
         if getattr(args, flag):
-            extra.append({"dry_run": "-n", "unlock": "--unlock", "rerun_incomplete": "--rerun-incomplete", "keep_going": "--keep-going"}[flag])
+            extra.append(
+                {
+                    "dry_run": "-n",
+                    "unlock": "--unlock",
+                    "rerun_incomplete": "--rerun-incomplete",
+                    "keep_going": "--keep-going",
+                }[flag]
+            )
     extra += ["--cores", str(args.cores)]
     if args.profile:
         extra += ["--profile", args.profile]
@@ -219,7 +277,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not args.dry_run and not args.unlock:
         path = write_provenance(workdir / "results" / "provenance", CHECKOUT, workdir)
         print(f"provenance: {path}", file=sys.stderr)
-    return subprocess.call(snakemake_command(args.snakefile, ["-d", str(workdir), *_passthrough(args), *targets]))
+    return subprocess.call(
+        snakemake_command(args.snakefile, ["-d", str(workdir), *_passthrough(args), *targets])
+    )
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -232,7 +292,12 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_dag(args: argparse.Namespace) -> int:
-    return subprocess.call(snakemake_command(args.snakefile, ["-d", str(Path.cwd()), "--rulegraph" if args.rulegraph else "--dag", "--quiet", "all"]))
+    return subprocess.call(
+        snakemake_command(
+            args.snakefile,
+            ["-d", str(Path.cwd()), "--rulegraph" if args.rulegraph else "--dag", "--quiet", "all"],
+        )
+    )
 
 
 def clean_target(subject: str, stage: str, workdir: Path) -> Path:
@@ -245,16 +310,24 @@ def clean_target(subject: str, stage: str, workdir: Path) -> Path:
     elif subject in _sheet(studio_sheet).index:
         root, known = workdir / "results" / "studio" / subject, STUDIO_STAGES
     else:
-        raise CleanRefused(f"subject '{subject}' is in neither {phone_sheet} nor {studio_sheet}; nothing was deleted")
+        raise CleanRefused(
+            f"subject '{subject}' is in neither {phone_sheet} nor {studio_sheet}; nothing was deleted"
+        )
     if stage not in known:
-        raise CleanRefused(f"'{stage}' is not a stage of subject '{subject}'; its stages are {', '.join(known)}; nothing was deleted")
+        raise CleanRefused(
+            f"'{stage}' is not a stage of subject '{subject}'; its stages are {', '.join(known)}; nothing was deleted"
+        )
     results = (workdir / "results").resolve()
     folder = root / stage
     for path in (root, folder):
         if path.exists() or path.is_symlink():
             resolved = path.resolve()
-            if not resolved.is_relative_to(results) or (path is folder and not resolved.is_relative_to(root.resolve())):
-                raise CleanRefused(f"{path.relative_to(workdir)} resolves to {resolved}, outside the subject's results folder (a link?); remove it by hand; nothing was deleted")
+            if not resolved.is_relative_to(results) or (
+                path is folder and not resolved.is_relative_to(root.resolve())
+            ):
+                raise CleanRefused(
+                    f"{path.relative_to(workdir)} resolves to {resolved}, outside the subject's results folder (a link?); remove it by hand; nothing was deleted"
+                )
     return folder
 
 
@@ -285,8 +358,15 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
-    top = argparse.ArgumentParser(prog="uravatar", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    top.add_argument("--snakefile", type=Path, default=CHECKOUT / "Snakefile", help="the workflow's Snakefile (default: %(default)s)")
+    top = argparse.ArgumentParser(
+        prog="uravatar", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    top.add_argument(
+        "--snakefile",
+        type=Path,
+        default=CHECKOUT / "Snakefile",
+        help="the workflow's Snakefile (default: %(default)s)",
+    )
     sub = top.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run one subject's chain or everything")
     run.add_argument("subject", nargs="?")
@@ -298,20 +378,38 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--cores", default="all")
     run.add_argument("--profile", default=None)
     run.set_defaults(func=cmd_run)
-    status = sub.add_parser("status", help="subject × stage: done, stale, running, interrupted, failed, pending")
+    status = sub.add_parser(
+        "status", help="subject × stage: done, stale, running, interrupted, failed, pending"
+    )
     status.add_argument("subject", nargs="?")
     status.set_defaults(func=cmd_status)
     dag = sub.add_parser("dag", help="print the job DAG (or --rulegraph) as dot")
     dag.add_argument("--rulegraph", action="store_true")
     dag.set_defaults(func=cmd_dag)
-    clean = sub.add_parser("clean", help="delete one stage folder of a subject in a sheet (it reruns next time); nothing outside results/")
+    clean = sub.add_parser(
+        "clean",
+        help="delete one stage folder of a subject in a sheet (it reruns next time); nothing outside results/",
+    )
     clean.add_argument("subject")
     clean.add_argument("--stage", required=True, help="a stage folder name, e.g. 04_mesh_track or 01_track")
     clean.set_defaults(func=cmd_clean)
-    check = sub.add_parser("check", help="can this capture make an avatar? the ingest checks, crop and capture mode, in seconds; exit status 1 when not")
+    check = sub.add_parser(
+        "check",
+        help="can this capture make an avatar? the ingest checks, crop and capture mode, in seconds; exit status 1 when not",
+    )
     check.add_argument("paths", nargs="+", help="video files or frame folders")
-    check.add_argument("--max-frames", type=int, default=60, help="frames selected and checked (the tiny preset's ingest_max_frames)")
-    check.add_argument("--working-pixels", type=int, default=57600, help="pixel budget of the face crop (the preset's phone_width x phone_height)")
+    check.add_argument(
+        "--max-frames",
+        type=int,
+        default=60,
+        help="frames selected and checked (the tiny preset's ingest_max_frames)",
+    )
+    check.add_argument(
+        "--working-pixels",
+        type=int,
+        default=57600,
+        help="pixel budget of the face crop (the preset's phone_width x phone_height)",
+    )
     check.set_defaults(func=cmd_check)
     return top
 

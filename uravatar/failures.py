@@ -32,7 +32,7 @@ def _last_error(text: str) -> str | None:
     lines = [line.rstrip() for line in text.splitlines() if line.strip()]
     errors = [line for line in lines if line.startswith("error:")]
     if errors:
-        return errors[-1][len("error:"):].strip()
+        return errors[-1][len("error:") :].strip()
     if any(line.startswith("Traceback") for line in lines):
         return lines[-1]
     return None
@@ -71,7 +71,9 @@ def failed_job_logs(snakemake_log: str) -> list[tuple[str, Path | None]]:
     return out
 
 
-def run_failures(snakemake_logs: str | Path | list | None, logs: Path, since: float, workdir: Path = Path(".")) -> list[Failure]:
+def run_failures(
+    snakemake_logs: str | Path | list | None, logs: Path, since: float, workdir: Path = Path(".")
+) -> list[Failure]:
     """Every failed job of this run: from Snakemake's log(s) (``onerror``'s ``log``) when
     readable, each with its step log's error or ``KILLED``; else :func:`recent_failures`."""
     paths = [snakemake_logs] if isinstance(snakemake_logs, (str, Path)) else list(snakemake_logs or [])
@@ -89,7 +91,9 @@ def run_failures(snakemake_logs: str | Path | list | None, logs: Path, since: fl
         message = None
         if log is not None and (workdir / log).is_file():
             message = _last_error((workdir / log).read_text(errors="replace"))
-        out.append(Failure(subject=log.stem if log is not None else "?", rule=rule, message=message or KILLED))
+        out.append(
+            Failure(subject=log.stem if log is not None else "?", rule=rule, message=message or KILLED)
+        )
     return out
 
 

@@ -17,7 +17,11 @@ from typing import Any
 from uravatar.io.atomic import atomic_write_json
 from uravatar.io.manifest import file_sha256, git_revision, package_versions
 
-CHECKPOINT_PATTERNS = ("results/prior/train/model.pt", "results/subjects/*/09_finetune/*.pt", "results/cache/prior_train/checkpoint.pt")
+CHECKPOINT_PATTERNS = (
+    "results/prior/train/model.pt",
+    "results/subjects/*/09_finetune/*.pt",
+    "results/cache/prior_train/checkpoint.pt",
+)
 
 
 def _torch() -> dict[str, Any]:
@@ -27,7 +31,9 @@ def _torch() -> dict[str, Any]:
         return {}
     cuda = torch.cuda.is_available()
     return {
-        "version": torch.__version__, "cuda_build": torch.version.cuda, "cuda_available": cuda,
+        "version": torch.__version__,
+        "cuda_build": torch.version.cuda,
+        "cuda_available": cuda,
         "gpus": [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())] if cuda else [],
     }
 
@@ -37,7 +43,10 @@ def _colmap() -> dict[str, Any]:
         import pycolmap
     except ImportError:
         return {}
-    return {"pycolmap": getattr(pycolmap, "__version__", "unknown"), "colmap": str(getattr(pycolmap, "COLMAP_version", "unknown"))}
+    return {
+        "pycolmap": getattr(pycolmap, "__version__", "unknown"),
+        "colmap": str(getattr(pycolmap, "COLMAP_version", "unknown")),
+    }
 
 
 def provenance(checkout: Path, workdir: Path) -> dict[str, Any]:
@@ -47,8 +56,14 @@ def provenance(checkout: Path, workdir: Path) -> dict[str, Any]:
             checkpoints[str(path.relative_to(workdir))] = file_sha256(path)
     return {
         "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "argv": sys.argv, "workdir": str(workdir), "python": sys.version.split()[0], "platform": platform.platform(),
-        "git": git_revision(checkout), "packages": package_versions(), "torch": _torch(), "colmap": _colmap(),
+        "argv": sys.argv,
+        "workdir": str(workdir),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "git": git_revision(checkout),
+        "packages": package_versions(),
+        "torch": _torch(),
+        "colmap": _colmap(),
         "checkpoints": checkpoints,
     }
 

@@ -71,16 +71,23 @@ def _explain(error: jsonschema.ValidationError) -> str:
         return f"unknown key(s): {error.message.split('(')[-1].rstrip(')')}; allowed keys: {', '.join(sorted(error.schema.get('properties', {})))}"
     if error.validator in ("type", "minimum", "maximum", "exclusiveMinimum", "multipleOf"):
         hint = error.schema.get("description")
-        return f"{value!r}: {error.message.split(' ', 1)[-1] if error.validator != 'type' else 'must be ' + str(error.validator_value)}" + (f" ({hint})" if hint else "")
+        return (
+            f"{value!r}: {error.message.split(' ', 1)[-1] if error.validator != 'type' else 'must be ' + str(error.validator_value)}"
+            + (f" ({hint})" if hint else "")
+        )
     return error.message
 
 
 def _first_error(validator, instance) -> jsonschema.ValidationError | None:
-    errors = sorted(validator.iter_errors(instance), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
+    errors = sorted(
+        validator.iter_errors(instance), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path)))
+    )
     return errors[0] if errors else None
 
 
-def validate_config(config: dict[str, Any], schema_path: str | Path, source: str = "config") -> dict[str, Any]:
+def validate_config(
+    config: dict[str, Any], schema_path: str | Path, source: str = "config"
+) -> dict[str, Any]:
     """Validates `config` in place (filling defaults) and returns it.
 
     Raises ConfigurationError naming the field, the value and the allowed values.
@@ -96,7 +103,9 @@ def read_sheet(path: str | Path, schema_path: str | Path) -> pd.DataFrame:
     defaults, checks ids are unique, and indexes it by subject_id."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigurationError(f"subject sheet {path} does not exist; set 'subjects'/'studio' in the config to an existing TSV")
+        raise ConfigurationError(
+            f"subject sheet {path} does not exist; set 'subjects'/'studio' in the config to an existing TSV"
+        )
     sheet = pd.read_csv(path, sep="\t", dtype=str, keep_default_na=False, comment="#")
     validator = _validator(str(schema_path))
     rows = []
@@ -105,12 +114,16 @@ def read_sheet(path: str | Path, schema_path: str | Path) -> pd.DataFrame:
         error = _first_error(validator, record)
         if error is not None:
             who = record.get("subject_id", "?")
-            raise ConfigurationError(f"{path} line {number} (subject_id {who!r}): column '{_field_path(error)}' {_explain(error)}")
+            raise ConfigurationError(
+                f"{path} line {number} (subject_id {who!r}): column '{_field_path(error)}' {_explain(error)}"
+            )
         rows.append(record)
     table = pd.DataFrame(rows, dtype=str)
     if table.empty:
         raise ConfigurationError(f"subject sheet {path} lists no subjects")
     duplicated = table["subject_id"][table["subject_id"].duplicated()].tolist()
     if duplicated:
-        raise ConfigurationError(f"{path}: subject_id {duplicated[0]!r} appears more than once; ids must be unique")
+        raise ConfigurationError(
+            f"{path}: subject_id {duplicated[0]!r} appears more than once; ids must be unique"
+        )
     return table.set_index("subject_id", drop=False)

@@ -15,17 +15,43 @@ Modules, one job each:
 """
 
 from uravatar.appearance.albedo import AlbedoEstimate, AlbedoSettings, estimate_albedo
-from uravatar.appearance.face_region import FaceRegionSettings, face_region_texels, face_region_vertices, template_face_region
+from uravatar.appearance.face_region import (
+    FaceRegionSettings,
+    face_region_texels,
+    face_region_vertices,
+    template_face_region,
+)
 from uravatar.appearance.geometry_maps import geometry_maps, position_maps
 from uravatar.appearance.light_init import LightInitSettings, sh_to_lights
-from uravatar.appearance.uv_atlas import UVAtlas, UVAtlasSettings, atlas_texels, build_uv_atlas, cached_uv_atlas, resample_to_atlas
+from uravatar.appearance.uv_atlas import (
+    UVAtlas,
+    UVAtlasSettings,
+    atlas_texels,
+    build_uv_atlas,
+    cached_uv_atlas,
+    resample_to_atlas,
+)
 from uravatar.appearance.uv_bake import BakeSettings, UnwrapResult, unwrap_frames
 
 __all__ = [
-    "AlbedoEstimate", "AlbedoSettings", "estimate_albedo",
-    "FaceRegionSettings", "face_region_texels", "face_region_vertices", "template_face_region",
-    "geometry_maps", "position_maps",
-    "LightInitSettings", "sh_to_lights",
-    "UVAtlas", "UVAtlasSettings", "atlas_texels", "build_uv_atlas", "cached_uv_atlas", "resample_to_atlas",
-    "BakeSettings", "UnwrapResult", "unwrap_frames",
+    "AlbedoEstimate",
+    "AlbedoSettings",
+    "estimate_albedo",
+    "FaceRegionSettings",
+    "face_region_texels",
+    "face_region_vertices",
+    "template_face_region",
+    "geometry_maps",
+    "position_maps",
+    "LightInitSettings",
+    "sh_to_lights",
+    "UVAtlas",
+    "UVAtlasSettings",
+    "atlas_texels",
+    "build_uv_atlas",
+    "cached_uv_atlas",
+    "resample_to_atlas",
+    "BakeSettings",
+    "UnwrapResult",
+    "unwrap_frames",
 ]

@@ -153,7 +153,9 @@ def _frame_samples(
     return idx, geo.view_cos.ravel()[idx] * ramp
 
 
-def _normalization_gain(result: IntrinsicResult, samples: IntrinsicSamples, reference: np.ndarray, settings: AlbedoSettings) -> np.ndarray:
+def _normalization_gain(
+    result: IntrinsicResult, samples: IntrinsicSamples, reference: np.ndarray, settings: AlbedoSettings
+) -> np.ndarray:
     """[3] g with albedo → g·albedo, SH → SH/g implementing ``settings.normalization``.
 
     ``reference`` [U] bool: unknowns of the face region (median statistics)."""
@@ -172,7 +174,9 @@ def _normalization_gain(result: IntrinsicResult, samples: IntrinsicSamples, refe
     return gain
 
 
-def _vertex_occlusion(vertices: np.ndarray, faces: np.ndarray, weld: np.ndarray | None, settings: AlbedoSettings) -> list[np.ndarray]:
+def _vertex_occlusion(
+    vertices: np.ndarray, faces: np.ndarray, weld: np.ndarray | None, settings: AlbedoSettings
+) -> list[np.ndarray]:
     """Per-frame [V, C] occlusion transfer, computed once per distinct mesh."""
     out: list[np.ndarray] = []
     last = None
@@ -181,7 +185,9 @@ def _vertex_occlusion(vertices: np.ndarray, faces: np.ndarray, weld: np.ndarray 
             out.append(out[last])
             continue
         normals = vertex_normals(vertices[k], faces, weld)
-        out.append(shadowed_transfer(vertices[k], faces, normals, settings.intrinsic.degree, settings.transfer))
+        out.append(
+            shadowed_transfer(vertices[k], faces, normals, settings.intrinsic.degree, settings.transfer)
+        )
         last = k
     return out
 
@@ -241,13 +247,17 @@ def estimate_albedo(
     if geometries is None:
         geometries = frame_geometries(vertices, faces, head_R, head_t, K, width, height, masks, weld)
     occlusion = _vertex_occlusion(vertices, faces, weld, st) if st.occlusion else [None] * num_frames
-    parts: dict[str, list] = {k: [] for k in ("colour", "normal", "frame", "corners", "bary", "weight", "occlusion")}
+    parts: dict[str, list] = {
+        k: [] for k in ("colour", "normal", "frame", "corners", "bary", "weight", "occlusion")
+    }
     for k, geo in enumerate(geometries):
         image = np.asarray(frames[k], np.float64)
         idx, w = _frame_samples(image, geo, usable_face, st)
         tri = geo.triangle.ravel()[idx]
         if occlusion[k] is not None:
-            parts["occlusion"].append(np.einsum("nk,nkc->nc", geo.barycentrics.reshape(-1, 3)[idx], occlusion[k][faces[tri]]))
+            parts["occlusion"].append(
+                np.einsum("nk,nkc->nc", geo.barycentrics.reshape(-1, 3)[idx], occlusion[k][faces[tri]])
+            )
         parts["colour"].append(image.reshape(-1, 3)[idx])
         parts["normal"].append(geo.normal.reshape(-1, 3)[idx])
         parts["frame"].append(np.full(idx.size, k))
@@ -265,8 +275,14 @@ def estimate_albedo(
     edges = lookup[edges]
     edges = edges[(edges >= 0).all(1)]
     samples = IntrinsicSamples(
-        colour=cat["colour"], normal=cat["normal"], frame=cat["frame"], corners=compact.reshape(-1, 3),
-        barycentrics=cat["bary"], weight=cat["weight"], num_frames=num_frames, num_vertices=used.size,
+        colour=cat["colour"],
+        normal=cat["normal"],
+        frame=cat["frame"],
+        corners=compact.reshape(-1, 3),
+        barycentrics=cat["bary"],
+        weight=cat["weight"],
+        num_frames=num_frames,
+        num_vertices=used.size,
         occlusion=cat.get("occlusion"),
     )
     result = solve_intrinsic(samples, edges, st.intrinsic, tie_weights, reference_rotations)
@@ -295,7 +311,17 @@ def estimate_albedo(
         confidence = np.zeros((num_frames, height, width), np.float32)
         shading_out = np.zeros((num_frames, height, width, 3), np.float32)
         for k, geo in enumerate(geometries):
-            albedo_k, conf_k, shade_k = delight_frame(np.asarray(frames[k], np.float64), geo, sh[k], faces, vertex_albedo, observed, usable_face, st, occlusion[k])
+            albedo_k, conf_k, shade_k = delight_frame(
+                np.asarray(frames[k], np.float64),
+                geo,
+                sh[k],
+                faces,
+                vertex_albedo,
+                observed,
+                usable_face,
+                st,
+                occlusion[k],
+            )
             screen_albedo[k], confidence[k], shading_out[k] = albedo_k, conf_k, shade_k
     foreground = np.stack([g.foreground for g in geometries])
     figures = {
@@ -307,9 +333,16 @@ def estimate_albedo(
         "history": result.history,
     }
     return AlbedoEstimate(
-        screen_albedo=screen_albedo, confidence=confidence, shading=shading_out,
-        foreground=foreground, sh=sh, shared_sh=shared,
-        vertex_albedo=vertex_albedo, vertex_observed=observed, degree=st.intrinsic.degree, figures=figures,
+        screen_albedo=screen_albedo,
+        confidence=confidence,
+        shading=shading_out,
+        foreground=foreground,
+        sh=sh,
+        shared_sh=shared,
+        vertex_albedo=vertex_albedo,
+        vertex_observed=observed,
+        degree=st.intrinsic.degree,
+        figures=figures,
     )
 
 

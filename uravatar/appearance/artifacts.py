@@ -36,7 +36,13 @@ def _frame_names(count: int, frame_ids: np.ndarray | None) -> list[str]:
     return [f"{int(k):05d}" for k in ids]
 
 
-def write_albedo_stage(folder: str | Path, estimate: AlbedoEstimate, frames: np.ndarray | None = None, frame_ids: np.ndarray | None = None, per_frame: bool = True) -> dict:
+def write_albedo_stage(
+    folder: str | Path,
+    estimate: AlbedoEstimate,
+    frames: np.ndarray | None = None,
+    frame_ids: np.ndarray | None = None,
+    per_frame: bool = True,
+) -> dict:
     """05_albedo: per-frame de-lit albedo and shading, SH lighting, vertex albedo, previews.
 
     Args:
@@ -54,11 +60,19 @@ def write_albedo_stage(folder: str | Path, estimate: AlbedoEstimate, frames: np.
         write_exr(folder / "albedo" / f"{name}.exr", rgba)
         write_exr(folder / "shading" / f"{name}.exr", estimate.shading[k])
     save_npz(
-        folder / "lighting.npz", sh=estimate.sh, shared_sh=estimate.shared_sh, degree=np.array(estimate.degree),
-        frame=np.asarray([int(n) for n in names]), convention=np.array(SH_CONVENTION),
+        folder / "lighting.npz",
+        sh=estimate.sh,
+        shared_sh=estimate.shared_sh,
+        degree=np.array(estimate.degree),
+        frame=np.asarray([int(n) for n in names]),
+        convention=np.array(SH_CONVENTION),
     )
     if per_frame:
-        save_npz(folder / "vertex_albedo.npz", albedo=estimate.vertex_albedo.astype(np.float32), observed=estimate.vertex_observed)
+        save_npz(
+            folder / "vertex_albedo.npz",
+            albedo=estimate.vertex_albedo.astype(np.float32),
+            observed=estimate.vertex_observed,
+        )
     picks = np.unique(np.linspace(0, len(names) - 1, min(PREVIEW_FRAMES, len(names))).round().astype(int))
     fg = estimate.foreground
     level = float(np.median(estimate.screen_albedo[fg].mean(-1))) if fg.any() else 1.0
@@ -68,8 +82,12 @@ def write_albedo_stage(folder: str | Path, estimate: AlbedoEstimate, frames: np.
         if frames is not None:
             tiles.append(linear_to_srgb_uint8(np.asarray(frames[k], np.float32)))
             labels.append(f"frame {names[k]}")
-        tiles.append(linear_to_srgb_uint8(estimate.screen_albedo[k] * (ALBEDO_PREVIEW_LEVEL / max(level, 1e-8))))
-        tiles.append(linear_to_srgb_uint8(estimate.shading[k] * (ALBEDO_PREVIEW_LEVEL / max(shade_level, 1e-8))))
+        tiles.append(
+            linear_to_srgb_uint8(estimate.screen_albedo[k] * (ALBEDO_PREVIEW_LEVEL / max(level, 1e-8)))
+        )
+        tiles.append(
+            linear_to_srgb_uint8(estimate.shading[k] * (ALBEDO_PREVIEW_LEVEL / max(shade_level, 1e-8)))
+        )
         tiles.append(np.round(estimate.confidence[k] * 255).astype(np.uint8))
         labels += ["albedo", "shading", "confidence"]
     write_png(folder / "albedo_sheet.png", contact_sheet(tiles, 4 if frames is not None else 3, labels))
@@ -87,7 +105,14 @@ def read_albedo_stage(folder: str | Path) -> dict:
     light = load_npz(folder / "lighting.npz")
     names = [f"{int(k):05d}" for k in light["frame"]]
     rgba = np.stack([read_exr(folder / "albedo" / f"{n}.exr") for n in names])
-    return {"albedo": rgba[..., :3], "confidence": rgba[..., 3], "sh": light["sh"], "shared_sh": light["shared_sh"], "degree": int(light["degree"]), "frame": light["frame"]}
+    return {
+        "albedo": rgba[..., :3],
+        "confidence": rgba[..., 3],
+        "sh": light["sh"],
+        "shared_sh": light["shared_sh"],
+        "degree": int(light["degree"]),
+        "frame": light["frame"],
+    }
 
 
 def write_uv_stage(
@@ -121,7 +146,9 @@ def write_uv_stage(
     ids = np.arange(len(delta_g)) if frame_ids is None else np.asarray(frame_ids)
     save_npz(folder / "delta_g.npz", delta_g=delta_g.astype(np.float16), frame=ids)
     if len(delta_g):
-        write_png(folder / "delta_g.png", delta_g_preview(delta_g, chart_texels, _frame_names(len(delta_g), ids)))
+        write_png(
+            folder / "delta_g.png", delta_g_preview(delta_g, chart_texels, _frame_names(len(delta_g), ids))
+        )
     if atlas is not None:
         save_uv_atlas(folder / "atlas.npz", atlas)
     face = face_texels.sum()
@@ -134,7 +161,9 @@ def write_uv_stage(
     }
 
 
-def write_prior_maps(folder: str | Path, t_mean: UnwrapResult, g_mean: np.ndarray, delta_g: np.ndarray, frame_ids: np.ndarray) -> None:
+def write_prior_maps(
+    folder: str | Path, t_mean: UnwrapResult, g_mean: np.ndarray, delta_g: np.ndarray, frame_ids: np.ndarray
+) -> None:
     """T_mean, G_mean and ΔG in the prior's UV layout: t_mean.exr/png, g_mean.exr, delta_g.npz
     (``delta_g [K, S, S, 3]`` float16, ``frame [K]``), the files prior_train's studio_uv writes."""
     folder = Path(folder)
@@ -144,7 +173,9 @@ def write_prior_maps(folder: str | Path, t_mean: UnwrapResult, g_mean: np.ndarra
     save_npz(folder / "delta_g.npz", delta_g=delta_g.astype(np.float16), frame=np.asarray(frame_ids))
 
 
-def delta_g_preview(delta_g: np.ndarray, chart_texels: np.ndarray, names: list[str], count: int = PREVIEW_FRAMES) -> np.ndarray:
+def delta_g_preview(
+    delta_g: np.ndarray, chart_texels: np.ndarray, names: list[str], count: int = PREVIEW_FRAMES
+) -> np.ndarray:
     """uint8 sheet of |ΔG| of the ``count`` frames that move most (in frame order), one colour
     scale (inferno, 0 to the largest shown offset) for all tiles; black between charts."""
     magnitude = np.linalg.norm(np.asarray(delta_g, np.float32), axis=-1)  # [K, S, S] metres
@@ -183,10 +214,19 @@ def write_light_init_stage(
     folder = Path(folder)
     directions = lights.directions.detach().cpu().numpy()
     intensities = lights.intensities.detach().cpu().numpy()
-    save_npz(folder / LIGHTS_FILE, directions=directions, intensities=intensities, source_sh=np.asarray(source_sh), convention=np.array(SH_CONVENTION))
+    save_npz(
+        folder / LIGHTS_FILE,
+        directions=directions,
+        intensities=intensities,
+        source_sh=np.asarray(source_sh),
+        convention=np.array(SH_CONVENTION),
+    )
     env = lights_latlong(lights, preview_height)
     write_exr(folder / "lights.exr", env, half=False)
-    write_png(folder / "comparison.png", comparison_image(env, reference_env, labels=("light init", reference_label)))
+    write_png(
+        folder / "comparison.png",
+        comparison_image(env, reference_env, labels=("light init", reference_label)),
+    )
     sh = lights_sh(lights, 2)
     return {
         "lights": int(directions.shape[0]),

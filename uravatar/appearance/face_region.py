@@ -23,12 +23,12 @@ CHIN = 8
 @dataclass(frozen=True)
 class FaceRegionSettings:
     """Fields:
-        forehead_fraction: the brows are raised by this fraction of the brow-to-chin height to
-            close the region over the forehead; default 0.15 (stays below a typical hairline).
-        front_limit_deg: vertices further than this azimuth from the face's front are never face
-            (guards the polygon test against the azimuth wrap at the back); default 90.
-        min_mask_fraction: a texel belongs to the face when the barycentric interpolation of
-            the vertex mask is at least this; default 0.5.
+    forehead_fraction: the brows are raised by this fraction of the brow-to-chin height to
+        close the region over the forehead; default 0.15 (stays below a typical hairline).
+    front_limit_deg: vertices further than this azimuth from the face's front are never face
+        (guards the polygon test against the azimuth wrap at the back); default 90.
+    min_mask_fraction: a texel belongs to the face when the barycentric interpolation of
+        the vertex mask is at least this; default 0.5.
     """
 
     forehead_fraction: float = 0.15
@@ -73,7 +73,9 @@ def face_region_vertices(
     return inside & front & np.asarray(skin, bool)
 
 
-def skin_vertices(faces: np.ndarray, face_material: np.ndarray, num_vertices: int, num_head_vertices: int) -> np.ndarray:
+def skin_vertices(
+    faces: np.ndarray, face_material: np.ndarray, num_vertices: int, num_head_vertices: int
+) -> np.ndarray:
     """[V] bool: head vertices used by skin faces (face_material 0)."""
     mask = np.zeros(num_vertices, bool)
     mask[np.asarray(faces)[np.asarray(face_material) == 0].ravel()] = True
@@ -83,7 +85,9 @@ def skin_vertices(faces: np.ndarray, face_material: np.ndarray, num_vertices: in
 
 def template_face_region(template, settings: FaceRegionSettings | None = None) -> np.ndarray:
     """[V] bool face-region vertices of a ``uravatar.geometry.head_template.HeadTemplate``."""
-    skin = skin_vertices(template.faces, template.face_material, template.vertices.shape[0], template.num_head_vertices)
+    skin = skin_vertices(
+        template.faces, template.face_material, template.vertices.shape[0], template.num_head_vertices
+    )
     return face_region_vertices(template.vertices, template.landmarks[:27], skin, settings)
 
 

@@ -99,7 +99,9 @@ def fit_sh_cone(
     scale = float(np.mean(np.sum(design**2, axis=0)))
     mu = np.sqrt(max(ridge * scale, 1e-30))
     augmented = np.vstack([design, mu * np.eye(cone_rows.shape[0])])
-    weights, _ = nnls(augmented, np.concatenate([target, np.zeros(cone_rows.shape[0])]), maxiter=50 * cone_rows.shape[0])
+    weights, _ = nnls(
+        augmented, np.concatenate([target, np.zeros(cone_rows.shape[0])]), maxiter=50 * cone_rows.shape[0]
+    )
     return cone_rows.T @ weights, weights
 
 
@@ -125,7 +127,9 @@ def truncate_sh(sh: np.ndarray, degree: int) -> np.ndarray:
     return out
 
 
-def dominant_direction(sh: np.ndarray, channel_weights: np.ndarray = np.array([0.2126, 0.7152, 0.0722])) -> np.ndarray:
+def dominant_direction(
+    sh: np.ndarray, channel_weights: np.ndarray = np.array([0.2126, 0.7152, 0.0722])
+) -> np.ndarray:
     """[3] unit direction of the lighting's linear (band-1) part, luminance-weighted.
 
     Band 1 of any lighting is g · ω for a vector g; g points to where the light comes from on

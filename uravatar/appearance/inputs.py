@@ -14,13 +14,25 @@ from pathlib import Path
 
 import numpy as np
 
-from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.appearance.uv_atlas import UVAtlas, UVAtlasSettings, atlas_key, load_uv_atlas
+from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_exr, read_linear_image, read_png
 
-TRACKING_KEYS = ("vertices", "head_R", "head_t", "K", "valid", "static", "faces", "uv", "face_material", "num_head_vertices", "weld")
+TRACKING_KEYS = (
+    "vertices",
+    "head_R",
+    "head_t",
+    "K",
+    "valid",
+    "static",
+    "faces",
+    "uv",
+    "face_material",
+    "num_head_vertices",
+    "weld",
+)
 LIGHTING_KEYS = ("sh", "shared_sh", "degree", "frame")
 GROUND_TRUTH_FOLDER = "ground_truth"  # the synthetic world's hidden answers: no step reads below it
 
@@ -62,7 +74,9 @@ class Tracking:
         where = {int(k): i for i, k in enumerate(self.frame)}
         rows = np.array([where[int(k)] for k in frames], np.int64)
         per_frame = {"frame", "vertices", "head_R", "head_t", "K", "valid", "static"}
-        return replace(self, **{f.name: getattr(self, f.name)[rows] for f in fields(self) if f.name in per_frame})
+        return replace(
+            self, **{f.name: getattr(self, f.name)[rows] for f in fields(self) if f.name in per_frame}
+        )
 
 
 def _rerun(subject: str, folder: str) -> str:
@@ -92,33 +106,68 @@ def read_tracking(mesh_track_dir: str | Path, subject: str, stage: str) -> Track
     z = _load(path, stage, subject, "04_mesh_track", TRACKING_KEYS)
     vertices = np.asarray(z["vertices"], np.float64)
     if vertices.ndim != 3 or vertices.shape[2] != 3:
-        raise _fail(stage, subject, f"{path}: vertices have shape {vertices.shape}, not [K, V, 3]", "04_mesh_track")
+        raise _fail(
+            stage, subject, f"{path}: vertices have shape {vertices.shape}, not [K, V, 3]", "04_mesh_track"
+        )
     count, num_vertices = vertices.shape[:2]
-    shapes = {"head_R": (count, 3, 3), "head_t": (count, 3), "K": (count, 3, 3), "valid": (count,), "static": (count,), "weld": (num_vertices,), "uv": (num_vertices, 2)}
+    shapes = {
+        "head_R": (count, 3, 3),
+        "head_t": (count, 3),
+        "K": (count, 3, 3),
+        "valid": (count,),
+        "static": (count,),
+        "weld": (num_vertices,),
+        "uv": (num_vertices, 2),
+    }
     for key, shape in shapes.items():
         if z[key].shape != shape:
-            raise _fail(stage, subject, f"{path}: {key} has shape {z[key].shape}, expected {shape}", "04_mesh_track")
+            raise _fail(
+                stage, subject, f"{path}: {key} has shape {z[key].shape}, expected {shape}", "04_mesh_track"
+            )
     faces = np.asarray(z["faces"], np.int64)
-    if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= num_vertices or z["face_material"].shape != (faces.shape[0],):
-        raise _fail(stage, subject, f"{path}: faces {faces.shape} / face_material {z['face_material'].shape} do not fit {num_vertices} vertices", "04_mesh_track")
+    if (
+        faces.ndim != 2
+        or faces.shape[1] != 3
+        or faces.min() < 0
+        or faces.max() >= num_vertices
+        or z["face_material"].shape != (faces.shape[0],)
+    ):
+        raise _fail(
+            stage,
+            subject,
+            f"{path}: faces {faces.shape} / face_material {z['face_material'].shape} do not fit {num_vertices} vertices",
+            "04_mesh_track",
+        )
     valid = np.asarray(z["valid"], bool)
     for key in ("vertices", "head_R", "head_t", "K"):
         if not np.isfinite(z[key][valid]).all():
-            raise _fail(stage, subject, f"{path}: {key} holds NaN or infinite values on valid frames", "04_mesh_track")
+            raise _fail(
+                stage, subject, f"{path}: {key} holds NaN or infinite values on valid frames", "04_mesh_track"
+            )
     return Tracking(
-        frame=np.arange(count), vertices=vertices, head_R=np.asarray(z["head_R"], np.float64),
-        head_t=np.asarray(z["head_t"], np.float64), K=np.asarray(z["K"], np.float64), valid=valid,
-        static=np.asarray(z["static"], bool), faces=faces, uv=np.asarray(z["uv"], np.float64),
-        face_material=np.asarray(z["face_material"], np.int64), num_head_vertices=int(z["num_head_vertices"]),
+        frame=np.arange(count),
+        vertices=vertices,
+        head_R=np.asarray(z["head_R"], np.float64),
+        head_t=np.asarray(z["head_t"], np.float64),
+        K=np.asarray(z["K"], np.float64),
+        valid=valid,
+        static=np.asarray(z["static"], bool),
+        faces=faces,
+        uv=np.asarray(z["uv"], np.float64),
+        face_material=np.asarray(z["face_material"], np.int64),
+        num_head_vertices=int(z["num_head_vertices"]),
         weld=np.asarray(z["weld"], np.int64),
     )
 
 
 def check_template(tracking: Tracking, template, subject: str, stage: str) -> None:
     """The tracking must use the template the stage was given (the preset's sizes)."""
-    if tracking.vertices.shape[1] != template.vertices.shape[0] or not np.array_equal(tracking.faces, np.asarray(template.faces, np.int64)):
+    if tracking.vertices.shape[1] != template.vertices.shape[0] or not np.array_equal(
+        tracking.faces, np.asarray(template.faces, np.int64)
+    ):
         raise StageInputError(
-            stage, subject,
+            stage,
+            subject,
             f"04_mesh_track tracked a mesh of {tracking.vertices.shape[1]} vertices / {len(tracking.faces)} faces, "
             f"but the template of this run has {template.vertices.shape[0]} / {len(template.faces)}",
             "pass the template sizes mesh_track ran with (the scale preset's template_columns, template_rows, eye_segments), or rerun mesh_track",
@@ -132,7 +181,12 @@ def check_ingest_frames(ingest_dir: str | Path, tracking: Tracking, subject: str
         raise _fail(stage, subject, f"{Path(ingest_dir) / FRAMES_CSV} does not exist", "00_ingest")
     selected = ingested.count
     if selected != tracking.count:
-        raise StageInputError(stage, subject, f"00_ingest selected {selected} frames but 04_mesh_track has {tracking.count}", _rerun(subject, "04_mesh_track"))
+        raise StageInputError(
+            stage,
+            subject,
+            f"00_ingest selected {selected} frames but 04_mesh_track has {tracking.count}",
+            _rerun(subject, "04_mesh_track"),
+        )
 
 
 def usable_frames(tracking: Tracking, min_frames: int, subject: str, stage: str) -> np.ndarray:
@@ -140,13 +194,21 @@ def usable_frames(tracking: Tracking, min_frames: int, subject: str, stage: str)
     frames = tracking.frame[tracking.valid]
     if frames.size < min_frames:
         raise StageInputError(
-            stage, subject, f"only {frames.size} of {tracking.count} frames are tracked (need {min_frames})",
+            stage,
+            subject,
+            f"only {frames.size} of {tracking.count} frames are tracked (need {min_frames})",
             "capture a longer scan with the face visible, or lower ingest/min_frames in config.yaml",
         )
     return frames
 
 
-def read_masks(landmarks_dir: str | Path, frames: np.ndarray, subject: str, stage: str, shape: tuple[int, int] | None = None) -> np.ndarray:
+def read_masks(
+    landmarks_dir: str | Path,
+    frames: np.ndarray,
+    subject: str,
+    stage: str,
+    shape: tuple[int, int] | None = None,
+) -> np.ndarray:
     """[K, H, W] float32 0/1 person masks ``masks/{k:05d}.png`` of the given output indices."""
     out = []
     for k in frames:
@@ -159,7 +221,12 @@ def read_masks(landmarks_dir: str | Path, frames: np.ndarray, subject: str, stag
             raise _fail(stage, subject, f"{path} is unreadable ({exc})", "01_landmarks") from exc
         mask = mask if mask.ndim == 2 else mask[..., 0]
         if shape is not None and mask.shape != tuple(shape):
-            raise _fail(stage, subject, f"{path} is {mask.shape[1]}x{mask.shape[0]}, the frames are {shape[1]}x{shape[0]}", "01_landmarks")
+            raise _fail(
+                stage,
+                subject,
+                f"{path} is {mask.shape[1]}x{mask.shape[0]}, the frames are {shape[1]}x{shape[0]}",
+                "01_landmarks",
+            )
         out.append((mask > 127).astype(np.float32))
     return np.stack(out)
 
@@ -174,9 +241,16 @@ def read_linear_frames(ingest_dir: str | Path, frames: np.ndarray, subject: str,
         try:
             image = read_exr(path)
         except Exception as exc:  # noqa: BLE001  (OpenEXR raises plain Exceptions on corrupt files)
-            raise _fail(stage, subject, f"{path} is unreadable ({type(exc).__name__}: {exc})", "00_ingest") from exc
+            raise _fail(
+                stage, subject, f"{path} is unreadable ({type(exc).__name__}: {exc})", "00_ingest"
+            ) from exc
         if image.ndim != 3 or image.shape[2] < 3 or (out and image.shape[:2] != out[0].shape[:2]):
-            raise _fail(stage, subject, f"{path} has shape {image.shape}, not [H, W, 3] like the other frames", "00_ingest")
+            raise _fail(
+                stage,
+                subject,
+                f"{path} has shape {image.shape}, not [H, W, 3] like the other frames",
+                "00_ingest",
+            )
         out.append(image[..., :3].astype(np.float32))
     stack = np.stack(out)
     if not np.isfinite(stack).all():
@@ -191,7 +265,9 @@ def tie_weights(static: np.ndarray, expression_weight: float) -> np.ndarray:
     return np.where(np.asarray(static, bool), np.inf, float(expression_weight))
 
 
-def read_albedo(albedo_dir: str | Path, subject: str, stage: str, with_images: bool = True) -> dict[str, np.ndarray]:
+def read_albedo(
+    albedo_dir: str | Path, subject: str, stage: str, with_images: bool = True
+) -> dict[str, np.ndarray]:
     """05_albedo's ``lighting.npz`` (``sh``, ``shared_sh``, ``degree``, ``frame``) and, with
     ``with_images``, ``albedo [K, H, W, 3]`` and ``confidence [K, H, W]`` from ``albedo/{k:05d}.exr``."""
     folder = Path(albedo_dir)
@@ -199,8 +275,18 @@ def read_albedo(albedo_dir: str | Path, subject: str, stage: str, with_images: b
     shared = np.asarray(light["shared_sh"], np.float64)
     degree = int(light["degree"])
     if shared.shape != ((degree + 1) ** 2, 3) or not np.isfinite(shared).all():
-        raise _fail(stage, subject, f"{folder / 'lighting.npz'}: shared_sh has shape {shared.shape} (degree {degree}) or is not finite", "05_albedo")
-    out = {"sh": np.asarray(light["sh"], np.float64), "shared_sh": shared, "degree": degree, "frame": np.asarray(light["frame"], np.int64)}
+        raise _fail(
+            stage,
+            subject,
+            f"{folder / 'lighting.npz'}: shared_sh has shape {shared.shape} (degree {degree}) or is not finite",
+            "05_albedo",
+        )
+    out = {
+        "sh": np.asarray(light["sh"], np.float64),
+        "shared_sh": shared,
+        "degree": degree,
+        "frame": np.asarray(light["frame"], np.int64),
+    }
     if with_images:
         rgba = []
         for k in out["frame"]:
@@ -210,7 +296,9 @@ def read_albedo(albedo_dir: str | Path, subject: str, stage: str, with_images: b
             try:
                 image = read_exr(path)
             except Exception as exc:  # noqa: BLE001
-                raise _fail(stage, subject, f"{path} is unreadable ({type(exc).__name__}: {exc})", "05_albedo") from exc
+                raise _fail(
+                    stage, subject, f"{path} is unreadable ({type(exc).__name__}: {exc})", "05_albedo"
+                ) from exc
             if image.ndim != 3 or image.shape[2] != 4:
                 raise _fail(stage, subject, f"{path} has shape {image.shape}, not RGBA", "05_albedo")
             rgba.append(image)
@@ -229,10 +317,23 @@ def read_uv_atlas(path: str | Path, template, size: int, subject: str, stage: st
     try:
         atlas = load_uv_atlas(path)
     except Exception as exc:  # noqa: BLE001  (corrupt archive of any kind)
-        raise StageInputError(stage, subject, f"the UV atlas {path} is unreadable ({type(exc).__name__}: {exc})", fix) from exc
-    expected = atlas_key(template.vertices, template.faces, template.rig.weld, template.face_material, UVAtlasSettings(size=size))
+        raise StageInputError(
+            stage, subject, f"the UV atlas {path} is unreadable ({type(exc).__name__}: {exc})", fix
+        ) from exc
+    expected = atlas_key(
+        template.vertices,
+        template.faces,
+        template.rig.weld,
+        template.face_material,
+        UVAtlasSettings(size=size),
+    )
     if atlas.key != expected:
-        raise StageInputError(stage, subject, f"the UV atlas {path} ({atlas.size}² texels) was built for another template or UV size than {size}²", fix)
+        raise StageInputError(
+            stage,
+            subject,
+            f"the UV atlas {path} ({atlas.size}² texels) was built for another template or UV size than {size}²",
+            fix,
+        )
     return atlas
 
 
@@ -244,14 +345,33 @@ def read_reference_environment(path: str | Path, subject: str, stage: str) -> np
     """
     path = Path(path)
     if GROUND_TRUTH_FOLDER in path.resolve().parts:
-        raise StageInputError(stage, subject, f"{path} lies inside a {GROUND_TRUTH_FOLDER}/ folder, which pipeline steps never read",
-                              "pass the capture environment itself (the subject sheet's environment column), not the synthetic world's ground truth")
+        raise StageInputError(
+            stage,
+            subject,
+            f"{path} lies inside a {GROUND_TRUTH_FOLDER}/ folder, which pipeline steps never read",
+            "pass the capture environment itself (the subject sheet's environment column), not the synthetic world's ground truth",
+        )
     if not path.is_file():
-        raise StageInputError(stage, subject, f"the reference environment {path} does not exist", "fix the subject sheet's environment column, or run without a reference")
+        raise StageInputError(
+            stage,
+            subject,
+            f"the reference environment {path} does not exist",
+            "fix the subject sheet's environment column, or run without a reference",
+        )
     try:
         env = read_linear_image(path)
     except Exception as exc:  # noqa: BLE001
-        raise StageInputError(stage, subject, f"the reference environment {path} is unreadable ({type(exc).__name__}: {exc})", "point the subject sheet's environment column at a lat-long EXR or HDR file") from exc
+        raise StageInputError(
+            stage,
+            subject,
+            f"the reference environment {path} is unreadable ({type(exc).__name__}: {exc})",
+            "point the subject sheet's environment column at a lat-long EXR or HDR file",
+        ) from exc
     if env.shape[1] != 2 * env.shape[0] or not np.isfinite(env).all():
-        raise StageInputError(stage, subject, f"the reference environment {path} is {env.shape[1]}x{env.shape[0]} (or not finite), not a 2:1 lat-long map", "supply an equirectangular (lat-long) EXR/HDR")
+        raise StageInputError(
+            stage,
+            subject,
+            f"the reference environment {path} is {env.shape[1]}x{env.shape[0]} (or not finite), not a 2:1 lat-long map",
+            "supply an equirectangular (lat-long) EXR/HDR",
+        )
     return env

@@ -135,11 +135,11 @@ class IntrinsicSamples:
 @dataclass
 class IntrinsicResult:
     """Fields:
-        albedo: [U, 3] per-vertex albedo (smooth model).
-        sh: [K, C, 3] per-frame radiance SH, head frame of each frame.
-        shared_sh: [C, 3] the shared SH in the reference frame.
-        robust_weight: [N] final Cauchy weight of every sample (0..1).
-        history: per-iteration figures (weighted relative residual, inlier fraction).
+    albedo: [U, 3] per-vertex albedo (smooth model).
+    sh: [K, C, 3] per-frame radiance SH, head frame of each frame.
+    shared_sh: [C, 3] the shared SH in the reference frame.
+    robust_weight: [N] final Cauchy weight of every sample (0..1).
+    history: per-iteration figures (weighted relative residual, inlier fraction).
     """
 
     albedo: np.ndarray
@@ -205,7 +205,13 @@ def _nnls_quadratic(q: np.ndarray, r: np.ndarray, ridge: float) -> np.ndarray:
 class _Illumination:
     """The illumination step: normal equations per frame, shared cone fit, tied per-frame fits."""
 
-    def __init__(self, samples: IntrinsicSamples, settings: IntrinsicSettings, tie: np.ndarray, rotations: np.ndarray | None):
+    def __init__(
+        self,
+        samples: IntrinsicSamples,
+        settings: IntrinsicSettings,
+        tie: np.ndarray,
+        rotations: np.ndarray | None,
+    ):
         self.settings = settings
         self.samples = samples
         self.basis = samples.shading_rows(settings.degree)  # [N, C]
@@ -216,9 +222,13 @@ class _Illumination:
         if rotations is None:
             self.frame_cones = None
         else:
-            self.frame_cones = np.stack([sh_basis(directions @ np.asarray(r, np.float64).T, settings.degree) for r in rotations])
+            self.frame_cones = np.stack(
+                [sh_basis(directions @ np.asarray(r, np.float64).T, settings.degree) for r in rotations]
+            )
 
-    def _normal_equations(self, albedo_at: np.ndarray, weight: np.ndarray, channel: int) -> tuple[np.ndarray, np.ndarray]:
+    def _normal_equations(
+        self, albedo_at: np.ndarray, weight: np.ndarray, channel: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         s = self.samples
         k = s.num_frames
         b = self.basis[:, self.active]
@@ -273,7 +283,13 @@ class _Illumination:
 
 
 def _albedo_step(
-    interp: sp.csr_matrix, laplacian: sp.csr_matrix, colour: np.ndarray, shading: np.ndarray, weight: np.ndarray, settings: IntrinsicSettings, reference: np.ndarray
+    interp: sp.csr_matrix,
+    laplacian: sp.csr_matrix,
+    colour: np.ndarray,
+    shading: np.ndarray,
+    weight: np.ndarray,
+    settings: IntrinsicSettings,
+    reference: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-vertex albedo [U, 3] for fixed shading: min Σ w (I − S·ρ)² + prior, with the prior in
     the coordinates of ``opponent_transform(reference)``. Channels couple through the prior, so the system is
@@ -290,7 +306,11 @@ def _albedo_step(
         blocks.append(m)
         data_diag.append(m.diagonal())
         rhs.append(interp.T @ (weight * shading[:, ch] * colour[:, ch]))
-    scale = float(np.mean(np.concatenate(data_diag)[np.concatenate(data_diag) > 0])) if np.any(np.concatenate(data_diag) > 0) else 1.0
+    scale = (
+        float(np.mean(np.concatenate(data_diag)[np.concatenate(data_diag) > 0]))
+        if np.any(np.concatenate(data_diag) > 0)
+        else 1.0
+    )
     data = sp.block_diag(blocks, format="csr")
     # Prior on opponent channels: Σ_o λ_o ρ_oᵀ L ρ_o with ρ_o = T ρ → (Tᵀ Λ T) ⊗ L.
     lam = np.diag([settings.smoothness, settings.chroma_smoothness, settings.chroma_smoothness]) * scale
@@ -353,7 +373,9 @@ def solve_intrinsic(
         else:
             sh, shared = illumination.solve(interp @ albedo, weight)
             shading = illumination.shading(sh)
-        median = np.median((interp @ albedo)[weight > 0], axis=0) if iteration else np.full(3, st.albedo_reference)
+        median = (
+            np.median((interp @ albedo)[weight > 0], axis=0) if iteration else np.full(3, st.albedo_reference)
+        )
         albedo, raw = _albedo_step(interp, laplacian, samples.colour, shading, weight, st, median)
         albedo = np.maximum(albedo, ALBEDO_FLOOR)  # the linear solve can undershoot at dark borders
         laplacian = mesh_laplacian(edges, u, edge_weights(raw, edges, st.edge_scale))
@@ -367,11 +389,13 @@ def solve_intrinsic(
         model = (interp @ albedo) * shading
         residual = log_ratio(samples.colour, model)
         robust = cauchy_weight(residual, st.robust_scale)
-        history.append({
-            "iteration": iteration,
-            "median_abs_log_residual": float(np.median(np.abs(residual))),
-            "inlier_fraction": float(np.mean(np.abs(residual) < 2.0 * st.robust_scale)),
-        })
+        history.append(
+            {
+                "iteration": iteration,
+                "median_abs_log_residual": float(np.median(np.abs(residual))),
+                "inlier_fraction": float(np.mean(np.abs(residual) < 2.0 * st.robust_scale)),
+            }
+        )
     if sh is None:  # a single iteration: fit the light once for the final albedo
         sh, shared = illumination.solve(interp @ albedo, prior_w * robust)
     return IntrinsicResult(albedo=albedo, sh=sh, shared_sh=shared, robust_weight=robust, history=history)

@@ -21,14 +21,19 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-
 from scipy.optimize import nnls
 
 from uravatar.appearance.illumination import shading_zonal
 from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.images import contact_sheet
 from uravatar.render.latlong import latlong_directions, sample_latlong
-from uravatar.render.lighting import DistantLights, fibonacci_sphere, lights_to_envmap, project_envmap_to_sh, project_lights_to_sh
+from uravatar.render.lighting import (
+    DistantLights,
+    fibonacci_sphere,
+    lights_to_envmap,
+    project_envmap_to_sh,
+    project_lights_to_sh,
+)
 from uravatar.render.sh import sh_band_of_index, sh_basis
 
 WEIGHTINGS = ("shading", "radiance")
@@ -37,14 +42,14 @@ WEIGHTINGS = ("shading", "radiance")
 @dataclass(frozen=True)
 class LightInitSettings:
     """Fields:
-        count: number of distant lights; default 512 (the paper's N).
-        smoothness: λ relative to the mean squared column norm of the weighted SH system;
-            default 0.05.
-        neighbours: nearest directions each light is tied to by the smoothness; default 6.
-        ridge: μ, relative like λ; default 1e-4.
-        weighting: ``shading`` (match SH weighted by Â_l/π, as images constrain them) or
-            ``radiance`` (unit weights on bands 0–2).
-        preview_height: rows of the lat-long preview (width twice); default 64.
+    count: number of distant lights; default 512 (the paper's N).
+    smoothness: λ relative to the mean squared column norm of the weighted SH system;
+        default 0.05.
+    neighbours: nearest directions each light is tied to by the smoothness; default 6.
+    ridge: μ, relative like λ; default 1e-4.
+    weighting: ``shading`` (match SH weighted by Â_l/π, as images constrain them) or
+        ``radiance`` (unit weights on bands 0–2).
+    preview_height: rows of the lat-long preview (width twice); default 64.
     """
 
     count: int = 512
@@ -81,7 +86,9 @@ def sh_to_lights(sh: np.ndarray, settings: LightInitSettings | None = None) -> D
     difference = np.zeros((len(edges), st.count))
     difference[np.arange(len(edges)), edges[:, 0]] = 1.0
     difference[np.arange(len(edges)), edges[:, 1]] = -1.0
-    system = np.vstack([design, np.sqrt(st.smoothness * scale) * difference, np.sqrt(st.ridge * scale) * np.eye(st.count)])
+    system = np.vstack(
+        [design, np.sqrt(st.smoothness * scale) * difference, np.sqrt(st.ridge * scale) * np.eye(st.count)]
+    )
     intensities = np.zeros((st.count, 3))
     for c in range(3):
         target = np.concatenate([w[keep] * sh[keep, c], np.zeros(len(edges) + st.count)])
@@ -118,7 +125,9 @@ def rotate_envmap(env: np.ndarray, rotation: np.ndarray, height: int | None = No
     """
     h = env.shape[0] if height is None else height
     dirs = latlong_directions(h, 2 * h)
-    return sample_latlong(np.asarray(env, np.float64), dirs @ np.asarray(rotation, np.float64)).astype(np.float32)
+    return sample_latlong(np.asarray(env, np.float64), dirs @ np.asarray(rotation, np.float64)).astype(
+        np.float32
+    )
 
 
 def _tonemap(env: np.ndarray) -> np.ndarray:
@@ -133,20 +142,29 @@ def sh_latlong(sh: np.ndarray, height: int) -> np.ndarray:
     return (sh_basis(latlong_directions(height, 2 * height), degree) @ sh).astype(np.float32)
 
 
-def comparison_image(init_env: np.ndarray, reference_env: np.ndarray | None = None, labels: tuple[str, str] = ("light init", "ground truth"), scale: int = 3) -> np.ndarray:
+def comparison_image(
+    init_env: np.ndarray,
+    reference_env: np.ndarray | None = None,
+    labels: tuple[str, str] = ("light init", "ground truth"),
+    scale: int = 3,
+) -> np.ndarray:
     """uint8 sheet: the initial lights' lat-long map and its SH (bands 0–2), beside a reference
     (e.g. the ground-truth environment rotated into the head frame) and its SH; every tile exposed
     to a mean of 0.18 and enlarged ``scale`` times (nearest)."""
     height = init_env.shape[0]
     maps = [init_env]
     names = [labels[0]]
-    maps.append(np.clip(sh_latlong(project_envmap_to_sh(np.asarray(init_env, np.float64), 2), height), 0.0, None))
+    maps.append(
+        np.clip(sh_latlong(project_envmap_to_sh(np.asarray(init_env, np.float64), 2), height), 0.0, None)
+    )
     names.append(f"{labels[0]}, SH 0-2")
     if reference_env is not None:
         ref = np.asarray(reference_env, np.float32)
         maps.append(rotate_envmap(ref, np.eye(3), height) if ref.shape[0] != height else ref)
         names.append(labels[1])
-        maps.append(np.clip(sh_latlong(project_envmap_to_sh(np.asarray(ref, np.float64), 2), height), 0.0, None))
+        maps.append(
+            np.clip(sh_latlong(project_envmap_to_sh(np.asarray(ref, np.float64), 2), height), 0.0, None)
+        )
         names.append(f"{labels[1]}, SH 0-2")
     tiles = [np.repeat(np.repeat(_tonemap(m), scale, axis=0), scale, axis=1) for m in maps]
     return contact_sheet(tiles, columns=2, labels=names)

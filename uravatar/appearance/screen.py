@@ -17,10 +17,14 @@ from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.rasterizer import rasterize
 
 
-def camera_from_pose(head_R: np.ndarray, head_t: np.ndarray, K: np.ndarray, width: int, height: int) -> PinholeCamera:
+def camera_from_pose(
+    head_R: np.ndarray, head_t: np.ndarray, K: np.ndarray, width: int, height: int
+) -> PinholeCamera:
     """PinholeCamera (float64) whose "world" is the head frame: R [3, 3], t [3], K [3, 3]."""
     as_t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))  # noqa: E731
-    return PinholeCamera(K=as_t(K), R=as_t(head_R), t=as_t(head_t).reshape(3), width=int(width), height=int(height))
+    return PinholeCamera(
+        K=as_t(K), R=as_t(head_R), t=as_t(head_t).reshape(3), width=int(width), height=int(height)
+    )
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray, weld: np.ndarray | None = None) -> np.ndarray:

@@ -30,13 +30,13 @@ from uravatar.render.sh import sh_basis
 @dataclass(frozen=True)
 class TransferSettings:
     """Fields:
-        directions: Fibonacci directions the visibility is sampled in; default 128 (order-2
-            lighting varies over ~60°; 128 directions are ~18° apart).
-        map_size: texels per side of each direction's shadow map; default 128 (4 mm texels
-            over a head and shoulders).
-        bias_texels: depth bias in texels, scaled by the surface's slope toward the direction;
-            default 1.5 (the 3×3 filter reaches one texel, plus rounding).
-        normal_offset_texels: query points move this many texels along their normal; default 1.
+    directions: Fibonacci directions the visibility is sampled in; default 128 (order-2
+        lighting varies over ~60°; 128 directions are ~18° apart).
+    map_size: texels per side of each direction's shadow map; default 128 (4 mm texels
+        over a head and shoulders).
+    bias_texels: depth bias in texels, scaled by the surface's slope toward the direction;
+        default 1.5 (the 3×3 filter reaches one texel, plus rounding).
+    normal_offset_texels: query points move this many texels along their normal; default 1.
     """
 
     directions: int = 128
@@ -54,7 +54,13 @@ def _frame_looking_along(direction: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z])
 
 
-def vertex_visibility(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, directions: np.ndarray, settings: TransferSettings | None = None) -> np.ndarray:
+def vertex_visibility(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray,
+    directions: np.ndarray,
+    settings: TransferSettings | None = None,
+) -> np.ndarray:
     """[V, D] float in [0, 1]: how much of each vertex is lit from each direction (toward the
     light), from orthographic shadow maps of the mesh itself.
 
@@ -93,7 +99,9 @@ def vertex_visibility(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarr
     return out
 
 
-def occlusion_transfer(normals: np.ndarray, visibility: np.ndarray, directions: np.ndarray, degree: int) -> np.ndarray:
+def occlusion_transfer(
+    normals: np.ndarray, visibility: np.ndarray, directions: np.ndarray, degree: int
+) -> np.ndarray:
     """[V, C] the occluded part (1/π) Σ_j (1 − V_j) max(0, n·ω_j) Y(ω_j) Δω of the transfer."""
     dirs = np.asarray(directions, np.float64)
     solid_angle = 4.0 * np.pi / len(dirs)
@@ -102,7 +110,13 @@ def occlusion_transfer(normals: np.ndarray, visibility: np.ndarray, directions: 
     return blocked @ sh_basis(dirs, degree)
 
 
-def shadowed_transfer(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, degree: int, settings: TransferSettings | None = None) -> np.ndarray:
+def shadowed_transfer(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray,
+    degree: int,
+    settings: TransferSettings | None = None,
+) -> np.ndarray:
     """[V, C] per-vertex occlusion transfer of a mesh (subtract from ``shading_basis(n)``; see the
     module docstring). Zero for a convex surface."""
     st = settings or TransferSettings()

@@ -33,13 +33,13 @@ ATLAS_FORMAT = "uravatar-uv-atlas-1"
 @dataclass(frozen=True)
 class UVAtlasSettings:
     """Fields:
-        size: texels per side of the UV maps the atlas is packed for; default 256 (the scale
-            preset's UV size; the paper's is 1024).
-        padding: texels between charts (bilinear lookups and mip levels stay inside a chart);
-            default 2.
-        include_eyes: chart the eyeballs too (face_material 1); default True, so G maps cover
-            the whole tracked mesh.
-        max_iterations: xatlas chart-growing iterations; default 1 (its own default).
+    size: texels per side of the UV maps the atlas is packed for; default 256 (the scale
+        preset's UV size; the paper's is 1024).
+    padding: texels between charts (bilinear lookups and mip levels stay inside a chart);
+        default 2.
+    include_eyes: chart the eyeballs too (face_material 1); default True, so G maps cover
+        the whole tracked mesh.
+    max_iterations: xatlas chart-growing iterations; default 1 (its own default).
     """
 
     size: int = 256
@@ -51,13 +51,13 @@ class UVAtlasSettings:
 @dataclass(frozen=True)
 class UVAtlas:
     """Fields:
-        size: texels per side.
-        uv: [A, 2] float64 atlas-vertex UVs in [0, 1].
-        faces: [F', 3] int64 atlas-vertex ids per atlas face.
-        face_ids: [F'] int64 template face of each atlas face (same corner order).
-        vertex_ids: [A] int64 template vertex each atlas vertex copies (a welded vertex's
-            canonical id).
-        key: hex digest of the inputs the atlas was built from.
+    size: texels per side.
+    uv: [A, 2] float64 atlas-vertex UVs in [0, 1].
+    faces: [F', 3] int64 atlas-vertex ids per atlas face.
+    face_ids: [F'] int64 template face of each atlas face (same corner order).
+    vertex_ids: [A] int64 template vertex each atlas vertex copies (a welded vertex's
+        canonical id).
+    key: hex digest of the inputs the atlas was built from.
     """
 
     size: int
@@ -86,7 +86,13 @@ class AtlasTexels:
         return self.face >= 0
 
 
-def atlas_key(vertices: np.ndarray, faces: np.ndarray, weld: np.ndarray | None, face_material: np.ndarray | None, settings: UVAtlasSettings) -> str:
+def atlas_key(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    weld: np.ndarray | None,
+    face_material: np.ndarray | None,
+    settings: UVAtlasSettings,
+) -> str:
     """Hex digest identifying an atlas's inputs (template arrays, settings, xatlas version)."""
     h = hashlib.sha256(ATLAS_FORMAT.encode())
     for array in (np.asarray(vertices, np.float32), np.asarray(faces, np.int64)):
@@ -133,7 +139,10 @@ def build_uv_atlas(
     compact = compact.reshape(-1, 3)
 
     atlas = xatlas.Atlas()
-    atlas.add_mesh(np.ascontiguousarray(np.asarray(vertices, np.float32)[used]), np.ascontiguousarray(compact.astype(np.uint32)))
+    atlas.add_mesh(
+        np.ascontiguousarray(np.asarray(vertices, np.float32)[used]),
+        np.ascontiguousarray(compact.astype(np.uint32)),
+    )
     chart = xatlas.ChartOptions()
     chart.max_iterations = st.max_iterations
     pack = xatlas.PackOptions()
@@ -143,21 +152,33 @@ def build_uv_atlas(
     atlas.generate(chart, pack)
     vmapping, indices, uvs = atlas[0]
     if not np.array_equal(vmapping[indices], compact):
-        raise RuntimeError("xatlas changed the face order or corner order; cannot map atlas faces to the template")
+        raise RuntimeError(
+            "xatlas changed the face order or corner order; cannot map atlas faces to the template"
+        )
     # xatlas normalises u by the atlas width and v by its height; keep texels square.
     pixels = uvs.astype(np.float64) * np.array([atlas.width, atlas.height], np.float64)
     uv = pixels / float(max(atlas.width, atlas.height))
     return UVAtlas(
-        size=st.size, uv=uv, faces=indices.astype(np.int64), face_ids=face_ids,
-        vertex_ids=used[vmapping.astype(np.int64)], key=atlas_key(vertices, faces, weld, face_material, st),
+        size=st.size,
+        uv=uv,
+        faces=indices.astype(np.int64),
+        face_ids=face_ids,
+        vertex_ids=used[vmapping.astype(np.int64)],
+        key=atlas_key(vertices, faces, weld, face_material, st),
     )
 
 
 def save_uv_atlas(path: str | Path, atlas: UVAtlas) -> Path:
     """Writes the atlas as ``.npz`` (atomic, byte-deterministic)."""
     return save_npz(
-        path, format=np.array(ATLAS_FORMAT), size=np.array(atlas.size), uv=atlas.uv, faces=atlas.faces,
-        face_ids=atlas.face_ids, vertex_ids=atlas.vertex_ids, key=np.array(atlas.key),
+        path,
+        format=np.array(ATLAS_FORMAT),
+        size=np.array(atlas.size),
+        uv=atlas.uv,
+        faces=atlas.faces,
+        face_ids=atlas.face_ids,
+        vertex_ids=atlas.vertex_ids,
+        key=np.array(atlas.key),
     )
 
 
@@ -166,7 +187,14 @@ def load_uv_atlas(path: str | Path) -> UVAtlas:
     z = load_npz(path)
     if str(z.get("format", "")) != ATLAS_FORMAT:
         raise ValueError(f"{path} is not a {ATLAS_FORMAT} file")
-    return UVAtlas(size=int(z["size"]), uv=z["uv"], faces=z["faces"], face_ids=z["face_ids"], vertex_ids=z["vertex_ids"], key=str(z["key"]))
+    return UVAtlas(
+        size=int(z["size"]),
+        uv=z["uv"],
+        faces=z["faces"],
+        face_ids=z["face_ids"],
+        vertex_ids=z["vertex_ids"],
+        key=str(z["key"]),
+    )
 
 
 def cached_uv_atlas(
@@ -195,7 +223,14 @@ def atlas_texels(atlas: UVAtlas) -> AtlasTexels:
     """Rasterizes the atlas in UV space at its texel centres (orthographic, float64)."""
     size = atlas.size
     xy = torch.as_tensor(atlas.uv * size - 0.5)
-    frag = rasterize_screen(xy, torch.zeros(xy.shape[0], dtype=xy.dtype), torch.as_tensor(atlas.faces), size, size, perspective_correct=False)
+    frag = rasterize_screen(
+        xy,
+        torch.zeros(xy.shape[0], dtype=xy.dtype),
+        torch.as_tensor(atlas.faces),
+        size,
+        size,
+        perspective_correct=False,
+    )
     tri = frag.triangle_id.numpy()
     face = np.where(tri >= 0, atlas.face_ids[np.where(tri >= 0, tri, 0)], -1)
     return AtlasTexels(face=face, barycentrics=frag.barycentrics.detach().numpy())
@@ -209,12 +244,16 @@ def interpolate_texels(texels: AtlasTexels, faces: np.ndarray, values: np.ndarra
     b = texels.barycentrics[covered]
     values = np.asarray(values)
     at = np.einsum("mk,...mkc->...mc", b, values[..., corners, :])
-    out = np.zeros(values.shape[:-2] + covered.shape + (values.shape[-1],), dtype=np.result_type(at, np.float32))
+    out = np.zeros(
+        values.shape[:-2] + covered.shape + (values.shape[-1],), dtype=np.result_type(at, np.float32)
+    )
     out[..., covered, :] = at
     return out
 
 
-def resample_to_atlas(texture: np.ndarray, source_uv: np.ndarray, faces: np.ndarray, texels: AtlasTexels, wrap_u: bool = True) -> np.ndarray:
+def resample_to_atlas(
+    texture: np.ndarray, source_uv: np.ndarray, faces: np.ndarray, texels: AtlasTexels, wrap_u: bool = True
+) -> np.ndarray:
     """A texture in another UV layout of the same mesh (e.g. the template's grid UVs) resampled
     into the atlas through the shared surface points: [T, T', C] → [S, S, C], bilinear.
 
@@ -234,7 +273,9 @@ def resample_to_atlas(texture: np.ndarray, source_uv: np.ndarray, faces: np.ndar
         img = torch.cat([img[..., -1:], img, img[..., :1]], dim=-1)
         grid = grid.clone()
         grid[..., 0] = grid[..., 0] * width / (width + 2)
-    sampled = F.grid_sample(img, grid, mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0].T.numpy()
+    sampled = F.grid_sample(img, grid, mode="bilinear", padding_mode="border", align_corners=False)[
+        0, :, 0
+    ].T.numpy()
     out = np.zeros(covered.shape + (texture.shape[-1],))
     out[covered] = sampled
     return out

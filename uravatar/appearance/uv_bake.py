@@ -25,16 +25,16 @@ LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 @dataclass(frozen=True)
 class BakeSettings:
     """Fields:
-        view_power: texel weight (n·v)^p; default 2 (foreshortened views are blurry).
-        min_view_cos: texels seen more grazing than this get no weight; default 0.1.
-        silhouette_ramp_px: weight ramps from 0 at the silhouette to 1 this many pixels
-            inside; default 6.
-        depth_tolerance_px: z-test tolerance in pixel footprints at the texel's depth, divided
-            by max(n·v, 0.2) for slanted surfaces; default 1.5.
-        robust_scale: σ of the Cauchy reweighting against the first merge, on the log-luminance
-            ratio; default 0.15. None: a plain weighted mean.
-        min_weight: a texel is covered when its summed weight reaches this; default 0.05 (about
-            one frame at 77° or a frontal view 0.3 px from the outline).
+    view_power: texel weight (n·v)^p; default 2 (foreshortened views are blurry).
+    min_view_cos: texels seen more grazing than this get no weight; default 0.1.
+    silhouette_ramp_px: weight ramps from 0 at the silhouette to 1 this many pixels
+        inside; default 6.
+    depth_tolerance_px: z-test tolerance in pixel footprints at the texel's depth, divided
+        by max(n·v, 0.2) for slanted surfaces; default 1.5.
+    robust_scale: σ of the Cauchy reweighting against the first merge, on the log-luminance
+        ratio; default 0.15. None: a plain weighted mean.
+    min_weight: a texel is covered when its summed weight reaches this; default 0.05 (about
+        one frame at 77° or a frontal view 0.3 px from the outline).
     """
 
     view_power: float = 2.0
@@ -48,10 +48,10 @@ class BakeSettings:
 @dataclass
 class UnwrapResult:
     """Fields:
-        texture: [S, S, C] merged map, unseen texels filled (push-pull).
-        weight: [S, S] summed weight of the merge.
-        coverage: [S, S] bool, texels some frame saw (weight ≥ ``min_weight``).
-        per_frame_weight: [K] summed texel weight each frame contributed.
+    texture: [S, S, C] merged map, unseen texels filled (push-pull).
+    weight: [S, S] summed weight of the merge.
+    coverage: [S, S] bool, texels some frame saw (weight ≥ ``min_weight``).
+    per_frame_weight: [K] summed texel weight each frame contributed.
     """
 
     texture: np.ndarray
@@ -69,10 +69,16 @@ def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     width = max(1, min(count, REMAP_WIDTH))
     rows = -(-count // width)
     pad = rows * width - count
-    mapx = np.ascontiguousarray(np.pad(u.astype(np.float32), (0, pad), constant_values=-1.0e4).reshape(rows, width))
-    mapy = np.ascontiguousarray(np.pad(v.astype(np.float32), (0, pad), constant_values=-1.0e4).reshape(rows, width))
+    mapx = np.ascontiguousarray(
+        np.pad(u.astype(np.float32), (0, pad), constant_values=-1.0e4).reshape(rows, width)
+    )
+    mapy = np.ascontiguousarray(
+        np.pad(v.astype(np.float32), (0, pad), constant_values=-1.0e4).reshape(rows, width)
+    )
     img = np.ascontiguousarray(image.astype(np.float32))
-    out = cv2.remap(img, mapx, mapy, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = cv2.remap(
+        img, mapx, mapy, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
     return out.reshape(rows * width, -1)[:count]
 
 
@@ -120,7 +126,9 @@ def project_texels(
 
     fg = geo.foreground.astype(np.float32)
     pw = fg if pixel_weight is None else fg * np.asarray(pixel_weight, np.float32)
-    stack = np.concatenate([image * pw[..., None], pw[..., None], geo.silhouette_distance[..., None]], axis=-1)
+    stack = np.concatenate(
+        [image * pw[..., None], pw[..., None], geo.silhouette_distance[..., None]], axis=-1
+    )
     sampled = _bilinear(stack, u, v)
     channels = image.shape[-1]
     mass = sampled[:, channels]
@@ -200,11 +208,16 @@ def unwrap_frames(
         normals = interpolate_texels(texels, faces, vertex_normals(vertices[k], faces, weld))[covered]
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
         pw = None if pixel_weights is None else pixel_weights[k]
-        values[k], weights[k] = project_texels(np.asarray(images[k], np.float64), pw, geometries[k], cam, points, normals, st)
+        values[k], weights[k] = project_texels(
+            np.asarray(images[k], np.float64), pw, geometries[k], cam, points, normals, st
+        )
 
     merged = _weighted_mean(values, weights)
     if st.robust_scale is not None:
-        ratio = np.log(np.maximum(_brightness(values), 1e-4)) - np.log(np.maximum(_brightness(merged), 1e-4))[None]
+        ratio = (
+            np.log(np.maximum(_brightness(values), 1e-4))
+            - np.log(np.maximum(_brightness(merged), 1e-4))[None]
+        )
         weights = weights / (1.0 + (ratio / st.robust_scale) ** 2)
         merged = _weighted_mean(values, weights)
     total = weights.sum(0)
@@ -215,7 +228,12 @@ def unwrap_frames(
     coverage[covered] = coverage_flat
     weight_map = np.zeros(covered.shape)
     weight_map[covered] = total
-    return UnwrapResult(texture=push_pull_fill(texture, coverage), weight=weight_map, coverage=coverage, per_frame_weight=weights.sum(1))
+    return UnwrapResult(
+        texture=push_pull_fill(texture, coverage),
+        weight=weight_map,
+        coverage=coverage,
+        per_frame_weight=weights.sum(1),
+    )
 
 
 def _brightness(values: np.ndarray) -> np.ndarray:

@@ -22,14 +22,14 @@ from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.model.assembly import PriorGaussians
 from uravatar.model.checkpoint import load_prior
-from uravatar.personalize.phone_data import read_prior_maps
-from uravatar.personalize.personal_texture import read_personal_texture
-from uravatar.training.prior_data import resize_map_array
 from uravatar.model.expression_encoder import ExpressionCode
 from uravatar.model.prior import IdentityCode, PriorOutput, UniversalPrior
 from uravatar.model.render import Lighting, render_prior
+from uravatar.personalize.personal_texture import read_personal_texture
+from uravatar.personalize.phone_data import read_prior_maps
 from uravatar.render.appearance import PrefilteredEnvironment, prefilter_environment
 from uravatar.render.lighting import DistantLights
+from uravatar.training.prior_data import resize_map_array
 
 FORWARD_GAZE = (0.0, 0.0, 1.0)  # the head frame's +z: straight ahead (uravatar.capture.gaze)
 
@@ -45,7 +45,9 @@ class AvatarFrame:
 
 
 def _as_chw(image: np.ndarray, size: int) -> Tensor:
-    return torch.as_tensor(resize_map_array(np.asarray(image, np.float32), size).transpose(2, 0, 1).copy())[None]
+    return torch.as_tensor(resize_map_array(np.asarray(image, np.float32), size).transpose(2, 0, 1).copy())[
+        None
+    ]
 
 
 def rotate_lighting(lights: DistantLights, rotation: np.ndarray) -> DistantLights:
@@ -58,16 +60,28 @@ class Avatar:
     """Args: the network (eval mode, frozen), its head template, the identity maps T_mean and
     G_mean [S, S, 3] (prior UV layout, head frame), the fitted lights (body frame)."""
 
-    def __init__(self, model: UniversalPrior, template: HeadTemplate, t_mean: np.ndarray, g_mean: np.ndarray, lights: DistantLights) -> None:
+    def __init__(
+        self,
+        model: UniversalPrior,
+        template: HeadTemplate,
+        t_mean: np.ndarray,
+        g_mean: np.ndarray,
+        lights: DistantLights,
+    ) -> None:
         self.model = model.eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
         self.template = template
         self.t_mean, self.g_mean = np.asarray(t_mean, np.float32), np.asarray(g_mean, np.float32)
-        self.lights = DistantLights(torch.as_tensor(lights.directions, dtype=torch.float32), torch.as_tensor(lights.intensities, dtype=torch.float32))
+        self.lights = DistantLights(
+            torch.as_tensor(lights.directions, dtype=torch.float32),
+            torch.as_tensor(lights.intensities, dtype=torch.float32),
+        )
         size = model.config.gaussian_map_size
         with torch.no_grad():
-            self.identity: IdentityCode = model.encode_identity(_as_chw(self.t_mean, size), _as_chw(self.g_mean, size))
+            self.identity: IdentityCode = model.encode_identity(
+                _as_chw(self.t_mean, size), _as_chw(self.g_mean, size)
+            )
         self._fitted_environment: PrefilteredEnvironment | None = None
 
     @property
@@ -75,7 +89,9 @@ class Avatar:
         return self.model.config.latent_dim
 
     @classmethod
-    def from_stages(cls, model_dir: Path, uv_dir: Path, light_fit_dir: Path, subject: str, stage: str) -> Avatar:
+    def from_stages(
+        cls, model_dir: Path, uv_dir: Path, light_fit_dir: Path, subject: str, stage: str
+    ) -> Avatar:
         """The avatar of a run: a model folder (09_finetune, or prior_train's for the zero-shot
         avatar), 06_uv/prior's maps (T_mean replaced by the model folder's t_mean.exr where
         finetuning trained it) and 08_light_fit's lights. Missing inputs are a
@@ -87,8 +103,19 @@ class Avatar:
         try:
             fitted = load_npz(Path(light_fit_dir) / "lights.npz")
         except (OSError, ValueError) as exc:
-            raise StageInputError(stage, subject, f"{Path(light_fit_dir) / 'lights.npz'} is missing or unreadable ({exc})", f"rerun light_fit (delete results/subjects/{subject}/08_light_fit)") from exc
-        return cls(model, template, t_mean, g_mean, DistantLights(torch.as_tensor(fitted["directions"]), torch.as_tensor(fitted["intensities"])))
+            raise StageInputError(
+                stage,
+                subject,
+                f"{Path(light_fit_dir) / 'lights.npz'} is missing or unreadable ({exc})",
+                f"rerun light_fit (delete results/subjects/{subject}/08_light_fit)",
+            ) from exc
+        return cls(
+            model,
+            template,
+            t_mean,
+            g_mean,
+            DistantLights(torch.as_tensor(fitted["directions"]), torch.as_tensor(fitted["intensities"])),
+        )
 
     # ------------------------------------------------------------------ driving signals
 
@@ -97,7 +124,9 @@ class Avatar:
         """Posterior-mean codes z [K, D] of ΔG maps [K, S, S, 3] (head frame, prior UV layout)."""
         delta = np.asarray(delta_g.detach().cpu() if isinstance(delta_g, Tensor) else delta_g, np.float32)
         size = self.model.config.expression_input_size
-        maps = torch.as_tensor(np.stack([resize_map_array(d, size) for d in delta]).transpose(0, 3, 1, 2).copy())
+        maps = torch.as_tensor(
+            np.stack([resize_map_array(d, size) for d in delta]).transpose(0, 3, 1, 2).copy()
+        )
         return self.model.encode_expression(maps, sample=False).mu
 
     def neutral_code(self) -> Tensor:
@@ -139,7 +168,13 @@ class Avatar:
         z = torch.as_tensor(z, dtype=torch.float32).reshape(1, -1)
         expression = ExpressionCode(mu=z, logvar=torch.zeros_like(z), z=z)
         centre = torch.as_tensor(camera_center, dtype=torch.float32).reshape(1, 3)
-        return self.model.decode(self.identity, expression, torch.as_tensor(gaze, dtype=torch.float32).reshape(1, 2, 3), torch.as_tensor(neck, dtype=torch.float32).reshape(1, 3), centre)
+        return self.model.decode(
+            self.identity,
+            expression,
+            torch.as_tensor(gaze, dtype=torch.float32).reshape(1, 2, 3),
+            torch.as_tensor(neck, dtype=torch.float32).reshape(1, 3),
+            centre,
+        )
 
     @torch.no_grad()
     def decode(self, z: Tensor, gaze: Tensor, neck: Tensor, camera: PinholeCamera) -> PriorGaussians:
@@ -148,7 +183,15 @@ class Avatar:
         return self.decode_output(z, gaze, neck, camera.to(dtype=torch.float32).center).gaussians
 
     @torch.no_grad()
-    def render(self, z: Tensor, gaze: Tensor, neck: Tensor, camera: PinholeCamera, lighting: Lighting | None = None, background: Tensor | None = None) -> AvatarFrame:
+    def render(
+        self,
+        z: Tensor,
+        gaze: Tensor,
+        neck: Tensor,
+        camera: PinholeCamera,
+        lighting: Lighting | None = None,
+        background: Tensor | None = None,
+    ) -> AvatarFrame:
         """Render the avatar in state (z, gaze, neck) for ``camera`` under ``lighting`` (body frame;
         default: the fitted lights, prefiltered)."""
         gaussians = self.decode(z, gaze, neck, camera)

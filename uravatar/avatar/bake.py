@@ -59,7 +59,14 @@ class BakedGaussians:
 
 
 @torch.no_grad()
-def bake_gaussians(avatar: Avatar, z: Tensor, gaze: Tensor, neck: Tensor, camera: PinholeCamera, lighting: Lighting | None = None) -> BakedGaussians:
+def bake_gaussians(
+    avatar: Avatar,
+    z: Tensor,
+    gaze: Tensor,
+    neck: Tensor,
+    camera: PinholeCamera,
+    lighting: Lighting | None = None,
+) -> BakedGaussians:
     """Decode the avatar for (z [D], gaze [2, 3], neck [3]) seen from ``camera`` and shade each
     Gaussian under ``lighting`` (body frame; default the fitted lights), as ``Avatar.render``."""
     gaussians = avatar.decode(z, gaze, neck, camera)
@@ -82,20 +89,46 @@ def write_baked_ply(path: Path, baked: BakedGaussians, colour_space: str = "line
     colours = baked.colours.detach().cpu().numpy().astype(np.float64)
     if colour_space == "srgb":
         colours = linear_to_srgb(np.clip(colours, 0.0, 1.0))
-    return write_gaussian_ply(path, baked.means, baked.quats, baked.scales, baked.opacities, rgb_to_sh_dc(colours))
+    return write_gaussian_ply(
+        path, baked.means, baked.quats, baked.scales, baked.opacities, rgb_to_sh_dc(colours)
+    )
 
 
-def render_ply(ply: GaussianPly, camera: PinholeCamera, background: Tensor | None = None, settings: SplatSettings | None = None) -> SplatOutput:
+def render_ply(
+    ply: GaussianPly,
+    camera: PinholeCamera,
+    background: Tensor | None = None,
+    settings: SplatSettings | None = None,
+) -> SplatOutput:
     """Splat a degree-0 3DGS PLY with our splatter (batch of one camera), colour
     max(SH_C0 · f_dc + 0.5, 0) as 3DGS viewers clamp it."""
     if ply.sh_degree != 0:
-        raise ValueError(f"render_ply renders degree-0 PLYs (view-independent colour); this one has degree {ply.sh_degree}")
+        raise ValueError(
+            f"render_ply renders degree-0 PLYs (view-independent colour); this one has degree {ply.sh_degree}"
+        )
     as_tensor = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
     colours = sh_dc_to_rgb(as_tensor(ply.sh_dc)).clamp_min(0.0)
-    return splat(as_tensor(ply.means), as_tensor(ply.quats), as_tensor(ply.scales), as_tensor(ply.opacities), colours, [camera.to(dtype=torch.float32)], background, settings)
+    return splat(
+        as_tensor(ply.means),
+        as_tensor(ply.quats),
+        as_tensor(ply.scales),
+        as_tensor(ply.opacities),
+        colours,
+        [camera.to(dtype=torch.float32)],
+        background,
+        settings,
+    )
 
 
-def baked_ply_error(avatar: Avatar, path: Path, z: Tensor, gaze: Tensor, neck: Tensor, camera: PinholeCamera, lighting: Lighting | None = None) -> float:
+def baked_ply_error(
+    avatar: Avatar,
+    path: Path,
+    z: Tensor,
+    gaze: Tensor,
+    neck: Tensor,
+    camera: PinholeCamera,
+    lighting: Lighting | None = None,
+) -> float:
     """Max |render_ply(the linear PLY at ``path``) − avatar.render| over pixels and channels for the
     state and view it was baked for: the check that the file is the avatar (float32 storage
     alone leaves ~1e-6)."""
@@ -104,4 +137,11 @@ def baked_ply_error(avatar: Avatar, path: Path, z: Tensor, gaze: Tensor, neck: T
     return float((got - expected).abs().max())
 
 
-__all__ = ["COLOUR_SPACES", "baked_ply_error", "BakedGaussians", "bake_gaussians", "render_ply", "write_baked_ply"]
+__all__ = [
+    "COLOUR_SPACES",
+    "baked_ply_error",
+    "BakedGaussians",
+    "bake_gaussians",
+    "render_ply",
+    "write_baked_ply",
+]

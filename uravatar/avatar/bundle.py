@@ -52,10 +52,14 @@ class BundleError(StageInputError):
 
 
 def _fix(subject: str) -> str:
-    return f"re-export the avatar with this uravatar (rerun export: delete results/subjects/{subject}/10_export)"
+    return (
+        f"re-export the avatar with this uravatar (rerun export: delete results/subjects/{subject}/10_export)"
+    )
 
 
-def write_bundle(out: Path, subject: str, model_dir: Path, t_mean: np.ndarray, g_mean: np.ndarray, lights: DistantLights) -> Path:
+def write_bundle(
+    out: Path, subject: str, model_dir: Path, t_mean: np.ndarray, g_mean: np.ndarray, lights: DistantLights
+) -> Path:
     """Write an avatar bundle folder at ``out``, atomically.
 
     Args:
@@ -78,14 +82,21 @@ def write_bundle(out: Path, subject: str, model_dir: Path, t_mean: np.ndarray, g
             shutil.copyfile(model_dir / name, tmp / name)
         write_exr(tmp / T_MEAN_FILE, np.asarray(t_mean, np.float32), half=False)
         write_exr(tmp / G_MEAN_FILE, np.asarray(g_mean, np.float32), half=False)
-        save_npz(tmp / LIGHTS_FILE, directions=np.asarray(lights.directions, np.float32), intensities=np.asarray(lights.intensities, np.float32))
-        atomic_write_json(tmp / BUNDLE_FILE, {
-            "format": BUNDLE_FORMAT,
-            "version": BUNDLE_VERSION,
-            "subject": subject,
-            "model": description,
-            "provenance": {"sha256": {name: file_sha256(tmp / name) for name in PAYLOAD_FILES}},
-        })
+        save_npz(
+            tmp / LIGHTS_FILE,
+            directions=np.asarray(lights.directions, np.float32),
+            intensities=np.asarray(lights.intensities, np.float32),
+        )
+        atomic_write_json(
+            tmp / BUNDLE_FILE,
+            {
+                "format": BUNDLE_FORMAT,
+                "version": BUNDLE_VERSION,
+                "subject": subject,
+                "model": description,
+                "provenance": {"sha256": {name: file_sha256(tmp / name) for name in PAYLOAD_FILES}},
+            },
+        )
     return out
 
 
@@ -96,19 +107,39 @@ def read_bundle_description(path: Path, stage: str = LOAD_STAGE) -> dict:
     try:
         description = json.loads((path / BUNDLE_FILE).read_text())
     except (OSError, ValueError) as exc:
-        raise BundleError(stage, path.name, f"{path} is not an avatar bundle: {BUNDLE_FILE} is missing or unreadable ({exc})", "point at the bundle/ folder of an export (results/subjects/<subject>/10_export/bundle)") from exc
+        raise BundleError(
+            stage,
+            path.name,
+            f"{path} is not an avatar bundle: {BUNDLE_FILE} is missing or unreadable ({exc})",
+            "point at the bundle/ folder of an export (results/subjects/<subject>/10_export/bundle)",
+        ) from exc
     subject = str(description.get("subject", path.name)) if isinstance(description, dict) else path.name
     if not isinstance(description, dict) or description.get("format") != BUNDLE_FORMAT:
         found = description.get("format") if isinstance(description, dict) else type(description).__name__
-        raise BundleError(stage, subject, f"{path / BUNDLE_FILE} has format {found!r}, not {BUNDLE_FORMAT!r}", "point at the bundle/ folder of an export (results/subjects/<subject>/10_export/bundle)")
+        raise BundleError(
+            stage,
+            subject,
+            f"{path / BUNDLE_FILE} has format {found!r}, not {BUNDLE_FORMAT!r}",
+            "point at the bundle/ folder of an export (results/subjects/<subject>/10_export/bundle)",
+        )
     if description.get("version") != BUNDLE_VERSION:
-        raise BundleError(stage, subject, f"{path} is a {BUNDLE_FORMAT} bundle of version {description.get('version')!r}; this uravatar reads version {BUNDLE_VERSION} only", _fix(subject))
+        raise BundleError(
+            stage,
+            subject,
+            f"{path} is a {BUNDLE_FORMAT} bundle of version {description.get('version')!r}; this uravatar reads version {BUNDLE_VERSION} only",
+            _fix(subject),
+        )
     recorded = description.get("provenance", {}).get("sha256", {})
     for name in PAYLOAD_FILES:
         if not (path / name).is_file():
             raise BundleError(stage, subject, f"{path} lacks {name}", _fix(subject))
         if recorded.get(name) != file_sha256(path / name):
-            raise BundleError(stage, subject, f"{path / name} does not match the sha256 recorded in {BUNDLE_FILE} (changed after export)", _fix(subject))
+            raise BundleError(
+                stage,
+                subject,
+                f"{path / name} does not match the sha256 recorded in {BUNDLE_FILE} (changed after export)",
+                _fix(subject),
+            )
     return description
 
 
@@ -125,9 +156,19 @@ def load_bundle(path: Path, stage: str = LOAD_STAGE) -> Avatar:
     model, template, _ = load_prior(path, subject, stage)
     lights = load_npz(path / LIGHTS_FILE)
     return Avatar(
-        model, template, read_exr(path / T_MEAN_FILE)[..., :3], read_exr(path / G_MEAN_FILE)[..., :3],
+        model,
+        template,
+        read_exr(path / T_MEAN_FILE)[..., :3],
+        read_exr(path / G_MEAN_FILE)[..., :3],
         DistantLights(torch.as_tensor(lights["directions"]), torch.as_tensor(lights["intensities"])),
     )
 
 
-__all__ = ["BUNDLE_FORMAT", "BUNDLE_VERSION", "BundleError", "load_bundle", "read_bundle_description", "write_bundle"]
+__all__ = [
+    "BUNDLE_FORMAT",
+    "BUNDLE_VERSION",
+    "BundleError",
+    "load_bundle",
+    "read_bundle_description",
+    "write_bundle",
+]

@@ -24,9 +24,9 @@ from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.images import contact_sheet
 from uravatar.model.render import Lighting
 from uravatar.render.appearance import PrefilterConfig, prefilter_environment
+from uravatar.render.environments import procedural_environment
 from uravatar.render.latlong import latlong_solid_angles
 from uravatar.render.lighting import DistantLights
-from uravatar.render.environments import procedural_environment
 
 FITTED = "fitted"  # the label of the fitted lights among environments
 LIBRARY_WIDTH = 256  # lat-long width library maps are built at: a 2° sun covers pixels (1.4° each)
@@ -64,7 +64,9 @@ def library_environment(name: str, power: float, width: int = LIBRARY_WIDTH) -> 
     ``power``, with its lighting prefiltered (``LIBRARY_PREFILTER``)."""
     env = procedural_environment(name, width).astype(np.float64)
     env = (env * (power / max(environment_power(env), np.finfo(np.float64).tiny))).astype(np.float32)
-    return NamedEnvironment(name, prefilter_environment(env, config=LIBRARY_PREFILTER).to(dtype=torch.float32), env)
+    return NamedEnvironment(
+        name, prefilter_environment(env, config=LIBRARY_PREFILTER).to(dtype=torch.float32), env
+    )
 
 
 def environment_thumbnail(env: np.ndarray, width: int | None = None) -> np.ndarray:
@@ -91,7 +93,9 @@ def render_tile(avatar: Avatar, camera: PinholeCamera, lighting: Lighting | None
     return linear_to_srgb_uint8(frame.image.numpy())
 
 
-def relit_sheet(avatar: Avatar, environments: Sequence[NamedEnvironment], yaws_deg: Sequence[float], size: int) -> np.ndarray:
+def relit_sheet(
+    avatar: Avatar, environments: Sequence[NamedEnvironment], yaws_deg: Sequence[float], size: int
+) -> np.ndarray:
     """uint8 sheet: one row per environment, its thumbnail then the neutral avatar from each yaw."""
     cameras = [orbit_camera(yaw, size) for yaw in yaws_deg]
     tiles, labels = [], []
@@ -104,4 +108,13 @@ def relit_sheet(avatar: Avatar, environments: Sequence[NamedEnvironment], yaws_d
     return contact_sheet(tiles, 1 + len(cameras), labels)
 
 
-__all__ = ["FITTED", "NamedEnvironment", "environment_power", "environment_thumbnail", "library_environment", "lights_power", "relit_sheet", "render_tile"]
+__all__ = [
+    "FITTED",
+    "NamedEnvironment",
+    "environment_power",
+    "environment_thumbnail",
+    "library_environment",
+    "lights_power",
+    "relit_sheet",
+    "render_tile",
+]

@@ -91,7 +91,9 @@ def _transitions(codes: Tensor, steps: int) -> list[tuple[Tensor, str]]:
     return out
 
 
-def driving_states(avatar: Avatar, driver_codes: Tensor | None, settings: SequenceSettings) -> list[DrivingState]:
+def driving_states(
+    avatar: Avatar, driver_codes: Tensor | None, settings: SequenceSettings
+) -> list[DrivingState]:
     """The driving demo: neutral → each driver code (z [K, D], or None: skipped) → neutral, then
     the gaze sweep, then the neck sweep (both with the neutral code)."""
     neutral = avatar.neutral_code()
@@ -99,24 +101,43 @@ def driving_states(avatar: Avatar, driver_codes: Tensor | None, settings: Sequen
     states: list[DrivingState] = []
     if driver_codes is not None and len(driver_codes):
         chain = torch.cat([neutral[None], torch.as_tensor(driver_codes, dtype=torch.float32), neutral[None]])
-        states += [DrivingState(z, ahead, straight, label) for z, label in _transitions(chain, settings.transfer_steps)]
+        states += [
+            DrivingState(z, ahead, straight, label)
+            for z, label in _transitions(chain, settings.transfer_steps)
+        ]
     for yaw in sweep(-settings.gaze_yaw_deg, settings.gaze_yaw_deg, settings.gaze_frames):
         states.append(DrivingState(neutral, gaze_vectors(float(yaw)), straight, f"gaze {yaw:+.0f}"))
     for angle in sweep(-settings.neck_angle_rad, settings.neck_angle_rad, settings.neck_frames):
-        states.append(DrivingState(neutral, ahead, torch.tensor([0.0, float(angle), 0.0]), f"neck {math.degrees(angle):+.0f}"))
+        states.append(
+            DrivingState(
+                neutral, ahead, torch.tensor([0.0, float(angle), 0.0]), f"neck {math.degrees(angle):+.0f}"
+            )
+        )
     return states
 
 
-def render_states(avatar: Avatar, states: Sequence[DrivingState], camera: PinholeCamera, lighting: Lighting | None = None) -> list[np.ndarray]:
+def render_states(
+    avatar: Avatar, states: Sequence[DrivingState], camera: PinholeCamera, lighting: Lighting | None = None
+) -> list[np.ndarray]:
     """uint8 sRGB frames of the states from one camera (default lighting: the fitted lights)."""
-    return [linear_to_srgb_uint8(avatar.render(s.z, s.gaze, s.neck, camera, lighting).image.numpy()) for s in states]
+    return [
+        linear_to_srgb_uint8(avatar.render(s.z, s.gaze, s.neck, camera, lighting).image.numpy())
+        for s in states
+    ]
 
 
-def turntable(avatar: Avatar, size: int, settings: SequenceSettings, lighting: Lighting | None = None) -> list[np.ndarray]:
+def turntable(
+    avatar: Avatar, size: int, settings: SequenceSettings, lighting: Lighting | None = None
+) -> list[np.ndarray]:
     """uint8 sRGB frames of the neutral avatar as the camera swings through ``turntable_yaws``
     (each frame decoded for its own view: the view-dependent decoders see the orbit)."""
     neutral, ahead, straight = avatar.neutral_code(), avatar.forward_gaze(), torch.zeros(3)
-    return [linear_to_srgb_uint8(avatar.render(neutral, ahead, straight, orbit_camera(float(yaw), size), lighting).image.numpy()) for yaw in turntable_yaws(settings)]
+    return [
+        linear_to_srgb_uint8(
+            avatar.render(neutral, ahead, straight, orbit_camera(float(yaw), size), lighting).image.numpy()
+        )
+        for yaw in turntable_yaws(settings)
+    ]
 
 
 def read_driver_delta_g(uv_dir: Path, subject: str, stage: str) -> np.ndarray:
@@ -126,12 +147,33 @@ def read_driver_delta_g(uv_dir: Path, subject: str, stage: str) -> np.ndarray:
     try:
         delta = np.asarray(load_npz(path)["delta_g"], np.float32)
     except (OSError, ValueError, KeyError) as exc:
-        raise StageInputError(stage, subject, f"driver ΔG maps {path} are missing or unreadable ({type(exc).__name__}: {exc})", "pass --driver-uv a studio subject's 02_uv folder (results/studio/<subject>/02_uv) or rerun its studio_uv") from exc
+        raise StageInputError(
+            stage,
+            subject,
+            f"driver ΔG maps {path} are missing or unreadable ({type(exc).__name__}: {exc})",
+            "pass --driver-uv a studio subject's 02_uv folder (results/studio/<subject>/02_uv) or rerun its studio_uv",
+        ) from exc
     if delta.ndim != 4 or delta.shape[-1] != 3 or delta.shape[1] != delta.shape[2] or not len(delta):
-        raise StageInputError(stage, subject, f"driver ΔG maps {path} have shape {delta.shape}, not [K, S, S, 3]", "pass --driver-uv a folder written by studio_uv or uv_unwrap (prior layout)")
+        raise StageInputError(
+            stage,
+            subject,
+            f"driver ΔG maps {path} have shape {delta.shape}, not [K, S, S, 3]",
+            "pass --driver-uv a folder written by studio_uv or uv_unwrap (prior layout)",
+        )
     if not np.isfinite(delta).all():
-        raise StageInputError(stage, subject, f"driver ΔG maps {path} hold non-finite values", "rerun the driver's UV stage")
+        raise StageInputError(
+            stage, subject, f"driver ΔG maps {path} hold non-finite values", "rerun the driver's UV stage"
+        )
     return delta
 
 
-__all__ = ["DrivingState", "read_driver_delta_g", "SequenceSettings", "driving_states", "gaze_vectors", "render_states", "turntable", "turntable_yaws"]
+__all__ = [
+    "DrivingState",
+    "read_driver_delta_g",
+    "SequenceSettings",
+    "driving_states",
+    "gaze_vectors",
+    "render_states",
+    "turntable",
+    "turntable_yaws",
+]

@@ -33,15 +33,21 @@ class ViewSettings:
     focal_ratio: float = 1.5
 
 
-def orbit_camera(yaw_deg: float, size: int, pitch_deg: float = 0.0, settings: ViewSettings | None = None) -> PinholeCamera:
+def orbit_camera(
+    yaw_deg: float, size: int, pitch_deg: float = 0.0, settings: ViewSettings | None = None
+) -> PinholeCamera:
     """A square ``size``² upright camera on the orbit at ``yaw_deg`` / ``pitch_deg`` (0, 0: frontal)."""
     settings = settings or ViewSettings()
     yaw, pitch = math.radians(yaw_deg), math.radians(pitch_deg)
-    offset = settings.distance * np.array([math.sin(yaw) * math.cos(pitch), math.sin(pitch), math.cos(yaw) * math.cos(pitch)])
+    offset = settings.distance * np.array(
+        [math.sin(yaw) * math.cos(pitch), math.sin(pitch), math.cos(yaw) * math.cos(pitch)]
+    )
     target = np.asarray(settings.target, np.float64)
     focal = settings.focal_ratio * size
     centre = (size - 1) / 2.0
-    return PinholeCamera.look_at(target + offset, target, [0.0, 1.0, 0.0], focal, focal, centre, centre, size, size)
+    return PinholeCamera.look_at(
+        target + offset, target, [0.0, 1.0, 0.0], focal, focal, centre, centre, size, size
+    )
 
 
 def sweep(start: float, stop: float, count: int) -> np.ndarray:

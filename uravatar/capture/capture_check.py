@@ -116,7 +116,12 @@ class Assessment:
         return [c for c in self.checks if not c.passed]
 
     def record(self) -> dict:
-        return {"passed": self.passed, "checks": [asdict(c) for c in self.checks], "crop": self.crop.record() if self.crop else None, **self.extra}
+        return {
+            "passed": self.passed,
+            "checks": [asdict(c) for c in self.checks],
+            "crop": self.crop.record() if self.crop else None,
+            **self.extra,
+        }
 
 
 # MediaPipe's mesh indices of the face box: brows' top (10, forehead centre sits above the brows,
@@ -139,7 +144,9 @@ def blur_metric(grey: np.ndarray) -> float:
     kernel = np.ones(9) / 9.0
     values = []
     for axis in (0, 1):
-        blurred = cv2.filter2D(image, -1, kernel[None, :] if axis == 1 else kernel[:, None], borderType=cv2.BORDER_REFLECT)
+        blurred = cv2.filter2D(
+            image, -1, kernel[None, :] if axis == 1 else kernel[:, None], borderType=cv2.BORDER_REFLECT
+        )
         d_image = np.abs(np.diff(image, axis=axis))
         d_blur = np.abs(np.diff(blurred, axis=axis))
         lost = np.maximum(0.0, d_image - d_blur)
@@ -159,43 +166,100 @@ def face_quality(image: np.ndarray, box: np.ndarray, settings: CheckSettings) ->
     clipped = float(((patch <= 4) | (patch >= 251)).any(axis=-1).mean())
     grey = cv2.cvtColor(patch, cv2.COLOR_RGB2GRAY).astype(np.float32)
     scale = settings.blur_height / grey.shape[0]
-    grey = cv2.resize(grey, (max(4, round(grey.shape[1] * scale)), settings.blur_height), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    grey = cv2.resize(
+        grey,
+        (max(4, round(grey.shape[1] * scale)), settings.blur_height),
+        interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR,
+    )
     return blur_metric(grey), clipped
 
 
-def assess(images: list[np.ndarray], results: list[FaceMeshResult | None], duration_s: float | None, fps: float | None, settings: CheckSettings = CheckSettings()) -> Assessment:
+def assess(
+    images: list[np.ndarray],
+    results: list[FaceMeshResult | None],
+    duration_s: float | None,
+    fps: float | None,
+    settings: CheckSettings = CheckSettings(),
+) -> Assessment:
     """The checks of the module docstring on the selected frames (sRGB uint8) and their
     Face Mesh results."""
     checks: list[Check] = []
     if duration_s is not None:
-        checks.append(Check("duration_s", duration_s, settings.min_duration_s, duration_s >= settings.min_duration_s,
-                            f"the clip lasts {duration_s:.1f} s (at least {settings.min_duration_s:.0f} s)", "record at least 5 seconds: the head turning slowly left and right, then talking"))
+        checks.append(
+            Check(
+                "duration_s",
+                duration_s,
+                settings.min_duration_s,
+                duration_s >= settings.min_duration_s,
+                f"the clip lasts {duration_s:.1f} s (at least {settings.min_duration_s:.0f} s)",
+                "record at least 5 seconds: the head turning slowly left and right, then talking",
+            )
+        )
     if fps:
-        checks.append(Check("fps", fps, settings.min_fps, fps >= settings.min_fps, f"{fps:.1f} frames/s (at least {settings.min_fps:.0f})", "record video at 24 frames/s or more"))
+        checks.append(
+            Check(
+                "fps",
+                fps,
+                settings.min_fps,
+                fps >= settings.min_fps,
+                f"{fps:.1f} frames/s (at least {settings.min_fps:.0f})",
+                "record video at 24 frames/s or more",
+            )
+        )
     boxes = np.stack([face_box(r) for r in results]) if results else np.zeros((0, 4))
     found = np.isfinite(boxes).all(1)
     fraction = float(found.mean()) if len(found) else 0.0
-    checks.append(Check("face_fraction", fraction, settings.min_face_fraction, fraction >= settings.min_face_fraction,
-                        f"a face was found on {found.sum()} of {len(found)} selected frames ({100 * fraction:.0f}%, at least {100 * settings.min_face_fraction:.0f}%)",
-                        "keep one face in the frame, unobstructed, for the whole clip"))
+    checks.append(
+        Check(
+            "face_fraction",
+            fraction,
+            settings.min_face_fraction,
+            fraction >= settings.min_face_fraction,
+            f"a face was found on {found.sum()} of {len(found)} selected frames ({100 * fraction:.0f}%, at least {100 * settings.min_face_fraction:.0f}%)",
+            "keep one face in the frame, unobstructed, for the whole clip",
+        )
+    )
     if found.any():
         heights = boxes[found, 3] - boxes[found, 1]
         size = float(np.median(heights))
-        checks.append(Check("face_px", size, settings.min_face_px, size >= settings.min_face_px,
-                            f"the face is {size:.0f} px from brows to chin (median; at least {settings.min_face_px:.0f})",
-                            "hold the phone closer: the face should fill a third of the frame's height or more"))
+        checks.append(
+            Check(
+                "face_px",
+                size,
+                settings.min_face_px,
+                size >= settings.min_face_px,
+                f"the face is {size:.0f} px from brows to chin (median; at least {settings.min_face_px:.0f})",
+                "hold the phone closer: the face should fill a third of the frame's height or more",
+            )
+        )
         quality = np.array([face_quality(images[k], boxes[k], settings) for k in np.flatnonzero(found)])
         blur, clipped = float(np.median(quality[:, 0])), float(np.median(quality[:, 1]))
-        checks.append(Check("blur", blur, settings.max_blur, blur <= settings.max_blur,
-                            f"the face's blur metric is {blur:.2f} (median; 0 sharp, 1 flat; at most {settings.max_blur})",
-                            "hold the phone steady, focus on the face (tap it), and film in more light"))
-        checks.append(Check("clipped", clipped, settings.max_clipped, clipped <= settings.max_clipped,
-                            f"{100 * clipped:.0f}% of the face's pixels are clipped to black or white (median; at most {100 * settings.max_clipped:.0f}%)",
-                            "film in even light, out of direct sun, with the exposure locked on the face"))
+        checks.append(
+            Check(
+                "blur",
+                blur,
+                settings.max_blur,
+                blur <= settings.max_blur,
+                f"the face's blur metric is {blur:.2f} (median; 0 sharp, 1 flat; at most {settings.max_blur})",
+                "hold the phone steady, focus on the face (tap it), and film in more light",
+            )
+        )
+        checks.append(
+            Check(
+                "clipped",
+                clipped,
+                settings.max_clipped,
+                clipped <= settings.max_clipped,
+                f"{100 * clipped:.0f}% of the face's pixels are clipped to black or white (median; at most {100 * settings.max_clipped:.0f}%)",
+                "film in even light, out of direct sun, with the exposure locked on the face",
+            )
+        )
     return Assessment(checks, boxes)
 
 
-def plan_crop(boxes: np.ndarray, width: int, height: int, settings: CropSettings = CropSettings()) -> CropPlan:
+def plan_crop(
+    boxes: np.ndarray, width: int, height: int, settings: CropSettings = CropSettings()
+) -> CropPlan:
     """The working crop of the module docstring (the whole frame without any face box)."""
     found = np.isfinite(boxes).all(1)
     if not found.any():
@@ -231,11 +295,27 @@ def crop_intrinsics(intrinsics: dict, plan: CropPlan, width: int, height: int) -
     sy = height / float(intrinsics.get("height") or height)
     x0, y0 = plan.box[:2]
     out = dict(intrinsics)
-    out["fx"], out["fy"] = float(intrinsics["fx"]) * sx * plan.scale, float(intrinsics["fy"]) * sy * plan.scale
+    out["fx"], out["fy"] = (
+        float(intrinsics["fx"]) * sx * plan.scale,
+        float(intrinsics["fy"]) * sy * plan.scale,
+    )
     out["cx"] = ((float(intrinsics["cx"]) + 0.5) * sx - 0.5 - x0 + 0.5) * plan.scale - 0.5
     out["cy"] = ((float(intrinsics["cy"]) + 0.5) * sy - 0.5 - y0 + 0.5) * plan.scale - 0.5
     out["width"], out["height"] = plan.width, plan.height
     return out
 
 
-__all__ = ["CheckSettings", "CropSettings", "Check", "CropPlan", "Assessment", "face_box", "blur_metric", "face_quality", "assess", "plan_crop", "apply_crop", "crop_intrinsics"]
+__all__ = [
+    "CheckSettings",
+    "CropSettings",
+    "Check",
+    "CropPlan",
+    "Assessment",
+    "face_box",
+    "blur_metric",
+    "face_quality",
+    "assess",
+    "plan_crop",
+    "apply_crop",
+    "crop_intrinsics",
+]

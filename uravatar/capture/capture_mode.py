@@ -125,7 +125,13 @@ class CaptureMode:
     settings: CaptureModeSettings = field(default_factory=CaptureModeSettings)
 
     def record(self) -> dict:
-        return {"mode": self.mode, "reason": self.reason, "baseline_ratio": self.baseline_ratio, "motion": asdict(self.motion), "settings": asdict(self.settings)}
+        return {
+            "mode": self.mode,
+            "reason": self.reason,
+            "baseline_ratio": self.baseline_ratio,
+            "motion": asdict(self.motion),
+            "settings": asdict(self.settings),
+        }
 
 
 def _person(mask: np.ndarray) -> np.ndarray:
@@ -144,7 +150,9 @@ def _ncc(a: np.ndarray, b: np.ndarray) -> float:
     return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum() + 1e-6))
 
 
-def room_stillness(greys: list[np.ndarray], masks: list[np.ndarray], settings: CaptureModeSettings) -> list[tuple[int, float | None]]:
+def room_stillness(
+    greys: list[np.ndarray], masks: list[np.ndarray], settings: CaptureModeSettings
+) -> list[tuple[int, float | None]]:
     """Per pair (k, k + pair_gap): how many textured room patches were tested and the fraction
     that match themselves at the same pixel (NCC above ``still_ncc``); None under min_patches."""
     height, width = greys[0].shape
@@ -159,26 +167,39 @@ def room_stillness(greys: list[np.ndarray], masks: list[np.ndarray], settings: C
         person = (_person(masks[a]) | _person(masks[b])).astype(np.uint8)
         room = (cv2.dilate(person, kernel) == 0).astype(np.uint8)
         room[:half], room[-half:], room[:, :half], room[:, -half:] = 0, 0, 0, 0
-        corners = cv2.goodFeaturesToTrack(greys[a], settings.max_corners, settings.corner_quality, 2 * half, mask=room * 255)
+        corners = cv2.goodFeaturesToTrack(
+            greys[a], settings.max_corners, settings.corner_quality, 2 * half, mask=room * 255
+        )
         scores = []
-        for x, y in (corners[:, 0].astype(int) if corners is not None else np.zeros((0, 2), int)):
+        for x, y in corners[:, 0].astype(int) if corners is not None else np.zeros((0, 2), int):
             pa = greys[a][y - half : y + half + 1, x - half : x + half + 1].astype(np.float64)
             if pa.std() < settings.min_patch_contrast:
                 continue  # compression noise on a plain wall, not texture
-            scores.append(_ncc(pa, greys[b][y - half : y + half + 1, x - half : x + half + 1].astype(np.float64)))
+            scores.append(
+                _ncc(pa, greys[b][y - half : y + half + 1, x - half : x + half + 1].astype(np.float64))
+            )
         scores = np.array(scores)
-        out.append((len(scores), float(np.mean(scores > settings.still_ncc)) if len(scores) >= settings.min_patches else None))
+        out.append(
+            (
+                len(scores),
+                float(np.mean(scores > settings.still_ncc)) if len(scores) >= settings.min_patches else None,
+            )
+        )
     return out
 
 
-def torso_ious(masks: list[np.ndarray], points: np.ndarray, valid: np.ndarray, settings: CaptureModeSettings) -> np.ndarray:
+def torso_ious(
+    masks: list[np.ndarray], points: np.ndarray, valid: np.ndarray, settings: CaptureModeSettings
+) -> np.ndarray:
     """IoU of each frame's torso (person mask below the lowest landmark of the median face)
     with the per-pixel median torso; empty when the torso region is too small."""
     height, width = np.asarray(masks[0]).shape[:2]
     if not valid.any():
         return np.zeros(0)
     chin = float(np.nanmedian(np.nanmax(points[valid, :, 1], axis=1)))
-    face_height = float(np.nanmedian(np.nanmax(points[valid, :, 1], axis=1) - np.nanmin(points[valid, :, 1], axis=1)))
+    face_height = float(
+        np.nanmedian(np.nanmax(points[valid, :, 1], axis=1) - np.nanmin(points[valid, :, 1], axis=1))
+    )
     top = int(min(height, max(0, round(chin + 0.25 * face_height))))
     torsos = np.stack([_person(m)[top:] for m in masks])
     if torsos.size == 0 or torsos.mean() < settings.min_torso_fraction * height / max(height - top, 1):
@@ -196,12 +217,21 @@ def landmark_motion(points: np.ndarray, valid: np.ndarray, width: int, height: i
     if not valid.any():
         return 0.0, 0.0
     centres = np.nanmean(points[valid, :68], axis=1)
-    centre_range = float(np.linalg.norm(np.nanpercentile(centres, 95, axis=0) - np.nanpercentile(centres, 5, axis=0)) / np.hypot(width, height))
+    centre_range = float(
+        np.linalg.norm(np.nanpercentile(centres, 95, axis=0) - np.nanpercentile(centres, 5, axis=0))
+        / np.hypot(width, height)
+    )
     yaw = np.array([yaw_proxy(p) for p in points[valid]])
     return centre_range, float(np.nanpercentile(yaw, 95) - np.nanpercentile(yaw, 5))
 
 
-def measure_capture_motion(images: list[np.ndarray], masks: list[np.ndarray], points: np.ndarray, valid: np.ndarray, settings: CaptureModeSettings = CaptureModeSettings()) -> CaptureMotion:
+def measure_capture_motion(
+    images: list[np.ndarray],
+    masks: list[np.ndarray],
+    points: np.ndarray,
+    valid: np.ndarray,
+    settings: CaptureModeSettings = CaptureModeSettings(),
+) -> CaptureMotion:
     """The three cues of the module docstring on the ingested frames (RGB, any dtype), their
     01_landmarks person masks (uint8, 255 = person) and landmarks [K, 70, 2]."""
     greys = [_grey(image) for image in images]
@@ -214,31 +244,68 @@ def measure_capture_motion(images: list[np.ndarray], masks: list[np.ndarray], po
     centre_range, yaw_range = landmark_motion(points, valid, width, height)
     return CaptureMotion(
         room_still_fraction=float(np.median(counted)) if informative else None,
-        room_pairs=len(pairs), informative_pairs=len(counted),
+        room_pairs=len(pairs),
+        informative_pairs=len(counted),
         room_patches_median=float(np.median(patches)) if patches else 0.0,
         torso_iou_median=float(np.median(ious)) if len(ious) else None,
-        face_centre_range=centre_range, yaw_cue_range=yaw_range,
+        face_centre_range=centre_range,
+        yaw_cue_range=yaw_range,
     )
 
 
-def classify(motion: CaptureMotion, labelled_orbit: bool, settings: CaptureModeSettings = CaptureModeSettings()) -> CaptureMode:
+def classify(
+    motion: CaptureMotion, labelled_orbit: bool, settings: CaptureModeSettings = CaptureModeSettings()
+) -> CaptureMode:
     """still_camera, or a moving camera (``orbit`` until COLMAP's baseline says otherwise,
     :func:`after_colmap`). ``labelled_orbit``: the capture names a still-head orbit segment
     (the synthetic world, Goliath's NeutralScan), which decides where the pixels cannot."""
     s = settings
     room = f"{motion.informative_pairs} of {motion.room_pairs} frame pairs {s.pair_gap} apart with {s.min_patches}+ textured room patches"
     if motion.room_still_fraction is not None and motion.room_still_fraction >= s.still_fraction:
-        return CaptureMode(MODE_STILL_CAMERA, f"the room behind the person is still: {100 * motion.room_still_fraction:.0f}% of its textured patches stay at the same pixels ({room}; at least {100 * s.still_fraction:.0f}% for a still camera)", motion, settings=s)
+        return CaptureMode(
+            MODE_STILL_CAMERA,
+            f"the room behind the person is still: {100 * motion.room_still_fraction:.0f}% of its textured patches stay at the same pixels ({room}; at least {100 * s.still_fraction:.0f}% for a still camera)",
+            motion,
+            settings=s,
+        )
     if motion.room_still_fraction is not None and motion.room_still_fraction <= s.moving_fraction:
-        return CaptureMode(MODE_ORBIT, f"the room behind the person moves: only {100 * motion.room_still_fraction:.0f}% of its textured patches stay at the same pixels ({room})", motion, settings=s)
-    undecided = "the room does not decide" if motion.room_still_fraction is not None else "the room has too little texture to tell"
+        return CaptureMode(
+            MODE_ORBIT,
+            f"the room behind the person moves: only {100 * motion.room_still_fraction:.0f}% of its textured patches stay at the same pixels ({room})",
+            motion,
+            settings=s,
+        )
+    undecided = (
+        "the room does not decide"
+        if motion.room_still_fraction is not None
+        else "the room has too little texture to tell"
+    )
     undecided += f" ({room})"
     if labelled_orbit:
-        return CaptureMode(MODE_ORBIT, f"{undecided}; the capture labels a still-head orbit, for COLMAP's baseline to confirm", motion, settings=s)
+        return CaptureMode(
+            MODE_ORBIT,
+            f"{undecided}; the capture labels a still-head orbit, for COLMAP's baseline to confirm",
+            motion,
+            settings=s,
+        )
     if motion.torso_iou_median is not None and motion.torso_iou_median >= s.torso_still_iou:
-        return CaptureMode(MODE_STILL_CAMERA, f"{undecided}, and the body below the face stays put (median silhouette IoU {motion.torso_iou_median:.2f} against its median; at least {s.torso_still_iou} for a still camera)", motion, settings=s)
-    torso = "no body in view below the face" if motion.torso_iou_median is None else f"the body's silhouette changes (IoU {motion.torso_iou_median:.2f})"
-    return CaptureMode(MODE_STILL_CAMERA, f"{undecided} and {torso}, so the camera's motion cannot be measured and structure from motion could only reconstruct the moving head: taken as a still camera with the head's poses from the face (shoot in front of a textured background for a measured decision)", motion, settings=s)
+        return CaptureMode(
+            MODE_STILL_CAMERA,
+            f"{undecided}, and the body below the face stays put (median silhouette IoU {motion.torso_iou_median:.2f} against its median; at least {s.torso_still_iou} for a still camera)",
+            motion,
+            settings=s,
+        )
+    torso = (
+        "no body in view below the face"
+        if motion.torso_iou_median is None
+        else f"the body's silhouette changes (IoU {motion.torso_iou_median:.2f})"
+    )
+    return CaptureMode(
+        MODE_STILL_CAMERA,
+        f"{undecided} and {torso}, so the camera's motion cannot be measured and structure from motion could only reconstruct the moving head: taken as a still camera with the head's poses from the face (shoot in front of a textured background for a measured decision)",
+        motion,
+        settings=s,
+    )
 
 
 def baseline_ratio(centres: np.ndarray, head_centre: np.ndarray) -> float:
@@ -254,8 +321,20 @@ def after_colmap(mode: CaptureMode, ratio: float) -> CaptureMode:
     """``orbit`` when COLMAP's cameras have a baseline, else ``handheld``."""
     s = mode.settings
     if ratio >= s.min_baseline_ratio:
-        return CaptureMode(MODE_ORBIT, f"{mode.reason}; COLMAP's cameras have a baseline ({ratio:.2f} of their distance to the head, at least {s.min_baseline_ratio})", mode.motion, ratio, s)
-    return CaptureMode(MODE_HANDHELD, f"{mode.reason}, but COLMAP's camera centres spread only {ratio:.3f} of their distance to the head (under {s.min_baseline_ratio}): no baseline, so the head poses come from the face and the camera's rotation from the room", mode.motion, ratio, s)
+        return CaptureMode(
+            MODE_ORBIT,
+            f"{mode.reason}; COLMAP's cameras have a baseline ({ratio:.2f} of their distance to the head, at least {s.min_baseline_ratio})",
+            mode.motion,
+            ratio,
+            s,
+        )
+    return CaptureMode(
+        MODE_HANDHELD,
+        f"{mode.reason}, but COLMAP's camera centres spread only {ratio:.3f} of their distance to the head (under {s.min_baseline_ratio}): no baseline, so the head poses come from the face and the camera's rotation from the room",
+        mode.motion,
+        ratio,
+        s,
+    )
 
 
 def mode_figure(path, mode: CaptureMode, names: list[str]) -> None:
@@ -270,7 +349,11 @@ def mode_figure(path, mode: CaptureMode, names: list[str]) -> None:
 
     m, s = mode.motion, mode.settings
     fig, axes = plt.subplots(1, 2, figsize=(9, 4), gridspec_kw={"width_ratios": [1, 1.3]})
-    cues = [("room still\nfraction", m.room_still_fraction, s.still_fraction), ("torso IoU", m.torso_iou_median, s.torso_still_iou), ("baseline\nratio", mode.baseline_ratio, s.min_baseline_ratio)]
+    cues = [
+        ("room still\nfraction", m.room_still_fraction, s.still_fraction),
+        ("torso IoU", m.torso_iou_median, s.torso_still_iou),
+        ("baseline\nratio", mode.baseline_ratio, s.min_baseline_ratio),
+    ]
     for i, (name, value, threshold) in enumerate(cues):
         if value is None:
             axes[0].text(i, 0.05, "n/a", ha="center")
@@ -281,13 +364,31 @@ def mode_figure(path, mode: CaptureMode, names: list[str]) -> None:
     axes[0].set_ylim(0, 1.05)
     axes[0].set_title("cues (red: threshold)")
     axes[1].axis("off")
-    axes[1].text(0, 1, f"mode: {mode.mode}\n\n" + "\n".join(textwrap.wrap(mode.reason, 60)) + f"\n\n{len(names)} frames", va="top", fontsize=8)
+    axes[1].text(
+        0,
+        1,
+        f"mode: {mode.mode}\n\n" + "\n".join(textwrap.wrap(mode.reason, 60)) + f"\n\n{len(names)} frames",
+        va="top",
+        fontsize=8,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
 __all__ = [
-    "MODE_ORBIT", "MODE_STILL_CAMERA", "MODE_HANDHELD", "MODES", "MODE_FILE", "CaptureModeSettings", "CaptureMotion", "CaptureMode",
-    "measure_capture_motion", "classify", "baseline_ratio", "after_colmap", "room_stillness", "torso_ious",
+    "MODE_ORBIT",
+    "MODE_STILL_CAMERA",
+    "MODE_HANDHELD",
+    "MODES",
+    "MODE_FILE",
+    "CaptureModeSettings",
+    "CaptureMotion",
+    "CaptureMode",
+    "measure_capture_motion",
+    "classify",
+    "baseline_ratio",
+    "after_colmap",
+    "room_stillness",
+    "torso_ious",
 ]

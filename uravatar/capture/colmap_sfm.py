@@ -49,8 +49,8 @@ import cv2
 import numpy as np
 import pycolmap
 
-from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.capture import triangulation as tri
+from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_png, write_png
@@ -69,7 +69,9 @@ COLMAP_PIXEL_OFFSET = 0.5  # COLMAP pixel-centre coordinate minus OpenCV's
 MASK_KEEP, MASK_IGNORE = 255, 0
 DATABASE_NAME = "database.db"
 VOCAB_TREE_NAME = "vocab_tree.bin"
-CAPTURE_FIX = "capture again with more texture in the room and more overlap between frames (a slower, steadier orbit)"
+CAPTURE_FIX = (
+    "capture again with more texture in the room and more overlap between frames (a slower, steadier orbit)"
+)
 
 # OpenCV distortion order [k1, k2, p1, p2, k3] from each supported COLMAP model's params.
 _DISTORTION = {
@@ -260,12 +262,18 @@ def read_frame_set(subject: str, ingest_dir: Path) -> FrameSet:
     if not names:
         raise _input_error(subject, f"{frames_dir} holds no frames", rerun)
     if names != [f"{k:05d}.png" for k in range(len(names))]:
-        raise _input_error(subject, f"{frames_dir} does not hold frames named 00000.png..{len(names) - 1:05d}.png", rerun)
+        raise _input_error(
+            subject, f"{frames_dir} does not hold frames named 00000.png..{len(names) - 1:05d}.png", rerun
+        )
     segments = [NO_SEGMENT] * len(names)
     ingested = read_ingested_frames(ingest_dir, subject, STAGE)
     if ingested is not None:
         if ingested.count != len(names):
-            raise _input_error(subject, f"{ingest_dir / FRAMES_CSV} lists {ingested.count} written frames but {frames_dir} holds {len(names)}", rerun)
+            raise _input_error(
+                subject,
+                f"{ingest_dir / FRAMES_CSV} lists {ingested.count} written frames but {frames_dir} holds {len(names)}",
+                rerun,
+            )
         segments = [str(segment) for segment in ingested.segment]
     first = read_png(frames_dir / names[0])
     return FrameSet(names=names, segments=segments, width=int(first.shape[1]), height=int(first.shape[0]))
@@ -284,10 +292,20 @@ def read_landmark_inputs(subject: str, landmarks_dir: Path, frames: FrameSet) ->
     count = len(frames.names)
     points, confidence, valid = arrays.get("points"), arrays.get("confidence"), arrays.get("valid")
     if (
-        points is None or points.ndim != 3 or points.shape[0] != count or points.shape[1] < SKIN_LANDMARKS
-        or confidence is None or confidence.shape != points.shape[:2] or valid is None or len(valid) != count
+        points is None
+        or points.ndim != 3
+        or points.shape[0] != count
+        or points.shape[1] < SKIN_LANDMARKS
+        or confidence is None
+        or confidence.shape != points.shape[:2]
+        or valid is None
+        or len(valid) != count
     ):
-        raise _input_error(subject, f"{path} does not hold points [{count}, 70, 2], confidence and valid for the {count} ingested frames", rerun)
+        raise _input_error(
+            subject,
+            f"{path} does not hold points [{count}, 70, 2], confidence and valid for the {count} ingested frames",
+            rerun,
+        )
     masks = []
     for name in frames.names:
         mask_path = landmarks_dir / "masks" / name
@@ -298,7 +316,9 @@ def read_landmark_inputs(subject: str, landmarks_dir: Path, frames: FrameSet) ->
         if mask.shape != (frames.height, frames.width):
             mask = cv2.resize(mask, (frames.width, frames.height), interpolation=cv2.INTER_NEAREST)
         masks.append(mask)
-    return LandmarkInputs(np.asarray(points, np.float64), np.asarray(confidence, np.float64), np.asarray(valid, bool), masks)
+    return LandmarkInputs(
+        np.asarray(points, np.float64), np.asarray(confidence, np.float64), np.asarray(valid, bool), masks
+    )
 
 
 # ----------------------------------------------------------------------------- masks
@@ -306,7 +326,9 @@ def read_landmark_inputs(subject: str, landmarks_dir: Path, frames: FrameSet) ->
 
 def _margin_kernel(width: int, height: int, margin: float) -> np.ndarray | None:
     radius = int(round(margin * max(width, height)))
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)) if radius > 0 else None
+    return (
+        cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)) if radius > 0 else None
+    )
 
 
 def colmap_mask(person: np.ndarray, neutral: bool, mode: str, margin: float) -> np.ndarray:
@@ -336,7 +358,14 @@ def colmap_mask(person: np.ndarray, neutral: bool, mode: str, margin: float) -> 
     raise ValueError(f"unknown mask mode {mode!r}; use one of {MASK_MODES}")
 
 
-def write_colmap_masks(mask_dir: Path, frames: FrameSet, person_masks: Sequence[np.ndarray], mode: str, margin: float, neutral_segments: Sequence[str] = NEUTRAL_SEGMENTS) -> None:
+def write_colmap_masks(
+    mask_dir: Path,
+    frames: FrameSet,
+    person_masks: Sequence[np.ndarray],
+    mode: str,
+    margin: float,
+    neutral_segments: Sequence[str] = NEUTRAL_SEGMENTS,
+) -> None:
     """COLMAP's mask files ``{image name}.png`` in ``mask_dir`` (COLMAP's naming)."""
     neutral = frames.neutral(neutral_segments)
     for name, person, is_neutral in zip(frames.names, person_masks, neutral):
@@ -429,7 +458,9 @@ def build_vocab_tree(database_path: Path, out_path: Path, settings: SfmSettings,
         return 0
     descriptors = np.concatenate(chunks)
     if len(descriptors) > settings.vocab_max_descriptors:
-        descriptors = descriptors[np.sort(rng.choice(len(descriptors), settings.vocab_max_descriptors, replace=False))]
+        descriptors = descriptors[
+            np.sort(rng.choice(len(descriptors), settings.vocab_max_descriptors, replace=False))
+        ]
     words = int(max(16, min(settings.vocab_words, len(descriptors) // 40)))
     index = pycolmap.VisualIndex.create(descriptors.shape[1], 64)
     build = pycolmap.VisualIndex.BuildOptions()
@@ -444,7 +475,11 @@ def verified_pairs(database_path: Path, frames: FrameSet, settings: SfmSettings)
     """(matched pairs, verified pairs, verified loop pairs) in a COLMAP database."""
     with pycolmap.Database.open(database_path) as db:
         matched = int(db.num_matched_image_pairs())
-        index = {image.image_id: frames.names.index(image.name) for image in db.read_all_images() if image.name in frames.names}
+        index = {
+            image.image_id: frames.names.index(image.name)
+            for image in db.read_all_images()
+            if image.name in frames.names
+        }
         pair_ids, inliers = db.read_two_view_geometry_num_inliers()
     verified = loops = 0
     for pair_id, count in zip(pair_ids, inliers):
@@ -472,7 +507,15 @@ def _mapping_options(settings: SfmSettings, threads: int) -> pycolmap.Incrementa
     return options
 
 
-def run_sfm(frames_dir: Path, frames: FrameSet, mask_dir: Path | None, work_dir: Path, settings: SfmSettings, threads: int, provided_intrinsics: dict | None = None) -> SfmResult:
+def run_sfm(
+    frames_dir: Path,
+    frames: FrameSet,
+    mask_dir: Path | None,
+    work_dir: Path,
+    settings: SfmSettings,
+    threads: int,
+    provided_intrinsics: dict | None = None,
+) -> SfmResult:
     """Features, matching and incremental mapping of ``frames`` (module docstring, steps 2-4).
 
     Args:
@@ -490,13 +533,20 @@ def run_sfm(frames_dir: Path, frames: FrameSet, mask_dir: Path | None, work_dir:
     database = work_dir / DATABASE_NAME
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = settings.camera_model
-    reader.camera_params = camera_params_from_intrinsics(settings.camera_model, provided_intrinsics, frames.width, frames.height)
+    reader.camera_params = camera_params_from_intrinsics(
+        settings.camera_model, provided_intrinsics, frames.width, frames.height
+    )
     reader.default_focal_length_factor = settings.focal_length_factor
     if mask_dir is not None:
         reader.mask_path = str(mask_dir)
     pycolmap.extract_features(
-        database, frames_dir, image_names=list(frames.names), camera_mode=pycolmap.CameraMode.SINGLE,
-        reader_options=reader, extraction_options=_extraction_options(settings, threads), device=pycolmap.Device.cpu,
+        database,
+        frames_dir,
+        image_names=list(frames.names),
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=_extraction_options(settings, threads),
+        device=pycolmap.Device.cpu,
     )
     with pycolmap.Database.open(database) as db:
         keypoints = db.num_keypoints()
@@ -504,7 +554,9 @@ def run_sfm(frames_dir: Path, frames: FrameSet, mask_dir: Path | None, work_dir:
     pairing = resolve_pairing(settings, len(frames.names))
     matching, verification = _matching_options(threads), _verification_options(settings)
     if pairing == PAIRING_EXHAUSTIVE:
-        pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(
+            database, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
+        )
     else:
         pairs = pycolmap.SequentialPairingOptions()
         pairs.overlap = settings.sequential_overlap
@@ -516,17 +568,40 @@ def run_sfm(frames_dir: Path, frames: FrameSet, mask_dir: Path | None, work_dir:
             pairs.loop_detection_period = settings.loop_period
             pairs.loop_detection_num_images = settings.loop_num_images
             pairs.vocab_tree_path = str(work_dir / VOCAB_TREE_NAME)
-        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairs, verification_options=verification, device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(
+            database,
+            matching_options=matching,
+            pairing_options=pairs,
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
+        )
     matched, verified, loops = verified_pairs(database, frames, settings)
-    LOG.info("%d images, %.0f features each, %s matching: %d pairs matched, %d verified (%d loop pairs, over %d frames apart)", images, keypoints / images, pairing, matched, verified, loops, settings.sequential_overlap)
-    models = pycolmap.incremental_mapping(database, frames_dir, work_dir / "sparse", options=_mapping_options(settings, threads)) if verified else {}
+    LOG.info(
+        "%d images, %.0f features each, %s matching: %d pairs matched, %d verified (%d loop pairs, over %d frames apart)",
+        images,
+        keypoints / images,
+        pairing,
+        matched,
+        verified,
+        loops,
+        settings.sequential_overlap,
+    )
+    models = (
+        pycolmap.incremental_mapping(
+            database, frames_dir, work_dir / "sparse", options=_mapping_options(settings, threads)
+        )
+        if verified
+        else {}
+    )
     best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
     if best is not None:
         refine_model(best, settings, threads)
     return SfmResult(best, len(models), pairing, matched, verified, loops, keypoints / images)
 
 
-def _bundle_options(settings: SfmSettings, threads: int, intrinsics: bool = True, poses: bool = True) -> pycolmap.BundleAdjustmentOptions:
+def _bundle_options(
+    settings: SfmSettings, threads: int, intrinsics: bool = True, poses: bool = True
+) -> pycolmap.BundleAdjustmentOptions:
     """Global bundle adjustment with a Cauchy loss of scale ``refine_loss_px``."""
     options = pycolmap.BundleAdjustmentOptions()
     options.print_summary = False
@@ -540,7 +615,9 @@ def _bundle_options(settings: SfmSettings, threads: int, intrinsics: bool = True
     return options
 
 
-def _global_bundle(reconstruction: pycolmap.Reconstruction, options: pycolmap.BundleAdjustmentOptions, fix_gauge: bool = True) -> None:
+def _global_bundle(
+    reconstruction: pycolmap.Reconstruction, options: pycolmap.BundleAdjustmentOptions, fix_gauge: bool = True
+) -> None:
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in reconstruction.reg_image_ids():
         config.add_image(image_id)
@@ -550,7 +627,11 @@ def _global_bundle(reconstruction: pycolmap.Reconstruction, options: pycolmap.Bu
 
 
 def _filter_points(reconstruction: pycolmap.Reconstruction, settings: SfmSettings) -> int:
-    return int(pycolmap.ObservationManager(reconstruction).filter_all_points3D(settings.refine_max_error_px, settings.refine_min_tri_angle))
+    return int(
+        pycolmap.ObservationManager(reconstruction).filter_all_points3D(
+            settings.refine_max_error_px, settings.refine_min_tri_angle
+        )
+    )
 
 
 def refine_model(reconstruction: pycolmap.Reconstruction, settings: SfmSettings, threads: int = 1) -> None:
@@ -575,7 +656,9 @@ class RegisteredFrame:
     t: np.ndarray
 
 
-def registered_frames(reconstruction: pycolmap.Reconstruction | None, frames: FrameSet) -> list[RegisteredFrame]:
+def registered_frames(
+    reconstruction: pycolmap.Reconstruction | None, frames: FrameSet
+) -> list[RegisteredFrame]:
     """The registered frames, in k order."""
     if reconstruction is None:
         return []
@@ -586,7 +669,13 @@ def registered_frames(reconstruction: pycolmap.Reconstruction | None, frames: Fr
         if image.name not in index:
             continue
         pose = image.cam_from_world()
-        out.append(RegisteredFrame(index[image.name], np.asarray(pose.rotation.matrix(), np.float64), np.asarray(pose.translation, np.float64)))
+        out.append(
+            RegisteredFrame(
+                index[image.name],
+                np.asarray(pose.rotation.matrix(), np.float64),
+                np.asarray(pose.translation, np.float64),
+            )
+        )
     return sorted(out, key=lambda f: f.k)
 
 
@@ -615,7 +704,9 @@ def normalised_points(camera: pycolmap.Camera, points: np.ndarray) -> np.ndarray
     out = np.full_like(flat, np.nan)
     ok = np.isfinite(flat).all(axis=1)
     if ok.any():
-        out[ok] = np.asarray(camera.cam_from_img(np.ascontiguousarray(flat[ok] + COLMAP_PIXEL_OFFSET)), np.float64)
+        out[ok] = np.asarray(
+            camera.cam_from_img(np.ascontiguousarray(flat[ok] + COLMAP_PIXEL_OFFSET)), np.float64
+        )
     return out.reshape(points.shape)
 
 
@@ -698,7 +789,9 @@ class Alignment:
 
 
 def _alignment_error(subject: str, problem: str) -> StageInputError:
-    return StageInputError(STAGE, subject, problem, "the head must be fully in view during the neutral orbit; " + CAPTURE_FIX)
+    return StageInputError(
+        STAGE, subject, problem, "the head must be fully in view during the neutral orbit; " + CAPTURE_FIX
+    )
 
 
 def triangulate_neutral_landmarks(
@@ -727,7 +820,10 @@ def triangulate_neutral_landmarks(
     views = [f for f in registered if neutral[f.k] and valid[f.k]]
     ks = np.array([f.k for f in views], dtype=int)
     if len(views) < 2:
-        return ks, [tri.TriangulatedPoint(np.full(3, np.nan), np.zeros(len(views), bool), float("nan"), 0.0) for _ in ids]
+        return ks, [
+            tri.TriangulatedPoint(np.full(3, np.nan), np.zeros(len(views), bool), float("nan"), 0.0)
+            for _ in ids
+        ]
     ids = list(ids)
     x = normalised_points(camera, points[ks][:, ids])
     focal = float(camera.mean_focal_length())
@@ -772,7 +868,16 @@ def landmark_bundle_adjustment(
     camera = shared_camera(reconstruction)
     focal_before = float(camera.mean_focal_length())
     registered = registered_frames(reconstruction, frames)
-    ks, results = triangulate_neutral_landmarks(camera, registered, neutral, points, confidence, valid, settings.landmark_ids, settings.landmark_max_error_px)
+    ks, results = triangulate_neutral_landmarks(
+        camera,
+        registered,
+        neutral,
+        points,
+        confidence,
+        valid,
+        settings.landmark_ids,
+        settings.landmark_max_error_px,
+    )
     work = pycolmap.Reconstruction(reconstruction)
     image_ids = {work.image(i).name: i for i in work.reg_image_ids()}
     tracks = observations = 0
@@ -782,7 +887,9 @@ def landmark_bundle_adjustment(
         track = pycolmap.Track()
         for v in np.flatnonzero(result.inliers):
             image = work.image(image_ids[frames.names[ks[v]]])
-            image.points2D.append(pycolmap.Point2D(np.asarray(points[ks[v], j], np.float64) + COLMAP_PIXEL_OFFSET))
+            image.points2D.append(
+                pycolmap.Point2D(np.asarray(points[ks[v], j], np.float64) + COLMAP_PIXEL_OFFSET)
+            )
             track.add_element(image.image_id, image.num_points2D() - 1)
         work.add_point3D(result.X, track)
         tracks += 1
@@ -794,9 +901,17 @@ def landmark_bundle_adjustment(
             reconstruction.image(image_id).frame.rig_from_world = work.image(image_id).frame.rig_from_world
         for camera_id in reconstruction.cameras:
             reconstruction.cameras[camera_id].params = work.cameras[camera_id].params
-        _global_bundle(reconstruction, _bundle_options(settings, threads, intrinsics=False, poses=False), fix_gauge=False)
+        _global_bundle(
+            reconstruction, _bundle_options(settings, threads, intrinsics=False, poses=False), fix_gauge=False
+        )
         _filter_points(reconstruction, settings)
-    return LandmarkBundleReport(tracks, observations, focal_before, float(shared_camera(reconstruction).mean_focal_length()), float(reconstruction.compute_mean_reprojection_error()))
+    return LandmarkBundleReport(
+        tracks,
+        observations,
+        focal_before,
+        float(shared_camera(reconstruction).mean_focal_length()),
+        float(reconstruction.compute_mean_reprojection_error()),
+    )
 
 
 def align_to_template(
@@ -826,40 +941,77 @@ def align_to_template(
         StageInputError when too few views or landmarks are usable or the fit is poor.
     """
     count = len(template_landmarks)
-    ks, results = triangulate_neutral_landmarks(camera, registered, neutral, points, confidence, valid, range(count), settings.max_error_px, settings.triangulation)
+    ks, results = triangulate_neutral_landmarks(
+        camera,
+        registered,
+        neutral,
+        points,
+        confidence,
+        valid,
+        range(count),
+        settings.max_error_px,
+        settings.triangulation,
+    )
     if len(ks) < settings.min_views:
-        raise _alignment_error(subject, f"only {len(ks)} registered neutral frames have landmarks; at least {settings.min_views} are needed to triangulate them")
+        raise _alignment_error(
+            subject,
+            f"only {len(ks)} registered neutral frames have landmarks; at least {settings.min_views} are needed to triangulate them",
+        )
     focal = float(camera.mean_focal_length())
     ok = np.array([r.ok for r in results])
     X = np.stack([r.X for r in results])
     if ok.sum() < settings.min_landmarks:
-        raise _alignment_error(subject, f"only {int(ok.sum())} of {count} landmarks triangulate consistently from {len(ks)} registered neutral frames; at least {settings.min_landmarks} are needed")
+        raise _alignment_error(
+            subject,
+            f"only {int(ok.sum())} of {count} landmarks triangulate consistently from {len(ks)} registered neutral frames; at least {settings.min_landmarks} are needed",
+        )
     rms_px = float(np.sqrt(np.nanmean([r.rms**2 for r in results if r.ok]))) * focal
     try:
         fit = tri.robust_similarity(X, template_landmarks, np.where(ok, 1.0, 0.0), settings.similarity)
     except ValueError as exc:
-        raise _alignment_error(subject, f"no similarity maps the triangulated landmarks onto the template ({exc})") from exc
+        raise _alignment_error(
+            subject, f"no similarity maps the triangulated landmarks onto the template ({exc})"
+        ) from exc
     kept = fit.weights > 0
     median = float(np.median(fit.residuals[kept]))
     if fit.rms > settings.max_rms * template_size:
-        raise _alignment_error(subject, f"the triangulated landmarks do not fit the template head (rms {fit.rms * 1000:.1f} mm, more than {settings.max_rms * template_size * 1000:.1f} mm)")
+        raise _alignment_error(
+            subject,
+            f"the triangulated landmarks do not fit the template head (rms {fit.rms * 1000:.1f} mm, more than {settings.max_rms * template_size * 1000:.1f} mm)",
+        )
     return Alignment(fit.transform, X, ok, len(ks), fit.residuals, fit.weights, fit.rms, median, rms_px)
 
 
-def head_frame_cameras(alignment: Alignment, camera: pycolmap.Camera, registered: Sequence[RegisteredFrame], frames: FrameSet) -> list[dict]:
+def head_frame_cameras(
+    alignment: Alignment, camera: pycolmap.Camera, registered: Sequence[RegisteredFrame], frames: FrameSet
+) -> list[dict]:
     """cameras.json ``frames``: every registered frame world→camera in the metric head frame."""
     K, dist = opencv_intrinsics(camera)
     out = []
     for f in registered:
         R, t = alignment.transform.transform_camera(f.R, f.t)
-        out.append({"output": f.k, "name": frames.names[f.k], "segment": frames.segments[f.k], "K": K, "dist": dist, "R": R, "t": t, "width": frames.width, "height": frames.height})
+        out.append(
+            {
+                "output": f.k,
+                "name": frames.names[f.k],
+                "segment": frames.segments[f.k],
+                "K": K,
+                "dist": dist,
+                "R": R,
+                "t": t,
+                "width": frames.width,
+                "height": frames.height,
+            }
+        )
     return out
 
 
 # ----------------------------------------------------------------------------- report
 
 
-def sfm_report(result: SfmResult, registered: Sequence[RegisteredFrame], frames: FrameSet, neutral: np.ndarray) -> dict:
+def sfm_report(
+    result: SfmResult, registered: Sequence[RegisteredFrame], frames: FrameSet, neutral: np.ndarray
+) -> dict:
     """report.json's SfM part: registered frames (all and per segment), reprojection error,
     track length, points, the shared camera."""
     rec = result.reconstruction
@@ -894,33 +1046,54 @@ def sfm_report(result: SfmResult, registered: Sequence[RegisteredFrame], frames:
             mean_track_length=float(rec.compute_mean_track_length()),
             points3D=int(rec.num_points3D()),
             mean_observations_per_image=float(rec.compute_mean_observations_per_reg_image()),
-            camera={"model": camera.model.name, "params": list(map(float, camera.params)), "focal_px": float(camera.mean_focal_length())},
+            camera={
+                "model": camera.model.name,
+                "params": list(map(float, camera.params)),
+                "focal_px": float(camera.mean_focal_length()),
+            },
         )
     return report
 
 
-def enough_registered(registered: Sequence[RegisteredFrame], neutral: np.ndarray, settings: SfmSettings) -> bool:
+def enough_registered(
+    registered: Sequence[RegisteredFrame], neutral: np.ndarray, settings: SfmSettings
+) -> bool:
     """At least ``min_registered_fraction`` of the neutral frames (and two) registered."""
     need = math.ceil(settings.min_registered_fraction * int(neutral.sum()))
     return int(neutral.sum()) > 0 and int(sum(neutral[f.k] for f in registered)) >= max(need, 2)
 
 
-def require_registration(subject: str, registered: Sequence[RegisteredFrame], neutral: np.ndarray, settings: SfmSettings) -> None:
+def require_registration(
+    subject: str, registered: Sequence[RegisteredFrame], neutral: np.ndarray, settings: SfmSettings
+) -> None:
     """StageInputError when fewer than ``min_registered_fraction`` of the neutral frames registered."""
     n_neutral = int(neutral.sum())
     reg_neutral = int(sum(neutral[f.k] for f in registered))
     need = math.ceil(settings.min_registered_fraction * n_neutral)
     if n_neutral == 0:
-        raise StageInputError(STAGE, subject, "00_ingest holds no frame of a neutral segment", "ingest a capture with a neutral orbit of the still head")
+        raise StageInputError(
+            STAGE,
+            subject,
+            "00_ingest holds no frame of a neutral segment",
+            "ingest a capture with a neutral orbit of the still head",
+        )
     if reg_neutral < max(need, 2):
         raise StageInputError(
-            STAGE, subject,
+            STAGE,
+            subject,
             f"structure from motion registered only {reg_neutral} of {n_neutral} neutral-orbit frames ({len(registered)} frames in all); at least {need} are needed",
             CAPTURE_FIX,
         )
 
 
-def preview_figure(path: Path, alignment: Alignment, cameras: Sequence[dict], points_head: np.ndarray, template_landmarks: np.ndarray, neutral_segments: Sequence[str] = NEUTRAL_SEGMENTS) -> None:
+def preview_figure(
+    path: Path,
+    alignment: Alignment,
+    cameras: Sequence[dict],
+    points_head: np.ndarray,
+    template_landmarks: np.ndarray,
+    neutral_segments: Sequence[str] = NEUTRAL_SEGMENTS,
+) -> None:
     """preview.png: top-down (x–z plane of the head frame) camera centres, viewing directions
     and sparse points, with the template's landmarks."""
     import matplotlib
@@ -931,18 +1104,35 @@ def preview_figure(path: Path, alignment: Alignment, cameras: Sequence[dict], po
     R = np.array([c["R"] for c in cameras]).reshape(-1, 3, 3)
     t = np.array([c["t"] for c in cameras]).reshape(-1, 3)
     centres = tri.camera_centres(R, t)
-    neutral = np.array([c["segment"] in neutral_segments or c["segment"] == NO_SEGMENT for c in cameras], bool)
+    neutral = np.array(
+        [c["segment"] in neutral_segments or c["segment"] == NO_SEGMENT for c in cameras], bool
+    )
     fig, ax = plt.subplots(figsize=(6, 6), dpi=110)
     if len(points_head):
         radius = 5.0 * float(np.median(np.linalg.norm(centres, axis=1))) if len(centres) else 1.0
         near = np.linalg.norm(points_head, axis=1) < radius
-        ax.scatter(points_head[near, 0], points_head[near, 2], s=1, c="0.6", label="sparse points", rasterized=True)
-    ax.scatter(template_landmarks[:, 0], template_landmarks[:, 2], s=6, c="tab:red", label="template landmarks")
-    for mask, colour, label in ((neutral, "tab:blue", "neutral orbit"), (~neutral, "tab:orange", "other segments")):
+        ax.scatter(
+            points_head[near, 0], points_head[near, 2], s=1, c="0.6", label="sparse points", rasterized=True
+        )
+    ax.scatter(
+        template_landmarks[:, 0], template_landmarks[:, 2], s=6, c="tab:red", label="template landmarks"
+    )
+    for mask, colour, label in (
+        (neutral, "tab:blue", "neutral orbit"),
+        (~neutral, "tab:orange", "other segments"),
+    ):
         if mask.any():
             ax.plot(centres[mask, 0], centres[mask, 2], "o-", ms=3, lw=0.8, c=colour, label=label)
             forward = R[mask, 2, :]  # camera z axis in the head frame
-            ax.quiver(centres[mask, 0], centres[mask, 2], forward[:, 0], forward[:, 2], color=colour, scale=25, width=0.003)
+            ax.quiver(
+                centres[mask, 0],
+                centres[mask, 2],
+                forward[:, 0],
+                forward[:, 2],
+                color=colour,
+                scale=25,
+                width=0.003,
+            )
     ax.set_xlabel("x (m, subject's left)")
     ax.set_ylabel("z (m, out of the face)")
     ax.set_aspect("equal")

@@ -56,7 +56,11 @@ def exif_intrinsics(path: Path, width: int, height: int) -> dict | None:
         f35 = float(f35)
         focal_px = f35 / FULL_FRAME_DIAGONAL_MM * math.hypot(width, height)
         how = "FocalLengthIn35mmFilm"
-    elif tags.get(TAG_FOCAL) and tags.get(TAG_FOCAL_PLANE_X_RES) and int(tags.get(TAG_FOCAL_PLANE_UNIT, 2)) in _UNIT_MM:
+    elif (
+        tags.get(TAG_FOCAL)
+        and tags.get(TAG_FOCAL_PLANE_X_RES)
+        and int(tags.get(TAG_FOCAL_PLANE_UNIT, 2)) in _UNIT_MM
+    ):
         # pixels per unit of the sensor plane, at the sensor's full resolution; the image may be
         # a downscaled copy, which this cannot tell, so only the 35 mm value is preferred
         focal_mm = float(tags[TAG_FOCAL])
@@ -67,8 +71,15 @@ def exif_intrinsics(path: Path, width: int, height: int) -> dict | None:
     if focal_px is None:
         return None
     return {
-        "fx": focal_px, "fy": focal_px, "cx": (width - 1) / 2.0, "cy": (height - 1) / 2.0, "width": width, "height": height,
-        "source": f"exif ({how})", "focal_35mm": f35, "plausible": bool(PLAUSIBLE_35MM[0] <= f35 <= PLAUSIBLE_35MM[1]),
+        "fx": focal_px,
+        "fy": focal_px,
+        "cx": (width - 1) / 2.0,
+        "cy": (height - 1) / 2.0,
+        "width": width,
+        "height": height,
+        "source": f"exif ({how})",
+        "focal_35mm": f35,
+        "plausible": bool(PLAUSIBLE_35MM[0] <= f35 <= PLAUSIBLE_35MM[1]),
     }
 
 

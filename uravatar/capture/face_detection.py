@@ -19,7 +19,6 @@ import numpy as np
 
 from uravatar.capture.landmark_layouts import MEDIAPIPE_POINTS
 
-
 # mediapipe 0.10.14 calls a protobuf API that newer protobuf deprecates, warning on every frame
 _PROTOBUF_DEPRECATION = "SymbolDatabase.GetPrototype"
 

@@ -252,13 +252,21 @@ class ImageFolderSource(FrameSource):
         suffixes = FOLDER_SUFFIXES[kind]
         if not path.is_dir():
             raise StageInputError(
-                STAGE, subject, f"{kind} source {path} is not a folder",
+                STAGE,
+                subject,
+                f"{kind} source {path} is not a folder",
                 f"point the sheet's path at a folder of {'/'.join(suffixes)} files",
             )
-        files = sorted(p.name for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes and not p.name.startswith("."))
+        files = sorted(
+            p.name
+            for p in path.iterdir()
+            if p.is_file() and p.suffix.lower() in suffixes and not p.name.startswith(".")
+        )
         if not files:
             raise StageInputError(
-                STAGE, subject, f"folder {path} holds no {'/'.join(suffixes)} files",
+                STAGE,
+                subject,
+                f"folder {path} holds no {'/'.join(suffixes)} files",
                 "put the capture's frames there or set the sheet's source to the right kind",
             )
         self.subject = subject
@@ -284,7 +292,9 @@ class ImageFolderSource(FrameSource):
             srgb, linear = self._read(self.info.path / name)
         except (ValueError, OSError) as exc:
             LOG.warning("%s: cannot read %s (%s); it is skipped", self.subject, name, exc)
-            return Frame(index=index, timestamp_s=self._timestamp(index), srgb=None, problem=str(exc), name=name)
+            return Frame(
+                index=index, timestamp_s=self._timestamp(index), srgb=None, problem=str(exc), name=name
+            )
         return Frame(index=index, timestamp_s=self._timestamp(index), srgb=srgb, linear=linear, name=name)
 
     def frames(self) -> Iterator[Frame]:
@@ -325,4 +335,3 @@ def open_frame_source(
     if kind in FOLDER_SUFFIXES:
         return ImageFolderSource(kind, Path(path), subject, fps, raw_settings)
     raise ValueError(f"unknown frame source kind {kind!r}; expected one of {FRAME_SOURCE_KINDS}")
-

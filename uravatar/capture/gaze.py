@@ -30,7 +30,16 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from uravatar.capture.head_pose import IRISES, SOURCE_COLMAP, SOURCE_PNP, HeadPoseInputs, HeadPoseSettings, TrackedHead, ici_smooth, undistort
+from uravatar.capture.head_pose import (
+    IRISES,
+    SOURCE_COLMAP,
+    SOURCE_PNP,
+    HeadPoseInputs,
+    HeadPoseSettings,
+    TrackedHead,
+    ici_smooth,
+    undistort,
+)
 from uravatar.geometry.head_template import HeadTemplate
 
 # Head → camera of a frontal view: the subject's left (+x) on image right, up (+y) on image
@@ -68,7 +77,9 @@ class GazeSettings:
     ici_gamma: float = 2.0
 
 
-def fit_eyeball_centres(template_centres: np.ndarray, iris_centres: np.ndarray | None, radius: float, settings: GazeSettings) -> tuple[np.ndarray, np.ndarray]:
+def fit_eyeball_centres(
+    template_centres: np.ndarray, iris_centres: np.ndarray | None, radius: float, settings: GazeSettings
+) -> tuple[np.ndarray, np.ndarray]:
     """Eyeball centres [2, 3] in the head frame and, per eye, whether they were fitted [2].
 
     iris_centres [2, 3]: the subject's triangulated iris centres (left, right), or None."""
@@ -77,7 +88,9 @@ def fit_eyeball_centres(template_centres: np.ndarray, iris_centres: np.ndarray |
     if iris_centres is None or not settings.neutral_gaze_forward:
         return centres, fitted
     candidate = iris_centres - np.array([0.0, 0.0, radius])
-    ok = np.isfinite(candidate).all(1) & (np.linalg.norm(candidate - template_centres, axis=1) <= settings.max_centre_shift_m)
+    ok = np.isfinite(candidate).all(1) & (
+        np.linalg.norm(candidate - template_centres, axis=1) <= settings.max_centre_shift_m
+    )
     centres[ok] = candidate[ok]
     return centres, ok
 
@@ -85,7 +98,13 @@ def fit_eyeball_centres(template_centres: np.ndarray, iris_centres: np.ndarray |
 EYE_CORNERS = ((42, 45), (36, 39))  # (left eye, right eye) corner pairs of uravatar-70
 
 
-def corner_anchored_centres(template_landmarks: np.ndarray, template_centres: np.ndarray, subject_landmarks: np.ndarray, settings: GazeSettings, detector: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def corner_anchored_centres(
+    template_landmarks: np.ndarray,
+    template_centres: np.ndarray,
+    subject_landmarks: np.ndarray,
+    settings: GazeSettings,
+    detector: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
     """Eyeball centres [2, 3] placed where the template has them relative to the midpoint of
     each eye's corners, on the subject's triangulated corners, and whether each was moved [2].
     Needs no assumption on where the subject looked (a plain clip has no gaze-forward segment);
@@ -103,7 +122,10 @@ def corner_anchored_centres(template_landmarks: np.ndarray, template_centres: np
         offset = template_centres[e] - 0.5 * (template_landmarks[a] + template_landmarks[b])
         behind = np.array([0.0, 0.0, offset[2]]) if detector else offset
         candidate = 0.5 * (subject_landmarks[a] + subject_landmarks[b]) + behind
-        if np.isfinite(candidate).all() and np.linalg.norm(candidate - template_centres[e]) <= settings.max_centre_shift_m:
+        if (
+            np.isfinite(candidate).all()
+            and np.linalg.norm(candidate - template_centres[e]) <= settings.max_centre_shift_m
+        ):
             centres[e], moved[e] = candidate, True
     return centres, moved
 
@@ -126,7 +148,16 @@ def ray_sphere(directions: np.ndarray, centres: np.ndarray, radius: float) -> tu
     return np.where(hit[:, None], points, miss_points), hit
 
 
-def gaze_directions(iris_points: np.ndarray, observed: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, dist: np.ndarray, centres: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def gaze_directions(
+    iris_points: np.ndarray,
+    observed: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    K: np.ndarray,
+    dist: np.ndarray,
+    centres: np.ndarray,
+    radius: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit gaze [K, 2, 3] in the head frame, validity [K, 2] and angular spread [K, 2]
     (radians of gaze per pixel of iris error: 1 / (eyeball radius in pixels · cos of the
     angle between the eyeball's surface normal and the view ray), large for a foreshortened
@@ -160,7 +191,14 @@ def _normalise(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
 
 
-def smooth_binocular(gaze: np.ndarray, valid: np.ndarray, spread: np.ndarray, times: np.ndarray, groups: np.ndarray, settings: GazeSettings) -> np.ndarray:
+def smooth_binocular(
+    gaze: np.ndarray,
+    valid: np.ndarray,
+    spread: np.ndarray,
+    times: np.ndarray,
+    groups: np.ndarray,
+    settings: GazeSettings,
+) -> np.ndarray:
     """Temporal smoothing of both eyes' gaze [K, 2, 3] (valid [K, 2], spread [K, 2] from
     `gaze_directions`, the relative noise of each measurement) within each group, with the
     adaptive ICI rule (`ici_smooth`); eyes without a measurement are filled from neighbours.
@@ -183,14 +221,36 @@ def smooth_binocular(gaze: np.ndarray, valid: np.ndarray, spread: np.ndarray, ti
             version_obs = _normalise((G * w[..., None]).sum(1) / np.maximum(w.sum(1), 1e-12)[:, None])
             pair = np.sqrt(S[:, 0] ** 2 + S[:, 1] ** 2)
             # local constant: the offsets drift slowly and must not be extrapolated into gaps
-            offsets = np.stack([ici_smooth(T, G[:, e] - version_obs, both, bandwidths, gamma, scale=np.where(both, pair, 1.0), degree=0)[0] for e in range(2)], 1)
+            offsets = np.stack(
+                [
+                    ici_smooth(
+                        T,
+                        G[:, e] - version_obs,
+                        both,
+                        bandwidths,
+                        gamma,
+                        scale=np.where(both, pair, 1.0),
+                        degree=0,
+                    )[0]
+                    for e in range(2)
+                ],
+                1,
+            )
             offsets = np.nan_to_num(offsets)
             version = ((G - offsets) * w[..., None]).sum(1) / np.maximum(w.sum(1), 1e-12)[:, None]
             version_scale = np.where(V.any(1), 1.0 / np.sqrt(np.maximum(w.sum(1), 1e-12)), 1.0)
             smoothed, _ = ici_smooth(T, version, V.any(1), bandwidths, gamma, scale=version_scale)
             result = smoothed[:, None] + offsets
         else:
-            result = np.stack([ici_smooth(T, G[:, e], V[:, e], bandwidths, gamma, scale=np.where(V[:, e], S[:, e], 1.0))[0] for e in range(2)], 1)
+            result = np.stack(
+                [
+                    ici_smooth(T, G[:, e], V[:, e], bandwidths, gamma, scale=np.where(V[:, e], S[:, e], 1.0))[
+                        0
+                    ]
+                    for e in range(2)
+                ],
+                1,
+            )
         result = np.where(np.isfinite(result), result, G)
         out[f] = _normalise(result)
     return out
@@ -207,7 +267,9 @@ def neck_rotations(R_head_cam: np.ndarray, R_world_cam: np.ndarray, static: np.n
     return neck
 
 
-def smooth_rotvecs(rotvecs: np.ndarray, times: np.ndarray, groups: np.ndarray, bandwidths: tuple[float, ...], gamma: float) -> np.ndarray:
+def smooth_rotvecs(
+    rotvecs: np.ndarray, times: np.ndarray, groups: np.ndarray, bandwidths: tuple[float, ...], gamma: float
+) -> np.ndarray:
     """Adaptive (ICI) smoothing of rotation vectors [K, 3] within groups (small rotations, so
     the vectors themselves are a good chart)."""
     out = rotvecs.copy()
@@ -233,7 +295,9 @@ def head_yaw_pitch_roll(R_head_cam: np.ndarray) -> np.ndarray:
 
 def gaze_yaw_pitch(gaze: np.ndarray) -> np.ndarray:
     """Unit directions [..., 3] → yaw, pitch [..., 2] with d = R_y(yaw) R_x(−pitch) e_z."""
-    return np.stack([np.arctan2(gaze[..., 0], gaze[..., 2]), np.arcsin(np.clip(gaze[..., 1], -1.0, 1.0))], axis=-1)
+    return np.stack(
+        [np.arctan2(gaze[..., 0], gaze[..., 2]), np.arcsin(np.clip(gaze[..., 1], -1.0, 1.0))], axis=-1
+    )
 
 
 def gaze_from_yaw_pitch(yaw_pitch: np.ndarray) -> np.ndarray:
@@ -242,7 +306,9 @@ def gaze_from_yaw_pitch(yaw_pitch: np.ndarray) -> np.ndarray:
     return np.stack([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)], axis=-1)
 
 
-def gaze_convergence(gaze: np.ndarray, R_head_cam: np.ndarray, t_head_cam: np.ndarray, centres: np.ndarray, valid: np.ndarray) -> dict:
+def gaze_convergence(
+    gaze: np.ndarray, R_head_cam: np.ndarray, t_head_cam: np.ndarray, centres: np.ndarray, valid: np.ndarray
+) -> dict:
     """Ground-truth-free plausibility of binocular gaze, in each frame's camera frame: the
     angle between each eye's gaze and its ray to the camera (a selfie looks at or near the
     lens); the signed vergence (positive where the rays turn toward each other, as eyes fixing
@@ -250,7 +316,13 @@ def gaze_convergence(gaze: np.ndarray, R_head_cam: np.ndarray, t_head_cam: np.nd
     the median distance at which converging rays pass closest."""
     both = valid.all(1)
     if not both.any():
-        return {"frames": 0, "to_camera_deg_median": None, "vergence_deg_median": None, "converging_fraction": None, "convergence_distance_m_median": None}
+        return {
+            "frames": 0,
+            "to_camera_deg_median": None,
+            "vergence_deg_median": None,
+            "converging_fraction": None,
+            "convergence_distance_m_median": None,
+        }
     origin = np.einsum("kij,ej->kei", R_head_cam, centres) + t_head_cam[:, None]
     direction = np.einsum("kij,kej->kei", R_head_cam, gaze)
     to_camera = -origin / np.linalg.norm(origin, axis=-1, keepdims=True)
@@ -269,7 +341,9 @@ def gaze_convergence(gaze: np.ndarray, R_head_cam: np.ndarray, t_head_cam: np.nd
         "to_camera_deg_median": float(np.median(off)),
         "vergence_deg_median": float(np.median(signed)),
         "converging_fraction": float((signed > 0).mean()),
-        "convergence_distance_m_median": float(np.median(0.5 * (s0[meet] + s1[meet]))) if meet.any() else None,
+        "convergence_distance_m_median": float(np.median(0.5 * (s0[meet] + s1[meet])))
+        if meet.any()
+        else None,
     }
 
 
@@ -286,30 +360,78 @@ class GazeAndNeck:
     eye_fitted: np.ndarray
 
 
-def measure_gaze_and_neck(inputs: HeadPoseInputs, tracked: TrackedHead, template: HeadTemplate, settings: GazeSettings, pose_settings: HeadPoseSettings) -> GazeAndNeck:
+def measure_gaze_and_neck(
+    inputs: HeadPoseInputs,
+    tracked: TrackedHead,
+    template: HeadTemplate,
+    settings: GazeSettings,
+    pose_settings: HeadPoseSettings,
+) -> GazeAndNeck:
     """Gaze and neck of every frame from the tracked head (module docstring)."""
     # The iris centres fit the eyeballs only where the subject is known to look straight ahead
     # (a labelled still-head segment); a plain clip keeps the template's eyeballs.
-    iris = tracked.subject.landmarks[IRISES] if tracked.subject.source in (SOURCE_COLMAP, SOURCE_PNP) and inputs.labelled else None
+    iris = (
+        tracked.subject.landmarks[IRISES]
+        if tracked.subject.source in (SOURCE_COLMAP, SOURCE_PNP) and inputs.labelled
+        else None
+    )
     centres, fitted = fit_eyeball_centres(template.eye_centres, iris, template.eye_radius, settings)
     if iris is None and tracked.subject.source in (SOURCE_COLMAP, SOURCE_PNP):
-        centres, fitted = corner_anchored_centres(template.landmarks, template.eye_centres, tracked.subject.landmarks, settings, detector=pose_settings.detector_landmarks)
-    observed = (inputs.confidence[:, IRISES] > settings.min_confidence) & inputs.valid[:, None] & tracked.track.valid[:, None]
+        centres, fitted = corner_anchored_centres(
+            template.landmarks,
+            template.eye_centres,
+            tracked.subject.landmarks,
+            settings,
+            detector=pose_settings.detector_landmarks,
+        )
+    observed = (
+        (inputs.confidence[:, IRISES] > settings.min_confidence)
+        & inputs.valid[:, None]
+        & tracked.track.valid[:, None]
+    )
     # Each frame's own PnP pose, not the smoothed or COLMAP one: the eyeball must sit where
     # this frame's landmarks put it (a millimetre off is about 5 degrees of gaze).
     # tracked.points are already free of lens distortion.
     R, t = tracked.track.raw_R, tracked.track.raw_t
-    gaze, valid, spread = gaze_directions(tracked.points[:, IRISES], observed, R, t, tracked.intrinsics.K, np.zeros(0), centres, template.eye_radius)
+    gaze, valid, spread = gaze_directions(
+        tracked.points[:, IRISES],
+        observed,
+        R,
+        t,
+        tracked.intrinsics.K,
+        np.zeros(0),
+        centres,
+        template.eye_radius,
+    )
     gaze = smooth_binocular(gaze, valid, spread, inputs.timestamps, inputs.segment, settings)
     neck = neck_rotations(tracked.track.R, tracked.world_R, inputs.static)
     moving = ~inputs.static
     if pose_settings.smoothing:
-        smoothed = smooth_rotvecs(neck, inputs.timestamps, np.where(moving, inputs.segment, "\0static"), pose_settings.bandwidths, pose_settings.ici_gamma)
+        smoothed = smooth_rotvecs(
+            neck,
+            inputs.timestamps,
+            np.where(moving, inputs.segment, "\0static"),
+            pose_settings.bandwidths,
+            pose_settings.ici_gamma,
+        )
         neck = np.where(moving[:, None], smoothed, 0.0)
     return GazeAndNeck(gaze, valid, neck, centres, fitted)
 
 
 __all__ = [
-    "GazeAndNeck", "measure_gaze_and_neck", "GazeSettings", "IRISES", "fit_eyeball_centres", "ray_sphere", "gaze_directions", "smooth_binocular",
-    "neck_rotations", "smooth_rotvecs", "gaze_convergence", "yaw_pitch_roll", "head_yaw_pitch_roll", "gaze_yaw_pitch", "gaze_from_yaw_pitch",
+    "GazeAndNeck",
+    "measure_gaze_and_neck",
+    "GazeSettings",
+    "IRISES",
+    "fit_eyeball_centres",
+    "ray_sphere",
+    "gaze_directions",
+    "smooth_binocular",
+    "neck_rotations",
+    "smooth_rotvecs",
+    "gaze_convergence",
+    "yaw_pitch_roll",
+    "head_yaw_pitch_roll",
+    "gaze_yaw_pitch",
+    "gaze_from_yaw_pitch",
 ]

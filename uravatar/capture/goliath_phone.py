@@ -38,10 +38,10 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from uravatar.io.capture_format import CAPTURE_FORMAT, CAPTURE_VERSION
 from uravatar.capture import landmark_layouts as layouts
 from uravatar.io.arrays import save_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json, atomic_write_text
+from uravatar.io.capture_format import CAPTURE_FORMAT, CAPTURE_VERSION
 from uravatar.io.errors import MESSAGE_FORMAT, StageInputError
 from uravatar.io.images import write_png
 from uravatar.io.manifest import StageRun
@@ -152,8 +152,19 @@ class GoliathPhoneAssumptions:
     mask_suffixes: tuple[str, ...] = (".png",)
     mask_foreground: float = 0.5
     mask_visualization_words: tuple[str, ...] = (
-        "vis", "viz", "visual", "visuals", "visualization", "visualizations", "visualisation", "visualisations",
-        "overlay", "overlays", "preview", "previews", "debug",
+        "vis",
+        "viz",
+        "visual",
+        "visuals",
+        "visualization",
+        "visualizations",
+        "visualisation",
+        "visualisations",
+        "overlay",
+        "overlays",
+        "preview",
+        "previews",
+        "debug",
     )
     mask_channel_tolerance: int = 2
     mask_colour_share: float = 0.01
@@ -218,7 +229,9 @@ def frame_number(name: str, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE
     return int(match.group(1)) if match else None
 
 
-def _zip_entries(archive: zipfile.ZipFile, suffixes: tuple[str, ...] | None, assumptions: GoliathPhoneAssumptions) -> list[str]:
+def _zip_entries(
+    archive: zipfile.ZipFile, suffixes: tuple[str, ...] | None, assumptions: GoliathPhoneAssumptions
+) -> list[str]:
     """File entries (no folders, no macOS/hidden files) with one of `suffixes` (None: any),
     sorted by frame number, then name."""
     names = []
@@ -286,11 +299,18 @@ def _video_info(path: Path) -> tuple[float | None, int | None]:
         capture.release()
 
 
-def _match(frame_keys: list[str], entry_names: list[str], assumptions: GoliathPhoneAssumptions) -> list[str] | None:
+def _match(
+    frame_keys: list[str], entry_names: list[str], assumptions: GoliathPhoneAssumptions
+) -> list[str] | None:
     """For each frame, its keypoint entry: by frame number, else by order; None if neither fits."""
     frame_ids = [frame_number(k, assumptions) for k in frame_keys]
     by_id = {frame_number(n, assumptions): n for n in entry_names}
-    if None not in frame_ids and len(set(frame_ids)) == len(frame_ids) and None not in by_id and len(by_id) == len(entry_names):
+    if (
+        None not in frame_ids
+        and len(set(frame_ids)) == len(frame_ids)
+        and None not in by_id
+        and len(by_id) == len(entry_names)
+    ):
         if all(i in by_id for i in frame_ids):
             return [by_id[i] for i in frame_ids]
     if len(entry_names) == len(frame_keys):
@@ -307,7 +327,9 @@ def keypoint_suffixes(assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE) -> t
     return tuple(assumptions.keypoint_raw_suffixes) + _KEYPOINT_TEXT_SUFFIXES
 
 
-def parse_keypoints(data: bytes, name: str, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE) -> np.ndarray:
+def parse_keypoints(
+    data: bytes, name: str, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE
+) -> np.ndarray:
     """One keypoints_2d.zip entry → float32 [L, 3] (x, y, confidence); rows of (x, y) get
     confidence 1. See GoliathPhoneAssumptions.keypoint_dtype for the formats; an entry with
     another suffix is a ValueError (it is never read as raw floats)."""
@@ -320,7 +342,9 @@ def parse_keypoints(data: bytes, name: str, assumptions: GoliathPhoneAssumptions
     elif suffix == ".json":
         content = json.loads(data.decode("utf-8"))
         if isinstance(content, dict):
-            content = next((content[k] for k in ("keypoints", "points", "landmarks") if k in content), content)
+            content = next(
+                (content[k] for k in ("keypoints", "points", "landmarks") if k in content), content
+            )
         array = np.asarray(content, dtype=np.float64)
     elif suffix in assumptions.keypoint_raw_suffixes:
         raw = np.frombuffer(data, dtype=np.dtype(assumptions.keypoint_dtype))
@@ -328,7 +352,9 @@ def parse_keypoints(data: bytes, name: str, assumptions: GoliathPhoneAssumptions
             raise ValueError(f"{name}: {raw.size} values are not (x, y, confidence) triples")
         array = raw.reshape(-1, assumptions.keypoint_stride)
     else:
-        raise ValueError(f"{name}: suffix {suffix or '(none)'} is not a keypoint format we read ({', '.join(keypoint_suffixes(assumptions))})")
+        raise ValueError(
+            f"{name}: suffix {suffix or '(none)'} is not a keypoint format we read ({', '.join(keypoint_suffixes(assumptions))})"
+        )
     array = np.asarray(array, dtype=np.float64)
     if array.ndim == 1:
         array = array.reshape(-1, assumptions.keypoint_stride)
@@ -340,7 +366,9 @@ def parse_keypoints(data: bytes, name: str, assumptions: GoliathPhoneAssumptions
     return array[:, :3].astype(np.float32)
 
 
-def check_ibug70_layout(points: np.ndarray, confidence: np.ndarray, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE) -> dict:
+def check_ibug70_layout(
+    points: np.ndarray, confidence: np.ndarray, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE
+) -> dict:
     """Does a 70-point file look like iBUG-68 followed by the subject's left and right iris
     centres (uravatar-70)? Checked on the frames where all 70 points are valid (a face):
 
@@ -360,7 +388,13 @@ def check_ibug70_layout(points: np.ndarray, confidence: np.ndarray, assumptions:
     xy = np.asarray(points, np.float64)
     face = (np.asarray(confidence) > 0).all(axis=1) & np.isfinite(xy).all(axis=(1, 2))
     xy = xy[face]
-    out = {"passed": False, "frames_checked": int(face.sum()), "pass_rates": {}, "failed": [], "irises_swapped": False}
+    out = {
+        "passed": False,
+        "frames_checked": int(face.sum()),
+        "pass_rates": {},
+        "failed": [],
+        "irises_swapped": False,
+    }
     if not len(xy):
         out["failed"] = ["no frame has all 70 points valid"]
         return out
@@ -381,9 +415,13 @@ def check_ibug70_layout(points: np.ndarray, confidence: np.ndarray, assumptions:
         return along(p, across) - along(nose, across)
 
     checks = {
-        "eyes_above_mouth": (down_len > 0) & (down[:, 1] > 0) & (along(eyes, down).max(1) < along(mouth, down).min(1)),
+        "eyes_above_mouth": (down_len > 0)
+        & (down[:, 1] > 0)
+        & (along(eyes, down).max(1) < along(mouth, down).min(1)),
         "nose_below_eye_line": (along(nose, down) > 0) & (along(nose, down) < along(mouth_c, down)),
-        "jaw_sides": (side(xy[:, 0]) * side(xy[:, 16]) < 0) & (side(xy[:, 0]) * side(eye_r) > 0) & (side(xy[:, 16]) * side(eye_l) > 0),
+        "jaw_sides": (side(xy[:, 0]) * side(xy[:, 16]) < 0)
+        & (side(xy[:, 0]) * side(eye_r) > 0)
+        & (side(xy[:, 16]) * side(eye_l) > 0),
     }
 
     def inside(point: np.ndarray, eye: np.ndarray) -> np.ndarray:
@@ -395,13 +433,17 @@ def check_ibug70_layout(points: np.ndarray, confidence: np.ndarray, assumptions:
     checks["irises_in_eyes"] = inside(left_iris, left_eye) & inside(right_iris, right_eye)
     swapped = inside(left_iris, right_eye) & inside(right_iris, left_eye)
     out["pass_rates"] = {name: float(ok.mean()) for name, ok in checks.items()}
-    out["failed"] = [name for name, rate in out["pass_rates"].items() if rate < assumptions.keypoint_layout_min_pass]
+    out["failed"] = [
+        name for name, rate in out["pass_rates"].items() if rate < assumptions.keypoint_layout_min_pass
+    ]
     out["irises_swapped"] = bool(swapped.mean() >= assumptions.keypoint_layout_min_pass)
     out["passed"] = not out["failed"]
     return out
 
 
-def keypoints_to_bundle(keypoints: np.ndarray, width: int, height: int, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE) -> tuple[np.ndarray, np.ndarray, dict]:
+def keypoints_to_bundle(
+    keypoints: np.ndarray, width: int, height: int, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE
+) -> tuple[np.ndarray, np.ndarray, dict]:
     """Keypoints [N, L, 3] → (points [N, L', 2] float32, confidence [N, L'] float32, capture.json
     `landmarks` entry). Known counts are mapped to uravatar-70; others stay raw. A 70-point
     file that fails check_ibug70_layout stays raw too (entry `layout_check` says why)."""
@@ -417,7 +459,13 @@ def keypoints_to_bundle(keypoints: np.ndarray, width: int, height: int, assumpti
         coordinates = "normalised"
     count = int(keypoints.shape[1])
     source_layout = dict(assumptions.keypoint_layouts).get(count)
-    entry = {"file": "landmarks.npz", "provided": True, "exact": False, "source_count": count, "coordinates": coordinates}
+    entry = {
+        "file": "landmarks.npz",
+        "provided": True,
+        "exact": False,
+        "source_count": count,
+        "coordinates": coordinates,
+    }
     if source_layout == layouts.URAVATAR_70:
         entry["layout_check"] = check_ibug70_layout(xy, conf, assumptions)
         if not entry["layout_check"]["passed"]:
@@ -426,12 +474,16 @@ def keypoints_to_bundle(keypoints: np.ndarray, width: int, height: int, assumpti
         entry.update(layout=assumptions.unknown_layout, count=count, usable=False, source_layout=None)
         return xy, conf, entry
     points, confidence = layouts.to_uravatar70(xy, conf, source_layout)
-    entry.update(layout=layouts.URAVATAR_70, count=layouts.URAVATAR_POINTS, usable=True, source_layout=source_layout)
+    entry.update(
+        layout=layouts.URAVATAR_70, count=layouts.URAVATAR_POINTS, usable=True, source_layout=source_layout
+    )
     return points.astype(np.float32), confidence.astype(np.float32), entry
 
 
 # ----------------------------------------------------------------------------- masks
-def classify_segmentation(image: np.ndarray, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE) -> tuple[str, str]:
+def classify_segmentation(
+    image: np.ndarray, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE
+) -> tuple[str, str]:
     """A decoded segmentations_fgbg.zip PNG → ("mask" | "visualization" | "unclear", what was
     seen). A mask is grey (one channel, or equal colour channels) with few levels or nearly
     two-valued; a visualization is a colour image with many colours (an overlay). Pixels are
@@ -446,7 +498,10 @@ def classify_segmentation(image: np.ndarray, assumptions: GoliathPhoneAssumption
             packed = (colour[..., 0] << 32) | (colour[..., 1] << 16) | colour[..., 2]
             colours = int(np.unique(packed).size)
             if colours > assumptions.mask_max_levels:
-                return "visualization", f"colour, {colour_share:.0%} of pixels with unequal channels, {colours} colours"
+                return (
+                    "visualization",
+                    f"colour, {colour_share:.0%} of pixels with unequal channels, {colours} colours",
+                )
             return "unclear", f"colour with only {colours} colours (a colour-coded mask?)"
         grey = sample[:, :, 0]
     else:
@@ -455,14 +510,19 @@ def classify_segmentation(image: np.ndarray, assumptions: GoliathPhoneAssumption
     top_two = float(np.sort(counts)[-2:].sum() / grey.size)
     if counts.size <= assumptions.mask_max_levels or top_two >= assumptions.mask_binary_share:
         return "mask", f"grey, {counts.size} levels, two commonest cover {top_two:.0%}"
-    return "unclear", f"grey with {counts.size} levels, two commonest cover only {top_two:.0%} (not near-binary)"
+    return (
+        "unclear",
+        f"grey with {counts.size} levels, two commonest cover only {top_two:.0%} (not near-binary)",
+    )
 
 
 def _named_visualization(name: str, assumptions: GoliathPhoneAssumptions) -> bool:
     return bool(set(re.findall(r"[a-z]+", name.lower())) & set(assumptions.mask_visualization_words))
 
 
-def _mask_from_image(image: np.ndarray, width: int, height: int, assumptions: GoliathPhoneAssumptions) -> np.ndarray:
+def _mask_from_image(
+    image: np.ndarray, width: int, height: int, assumptions: GoliathPhoneAssumptions
+) -> np.ndarray:
     if image.ndim == 3:
         image = image[:, :, 0]
     scale = 65535.0 if image.dtype == np.uint16 else 255.0 if image.dtype == np.uint8 else 1.0
@@ -472,19 +532,59 @@ def _mask_from_image(image: np.ndarray, width: int, height: int, assumptions: Go
     return mask
 
 
-def parse_mask(data: bytes, name: str, width: int, height: int, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE) -> np.ndarray:
+def parse_mask(
+    data: bytes, name: str, width: int, height: int, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE
+) -> np.ndarray:
     """One segmentations_fgbg.zip entry → uint8 0/255 [height, width]."""
     return _mask_from_image(_decode_image(data, name), width, height, assumptions)
 
 
 # ----------------------------------------------------------------------------- calib.txt
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
-_KEYS = {"fx": "fx", "fy": "fy", "cx": "cx", "cy": "cy", "width": "width", "w": "width", "image_width": "width", "height": "height", "h": "height", "image_height": "height"}
-_COLMAP_MODELS = {"SIMPLE_PINHOLE": (0, 0, 1, 2), "PINHOLE": (0, 1, 2, 3), "SIMPLE_RADIAL": (0, 0, 1, 2), "RADIAL": (0, 0, 1, 2), "OPENCV": (0, 1, 2, 3), "FULL_OPENCV": (0, 1, 2, 3)}
+_KEYS = {
+    "fx": "fx",
+    "fy": "fy",
+    "cx": "cx",
+    "cy": "cy",
+    "width": "width",
+    "w": "width",
+    "image_width": "width",
+    "height": "height",
+    "h": "height",
+    "image_height": "height",
+}
+_COLMAP_MODELS = {
+    "SIMPLE_PINHOLE": (0, 0, 1, 2),
+    "PINHOLE": (0, 1, 2, 3),
+    "SIMPLE_RADIAL": (0, 0, 1, 2),
+    "RADIAL": (0, 0, 1, 2),
+    "OPENCV": (0, 1, 2, 3),
+    "FULL_OPENCV": (0, 1, 2, 3),
+}
 _SIZE_KEYS = {"width": "width", "w": "width", "height": "height", "h": "height"}
 _MIN_SIZE = 8  # a line of two integers under this is not taken for an image size
 # words that make a line of two integers something other than an image size
-_NOT_SIZE_WORDS = {"f", "fx", "fy", "focal", "c", "cx", "cy", "pp", "principal", "center", "centre", "offset", "k", "dist", "distortion", "k1", "k2", "p1", "p2"}
+_NOT_SIZE_WORDS = {
+    "f",
+    "fx",
+    "fy",
+    "focal",
+    "c",
+    "cx",
+    "cy",
+    "pp",
+    "principal",
+    "center",
+    "centre",
+    "offset",
+    "k",
+    "dist",
+    "distortion",
+    "k1",
+    "k2",
+    "p1",
+    "p2",
+}
 
 
 def _numbers(text: str) -> list[float]:
@@ -533,7 +633,14 @@ def _calib_colmap(text: str) -> dict | None:
         fx, fy, cx, cy = _COLMAP_MODELS[tokens[at].upper()]
         if len(params) <= max(fx, fy, cx, cy):
             continue
-        return {"fx": params[fx], "fy": params[fy], "cx": params[cx], "cy": params[cy], "width": width, "height": height}
+        return {
+            "fx": params[fx],
+            "fy": params[fy],
+            "cx": params[cx],
+            "cy": params[cy],
+            "width": width,
+            "height": height,
+        }
     return None
 
 
@@ -549,7 +656,12 @@ def _calib_four_numbers(text: str) -> dict | None:
     return out
 
 
-_CALIB_PARSERS = {"key_value": _calib_key_value, "matrix": _calib_matrix, "colmap": _calib_colmap, "four_numbers": _calib_four_numbers}
+_CALIB_PARSERS = {
+    "key_value": _calib_key_value,
+    "matrix": _calib_matrix,
+    "colmap": _calib_colmap,
+    "four_numbers": _calib_four_numbers,
+}
 
 
 def calib_sizes(text: str) -> list[dict]:
@@ -582,7 +694,11 @@ def calib_sizes(text: str) -> list[dict]:
         words = set(re.findall(r"[a-z][a-z0-9]*", line.lower()))
         if words & _NOT_SIZE_WORDS:
             continue
-        label = " ".join(w for w in re.findall(r"[a-z]+", line.lower()) if w not in ("x", "size", "resolution", "image", "width", "height"))
+        label = " ".join(
+            w
+            for w in re.findall(r"[a-z]+", line.lower())
+            if w not in ("x", "size", "resolution", "image", "width", "height")
+        )
         by_x = re.search(r"(?<![\w.])(\d+)\s*[x×X]\s*(\d+)(?![\w.])", line)
         if by_x and min(int(by_x.group(1)), int(by_x.group(2))) >= _MIN_SIZE:
             add(float(by_x.group(1)), float(by_x.group(2)), label)
@@ -596,7 +712,9 @@ def calib_sizes(text: str) -> list[dict]:
     return found
 
 
-def parse_calib(text: str, width: int, height: int, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE) -> dict | None:
+def parse_calib(
+    text: str, width: int, height: int, assumptions: GoliathPhoneAssumptions = GOLIATH_PHONE
+) -> dict | None:
     """Pinhole intrinsics for frames of `width`×`height` from a calib.txt, or None.
 
     Returns {fx, fy, cx, cy, width, height, parsed_as, calib_size ([w, h] or None), scaled,
@@ -612,15 +730,25 @@ def parse_calib(text: str, width: int, height: int, assumptions: GoliathPhoneAss
         if found is None:
             continue
         sizes = calib_sizes(text)
-        if "width" in found and "height" in found and not any((s["width"], s["height"]) == (int(found["width"]), int(found["height"])) for s in sizes):
+        if (
+            "width" in found
+            and "height" in found
+            and not any(
+                (s["width"], s["height"]) == (int(found["width"]), int(found["height"])) for s in sizes
+            )
+        ):
             sizes.append({"width": int(found["width"]), "height": int(found["height"]), "label": ""})
         calib_size, size_from, problem = None, None, None
         if len(sizes) == 1:
             calib_size, size_from = [sizes[0]["width"], sizes[0]["height"]], "the only size listed"
         elif len(sizes) > 1:
-            offsets = [max(abs(found["cx"] / s["width"] - 0.5), abs(found["cy"] / s["height"] - 0.5)) for s in sizes]
+            offsets = [
+                max(abs(found["cx"] / s["width"] - 0.5), abs(found["cy"] / s["height"] - 0.5)) for s in sizes
+            ]
             near = [s for s, off in zip(sizes, offsets) if off <= assumptions.calib_centre_tolerance]
-            listed = ", ".join(f"{s['width']}x{s['height']}" + (f" ({s['label']})" if s["label"] else "") for s in sizes)
+            listed = ", ".join(
+                f"{s['width']}x{s['height']}" + (f" ({s['label']})" if s["label"] else "") for s in sizes
+            )
             if len(near) == 1:
                 calib_size = [near[0]["width"], near[0]["height"]]
                 size_from = f"principal point ({found['cx']:g}, {found['cy']:g}) near the centre of {calib_size[0]}x{calib_size[1]} among {listed}"
@@ -648,7 +776,13 @@ def parse_calib(text: str, width: int, height: int, assumptions: GoliathPhoneAss
             "calib_size_from": size_from,
             "problem": problem,
         }
-        out["plausible"] = bool(problem is None and 0 < out["cx"] < width and 0 < out["cy"] < height and out["fx"] > 0 and out["fy"] > 0)
+        out["plausible"] = bool(
+            problem is None
+            and 0 < out["cx"] < width
+            and 0 < out["cy"] < height
+            and out["fx"] > 0
+            and out["fy"] > 0
+        )
         return out
     return None
 
@@ -671,7 +805,10 @@ def _timestamp_sources(folder: Path, assumptions: GoliathPhoneAssumptions) -> It
         with zipfile.ZipFile(zip_path) as archive:
             for name in _zip_entries(archive, suffixes, assumptions):
                 if word in Path(name).stem.lower():
-                    yield f"{assumptions.rgb_zip}:{name}", archive.read(name).decode("utf-8", errors="replace")
+                    yield (
+                        f"{assumptions.rgb_zip}:{name}",
+                        archive.read(name).decode("utf-8", errors="replace"),
+                    )
     for path in sorted(folder.iterdir()):
         if path.is_file() and path.suffix.lower() in suffixes and word in path.stem.lower():
             yield path.name, path.read_text(errors="replace")
@@ -691,7 +828,15 @@ def _fps_from_timestamps(times: np.ndarray, assumptions: GoliathPhoneAssumptions
     return None, f"a median step of {step:g} gives no rate in {low:g}..{high:g} fps in s, ms, us or ns"
 
 
-def _segment_fps(folder: Path, name: str, source: str, frame_ids: list[int | None], subject: str, assumptions: GoliathPhoneAssumptions, warnings: list[str]) -> tuple[float | None, dict]:
+def _segment_fps(
+    folder: Path,
+    name: str,
+    source: str,
+    frame_ids: list[int | None],
+    subject: str,
+    assumptions: GoliathPhoneAssumptions,
+    warnings: list[str],
+) -> tuple[float | None, dict]:
     """The segment's frame rate and a record of where it came from (capture.json goliath.fps)."""
     video_path = folder / assumptions.rgb_video
     count = len(frame_ids)
@@ -702,17 +847,33 @@ def _segment_fps(folder: Path, name: str, source: str, frame_ids: list[int | Non
     for where, text in _timestamp_sources(folder, assumptions):
         times = _parse_timestamps(text)
         if times.size != count:
-            _warn(warnings, subject, f"segment {name}: {where} has {times.size} frame times for the {count} frames of {source}; not used for the frame rate", f"give one time per {source} frame in {where}, or remove it")
+            _warn(
+                warnings,
+                subject,
+                f"segment {name}: {where} has {times.size} frame times for the {count} frames of {source}; not used for the frame rate",
+                f"give one time per {source} frame in {where}, or remove it",
+            )
             continue
         fps, unit = _fps_from_timestamps(times, assumptions)
         if fps is None:
-            _warn(warnings, subject, f"segment {name}: {where}: {unit}; not used for the frame rate", f"check {folder / where.split(':')[0]}")
+            _warn(
+                warnings,
+                subject,
+                f"segment {name}: {where}: {unit}; not used for the frame rate",
+                f"check {folder / where.split(':')[0]}",
+            )
             continue
         return fps, {"fps": fps, "source": where, "unit": unit, "checked": True}
     if video_path.is_file():
         fps, video_frames = _video_info(video_path)
         if fps is not None:
-            record = {"fps": fps, "source": assumptions.rgb_video, "video_frames": video_frames, "frames": count, "checked": video_frames == count}
+            record = {
+                "fps": fps,
+                "source": assumptions.rgb_video,
+                "video_frames": video_frames,
+                "frames": count,
+                "checked": video_frames == count,
+            }
             if video_frames != count:
                 numbers = sorted(i for i in frame_ids if i is not None)
                 steps = np.diff(numbers)
@@ -721,12 +882,18 @@ def _segment_fps(folder: Path, name: str, source: str, frame_ids: list[int | Non
                     hint = f"; {source}'s frames are numbered in steps of {int(steps[0])}: if they number {assumptions.rgb_video}'s frames, their rate is {fps / steps[0]:g} fps"
                 seen = f"{video_frames} frames" if video_frames else "an unknown number of frames"
                 _warn(
-                    warnings, subject,
+                    warnings,
+                    subject,
                     f"segment {name}: frames come from {source} ({count} frames) but the frame rate {fps:g} fps from {assumptions.rgb_video}, which has {seen}; the rate may not be that of {source}'s frames{hint}",
                     f"check the frame rate of {folder / source} (capture.json fps; goliath.fps records its source), or put one time per frame in a {assumptions.timestamp_word}s.txt beside it",
                 )
             return fps, record
-    _warn(warnings, subject, f"segment {name}: no frame rate for the {count} frames of {source} (none from {assumptions.rgb_video}, no {assumptions.timestamp_word}s file); {assumptions.default_fps:g} fps assumed", f"put one time per frame in {folder / (assumptions.timestamp_word + 's.txt')}, or set GoliathPhoneAssumptions.default_fps")
+    _warn(
+        warnings,
+        subject,
+        f"segment {name}: no frame rate for the {count} frames of {source} (none from {assumptions.rgb_video}, no {assumptions.timestamp_word}s file); {assumptions.default_fps:g} fps assumed",
+        f"put one time per frame in {folder / (assumptions.timestamp_word + 's.txt')}, or set GoliathPhoneAssumptions.default_fps",
+    )
     return None, {"fps": None, "source": "default", "checked": False}
 
 
@@ -736,7 +903,16 @@ def _heads_folder(heads_dir: Path, assumptions: GoliathPhoneAssumptions) -> Path
     return nested if nested.is_dir() else heads_dir
 
 
-def _write_segment_frames(folder: Path, name: str, out_frames: Path, first_index: int, size: tuple[int, int] | None, subject: str, assumptions: GoliathPhoneAssumptions, warnings: list[str]) -> tuple[_Segment, tuple[int, int]]:
+def _write_segment_frames(
+    folder: Path,
+    name: str,
+    out_frames: Path,
+    first_index: int,
+    size: tuple[int, int] | None,
+    subject: str,
+    assumptions: GoliathPhoneAssumptions,
+    warnings: list[str],
+) -> tuple[_Segment, tuple[int, int]]:
     """Stream one segment's frames to `out_frames/{i:06d}.png` from `first_index` on; returns
     the segment record and the frame size (height, width), which must equal `size` if given."""
     zip_path, video_path = folder / assumptions.rgb_zip, folder / assumptions.rgb_video
@@ -750,22 +926,40 @@ def _write_segment_frames(folder: Path, name: str, out_frames: Path, first_index
             if size is None:
                 size = rgb.shape[:2]
             if rgb.shape[:2] != size:
-                raise _fail(subject, f"frame {key} of segment {name} is {rgb.shape[1]}x{rgb.shape[0]}, not {size[1]}x{size[0]} like the frames before it", "import segments of one capture session only")
+                raise _fail(
+                    subject,
+                    f"frame {key} of segment {name} is {rgb.shape[1]}x{rgb.shape[0]}, not {size[1]}x{size[0]} like the frames before it",
+                    "import segments of one capture session only",
+                )
             write_png(out_frames / FRAME_NAME.format(i=first_index + len(keys)), rgb)
             keys.append(key)
     except (ValueError, zipfile.BadZipFile, OSError) as exc:
-        raise _fail(subject, f"cannot read the frames of segment {name} ({exc})", f"check {folder}; re-extract the capture") from exc
+        raise _fail(
+            subject,
+            f"cannot read the frames of segment {name} ({exc})",
+            f"check {folder}; re-extract the capture",
+        ) from exc
     if not keys:
         raise _fail(subject, f"segment {name} has no frames in {source}", f"check {folder / source}")
-    frame_ids = [frame_number(k, assumptions) for k in keys] if source == assumptions.rgb_zip else list(range(len(keys)))
+    frame_ids = (
+        [frame_number(k, assumptions) for k in keys]
+        if source == assumptions.rgb_zip
+        else list(range(len(keys)))
+    )
     try:
         fps, fps_record = _segment_fps(folder, name, source, frame_ids, subject, assumptions, warnings)
     except (zipfile.BadZipFile, OSError) as exc:
-        raise _fail(subject, f"cannot read the frame times of segment {name} ({exc})", f"check {folder}; re-extract the capture") from exc
+        raise _fail(
+            subject,
+            f"cannot read the frame times of segment {name} ({exc})",
+            f"check {folder}; re-extract the capture",
+        ) from exc
     return _Segment(name, folder, keys, frame_ids, source, fps, fps_record), size
 
 
-def _segment_keypoints(seg: _Segment, subject: str, assumptions: GoliathPhoneAssumptions, warnings: list[str]) -> tuple[np.ndarray | None, str]:
+def _segment_keypoints(
+    seg: _Segment, subject: str, assumptions: GoliathPhoneAssumptions, warnings: list[str]
+) -> tuple[np.ndarray | None, str]:
     """[n, L, 3] keypoints of a segment's frames, or None with a note why not (annotations are
     optional: unreadable ones are left out rather than failing the import). Entries with a
     suffix we do not read are a StageInputError unless the readable ones cover every frame
@@ -783,7 +977,9 @@ def _segment_keypoints(seg: _Segment, subject: str, assumptions: GoliathPhoneAss
             if unknown:
                 suffixes = sorted({Path(n).suffix.lower() or "(none)" for n in unknown})
                 found = f"{path} has {len(unknown)} entries with suffixes we do not read ({', '.join(suffixes)}: {_some(unknown)})"
-                covered = (len(names) == 1 and frames > 1) or (bool(names) and _match(seg.frame_keys, names, assumptions) is not None)
+                covered = (len(names) == 1 and frames > 1) or (
+                    bool(names) and _match(seg.frame_keys, names, assumptions) is not None
+                )
                 if not covered:
                     raw = ", ".join(assumptions.keypoint_raw_suffixes)
                     raise _fail(
@@ -791,11 +987,19 @@ def _segment_keypoints(seg: _Segment, subject: str, assumptions: GoliathPhoneAss
                         f"{found}; its {len(names)} readable entries do not cover the {frames} frames of segment {seg.name}; we read {', '.join(understood)} ({raw}: raw {assumptions.keypoint_dtype} (x, y, confidence) triples)",
                         f"convert the entries to one of {', '.join(understood)}; if they are raw {assumptions.keypoint_dtype} (x, y, confidence) triples, add {', '.join(s for s in suffixes if s != '(none)') or 'their suffix'} to GoliathPhoneAssumptions.keypoint_raw_suffixes; or remove {path.name} to have landmarks detected",
                     )
-                _warn(warnings, subject, f"segment {seg.name}: skipped {found}; its {len(names)} readable entries cover the {frames} frames", f"nothing, if those entries are not keypoints; else convert them to one of {', '.join(understood)}")
+                _warn(
+                    warnings,
+                    subject,
+                    f"segment {seg.name}: skipped {found}; its {len(names)} readable entries cover the {frames} frames",
+                    f"nothing, if those entries are not keypoints; else convert them to one of {', '.join(understood)}",
+                )
             if len(names) == 1 and frames > 1:
                 whole = parse_keypoints(archive.read(names[0]), names[0], assumptions)
                 if whole.shape[0] % frames:
-                    return None, f"{seg.name}: one keypoint entry of {whole.shape[0]} points does not split over {frames} frames"
+                    return (
+                        None,
+                        f"{seg.name}: one keypoint entry of {whole.shape[0]} points does not split over {frames} frames",
+                    )
                 return whole.reshape(frames, -1, 3), ""
             matched = _match(seg.frame_keys, names, assumptions)
             if matched is None:
@@ -809,7 +1013,14 @@ def _segment_keypoints(seg: _Segment, subject: str, assumptions: GoliathPhoneAss
     return np.stack(points), ""
 
 
-def _segment_masks(seg: _Segment, width: int, height: int, subject: str, assumptions: GoliathPhoneAssumptions, warnings: list[str]) -> tuple[list[np.ndarray] | None, str, dict | None]:
+def _segment_masks(
+    seg: _Segment,
+    width: int,
+    height: int,
+    subject: str,
+    assumptions: GoliathPhoneAssumptions,
+    warnings: list[str],
+) -> tuple[list[np.ndarray] | None, str, dict | None]:
     """The segment's masks (uint8 0/255 [height, width] each), or None with a note why not, and
     what segmentations_fgbg.zip held (masks, visualizations, unclear PNGs, how paired).
 
@@ -838,10 +1049,28 @@ def _segment_masks(seg: _Segment, width: int, height: int, subject: str, assumpt
     except (ValueError, zipfile.BadZipFile, cv2.error) as exc:
         return None, f"{seg.name}: {assumptions.masks_zip} unreadable ({exc})", None
     visualizations = named_vis + content_vis
-    record = {"masks": len(masks), "visualizations": len(visualizations), "unclear": len(unclear), "frames": len(seg.frame_keys), "paired_by": None}
+    record = {
+        "masks": len(masks),
+        "visualizations": len(visualizations),
+        "unclear": len(unclear),
+        "frames": len(seg.frame_keys),
+        "paired_by": None,
+    }
     if visualizations:
-        how = ", ".join(t for t in (f"{len(named_vis)} by name" if named_vis else "", f"{len(content_vis)} by content (colour overlays)" if content_vis else "") if t)
-        _warn(warnings, subject, f"segment {seg.name}: skipped {len(visualizations)} visualization PNGs of {path.name} ({how}: {_some(visualizations)}); {len(masks)} PNGs read as masks", "nothing, if these are visualizations; if they are masks, store them as grey PNGs")
+        how = ", ".join(
+            t
+            for t in (
+                f"{len(named_vis)} by name" if named_vis else "",
+                f"{len(content_vis)} by content (colour overlays)" if content_vis else "",
+            )
+            if t
+        )
+        _warn(
+            warnings,
+            subject,
+            f"segment {seg.name}: skipped {len(visualizations)} visualization PNGs of {path.name} ({how}: {_some(visualizations)}); {len(masks)} PNGs read as masks",
+            "nothing, if these are visualizations; if they are masks, store them as grey PNGs",
+        )
     by_id: dict[int, str] = {}
     repeated = set()
     for name in masks:
@@ -850,7 +1079,11 @@ def _segment_masks(seg: _Segment, width: int, height: int, subject: str, assumpt
             repeated.add(number)
         elif number is not None:
             by_id[number] = name
-    unpaired = [key for key, number in zip(seg.frame_keys, seg.frame_ids) if number is None or number not in by_id or number in repeated]
+    unpaired = [
+        key
+        for key, number in zip(seg.frame_keys, seg.frame_ids)
+        if number is None or number not in by_id or number in repeated
+    ]
     if unpaired:
         found = [
             f"{len(masks)} masks ({_id_range([frame_number(n, assumptions) for n in masks])})",
@@ -861,13 +1094,27 @@ def _segment_masks(seg: _Segment, width: int, height: int, subject: str, assumpt
         problem = f"segment {seg.name}: cannot pair {path.name} with the frames by frame number: {', '.join(t for t in found if t)}; {len(unpaired)} frames have no mask of their number ({_some(unpaired)})"
         if repeated:
             problem += f"; frame numbers with more than one mask: {sorted(repeated)[:5]}"
-        _warn(warnings, subject, problem + "; no masks provided (they are computed instead)", f"name each mask by its frame's number in {seg.frames_from} ({{frame:06d}}.png), give visualizations a name with 'vis', or remove {path.name}")
+        _warn(
+            warnings,
+            subject,
+            problem + "; no masks provided (they are computed instead)",
+            f"name each mask by its frame's number in {seg.frames_from} ({{frame:06d}}.png), give visualizations a name with 'vis', or remove {path.name}",
+        )
         return None, f"{seg.name}: masks left out, they do not pair with the frames", record
     if unclear:
-        _warn(warnings, subject, f"segment {seg.name}: skipped {len(unclear)} PNGs of {path.name} that are neither clearly masks nor visualizations ({_some(unclear, 2)}); the masks cover every frame", "nothing, if they are not masks; else store masks as grey PNGs")
+        _warn(
+            warnings,
+            subject,
+            f"segment {seg.name}: skipped {len(unclear)} PNGs of {path.name} that are neither clearly masks nor visualizations ({_some(unclear, 2)}); the masks cover every frame",
+            "nothing, if they are not masks; else store masks as grey PNGs",
+        )
     extra = len(masks) - len(seg.frame_keys)
     record["paired_by"] = "frame number"
-    return [masks[by_id[number]] for number in seg.frame_ids], (f"{seg.name}: {extra} masks for frames not in {seg.frames_from} left out" if extra > 0 else ""), record
+    return (
+        [masks[by_id[number]] for number in seg.frame_ids],
+        (f"{seg.name}: {extra} masks for frames not in {seg.frames_from} left out" if extra > 0 else ""),
+        record,
+    )
 
 
 # ----------------------------------------------------------------------------- entry point
@@ -897,7 +1144,11 @@ def import_goliath_phone(
     """
     heads_dir = Path(heads_dir)
     if not heads_dir.is_dir():
-        raise _fail(subject, f"Goliath phone folder {heads_dir} does not exist", "point the subject sheet's path at a …--iPhone/Heads folder")
+        raise _fail(
+            subject,
+            f"Goliath phone folder {heads_dir} does not exist",
+            "point the subject sheet's path at a …--iPhone/Heads folder",
+        )
     root = _heads_folder(heads_dir, assumptions)
     notes: list[str] = []
     warnings: list[str] = []
@@ -910,7 +1161,11 @@ def import_goliath_phone(
             notes.append(f"{name}: skipped, no {assumptions.rgb_zip} or {assumptions.rgb_video}")
     if not present:
         found = sorted(p.name for p in root.iterdir() if p.is_dir())
-        raise _fail(subject, f"none of the segments {list(segments)} has frames under {root} (folders there: {found})", f"expected segment folders such as {list(assumptions.known_segments)} each with {assumptions.rgb_zip} or {assumptions.rgb_video}")
+        raise _fail(
+            subject,
+            f"none of the segments {list(segments)} has frames under {root} (folders there: {found})",
+            f"expected segment folders such as {list(assumptions.known_segments)} each with {assumptions.rgb_zip} or {assumptions.rgb_video}",
+        )
 
     capture = {
         "format": CAPTURE_FORMAT,
@@ -923,7 +1178,9 @@ def import_goliath_phone(
     with atomic_directory(out_bundle_dir) as tmp:
         read, size, start = [], None, 0
         for name in present:
-            seg, size = _write_segment_frames(root / name, name, tmp / "frames", start, size, subject, assumptions, warnings)
+            seg, size = _write_segment_frames(
+                root / name, name, tmp / "frames", start, size, subject, assumptions, warnings
+            )
             read.append(seg)
             start += len(seg.frame_keys)
         height, width = size
@@ -946,47 +1203,82 @@ def import_goliath_phone(
                 if parsed is None:
                     notes.append(f"{seg.name}: {assumptions.calib} not parseable")
                 elif parsed["problem"]:
-                    _warn(warnings, subject, f"segment {seg.name}: {parsed['problem']}; intrinsics marked implausible (not used)", f"leave only the size the intrinsics are for in {calib_path}, or label it (rgb: W H)")
+                    _warn(
+                        warnings,
+                        subject,
+                        f"segment {seg.name}: {parsed['problem']}; intrinsics marked implausible (not used)",
+                        f"leave only the size the intrinsics are for in {calib_path}, or label it (rgb: W H)",
+                    )
                 elif len(parsed["calib_sizes"]) > 1:
-                    notes.append(f"{seg.name}: {assumptions.calib} intrinsics taken as for {parsed['calib_size_from']}, rescaled to the {width}x{height} frames")
+                    notes.append(
+                        f"{seg.name}: {assumptions.calib} intrinsics taken as for {parsed['calib_size_from']}, rescaled to the {width}x{height} frames"
+                    )
             count = len(seg.frame_keys)
             segments_out.append({"name": seg.name, "start": start, "end": start + count - 1})
-            rows.extend({"index": start + i, "segment": seg.name, "source": seg.frames_from, "entry": key} for i, key in enumerate(seg.frame_keys))
+            rows.extend(
+                {"index": start + i, "segment": seg.name, "source": seg.frames_from, "entry": key}
+                for i, key in enumerate(seg.frame_keys)
+            )
             start += count
 
         known = [s for s in read if s.fps]
         fps = known[0].fps if known else assumptions.default_fps
         fps_source = f"{known[0].name}: {known[0].fps_record['source']}" if known else "default"
-        differing = [f"{s.name} {s.fps:g} fps ({s.fps_record['source']})" for s in known if abs(s.fps - fps) > 0.01 * fps]
+        differing = [
+            f"{s.name} {s.fps:g} fps ({s.fps_record['source']})"
+            for s in known
+            if abs(s.fps - fps) > 0.01 * fps
+        ]
         if differing:
-            _warn(warnings, subject, f"segments disagree on the frame rate: {fps:g} fps taken from {fps_source}, but {', '.join(differing)}", "import segments of one frame rate together (--segments)")
-        capture.update(fps=float(fps), frame_count=start, width=int(width), height=int(height), segments=segments_out)
+            _warn(
+                warnings,
+                subject,
+                f"segments disagree on the frame rate: {fps:g} fps taken from {fps_source}, but {', '.join(differing)}",
+                "import segments of one frame rate together (--segments)",
+            )
+        capture.update(
+            fps=float(fps), frame_count=start, width=int(width), height=int(height), segments=segments_out
+        )
         parsed_intrinsics = [v for v in intrinsics.values() if v is not None]
         if parsed_intrinsics:
             capture["provided_intrinsics"] = {**parsed_intrinsics[0], "segments": intrinsics}
 
         kp_counts = {k.shape[1] for k in keypoints if k is not None}
         if len(kp_counts) > 1:
-            notes.append(f"keypoint counts differ between segments ({sorted(kp_counts)}); no landmarks provided")
+            notes.append(
+                f"keypoint counts differ between segments ({sorted(kp_counts)}); no landmarks provided"
+            )
         if keypoints and all(k is not None for k in keypoints) and len(kp_counts) == 1:
-            points, confidence, entry = keypoints_to_bundle(np.concatenate(keypoints), width, height, assumptions)
+            points, confidence, entry = keypoints_to_bundle(
+                np.concatenate(keypoints), width, height, assumptions
+            )
             save_npz(tmp / "landmarks.npz", points=points, confidence=confidence)
             capture["landmarks"] = entry
             check = entry.get("layout_check")
             if check is not None and not check["passed"]:
                 rates = ", ".join(f"{k} {v:.0%}" for k, v in check["pass_rates"].items())
-                swapped = "; points 68 and 69 sit in each other's eyes (the irises in the other order, as in OpenPose's face-70?)" if check["irises_swapped"] else ""
+                swapped = (
+                    "; points 68 and 69 sit in each other's eyes (the irises in the other order, as in OpenPose's face-70?)"
+                    if check["irises_swapped"]
+                    else ""
+                )
                 _warn(
-                    warnings, subject,
+                    warnings,
+                    subject,
                     f"keypoints have 70 points per frame but do not look like iBUG-68 + irises: {', '.join(check['failed'])} (share of the {check['frames_checked']} frames with all points valid passing: {rates or 'none'}, needed {assumptions.keypoint_layout_min_pass:.0%}){swapped}; kept raw as {assumptions.unknown_layout}",
                     "check the keypoint layout of keypoints_2d.zip; if it is another 70-point layout, convert it to uravatar-70 (iBUG-68, then the subject's left and right iris centres)",
                 )
             if not entry["usable"]:
-                notes.append(f"keypoints have {entry['count']} points per frame, a layout we do not know; kept raw")
+                notes.append(
+                    f"keypoints have {entry['count']} points per frame, a layout we do not know; kept raw"
+                )
         if masks and all(m is not None for m in masks):
             save_npz(tmp / "masks.npz", masks=np.stack([m for seg_masks in masks for m in seg_masks]))
             capture["masks"] = {"file": "masks.npz", "provided": True, "exact": False}
-        atomic_write_text(tmp / "source_frames.csv", pd.DataFrame(rows, columns=["index", "segment", "source", "entry"]).to_csv(index=False))
+        atomic_write_text(
+            tmp / "source_frames.csv",
+            pd.DataFrame(rows, columns=["index", "segment", "source", "entry"]).to_csv(index=False),
+        )
         capture["goliath"] = {
             "heads_dir": str(heads_dir),
             "segments_read": present,

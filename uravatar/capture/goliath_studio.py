@@ -38,13 +38,13 @@ import pandas as pd
 import torch
 from PIL import Image, UnidentifiedImageError
 
-from uravatar.io.capture_format import CAPTURE_FORMAT, CAPTURE_VERSION
 from uravatar.capture import landmark_layouts as layouts
 from uravatar.capture import landmarks as lm
 from uravatar.capture.face_detection import face_mesh_detector
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.io.arrays import save_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json, atomic_write_text
+from uravatar.io.capture_format import CAPTURE_FORMAT, CAPTURE_VERSION
 from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, write_exr, write_png
@@ -260,7 +260,9 @@ def _note(notes: list[str], counter: Counter, kind: str, text: str) -> None:
 
 
 # ----------------------------------------------------------------------------- pure math
-def parse_krt(entry: dict, assumptions: GoliathStudioAssumptions = GOLIATH_STUDIO) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def parse_krt(
+    entry: dict, assumptions: GoliathStudioAssumptions = GOLIATH_STUDIO
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One KRT entry → (K [3, 3], R [3, 3], t [3]) float64, world→camera, Goliath units.
 
     K and T are stored transposed (`T.T[:3, :4]` = `[R|t]`). Raises ValueError when the
@@ -280,7 +282,9 @@ def parse_krt(entry: dict, assumptions: GoliathStudioAssumptions = GOLIATH_STUDI
     return K, R, t
 
 
-def scale_intrinsics(K: np.ndarray, sx: float, sy: float, pixel_centre: float = GOLIATH_STUDIO.pixel_centre) -> np.ndarray:
+def scale_intrinsics(
+    K: np.ndarray, sx: float, sy: float, pixel_centre: float = GOLIATH_STUDIO.pixel_centre
+) -> np.ndarray:
     """K [3, 3] for an image resized by (sx, sy): f' = f·s, c' = (c + 0.5)·s − 0.5 (pixel
     edges scale, centres at integers; the rule the goliath loader applies with s = 1/2)."""
     out = np.array(K, dtype=np.float64, copy=True)
@@ -292,14 +296,19 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float, pixel_centre: float = 
     return out
 
 
-def sensor_scale(width: int, height: int, assumptions: GoliathStudioAssumptions = GOLIATH_STUDIO) -> tuple[float, float] | None:
+def sensor_scale(
+    width: int, height: int, assumptions: GoliathStudioAssumptions = GOLIATH_STUDIO
+) -> tuple[float, float] | None:
     """(sx, sy) from the sensor K is given for to a decoded `width`×`height` image, with the
     sensor's orientation matched to the image's; None when the aspect ratios disagree by more
     than `size_tolerance_px`."""
     long_side, short_side = max(assumptions.sensor_size), min(assumptions.sensor_size)
     sensor_w, sensor_h = (long_side, short_side) if width >= height else (short_side, long_side)
     sx, sy = width / sensor_w, height / sensor_h
-    if abs(height - sensor_h * sx) > assumptions.size_tolerance_px or abs(width - sensor_w * sy) > assumptions.size_tolerance_px:
+    if (
+        abs(height - sensor_h * sx) > assumptions.size_tolerance_px
+        or abs(width - sensor_w * sy) > assumptions.size_tolerance_px
+    ):
         return None
     return sx, sy
 
@@ -309,7 +318,9 @@ def to_linear(raw: np.ndarray, assumptions: GoliathStudioAssumptions = GOLIATH_S
     float32: (raw − black level) · white balance / code_max, clamped (goliath loader)."""
     scale = assumptions.code_max / 65535.0 if raw.dtype == np.uint16 else 1.0
     values = raw.astype(np.float32) * np.float32(scale)
-    values = (values - np.asarray(assumptions.black_level, np.float32)) * np.asarray(assumptions.white_balance, np.float32)
+    values = (values - np.asarray(assumptions.black_level, np.float32)) * np.asarray(
+        assumptions.white_balance, np.float32
+    )
     low, high = assumptions.linear_range
     return np.clip(values / np.float32(assumptions.code_max), low, high).astype(np.float32)
 
@@ -357,7 +368,9 @@ def spread_indices(total: int, count: int | None) -> list[int]:
     return sorted(set(np.linspace(0, total - 1, max(count, 1)).round().astype(int).tolist()))
 
 
-def foreground_mask(labels: np.ndarray, width: int, height: int, assumptions: GoliathStudioAssumptions = GOLIATH_STUDIO) -> np.ndarray:
+def foreground_mask(
+    labels: np.ndarray, width: int, height: int, assumptions: GoliathStudioAssumptions = GOLIATH_STUDIO
+) -> np.ndarray:
     """Part labels [H', W'] or [H', W', C] → uint8 0/255 [height, width], foreground where a
     label ≠ background_label; resized (area or linear filter, then > 0.5) when sizes differ."""
     labels = np.asarray(labels)
@@ -366,7 +379,11 @@ def foreground_mask(labels: np.ndarray, width: int, height: int, assumptions: Go
         fg = fg.any(axis=2)
     if fg.shape != (height, width):
         shrink = width < fg.shape[1]
-        resized = cv2.resize(fg.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        resized = cv2.resize(
+            fg.astype(np.float32),
+            (width, height),
+            interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR,
+        )
         fg = resized > 0.5
     return np.where(fg, MASK_FOREGROUND, 0).astype(np.uint8)
 
@@ -375,7 +392,11 @@ def detection_image(linear: np.ndarray, settings: StudioImportSettings) -> np.nd
     """sRGB uint8 [H, W, 3] for the face detector: the view brightened so its
     `detect_percentile` value maps to `detect_white` (gain in [1, detect_max_gain])."""
     level = float(np.percentile(linear, settings.detect_percentile))
-    gain = settings.detect_max_gain if level <= 0 else float(np.clip(settings.detect_white / level, 1.0, settings.detect_max_gain))
+    gain = (
+        settings.detect_max_gain
+        if level <= 0
+        else float(np.clip(settings.detect_white / level, 1.0, settings.detect_max_gain))
+    )
     return linear_to_srgb_uint8(linear * gain)
 
 
@@ -386,12 +407,18 @@ def frame_number(name: str, assumptions: GoliathStudioAssumptions = GOLIATH_STUD
     return int(match.group(1)) if match else None
 
 
-def _frame_entries(archive: zipfile.ZipFile, suffixes: tuple[str, ...], assumptions: GoliathStudioAssumptions) -> dict[int, str]:
+def _frame_entries(
+    archive: zipfile.ZipFile, suffixes: tuple[str, ...], assumptions: GoliathStudioAssumptions
+) -> dict[int, str]:
     """frame id → entry name of the files with one of `suffixes` (no folders, hidden files)."""
     entries: dict[int, str] = {}
     for info in archive.infolist():
         path = Path(info.filename)
-        if info.is_dir() or any(part.startswith((".", "__MACOSX")) for part in path.parts) or path.suffix.lower() not in suffixes:
+        if (
+            info.is_dir()
+            or any(part.startswith((".", "__MACOSX")) for part in path.parts)
+            or path.suffix.lower() not in suffixes
+        ):
             continue
         number = frame_number(info.filename, assumptions)
         if number is not None:
@@ -403,28 +430,48 @@ def _read_json(path: Path, subject: str, what: str):
     try:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise _fail(subject, f"cannot read {what} {path} ({exc})", "re-download or re-extract the Goliath capture; the file must be valid JSON") from exc
+        raise _fail(
+            subject,
+            f"cannot read {what} {path} ({exc})",
+            "re-download or re-extract the Goliath capture; the file must be valid JSON",
+        ) from exc
 
 
-def read_calibration(capture_dir: Path, subject: str, assumptions: GoliathStudioAssumptions, notes: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def read_calibration(
+    capture_dir: Path, subject: str, assumptions: GoliathStudioAssumptions, notes: list[str]
+) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """camera id → (K, R, t) of every well-formed KRT entry (malformed ones are noted).
     Raises StageInputError when the file is missing, unreadable or has no entry."""
     path = capture_dir / assumptions.calibration
     if not path.is_file():
-        raise _fail(subject, f"{path} does not exist", f"point --capture at a Goliath …--Head folder holding {assumptions.calibration}")
+        raise _fail(
+            subject,
+            f"{path} does not exist",
+            f"point --capture at a Goliath …--Head folder holding {assumptions.calibration}",
+        )
     content = _read_json(path, subject, "the camera calibration")
     entries = content.get(assumptions.krt_key) if isinstance(content, dict) else None
     if not isinstance(entries, list) or not entries:
-        raise _fail(subject, f"{path} has no {assumptions.krt_key!r} list of cameras", f"expected {{\"{assumptions.krt_key}\": [{{\"{assumptions.camera_key}\", \"K\", \"T\"}}, …]}}")
+        raise _fail(
+            subject,
+            f"{path} has no {assumptions.krt_key!r} list of cameras",
+            f'expected {{"{assumptions.krt_key}": [{{"{assumptions.camera_key}", "K", "T"}}, …]}}',
+        )
     cameras = {}
     for entry in entries:
         try:
             cid = str(entry[assumptions.camera_key])
             cameras[cid] = parse_krt(entry, assumptions)
         except (KeyError, TypeError, ValueError) as exc:
-            notes.append(f"calibration entry {entry.get(assumptions.camera_key, '?') if isinstance(entry, dict) else '?'} skipped ({exc})")
+            notes.append(
+                f"calibration entry {entry.get(assumptions.camera_key, '?') if isinstance(entry, dict) else '?'} skipped ({exc})"
+            )
     if not cameras:
-        raise _fail(subject, f"no camera in {path} has a usable K and T", "re-download the capture's camera_calibration.json")
+        raise _fail(
+            subject,
+            f"no camera in {path} has a usable K and T",
+            "re-download the capture's camera_calibration.json",
+        )
     return cameras
 
 
@@ -435,23 +482,43 @@ def read_lights(capture_dir: Path, subject: str, assumptions: GoliathStudioAssum
     meta_path = capture_dir / assumptions.light_pattern_metadata
     for path in (per_frame_path, meta_path):
         if not path.is_file():
-            raise _fail(subject, f"{path} does not exist; without light patterns no frame can be relit", "re-extract the capture's lights/ folder")
+            raise _fail(
+                subject,
+                f"{path} does not exist; without light patterns no frame can be relit",
+                "re-extract the capture's lights/ folder",
+            )
     per_frame = _read_json(per_frame_path, subject, "the per-frame light patterns")
     meta = _read_json(meta_path, subject, "the light pattern metadata")
     fix = f"{assumptions.light_pattern_metadata} needs light_positions (N×3) and light_patterns[i].light_index_durations; {assumptions.light_pattern_per_frame} a list of [frame, pattern]"
     try:
-        positions = np.asarray(meta["light_positions"], dtype=np.float64).reshape(-1, 3) * assumptions.length_scale
-        patterns = [[(int(light), float(duration) / assumptions.duration_unit) for light, duration in p["light_index_durations"]] for p in meta["light_patterns"]]
+        positions = (
+            np.asarray(meta["light_positions"], dtype=np.float64).reshape(-1, 3) * assumptions.length_scale
+        )
+        patterns = [
+            [
+                (int(light), float(duration) / assumptions.duration_unit)
+                for light, duration in p["light_index_durations"]
+            ]
+            for p in meta["light_patterns"]
+        ]
         table = {int(frame): int(pattern) for frame, pattern in per_frame}
     except (KeyError, TypeError, ValueError) as exc:
         raise _fail(subject, f"the light files in {meta_path.parent} are malformed ({exc!r})", fix) from exc
     bad = [i for i, p in enumerate(patterns) if any(not 0 <= light < len(positions) for light, _ in p)]
     if bad or not patterns:
-        raise _fail(subject, f"light patterns {bad[:5]} name lights outside the {len(positions)} light positions" if bad else "no light pattern is listed", fix)
+        raise _fail(
+            subject,
+            f"light patterns {bad[:5]} name lights outside the {len(positions)} light positions"
+            if bad
+            else "no light pattern is listed",
+            fix,
+        )
     return _Lights(positions=positions, patterns=patterns, per_frame=table)
 
 
-def read_splits(capture_dir: Path, subject: str, assumptions: GoliathStudioAssumptions) -> dict[int, str] | None:
+def read_splits(
+    capture_dir: Path, subject: str, assumptions: GoliathStudioAssumptions
+) -> dict[int, str] | None:
     """frame id → split from frame_splits_list.csv, or None when the file is absent."""
     path = capture_dir / assumptions.frame_splits
     if not path.is_file():
@@ -460,10 +527,16 @@ def read_splits(capture_dir: Path, subject: str, assumptions: GoliathStudioAssum
         table = pd.read_csv(path, dtype={"split": str})
         return {int(f): str(s) for f, s in zip(table["frame"], table["split"])}
     except (OSError, KeyError, ValueError, pd.errors.ParserError) as exc:
-        raise _fail(subject, f"cannot read {path} ({exc!r})", "the file needs columns frame, split; delete it to import every frame") from exc
+        raise _fail(
+            subject,
+            f"cannot read {path} ({exc!r})",
+            "the file needs columns frame, split; delete it to import every frame",
+        ) from exc
 
 
-def read_head_poses(archive: zipfile.ZipFile | None, frames: list[int], assumptions: GoliathStudioAssumptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def read_head_poses(
+    archive: zipfile.ZipFile | None, frames: list[int], assumptions: GoliathStudioAssumptions
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(R [F, 3, 3], t [F, 3] metres, valid [F]) head→world per frame id; missing or
     unreadable entries are invalid (R = I, t = 0)."""
     R = np.tile(np.eye(3, dtype=np.float32), (len(frames), 1, 1))
@@ -476,7 +549,9 @@ def read_head_poses(archive: zipfile.ZipFile | None, frames: list[int], assumpti
         if frame not in entries:
             continue
         try:
-            Rt = np.loadtxt(io.StringIO(archive.read(entries[frame]).decode("utf-8")), dtype=np.float64, ndmin=2)
+            Rt = np.loadtxt(
+                io.StringIO(archive.read(entries[frame]).decode("utf-8")), dtype=np.float64, ndmin=2
+            )
         except (ValueError, UnicodeDecodeError):
             continue
         if Rt.shape != (3, 4) or not np.isfinite(Rt).all():
@@ -497,7 +572,14 @@ def _decode_rgb(data: bytes) -> np.ndarray:
         bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if bgr is None:
             raise ValueError("neither Pillow nor OpenCV can decode it") from None
-        array = cv2.cvtColor(bgr, cv2.COLOR_GRAY2RGB if bgr.ndim == 2 else cv2.COLOR_BGRA2RGB if bgr.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+        array = cv2.cvtColor(
+            bgr,
+            cv2.COLOR_GRAY2RGB
+            if bgr.ndim == 2
+            else cv2.COLOR_BGRA2RGB
+            if bgr.shape[2] == 4
+            else cv2.COLOR_BGR2RGB,
+        )
     if array.ndim == 2:
         array = np.repeat(array[:, :, None], 3, axis=2)
     return np.ascontiguousarray(array[:, :, :3])
@@ -514,14 +596,30 @@ def _decode_labels(data: bytes) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- planning
-def _usable_cameras(capture_dir: Path, calibration: dict, subject: str, assumptions: GoliathStudioAssumptions, notes: list[str], figures: dict) -> list[_Camera]:
+def _usable_cameras(
+    capture_dir: Path,
+    calibration: dict,
+    subject: str,
+    assumptions: GoliathStudioAssumptions,
+    notes: list[str],
+    figures: dict,
+) -> list[_Camera]:
     """The calibrated cameras with an image zip and a segmentation zip, in id order (those
     without segmentation are noted: they would have no masks). StageInputError when none."""
-    image_dir, mask_dir = capture_dir / assumptions.image_folder, capture_dir / assumptions.segmentation_folder
-    with_images = [cid for cid in sorted(calibration) if (image_dir / assumptions.image_zip.format(camera=cid)).is_file()]
+    image_dir, mask_dir = (
+        capture_dir / assumptions.image_folder,
+        capture_dir / assumptions.segmentation_folder,
+    )
+    with_images = [
+        cid for cid in sorted(calibration) if (image_dir / assumptions.image_zip.format(camera=cid)).is_file()
+    ]
     figures.update(cameras_in_calibration=len(calibration), cameras_with_images=len(with_images))
     if not with_images:
-        raise _fail(subject, f"none of the {len(calibration)} calibrated cameras has an image zip in {image_dir}", f"expected {assumptions.image_folder}/{assumptions.image_zip.format(camera='<cameraId>')} for the cameraIds of {assumptions.calibration}")
+        raise _fail(
+            subject,
+            f"none of the {len(calibration)} calibrated cameras has an image zip in {image_dir}",
+            f"expected {assumptions.image_folder}/{assumptions.image_zip.format(camera='<cameraId>')} for the cameraIds of {assumptions.calibration}",
+        )
     usable, unsegmented = [], []
     for cid in with_images:
         mask_zip = mask_dir / assumptions.segmentation_zip.format(camera=cid)
@@ -532,9 +630,15 @@ def _usable_cameras(capture_dir: Path, calibration: dict, subject: str, assumpti
         usable.append(_Camera(cid, K, R, t, image_dir / assumptions.image_zip.format(camera=cid), mask_zip))
     figures["cameras_without_segmentation"] = len(unsegmented)
     if unsegmented:
-        notes.append(f"cameras without {assumptions.segmentation_folder} skipped (no masks): {', '.join(unsegmented[:MAX_NOTES])}{' …' if len(unsegmented) > MAX_NOTES else ''}")
+        notes.append(
+            f"cameras without {assumptions.segmentation_folder} skipped (no masks): {', '.join(unsegmented[:MAX_NOTES])}{' …' if len(unsegmented) > MAX_NOTES else ''}"
+        )
     if not usable:
-        raise _fail(subject, f"none of the {len(with_images)} cameras with images has a {assumptions.segmentation_folder}/{assumptions.segmentation_zip.format(camera='<cameraId>')}", "masks come only from the capture's part segmentation; re-extract segmentation_parts/")
+        raise _fail(
+            subject,
+            f"none of the {len(with_images)} cameras with images has a {assumptions.segmentation_folder}/{assumptions.segmentation_zip.format(camera='<cameraId>')}",
+            "masks come only from the capture's part segmentation; re-extract segmentation_parts/",
+        )
     return usable
 
 
@@ -547,7 +651,13 @@ def _nearest_mask(frame: int, mask_frames: list[int], max_gap: int) -> int | Non
     return min(candidates, key=lambda c: (abs(c - frame), c)) if candidates else None
 
 
-def _plan_frames(cameras: list[_Camera], lights: _Lights, splits: dict[int, str] | None, settings: StudioImportSettings, counts: Counter) -> list[_FramePlan]:
+def _plan_frames(
+    cameras: list[_Camera],
+    lights: _Lights,
+    splits: dict[int, str] | None,
+    settings: StudioImportSettings,
+    counts: Counter,
+) -> list[_FramePlan]:
     """The frames to import with their views, from the zip listings alone; counts what is
     skipped (docs/studio_capture.md lists the counters). Candidates are the frames with an
     image in at least one of `cameras`."""
@@ -569,7 +679,11 @@ def _plan_frames(cameras: list[_Camera], lights: _Lights, splits: dict[int, str]
             if frame not in cam.images:
                 counts["skipped_missing_image"] += 1
                 continue
-            mask_from = frame if frame in cam.masks else _nearest_mask(frame, mask_frames[v], settings.mask_max_frame_gap)
+            mask_from = (
+                frame
+                if frame in cam.masks
+                else _nearest_mask(frame, mask_frames[v], settings.mask_max_frame_gap)
+            )
             if mask_from is None:
                 counts["skipped_missing_mask"] += 1
                 continue
@@ -581,7 +695,9 @@ def _plan_frames(cameras: list[_Camera], lights: _Lights, splits: dict[int, str]
     return plans
 
 
-def _fit_camera(cam: _Camera, settings: StudioImportSettings, assumptions: GoliathStudioAssumptions, notes: list[str]) -> bool:
+def _fit_camera(
+    cam: _Camera, settings: StudioImportSettings, assumptions: GoliathStudioAssumptions, notes: list[str]
+) -> bool:
     """Fill in `cam.decoded_size`, `release_scale` and `out` (our camera: metres, K for the
     written size) from its first decodable image (of the first FIT_ATTEMPTS); False (with a
     note) when none decodes or the size or K do not fit the image."""
@@ -596,11 +712,15 @@ def _fit_camera(cam: _Camera, settings: StudioImportSettings, assumptions: Golia
         return False
     scale = sensor_scale(width, height, assumptions)
     if scale is None:
-        notes.append(f"camera {cam.id}: images are {width}x{height}, not the {assumptions.sensor_size[0]}x{assumptions.sensor_size[1]} sensor's aspect; skipped")
+        notes.append(
+            f"camera {cam.id}: images are {width}x{height}, not the {assumptions.sensor_size[0]}x{assumptions.sensor_size[1]} sensor's aspect; skipped"
+        )
         return False
     K = scale_intrinsics(cam.K, *scale, assumptions.pixel_centre)
     if not (0 < K[0, 2] < width and 0 < K[1, 2] < height):
-        notes.append(f"camera {cam.id}: principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) lies outside its {width}x{height} images; skipped")
+        notes.append(
+            f"camera {cam.id}: principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) lies outside its {width}x{height} images; skipped"
+        )
         return False
     out_w, out_h = width, height
     if settings.max_size is not None and max(width, height) > settings.max_size:
@@ -608,7 +728,13 @@ def _fit_camera(cam: _Camera, settings: StudioImportSettings, assumptions: Golia
         out_w, out_h = max(1, round(width * factor)), max(1, round(height * factor))
         K = scale_intrinsics(K, out_w / width, out_h / height, assumptions.pixel_centre)
     cam.decoded_size, cam.release_scale = (height, width), float(scale[0])
-    cam.out = PinholeCamera(K=torch.as_tensor(K), R=torch.as_tensor(cam.R), t=torch.as_tensor(cam.t * assumptions.length_scale), width=int(out_w), height=int(out_h))
+    cam.out = PinholeCamera(
+        K=torch.as_tensor(K),
+        R=torch.as_tensor(cam.R),
+        t=torch.as_tensor(cam.t * assumptions.length_scale),
+        width=int(out_w),
+        height=int(out_h),
+    )
     return True
 
 
@@ -617,7 +743,9 @@ def _lights_json(lights: _Lights, frame_patterns: list[int], assumptions: Goliat
     listing it); each pattern also carries its own per-light intensities (durations vary)."""
     base = np.zeros(len(lights.positions))
     seen = np.zeros(len(lights.positions), bool)
-    order = [assumptions.full_on_pattern] + [i for i in range(len(lights.patterns)) if i != assumptions.full_on_pattern]
+    order = [assumptions.full_on_pattern] + [
+        i for i in range(len(lights.patterns)) if i != assumptions.full_on_pattern
+    ]
     for i in order:
         if 0 <= i < len(lights.patterns):
             for light, intensity in lights.patterns[i]:
@@ -625,8 +753,14 @@ def _lights_json(lights: _Lights, frame_patterns: list[int], assumptions: Goliat
                     base[light], seen[light] = intensity, True
     return {
         "units": f"metres; intensity is light-on duration / {assumptions.duration_unit:g} (Goliath), grey RGB, relative units; patterns list their own per-light intensities",
-        "lights": [{"id": i, "position": p.tolist(), "intensity": [float(base[i])] * 3} for i, p in enumerate(lights.positions)],
-        "patterns": [{"id": k, "lights": [light for light, _ in p], "intensities": [[float(x)] * 3 for _, x in p]} for k, p in enumerate(lights.patterns)],
+        "lights": [
+            {"id": i, "position": p.tolist(), "intensity": [float(base[i])] * 3}
+            for i, p in enumerate(lights.positions)
+        ],
+        "patterns": [
+            {"id": k, "lights": [light for light, _ in p], "intensities": [[float(x)] * 3 for _, x in p]}
+            for k, p in enumerate(lights.patterns)
+        ],
         "frames": [{"frame": f, "pattern": int(p)} for f, p in enumerate(frame_patterns)],
     }
 
@@ -658,7 +792,9 @@ class _Written:
     labels: list[str] = field(default_factory=list)
 
 
-def _read_view(cam: _Camera, view: _View, assumptions: GoliathStudioAssumptions) -> tuple[np.ndarray, np.ndarray]:
+def _read_view(
+    cam: _Camera, view: _View, assumptions: GoliathStudioAssumptions
+) -> tuple[np.ndarray, np.ndarray]:
     """(linear [h, w, 3] at the written size, mask uint8 0/255 [h, w]) of one view; ValueError
     when an entry does not decode or the image is not the camera's size."""
     try:
@@ -667,14 +803,25 @@ def _read_view(cam: _Camera, view: _View, assumptions: GoliathStudioAssumptions)
     except (zipfile.BadZipFile, KeyError) as exc:
         raise ValueError(str(exc)) from None
     if raw.shape[:2] != cam.decoded_size:
-        raise ValueError(f"image is {raw.shape[1]}x{raw.shape[0]}, not {cam.decoded_size[1]}x{cam.decoded_size[0]} like the camera's others")
+        raise ValueError(
+            f"image is {raw.shape[1]}x{raw.shape[0]}, not {cam.decoded_size[1]}x{cam.decoded_size[0]} like the camera's others"
+        )
     linear = to_linear(raw, assumptions)
     if linear.shape[:2] != (cam.out.height, cam.out.width):
         linear = cv2.resize(linear, (cam.out.width, cam.out.height), interpolation=cv2.INTER_AREA)
     return linear, foreground_mask(labels, cam.out.width, cam.out.height, assumptions)
 
 
-def _write_frames(bundle: Path, cameras: list[_Camera], plans: list[_FramePlan], settings: StudioImportSettings, assumptions: GoliathStudioAssumptions, notes: list[str], note_counts: Counter, counts: Counter) -> _Written:
+def _write_frames(
+    bundle: Path,
+    cameras: list[_Camera],
+    plans: list[_FramePlan],
+    settings: StudioImportSettings,
+    assumptions: GoliathStudioAssumptions,
+    notes: list[str],
+    note_counts: Counter,
+    counts: Counter,
+) -> _Written:
     """Stream the planned frames' views into `bundle` as EXR + mask PNG, numbering kept
     frames 0..F-1, and detect landmarks on each view (MediaPipe Face Mesh → uravatar-70,
     the landmarks stage's functions). A frame left with fewer than `min_views` readable
@@ -699,12 +846,19 @@ def _write_frames(bundle: Path, cameras: list[_Camera], plans: list[_FramePlan],
                 linear, mask = _read_view(cam, view, assumptions)
             except ValueError as exc:
                 counts["skipped_unreadable"] += 1
-                _note(notes, note_counts, "unreadable", f"frame {plan.frame} camera {cam.id}: {exc}; view skipped")
+                _note(
+                    notes,
+                    note_counts,
+                    "unreadable",
+                    f"frame {plan.frame} camera {cam.id}: {exc}; view skipped",
+                )
                 continue
             written.append(write_exr(bundle / IMAGE_NAME.format(camera=cam.id, frame=index), linear))
             written.append(write_png(bundle / MASK_NAME.format(camera=cam.id, frame=index), mask))
             detect_rgb = detection_image(linear, settings)
-            found = lm.mediapipe_frame(detector.detect(detect_rgb), cam.out.width, cam.out.height, settings.landmarks)
+            found = lm.mediapipe_frame(
+                detector.detect(detect_rgb), cam.out.width, cam.out.height, settings.landmarks
+            )
             reasons[found.reason] += 1
             if found.valid:  # a view without a usable face keeps confidence 0 (and points 0)
                 points[view.camera] = np.nan_to_num(found.points, nan=0.0)
@@ -714,7 +868,12 @@ def _write_frames(bundle: Path, cameras: list[_Camera], plans: list[_FramePlan],
             if view.mask_from != plan.frame:
                 borrowed_from[view.camera] = view.mask_from
             if index < settings.sheet_frames and view.camera in sheet_views:
-                tiles.append((lm.overlay_tile(detect_rgb, found, mask, settings.landmarks), f"{index} cam{cam.id}" + ("" if found.valid else f" {found.reason}")))
+                tiles.append(
+                    (
+                        lm.overlay_tile(detect_rgb, found, mask, settings.landmarks),
+                        f"{index} cam{cam.id}" + ("" if found.valid else f" {found.reason}"),
+                    )
+                )
         if present.sum() < settings.min_views:
             for path in written:
                 path.unlink()
@@ -750,7 +909,18 @@ SKIP_COUNTERS = (
 )
 
 
-def _write_metadata(bundle: Path, subject: str, capture_dir: Path, cameras: list[_Camera], written: _Written, lights: _Lights, pose_zip: zipfile.ZipFile | None, assumptions: GoliathStudioAssumptions, notes: list[str], counts: Counter) -> dict:
+def _write_metadata(
+    bundle: Path,
+    subject: str,
+    capture_dir: Path,
+    cameras: list[_Camera],
+    written: _Written,
+    lights: _Lights,
+    pose_zip: zipfile.ZipFile | None,
+    assumptions: GoliathStudioAssumptions,
+    notes: list[str],
+    counts: Counter,
+) -> dict:
     """calibration.json, lights.json, landmarks.npz, head_pose.npz, views.npz,
     source_frames.csv and capture.json of the written frames; returns capture.json."""
     kept = written.kept
@@ -758,12 +928,22 @@ def _write_metadata(bundle: Path, subject: str, capture_dir: Path, cameras: list
     present = np.stack(written.present)
     head_R, head_t, head_valid = read_head_poses(pose_zip, frames, assumptions)
     counts["missing_head_pose"] = int((~head_valid).sum())
-    atomic_write_json(bundle / "calibration.json", {"convention": CONVENTION, "cameras": [{"id": cam.id, **cam.out.as_dict()} for cam in cameras]})
+    atomic_write_json(
+        bundle / "calibration.json",
+        {"convention": CONVENTION, "cameras": [{"id": cam.id, **cam.out.as_dict()} for cam in cameras]},
+    )
     atomic_write_json(bundle / "lights.json", _lights_json(lights, [p.pattern for p in kept], assumptions))
-    save_npz(bundle / "landmarks.npz", points=np.stack(written.points), confidence=np.stack(written.confidence), valid=np.stack(written.valid))
+    save_npz(
+        bundle / "landmarks.npz",
+        points=np.stack(written.points),
+        confidence=np.stack(written.confidence),
+        valid=np.stack(written.valid),
+    )
     save_npz(bundle / "head_pose.npz", R=head_R, t=head_t, valid=head_valid)
     borrowed_from = np.stack(written.borrowed_from)
-    save_npz(bundle / "views.npz", present=present, mask_borrowed=borrowed_from >= 0, mask_from_frame=borrowed_from)
+    save_npz(
+        bundle / "views.npz", present=present, mask_borrowed=borrowed_from >= 0, mask_from_frame=borrowed_from
+    )
     table = pd.DataFrame(
         {
             "index": range(len(kept)),
@@ -786,7 +966,14 @@ def _write_metadata(bundle: Path, subject: str, capture_dir: Path, cameras: list
         "exposure": assumptions.exposure,
         "images": IMAGE_NAME,
         "masks": MASK_NAME,
-        "landmarks": {"file": "landmarks.npz", "provided": True, "exact": False, "layout": layouts.URAVATAR_70, "count": layouts.URAVATAR_POINTS, "detector": lm.SOURCE_MEDIAPIPE},
+        "landmarks": {
+            "file": "landmarks.npz",
+            "provided": True,
+            "exact": False,
+            "layout": layouts.URAVATAR_70,
+            "count": layouts.URAVATAR_POINTS,
+            "detector": lm.SOURCE_MEDIAPIPE,
+        },
         "head_pose": {"file": "head_pose.npz", "convention": HEAD_POSE_CONVENTION},
         "view_presence": {"file": "views.npz", "complete": bool(present.all())},
         "source_frames": "source_frames.csv",
@@ -830,7 +1017,11 @@ def import_goliath_studio(
     """
     capture_dir = Path(capture_dir)
     if not capture_dir.is_dir():
-        raise _fail(subject, f"Goliath capture folder {capture_dir} does not exist", "point --capture at a m--…--Head folder")
+        raise _fail(
+            subject,
+            f"Goliath capture folder {capture_dir} does not exist",
+            "point --capture at a m--…--Head folder",
+        )
     notes: list[str] = []
     figures: dict = {}
     counts: Counter = Counter()
@@ -839,7 +1030,11 @@ def import_goliath_studio(
     lights = read_lights(capture_dir, subject, assumptions)
     splits = read_splits(capture_dir, subject, assumptions)
     if settings.splits is not None and splits is None:
-        raise _fail(subject, f"splits {list(settings.splits)} were asked for but {capture_dir / assumptions.frame_splits} does not exist", "leave out --split to import every frame")
+        raise _fail(
+            subject,
+            f"splits {list(settings.splits)} were asked for but {capture_dir / assumptions.frame_splits} does not exist",
+            "leave out --split to import every frame",
+        )
     cameras = _usable_cameras(capture_dir, calibration, subject, assumptions, notes, figures)
     if settings.cameras is not None:
         centres = np.stack([-cam.R.T @ cam.t for cam in cameras])
@@ -858,14 +1053,26 @@ def import_goliath_studio(
                 cam.masks = _frame_entries(cam.mask_archive, assumptions.mask_suffixes, assumptions)
             pose_zip = stack.enter_context(zipfile.ZipFile(pose_path)) if pose_path.is_file() else None
         except (zipfile.BadZipFile, OSError) as exc:
-            raise _fail(subject, f"a zip of {capture_dir} cannot be opened ({exc})", "re-download the capture; the zip is truncated or corrupt") from exc
+            raise _fail(
+                subject,
+                f"a zip of {capture_dir} cannot be opened ({exc})",
+                "re-download the capture; the zip is truncated or corrupt",
+            ) from exc
 
         cameras = [cam for cam in cameras if _fit_camera(cam, settings, assumptions, notes)]
         if not cameras:
-            raise _fail(subject, f"no camera of {capture_dir} has images that fit its calibration ({'; '.join(notes[-3:])})", f"check {assumptions.image_folder}/ and {assumptions.calibration} (sensor assumed {assumptions.sensor_size[0]}x{assumptions.sensor_size[1]}, see --sensor-size)")
-        odd = [cam.id for cam in cameras if abs(cam.release_scale - 1.0 / assumptions.release_downsample) > 1e-6]
+            raise _fail(
+                subject,
+                f"no camera of {capture_dir} has images that fit its calibration ({'; '.join(notes[-3:])})",
+                f"check {assumptions.image_folder}/ and {assumptions.calibration} (sensor assumed {assumptions.sensor_size[0]}x{assumptions.sensor_size[1]}, see --sensor-size)",
+            )
+        odd = [
+            cam.id for cam in cameras if abs(cam.release_scale - 1.0 / assumptions.release_downsample) > 1e-6
+        ]
         if odd:
-            notes.append(f"cameras {', '.join(odd[:MAX_NOTES])}: images are {cameras[0].release_scale:g} of the sensor size, not 1/{assumptions.release_downsample:g} as released; K scaled to the decoded size")
+            notes.append(
+                f"cameras {', '.join(odd[:MAX_NOTES])}: images are {cameras[0].release_scale:g} of the sensor size, not 1/{assumptions.release_downsample:g} as released; K scaled to the decoded size"
+            )
         rig_note = _rig_note(cameras, assumptions)
         if rig_note:
             notes.append(rig_note)
@@ -875,17 +1082,43 @@ def import_goliath_studio(
         counts["frames_not_selected"] = len(plans) - len(chosen)
         plans = [plans[i] for i in chosen]
         if not plans:
-            raise _fail(subject, f"no frame of {capture_dir} has a light pattern and an image and mask in at least {settings.min_views} of the {len(cameras)} cameras ({dict(counts)})", "check the capture's image/, segmentation_parts/ and lights/ folders, or import more cameras")
+            raise _fail(
+                subject,
+                f"no frame of {capture_dir} has a light pattern and an image and mask in at least {settings.min_views} of the {len(cameras)} cameras ({dict(counts)})",
+                "check the capture's image/, segmentation_parts/ and lights/ folders, or import more cameras",
+            )
 
         with atomic_directory(out_dir) as tmp:
-            written = _write_frames(tmp / "capture", cameras, plans, settings, assumptions, notes, note_counts, counts)
+            written = _write_frames(
+                tmp / "capture", cameras, plans, settings, assumptions, notes, note_counts, counts
+            )
             if not written.kept:
-                raise _fail(subject, f"no frame of {capture_dir} has {settings.min_views} readable views ({dict(counts)})", "re-download the capture's image/ and segmentation_parts/ zips")
+                raise _fail(
+                    subject,
+                    f"no frame of {capture_dir} has {settings.min_views} readable views ({dict(counts)})",
+                    "re-download the capture's image/ and segmentation_parts/ zips",
+                )
             if note_counts["unreadable"] > MAX_NOTES:
                 notes.append(f"… and {note_counts['unreadable'] - MAX_NOTES} more unreadable views")
-            capture = _write_metadata(tmp / "capture", subject, capture_dir, cameras, written, lights, pose_zip, assumptions, notes, counts)
+            capture = _write_metadata(
+                tmp / "capture",
+                subject,
+                capture_dir,
+                cameras,
+                written,
+                lights,
+                pose_zip,
+                assumptions,
+                notes,
+                counts,
+            )
             if written.tiles:
-                write_png(tmp / "contact_sheet.png", contact_sheet(written.tiles, min(len(written.tiles), settings.sheet_views), written.labels))
+                write_png(
+                    tmp / "contact_sheet.png",
+                    contact_sheet(
+                        written.tiles, min(len(written.tiles), settings.sheet_views), written.labels
+                    ),
+                )
             if run is not None:
                 run.figures.update(
                     figures,

@@ -46,7 +46,7 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Sequence
-from dataclasses import replace, dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -54,10 +54,10 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.capture import landmark_layouts as layouts
 from uravatar.capture import segments as seg
 from uravatar.capture.capture_mode import MODE_FILE, MODE_HANDHELD, MODE_STILL_CAMERA
+from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_png
@@ -143,7 +143,29 @@ class HeadPoseSettings:
     iris_min_confidence: float = 0.3
     min_points: int = 8
     exclude_jaw_contour: bool = False
-    stable_landmarks: tuple[int, ...] = (0, 1, 2, 3, 13, 14, 15, 16, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 39, 42, 45)
+    stable_landmarks: tuple[int, ...] = (
+        0,
+        1,
+        2,
+        3,
+        13,
+        14,
+        15,
+        16,
+        27,
+        28,
+        29,
+        30,
+        31,
+        32,
+        33,
+        34,
+        35,
+        36,
+        39,
+        42,
+        45,
+    )
     ransac_threshold: float = 0.02
     detector_ransac_threshold: float = 0.04
     ransac_iterations: int = 300
@@ -174,7 +196,12 @@ class HeadPoseSettings:
         tightly, so PnP drops the contour and widens its inlier threshold."""
         if source != "mediapipe":
             return self
-        return replace(self, exclude_jaw_contour=True, ransac_threshold=self.detector_ransac_threshold, detector_landmarks=True)
+        return replace(
+            self,
+            exclude_jaw_contour=True,
+            ransac_threshold=self.detector_ransac_threshold,
+            detector_landmarks=True,
+        )
 
 
 @dataclass(frozen=True)
@@ -288,7 +315,9 @@ def read_colmap_cameras(path: Path, count: int, subject: str) -> dict[int, dict]
                 "t": np.asarray(frame["t"], float).reshape(3),
             }
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise _fail(subject, f"cannot read COLMAP cameras {path} ({exc})", _rerun(subject, "02_colmap")) from exc
+        raise _fail(
+            subject, f"cannot read COLMAP cameras {path} ({exc})", _rerun(subject, "02_colmap")
+        ) from exc
     return cams
 
 
@@ -302,7 +331,9 @@ def static_flags(segment: np.ndarray, pattern: str) -> np.ndarray:
     return np.array([bool(regex.search(n)) for n in names])
 
 
-def read_inputs(ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, subject: str, settings: HeadPoseSettings) -> HeadPoseInputs:
+def read_inputs(
+    ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, subject: str, settings: HeadPoseSettings
+) -> HeadPoseInputs:
     """Loads and checks the 00_ingest, 01_landmarks and (optional) 02_colmap folders."""
     ingest_dir, landmarks_dir = Path(ingest_dir), Path(landmarks_dir)
     lm_path = landmarks_dir / "landmarks.npz"
@@ -313,8 +344,17 @@ def read_inputs(ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, 
     count = points.shape[0]
     confidence = np.asarray(arrays.get("confidence", np.ones(points.shape[:2])), np.float64)
     valid = np.asarray(arrays.get("valid", np.ones(count, bool)), bool)
-    if points.ndim != 3 or points.shape[1:] != (layouts.URAVATAR_POINTS, 2) or confidence.shape != points.shape[:2] or valid.shape != (count,):
-        raise _fail(subject, f"{lm_path} holds points {points.shape}, confidence {confidence.shape}, valid {valid.shape}; expected [K, 70, 2], [K, 70], [K]", _rerun(subject, "01_landmarks"))
+    if (
+        points.ndim != 3
+        or points.shape[1:] != (layouts.URAVATAR_POINTS, 2)
+        or confidence.shape != points.shape[:2]
+        or valid.shape != (count,)
+    ):
+        raise _fail(
+            subject,
+            f"{lm_path} holds points {points.shape}, confidence {confidence.shape}, valid {valid.shape}; expected [K, 70, 2], [K, 70], [K]",
+            _rerun(subject, "01_landmarks"),
+        )
 
     capture_path = ingest_dir / "capture.json"
     if not capture_path.is_file():
@@ -323,14 +363,22 @@ def read_inputs(ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, 
         capture = json.loads(capture_path.read_text())
         width, height = int(capture["width"]), int(capture["height"])
     except (ValueError, KeyError, TypeError) as exc:
-        raise _fail(subject, f"{capture_path} is unreadable or lacks width/height ({exc})", _rerun(subject, "00_ingest")) from exc
+        raise _fail(
+            subject,
+            f"{capture_path} is unreadable or lacks width/height ({exc})",
+            _rerun(subject, "00_ingest"),
+        ) from exc
 
     timestamps = np.arange(count, dtype=float)
     segment = np.array([""] * count, dtype=object)
     ingested = read_ingested_frames(ingest_dir, subject, STAGE)
     if ingested is not None:
         if ingested.count != count:
-            raise _fail(subject, f"{ingest_dir / FRAMES_CSV} selects {ingested.count} frames but {lm_path} has {count}", "rerun 01_landmarks on the current 00_ingest")
+            raise _fail(
+                subject,
+                f"{ingest_dir / FRAMES_CSV} selects {ingested.count} frames but {lm_path} has {count}",
+                "rerun 01_landmarks on the current 00_ingest",
+            )
         timestamps = ingested.times_or_indices()
         segment = ingested.segment
     else:
@@ -342,23 +390,38 @@ def read_inputs(ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, 
     if colmap_dir is not None:
         cam_path = Path(colmap_dir) / "cameras.json"
         if not cam_path.is_file():
-            raise _fail(subject, f"{cam_path} does not exist", _rerun(subject, "02_colmap") + ", or run without --colmap")
+            raise _fail(
+                subject,
+                f"{cam_path} does not exist",
+                _rerun(subject, "02_colmap") + ", or run without --colmap",
+            )
         colmap = read_colmap_cameras(cam_path, count, subject)
     capture_mode = ""
     if colmap_dir is not None and (Path(colmap_dir) / MODE_FILE).is_file():
         try:
             capture_mode = str(json.loads((Path(colmap_dir) / MODE_FILE).read_text())["mode"])
         except (ValueError, KeyError, TypeError) as exc:
-            raise _fail(subject, f"{Path(colmap_dir) / MODE_FILE} is unreadable ({exc})", _rerun(subject, "02_colmap")) from exc
+            raise _fail(
+                subject, f"{Path(colmap_dir) / MODE_FILE} is unreadable ({exc})", _rerun(subject, "02_colmap")
+            ) from exc
     static = static_flags(segment, settings.static_segment_pattern)
     if capture_mode in (MODE_STILL_CAMERA, MODE_HANDHELD) and not any(segment):
         static = np.zeros(count, bool)  # the head moves in front of the camera: never the world
     masks_dir = landmarks_dir / "masks"
     return HeadPoseInputs(
-        points=points, confidence=confidence, valid=valid, width=width, height=height,
-        timestamps=timestamps, segment=segment.astype(str), static=static,
-        provided_intrinsics=capture.get("provided_intrinsics"), colmap=colmap,
-        frames_dir=ingest_dir / "frames", masks_dir=masks_dir if masks_dir.is_dir() else None, capture_mode=capture_mode,
+        points=points,
+        confidence=confidence,
+        valid=valid,
+        width=width,
+        height=height,
+        timestamps=timestamps,
+        segment=segment.astype(str),
+        static=static,
+        provided_intrinsics=capture.get("provided_intrinsics"),
+        colmap=colmap,
+        frames_dir=ingest_dir / "frames",
+        masks_dir=masks_dir if masks_dir.is_dir() else None,
+        capture_mode=capture_mode,
     )
 
 
@@ -396,7 +459,9 @@ def invert(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return Rt, -np.einsum("...ij,...j->...i", Rt, t)
 
 
-def similarity(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+def similarity(
+    source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[float, np.ndarray, np.ndarray]:
     """Umeyama: s, R, t minimising Σ w ‖s R source + t − target‖² ([N, 3] each)."""
     w = np.ones(len(source)) if weights is None else np.asarray(weights, float)
     w = w / w.sum()
@@ -461,7 +526,15 @@ def pnp_landmark_ids(settings: HeadPoseSettings) -> np.ndarray:
     return ids
 
 
-def solve_frame_pnp(points: np.ndarray, observed: np.ndarray, model: np.ndarray, K: np.ndarray, threshold_px: float, settings: HeadPoseSettings, stable: np.ndarray | None = None) -> FramePose:
+def solve_frame_pnp(
+    points: np.ndarray,
+    observed: np.ndarray,
+    model: np.ndarray,
+    K: np.ndarray,
+    threshold_px: float,
+    settings: HeadPoseSettings,
+    stable: np.ndarray | None = None,
+) -> FramePose:
     """PnP of one frame: cv2.solvePnPRansac (SQPnP minimal sets) on the observed `stable`
     points (those expressions do not move; all points when too few are observed), then
     cv2.solvePnPRefineLM on every point within `threshold_px` of that pose, twice.
@@ -479,8 +552,14 @@ def solve_frame_pnp(points: np.ndarray, observed: np.ndarray, model: np.ndarray,
     if core.sum() < settings.min_points:
         core[:] = True
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        obj[core], img[core], K, None, iterationsCount=settings.ransac_iterations, reprojectionError=threshold_px,
-        confidence=settings.ransac_confidence, flags=cv2.SOLVEPNP_SQPNP,
+        obj[core],
+        img[core],
+        K,
+        None,
+        iterationsCount=settings.ransac_iterations,
+        reprojectionError=threshold_px,
+        confidence=settings.ransac_confidence,
+        flags=cv2.SOLVEPNP_SQPNP,
     )
     if not ok or inl is None or len(inl) < max(6, settings.min_inlier_fraction * core.sum()):
         return fail
@@ -506,7 +585,9 @@ def solve_frame_pnp(points: np.ndarray, observed: np.ndarray, model: np.ndarray,
     return FramePose(R, t, True, full, rms, sigma_rot, sigma_trans)
 
 
-def _pose_spread(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K: np.ndarray, rms_px: float) -> tuple[float, float]:
+def _pose_spread(
+    obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K: np.ndarray, rms_px: float
+) -> tuple[float, float]:
     """Standard deviations (radians, metres; per component, averaged over axes) of a PnP pose
     from the Gauss–Newton covariance σ² (JᵀJ)⁻¹, σ² the per-axis residual variance."""
     _, jac = cv2.projectPoints(obj, rvec, tvec, K, None)
@@ -526,20 +607,42 @@ def observed_mask(inputs: HeadPoseInputs, settings: HeadPoseSettings) -> np.ndar
     return obs & inputs.valid[:, None]
 
 
-def solve_all(points: np.ndarray, observed: np.ndarray, model: np.ndarray, K: np.ndarray, ids: np.ndarray, threshold_px: float, settings: HeadPoseSettings, frames: Sequence[int] | None = None) -> list[FramePose | None]:
+def solve_all(
+    points: np.ndarray,
+    observed: np.ndarray,
+    model: np.ndarray,
+    K: np.ndarray,
+    ids: np.ndarray,
+    threshold_px: float,
+    settings: HeadPoseSettings,
+    frames: Sequence[int] | None = None,
+) -> list[FramePose | None]:
     """PnP of `frames` (default all) with the landmarks `ids` of `model` [70, 3]."""
     frames = range(len(points)) if frames is None else frames
     stable = np.isin(ids, settings.stable_landmarks)
     out: list[FramePose | None] = [None] * len(points)
     for k in frames:
-        out[k] = solve_frame_pnp(points[k, ids], observed[k, ids], model[ids], K, threshold_px, settings, stable)
+        out[k] = solve_frame_pnp(
+            points[k, ids], observed[k, ids], model[ids], K, threshold_px, settings, stable
+        )
     return out
 
 
 # ----------------------------------------------------------------------------- subject landmarks
 
 
-def triangulate_landmarks(points: np.ndarray, observed: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, prior: np.ndarray, prior_sigma_m: float, sigma_px: float, huber_px: float, iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
+def triangulate_landmarks(
+    points: np.ndarray,
+    observed: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    K: np.ndarray,
+    prior: np.ndarray,
+    prior_sigma_m: float,
+    sigma_px: float,
+    huber_px: float,
+    iterations: int = 12,
+) -> tuple[np.ndarray, np.ndarray]:
     """MAP 3D landmarks from posed views: Σ_f ρ(‖π_f(X) − u_f‖) / σ_px² + ‖X − prior‖² / σ_prior².
 
     points [F, L, 2], observed [F, L], R [F, 3, 3], t [F, 3] world → camera, K [3, 3], prior
@@ -591,7 +694,13 @@ class SubjectLandmarks:
     cost: float = float("inf")
 
 
-def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray, K: np.ndarray, settings: HeadPoseSettings, points: np.ndarray | None = None) -> SubjectLandmarks:
+def fit_subject_landmarks(
+    inputs: HeadPoseInputs,
+    template_landmarks: np.ndarray,
+    K: np.ndarray,
+    settings: HeadPoseSettings,
+    points: np.ndarray | None = None,
+) -> SubjectLandmarks:
     """Subject landmarks from the static-head frames (module docstring, step 3).
 
     With COLMAP cameras for at least `min_shape_frames` static frames: one triangulation in
@@ -600,7 +709,11 @@ def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray
     """
     points = inputs.points if points is None else points
     observed = observed_mask(inputs, settings)
-    moving_eyes = np.array([bool(re.search(settings.gaze_segment_pattern, n, re.IGNORECASE)) for n in inputs.segment]) if settings.gaze_segment_pattern else np.zeros(inputs.count, bool)
+    moving_eyes = (
+        np.array([bool(re.search(settings.gaze_segment_pattern, n, re.IGNORECASE)) for n in inputs.segment])
+        if settings.gaze_segment_pattern
+        else np.zeros(inputs.count, bool)
+    )
     observed[np.ix_(moving_eyes, IRISES)] = False
     observed[:, IRISES] &= inputs.confidence[:, IRISES] > settings.iris_min_confidence
     if settings.exclude_jaw_contour:
@@ -615,7 +728,17 @@ def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray
     if len(registered) >= settings.min_shape_frames:
         R = np.stack([inputs.colmap[k]["R"] for k in registered])
         t = np.stack([inputs.colmap[k]["t"] for k in registered])
-        X, _ = triangulate_landmarks(points[registered], observed[registered], R, t, K, template_landmarks, settings.shape_prior_m, sigma, huber)
+        X, _ = triangulate_landmarks(
+            points[registered],
+            observed[registered],
+            R,
+            t,
+            K,
+            template_landmarks,
+            settings.shape_prior_m,
+            sigma,
+            huber,
+        )
         return SubjectLandmarks(X, SOURCE_COLMAP, len(registered))
     if len(static) < settings.min_shape_frames:
         return SubjectLandmarks(template_landmarks.copy(), "template", 0)
@@ -633,8 +756,12 @@ def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray
         inl = np.stack([poses[k].inliers for k in good])
         obs = observed[good].copy()
         obs[:, ids] &= inl  # inliers run over `ids`; RANSAC outliers (expression, mislocated points) leave
-        new, _ = triangulate_landmarks(points[good], obs, R, t, K, template_landmarks, settings.shape_prior_m, sigma, huber)
-        cost = _map_cost(points[good], obs, R, t, K, new, template_landmarks, settings.shape_prior_m, sigma, huber)
+        new, _ = triangulate_landmarks(
+            points[good], obs, R, t, K, template_landmarks, settings.shape_prior_m, sigma, huber
+        )
+        cost = _map_cost(
+            points[good], obs, R, t, K, new, template_landmarks, settings.shape_prior_m, sigma, huber
+        )
         # The template fixes the head frame and scale (gauge of monocular reconstruction).
         s, Rs, ts = similarity(new[SKIN], template_landmarks[SKIN])
         X = new @ Rs.T * s + ts
@@ -642,7 +769,18 @@ def fit_subject_landmarks(inputs: HeadPoseInputs, template_landmarks: np.ndarray
     return SubjectLandmarks(X, SOURCE_PNP if used else "template", used, scale, cost)
 
 
-def _map_cost(points: np.ndarray, observed: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, X: np.ndarray, prior: np.ndarray, prior_sigma_m: float, sigma_px: float, huber_px: float) -> float:
+def _map_cost(
+    points: np.ndarray,
+    observed: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    K: np.ndarray,
+    X: np.ndarray,
+    prior: np.ndarray,
+    prior_sigma_m: float,
+    sigma_px: float,
+    huber_px: float,
+) -> float:
     """The objective `triangulate_landmarks` minimises (robust reprojection cost in units of
     σ_px² plus the template prior), per observation."""
     cam = np.einsum("fij,lj->fli", R, X) + t[:, None, :]
@@ -667,7 +805,9 @@ class Intrinsics:
     search: list[tuple[float, float]] = field(default_factory=list)
 
 
-def focal_search(inputs: HeadPoseInputs, template_landmarks: np.ndarray, settings: HeadPoseSettings) -> Intrinsics:
+def focal_search(
+    inputs: HeadPoseInputs, template_landmarks: np.ndarray, settings: HeadPoseSettings
+) -> Intrinsics:
     """The focal length (square pixels, centred principal point) that best explains the
     static-head frames: for each candidate the subject landmarks and poses are fitted
     (`fit_subject_landmarks`), and the candidate with the least fitting cost (reprojection
@@ -677,10 +817,17 @@ def focal_search(inputs: HeadPoseInputs, template_landmarks: np.ndarray, setting
     pool = np.flatnonzero(inputs.rigid_frames & inputs.valid)
     if len(pool) < settings.min_shape_frames:
         pool = np.flatnonzero(inputs.valid)
-    frames = pool[np.unique(np.linspace(0, len(pool) - 1, min(settings.focal_frames, len(pool))).round().astype(int))]
+    frames = pool[
+        np.unique(np.linspace(0, len(pool) - 1, min(settings.focal_frames, len(pool))).round().astype(int))
+    ]
     sub = HeadPoseInputs(
-        points=inputs.points[frames], confidence=inputs.confidence[frames], valid=inputs.valid[frames],
-        width=inputs.width, height=inputs.height, timestamps=inputs.timestamps[frames], segment=inputs.segment[frames],
+        points=inputs.points[frames],
+        confidence=inputs.confidence[frames],
+        valid=inputs.valid[frames],
+        width=inputs.width,
+        height=inputs.height,
+        timestamps=inputs.timestamps[frames],
+        segment=inputs.segment[frames],
         static=np.ones(len(frames), bool),
     )
     cache: dict[float, float] = {}
@@ -707,10 +854,17 @@ def focal_search(inputs: HeadPoseInputs, template_landmarks: np.ndarray, setting
             d = a + golden * (b - a)
     best_x = min(cache, key=cache.get)
     search = sorted((float(np.exp(x)), float(v)) for x, v in cache.items())
-    return Intrinsics(centred_intrinsics(float(np.exp(best_x)), inputs.width, inputs.height), np.zeros(5), INTRINSICS_ESTIMATED, search)
+    return Intrinsics(
+        centred_intrinsics(float(np.exp(best_x)), inputs.width, inputs.height),
+        np.zeros(5),
+        INTRINSICS_ESTIMATED,
+        search,
+    )
 
 
-def focal_interval(search: list[tuple[float, float]], long_side: int, tolerance: float = 0.02) -> list[float] | None:
+def focal_interval(
+    search: list[tuple[float, float]], long_side: int, tolerance: float = 0.02
+) -> list[float] | None:
     """The focal lengths (over the long side) whose fitting cost lies within ``tolerance`` of the
     best: the estimate's uncertainty (a clip that turns little constrains the focal length
     little, and the interval says so). None when the focal length was not estimated."""
@@ -722,19 +876,27 @@ def focal_interval(search: list[tuple[float, float]], long_side: int, tolerance:
     return [float(near.min() / long_side), float(near.max() / long_side)]
 
 
-def choose_intrinsics(inputs: HeadPoseInputs, template_landmarks: np.ndarray, settings: HeadPoseSettings) -> Intrinsics:
+def choose_intrinsics(
+    inputs: HeadPoseInputs, template_landmarks: np.ndarray, settings: HeadPoseSettings
+) -> Intrinsics:
     """COLMAP's camera (per-element median over registered frames), else provided_intrinsics,
     else `focal_search`."""
     if inputs.colmap:
         Ks = np.stack([c["K"] for c in inputs.colmap.values()])
         n = max(len(c["dist"]) for c in inputs.colmap.values())
-        dists = np.stack([np.pad(c["dist"], (0, n - len(c["dist"]))) for c in inputs.colmap.values()]) if n else np.zeros((1, 0))
+        dists = (
+            np.stack([np.pad(c["dist"], (0, n - len(c["dist"]))) for c in inputs.colmap.values()])
+            if n
+            else np.zeros((1, 0))
+        )
         return Intrinsics(np.median(Ks, axis=0), np.median(dists, axis=0), INTRINSICS_COLMAP)
     p = inputs.provided_intrinsics
     if p and all(key in p for key in ("fx", "fy", "cx", "cy")) and p.get("plausible", True):
         sx = inputs.width / float(p.get("width", inputs.width))
         sy = inputs.height / float(p.get("height", inputs.height))
-        K = intrinsics_matrix(p["fx"] * sx, p["fy"] * sy, (p["cx"] + 0.5) * sx - 0.5, (p["cy"] + 0.5) * sy - 0.5)
+        K = intrinsics_matrix(
+            p["fx"] * sx, p["fy"] * sy, (p["cx"] + 0.5) * sx - 0.5, (p["cy"] + 0.5) * sy - 0.5
+        )
         return Intrinsics(K, np.asarray(p.get("dist") or [], float), INTRINSICS_PROVIDED)
     return focal_search(inputs, template_landmarks, settings)
 
@@ -742,7 +904,9 @@ def choose_intrinsics(inputs: HeadPoseInputs, template_landmarks: np.ndarray, se
 # ----------------------------------------------------------------------------- smoothing
 
 
-def noise_sigma(times: np.ndarray, values: np.ndarray, valid: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+def noise_sigma(
+    times: np.ndarray, values: np.ndarray, valid: np.ndarray, scale: np.ndarray | None = None
+) -> np.ndarray:
     """Robust per-component noise σ [D] of a time series values [N, D] (in units of the
     per-sample `scale` [N] when given): the MAD of each valid sample's deviation from the
     interpolation of its neighbours (variance (1 + λ² + (1−λ)²) σ² for white noise)."""
@@ -759,7 +923,19 @@ def noise_sigma(times: np.ndarray, values: np.ndarray, valid: np.ndarray, scale:
     return np.maximum(1.4826 * mad, 1e-12)
 
 
-def ici_estimate(times: np.ndarray, values: np.ndarray, have: np.ndarray, at: float, own: int | None, bandwidths: Sequence[float], gamma: float, scale: np.ndarray, sigma: np.ndarray, spacing: float, degree: int = 1) -> tuple[np.ndarray, float]:
+def ici_estimate(
+    times: np.ndarray,
+    values: np.ndarray,
+    have: np.ndarray,
+    at: float,
+    own: int | None,
+    bandwidths: Sequence[float],
+    gamma: float,
+    scale: np.ndarray,
+    sigma: np.ndarray,
+    spacing: float,
+    degree: int = 1,
+) -> tuple[np.ndarray, float]:
     """One sample of `ici_smooth`: the estimate at time `at` [D] and its bandwidth (NaN when
     none is supported). have: indices of usable samples; own: the sample at `at` (or None);
     degree: of the local polynomial (lowered where too few samples support it)."""
@@ -793,7 +969,16 @@ def ici_estimate(times: np.ndarray, values: np.ndarray, have: np.ndarray, at: fl
     return out, chosen
 
 
-def ici_smooth(times: np.ndarray, values: np.ndarray, valid: np.ndarray, bandwidths: Sequence[float], gamma: float, scale: np.ndarray | None = None, sigma: np.ndarray | None = None, degree: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def ici_smooth(
+    times: np.ndarray,
+    values: np.ndarray,
+    valid: np.ndarray,
+    bandwidths: Sequence[float],
+    gamma: float,
+    scale: np.ndarray | None = None,
+    sigma: np.ndarray | None = None,
+    degree: int = 1,
+) -> tuple[np.ndarray, np.ndarray]:
     """Adaptive local-linear smoothing with the intersection-of-confidence-intervals rule
     (Goldenshluger & Nemirovski, "On spatially adaptive estimation of nonparametric
     regression", 1997; Katkovnik, "A new method for varying adaptive bandwidth selection",
@@ -818,11 +1003,33 @@ def ici_smooth(times: np.ndarray, values: np.ndarray, valid: np.ndarray, bandwid
     out = np.full((n, dim), np.nan)
     chosen = np.full(n, np.nan)
     for k in range(n):
-        out[k], chosen[k] = ici_estimate(times, values, have, times[k], k if usable[k] else None, bandwidths, gamma, rel, sigma, spacing, degree)
+        out[k], chosen[k] = ici_estimate(
+            times,
+            values,
+            have,
+            times[k],
+            k if usable[k] else None,
+            bandwidths,
+            gamma,
+            rel,
+            sigma,
+            spacing,
+            degree,
+        )
     return out, chosen
 
 
-def smooth_poses(R: np.ndarray, t: np.ndarray, have: np.ndarray, times: np.ndarray, groups: np.ndarray, head_size: float, settings: HeadPoseSettings, sigma_rot: np.ndarray | None = None, sigma_trans: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def smooth_poses(
+    R: np.ndarray,
+    t: np.ndarray,
+    have: np.ndarray,
+    times: np.ndarray,
+    groups: np.ndarray,
+    head_size: float,
+    settings: HeadPoseSettings,
+    sigma_rot: np.ndarray | None = None,
+    sigma_trans: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robust temporal smoothing of head poses within each group (segment).
 
     R [K, 3, 3], t [K, 3], have [K] (pose present), times [K], groups [K] labels, and each
@@ -868,13 +1075,39 @@ def smooth_poses(R: np.ndarray, t: np.ndarray, have: np.ndarray, times: np.ndarr
             # rotations in the tangent space at this frame's own rotation
             tangent = Rotation.from_matrix(np.swapaxes(R[k], 0, 1) @ R[keep]).as_rotvec()
             nr = noise_r if noise_r is not None else noise_sigma(sub_t, tangent, np.ones(len(keep), bool))
-            vec, _ = ici_estimate(sub_t, tangent, everyone, times[k], i, settings.bandwidths, settings.ici_gamma, sr, nr, spacing, settings.smoothing_degree)
+            vec, _ = ici_estimate(
+                sub_t,
+                tangent,
+                everyone,
+                times[k],
+                i,
+                settings.bandwidths,
+                settings.ici_gamma,
+                sr,
+                nr,
+                spacing,
+                settings.smoothing_degree,
+            )
             R_out[k] = R[k] @ Rotation.from_rotvec(vec).as_matrix()
-            t_out[k], _ = ici_estimate(sub_t, t[keep], everyone, times[k], i, settings.bandwidths, settings.ici_gamma, st, noise_t, spacing, settings.smoothing_degree)
+            t_out[k], _ = ici_estimate(
+                sub_t,
+                t[keep],
+                everyone,
+                times[k],
+                i,
+                settings.bandwidths,
+                settings.ici_gamma,
+                st,
+                noise_t,
+                spacing,
+                settings.smoothing_degree,
+            )
     return R_out, t_out, outlier
 
 
-def interpolate_poses(R: np.ndarray, t: np.ndarray, have: np.ndarray, times: np.ndarray, span: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def interpolate_poses(
+    R: np.ndarray, t: np.ndarray, have: np.ndarray, times: np.ndarray, span: int = 2
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fills frames without a pose from the posed frames around them: a cubic through up to
     `span` posed frames on each side (rotations in the tangent space at the nearest one;
     slerp / linear with one each side), the nearest pose held beyond the ends. A sparse orbit
@@ -923,14 +1156,23 @@ class PoseTrack:
     raw_t: np.ndarray
 
 
-def pnp_track(inputs: HeadPoseInputs, model: np.ndarray, K: np.ndarray, head_size: float, settings: HeadPoseSettings, points: np.ndarray | None = None) -> tuple[PoseTrack, np.ndarray]:
+def pnp_track(
+    inputs: HeadPoseInputs,
+    model: np.ndarray,
+    K: np.ndarray,
+    head_size: float,
+    settings: HeadPoseSettings,
+    points: np.ndarray | None = None,
+) -> tuple[PoseTrack, np.ndarray]:
     """PnP of every valid frame against `model` [70, 3], smoothed per segment; frames without
     a pose interpolated. Returns the track and the raw (unsmoothed) PnP success [K]."""
     points = inputs.points if points is None else points
     observed = observed_mask(inputs, settings)
     ids = pnp_landmark_ids(settings)
     threshold = settings.ransac_threshold * min(inputs.width, inputs.height)
-    poses = solve_all(points, observed, model, K, ids, threshold, settings, frames=np.flatnonzero(inputs.valid))
+    poses = solve_all(
+        points, observed, model, K, ids, threshold, settings, frames=np.flatnonzero(inputs.valid)
+    )
     have = np.array([p is not None and p.ok for p in poses])
     R = np.stack([p.R if p is not None else np.eye(3) for p in poses])
     t = np.stack([p.t if p is not None else np.zeros(3) for p in poses])
@@ -939,7 +1181,9 @@ def pnp_track(inputs: HeadPoseInputs, model: np.ndarray, K: np.ndarray, head_siz
     sigma_rot = np.array([p.sigma_rot if p is not None and p.ok else np.inf for p in poses])
     sigma_trans = np.array([p.sigma_trans if p is not None and p.ok else np.inf for p in poses])
     raw_R, raw_t = R.copy(), t.copy()
-    R, t, outlier = smooth_poses(R, t, have, inputs.timestamps, inputs.segment, head_size, settings, sigma_rot, sigma_trans)
+    R, t, outlier = smooth_poses(
+        R, t, have, inputs.timestamps, inputs.segment, head_size, settings, sigma_rot, sigma_trans
+    )
     measured = have & ~outlier
     R, t, between = interpolate_poses(R, t, measured, inputs.timestamps)
     source = np.where(measured, SOURCE_PNP, SOURCE_INTERPOLATED).astype(object)
@@ -963,7 +1207,13 @@ def pose_consistency(track: PoseTrack, have: np.ndarray, inputs: HeadPoseInputs)
     and median / max translation difference (m)."""
     frames = [k for k in inputs.colmap if inputs.static[k] and have[k]]
     if not frames:
-        return {"frames": 0, "rotation_median_deg": None, "rotation_max_deg": None, "translation_median_m": None, "translation_max_m": None}
+        return {
+            "frames": 0,
+            "rotation_median_deg": None,
+            "rotation_max_deg": None,
+            "translation_median_m": None,
+            "translation_max_m": None,
+        }
     rot = rotation_angle_deg(track.R[frames], np.stack([inputs.colmap[k]["R"] for k in frames]))
     trans = np.linalg.norm(track.t[frames] - np.stack([inputs.colmap[k]["t"] for k in frames]), axis=1)
     return {
@@ -978,7 +1228,9 @@ def pose_consistency(track: PoseTrack, have: np.ndarray, inputs: HeadPoseInputs)
 # ----------------------------------------------------------------------------- camera world poses
 
 
-def _background_mask(masks_dir: Path | None, k: int, width: int, height: int, settings: BackgroundSettings) -> np.ndarray:
+def _background_mask(
+    masks_dir: Path | None, k: int, width: int, height: int, settings: BackgroundSettings
+) -> np.ndarray:
     """bool [H, W], True where the room may be seen (outside the dilated person mask)."""
     path = None if masks_dir is None else masks_dir / FRAME_NAME.format(k=k)
     if path is None or not path.is_file():
@@ -1023,7 +1275,9 @@ def _pyramid(image: np.ndarray, mask: np.ndarray, settings: BackgroundSettings) 
     return _Pyramid(images, masks)
 
 
-def align_rotation(reference: _Pyramid, target: _Pyramid, K: np.ndarray, R0: np.ndarray, settings: BackgroundSettings) -> tuple[np.ndarray, int, float]:
+def align_rotation(
+    reference: _Pyramid, target: _Pyramid, K: np.ndarray, R0: np.ndarray, settings: BackgroundSettings
+) -> tuple[np.ndarray, int, float]:
     """Rotation R (reference camera → target camera, x_t ~ K R K⁻¹ x_r) aligning the target's
     background to the reference's, from the initial R0. Returns R, the overlapping pixel count
     and the photometric RMS at the finest level."""
@@ -1034,7 +1288,9 @@ def align_rotation(reference: _Pyramid, target: _Pyramid, K: np.ndarray, R0: np.
         I0, I1 = reference.images[level], target.images[level]
         gx = cv2.Sobel(I1, cv2.CV_32F, 1, 0, ksize=3) / 8.0
         gy = cv2.Sobel(I1, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-        g0 = np.hypot(cv2.Sobel(I0, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(I0, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+        g0 = (
+            np.hypot(cv2.Sobel(I0, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(I0, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+        )
         ys, xs = np.nonzero(reference.masks[level] & (g0 > settings.min_gradient))
         if len(xs) < 10:
             continue
@@ -1058,7 +1314,14 @@ def align_rotation(reference: _Pyramid, target: _Pyramid, K: np.ndarray, R0: np.
             Xo, zo = X[ok], z[ok]
             # d(intensity)/d(camera point), then a left perturbation R ← exp([δ]×) R moves
             # X by δ × X, so d r / d δ = X × (d intensity / d X).
-            dI = np.stack([ex * Ks[0, 0] / zo, ey * Ks[1, 1] / zo, -(ex * Ks[0, 0] * Xo[:, 0] + ey * Ks[1, 1] * Xo[:, 1]) / zo**2], 1)
+            dI = np.stack(
+                [
+                    ex * Ks[0, 0] / zo,
+                    ey * Ks[1, 1] / zo,
+                    -(ex * Ks[0, 0] * Xo[:, 0] + ey * Ks[1, 1] * Xo[:, 1]) / zo**2,
+                ],
+                1,
+            )
             J = np.cross(Xo, dI)
             wts = np.where(np.abs(r) <= settings.huber, 1.0, settings.huber / np.maximum(np.abs(r), 1e-12))
             H = (J * wts[:, None]).T @ J + 1e-9 * np.eye(3)
@@ -1070,7 +1333,9 @@ def align_rotation(reference: _Pyramid, target: _Pyramid, K: np.ndarray, R0: np.
     return R, count, rms
 
 
-def world_cameras(inputs: HeadPoseInputs, track: PoseTrack, K: np.ndarray, settings: BackgroundSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def world_cameras(
+    inputs: HeadPoseInputs, track: PoseTrack, K: np.ndarray, settings: BackgroundSettings
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World → camera of every frame (module docstring, step 6), in the head frame of the
     static segment. Returns R [K, 3, 3], t [K, 3] and the source [K] (WORLD_*)."""
     count = inputs.count
@@ -1092,7 +1357,11 @@ def world_cameras(inputs: HeadPoseInputs, track: PoseTrack, K: np.ndarray, setti
     if not world and track.valid.any():
         # No static head and no COLMAP: the head's pose in the first tracked frame is the rest
         # pose (the world), and the neck is measured from there.
-        first = int(np.flatnonzero(track.source == SOURCE_PNP)[0]) if (track.source == SOURCE_PNP).any() else int(np.flatnonzero(track.valid)[0])
+        first = (
+            int(np.flatnonzero(track.source == SOURCE_PNP)[0])
+            if (track.source == SOURCE_PNP).any()
+            else int(np.flatnonzero(track.valid)[0])
+        )
         world[first] = (track.R[first], track.t[first])
         source[first] = WORLD_STATIC_HEAD
         R[first], t[first] = world[first]
@@ -1105,13 +1374,17 @@ def world_cameras(inputs: HeadPoseInputs, track: PoseTrack, K: np.ndarray, setti
     def pyramid(k: int) -> _Pyramid:
         if k not in pyramids:
             image = _grey(inputs.frames_dir / FRAME_NAME.format(k=k))
-            pyramids[k] = _pyramid(image, _background_mask(inputs.masks_dir, k, inputs.width, inputs.height, settings), settings)
+            pyramids[k] = _pyramid(
+                image, _background_mask(inputs.masks_dir, k, inputs.width, inputs.height, settings), settings
+            )
         return pyramids[k]
 
     area = inputs.width * inputs.height / (180.0 * 320.0)
     relative: dict[int, np.ndarray] = {}  # solved frame -> rotation from its reference
     unposed = [k for k in range(count) if k not in world]
-    refs = {k: int(posed[np.argmin(np.abs(inputs.timestamps[posed] - inputs.timestamps[k]))]) for k in unposed}
+    refs = {
+        k: int(posed[np.argmin(np.abs(inputs.timestamps[posed] - inputs.timestamps[k]))]) for k in unposed
+    }
     # nearest to their reference first, so each starts from an already solved neighbour
     for k in sorted(unposed, key=lambda j: abs(inputs.timestamps[j] - inputs.timestamps[refs[j]])):
         ref = refs[k]
@@ -1120,9 +1393,17 @@ def world_cameras(inputs: HeadPoseInputs, track: PoseTrack, K: np.ndarray, setti
         located = None
         if usable:
             solved = [j for j in relative if refs[j] == ref]
-            init = relative[min(solved, key=lambda j: abs(inputs.timestamps[j] - inputs.timestamps[k]))] if solved else np.eye(3)
+            init = (
+                relative[min(solved, key=lambda j: abs(inputs.timestamps[j] - inputs.timestamps[k]))]
+                if solved
+                else np.eye(3)
+            )
             Rrel, pixels, rms = align_rotation(pyramid(ref), pyramid(k), K, init, settings)
-            if pixels >= settings.min_pixels * area and rms <= settings.max_rms and rotation_angle_deg(Rrel, np.eye(3)) <= settings.max_rotation_deg:
+            if (
+                pixels >= settings.min_pixels * area
+                and rms <= settings.max_rms
+                and rotation_angle_deg(Rrel, np.eye(3)) <= settings.max_rotation_deg
+            ):
                 located = Rrel
         if located is not None:
             relative[k] = located
@@ -1139,7 +1420,11 @@ def fixed_world(track: PoseTrack) -> tuple[np.ndarray, np.ndarray]:
     """World → camera of a still camera: the same for every frame, the head's rest pose (the
     chordal mean of the measured head rotations, projected onto SO(3), and the median
     translation), so the neck is the head's rotation away from where it mostly faces."""
-    use = track.valid & (track.source != SOURCE_INTERPOLATED) if (track.source != SOURCE_INTERPOLATED).any() else track.valid
+    use = (
+        track.valid & (track.source != SOURCE_INTERPOLATED)
+        if (track.source != SOURCE_INTERPOLATED).any()
+        else track.valid
+    )
     U, _, Vt = np.linalg.svd(track.R[use].mean(0))
     R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     t = np.median(track.t[use], axis=0)
@@ -1147,12 +1432,19 @@ def fixed_world(track: PoseTrack) -> tuple[np.ndarray, np.ndarray]:
     return np.tile(R, (count, 1, 1)), np.tile(t, (count, 1))
 
 
-def find_segments(inputs: HeadPoseInputs, template_landmarks: np.ndarray, settings: HeadPoseSettings, segment_settings: seg.SegmentSettings = seg.SegmentSettings()) -> np.ndarray:
+def find_segments(
+    inputs: HeadPoseInputs,
+    template_landmarks: np.ndarray,
+    settings: HeadPoseSettings,
+    segment_settings: seg.SegmentSettings = seg.SegmentSettings(),
+) -> np.ndarray:
     """Labels of an unlabelled clip (uravatar.capture.segments): PnP against the template at a
     provisional focal length of the long side (the scores barely depend on it)."""
     K = centred_intrinsics(float(max(inputs.width, inputs.height)), inputs.width, inputs.height)
     track, have = pnp_track(inputs, template_landmarks, K, 0.2, settings)
-    projected = np.stack([project(template_landmarks, track.raw_R[k], track.raw_t[k], K) for k in range(inputs.count)])
+    projected = np.stack(
+        [project(template_landmarks, track.raw_R[k], track.raw_t[k], K) for k in range(inputs.count)]
+    )
     scores = seg.expression_scores(inputs.points, projected, have)
     speed = seg.angular_speed_deg(track.raw_R, inputs.timestamps, have)
     return seg.label_segments(scores, speed, segment_settings)
@@ -1187,7 +1479,12 @@ class TrackedHead:
     found_segments: np.ndarray | None = None
 
 
-def track_head(inputs: HeadPoseInputs, template: "HeadTemplate", settings: HeadPoseSettings, background: BackgroundSettings) -> TrackedHead:
+def track_head(
+    inputs: HeadPoseInputs,
+    template: "HeadTemplate",
+    settings: HeadPoseSettings,
+    background: BackgroundSettings,
+) -> TrackedHead:
     """Steps 1–6 of the module docstring on one subject's inputs (an unlabelled clip first gets
     its segments from the data, `find_segments`)."""
     found = None
@@ -1206,7 +1503,20 @@ def track_head(inputs: HeadPoseInputs, template: "HeadTemplate", settings: HeadP
     }
     fused = fuse_colmap(track, inputs)
     world_R, world_t, world_source = world_cameras(inputs, fused, K, background)
-    return TrackedHead(intrinsics, points, template_track, template_have, subject, fused, have, world_R, world_t, world_source, consistency, found)
+    return TrackedHead(
+        intrinsics,
+        points,
+        template_track,
+        template_have,
+        subject,
+        fused,
+        have,
+        world_R,
+        world_t,
+        world_source,
+        consistency,
+        found,
+    )
 
 
 def pose_arrays(tracked: TrackedHead, measured: "GazeAndNeck") -> dict[str, np.ndarray]:
@@ -1230,7 +1540,9 @@ def pose_arrays(tracked: TrackedHead, measured: "GazeAndNeck") -> dict[str, np.n
         "world_R": tracked.world_R,
         "world_t": tracked.world_t,
         "world_source": tracked.world_source.astype(str),
-        "segment": (tracked.found_segments if tracked.found_segments is not None else np.array([""] * count)).astype(str),
+        "segment": (
+            tracked.found_segments if tracked.found_segments is not None else np.array([""] * count)
+        ).astype(str),
     }
 
 
@@ -1239,7 +1551,9 @@ def _counts(values: np.ndarray) -> dict[str, int]:
     return {str(n): int(c) for n, c in zip(names, counts)}
 
 
-def stage_report(inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAndNeck", template: "HeadTemplate") -> dict:
+def stage_report(
+    inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAndNeck", template: "HeadTemplate"
+) -> dict:
     """report.json content: frames and pose sources, intrinsics, reprojection, PnP vs COLMAP
     consistency, subject landmarks, world cameras, eyeballs, neck and gaze ranges.
 
@@ -1273,11 +1587,15 @@ def stage_report(inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAn
             "focal_over_long_side": float(tracked.intrinsics.K[0, 0] / max(inputs.width, inputs.height)),
             "provided": inputs.provided_intrinsics,
             "focal_search": tracked.intrinsics.search,
-            "focal_interval_over_long_side": focal_interval(tracked.intrinsics.search, max(inputs.width, inputs.height)),
+            "focal_interval_over_long_side": focal_interval(
+                tracked.intrinsics.search, max(inputs.width, inputs.height)
+            ),
         },
         "reprojection": {
             "median_rms_px": float(np.median(rms)) if len(rms) else None,
-            "template_median_rms_px": float(np.nanmedian(tracked.template_track.rms_px)) if np.isfinite(tracked.template_track.rms_px).any() else None,
+            "template_median_rms_px": float(np.nanmedian(tracked.template_track.rms_px))
+            if np.isfinite(tracked.template_track.rms_px).any()
+            else None,
             "median_inliers": float(np.median(track.inliers[tracked.have])) if tracked.have.any() else None,
         },
         "consistency": tracked.consistency,
@@ -1292,17 +1610,34 @@ def stage_report(inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAn
         "eyeballs": {
             "centres": measured.eye_centres.tolist(),
             "fitted": measured.eye_fitted.tolist(),
-            "shift_from_template_m": np.linalg.norm(measured.eye_centres - template.eye_centres, axis=1).tolist(),
+            "shift_from_template_m": np.linalg.norm(
+                measured.eye_centres - template.eye_centres, axis=1
+            ).tolist(),
             "radius_m": float(template.eye_radius),
         },
-        "neck": {"max_deg": float(neck_deg.max()) if len(neck_deg) else 0.0, "median_moving_deg": float(np.median(neck_deg[~inputs.static])) if (~inputs.static).any() else 0.0,
-                 "measured_frames": int((~inputs.static).sum())},
-        "gaze": {"valid_left": int(measured.gaze_valid[:, 0].sum()), "valid_right": int(measured.gaze_valid[:, 1].sum()),
-                 "convergence": gaze_convergence(measured.gaze, track.raw_R, track.raw_t, measured.eye_centres, measured.gaze_valid & track.valid[:, None])},
+        "neck": {
+            "max_deg": float(neck_deg.max()) if len(neck_deg) else 0.0,
+            "median_moving_deg": float(np.median(neck_deg[~inputs.static]))
+            if (~inputs.static).any()
+            else 0.0,
+            "measured_frames": int((~inputs.static).sum()),
+        },
+        "gaze": {
+            "valid_left": int(measured.gaze_valid[:, 0].sum()),
+            "valid_right": int(measured.gaze_valid[:, 1].sum()),
+            "convergence": gaze_convergence(
+                measured.gaze,
+                track.raw_R,
+                track.raw_t,
+                measured.eye_centres,
+                measured.gaze_valid & track.valid[:, None],
+            ),
+        },
         "capture_mode": inputs.capture_mode or None,
         "found_segments": _counts(tracked.found_segments) if tracked.found_segments is not None else None,
         "head_vs_camera_deg": {
-            "yaw_median": float(np.median(head[:, 0])) if len(head) else None, "pitch_median": float(np.median(head[:, 1])) if len(head) else None,
+            "yaw_median": float(np.median(head[:, 0])) if len(head) else None,
+            "pitch_median": float(np.median(head[:, 1])) if len(head) else None,
             "roll_median": float(np.median(head[:, 2])) if len(head) else None,
             "yaw_range": [float(head[:, 0].min()), float(head[:, 0].max())] if len(head) else None,
         },
@@ -1329,23 +1664,45 @@ class PlausibilityThresholds:
     max_median_rms_px: float = 0.03
 
 
-def plausibility_warnings(report: dict, width: int, height: int, labelled: bool, thresholds: PlausibilityThresholds = PlausibilityThresholds()) -> list[str]:
+def plausibility_warnings(
+    report: dict,
+    width: int,
+    height: int,
+    labelled: bool,
+    thresholds: PlausibilityThresholds = PlausibilityThresholds(),
+) -> list[str]:
     """The thresholds the report's figures cross, each with its likely cause. The gaze checks
     apply to plain clips (a selfie looks near the lens); a labelled capture's gaze segment
     looks around on purpose."""
     out = []
     conv = report["gaze"]["convergence"]
-    if not labelled and conv["vergence_deg_median"] is not None and conv["vergence_deg_median"] < thresholds.min_vergence_deg:
-        out.append(f"the eyes diverge by {-conv['vergence_deg_median']:.1f} degrees (median signed vergence; at least {thresholds.min_vergence_deg:.0f}): the eyeball centres or the head pose are off (glasses that hide the irises, a poor subject-landmark fit)")
-    if not labelled and conv["to_camera_deg_median"] is not None and conv["to_camera_deg_median"] > thresholds.max_gaze_to_camera_deg:
-        out.append(f"gaze is {conv['to_camera_deg_median']:.0f} degrees from the lens (median; at most {thresholds.max_gaze_to_camera_deg:.0f}): either the subject looked away or the eyeball model is off")
+    if (
+        not labelled
+        and conv["vergence_deg_median"] is not None
+        and conv["vergence_deg_median"] < thresholds.min_vergence_deg
+    ):
+        out.append(
+            f"the eyes diverge by {-conv['vergence_deg_median']:.1f} degrees (median signed vergence; at least {thresholds.min_vergence_deg:.0f}): the eyeball centres or the head pose are off (glasses that hide the irises, a poor subject-landmark fit)"
+        )
+    if (
+        not labelled
+        and conv["to_camera_deg_median"] is not None
+        and conv["to_camera_deg_median"] > thresholds.max_gaze_to_camera_deg
+    ):
+        out.append(
+            f"gaze is {conv['to_camera_deg_median']:.0f} degrees from the lens (median; at most {thresholds.max_gaze_to_camera_deg:.0f}): either the subject looked away or the eyeball model is off"
+        )
     rms = report["reprojection"]["median_rms_px"]
     if rms is not None and rms > thresholds.max_median_rms_px * min(width, height):
-        out.append(f"landmark PnP reprojection {rms:.1f} px median (at most {thresholds.max_median_rms_px * min(width, height):.1f}): the template does not explain the landmarks (a wrong focal length, or the landmarks are poor)")
+        out.append(
+            f"landmark PnP reprojection {rms:.1f} px median (at most {thresholds.max_median_rms_px * min(width, height):.1f}): the template does not explain the landmarks (a wrong focal length, or the landmarks are poor)"
+        )
     return out
 
 
-def plot_poses(path: Path, inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAndNeck", subject: str) -> None:
+def plot_poses(
+    path: Path, inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAndNeck", subject: str
+) -> None:
     """poses.png: head yaw/pitch/roll relative to a frontal camera, the neck's yaw/pitch/roll
     and both eyes' gaze yaw/pitch, over output frames, static-head frames shaded."""
     import matplotlib
@@ -1363,7 +1720,15 @@ def plot_poses(path: Path, inputs: HeadPoseInputs, tracked: TrackedHead, measure
     series = [
         ("head vs camera (deg)", [(head[:, i], n) for i, n in enumerate(("yaw", "pitch", "roll"))]),
         ("neck (deg)", [(neck[:, i], n) for i, n in enumerate(("yaw", "pitch", "roll"))]),
-        ("gaze (deg)", [(gaze[:, 0, 0], "left yaw"), (gaze[:, 0, 1], "left pitch"), (gaze[:, 1, 0], "right yaw"), (gaze[:, 1, 1], "right pitch")]),
+        (
+            "gaze (deg)",
+            [
+                (gaze[:, 0, 0], "left yaw"),
+                (gaze[:, 0, 1], "left pitch"),
+                (gaze[:, 1, 0], "right yaw"),
+                (gaze[:, 1, 1], "right pitch"),
+            ],
+        ),
     ]
     for ax, (title, lines) in zip(axes, series):
         for values, name in lines:

@@ -27,8 +27,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from uravatar.capture.ingest_frames import FRAMES_CSV
-from uravatar.io.capture_format import CAPTURE_FORMAT
 from uravatar.capture import capture_check as check
 from uravatar.capture.exif_intrinsics import exif_intrinsics
 from uravatar.capture.frame_sources import (
@@ -41,6 +39,7 @@ from uravatar.capture.frame_sources import (
     folder_kind,
     open_frame_source,
 )
+from uravatar.capture.ingest_frames import FRAMES_CSV
 from uravatar.capture.selection import (
     REASON_SIZE_MISMATCH,
     REASON_UNREADABLE,
@@ -55,8 +54,9 @@ from uravatar.capture.selection import (
 from uravatar.capture.video import STAGE, VideoSettings, regularise_timestamps
 from uravatar.io.arrays import load_npz, save_npz
 from uravatar.io.atomic import atomic_write_json, atomic_write_text
-from uravatar.io.errors import StageInputError
+from uravatar.io.capture_format import CAPTURE_FORMAT
 from uravatar.io.color import linear_to_srgb_uint8
+from uravatar.io.errors import StageInputError
 from uravatar.io.images import write_exr, write_png
 
 LOG = logging.getLogger(__name__)
@@ -160,7 +160,9 @@ def _read_bundle_json(subject: str, folder: Path) -> dict:
     try:
         record = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise StageInputError(STAGE, subject, f"capture bundle {folder} has no {CAPTURE_JSON}", BUNDLE_FIX) from None
+        raise StageInputError(
+            STAGE, subject, f"capture bundle {folder} has no {CAPTURE_JSON}", BUNDLE_FIX
+        ) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise StageInputError(STAGE, subject, f"{path} is not valid JSON ({exc})", BUNDLE_FIX) from exc
     if not isinstance(record, dict) or record.get("format") != CAPTURE_FORMAT:
@@ -174,22 +176,40 @@ def _annotation(subject: str, folder: Path, record: dict, key: str) -> ProvidedA
         return None
     path = folder / entry["file"]
     if not path.is_file():
-        raise StageInputError(STAGE, subject, f"capture.json lists {key} file {path}, which is missing", BUNDLE_FIX)
+        raise StageInputError(
+            STAGE, subject, f"capture.json lists {key} file {path}, which is missing", BUNDLE_FIX
+        )
     return ProvidedAnnotation(file=path, meta=dict(entry))
 
 
-def _open_bundle(subject: str, kind: str, folder: Path, video_settings: VideoSettings, raw_settings: RawSettings) -> Capture:
+def _open_bundle(
+    subject: str, kind: str, folder: Path, video_settings: VideoSettings, raw_settings: RawSettings
+) -> Capture:
     record = _read_bundle_json(subject, folder)
     if record.get(BUNDLE_VIDEO_KEY):
-        source = open_frame_source(VIDEO, folder / record[BUNDLE_VIDEO_KEY], subject, video_settings=video_settings)
+        source = open_frame_source(
+            VIDEO, folder / record[BUNDLE_VIDEO_KEY], subject, video_settings=video_settings
+        )
     elif record.get(BUNDLE_FRAMES_KEY):
         frames_dir = folder / record[BUNDLE_FRAMES_KEY]
         frames_kind = folder_kind(frames_dir) if frames_dir.is_dir() else None
         if frames_kind is None:
-            raise StageInputError(STAGE, subject, f"bundle frames folder {frames_dir} holds no PNG/JPEG/DNG/EXR/HDR files", BUNDLE_FIX)
-        source = open_frame_source(frames_kind, frames_dir, subject, fps=record.get("fps"), raw_settings=raw_settings)
+            raise StageInputError(
+                STAGE,
+                subject,
+                f"bundle frames folder {frames_dir} holds no PNG/JPEG/DNG/EXR/HDR files",
+                BUNDLE_FIX,
+            )
+        source = open_frame_source(
+            frames_kind, frames_dir, subject, fps=record.get("fps"), raw_settings=raw_settings
+        )
     else:
-        raise StageInputError(STAGE, subject, f"{folder / CAPTURE_JSON} names neither a 'video' nor a 'frames' folder", BUNDLE_FIX)
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"{folder / CAPTURE_JSON} names neither a 'video' nor a 'frames' folder",
+            BUNDLE_FIX,
+        )
     segments = [dict(s) for s in record.get("segments") or []]
     for segment in segments:
         if not {"name", "start", "end"} <= set(segment):
@@ -223,12 +243,18 @@ def open_capture(
     """
     path = Path(path)
     if kind not in SOURCE_KINDS:
-        raise StageInputError(STAGE, subject, f"unknown source kind {kind!r}", f"use one of {', '.join(SOURCE_KINDS)}")
+        raise StageInputError(
+            STAGE, subject, f"unknown source kind {kind!r}", f"use one of {', '.join(SOURCE_KINDS)}"
+        )
     if not path.exists():
-        raise StageInputError(STAGE, subject, f"{kind} source {path} does not exist", "check the subject sheet's path column")
+        raise StageInputError(
+            STAGE, subject, f"{kind} source {path} does not exist", "check the subject sheet's path column"
+        )
     if kind in BUNDLE_KINDS:
         return _open_bundle(subject, kind, path, video_settings, raw_settings)
-    source = open_frame_source(kind, path, subject, fps=fps, video_settings=video_settings, raw_settings=raw_settings)
+    source = open_frame_source(
+        kind, path, subject, fps=fps, video_settings=video_settings, raw_settings=raw_settings
+    )
     return Capture(subject=subject, kind=kind, path=path, source=source)
 
 
@@ -248,7 +274,12 @@ def check_settings(subject: str, settings: SelectionSettings) -> None:
     """StageInputError when the selection settings cannot work."""
     problems = settings.problems()
     if problems:
-        raise StageInputError(STAGE, subject, "invalid selection settings: " + "; ".join(problems), "fix the ingest block of the config")
+        raise StageInputError(
+            STAGE,
+            subject,
+            "invalid selection settings: " + "; ".join(problems),
+            "fix the ingest block of the config",
+        )
 
 
 def analyse_capture(capture: Capture, settings: SelectionSettings) -> Analysis:
@@ -269,7 +300,15 @@ def analyse_capture(capture: Capture, settings: SelectionSettings) -> Analysis:
         shape = frame.srgb.shape[:2]
         size = size or shape
         if shape != size:
-            LOG.warning("%s: frame %d is %dx%d, not %dx%d; skipped", capture.subject, frame.index, shape[1], shape[0], size[1], size[0])
+            LOG.warning(
+                "%s: frame %d is %dx%d, not %dx%d; skipped",
+                capture.subject,
+                frame.index,
+                shape[1],
+                shape[0],
+                size[1],
+                size[0],
+            )
             stats.append(unusable_frame(frame.index, frame.timestamp_s, REASON_SIZE_MISMATCH))
             continue
         stats.append(measure_frame(frame.index, frame.timestamp_s, frame.srgb, settings))
@@ -303,7 +342,13 @@ def needs_assessment(capture: Capture) -> bool:
     return capture.landmarks is None and capture.masks is None and capture.bundle is None
 
 
-def assess_capture(capture: Capture, analysis: Analysis, decisions: Sequence[FrameDecision], check_settings: check.CheckSettings, crop_settings: check.CropSettings) -> check.Assessment:
+def assess_capture(
+    capture: Capture,
+    analysis: Analysis,
+    decisions: Sequence[FrameDecision],
+    check_settings: check.CheckSettings,
+    crop_settings: check.CropSettings,
+) -> check.Assessment:
     """Face Mesh on the selected frames, the capture checks (uravatar.capture.capture_check)
     and the working crop. The caller decides what a failure means."""
     from uravatar.capture.face_detection import face_mesh_detector
@@ -317,7 +362,9 @@ def assess_capture(capture: Capture, analysis: Analysis, decisions: Sequence[Fra
         images.append(frame.srgb)
         results.append(detector.detect(frame.srgb))
     times = [s.timestamp_s for s in analysis.stats if math.isfinite(s.timestamp_s)]
-    duration = (max(times) - min(times) + (1.0 / capture.fps if capture.fps else 0.0)) if len(times) > 1 else None
+    duration = (
+        (max(times) - min(times) + (1.0 / capture.fps if capture.fps else 0.0)) if len(times) > 1 else None
+    )
     assessment = check.assess(images, results, duration, capture.fps, check_settings)
     assessment.crop = check.plan_crop(assessment.boxes, analysis.width, analysis.height, crop_settings)
     return assessment
@@ -327,7 +374,12 @@ def require_usable(capture: Capture, assessment: check.Assessment) -> None:
     """StageInputError naming every failed check and what to reshoot."""
     failed = assessment.failures()
     if failed:
-        raise StageInputError(STAGE, capture.subject, "this capture cannot make an avatar: " + "; ".join(c.message for c in failed), "; ".join(dict.fromkeys(c.fix for c in failed)))
+        raise StageInputError(
+            STAGE,
+            capture.subject,
+            "this capture cannot make an avatar: " + "; ".join(c.message for c in failed),
+            "; ".join(dict.fromkeys(c.fix for c in failed)),
+        )
 
 
 # --------------------------------------------------------------------- annotations and segments
@@ -338,10 +390,17 @@ def _selected_indices(decisions: Sequence[FrameDecision]) -> np.ndarray:
 
 
 def _annotation_error(capture: Capture, problem: str) -> StageInputError:
-    return StageInputError(STAGE, capture.subject, problem, "re-export the bundle so its annotations have one row per video frame, at the frame size")
+    return StageInputError(
+        STAGE,
+        capture.subject,
+        problem,
+        "re-export the bundle so its annotations have one row per video frame, at the frame size",
+    )
 
 
-def subset_annotations(capture: Capture, analysis: Analysis, decisions: Sequence[FrameDecision]) -> dict[str, dict[str, np.ndarray]]:
+def subset_annotations(
+    capture: Capture, analysis: Analysis, decisions: Sequence[FrameDecision]
+) -> dict[str, dict[str, np.ndarray]]:
     """The bundle's provided landmarks and masks at the selected frames.
 
     Returns ``{"landmarks": {points [K, L, 2], confidence [K, L], layout, source_index [K]},
@@ -356,9 +415,14 @@ def subset_annotations(capture: Capture, analysis: Analysis, decisions: Sequence
         points, confidence = arrays.get("points"), arrays.get("confidence")
         if points is None or points.ndim != 3 or points.shape[0] != count or points.shape[2] != 2:
             shape = None if points is None else points.shape
-            raise _annotation_error(capture, f"{capture.landmarks.file.name} points have shape {shape}, expected [{count}, L, 2] for {count} source frames")
+            raise _annotation_error(
+                capture,
+                f"{capture.landmarks.file.name} points have shape {shape}, expected [{count}, L, 2] for {count} source frames",
+            )
         if confidence is None or confidence.shape != points.shape[:2]:
-            raise _annotation_error(capture, f"{capture.landmarks.file.name} confidence does not match points {points.shape[:2]}")
+            raise _annotation_error(
+                capture, f"{capture.landmarks.file.name} confidence does not match points {points.shape[:2]}"
+            )
         layout = str(capture.landmarks.meta.get("layout", ""))
         subsets["landmarks"] = {
             "points": points[picks].astype(np.float32),
@@ -371,7 +435,9 @@ def subset_annotations(capture: Capture, analysis: Analysis, decisions: Sequence
         expected = (count, analysis.height, analysis.width)
         if masks is None or masks.shape != expected:
             shape = None if masks is None else masks.shape
-            raise _annotation_error(capture, f"{capture.masks.file.name} masks have shape {shape}, expected {list(expected)}")
+            raise _annotation_error(
+                capture, f"{capture.masks.file.name} masks have shape {shape}, expected {list(expected)}"
+            )
         subsets["masks"] = {"masks": masks[picks].astype(np.uint8), "source_index": picks}
     return subsets
 
@@ -410,7 +476,9 @@ def map_segments(segments: Sequence[dict], decisions: Sequence[FrameDecision]) -
 # --------------------------------------------------------------------- writing
 
 
-def frames_table(analysis: Analysis, decisions: Sequence[FrameDecision], segments: Sequence[dict]) -> pd.DataFrame:
+def frames_table(
+    analysis: Analysis, decisions: Sequence[FrameDecision], segments: Sequence[dict]
+) -> pd.DataFrame:
     """frames.csv: one row per source frame (columns :data:`CSV_COLUMNS`)."""
     rows = [
         {
@@ -427,12 +495,19 @@ def frames_table(analysis: Analysis, decisions: Sequence[FrameDecision], segment
     return pd.DataFrame(rows, columns=list(CSV_COLUMNS))
 
 
-def _write_frames(out_dir: Path, capture: Capture, decisions: Sequence[FrameDecision], crop: check.CropPlan | None = None) -> None:
+def _write_frames(
+    out_dir: Path, capture: Capture, decisions: Sequence[FrameDecision], crop: check.CropPlan | None = None
+) -> None:
     outputs = {d.index: d.output for d in decisions if d.selected}
     written = 0
     for frame in capture.source.frames_at(sorted(outputs)):
         if frame.srgb is None:
-            raise StageInputError(STAGE, capture.subject, f"frame {frame.index} ({frame.name}) became unreadable during ingest", "rerun the stage on unchanged input")
+            raise StageInputError(
+                STAGE,
+                capture.subject,
+                f"frame {frame.index} ({frame.name}) became unreadable during ingest",
+                "rerun the stage on unchanged input",
+            )
         name = FRAME_NAME.format(k=outputs[frame.index])
         linear, srgb = frame.linear_rgb(), frame.srgb
         if crop is not None:
@@ -443,7 +518,12 @@ def _write_frames(out_dir: Path, capture: Capture, decisions: Sequence[FrameDeci
         write_exr(out_dir / LINEAR_DIR / f"{name}.exr", linear, half=LINEAR_HALF)
         written += 1
     if written != len(outputs):
-        raise StageInputError(STAGE, capture.subject, f"wrote {written} of {len(outputs)} selected frames", "rerun the stage on unchanged input")
+        raise StageInputError(
+            STAGE,
+            capture.subject,
+            f"wrote {written} of {len(outputs)} selected frames",
+            "rerun the stage on unchanged input",
+        )
 
 
 def _provided_record(capture: Capture, subsets: dict[str, dict[str, np.ndarray]]) -> dict:
@@ -483,7 +563,9 @@ def capture_record(
         first = next((d.index for d in decisions if d.selected), None)
         files = capture.source.info.files or ()
         if first is not None and first < len(files):
-            intrinsics = exif_intrinsics(capture.source.info.path / files[first], analysis.width, analysis.height)
+            intrinsics = exif_intrinsics(
+                capture.source.info.path / files[first], analysis.width, analysis.height
+            )
     if crop is not None and intrinsics and all(k in intrinsics for k in ("fx", "fy", "cx", "cy")):
         intrinsics = check.crop_intrinsics(intrinsics, crop, analysis.width, analysis.height)
     return {

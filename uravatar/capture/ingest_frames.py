@@ -62,12 +62,19 @@ def read_ingested_frames(ingest_dir: str | Path, subject: str, stage: str) -> In
     if missing:
         raise StageInputError(stage, subject, f"{path} lacks the columns {missing}", fix)
     written = table["output"].fillna(-1).astype(np.int64) >= 0
-    if "selected" in table.columns and not np.array_equal(table["selected"].astype(bool).to_numpy(), written.to_numpy()):
+    if "selected" in table.columns and not np.array_equal(
+        table["selected"].astype(bool).to_numpy(), written.to_numpy()
+    ):
         raise StageInputError(stage, subject, f"{path}: the selected and output columns disagree", fix)
     chosen = table[written].sort_values("output")
     outputs = chosen["output"].astype(np.int64).to_numpy()
     if not np.array_equal(outputs, np.arange(len(outputs))):
-        raise StageInputError(stage, subject, f"{path} numbers its written frames {outputs[:5].tolist()}..., not 0..{len(outputs) - 1}", fix)
+        raise StageInputError(
+            stage,
+            subject,
+            f"{path} numbers its written frames {outputs[:5].tolist()}..., not 0..{len(outputs) - 1}",
+            fix,
+        )
     return IngestedFrames(
         source_index=chosen["index"].astype(np.int64).to_numpy(),
         timestamp_s=pd.to_numeric(chosen["timestamp_s"], errors="coerce").to_numpy(np.float64),

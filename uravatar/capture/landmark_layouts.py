@@ -56,24 +56,83 @@ SKIN = tuple(range(IBUG_POINTS))
 # For each uravatar-70 point, the MediaPipe indices whose mean it is.
 MEDIAPIPE_TO_URAVATAR70: tuple[tuple[int, ...], ...] = (
     # jaw, subject's right ear → chin → subject's left ear
-    (127,), (234,), (93,), (132, 58), (58, 172), (136,), (150,), (176,), (152,),
-    (400,), (379,), (365,), (397, 288), (361,), (323,), (454,), (356,),
+    (127,),
+    (234,),
+    (93,),
+    (132, 58),
+    (58, 172),
+    (136,),
+    (150,),
+    (176,),
+    (152,),
+    (400,),
+    (379,),
+    (365,),
+    (397, 288),
+    (361,),
+    (323,),
+    (454,),
+    (356,),
     # right brow (outer → inner), left brow (inner → outer)
-    (70,), (63,), (105,), (66,), (107,),
-    (336,), (296,), (334,), (293,), (300,),
+    (70,),
+    (63,),
+    (105,),
+    (66,),
+    (107,),
+    (336,),
+    (296,),
+    (334,),
+    (293,),
+    (300,),
     # nose bridge (top → tip), nostril base (subject's right → left)
-    (168, 6), (197, 195), (5,), (4,),
-    (75,), (97,), (2,), (326,), (305,),
+    (168, 6),
+    (197, 195),
+    (5,),
+    (4,),
+    (75,),
+    (97,),
+    (2,),
+    (326,),
+    (305,),
     # right eye: outer corner, upper lid ×2, inner corner, lower lid ×2
-    (33,), (160,), (158,), (133,), (153,), (144,),
+    (33,),
+    (160,),
+    (158,),
+    (133,),
+    (153,),
+    (144,),
     # left eye: inner corner, upper lid ×2, outer corner, lower lid ×2
-    (362,), (385,), (387,), (263,), (373,), (380,),
+    (362,),
+    (385,),
+    (387,),
+    (263,),
+    (373,),
+    (380,),
     # outer lip: right corner, upper lip → left corner, lower lip back
-    (61,), (39,), (37,), (0,), (267,), (269,), (291,), (321,), (314,), (17,), (84,), (91,),
+    (61,),
+    (39,),
+    (37,),
+    (0,),
+    (267,),
+    (269,),
+    (291,),
+    (321,),
+    (314,),
+    (17,),
+    (84,),
+    (91,),
     # inner lip: right corner, upper → left corner, lower back
-    (78,), (82,), (13,), (312,), (308,), (317,), (14,), (87,),
+    (78,),
+    (82,),
+    (13,),
+    (312,),
+    (308,),
+    (317,),
+    (14,),
+    (87,),
     # iris centres: subject's left, then subject's right
-    (MEDIAPIPE_LEFT_IRIS,), (MEDIAPIPE_RIGHT_IRIS,),
+    (MEDIAPIPE_LEFT_IRIS,),
+    (MEDIAPIPE_RIGHT_IRIS,),
 )
 assert len(MEDIAPIPE_TO_URAVATAR70) == URAVATAR_POINTS
 
@@ -117,7 +176,9 @@ def ibug68_to_uravatar70(points: np.ndarray, confidence: np.ndarray) -> tuple[np
     confidence = np.asarray(confidence)
     if points.shape[-2] != IBUG_POINTS:
         raise ValueError(f"expected {IBUG_POINTS} iBUG points, got shape {points.shape}")
-    irises = np.stack([points[..., list(LEFT_EYE), :].mean(-2), points[..., list(RIGHT_EYE), :].mean(-2)], axis=-2)
+    irises = np.stack(
+        [points[..., list(LEFT_EYE), :].mean(-2), points[..., list(RIGHT_EYE), :].mean(-2)], axis=-2
+    )
     iris_conf = IBUG_IRIS_CONFIDENCE_FACTOR * np.stack(
         [confidence[..., list(LEFT_EYE)].min(-1), confidence[..., list(RIGHT_EYE)].min(-1)], axis=-1
     )
@@ -129,7 +190,9 @@ def ibug68_to_uravatar70(points: np.ndarray, confidence: np.ndarray) -> tuple[np
 
 def layout_for_count(count: int) -> str | None:
     """The layout a bare point count implies (478, 68, 70), or None."""
-    return {MEDIAPIPE_POINTS: MEDIAPIPE_478, IBUG_POINTS: IBUG_68, URAVATAR_POINTS: URAVATAR_70}.get(int(count))
+    return {MEDIAPIPE_POINTS: MEDIAPIPE_478, IBUG_POINTS: IBUG_68, URAVATAR_POINTS: URAVATAR_70}.get(
+        int(count)
+    )
 
 
 def is_convertible(layout: str) -> bool:

@@ -138,23 +138,40 @@ def read_ingest(ingest_dir: str | Path, subject: str) -> IngestInputs:
     frames = sorted(frames_dir.glob("*.png"))
     expected = [frames_dir / FRAME_NAME.format(k=k) for k in range(len(frames))]
     if frames != expected:
-        raise _fail(subject, f"{frames_dir} does not hold frames named 00000.png..{len(frames) - 1:05d}.png", rerun)
+        raise _fail(
+            subject, f"{frames_dir} does not hold frames named 00000.png..{len(frames) - 1:05d}.png", rerun
+        )
     if not frames:
         raise _fail(subject, f"{frames_dir} holds no frames", "check the capture; ingest selected no frames")
     first = read_png(frames[0])
     capture_path = ingest_dir / "capture.json"
     capture = json.loads(capture_path.read_text()) if capture_path.is_file() else {}
-    inputs = IngestInputs(frames=frames, width=int(first.shape[1]), height=int(first.shape[0]), capture=capture)
+    inputs = IngestInputs(
+        frames=frames, width=int(first.shape[1]), height=int(first.shape[0]), capture=capture
+    )
 
     lm_path = ingest_dir / "provided_landmarks.npz"
     if lm_path.is_file():
         arrays = load_npz(lm_path)
         points = np.asarray(arrays["points"], dtype=np.float32)
         confidence = np.asarray(arrays.get("confidence", np.ones(points.shape[:2])), dtype=np.float32)
-        if points.ndim != 3 or points.shape[0] != len(frames) or points.shape[2] != 2 or confidence.shape != points.shape[:2]:
-            raise _fail(subject, f"{lm_path} has points {points.shape} / confidence {confidence.shape} for {len(frames)} frames", rerun)
+        if (
+            points.ndim != 3
+            or points.shape[0] != len(frames)
+            or points.shape[2] != 2
+            or confidence.shape != points.shape[:2]
+        ):
+            raise _fail(
+                subject,
+                f"{lm_path} has points {points.shape} / confidence {confidence.shape} for {len(frames)} frames",
+                rerun,
+            )
         layout = _string_value(arrays.get("layout")) or layouts.layout_for_count(points.shape[1])
-        inputs.provided_points, inputs.provided_confidence, inputs.provided_layout = points, confidence, layout
+        inputs.provided_points, inputs.provided_confidence, inputs.provided_layout = (
+            points,
+            confidence,
+            layout,
+        )
 
     mask_path = ingest_dir / "provided_masks.npz"
     if mask_path.is_file():
@@ -175,24 +192,36 @@ def provided_uravatar70(inputs: IngestInputs) -> tuple[np.ndarray, np.ndarray] |
     return layouts.to_uravatar70(inputs.provided_points, inputs.provided_confidence, inputs.provided_layout)
 
 
-def frame_validity(points: np.ndarray, confidence: np.ndarray, width: int, height: int, settings: LandmarkSettings) -> tuple[bool, str]:
+def frame_validity(
+    points: np.ndarray, confidence: np.ndarray, width: int, height: int, settings: LandmarkSettings
+) -> tuple[bool, str]:
     """(valid, reason) of one frame's uravatar-70 points [70, 2] and confidence [70]."""
     skin = list(layouts.SKIN)
     p, c = points[skin], confidence[skin]
-    inside = np.isfinite(p).all(axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= width) & (p[:, 1] >= 0) & (p[:, 1] <= height)
+    inside = (
+        np.isfinite(p).all(axis=1)
+        & (p[:, 0] >= 0)
+        & (p[:, 0] <= width)
+        & (p[:, 1] >= 0)
+        & (p[:, 1] <= height)
+    )
     observed = inside & (c > settings.min_point_confidence)
     if observed.mean() >= settings.min_confident_fraction:
         return True, REASON_OK
     return False, REASON_LOW_CONFIDENCE
 
 
-def provided_frame(points70: np.ndarray, confidence70: np.ndarray, width: int, height: int, settings: LandmarkSettings) -> FrameLandmarks:
+def provided_frame(
+    points70: np.ndarray, confidence70: np.ndarray, width: int, height: int, settings: LandmarkSettings
+) -> FrameLandmarks:
     """One frame of provided uravatar-70 landmarks, kept exactly as given."""
     valid, reason = frame_validity(points70, confidence70, width, height, settings)
     return FrameLandmarks(points=points70, confidence=confidence70, valid=valid, reason=reason)
 
 
-def mediapipe_frame(result: FaceMeshResult | None, width: int, height: int, settings: LandmarkSettings) -> FrameLandmarks:
+def mediapipe_frame(
+    result: FaceMeshResult | None, width: int, height: int, settings: LandmarkSettings
+) -> FrameLandmarks:
     """uravatar-70 landmarks of one MediaPipe result (None = no face found)."""
     if result is None:
         return FrameLandmarks(
@@ -203,12 +232,23 @@ def mediapipe_frame(result: FaceMeshResult | None, width: int, height: int, sett
             mediapipe=np.full((layouts.MEDIAPIPE_POINTS, 2), np.nan, np.float32),
         )
     mp_points = result.points
-    inside = (mp_points[:, 0] >= 0) & (mp_points[:, 0] <= width) & (mp_points[:, 1] >= 0) & (mp_points[:, 1] <= height)
+    inside = (
+        (mp_points[:, 0] >= 0)
+        & (mp_points[:, 0] <= width)
+        & (mp_points[:, 1] >= 0)
+        & (mp_points[:, 1] <= height)
+    )
     mp_conf = np.where(inside, settings.mediapipe_confidence, 0.0).astype(np.float32)
     points = layouts.mediapipe_to_uravatar70(mp_points).astype(np.float32)
     confidence = layouts.mediapipe_confidence_to_uravatar70(mp_conf).astype(np.float32)
     valid, reason = frame_validity(points, confidence, width, height, settings)
-    return FrameLandmarks(points=points, confidence=confidence, valid=valid, reason=reason, mediapipe=mp_points.astype(np.float32))
+    return FrameLandmarks(
+        points=points,
+        confidence=confidence,
+        valid=valid,
+        reason=reason,
+        mediapipe=mp_points.astype(np.float32),
+    )
 
 
 def binarize_mask(mask: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -255,14 +295,18 @@ def sheet_indices(count: int, settings: LandmarkSettings) -> list[int]:
     return sorted(set(np.linspace(0, count - 1, n).round().astype(int).tolist()))
 
 
-def overlay_tile(rgb: np.ndarray, frame: FrameLandmarks, mask: np.ndarray, settings: LandmarkSettings) -> np.ndarray:
+def overlay_tile(
+    rgb: np.ndarray, frame: FrameLandmarks, mask: np.ndarray, settings: LandmarkSettings
+) -> np.ndarray:
     """Frame downscaled to `sheet_tile_width` with the mask outline and landmarks drawn."""
     height, width = rgb.shape[:2]
     scale = min(1.0, settings.sheet_tile_width / width)
     size = (max(1, round(width * scale)), max(1, round(height * scale)))
     tile = cv2.resize(as_rgb_uint8(rgb), size, interpolation=cv2.INTER_AREA)
     small_mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
-    contours, _ = cv2.findContours((small_mask > 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    contours, _ = cv2.findContours(
+        (small_mask > 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
+    )
     cv2.drawContours(tile, contours, -1, _MASK_COLOR, 1, cv2.LINE_AA)
     if np.isfinite(frame.points).all():
         radius = max(1, round(1.5 * size[0] / 240))

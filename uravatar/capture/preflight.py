@@ -48,12 +48,17 @@ class Preflight:
             out.append(f"  FAIL {self.error}")
         if self.assessment is not None:
             for c in self.assessment.checks:
-                out.append(f"  {'ok  ' if c.passed else 'FAIL'} {c.name}: {c.message}" + ("" if c.passed else f". Reshoot: {c.fix}"))
+                out.append(
+                    f"  {'ok  ' if c.passed else 'FAIL'} {c.name}: {c.message}"
+                    + ("" if c.passed else f". Reshoot: {c.fix}")
+                )
             if self.assessment.crop is not None:
                 crop = self.assessment.crop
                 out.append(f"  crop {crop.box} -> {crop.width}x{crop.height} px (scale {crop.scale:.3f})")
         if self.yaw_cue_range is not None:
-            out.append(f"  head yaw cue range {self.yaw_cue_range:.2f} (0 = no turn; about 1 = a turn to each side)")
+            out.append(
+                f"  head yaw cue range {self.yaw_cue_range:.2f} (0 = no turn; about 1 = a turn to each side)"
+            )
         if self.mode is not None:
             out.append(f"  capture mode: {self.mode.mode}: {self.mode.reason}")
         out.append("  usable: yes" if self.usable else "  usable: NO")
@@ -66,17 +71,33 @@ def source_kind(path: Path) -> str:
         return VIDEO
     kind = folder_kind(path) if path.is_dir() else None
     if kind is None:
-        raise StageInputError("check", SUBJECT, f"{path} is neither a video file nor a folder of PNG/JPEG, DNG or EXR frames", "pass a video file or a frames folder")
+        raise StageInputError(
+            "check",
+            SUBJECT,
+            f"{path} is neither a video file nor a folder of PNG/JPEG, DNG or EXR frames",
+            "pass a video file or a frames folder",
+        )
     return kind
 
 
-def preflight(path: Path, max_frames: int = 60, working_pixels: int = check.CropSettings().working_pixels, fps: float | None = None) -> Preflight:
+def preflight(
+    path: Path,
+    max_frames: int = 60,
+    working_pixels: int = check.CropSettings().working_pixels,
+    fps: float | None = None,
+) -> Preflight:
     """The checks of the module docstring on the capture at ``path``."""
     from uravatar.capture.face_detection import face_mesh_detector, person_segmenter
 
     path = Path(path)
     if path.is_file() and path.suffix.lower() in STILL_SUFFIXES:
-        return Preflight(path, None, None, None, f"{path.name} is a single photo; an avatar needs a video (or a folder of stills). Fix: record 5 to 30 seconds of the face: turning slowly left and right, then talking")
+        return Preflight(
+            path,
+            None,
+            None,
+            None,
+            f"{path.name} is a single photo; an avatar needs a video (or a folder of stills). Fix: record 5 to 30 seconds of the face: turning slowly left and right, then talking",
+        )
     try:
         capture = open_capture(SUBJECT, source_kind(path), path, fps=fps)
         settings = SelectionSettings(max_frames=max_frames, min_frames=8)
@@ -84,7 +105,9 @@ def preflight(path: Path, max_frames: int = 60, working_pixels: int = check.Crop
         decisions = select_capture(capture, analysis, settings)
     except StageInputError as error:
         return Preflight(path, None, None, None, f"{error.problem}. Fix: {error.fix}")
-    assessment = assess_capture(capture, analysis, decisions, check.CheckSettings(), check.CropSettings(working_pixels=working_pixels))
+    assessment = assess_capture(
+        capture, analysis, decisions, check.CheckSettings(), check.CropSettings(working_pixels=working_pixels)
+    )
     if not assessment.passed:
         return Preflight(path, assessment, None, None)
     detector, segmenter = face_mesh_detector(), person_segmenter()
@@ -96,7 +119,11 @@ def preflight(path: Path, max_frames: int = 60, working_pixels: int = check.Crop
         result = detector.detect(image)
         images.append(image)
         masks.append(segmenter.mask(image))
-        points.append(layouts.mediapipe_to_uravatar70(result.points) if result is not None else np.full((layouts.URAVATAR_POINTS, 2), np.nan))
+        points.append(
+            layouts.mediapipe_to_uravatar70(result.points)
+            if result is not None
+            else np.full((layouts.URAVATAR_POINTS, 2), np.nan)
+        )
         valid.append(result is not None)
     points_arr, valid_arr = np.stack(points), np.array(valid)
     mode = cm.classify(cm.measure_capture_motion(images, masks, points_arr, valid_arr), labelled_orbit=False)

@@ -28,7 +28,14 @@ from uravatar.capture import landmark_layouts as layouts
 
 NEUTRAL, EXPRESSION, MOVING = "neutral", "expression", "moving"
 # The points expressions move: brows, eyes, mouth (uravatar-70 / iBUG order).
-EXPRESSIVE = np.array(layouts.RIGHT_BROW + layouts.LEFT_BROW + layouts.RIGHT_EYE + layouts.LEFT_EYE + layouts.MOUTH_OUTER + layouts.MOUTH_INNER)
+EXPRESSIVE = np.array(
+    layouts.RIGHT_BROW
+    + layouts.LEFT_BROW
+    + layouts.RIGHT_EYE
+    + layouts.LEFT_EYE
+    + layouts.MOUTH_OUTER
+    + layouts.MOUTH_INNER
+)
 EYE_CORNERS = (36, 45)
 
 
@@ -78,7 +85,9 @@ def angular_speed_deg(R: np.ndarray, times: np.ndarray, have: np.ndarray) -> np.
     return speed
 
 
-def label_segments(scores: np.ndarray, speed: np.ndarray, settings: SegmentSettings = SegmentSettings()) -> np.ndarray:
+def label_segments(
+    scores: np.ndarray, speed: np.ndarray, settings: SegmentSettings = SegmentSettings()
+) -> np.ndarray:
     """[K] labels (NEUTRAL / EXPRESSION / MOVING; "" where unmeasured)."""
     labels = np.full(len(scores), "", dtype=object)
     moving = np.isfinite(speed) & (speed > settings.moving_deg_per_s)
@@ -95,4 +104,12 @@ def label_segments(scores: np.ndarray, speed: np.ndarray, settings: SegmentSetti
     return labels.astype(str)
 
 
-__all__ = ["NEUTRAL", "EXPRESSION", "MOVING", "SegmentSettings", "expression_scores", "angular_speed_deg", "label_segments"]
+__all__ = [
+    "NEUTRAL",
+    "EXPRESSION",
+    "MOVING",
+    "SegmentSettings",
+    "expression_scores",
+    "angular_speed_deg",
+    "label_segments",
+]

@@ -169,7 +169,9 @@ def thumbnail_distance(a: np.ndarray, b: np.ndarray, percentile: float) -> float
     return float(np.percentile(np.abs(a.astype(np.float32) - b.astype(np.float32)), percentile))
 
 
-def measure_frame(index: int, timestamp_s: float, srgb: np.ndarray, settings: SelectionSettings) -> FrameStats:
+def measure_frame(
+    index: int, timestamp_s: float, srgb: np.ndarray, settings: SelectionSettings
+) -> FrameStats:
     """Sharpness and duplicate thumbnail of one readable frame."""
     grey = grey_image(srgb)
     return FrameStats(
@@ -182,7 +184,9 @@ def measure_frame(index: int, timestamp_s: float, srgb: np.ndarray, settings: Se
 
 def unusable_frame(index: int, timestamp_s: float, problem: str) -> FrameStats:
     """Stats of a frame that cannot be used (``problem`` is a reason code)."""
-    return FrameStats(index=index, timestamp_s=timestamp_s, sharpness=math.nan, thumbnail=None, problem=problem)
+    return FrameStats(
+        index=index, timestamp_s=timestamp_s, sharpness=math.nan, thumbnail=None, problem=problem
+    )
 
 
 def time_bins(times: Sequence[float], n_bins: int) -> np.ndarray:

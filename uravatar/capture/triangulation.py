@@ -86,7 +86,9 @@ def triangulate_dlt(P: np.ndarray, x: np.ndarray, weights: np.ndarray | None = N
     rows *= np.concatenate([w, w])[:, None]
     _, s, vt = np.linalg.svd(rows)
     Xh = vt[-1]
-    if abs(Xh[3]) <= _DLT_RANK_EPS * max(np.abs(Xh[:3]).max(), 1.0) or (len(s) >= 3 and s[2] <= _DLT_RANK_EPS * s[0]):
+    if abs(Xh[3]) <= _DLT_RANK_EPS * max(np.abs(Xh[:3]).max(), 1.0) or (
+        len(s) >= 3 and s[2] <= _DLT_RANK_EPS * s[0]
+    ):
         return np.full(3, np.nan)
     return Xh[:3] / Xh[3]
 
@@ -145,7 +147,12 @@ def _failed(n: int) -> TriangulatedPoint:
     return TriangulatedPoint(np.full(3, np.nan), np.zeros(n, bool), float("nan"), 0.0)
 
 
-def triangulate_robust(P: np.ndarray, x: np.ndarray, confidence: np.ndarray, settings: TriangulationSettings = TriangulationSettings()) -> TriangulatedPoint:
+def triangulate_robust(
+    P: np.ndarray,
+    x: np.ndarray,
+    confidence: np.ndarray,
+    settings: TriangulationSettings = TriangulationSettings(),
+) -> TriangulatedPoint:
     """One point from N views, robust to outlying observations.
 
     RANSAC (Fischler & Bolles 1981) over view pairs: each pair's DLT point is scored by the
@@ -212,7 +219,13 @@ def triangulate_robust(P: np.ndarray, x: np.ndarray, confidence: np.ndarray, set
     return result
 
 
-def triangulate_landmarks(R: np.ndarray, t: np.ndarray, points: np.ndarray, confidence: np.ndarray, settings: TriangulationSettings = TriangulationSettings()) -> list[TriangulatedPoint]:
+def triangulate_landmarks(
+    R: np.ndarray,
+    t: np.ndarray,
+    points: np.ndarray,
+    confidence: np.ndarray,
+    settings: TriangulationSettings = TriangulationSettings(),
+) -> list[TriangulatedPoint]:
     """Every landmark of N views of a still head.
 
     Args:
@@ -257,7 +270,9 @@ class Similarity:
         return R_new, t_new
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None, with_scale: bool = True) -> Similarity:
+def umeyama(
+    src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None, with_scale: bool = True
+) -> Similarity:
     """The similarity minimising Σ w_i ‖dst_i − (s R src_i + t)‖² (Umeyama 1991, Eqs. 34-42,
     with weights): weighted centroids, weighted cross-covariance Σ = UDVᵀ, R = U S Vᵀ with
     S = diag(1, 1, det(U)det(V)) (a proper rotation, never a mirror), s = tr(DS) / σ²_src.
@@ -328,7 +343,12 @@ class SimilarityFit:
 _MAD_TO_SIGMA = 1.4826  # σ of a Gaussian from its median absolute deviation
 
 
-def robust_similarity(src: np.ndarray, dst: np.ndarray, prior_weights: np.ndarray | None = None, settings: SimilaritySettings = SimilaritySettings()) -> SimilarityFit:
+def robust_similarity(
+    src: np.ndarray,
+    dst: np.ndarray,
+    prior_weights: np.ndarray | None = None,
+    settings: SimilaritySettings = SimilaritySettings(),
+) -> SimilarityFit:
     """Iteratively reweighted and trimmed Umeyama (see :class:`SimilaritySettings`).
 
     Args:
@@ -343,7 +363,9 @@ def robust_similarity(src: np.ndarray, dst: np.ndarray, prior_weights: np.ndarra
     prior = np.ones(len(src)) if prior_weights is None else np.asarray(prior_weights, np.float64)
     usable = np.isfinite(src).all(axis=1) & np.isfinite(dst).all(axis=1) & (prior > 0)
     if usable.sum() < settings.min_points:
-        raise ValueError(f"only {int(usable.sum())} usable point pairs; at least {settings.min_points} are needed")
+        raise ValueError(
+            f"only {int(usable.sum())} usable point pairs; at least {settings.min_points} are needed"
+        )
     a, b, p = src[usable], dst[usable], prior[usable]
     w = np.ones(len(a))
     transform = umeyama(a, b, p)
@@ -351,11 +373,15 @@ def robust_similarity(src: np.ndarray, dst: np.ndarray, prior_weights: np.ndarra
     for _ in range(settings.iterations):
         r = np.linalg.norm(transform.apply(a) - b, axis=1)
         sigma = max(_MAD_TO_SIGMA * float(np.median(r)), settings.min_sigma)
-        w = np.where(r <= settings.huber_k * sigma, 1.0, settings.huber_k * sigma / np.maximum(r, np.finfo(float).tiny))
+        w = np.where(
+            r <= settings.huber_k * sigma, 1.0, settings.huber_k * sigma / np.maximum(r, np.finfo(float).tiny)
+        )
         w[r > settings.trim_k * sigma] = 0.0
         kept = w > 0
         if kept.sum() < settings.min_points:
-            raise ValueError(f"only {int(kept.sum())} points survive trimming; at least {settings.min_points} are needed")
+            raise ValueError(
+                f"only {int(kept.sum())} points survive trimming; at least {settings.min_points} are needed"
+            )
         cost = float(np.sum(w * p * r**2))
         transform = umeyama(a[kept], b[kept], (w * p)[kept])
         if abs(previous - cost) <= settings.tolerance * max(cost, 1.0):

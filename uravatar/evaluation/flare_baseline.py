@@ -72,11 +72,20 @@ class PixelSet:
     def concat(sets: list[PixelSet]) -> PixelSet:
         cat = lambda name: torch.cat([getattr(s, name) for s in sets])  # noqa: E731
         target = cat("target") if all(s.target is not None for s in sets) else None
-        return PixelSet(cat("uv"), cat("normal"), cat("view"), cat("index"), sets[0].height, sets[0].width, target)
+        return PixelSet(
+            cat("uv"), cat("normal"), cat("view"), cat("index"), sets[0].height, sets[0].width, target
+        )
 
 
-def mesh_pixels(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, camera: PinholeCamera, mask: np.ndarray | None = None,
-                weld: np.ndarray | None = None, image: np.ndarray | None = None) -> PixelSet:
+def mesh_pixels(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    uv: np.ndarray,
+    camera: PinholeCamera,
+    mask: np.ndarray | None = None,
+    weld: np.ndarray | None = None,
+    image: np.ndarray | None = None,
+) -> PixelSet:
     """The pixels of ``camera`` that the mesh covers (∩ ``mask`` [H, W] when given): their UV,
     normal and view direction (``uravatar.appearance.screen.screen_geometry``)."""
     weld = None if weld is None else np.asarray(weld)[: len(vertices)]
@@ -90,10 +99,20 @@ def mesh_pixels(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, camera:
     view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-20)
     f32 = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
     target = None if image is None else f32(np.asarray(image)[covered][:, :3])
-    return PixelSet(f32(pixel_uv), f32(geometry.normal[covered]), f32(view), torch.as_tensor(np.flatnonzero(covered.reshape(-1))), camera.height, camera.width, target)
+    return PixelSet(
+        f32(pixel_uv),
+        f32(geometry.normal[covered]),
+        f32(view),
+        torch.as_tensor(np.flatnonzero(covered.reshape(-1))),
+        camera.height,
+        camera.width,
+        target,
+    )
 
 
-def cook_torrance(normal: Tensor, view: Tensor, light_dirs: Tensor, roughness: Tensor, f0: Tensor) -> tuple[Tensor, Tensor]:
+def cook_torrance(
+    normal: Tensor, view: Tensor, light_dirs: Tensor, roughness: Tensor, f0: Tensor
+) -> tuple[Tensor, Tensor]:
     """Per pixel and light [P, N]: n·l (clamped ≥ 0) and the specular BRDF × n·l,
     D F G / (4 n·v) (GGX, Smith–Schlick, Schlick Fresnel)."""
     cos_nl = normal @ light_dirs.T
@@ -116,17 +135,27 @@ def cook_torrance(normal: Tensor, view: Tensor, light_dirs: Tensor, roughness: T
 class FlareModel(torch.nn.Module):
     """Albedo texture (multi-level), global roughness and F0, N distant lights."""
 
-    def __init__(self, light_directions: Tensor, light_intensities: Tensor, settings: FlareSettings = FlareSettings()) -> None:
+    def __init__(
+        self, light_directions: Tensor, light_intensities: Tensor, settings: FlareSettings = FlareSettings()
+    ) -> None:
         super().__init__()
         self.settings = settings
         size = settings.texture_size
         self.levels = torch.nn.ParameterList()
         for d in settings.levels:
             init = settings.albedo_init if d == max(settings.levels) else 0.0
-            self.levels.append(torch.nn.Parameter(torch.full((1, 3, max(size // d, 1), max(size // d, 1)), init)))
-        self.register_buffer("light_directions", F.normalize(torch.as_tensor(light_directions, dtype=torch.float32), dim=-1))
-        self.light_intensities = torch.nn.Parameter(torch.as_tensor(light_intensities, dtype=torch.float32).clone())
-        self.roughness_logit = torch.nn.Parameter(torch.tensor(math.log(settings.roughness_init / (1 - settings.roughness_init))))
+            self.levels.append(
+                torch.nn.Parameter(torch.full((1, 3, max(size // d, 1), max(size // d, 1)), init))
+            )
+        self.register_buffer(
+            "light_directions", F.normalize(torch.as_tensor(light_directions, dtype=torch.float32), dim=-1)
+        )
+        self.light_intensities = torch.nn.Parameter(
+            torch.as_tensor(light_intensities, dtype=torch.float32).clone()
+        )
+        self.roughness_logit = torch.nn.Parameter(
+            torch.tensor(math.log(settings.roughness_init / (1 - settings.roughness_init)))
+        )
         self.f0_logit = torch.nn.Parameter(torch.tensor(math.log(settings.f0_init / (1 - settings.f0_init))))
 
     @property
@@ -140,36 +169,64 @@ class FlareModel(torch.nn.Module):
     def albedo_texture(self) -> Tensor:
         """[1, 3, S, S] diffuse albedo (≥ 0)."""
         size = self.settings.texture_size
-        total = sum(F.interpolate(level, size=(size, size), mode="bilinear", align_corners=False) if level.shape[-1] != size else level for level in self.levels)
+        total = sum(
+            F.interpolate(level, size=(size, size), mode="bilinear", align_corners=False)
+            if level.shape[-1] != size
+            else level
+            for level in self.levels
+        )
         return total.clamp_min(0.0)
 
     def lights(self) -> DistantLights:
         return DistantLights(self.light_directions.detach(), self.light_intensities.detach().clamp_min(0.0))
 
-    def shade(self, pixels: PixelSet, lights: DistantLights | None = None, texture: Tensor | None = None) -> Tensor:
+    def shade(
+        self, pixels: PixelSet, lights: DistantLights | None = None, texture: Tensor | None = None
+    ) -> Tensor:
         """[P, 3] outgoing radiance of ``pixels`` (default: the fitted lights)."""
         texture = self.albedo_texture() if texture is None else texture
-        directions = self.light_directions if lights is None else torch.as_tensor(lights.directions, dtype=torch.float32)
-        intensities = self.light_intensities.clamp_min(0.0) if lights is None else torch.as_tensor(lights.intensities, dtype=torch.float32)
+        directions = (
+            self.light_directions
+            if lights is None
+            else torch.as_tensor(lights.directions, dtype=torch.float32)
+        )
+        intensities = (
+            self.light_intensities.clamp_min(0.0)
+            if lights is None
+            else torch.as_tensor(lights.intensities, dtype=torch.float32)
+        )
         grid = (pixels.uv * 2.0 - 1.0).view(1, 1, -1, 2)
-        albedo = F.grid_sample(texture, grid, mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0].T  # [P, 3]
+        albedo = F.grid_sample(texture, grid, mode="bilinear", padding_mode="border", align_corners=False)[
+            0, :, 0
+        ].T  # [P, 3]
         n_l, spec = cook_torrance(pixels.normal, pixels.view, directions, self.roughness, self.f0)
         return albedo / math.pi * (n_l @ intensities) + spec @ intensities
 
     @torch.no_grad()
-    def render(self, pixels: PixelSet, lights: DistantLights | None = None, background: float = 0.0) -> np.ndarray:
+    def render(
+        self, pixels: PixelSet, lights: DistantLights | None = None, background: float = 0.0
+    ) -> np.ndarray:
         """[H, W, 3] image of ``pixels`` (``background`` elsewhere)."""
         texture = self.albedo_texture()
         out = torch.full((pixels.height * pixels.width, 3), float(background))
         for start in range(0, len(pixels.index), CHUNK):
             part = slice(start, start + CHUNK)
-            sub = PixelSet(pixels.uv[part], pixels.normal[part], pixels.view[part], pixels.index[part], pixels.height, pixels.width)
+            sub = PixelSet(
+                pixels.uv[part],
+                pixels.normal[part],
+                pixels.view[part],
+                pixels.index[part],
+                pixels.height,
+                pixels.width,
+            )
             out[pixels.index[part]] = self.shade(sub, lights, texture)
         return out.reshape(pixels.height, pixels.width, 3).numpy()
 
 
 def total_variation(texture: Tensor) -> Tensor:
-    return (texture[..., 1:, :] - texture[..., :-1, :]).abs().mean() + (texture[..., :, 1:] - texture[..., :, :-1]).abs().mean()
+    return (texture[..., 1:, :] - texture[..., :-1, :]).abs().mean() + (
+        texture[..., :, 1:] - texture[..., :, :-1]
+    ).abs().mean()
 
 
 @dataclass
@@ -180,19 +237,29 @@ class FlareFit:
     l1_final: float
 
 
-def fit_flare(pixels: PixelSet, light_directions: Tensor, light_intensities: Tensor, settings: FlareSettings = FlareSettings(), log_every: int = 10) -> FlareFit:
+def fit_flare(
+    pixels: PixelSet,
+    light_directions: Tensor,
+    light_intensities: Tensor,
+    settings: FlareSettings = FlareSettings(),
+    log_every: int = 10,
+) -> FlareFit:
     """Fit the model to the training pixels (``pixels.target`` set) by Adam on the L1."""
     if pixels.target is None:
         raise ValueError("training pixels need targets")
     model = FlareModel(light_directions, light_intensities, settings)
     scale = float(model.light_intensities.detach().clamp_min(0).mean()) or 1.0
-    optimiser = torch.optim.Adam([
-        {"params": list(model.levels), "lr": settings.lr_texture},
-        {"params": [model.light_intensities], "lr": settings.lr_lights * scale},
-        {"params": [model.roughness_logit, model.f0_logit], "lr": settings.lr_brdf},
-    ])
+    optimiser = torch.optim.Adam(
+        [
+            {"params": list(model.levels), "lr": settings.lr_texture},
+            {"params": [model.light_intensities], "lr": settings.lr_lights * scale},
+            {"params": [model.roughness_logit, model.f0_logit], "lr": settings.lr_brdf},
+        ]
+    )
     # cosine decay to 5 % (L1 gradients do not shrink near the optimum)
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda k: 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * k / max(settings.iterations, 1))))
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lambda k: 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * k / max(settings.iterations, 1)))
+    )
     generator = torch.Generator().manual_seed(settings.seed)
     count = len(pixels.index)
 
@@ -201,7 +268,14 @@ def fit_flare(pixels: PixelSet, light_directions: Tensor, light_intensities: Ten
             total = 0.0
             for start in range(0, count, CHUNK):
                 part = slice(start, start + CHUNK)
-                sub = PixelSet(pixels.uv[part], pixels.normal[part], pixels.view[part], pixels.index[part], pixels.height, pixels.width)
+                sub = PixelSet(
+                    pixels.uv[part],
+                    pixels.normal[part],
+                    pixels.view[part],
+                    pixels.index[part],
+                    pixels.height,
+                    pixels.width,
+                )
                 total += float((model.shade(sub) - pixels.target[part]).abs().sum())
             return total / (count * 3)
 
@@ -209,7 +283,14 @@ def fit_flare(pixels: PixelSet, light_directions: Tensor, light_intensities: Ten
     history = []
     for step in range(settings.iterations):
         pick = torch.randint(0, count, (min(settings.batch_pixels, count),), generator=generator)
-        batch = PixelSet(pixels.uv[pick], pixels.normal[pick], pixels.view[pick], pixels.index[pick], pixels.height, pixels.width)
+        batch = PixelSet(
+            pixels.uv[pick],
+            pixels.normal[pick],
+            pixels.view[pick],
+            pixels.index[pick],
+            pixels.height,
+            pixels.width,
+        )
         texture = model.albedo_texture()
         l1 = (model.shade(batch, texture=texture) - pixels.target[pick]).abs().mean()
         loss = l1 + settings.tv_weight * total_variation(texture)
@@ -220,15 +301,20 @@ def fit_flare(pixels: PixelSet, light_directions: Tensor, light_intensities: Ten
         with torch.no_grad():
             model.light_intensities.clamp_(min=0.0)
         if step % log_every == 0 or step == settings.iterations - 1:
-            history.append({"step": step, "l1": float(l1.detach()), "loss": float(loss.detach()), "roughness": float(model.roughness.detach()), "f0": float(model.f0.detach())})
+            history.append(
+                {
+                    "step": step,
+                    "l1": float(l1.detach()),
+                    "loss": float(loss.detach()),
+                    "roughness": float(model.roughness.detach()),
+                    "f0": float(model.f0.detach()),
+                }
+            )
     return FlareFit(model, history, l1_initial, full_l1())
 
 
 def settings_dict(settings: FlareSettings) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(settings).items()}
-
-
-
 
 
 def load_flare(folder, stage: str = "evaluate", subject: str = "") -> FlareModel:
@@ -246,14 +332,35 @@ def load_flare(folder, stage: str = "evaluate", subject: str = "") -> FlareModel
         state = torch.load(folder / "flare.pt", map_location="cpu", weights_only=True)
         raw = description["settings"]
         settings = FlareSettings(**{**raw, "levels": tuple(raw["levels"])})
-        model = FlareModel(torch.as_tensor(lights["directions"]), torch.as_tensor(lights["intensities"]), settings)
+        model = FlareModel(
+            torch.as_tensor(lights["directions"]), torch.as_tensor(lights["intensities"]), settings
+        )
         model.load_state_dict(state)
     except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
-        raise StageInputError(stage, subject, f"{folder} holds no readable baseline fit ({type(exc).__name__}: {exc})", f"rerun baseline_fit (delete {folder})") from exc
+        raise StageInputError(
+            stage,
+            subject,
+            f"{folder} holds no readable baseline fit ({type(exc).__name__}: {exc})",
+            f"rerun baseline_fit (delete {folder})",
+        ) from exc
     return model.eval()
+
+
 def head_faces(template) -> np.ndarray:
     """The template faces among head vertices (the eyeballs are not part of the baseline)."""
     return template.faces[(template.faces < template.num_head_vertices).all(1)]
 
 
-__all__ = ["FlareFit", "FlareModel", "FlareSettings", "PixelSet", "cook_torrance", "fit_flare", "head_faces", "load_flare", "mesh_pixels", "settings_dict", "total_variation"]
+__all__ = [
+    "FlareFit",
+    "FlareModel",
+    "FlareSettings",
+    "PixelSet",
+    "cook_torrance",
+    "fit_flare",
+    "head_faces",
+    "load_flare",
+    "mesh_pixels",
+    "settings_dict",
+    "total_variation",
+]

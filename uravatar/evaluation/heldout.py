@@ -21,17 +21,17 @@ import pandas as pd
 import torch
 from scipy.spatial.transform import Rotation
 
-from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.appearance.geometry_maps import position_maps
 from uravatar.appearance.uv_atlas import atlas_texels
+from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.head_template import HeadTemplate
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import neck_rotation
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_exr
 from uravatar.studio.uv_layout import template_uv_atlas
-from uravatar.headmodel import topology as tpl
-from uravatar.headmodel.rig import neck_rotation
 
 NECK_COLUMNS = ("neck_yaw", "neck_pitch", "neck_roll")
 
@@ -60,7 +60,9 @@ def mean_rigid(rotations: np.ndarray, translations: np.ndarray) -> Rigid:
     return Rigid(R, np.asarray(translations, np.float64).mean(0))
 
 
-def world_to_head(head_R: np.ndarray, head_t: np.ndarray, world_R: np.ndarray, world_t: np.ndarray) -> tuple[Rigid, np.ndarray]:
+def world_to_head(
+    head_R: np.ndarray, head_t: np.ndarray, world_R: np.ndarray, world_t: np.ndarray
+) -> tuple[Rigid, np.ndarray]:
     """World → head from frames [N] whose head is still in the world: (T_cam←head)⁻¹ ∘ T_cam←world
     per frame, averaged. Returns it and the per-frame rotation spread (degrees, [N])."""
     Rs = np.swapaxes(head_R, 1, 2) @ world_R
@@ -74,7 +76,9 @@ def _fail(stage: str, subject: str, problem: str, fix: str) -> StageInputError:
     return StageInputError(stage, subject, problem, fix)
 
 
-def phone_alignment(mesh_track: Path, ingest: Path, truth: Path, subject: str, stage: str) -> tuple[Rigid, dict]:
+def phone_alignment(
+    mesh_track: Path, ingest: Path, truth: Path, subject: str, stage: str
+) -> tuple[Rigid, dict]:
     """World → body (the tracked neutral head frame) of a synthetic phone scan, from its
     neutral-orbit frames (04_mesh_track's head → camera and the true world → camera of
     ground_truth/cameras.json, matched through 00_ingest/frames.csv). Returns it and figures."""
@@ -82,7 +86,12 @@ def phone_alignment(mesh_track: Path, ingest: Path, truth: Path, subject: str, s
         track = load_npz(Path(mesh_track) / "tracking.npz")
         cameras = json.loads((Path(truth) / "cameras.json").read_text())["frames"]
     except (OSError, ValueError, KeyError) as exc:
-        raise _fail(stage, subject, f"alignment inputs are missing or unreadable ({exc})", "rerun ingest / mesh_track, or regenerate the synthetic subject") from exc
+        raise _fail(
+            stage,
+            subject,
+            f"alignment inputs are missing or unreadable ({exc})",
+            "rerun ingest / mesh_track, or regenerate the synthetic subject",
+        ) from exc
     ingested = read_ingested_frames(ingest, subject, stage)
     if ingested is None:
         raise _fail(stage, subject, f"{Path(ingest) / FRAMES_CSV} does not exist", "rerun ingest")
@@ -93,12 +102,23 @@ def phone_alignment(mesh_track: Path, ingest: Path, truth: Path, subject: str, s
     picks = np.flatnonzero(usable if usable.any() else np.ones_like(static))
     picks = picks[[int(video_index[k]) in by_frame for k in picks]]
     if len(picks) == 0:
-        raise _fail(stage, subject, "no tracked frame matches a ground-truth camera", "check that 00_ingest/frames.csv belongs to this capture")
+        raise _fail(
+            stage,
+            subject,
+            "no tracked frame matches a ground-truth camera",
+            "check that 00_ingest/frames.csv belongs to this capture",
+        )
     world_R = np.stack([np.asarray(by_frame[int(video_index[k])]["R"], np.float64) for k in picks])
     world_t = np.stack([np.asarray(by_frame[int(video_index[k])]["t"], np.float64) for k in picks])
     rigid, spread = world_to_head(track["head_R"][picks], track["head_t"][picks], world_R, world_t)
-    figures = {"alignment_frames": int(len(picks)), "alignment_rotation_deg": float(np.degrees(np.linalg.norm(Rotation.from_matrix(rigid.R).as_rotvec()))),
-               "alignment_translation_mm": float(np.linalg.norm(rigid.t) * 1e3), "alignment_spread_deg_max": float(spread.max())}
+    figures = {
+        "alignment_frames": int(len(picks)),
+        "alignment_rotation_deg": float(
+            np.degrees(np.linalg.norm(Rotation.from_matrix(rigid.R).as_rotvec()))
+        ),
+        "alignment_translation_mm": float(np.linalg.norm(rigid.t) * 1e3),
+        "alignment_spread_deg_max": float(spread.max()),
+    }
     return rigid, figures
 
 
@@ -145,14 +165,22 @@ def unpose_neck(vertices: np.ndarray, yaw_pitch_roll: np.ndarray) -> np.ndarray:
     return (np.asarray(vertices, np.float64) - pivot) @ N + pivot  # Nᵀ (x − p) + p, row form
 
 
-def body_camera(world_R: np.ndarray, world_t: np.ndarray, K: np.ndarray, width: int, height: int, world_to_body: Rigid) -> PinholeCamera:
+def body_camera(
+    world_R: np.ndarray, world_t: np.ndarray, K: np.ndarray, width: int, height: int, world_to_body: Rigid
+) -> PinholeCamera:
     """A world → camera camera re-expressed as body → camera."""
-    cam = Rigid(np.asarray(world_R, np.float64), np.asarray(world_t, np.float64)).compose(world_to_body.inverse())
+    cam = Rigid(np.asarray(world_R, np.float64), np.asarray(world_t, np.float64)).compose(
+        world_to_body.inverse()
+    )
     f64 = lambda a: torch.as_tensor(np.asarray(a, np.float64))  # noqa: E731
-    return PinholeCamera(K=f64(K), R=f64(cam.R), t=f64(cam.t).reshape(3), width=int(width), height=int(height))
+    return PinholeCamera(
+        K=f64(K), R=f64(cam.R), t=f64(cam.t).reshape(3), width=int(width), height=int(height)
+    )
 
 
-def read_heldout(capture_dir: Path, truth_dir: Path, world_to_body: Rigid, subject: str, stage: str) -> HeldoutEnvironment:
+def read_heldout(
+    capture_dir: Path, truth_dir: Path, world_to_body: Rigid, subject: str, stage: str
+) -> HeldoutEnvironment:
     """One held-out environment (capture + ground truth) in the body frame."""
     capture_dir, truth_dir = Path(capture_dir), Path(truth_dir)
     try:
@@ -162,7 +190,12 @@ def read_heldout(capture_dir: Path, truth_dir: Path, world_to_body: Rigid, subje
         poses = pd.read_csv(truth_dir / "poses.csv")
         env = read_exr(truth_dir / "environment.exr")[..., :3]
     except (OSError, ValueError, KeyError) as exc:
-        raise _fail(stage, subject, f"held-out capture {capture_dir} or its ground truth {truth_dir} is incomplete ({exc})", "regenerate the synthetic subject") from exc
+        raise _fail(
+            stage,
+            subject,
+            f"held-out capture {capture_dir} or its ground truth {truth_dir} is incomplete ({exc})",
+            "regenerate the synthetic subject",
+        ) from exc
     cameras = {int(c["id"]): c for c in calibration["cameras"]}
     exposure = float(calibration.get("exposure", 1.0))
     A = world_to_body
@@ -173,25 +206,52 @@ def read_heldout(capture_dir: Path, truth_dir: Path, world_to_body: Rigid, subje
         try:
             image = read_exr(capture_dir / "images" / f"cam{view:02d}" / f"{frame:06d}.exr")[..., :3]
         except Exception as exc:  # noqa: BLE001 - any reader error: the capture is incomplete
-            raise _fail(stage, subject, f"held-out image cam{view:02d}/{frame:06d} of {capture_dir} is unreadable", "regenerate the synthetic subject") from exc
+            raise _fail(
+                stage,
+                subject,
+                f"held-out image cam{view:02d}/{frame:06d} of {capture_dir} is unreadable",
+                "regenerate the synthetic subject",
+            ) from exc
         ypr = poses.loc[poses["frame"] == frame, list(NECK_COLUMNS)].to_numpy(np.float64)[0]
         world = np.asarray(meshes[frame], np.float64)
-        images.append(HeldoutImage(
-            environment=capture_dir.name, view=view, frame=frame, image=image, alpha=alpha.astype(np.float32) / 255.0,
-            camera=body_camera(c["R"], c["t"], c["K"], c["width"], c["height"], A),
-            vertices=A.apply(world), vertices_head=A.apply(unpose_neck(world, ypr)), neck=neck_axis_angle(ypr, A.R), exposure=exposure,
-        ))
+        images.append(
+            HeldoutImage(
+                environment=capture_dir.name,
+                view=view,
+                frame=frame,
+                image=image,
+                alpha=alpha.astype(np.float32) / 255.0,
+                camera=body_camera(c["R"], c["t"], c["K"], c["width"], c["height"], A),
+                vertices=A.apply(world),
+                vertices_head=A.apply(unpose_neck(world, ypr)),
+                neck=neck_axis_angle(ypr, A.R),
+                exposure=exposure,
+            )
+        )
     return HeldoutEnvironment(capture_dir.name, env, A.R, exposure, images)
 
 
-def prior_delta_g(vertices_head: np.ndarray, neutral_head: np.ndarray, template: HeadTemplate, size: int) -> np.ndarray:
+def prior_delta_g(
+    vertices_head: np.ndarray, neutral_head: np.ndarray, template: HeadTemplate, size: int
+) -> np.ndarray:
     """ΔG [S, S, 3] in the prior's UV layout (uv_unwrap's prior/ maps: the template grid's UVs):
     position map of ``vertices_head`` minus that of ``neutral_head`` (both head frame)."""
     texels = atlas_texels(template_uv_atlas(template, size))  # texel faces index template.faces
-    return position_maps(vertices_head, template.faces, texels) - position_maps(neutral_head, template.faces, texels)
+    return position_maps(vertices_head, template.faces, texels) - position_maps(
+        neutral_head, template.faces, texels
+    )
 
 
 __all__ = [
-    "HeldoutEnvironment", "HeldoutImage", "Rigid", "body_camera", "mean_rigid", "neck_axis_angle", "phone_alignment",
-    "prior_delta_g", "read_heldout", "unpose_neck", "world_to_head",
+    "HeldoutEnvironment",
+    "HeldoutImage",
+    "Rigid",
+    "body_camera",
+    "mean_rigid",
+    "neck_axis_angle",
+    "phone_alignment",
+    "prior_delta_g",
+    "read_heldout",
+    "unpose_neck",
+    "world_to_head",
 ]

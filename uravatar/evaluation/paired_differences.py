@@ -53,7 +53,9 @@ class PairedDifference:
         return "first" if first_lower == LOWER_IS_BETTER[self.metric] else "second"
 
 
-def bootstrap_mean_interval(values: np.ndarray, settings: BootstrapSettings = BootstrapSettings()) -> tuple[float, float, float]:
+def bootstrap_mean_interval(
+    values: np.ndarray, settings: BootstrapSettings = BootstrapSettings()
+) -> tuple[float, float, float]:
     """(mean, low, high) of ``values`` [N]: the percentile bootstrap interval of the mean."""
     values = np.asarray(values, np.float64)
     if values.size == 0:
@@ -65,7 +67,14 @@ def bootstrap_mean_interval(values: np.ndarray, settings: BootstrapSettings = Bo
     return float(values.mean()), float(low), float(high)
 
 
-def paired_differences(per_image: pd.DataFrame, first: str, second: str, metrics: tuple[str, ...], keys: tuple[str, ...], settings: BootstrapSettings = BootstrapSettings()) -> list[PairedDifference]:
+def paired_differences(
+    per_image: pd.DataFrame,
+    first: str,
+    second: str,
+    metrics: tuple[str, ...],
+    keys: tuple[str, ...],
+    settings: BootstrapSettings = BootstrapSettings(),
+) -> list[PairedDifference]:
     """``first`` − ``second`` per metric over the images both have (rows of ``per_image``, one per
     image and method, matched on the ``keys`` columns)."""
     a = per_image[per_image["method"] == first].set_index(list(keys))
@@ -79,24 +88,67 @@ def paired_differences(per_image: pd.DataFrame, first: str, second: str, metrics
     return out
 
 
-def compare_methods(per_image: pd.DataFrame, pairs: list[tuple[str, str]], metrics: tuple[str, ...], keys: tuple[str, ...], settings: BootstrapSettings = BootstrapSettings()) -> list[PairedDifference]:
+def compare_methods(
+    per_image: pd.DataFrame,
+    pairs: list[tuple[str, str]],
+    metrics: tuple[str, ...],
+    keys: tuple[str, ...],
+    settings: BootstrapSettings = BootstrapSettings(),
+) -> list[PairedDifference]:
     """``paired_differences`` of every (first, second) pair whose methods both have rows."""
     present = set(per_image["method"])
-    return [d for first, second in pairs if first in present and second in present for d in paired_differences(per_image, first, second, metrics, keys, settings)]
+    return [
+        d
+        for first, second in pairs
+        if first in present and second in present
+        for d in paired_differences(per_image, first, second, metrics, keys, settings)
+    ]
 
 
 def differences_frame(differences: list[PairedDifference]) -> pd.DataFrame:
-    return pd.DataFrame([{"first": d.first, "second": d.second, "metric": d.metric, "mean_difference": d.mean, "ci_low": d.low, "ci_high": d.high, "pairs": d.pairs, "favours": {"first": d.first, "second": d.second, "neither": "neither"}[d.verdict]} for d in differences])
+    return pd.DataFrame(
+        [
+            {
+                "first": d.first,
+                "second": d.second,
+                "metric": d.metric,
+                "mean_difference": d.mean,
+                "ci_low": d.low,
+                "ci_high": d.high,
+                "pairs": d.pairs,
+                "favours": {"first": d.first, "second": d.second, "neither": "neither"}[d.verdict],
+            }
+            for d in differences
+        ]
+    )
 
 
-def differences_markdown(differences: list[PairedDifference], settings: BootstrapSettings = BootstrapSettings()) -> str:
+def differences_markdown(
+    differences: list[PairedDifference], settings: BootstrapSettings = BootstrapSettings()
+) -> str:
     """One row per comparison: each metric's mean difference and interval, and which method it favours."""
     level = f"{settings.level * 100:.0f} %"
-    lines = [f"Paired per-image differences (first − second), mean [{level} bootstrap interval over images, {settings.resamples} resamples]; \"favours\" names the better method where the interval excludes zero.", "", "| first − second | metric | difference | interval | pairs | favours |", "|---|---|---:|---|---:|---|"]
+    lines = [
+        f'Paired per-image differences (first − second), mean [{level} bootstrap interval over images, {settings.resamples} resamples]; "favours" names the better method where the interval excludes zero.',
+        "",
+        "| first − second | metric | difference | interval | pairs | favours |",
+        "|---|---|---:|---|---:|---|",
+    ]
     for d in differences:
         favoured = {"first": d.first, "second": d.second, "neither": "neither (interval spans 0)"}[d.verdict]
-        lines.append(f"| {d.first} − {d.second} | {d.metric} | {d.mean:+.4f} | [{d.low:+.4f}, {d.high:+.4f}] | {d.pairs} | {favoured} |")
+        lines.append(
+            f"| {d.first} − {d.second} | {d.metric} | {d.mean:+.4f} | [{d.low:+.4f}, {d.high:+.4f}] | {d.pairs} | {favoured} |"
+        )
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["BootstrapSettings", "LOWER_IS_BETTER", "PairedDifference", "bootstrap_mean_interval", "compare_methods", "differences_frame", "differences_markdown", "paired_differences"]
+__all__ = [
+    "BootstrapSettings",
+    "LOWER_IS_BETTER",
+    "PairedDifference",
+    "bootstrap_mean_interval",
+    "compare_methods",
+    "differences_frame",
+    "differences_markdown",
+    "paired_differences",
+]

@@ -21,17 +21,17 @@ import numpy as np
 import pandas as pd
 import torch
 
-from uravatar.model.losses import ssim_map
 from uravatar.io.color import linear_to_srgb
+from uravatar.model.losses import ssim_map
 
 
 @dataclass(frozen=True)
 class ReenactmentSettings:
     """Fields:
-        tail_fraction: 0.15: the last 15 % of the selected frames are held out as one span.
-        spread_every: 8: and every 8th frame of the rest (starting at spread_offset 4).
-        min_train: 16 frames must remain to build the avatar from; fewer holds out nothing
-            and the stage says so.
+    tail_fraction: 0.15: the last 15 % of the selected frames are held out as one span.
+    spread_every: 8: and every 8th frame of the rest (starting at spread_offset 4).
+    min_train: 16 frames must remain to build the avatar from; fewer holds out nothing
+        and the stage says so.
     """
 
     tail_fraction: float = 0.15
@@ -86,8 +86,18 @@ def frame_metrics(render_linear: np.ndarray, target_linear: np.ndarray, mask: np
     diff = p[m] - t[m]
     mse = float((diff**2).mean())
     zero = ~m[..., None]
-    ssim = ssim_map(torch.as_tensor(np.where(zero, 0.0, p))[None], torch.as_tensor(np.where(zero, 0.0, t))[None])[0].numpy()[m].mean()
-    return {"PSNR": float(10.0 * np.log10(1.0 / max(mse, 1e-12))), "SSIM": float(ssim), "L1": float(np.abs(diff).mean())}
+    ssim = (
+        ssim_map(
+            torch.as_tensor(np.where(zero, 0.0, p))[None], torch.as_tensor(np.where(zero, 0.0, t))[None]
+        )[0]
+        .numpy()[m]
+        .mean()
+    )
+    return {
+        "PSNR": float(10.0 * np.log10(1.0 / max(mse, 1e-12))),
+        "SSIM": float(ssim),
+        "L1": float(np.abs(diff).mean()),
+    }
 
 
 def summary(per_frame: pd.DataFrame, order: list[str]) -> pd.DataFrame:
@@ -120,24 +130,55 @@ class ReenactmentThresholds:
     baseline_margin_db: float = 0.0
 
 
-def reenactment_warnings(table: pd.DataFrame, ours: str, baseline: str, zero_shot: str | None, subject: str, thresholds: ReenactmentThresholds = ReenactmentThresholds()) -> list[str]:
+def reenactment_warnings(
+    table: pd.DataFrame,
+    ours: str,
+    baseline: str,
+    zero_shot: str | None,
+    subject: str,
+    thresholds: ReenactmentThresholds = ReenactmentThresholds(),
+) -> list[str]:
     """The figures of ``summary``'s table that cross their thresholds, each with the likely cause."""
     psnr = table.set_index("Method")["PSNR"]
     out = []
     if psnr[ours] < thresholds.min_psnr_db:
-        out.append(f"{subject}: the avatar reproduces its own held-out frames at {psnr[ours]:.2f} dB face PSNR (under {thresholds.min_psnr_db} dB): look at comparison.png; likely mis-tracked geometry (04_mesh_track/overlay.png) or lights that do not explain the clip (08_light_fit/renders.png)")
+        out.append(
+            f"{subject}: the avatar reproduces its own held-out frames at {psnr[ours]:.2f} dB face PSNR (under {thresholds.min_psnr_db} dB): look at comparison.png; likely mis-tracked geometry (04_mesh_track/overlay.png) or lights that do not explain the clip (08_light_fit/renders.png)"
+        )
     if psnr[ours] < psnr[baseline] - thresholds.baseline_margin_db:
-        out.append(f"{subject}: the avatar trails the FLARE-style baseline by {psnr[baseline] - psnr[ours]:.2f} dB face PSNR ({psnr[ours]:.2f} vs {psnr[baseline]:.2f}): the universal prior draws this face less sharply than a texture fitted to the clip (its Gaussians are wider than the face's detail; more finetune steps did not narrow it on the validation clip): a larger model preset, or a prior trained on a larger corpus")
+        out.append(
+            f"{subject}: the avatar trails the FLARE-style baseline by {psnr[baseline] - psnr[ours]:.2f} dB face PSNR ({psnr[ours]:.2f} vs {psnr[baseline]:.2f}): the universal prior draws this face less sharply than a texture fitted to the clip (its Gaussians are wider than the face's detail; more finetune steps did not narrow it on the validation clip): a larger model preset, or a prior trained on a larger corpus"
+        )
     if zero_shot is not None and zero_shot in psnr and psnr[ours] < psnr[zero_shot]:
-        out.append(f"{subject}: finetuning lowered the held-out PSNR ({psnr[zero_shot]:.2f} -> {psnr[ours]:.2f} dB): it over-fits the training frames; fewer finetune steps or a lower finetune.texture_lr_scale")
+        out.append(
+            f"{subject}: finetuning lowered the held-out PSNR ({psnr[zero_shot]:.2f} -> {psnr[ours]:.2f} dB): it over-fits the training frames; fewer finetune steps or a lower finetune.texture_lr_scale"
+        )
     return out
 
 
 def markdown(table: pd.DataFrame, caption: str) -> str:
-    lines = [caption, "", "| method | frames | PSNR (dB) | SSIM | L1 | PSNR tail | PSNR spread |", "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        caption,
+        "",
+        "| method | frames | PSNR (dB) | SSIM | L1 | PSNR tail | PSNR spread |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for _, r in table.iterrows():
-        lines.append(f"| {r['Method']} | {r['frames']} | {r['PSNR']:.2f} | {r['SSIM']:.4f} | {r['L1']:.4f} | {r['PSNR_tail']:.2f} | {r['PSNR_spread']:.2f} |")
+        lines.append(
+            f"| {r['Method']} | {r['frames']} | {r['PSNR']:.2f} | {r['SSIM']:.4f} | {r['L1']:.4f} | {r['PSNR_tail']:.2f} | {r['PSNR_spread']:.2f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["ReenactmentSettings", "ReenactmentThresholds", "reenactment_warnings", "reenactment_split", "tracked_split", "split_kind", "frame_metrics", "summary", "markdown", "to_srgb"]
+__all__ = [
+    "ReenactmentSettings",
+    "ReenactmentThresholds",
+    "reenactment_warnings",
+    "reenactment_split",
+    "tracked_split",
+    "split_kind",
+    "frame_metrics",
+    "summary",
+    "markdown",
+    "to_srgb",
+]

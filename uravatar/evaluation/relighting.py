@@ -26,7 +26,9 @@ LPIPS_UNAVAILABLE = "unavailable"
 METRICS = ("MAE", "MSE", "SSIM", "LPIPS")
 
 
-def least_squares_gain(predictions: list[np.ndarray], targets: list[np.ndarray], masks: list[np.ndarray]) -> np.ndarray:
+def least_squares_gain(
+    predictions: list[np.ndarray], targets: list[np.ndarray], masks: list[np.ndarray]
+) -> np.ndarray:
     """[3] per-channel g minimising Σ (g p − t)² over the masked pixels of all images."""
     num, den = np.zeros(3), np.zeros(3)
     for p, t, m in zip(predictions, targets, masks):
@@ -48,7 +50,12 @@ def face_metrics(prediction: np.ndarray, target: np.ndarray, mask: np.ndarray) -
     zero = ~m[..., None]
     pz, tz = torch.as_tensor(np.where(zero, 0.0, p))[None], torch.as_tensor(np.where(zero, 0.0, t))[None]
     ssim = ssim_map(pz, tz)[0].numpy()[m].mean()
-    return {"MAE": float(np.abs(diff).mean()), "MSE": float((diff**2).mean()), "SSIM": float(ssim), "LPIPS": LPIPS_UNAVAILABLE}
+    return {
+        "MAE": float(np.abs(diff).mean()),
+        "MSE": float((diff**2).mean()),
+        "SSIM": float(ssim),
+        "LPIPS": LPIPS_UNAVAILABLE,
+    }
 
 
 def to_compared(image_linear: np.ndarray, gain: np.ndarray | None = None) -> np.ndarray:
@@ -65,7 +72,9 @@ class MethodRenders:
     renders: list[np.ndarray]
 
 
-def evaluate_methods(methods: list[MethodRenders], targets: list[np.ndarray], masks: list[np.ndarray], keys: list[dict]) -> tuple[pd.DataFrame, dict[str, list[float]]]:
+def evaluate_methods(
+    methods: list[MethodRenders], targets: list[np.ndarray], masks: list[np.ndarray], keys: list[dict]
+) -> tuple[pd.DataFrame, dict[str, list[float]]]:
     """Per-image metrics of every method (one row per image and method, ``keys`` columns first)
     and each method's gain."""
     rows, gains = [], {}
@@ -73,14 +82,23 @@ def evaluate_methods(methods: list[MethodRenders], targets: list[np.ndarray], ma
         gain = least_squares_gain(method.renders, targets, masks)
         gains[method.name] = [float(g) for g in gain]
         for render, target, mask, key in zip(method.renders, targets, masks, keys):
-            rows.append({**key, "method": method.name, **face_metrics(to_compared(render, gain), to_compared(target), mask), "face_pixels": int(np.asarray(mask, bool).sum())})
+            rows.append(
+                {
+                    **key,
+                    "method": method.name,
+                    **face_metrics(to_compared(render, gain), to_compared(target), mask),
+                    "face_pixels": int(np.asarray(mask, bool).sum()),
+                }
+            )
     return pd.DataFrame(rows), gains
 
 
 def summary_table(per_image: pd.DataFrame, order: list[str]) -> pd.DataFrame:
     """Table 1: the mean of each metric over the images, one row per method in ``order``."""
     means = per_image.groupby("method")[["MAE", "MSE", "SSIM"]].mean()
-    table = means.loc[[m for m in order if m in means.index]].reset_index().rename(columns={"method": "Method"})
+    table = (
+        means.loc[[m for m in order if m in means.index]].reset_index().rename(columns={"method": "Method"})
+    )
     table["LPIPS"] = LPIPS_UNAVAILABLE
     table["images"] = [int((per_image["method"] == m).sum()) for m in table["Method"]]
     return table
@@ -109,4 +127,15 @@ def write_tables(per_image: pd.DataFrame, order: list[str], out: Path, caption: 
     return table
 
 
-__all__ = ["LPIPS_UNAVAILABLE", "METRICS", "MethodRenders", "evaluate_methods", "face_metrics", "least_squares_gain", "markdown_table", "summary_table", "to_compared", "write_tables"]
+__all__ = [
+    "LPIPS_UNAVAILABLE",
+    "METRICS",
+    "MethodRenders",
+    "evaluate_methods",
+    "face_metrics",
+    "least_squares_gain",
+    "markdown_table",
+    "summary_table",
+    "to_compared",
+    "write_tables",
+]

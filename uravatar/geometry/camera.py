@@ -127,7 +127,9 @@ class PinholeCamera:
         R = torch.stack([x_axis, y_axis, z_axis])
         t = -(R @ eye_t)
         K = torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
-        return PinholeCamera(K=K.to(dtype), R=R.to(dtype), t=t.to(dtype), width=int(width), height=int(height))
+        return PinholeCamera(
+            K=K.to(dtype), R=R.to(dtype), t=t.to(dtype), width=int(width), height=int(height)
+        )
 
     def scaled(self, factor: float) -> PinholeCamera:
         """Camera for the image resized by ``factor``.

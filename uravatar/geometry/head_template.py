@@ -46,10 +46,25 @@ class HeadTemplate:
 
 def average_identity() -> Identity:
     return Identity(
-        seed=0, head_scale=(1.0, 1.0, 1.0), jaw_width=1.0, nose_height=1.0, nose_length=1.0, brow=1.0,
-        cheek=1.0, lips=1.0, chin=1.0, ear=1.0, eye_spacing=tpl.EYE_AZIMUTH, skin_tone=0.5, redness=0.5,
-        freckles=0.0, hair_color=(0.1, 0.06, 0.03), iris_color=(0.1, 0.1, 0.1), shirt_color=(0.3, 0.3, 0.3),
-        hairline=0.0, asymmetry_seed=0,
+        seed=0,
+        head_scale=(1.0, 1.0, 1.0),
+        jaw_width=1.0,
+        nose_height=1.0,
+        nose_length=1.0,
+        brow=1.0,
+        cheek=1.0,
+        lips=1.0,
+        chin=1.0,
+        ear=1.0,
+        eye_spacing=tpl.EYE_AZIMUTH,
+        skin_tone=0.5,
+        redness=0.5,
+        freckles=0.0,
+        hair_color=(0.1, 0.06, 0.03),
+        iris_color=(0.1, 0.1, 0.1),
+        shirt_color=(0.3, 0.3, 0.3),
+        hairline=0.0,
+        asymmetry_seed=0,
     )
 
 
@@ -59,8 +74,14 @@ def head_template(columns: int, rows: int, eye_segments: int) -> HeadTemplate:
     rig = build_rig(average_identity(), tpl.build_topology(columns, rows), tpl.build_eyeball(eye_segments))
     vertices, irises = pose_rig(rig, Pose.neutral())
     return HeadTemplate(
-        vertices=vertices, faces=rig.faces, uv=rig.uv, face_material=rig.face_material,
-        landmarks=landmarks_3d(rig, vertices, irises), landmark_ids=rig.landmark_ids,
-        eye_centres=rig.eye_centres.copy(), eye_radius=EYEBALL_RADIUS,
-        num_head_vertices=rig.num_head_vertices, rig=rig,
+        vertices=vertices,
+        faces=rig.faces,
+        uv=rig.uv,
+        face_material=rig.face_material,
+        landmarks=landmarks_3d(rig, vertices, irises),
+        landmark_ids=rig.landmark_ids,
+        eye_centres=rig.eye_centres.copy(),
+        eye_radius=EYEBALL_RADIUS,
+        num_head_vertices=rig.num_head_vertices,
+        rig=rig,
     )

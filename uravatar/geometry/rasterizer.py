@@ -169,8 +169,14 @@ class _WorkItems:
 
 
 def _cull_and_box(
-    xy: Tensor, z: Tensor, faces: Tensor, height: int, width: int,
-    perspective_correct: bool, near: float, cull_backfaces: bool,
+    xy: Tensor,
+    z: Tensor,
+    faces: Tensor,
+    height: int,
+    width: int,
+    perspective_correct: bool,
+    near: float,
+    cull_backfaces: bool,
 ) -> _TriangleBoxes:
     """Drop unusable triangles and box the rest (pixel centres at integer coordinates)."""
     tri_xy = xy[faces]
@@ -192,9 +198,7 @@ def _cull_and_box(
     # Clamp in floating point before casting so huge coordinates cannot overflow int64.
     lo = torch.maximum(lo[idx], torch.zeros_like(limit)).long()
     hi = torch.minimum(hi[idx], limit).long()
-    geometry = torch.cat(
-        [tri_xy[idx, :, 0], tri_xy[idx, :, 1], tri_z[idx], area2[idx].unsqueeze(1)], dim=1
-    )
+    geometry = torch.cat([tri_xy[idx, :, 0], tri_xy[idx, :, 1], tri_z[idx], area2[idx].unsqueeze(1)], dim=1)
     return _TriangleBoxes(
         face_id=idx, geometry=geometry, col0=lo[:, 0], col1=hi[:, 0], row0=lo[:, 1], row1=hi[:, 1]
     )
@@ -234,7 +238,12 @@ def _chunk_bounds(counts: Tensor, max_pairs: int) -> list[tuple[int, int]]:
 
 
 def _chunk_fragments(
-    boxes: _TriangleBoxes, items: _WorkItems, start: int, end: int, width: int, perspective_correct: bool,
+    boxes: _TriangleBoxes,
+    items: _WorkItems,
+    start: int,
+    end: int,
+    width: int,
+    perspective_correct: bool,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Covered pairs of items ``[start, end)`` as (pixel index ``[P]``, depth ``[P]``, face id ``[P]``)."""
     counts = items.count[start:end]
@@ -261,7 +270,12 @@ def _chunk_fragments(
 
 
 def _merge_zbuffer(
-    best_depth: Tensor, best_id: Tensor, pix: Tensor, depth: Tensor, face_id: Tensor, sentinel: int,
+    best_depth: Tensor,
+    best_id: Tensor,
+    pix: Tensor,
+    depth: Tensor,
+    face_id: Tensor,
+    sentinel: int,
 ) -> tuple[Tensor, Tensor]:
     """Fold pairs into the running z-buffer: nearest depth wins, then smallest face id."""
     new_depth = best_depth.scatter_reduce(0, pix, depth, reduce="amin", include_self=True)
@@ -273,17 +287,21 @@ def _merge_zbuffer(
 
 
 def _visible_faces(
-    xy: Tensor, z: Tensor, faces: Tensor, height: int, width: int,
-    perspective_correct: bool, near: float, settings: RasterSettings,
+    xy: Tensor,
+    z: Tensor,
+    faces: Tensor,
+    height: int,
+    width: int,
+    perspective_correct: bool,
+    near: float,
+    settings: RasterSettings,
 ) -> Tensor:
     """Visible face id per pixel, flattened ``[H * W]`` int64 (-1 for background)."""
     num_pixels = height * width
     sentinel = faces.shape[0]
     best_depth = torch.full((num_pixels,), float("inf"), dtype=xy.dtype, device=xy.device)
     best_id = torch.full((num_pixels,), sentinel, dtype=torch.long, device=xy.device)
-    boxes = _cull_and_box(
-        xy, z, faces, height, width, perspective_correct, near, settings.cull_backfaces
-    )
+    boxes = _cull_and_box(xy, z, faces, height, width, perspective_correct, near, settings.cull_backfaces)
     if boxes.face_id.numel() > 0:
         items = _split_into_bands(boxes, settings.max_pairs_per_chunk)
         for start, end in _chunk_bounds(items.count, settings.max_pairs_per_chunk):
@@ -351,8 +369,11 @@ def rasterize_screen(
     corners = faces[face_id]
     tri_xy = xy[corners]
     screen_bary = _screen_barycentrics(
-        tri_xy[..., 0], tri_xy[..., 1], _signed_area2(tri_xy),
-        (covered % width).to(xy.dtype), (covered // width).to(xy.dtype),
+        tri_xy[..., 0],
+        tri_xy[..., 1],
+        _signed_area2(tri_xy),
+        (covered % width).to(xy.dtype),
+        (covered // width).to(xy.dtype),
     )
     bary, depth = _correct_barycentrics(screen_bary, z[corners], perspective_correct)
 
@@ -387,8 +408,14 @@ def rasterize(
     safe_z = torch.where(z > near, z, torch.ones_like(z))
     uv, _ = camera.camera_to_pixels(torch.cat([points_cam[:, :2], safe_z.unsqueeze(1)], dim=1))
     return rasterize_screen(
-        uv, z, faces, camera.height, camera.width,
-        perspective_correct=True, near=near, settings=settings,
+        uv,
+        z,
+        faces,
+        camera.height,
+        camera.width,
+        perspective_correct=True,
+        near=near,
+        settings=settings,
     )
 
 
@@ -409,8 +436,13 @@ def rasterize_orthographic(
     centre = vertices_view.new_tensor([(width - 1) / 2.0, (height - 1) / 2.0])
     uv = vertices_view[:, :2] * pixels_per_unit + centre
     return rasterize_screen(
-        uv, vertices_view[:, 2], faces, height, width,
-        perspective_correct=False, settings=settings,
+        uv,
+        vertices_view[:, 2],
+        faces,
+        height,
+        width,
+        perspective_correct=False,
+        settings=settings,
     )
 
 

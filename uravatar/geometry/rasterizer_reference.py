@@ -52,7 +52,9 @@ def _gather_hits(best: Tensor, u: Tensor, v: Tensor, t_min: Tensor) -> tuple[Ten
     return bary, depth
 
 
-def _triangle_terms(origin: Tensor, p0: Tensor, e1: Tensor, e2: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _triangle_terms(
+    origin: Tensor, p0: Tensor, e1: Tensor, e2: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Ray-independent Möller–Trumbore terms for rays sharing ``origin [3]``.
 
     The per-ray cross products of the textbook algorithm are rewritten as scalar
@@ -72,7 +74,12 @@ def _triangle_terms(origin: Tensor, p0: Tensor, e1: Tensor, e2: Tensor) -> tuple
 
 
 def _cast_chunk(
-    directions: Tensor, det_vec: Tensor, u_vec: Tensor, v_vec: Tensor, t_num: Tensor, normal_norm: Tensor,
+    directions: Tensor,
+    det_vec: Tensor,
+    u_vec: Tensor,
+    v_vec: Tensor,
+    t_num: Tensor,
+    normal_norm: Tensor,
     near: float,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Intersect rays ``directions [P, 3]`` with all ``F`` triangles -> (barycentrics ``[P, 3]``, depth ``[P]``, id ``[P]``).
@@ -125,7 +132,7 @@ def rasterize_bruteforce(
         ids, barys, depths = [], [], []
         for start in range(0, pixels.shape[0], chunk_pixels):
             # World-space rays: R^T maps camera directions to world, preserving camera z = 1.
-            directions = camera.pixel_rays(pixels[start:start + chunk_pixels]) @ camera.R
+            directions = camera.pixel_rays(pixels[start : start + chunk_pixels]) @ camera.R
             bary, depth, best = _cast_chunk(directions, *terms, near)
             ids.append(best)
             barys.append(bary)
@@ -171,7 +178,7 @@ def rasterize_orthographic_bruteforce(
 
         ids, barys, depths = [], [], []
         for start in range(0, pixels.shape[0], chunk_pixels):
-            xy = (pixels[start:start + chunk_pixels] - centre) / pixels_per_unit
+            xy = (pixels[start : start + chunk_pixels] - centre) / pixels_per_unit
             origins = torch.cat([xy, torch.zeros_like(xy[:, :1])], dim=1)  # [P, 3]
             s = origins.unsqueeze(1) - p0.unsqueeze(0)  # [P, F, 3]
             u = (s * h).sum(dim=2) / safe_det

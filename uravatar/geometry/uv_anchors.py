@@ -12,8 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor
 import torch.nn.functional as F
+from torch import Tensor
 
 from uravatar.geometry.rasterizer import rasterize_screen
 
@@ -48,10 +48,14 @@ def build_uv_anchors(uv: Tensor, faces: Tensor, size: int) -> UVAnchors:
     centres; texels no triangle covers get no anchor."""
     uv64 = uv.to(torch.float64)
     xy = uv64 * size - 0.5  # texel (row i, col j) has its centre at uv = ((j + .5)/S, (i + .5)/S)
-    frag = rasterize_screen(xy, torch.zeros(uv.shape[0], dtype=torch.float64), faces, size, size, perspective_correct=False)
+    frag = rasterize_screen(
+        xy, torch.zeros(uv.shape[0], dtype=torch.float64), faces, size, size, perspective_correct=False
+    )
     covered = frag.triangle_id.reshape(-1) >= 0
     texel = torch.nonzero(covered).squeeze(1)
-    return UVAnchors(size, texel, frag.triangle_id.reshape(-1)[texel], frag.barycentrics.reshape(-1, 3)[texel].detach())
+    return UVAnchors(
+        size, texel, frag.triangle_id.reshape(-1)[texel], frag.barycentrics.reshape(-1, 3)[texel].detach()
+    )
 
 
 def anchor_positions(anchors: UVAnchors, vertices: Tensor, faces: Tensor) -> Tensor:
@@ -71,7 +75,9 @@ def anchor_frames(anchors: UVAnchors, vertices: Tensor, faces: Tensor, uv: Tenso
     d1, d2 = t1 - t0, t2 - t0
     normal = F.normalize(torch.linalg.cross(e1, e2), dim=-1)
     det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
-    tangent = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) / torch.where(det.abs() < 1e-20, torch.ones_like(det), det)[:, None]
+    tangent = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) / torch.where(det.abs() < 1e-20, torch.ones_like(det), det)[
+        :, None
+    ]
     tangent = F.normalize(tangent - (tangent * normal).sum(-1, keepdim=True) * normal, dim=-1)
     bitangent = torch.linalg.cross(normal, tangent)
     return torch.stack([tangent, bitangent, normal], dim=-1)

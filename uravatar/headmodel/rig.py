@@ -82,7 +82,9 @@ class Pose:
         for e, eye in enumerate(("left", "right")):
             row[f"gaze_{eye}_yaw"] = float(self.gaze[e, 0])
             row[f"gaze_{eye}_pitch"] = float(self.gaze[e, 1])
-        row.update(neck_yaw=float(self.neck[0]), neck_pitch=float(self.neck[1]), neck_roll=float(self.neck[2]))
+        row.update(
+            neck_yaw=float(self.neck[0]), neck_pitch=float(self.neck[1]), neck_roll=float(self.neck[2])
+        )
         return row
 
 
@@ -120,13 +122,17 @@ class HeadRig:
     def faces(self) -> np.ndarray:
         """[F, 3] faces of head, left eye, right eye (in that vertex order)."""
         n_head, n_eye = self.num_head_vertices, self.eyeball.unit_positions.shape[0]
-        return np.concatenate([self.topology.faces, self.eyeball.faces + n_head, self.eyeball.faces + n_head + n_eye])
+        return np.concatenate(
+            [self.topology.faces, self.eyeball.faces + n_head, self.eyeball.faces + n_head + n_eye]
+        )
 
     @property
     def face_material(self) -> np.ndarray:
         """[F] 0 for skin/hair/clothes, 1 for eyeballs."""
         n_eye_faces = 2 * self.eyeball.faces.shape[0]
-        return np.concatenate([np.zeros(self.topology.faces.shape[0], np.int64), np.ones(n_eye_faces, np.int64)])
+        return np.concatenate(
+            [np.zeros(self.topology.faces.shape[0], np.int64), np.ones(n_eye_faces, np.int64)]
+        )
 
     @property
     def uv(self) -> np.ndarray:
@@ -193,7 +199,9 @@ def _socket_field(az: np.ndarray, y: np.ndarray, eye_azimuth: float) -> np.ndarr
     return _gauss(across, 0.0, SOCKET_SIGMA[0]) * _gauss(y, tpl.EYE_HEIGHT, SOCKET_SIGMA[1])
 
 
-def _feature_displacement(identity: Identity, az: np.ndarray, y: np.ndarray, include_sockets: bool) -> np.ndarray:
+def _feature_displacement(
+    identity: Identity, az: np.ndarray, y: np.ndarray, include_sockets: bool
+) -> np.ndarray:
     """Outward displacement [V] in metres from the facial features."""
     i = identity
     front = _smoothstep(1.5, 1.1, np.abs(az))
@@ -219,7 +227,12 @@ def _asymmetry(identity: Identity, az: np.ndarray, y: np.ndarray) -> np.ndarray:
     rng = np.random.default_rng(identity.asymmetry_seed)
     d = np.zeros_like(az)
     for _ in range(6):
-        fa, fy, pa, py = rng.uniform(1, 4), rng.uniform(10, 40), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi)
+        fa, fy, pa, py = (
+            rng.uniform(1, 4),
+            rng.uniform(10, 40),
+            rng.uniform(0, 2 * np.pi),
+            rng.uniform(0, 2 * np.pi),
+        )
         d += 0.0006 * np.sin(fa * az + pa) * np.sin(fy * y + py)
     return d
 
@@ -228,7 +241,10 @@ def build_rig(identity: Identity, topology: tpl.TemplateTopology, eyeball: tpl.E
     """Builds a subject's neutral head, expression deltas, skinning weights and eyes."""
     base, outward = _base_surface(identity, topology)
     az, y = topology.azimuth, base[:, 1]
-    skin_without_sockets = base + outward * (_feature_displacement(identity, az, y, False) + _asymmetry(identity, az, y))[:, None]
+    skin_without_sockets = (
+        base
+        + outward * (_feature_displacement(identity, az, y, False) + _asymmetry(identity, az, y))[:, None]
+    )
     socket_fields = [_socket_field(az, y, e) for e in (identity.eye_spacing, -identity.eye_spacing)]
     neutral = skin_without_sockets - SOCKET_DEPTH * outward * (socket_fields[0] + socket_fields[1])[:, None]
 
@@ -242,7 +258,9 @@ def build_rig(identity: Identity, topology: tpl.TemplateTopology, eyeball: tpl.E
 
     front = _smoothstep(1.4, 1.0, np.abs(az))
     deltas = np.zeros((len(EXPRESSIONS), *neutral.shape))
-    deltas[0] = -0.010 * (outward * (_gauss(y, tpl.MOUTH_HEIGHT, 0.004) * _gauss(az, 0.0, 0.2) * front)[:, None])
+    deltas[0] = -0.010 * (
+        outward * (_gauss(y, tpl.MOUTH_HEIGHT, 0.004) * _gauss(az, 0.0, 0.2) * front)[:, None]
+    )
     for side in (1.0, -1.0):
         corner = _gauss(az, side * 0.26, 0.12) * _gauss(y, tpl.MOUTH_HEIGHT, 0.012)
         deltas[1, :, 1] += 0.006 * corner
@@ -255,10 +273,25 @@ def build_rig(identity: Identity, topology: tpl.TemplateTopology, eyeball: tpl.E
     for k, field in enumerate(socket_fields):
         deltas[3 + k] = (SOCKET_DEPTH + LID_BULGE) * outward * field[:, None]
 
-    jaw_weight = _smoothstep(tpl.MOUTH_HEIGHT + 0.002, tpl.MOUTH_HEIGHT - 0.008, y) * front * _smoothstep(-0.165, -0.130, y)
+    jaw_weight = (
+        _smoothstep(tpl.MOUTH_HEIGHT + 0.002, tpl.MOUTH_HEIGHT - 0.008, y)
+        * front
+        * _smoothstep(-0.165, -0.130, y)
+    )
     head_weight = _smoothstep(NECK_BLEND[0], NECK_BLEND[1], y)
     landmark_ids = tpl.landmark_vertex_ids(topology, y)
-    return HeadRig(identity, topology, eyeball, neutral, outward, deltas, jaw_weight, head_weight, eye_centres, landmark_ids)
+    return HeadRig(
+        identity,
+        topology,
+        eyeball,
+        neutral,
+        outward,
+        deltas,
+        jaw_weight,
+        head_weight,
+        eye_centres,
+        landmark_ids,
+    )
 
 
 def _gaze_rotation(gaze: np.ndarray) -> np.ndarray:

@@ -113,9 +113,7 @@ def build_topology(columns: int, rows: int) -> TemplateTopology:
     c, d = idx[1:, :-1], idx[1:, 1:]
     # Azimuth grows toward +x (the subject's left) and v grows downward, so (a, c, b) and
     # (b, c, d) are counter-clockwise seen from outside.
-    faces = np.concatenate(
-        [np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)]
-    )
+    faces = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
     weld = idx.copy()
     weld[:, -1] = idx[:, 0]
     weld[0, :] = idx[0, 0]
@@ -127,9 +125,13 @@ def profile_at(v: np.ndarray) -> np.ndarray:
     return PchipInterpolator(_PROFILE_KEYS[:, 0], _PROFILE_KEYS[:, 1:], axis=0)(v)
 
 
-def surface_point(azimuth: np.ndarray, y: np.ndarray, rx: np.ndarray, rz: np.ndarray, zc: np.ndarray) -> np.ndarray:
+def surface_point(
+    azimuth: np.ndarray, y: np.ndarray, rx: np.ndarray, rz: np.ndarray, zc: np.ndarray
+) -> np.ndarray:
     """Point on an elliptic cross-section at the given azimuth: [N] each → [N, 3]."""
-    radius = 1.0 / np.sqrt((np.sin(azimuth) / np.maximum(rx, 1e-9)) ** 2 + (np.cos(azimuth) / np.maximum(rz, 1e-9)) ** 2)
+    radius = 1.0 / np.sqrt(
+        (np.sin(azimuth) / np.maximum(rx, 1e-9)) ** 2 + (np.cos(azimuth) / np.maximum(rz, 1e-9)) ** 2
+    )
     radius = np.where((rx < 1e-9) | (rz < 1e-9), 0.0, radius)
     return np.stack([radius * np.sin(azimuth), y, radius * np.cos(azimuth) + zc], axis=1)
 

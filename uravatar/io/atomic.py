@@ -136,7 +136,10 @@ def atomic_directory(final: str | Path) -> Iterator[Path]:
     final.parent.mkdir(parents=True, exist_ok=True)
     # A run killed with SIGKILL leaves its temp (or trash) dir behind; the workflow never runs
     # one stage twice at once, so any such sibling is garbage from a dead run.
-    for stale in (*final.parent.glob(f".{final.name}{TMP_MARKER}*"), *final.parent.glob(f".{final.name}{TRASH_MARKER}*")):
+    for stale in (
+        *final.parent.glob(f".{final.name}{TMP_MARKER}*"),
+        *final.parent.glob(f".{final.name}{TRASH_MARKER}*"),
+    ):
         shutil.rmtree(stale, ignore_errors=True)
     tmp = final.parent / f".{final.name}{TMP_MARKER}{_unique_tag()}"
     tmp.mkdir()

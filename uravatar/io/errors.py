@@ -18,9 +18,7 @@ class StageInputError(RuntimeError):
         self.subject = subject
         self.problem = problem
         self.fix = fix
-        super().__init__(
-            MESSAGE_FORMAT.format(stage=stage, subject=subject, problem=problem, fix=fix)
-        )
+        super().__init__(MESSAGE_FORMAT.format(stage=stage, subject=subject, problem=problem, fix=fix))
 
     def __reduce__(self):  # keep picklable (multiprocessing) despite the custom __init__
         return (type(self), (self.stage, self.subject, self.problem, self.fix))

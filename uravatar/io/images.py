@@ -91,10 +91,7 @@ def write_exr(
     hwc = _as_hwc(image)
     names = _exr_channel_names(hwc.shape[2], channel_names)
     dtype = np.float16 if half else np.float32
-    channels = {
-        name: np.ascontiguousarray(hwc[:, :, index], dtype=dtype)
-        for index, name in enumerate(names)
-    }
+    channels = {name: np.ascontiguousarray(hwc[:, :, index], dtype=dtype) for index, name in enumerate(names)}
     # OpenEXR 3.x writes no timestamp/creator attributes by default, so these
     # header fields alone make the bytes reproducible (checked in tests).
     header = {"compression": EXR_COMPRESSION, "type": OpenEXR.scanlineimage}
@@ -117,9 +114,7 @@ def read_exr_channels(path: str | Path) -> dict[str, np.ndarray]:
     """
     with OpenEXR.File(str(path), separate_channels=True) as exr:
         # copy out: the pixel buffers belong to the File object
-        return {
-            name: _widen_half(channel.pixels) for name, channel in exr.channels().items()
-        }
+        return {name: _widen_half(channel.pixels) for name, channel in exr.channels().items()}
 
 
 def exr_channel_order(names: Sequence[str]) -> list[str]:
@@ -164,9 +159,7 @@ def _squeeze_single_channel(image: np.ndarray) -> np.ndarray:
 def _encode(extension: str, image: np.ndarray, params: Sequence[int] = ()) -> bytes:
     ok, buffer = cv2.imencode(extension, np.ascontiguousarray(image), list(params))
     if not ok:
-        raise ValueError(
-            f"OpenCV could not encode a {image.dtype} {image.shape} image as {extension}"
-        )
+        raise ValueError(f"OpenCV could not encode a {image.dtype} {image.shape} image as {extension}")
     return buffer.tobytes()
 
 
@@ -333,7 +326,9 @@ def contact_sheet(
     return sheet
 
 
-def outline(image_u8: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int] = (255, 255, 0)) -> np.ndarray:
+def outline(
+    image_u8: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int] = (255, 255, 0)
+) -> np.ndarray:
     """A copy of the uint8 image [H, W, 3] with the outer contours of ``mask`` [H, W] drawn 1 px wide."""
     out = image_u8.copy()
     contours, _ = cv2.findContours(np.asarray(mask, np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)

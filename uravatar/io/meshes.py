@@ -48,9 +48,7 @@ def _build_mesh(
     _check_shape("faces", faces, None, (FACE_CORNERS,))
     num_vertices = len(vertices)
     if faces.size and (faces.min() < 0 or faces.max() >= num_vertices):
-        raise ValueError(
-            f"face indices must lie in [0, {num_vertices}), got [{faces.min()}, {faces.max()}]"
-        )
+        raise ValueError(f"face indices must lie in [0, {num_vertices}), got [{faces.min()}, {faces.max()}]")
     if texture is not None and vertex_colors is not None:
         raise ValueError("pass either texture (with uv) or vertex_colors, not both")
     if texture is not None and uv is None:
@@ -65,16 +63,12 @@ def _build_mesh(
             texture = np.asarray(texture)
             valid_shape = texture.ndim == 3 and texture.shape[2] in TEXTURE_CHANNELS
             if texture.dtype != np.uint8 or not valid_shape:
-                raise ValueError(
-                    f"texture must be uint8 [H, W, 3|4], got {texture.dtype} {texture.shape}"
-                )
+                raise ValueError(f"texture must be uint8 [H, W, 3|4], got {texture.dtype} {texture.shape}")
             material = trimesh.visual.material.SimpleMaterial(
                 image=Image.fromarray(texture), name=material_name
             )
         visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
-    mesh = trimesh.Trimesh(
-        vertices=vertices, faces=faces, visual=visual, process=False, validate=False
-    )
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, visual=visual, process=False, validate=False)
     if vertex_colors is not None:
         colors = np.asarray(vertex_colors)
         _check_shape("vertex_colors", colors, num_vertices, COLOR_CHANNELS)
@@ -109,9 +103,7 @@ def save_mesh(
     final = Path(path)
     suffix = final.suffix.lower()
     if suffix not in MESH_SUFFIXES:
-        raise ValueError(
-            f"unsupported mesh suffix {final.suffix!r}; expected one of {MESH_SUFFIXES}"
-        )
+        raise ValueError(f"unsupported mesh suffix {final.suffix!r}; expected one of {MESH_SUFFIXES}")
     if texture is not None and suffix not in TEXTURED_SUFFIXES:
         raise ValueError(f"{suffix} cannot carry a texture image; use one of {TEXTURED_SUFFIXES}")
     material_name = f"{final.stem}{TEXTURE_NAME_SUFFIX}"

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from uravatar.io.atomic import atomic_path
+
 VIDEO_FOURCC = "mp4v"
 
 

@@ -141,7 +141,9 @@ def write_gaussian_ply(
     sh_dc = _as_float64("sh_dc", sh_dc, (count, 3))
     rest = np.zeros((count, 0, 3)) if sh_rest is None else _as_float64("sh_rest", sh_rest, (count, None, 3))
     if math.isqrt(rest.shape[1] + 1) ** 2 != rest.shape[1] + 1:
-        raise ValueError(f"sh_rest has {rest.shape[1]} coefficients; K−1 with K a square (3, 8, 15, ...) expected")
+        raise ValueError(
+            f"sh_rest has {rest.shape[1]} coefficients; K−1 with K a square (3, 8, 15, ...) expected"
+        )
     normals = np.zeros((count, 3)) if normals is None else _as_float64("normals", normals, (count, 3))
     if np.any(scales <= 0):
         raise ValueError("scales must be positive (they are stored as logs)")
@@ -157,11 +159,14 @@ def write_gaussian_ply(
     ]
     data = np.ascontiguousarray(np.concatenate(columns, axis=1), dtype="<f4")
     names = gaussian_ply_property_names(rest.shape[1])
-    header = "\n".join(
-        ["ply", f"format {_PLY_FORMAT} 1.0", f"element vertex {count}"]
-        + [f"property float {name}" for name in names]
-        + ["end_header"]
-    ) + "\n"
+    header = (
+        "\n".join(
+            ["ply", f"format {_PLY_FORMAT} 1.0", f"element vertex {count}"]
+            + [f"property float {name}" for name in names]
+            + ["end_header"]
+        )
+        + "\n"
+    )
     final = Path(path)
     with atomic_path(final) as tmp:
         with open(tmp, "wb") as handle:
@@ -226,7 +231,11 @@ def read_gaussian_ply(path: str | Path) -> GaussianPly:
     rest_count = sum(1 for name in fields if name.startswith("f_rest_"))
     if rest_count % 3:
         raise ValueError(f"{path} has {rest_count} f_rest properties, not a multiple of 3")
-    rest = stack([f"f_rest_{i}" for i in range(rest_count)]).reshape(count, 3, rest_count // 3).transpose(0, 2, 1)
+    rest = (
+        stack([f"f_rest_{i}" for i in range(rest_count)])
+        .reshape(count, 3, rest_count // 3)
+        .transpose(0, 2, 1)
+    )
     quats = stack([f"rot_{i}" for i in range(4)])
     opacity_logits = stack(["opacity"])[:, 0]
     return GaussianPly(

@@ -77,14 +77,23 @@ class PriorGaussians:
     def appearance(self, index: int) -> GaussianAppearance:
         """The ``GaussianAppearance`` of batch element ``index``."""
         return GaussianAppearance(
-            albedo=self.albedo[index], transfer_color=self.transfer_color[index], transfer_mono=self.transfer_mono[index],
-            normal_offset=self.normal_offset[index], roughness=self.roughness[index], visibility=self.visibility[index],
+            albedo=self.albedo[index],
+            transfer_color=self.transfer_color[index],
+            transfer_mono=self.transfer_mono[index],
+            normal_offset=self.normal_offset[index],
+            roughness=self.roughness[index],
+            visibility=self.visibility[index],
         )
 
     @staticmethod
     def cat(parts: list[PriorGaussians]) -> PriorGaussians:
         """Concatenate along the Gaussian axis (``is_eye`` along its only axis)."""
-        return PriorGaussians(**{f.name: torch.cat([getattr(p, f.name) for p in parts], dim=0 if f.name == "is_eye" else 1) for f in fields(PriorGaussians)})
+        return PriorGaussians(
+            **{
+                f.name: torch.cat([getattr(p, f.name) for p in parts], dim=0 if f.name == "is_eye" else 1)
+                for f in fields(PriorGaussians)
+            }
+        )
 
 
 def gather_anchors(maps: Tensor, anchors: UVAnchors) -> Tensor:
@@ -98,15 +107,20 @@ def quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
     """Hamilton product a ⊗ b of quaternions [..., 4] (w, x, y, z): the rotation R(a) R(b)."""
     aw, ax, ay, az = a.unbind(-1)
     bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], dim=-1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        dim=-1,
+    )
 
 
-def tangent_frames(anchors: UVAnchors, vertices: Tensor, faces: Tensor, uv: Tensor, normals: Tensor) -> Tensor:
+def tangent_frames(
+    anchors: UVAnchors, vertices: Tensor, faces: Tensor, uv: Tensor, normals: Tensor
+) -> Tensor:
     """Orthonormal frames [B, M, 3, 3] (columns: tangent along +u, bitangent, normal) at the anchors.
 
     Like ``uv_anchors.anchor_frames`` but batched and with a given unit normal per anchor
@@ -125,7 +139,11 @@ def tangent_frames(anchors: UVAnchors, vertices: Tensor, faces: Tensor, uv: Tens
     det = torch.where(det.abs() < _DEGENERATE_UV, torch.ones_like(det), det)[:, None]
     dp_du = ((p1 - p0) * d2[:, 1:2] - (p2 - p0) * d1[:, 1:2]) / det
     tangent = dp_du - (dp_du * normals).sum(-1, keepdim=True) * normals
-    axis = torch.where(normals[..., :1].abs() < _AXIS_SWITCH, normals.new_tensor([1.0, 0.0, 0.0]), normals.new_tensor([0.0, 1.0, 0.0]))
+    axis = torch.where(
+        normals[..., :1].abs() < _AXIS_SWITCH,
+        normals.new_tensor([1.0, 0.0, 0.0]),
+        normals.new_tensor([0.0, 1.0, 0.0]),
+    )
     fallback = axis - (axis * normals).sum(-1, keepdim=True) * normals
     tangent = torch.where(tangent.norm(dim=-1, keepdim=True) > _DEGENERATE_TANGENT, tangent, fallback)
     tangent = F.normalize(tangent, dim=-1)
@@ -137,7 +155,9 @@ def _local_to_head(frames: Tensor, local: Tensor) -> Tensor:
     return (frames @ local.unsqueeze(-1)).squeeze(-1)
 
 
-def _transfer(normals: Tensor, color_residual: Tensor, mono_residual: Tensor, config: ModelConfig) -> tuple[Tensor, Tensor]:
+def _transfer(
+    normals: Tensor, color_residual: Tensor, mono_residual: Tensor, config: ModelConfig
+) -> tuple[Tensor, Tensor]:
     """Lambertian transfer of normals [B, M, 3] plus residuals [B, M, 3·C] and [B, M, M'] → ([B, M, C, 3], [B, M, M'])."""
     batch, count = normals.shape[:2]
     base_color, base_mono = lambertian_transfer(normals.reshape(-1, 3), config.transfer)
@@ -145,7 +165,14 @@ def _transfer(normals: Tensor, color_residual: Tensor, mono_residual: Tensor, co
     return color, base_mono.reshape(batch, count, -1) + mono_residual
 
 
-def face_gaussians(identity: FaceIdentityCode, view_independent: ViewIndependentMaps, view_dependent: ViewDependentMaps, guide: GuideMesh, template: PriorTemplate, config: ModelConfig) -> PriorGaussians:
+def face_gaussians(
+    identity: FaceIdentityCode,
+    view_independent: ViewIndependentMaps,
+    view_dependent: ViewDependentMaps,
+    guide: GuideMesh,
+    template: PriorTemplate,
+    config: ModelConfig,
+) -> PriorGaussians:
     """Face Gaussians on the posed guide mesh from E_id, D_fi and D_fv maps (Eqs. (1), (8), (9))."""
     anchors, faces = template.head_anchors, template.head_faces
     vertices = guide.head_vertices
@@ -157,9 +184,12 @@ def face_gaussians(identity: FaceIdentityCode, view_independent: ViewIndependent
         return gather_anchors(maps, anchors)
 
     local_q = F.normalize(at(view_independent.rotation), dim=-1)
-    color, mono = _transfer(mesh_normals, at(view_independent.transfer_color), at(view_independent.transfer_mono), config)
+    color, mono = _transfer(
+        mesh_normals, at(view_independent.transfer_color), at(view_independent.transfer_mono), config
+    )
     return PriorGaussians(
-        means=anchor_positions(anchors, vertices, faces) + _local_to_head(frames, at(view_independent.position_offset)),
+        means=anchor_positions(anchors, vertices, faces)
+        + _local_to_head(frames, at(view_independent.position_offset)),
         quats=quaternion_multiply(rotation_to_quaternion(frames), local_q),
         scales=template.head_base_scales.to(vertices) * at(view_independent.scale_factor),
         opacities=at(identity.opacity)[..., 0],
@@ -174,7 +204,9 @@ def face_gaussians(identity: FaceIdentityCode, view_independent: ViewIndependent
     )
 
 
-def _one_eye(eyes: EyeMaps, eye: int, guide: GuideMesh, template: PriorTemplate, config: ModelConfig) -> PriorGaussians:
+def _one_eye(
+    eyes: EyeMaps, eye: int, guide: GuideMesh, template: PriorTemplate, config: ModelConfig
+) -> PriorGaussians:
     """Gaussians of eyeball ``eye`` (0 left, 1 right)."""
     anchors, faces = template.eye_anchors, template.eye_faces
     vertices = guide.eye_vertices[:, eye]
@@ -202,6 +234,8 @@ def _one_eye(eyes: EyeMaps, eye: int, guide: GuideMesh, template: PriorTemplate,
     )
 
 
-def eye_gaussians(eyes: EyeMaps, guide: GuideMesh, template: PriorTemplate, config: ModelConfig) -> PriorGaussians:
+def eye_gaussians(
+    eyes: EyeMaps, guide: GuideMesh, template: PriorTemplate, config: ModelConfig
+) -> PriorGaussians:
     """Eye Gaussians on the posed eyeball spheres from D_ei, D_ea and D_ev maps (Eqs. (11)–(13))."""
     return PriorGaussians.cat([_one_eye(eyes, eye, guide, template, config) for eye in range(NUM_EYES)])

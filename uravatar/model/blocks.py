@@ -32,7 +32,9 @@ class UpBlock(nn.Sequential):
     """Transposed conv k4 s2 + leaky ReLU (Fig. 5): [B, C_in, H, W] → [B, C_out, 2H, 2W]."""
 
     def __init__(self, in_channels: int, out_channels: int, slope: float) -> None:
-        super().__init__(nn.ConvTranspose2d(in_channels, out_channels, KERNEL, STRIDE, PADDING), nn.LeakyReLU(slope))
+        super().__init__(
+            nn.ConvTranspose2d(in_channels, out_channels, KERNEL, STRIDE, PADDING), nn.LeakyReLU(slope)
+        )
 
 
 def resize_map(maps: Tensor, size: int) -> Tensor:
@@ -70,7 +72,15 @@ class ConvDecoder(nn.Module):
             visibility decoder D_ev): the untied bias maps are parameters of the decoder.
     """
 
-    def __init__(self, cond_dim: int, base_size: int, channels: tuple[int, ...], out_channels: int, slope: float, learnt_bias: bool = False) -> None:
+    def __init__(
+        self,
+        cond_dim: int,
+        base_size: int,
+        channels: tuple[int, ...],
+        out_channels: int,
+        slope: float,
+        learnt_bias: bool = False,
+    ) -> None:
         super().__init__()
         self.base_size = base_size
         self.slope = slope
@@ -78,11 +88,16 @@ class ConvDecoder(nn.Module):
         # No layer biases: every level gets a full untied bias map instead.
         self.stem = nn.Linear(cond_dim, channels[0] * base_size * base_size, bias=False)
         self.ups = nn.ModuleList(
-            nn.ConvTranspose2d(widths[k], widths[k + 1], KERNEL, STRIDE, PADDING, bias=False) for k in range(len(channels))
+            nn.ConvTranspose2d(widths[k], widths[k + 1], KERNEL, STRIDE, PADDING, bias=False)
+            for k in range(len(channels))
         )
-        self.level_shapes: tuple[tuple[int, int], ...] = tuple((w, base_size * 2**k) for k, w in enumerate(widths))
+        self.level_shapes: tuple[tuple[int, int], ...] = tuple(
+            (w, base_size * 2**k) for k, w in enumerate(widths)
+        )
         self.learnt_biases = (
-            nn.ParameterList(nn.Parameter(torch.zeros(c, s, s)) for c, s in self.level_shapes) if learnt_bias else None
+            nn.ParameterList(nn.Parameter(torch.zeros(c, s, s)) for c, s in self.level_shapes)
+            if learnt_bias
+            else None
         )
 
     def _bias(self, level: int, biases: list[Tensor] | None) -> Tensor:

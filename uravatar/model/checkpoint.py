@@ -22,10 +22,18 @@ MODEL_FILE = "model.pt"
 DESCRIPTION_FILE = "model.json"
 
 
-def model_description(preset: str, columns: int, rows: int, eyes: int, gaussian_map_size: int | None = None) -> dict:
+def model_description(
+    preset: str, columns: int, rows: int, eyes: int, gaussian_map_size: int | None = None
+) -> dict:
     """model.json: enough to rebuild the network and its template for the checkpoint (the preset,
     and the face Gaussian map size when it is not the preset's)."""
-    description = {"format": MODEL_FORMAT, "version": MODEL_VERSION, "model_preset": preset, "template": [columns, rows, eyes], "config": asdict(from_preset_name(preset, gaussian_map_size))}
+    description = {
+        "format": MODEL_FORMAT,
+        "version": MODEL_VERSION,
+        "model_preset": preset,
+        "template": [columns, rows, eyes],
+        "config": asdict(from_preset_name(preset, gaussian_map_size)),
+    }
     if gaussian_map_size is not None:
         description["gaussian_map_size"] = int(gaussian_map_size)
     return description
@@ -51,5 +59,10 @@ def load_prior(folder: Path, subject: str, stage: str) -> tuple[UniversalPrior, 
         model = UniversalPrior(config, PriorTemplate(template, config))
         model.load_state_dict(state)
     except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
-        raise StageInputError(stage, subject, f"{folder} holds no readable trained prior ({type(exc).__name__}: {exc})", f"rerun prior_train (delete {folder})") from exc
+        raise StageInputError(
+            stage,
+            subject,
+            f"{folder} holds no readable trained prior ({type(exc).__name__}: {exc})",
+            f"rerun prior_train (delete {folder})",
+        ) from exc
     return model, template, description

@@ -107,8 +107,14 @@ class ModelConfig:
     eye_crop_margin: float = 2.5
 
     def __post_init__(self) -> None:
-        sizes = (self.gaussian_map_size, self.decoder_base_size, self.geometry_map_size,
-                 self.expression_input_size, self.latent_size, self.eye_map_size)
+        sizes = (
+            self.gaussian_map_size,
+            self.decoder_base_size,
+            self.geometry_map_size,
+            self.expression_input_size,
+            self.latent_size,
+            self.eye_map_size,
+        )
         if not all(_is_power_of_two(s) for s in sizes):
             raise ValueError(f"ModelConfig sizes must be powers of two, got {sizes}")
         for size_name in ("gaussian_map_size", "geometry_map_size", "eye_map_size"):
@@ -126,7 +132,9 @@ class ModelConfig:
         }
         for list_name, length in expected.items():
             if len(getattr(self, list_name)) != length:
-                raise ValueError(f"ModelConfig.{list_name} needs {length} entries, got {len(getattr(self, list_name))}")
+                raise ValueError(
+                    f"ModelConfig.{list_name} needs {length} entries, got {len(getattr(self, list_name))}"
+                )
 
     def with_gaussian_map_size(self, size: int) -> ModelConfig:
         """This configuration with face Gaussian maps of side ``size`` (a power of two above
@@ -136,15 +144,19 @@ class ModelConfig:
         if size == self.gaussian_map_size:
             return self
         if not _is_power_of_two(size) or size <= self.decoder_base_size:
-            raise ValueError(f"gaussian_map_size must be a power of two above decoder_base_size={self.decoder_base_size}, got {size}")
+            raise ValueError(
+                f"gaussian_map_size must be a power of two above decoder_base_size={self.decoder_base_size}, got {size}"
+            )
         blocks = _levels(size, self.decoder_base_size)
         extra = blocks - self.upsampling_blocks
         if extra > 0:
             decoder = (*self.decoder_channels, *(self.decoder_channels[-1],) * extra)
-            identity = ((self.identity_channels[0],) * extra + self.identity_channels)
+            identity = (self.identity_channels[0],) * extra + self.identity_channels
         else:
             decoder, identity = self.decoder_channels[:blocks], self.identity_channels[-extra:]
-        return replace(self, name="custom", gaussian_map_size=size, decoder_channels=decoder, identity_channels=identity)
+        return replace(
+            self, name="custom", gaussian_map_size=size, decoder_channels=decoder, identity_channels=identity
+        )
 
     @property
     def upsampling_blocks(self) -> int:
@@ -212,5 +224,9 @@ def from_preset_name(name: str, gaussian_map_size: int | None = None, **override
     Gaussian map size (``ModelConfig.with_gaussian_map_size``) and fields replaced."""
     if name not in PRESETS:
         raise ValueError(f"unknown model preset {name!r}; expected one of {', '.join(PRESETS)}")
-    config = PRESETS[name] if gaussian_map_size is None else PRESETS[name].with_gaussian_map_size(gaussian_map_size)
+    config = (
+        PRESETS[name]
+        if gaussian_map_size is None
+        else PRESETS[name].with_gaussian_map_size(gaussian_map_size)
+    )
     return replace(config, **overrides) if overrides else config

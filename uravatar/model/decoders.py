@@ -72,7 +72,13 @@ class GeometryDecoder(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.decoder = ConvDecoder(config.latent_dim + config.head_state_dim, config.decoder_base_size, config.geometry_channels, 3, config.leaky_slope)
+        self.decoder = ConvDecoder(
+            config.latent_dim + config.head_state_dim,
+            config.decoder_base_size,
+            config.geometry_channels,
+            3,
+            config.leaky_slope,
+        )
         self.eye_head = nn.Linear(config.geometry_channels[0], 6)
 
     @property
@@ -121,8 +127,20 @@ class ViewIndependentDecoder(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.channels = {"position_offset": 3, "rotation": 4, "scale_factor": 3, **transfer_channels(config), "roughness": 1}
-        self.decoder = ConvDecoder(config.latent_dim + config.head_state_dim, config.decoder_base_size, config.decoder_channels, config.view_independent_channels, config.leaky_slope)
+        self.channels = {
+            "position_offset": 3,
+            "rotation": 4,
+            "scale_factor": 3,
+            **transfer_channels(config),
+            "roughness": 1,
+        }
+        self.decoder = ConvDecoder(
+            config.latent_dim + config.head_state_dim,
+            config.decoder_base_size,
+            config.decoder_channels,
+            config.view_independent_channels,
+            config.leaky_slope,
+        )
 
     @property
     def level_shapes(self) -> tuple[tuple[int, int], ...]:
@@ -130,7 +148,9 @@ class ViewIndependentDecoder(nn.Module):
 
     def forward(self, z: Tensor, gaze: Tensor, neck: Tensor, biases: list[Tensor]) -> ViewIndependentMaps:
         """z [B, D], gaze [B, 2, 3], neck [B, 3], biases Θ_fi → ``ViewIndependentMaps``."""
-        raw = split_channels(self.decoder(torch.cat([z, head_state(gaze, neck)], dim=1), biases), self.channels)
+        raw = split_channels(
+            self.decoder(torch.cat([z, head_state(gaze, neck)], dim=1), biases), self.channels
+        )
         scale = self.config.transfer_residual_scale
         return ViewIndependentMaps(
             position_offset=raw["position_offset"] * self.config.gaussian_offset_scale,
@@ -159,13 +179,21 @@ class ViewDependentDecoder(nn.Module):
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        self.decoder = ConvDecoder(config.latent_dim + config.head_state_dim + 3, config.decoder_base_size, config.decoder_channels, 4, config.leaky_slope)
+        self.decoder = ConvDecoder(
+            config.latent_dim + config.head_state_dim + 3,
+            config.decoder_base_size,
+            config.decoder_channels,
+            4,
+            config.leaky_slope,
+        )
 
     @property
     def level_shapes(self) -> tuple[tuple[int, int], ...]:
         return self.decoder.level_shapes
 
-    def forward(self, z: Tensor, gaze: Tensor, neck: Tensor, view_dir: Tensor, biases: list[Tensor]) -> ViewDependentMaps:
+    def forward(
+        self, z: Tensor, gaze: Tensor, neck: Tensor, view_dir: Tensor, biases: list[Tensor]
+    ) -> ViewDependentMaps:
         """z [B, D], gaze [B, 2, 3], neck [B, 3], view_dir [B, 3], biases Θ_fv → ``ViewDependentMaps``."""
         raw = self.decoder(torch.cat([z, head_state(gaze, neck), view_dir], dim=1), biases)
         return ViewDependentMaps(normal_offset=raw[:, :3], visibility=torch.sigmoid(raw[:, 3:]))

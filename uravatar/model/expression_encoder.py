@@ -27,7 +27,13 @@ class ExpressionCode:
     z: Tensor
 
 
-def reparameterize(mu: Tensor, logvar: Tensor, sample: bool = True, generator: torch.Generator | None = None, noise: Tensor | None = None) -> Tensor:
+def reparameterize(
+    mu: Tensor,
+    logvar: Tensor,
+    sample: bool = True,
+    generator: torch.Generator | None = None,
+    noise: Tensor | None = None,
+) -> Tensor:
     """z = μ + σ ε with σ = exp(½ log σ²), ε ~ N(0, I) (Eq. (6)); z = μ when not sampling.
 
     Args:
@@ -55,11 +61,19 @@ class ExpressionEncoder(nn.Module):
         super().__init__()
         self.config = config
         widths = (3, *config.expression_channels)
-        self.downs = nn.Sequential(*(DownBlock(widths[k], widths[k + 1], config.leaky_slope) for k in range(len(widths) - 1)))
+        self.downs = nn.Sequential(
+            *(DownBlock(widths[k], widths[k + 1], config.leaky_slope) for k in range(len(widths) - 1))
+        )
         self.mu_head = nn.Conv2d(widths[-1], config.latent_channels, 1)
         self.logvar_head = nn.Conv2d(widths[-1], config.latent_channels, 1)
 
-    def forward(self, delta_g: Tensor, sample: bool | None = None, generator: torch.Generator | None = None, noise: Tensor | None = None) -> ExpressionCode:
+    def forward(
+        self,
+        delta_g: Tensor,
+        sample: bool | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> ExpressionCode:
         """Encode ΔG_exp.
 
         Args:
@@ -69,7 +83,9 @@ class ExpressionEncoder(nn.Module):
             generator: optional generator for the reparameterisation noise.
             noise: optional ε [B, latent_dim] (``reparameterize``).
         """
-        features = self.downs(resize_map(delta_g, self.config.expression_input_size) * self.config.delta_g_scale)
+        features = self.downs(
+            resize_map(delta_g, self.config.expression_input_size) * self.config.delta_g_scale
+        )
         mu = self.mu_head(features).flatten(1) * self.config.mu_scale
         logvar = self.logvar_head(features).flatten(1) * self.config.logvar_scale
         do_sample = self.training if sample is None else sample

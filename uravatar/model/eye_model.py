@@ -43,7 +43,9 @@ def crop_eye_regions(maps: Tensor, boxes: Tensor, size: int) -> Tensor:
     for u0, v0, u1, v1 in boxes:
         u = u0 + steps * (u1 - u0)
         v = v0 + steps * (v1 - v0)
-        grid = torch.stack(torch.meshgrid(2 * u - 1, 2 * v - 1, indexing="xy"), dim=-1)  # [size, size, 2] (x=u, y=v)
+        grid = torch.stack(
+            torch.meshgrid(2 * u - 1, 2 * v - 1, indexing="xy"), dim=-1
+        )  # [size, size, 2] (x=u, y=v)
         grid = grid.unsqueeze(0).expand(maps.shape[0], -1, -1, -1)
         crops.append(F.grid_sample(maps, grid, mode="bilinear", padding_mode="border", align_corners=False))
     return torch.stack(crops, dim=1)
@@ -98,8 +100,20 @@ class EyeIndependentDecoder(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.channels = {"rotation": 4, "scale_factor": 3, "opacity": 1, **transfer_channels(config), "roughness": 1}
-        self.decoder = ConvDecoder(EYE_CONDITION_DIM, config.decoder_base_size, config.eye_decoder_channels, config.eye_independent_channels, config.leaky_slope)
+        self.channels = {
+            "rotation": 4,
+            "scale_factor": 3,
+            "opacity": 1,
+            **transfer_channels(config),
+            "roughness": 1,
+        }
+        self.decoder = ConvDecoder(
+            EYE_CONDITION_DIM,
+            config.decoder_base_size,
+            config.eye_decoder_channels,
+            config.eye_independent_channels,
+            config.leaky_slope,
+        )
 
     def forward(self, conditions: Tensor, biases: list[Tensor]) -> dict[str, Tensor]:
         """conditions [B·2, 8], biases Θ_ei (per level, [B·2, C, S, S]) → activated maps by name."""
@@ -120,7 +134,13 @@ class EyeAlbedoDecoder(nn.Module):
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        self.decoder = ConvDecoder(EYE_CONDITION_DIM + 3, config.decoder_base_size, config.eye_decoder_channels, 3, config.leaky_slope)
+        self.decoder = ConvDecoder(
+            EYE_CONDITION_DIM + 3,
+            config.decoder_base_size,
+            config.eye_decoder_channels,
+            3,
+            config.leaky_slope,
+        )
 
     def forward(self, conditions: Tensor, view_dir: Tensor, biases: list[Tensor]) -> Tensor:
         """conditions [B·2, 8], view_dir [B·2, 3], biases Θ_ea → albedo [B·2, 3, S_e, S_e]."""
@@ -136,7 +156,14 @@ class EyeVisibilityDecoder(nn.Module):
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        self.decoder = ConvDecoder(EYE_CONDITION_DIM + 3, config.decoder_base_size, config.eye_decoder_channels, 1, config.leaky_slope, learnt_bias=True)
+        self.decoder = ConvDecoder(
+            EYE_CONDITION_DIM + 3,
+            config.decoder_base_size,
+            config.eye_decoder_channels,
+            1,
+            config.leaky_slope,
+            learnt_bias=True,
+        )
 
     def forward(self, conditions: Tensor, view_dir: Tensor) -> Tensor:
         """conditions [B·2, 8], view_dir [B·2, 3] → visibility [B·2, 1, S_e, S_e]."""
@@ -156,7 +183,9 @@ class EyeModel(nn.Module):
             "eye_independent": self.independent_decoder.decoder.level_shapes,
             "eye_albedo": self.albedo_decoder.decoder.level_shapes,
         }
-        self.encoder = BiasPyramidEncoder(6, config.eye_map_size, config.eye_identity_channels, targets, config.leaky_slope)
+        self.encoder = BiasPyramidEncoder(
+            6, config.eye_map_size, config.eye_identity_channels, targets, config.leaky_slope
+        )
 
     def encode(self, t_eye: Tensor, g_eye: Tensor) -> dict[str, list[Tensor]]:
         """E_eye (Eq. (10)): eye crops t_eye, g_eye [B, 2, 3, H, W] → {"eye_independent": Θ_ei,
@@ -174,4 +203,8 @@ class EyeModel(nn.Module):
         fields = self.independent_decoder(conditions, biases["eye_independent"])
         albedo = self.albedo_decoder(conditions, views, biases["eye_albedo"])
         visibility = self.visibility_decoder(conditions, views)
-        return EyeMaps(**{k: _unfold(v) for k, v in fields.items()}, albedo=_unfold(albedo), visibility=_unfold(visibility))
+        return EyeMaps(
+            **{k: _unfold(v) for k, v in fields.items()},
+            albedo=_unfold(albedo),
+            visibility=_unfold(visibility),
+        )

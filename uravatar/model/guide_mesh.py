@@ -24,7 +24,9 @@ def vertex_normals(vertices: Tensor, faces: Tensor, weld: Tensor | None = None) 
     """Area-weighted unit vertex normals [B, V, 3] of vertices [B, V, 3] and faces [F, 3],
     shared across weld groups when ``weld`` [V] is given."""
     corners = vertices[:, faces]  # [B, F, 3, 3]
-    face_normals = torch.linalg.cross(corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0])
+    face_normals = torch.linalg.cross(
+        corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0]
+    )
     normals = torch.zeros_like(vertices)
     for k in range(3):
         normals = normals.index_add(1, faces[:, k], face_normals)
@@ -64,7 +66,9 @@ class GuideMesh:
         return torch.cat([self.head_vertices, self.eye_vertices.flatten(1, 2)], dim=1)
 
 
-def build_guide_mesh(geometry: GeometryMaps, g_mean: Tensor, gaze: Tensor, neck: Tensor, template: PriorTemplate) -> GuideMesh:
+def build_guide_mesh(
+    geometry: GeometryMaps, g_mean: Tensor, gaze: Tensor, neck: Tensor, template: PriorTemplate
+) -> GuideMesh:
     """Guide mesh from D_g's output (Eq. (7)) posed by the neck rotation.
 
     Args:

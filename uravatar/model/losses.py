@@ -91,7 +91,9 @@ def _gaussian_window(size: int, sigma: float, dtype: torch.dtype, device: torch.
     return weights / weights.sum()
 
 
-def ssim_statistics(image: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def ssim_statistics(
+    image: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Local means μ_x, μ_y, variances σ_x², σ_y² and covariance σ_xy [B, C, H, W] of images
     [B, H, W, C] under SSIM's separable Gaussian window (borders replicate-padded)."""
     x = image.permute(0, 3, 1, 2)
@@ -117,11 +119,15 @@ def ssim_map(image: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5
     images a, b it equals (2ab + C1) / (a² + b² + C1) exactly.
     """
     mu_x, mu_y, var_x, var_y, cov = ssim_statistics(image, target, window, sigma)
-    value = ((2 * mu_x * mu_y + SSIM_C1) * (2 * cov + SSIM_C2)) / ((mu_x**2 + mu_y**2 + SSIM_C1) * (var_x + var_y + SSIM_C2))
+    value = ((2 * mu_x * mu_y + SSIM_C1) * (2 * cov + SSIM_C2)) / (
+        (mu_x**2 + mu_y**2 + SSIM_C1) * (var_x + var_y + SSIM_C2)
+    )
     return value.permute(0, 2, 3, 1)
 
 
-def ssim_loss(image: Tensor, target: Tensor, mask: Tensor | None = None, window: int = 11, sigma: float = 1.5) -> Tensor:
+def ssim_loss(
+    image: Tensor, target: Tensor, mask: Tensor | None = None, window: int = 11, sigma: float = 1.5
+) -> Tensor:
     """1 − mean SSIM of images [B, H, W, C] (mean over mask [B, H, W] when given, as RGCA)."""
     return 1.0 - _masked_mean(ssim_map(image, target, window, sigma), mask)
 
@@ -147,7 +153,9 @@ def scale_bound_loss(scales: Tensor, min_scale: float, max_scale: float) -> Tens
     """RGCA's bound on Gaussian scales (in length units): mean of 1/s below min, (s − max)² above, else 0."""
     small = 1.0 / scales.clamp_min(_SCALE_FLOOR)
     large = (scales - max_scale) ** 2
-    return torch.where(scales < min_scale, small, torch.where(scales > max_scale, large, torch.zeros_like(scales))).mean()
+    return torch.where(
+        scales < min_scale, small, torch.where(scales > max_scale, large, torch.zeros_like(scales))
+    ).mean()
 
 
 def negative_color_loss(diffuse: Tensor) -> Tensor:
@@ -227,9 +235,13 @@ def prior_loss(
         kl=kl_divergence(mu, logvar),
         scale=scale_bound_loss(scales[:, ~is_eye] / unit, weights.min_scale, weights.max_scale),
         negative_color=negative_color_loss(diffuse),
-        eye_scale=eye_scale_loss(eye_scales, weights.eye_max_scale) if eye_scales.numel() else scales.new_zeros(()),
+        eye_scale=eye_scale_loss(eye_scales, weights.eye_max_scale)
+        if eye_scales.numel()
+        else scales.new_zeros(()),
         eye_opacity=eye_opacity_loss(opacities[:, is_eye]) if bool(is_eye.any()) else scales.new_zeros(()),
-        eye_visibility=eye_visibility_loss(visibility[:, is_eye]) if bool(is_eye.any()) else scales.new_zeros(()),
+        eye_visibility=eye_visibility_loss(visibility[:, is_eye])
+        if bool(is_eye.any())
+        else scales.new_zeros(()),
     )
     total = sum(getattr(weights, name) * value for name, value in terms.items())
     return LossTerms(**terms, total=total)

@@ -26,7 +26,14 @@ from torch import Tensor, nn
 
 from uravatar.model.assembly import PriorGaussians, eye_gaussians, face_gaussians
 from uravatar.model.config import ModelConfig
-from uravatar.model.decoders import GeometryDecoder, GeometryMaps, ViewDependentDecoder, ViewDependentMaps, ViewIndependentDecoder, ViewIndependentMaps
+from uravatar.model.decoders import (
+    GeometryDecoder,
+    GeometryMaps,
+    ViewDependentDecoder,
+    ViewDependentMaps,
+    ViewIndependentDecoder,
+    ViewIndependentMaps,
+)
 from uravatar.model.expression_encoder import ExpressionCode, ExpressionEncoder
 from uravatar.model.eye_model import EyeMaps, EyeModel, crop_eye_regions
 from uravatar.model.guide_mesh import GuideMesh, build_guide_mesh
@@ -105,21 +112,28 @@ class UniversalPrior(nn.Module):
         self.geometry_decoder = GeometryDecoder(config)
         self.view_independent_decoder = ViewIndependentDecoder(config)
         self.view_dependent_decoder = ViewDependentDecoder(config)
-        self.identity_encoder = IdentityEncoder(config, {
-            "geometry": self.geometry_decoder.level_shapes,
-            "view_independent": self.view_independent_decoder.level_shapes,
-            "view_dependent": self.view_dependent_decoder.level_shapes,
-        })
+        self.identity_encoder = IdentityEncoder(
+            config,
+            {
+                "geometry": self.geometry_decoder.level_shapes,
+                "view_independent": self.view_independent_decoder.level_shapes,
+                "view_dependent": self.view_dependent_decoder.level_shapes,
+            },
+        )
         self.expression_encoder = ExpressionEncoder(config)
         self.eye_model = EyeModel(config)
         self.template = template
 
     def _require_template(self) -> PriorTemplate:
         if self.template is None:
-            raise ValueError("UniversalPrior needs a PriorTemplate for eye crops, the guide mesh and anchoring")
+            raise ValueError(
+                "UniversalPrior needs a PriorTemplate for eye crops, the guide mesh and anchoring"
+            )
         return self.template
 
-    def encode_identity(self, t_mean: Tensor, g_mean: Tensor, t_eye: Tensor | None = None, g_eye: Tensor | None = None) -> IdentityCode:
+    def encode_identity(
+        self, t_mean: Tensor, g_mean: Tensor, t_eye: Tensor | None = None, g_eye: Tensor | None = None
+    ) -> IdentityCode:
         """E_id and E_eye (Eqs. (1), (10)).
 
         Args:
@@ -132,14 +146,24 @@ class UniversalPrior(nn.Module):
             size = self.config.eye_map_size
             t_eye = crop_eye_regions(t_mean, boxes, size) if t_eye is None else t_eye
             g_eye = crop_eye_regions(g_mean, boxes, size) if g_eye is None else g_eye
-        return IdentityCode(face=self.identity_encoder(t_mean, g_mean), eye=self.eye_model.encode(t_eye, g_eye), g_mean=g_mean)
+        return IdentityCode(
+            face=self.identity_encoder(t_mean, g_mean), eye=self.eye_model.encode(t_eye, g_eye), g_mean=g_mean
+        )
 
-    def encode_expression(self, delta_g: Tensor, sample: bool | None = None, generator: torch.Generator | None = None, noise: Tensor | None = None) -> ExpressionCode:
+    def encode_expression(
+        self,
+        delta_g: Tensor,
+        sample: bool | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> ExpressionCode:
         """E_exp (Eqs. (5)–(6)) of ΔG_exp [B, 3, H, W]; samples z in training mode by default
         (with ``noise`` ε [B, D] when given)."""
         return self.expression_encoder(delta_g, sample=sample, generator=generator, noise=noise)
 
-    def decode_maps(self, identity: IdentityCode, z: Tensor, gaze: Tensor, neck: Tensor, view_dir: Tensor) -> PriorMaps:
+    def decode_maps(
+        self, identity: IdentityCode, z: Tensor, gaze: Tensor, neck: Tensor, view_dir: Tensor
+    ) -> PriorMaps:
         """All decoders (Eqs. (7)–(9), (11)–(13)) as UV maps.
 
         Args:
@@ -157,7 +181,14 @@ class UniversalPrior(nn.Module):
             eye=self.eye_model.decode(identity.eye, gaze, view_dir),
         )
 
-    def decode(self, identity: IdentityCode, expression: ExpressionCode, gaze: Tensor, neck: Tensor, camera_center: Tensor) -> PriorOutput:
+    def decode(
+        self,
+        identity: IdentityCode,
+        expression: ExpressionCode,
+        gaze: Tensor,
+        neck: Tensor,
+        camera_center: Tensor,
+    ) -> PriorOutput:
         """Decode an identity and expression for a head state and camera into anchored Gaussians.
 
         Args:
@@ -170,13 +201,33 @@ class UniversalPrior(nn.Module):
         template = self._require_template()
         maps = self.decode_maps(identity, expression.z, gaze, neck, head_view_direction(camera_center))
         guide = build_guide_mesh(maps.geometry, identity.g_mean, gaze, neck, template)
-        gaussians = PriorGaussians.cat([
-            face_gaussians(identity.face, maps.view_independent, maps.view_dependent, guide, template, self.config),
-            eye_gaussians(maps.eye, guide, template, self.config),
-        ])
-        return PriorOutput(gaussians=gaussians, guide=guide, expression=expression, maps=maps, kl=kl_divergence(expression.mu, expression.logvar))
+        gaussians = PriorGaussians.cat(
+            [
+                face_gaussians(
+                    identity.face, maps.view_independent, maps.view_dependent, guide, template, self.config
+                ),
+                eye_gaussians(maps.eye, guide, template, self.config),
+            ]
+        )
+        return PriorOutput(
+            gaussians=gaussians,
+            guide=guide,
+            expression=expression,
+            maps=maps,
+            kl=kl_divergence(expression.mu, expression.logvar),
+        )
 
-    def forward(self, t_mean: Tensor, g_mean: Tensor, delta_g: Tensor, gaze: Tensor, neck: Tensor, camera_center: Tensor, sample: bool | None = None, noise: Tensor | None = None) -> PriorOutput:
+    def forward(
+        self,
+        t_mean: Tensor,
+        g_mean: Tensor,
+        delta_g: Tensor,
+        gaze: Tensor,
+        neck: Tensor,
+        camera_center: Tensor,
+        sample: bool | None = None,
+        noise: Tensor | None = None,
+    ) -> PriorOutput:
         """Encode and decode one batch (Fig. 3a).
 
         Args:

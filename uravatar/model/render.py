@@ -69,9 +69,20 @@ def render_prior(
     for b, camera in enumerate(cameras):
         means = gaussians.means[b]
         cam = camera.to(dtype=means.dtype, device=means.device)
-        shaded = shade_gaussians(gaussians.appearance(b), means, gaussians.mesh_normals[b], cam.center, lights[b])
+        shaded = shade_gaussians(
+            gaussians.appearance(b), means, gaussians.mesh_normals[b], cam.center, lights[b]
+        )
         colour = shaded.diffuse.clamp_min(0.0) + shaded.specular
-        out = splat(means, gaussians.quats[b], gaussians.scales[b], gaussians.opacities[b], colour, [cam], background, settings)
+        out = splat(
+            means,
+            gaussians.quats[b],
+            gaussians.scales[b],
+            gaussians.opacities[b],
+            colour,
+            [cam],
+            background,
+            settings,
+        )
         images.append(out.features[0])
         alphas.append(out.alpha[0])
         depths.append(out.depth[0])

@@ -22,9 +22,9 @@ from torch import Tensor, nn
 
 from uravatar.geometry.head_template import HeadTemplate
 from uravatar.geometry.uv_anchors import UVAnchors, anchor_positions, build_uv_anchors
+from uravatar.headmodel import topology as rig_template
 from uravatar.model.config import ModelConfig
 from uravatar.render.surface_gaussians import SurfaceGaussianSettings, gaussians_on_mesh
-from uravatar.headmodel import topology as rig_template
 
 # Base Gaussians: discs at 0.6 texel footprints (surface_gaussians' default), 0.5 mm thick: at
 # RGCA's lower scale bound (0.1 mm) the thickness would be penalised from the start.
@@ -77,14 +77,26 @@ class PriorTemplate(nn.Module):
 
         self.register_buffer("head_faces", head_faces, persistent=False)
         self.register_buffer("head_uv", head_uv.float(), persistent=False)
-        self.register_buffer("head_weld", torch.as_tensor(rig.topology.weld, dtype=torch.int64), persistent=False)
-        self.register_buffer("skin_weights", torch.as_tensor(rig.head_weight, dtype=torch.float32), persistent=False)
-        self.register_buffer("neck_pivot", torch.as_tensor(rig_template.NECK_PIVOT, dtype=torch.float32), persistent=False)
+        self.register_buffer(
+            "head_weld", torch.as_tensor(rig.topology.weld, dtype=torch.int64), persistent=False
+        )
+        self.register_buffer(
+            "skin_weights", torch.as_tensor(rig.head_weight, dtype=torch.float32), persistent=False
+        )
+        self.register_buffer(
+            "neck_pivot", torch.as_tensor(rig_template.NECK_PIVOT, dtype=torch.float32), persistent=False
+        )
         self.register_buffer("eye_unit_positions", unit_eye.float(), persistent=False)
         self.register_buffer("eye_faces", eye_faces, persistent=False)
         self.register_buffer("eye_uv", eye_uv.float(), persistent=False)
-        self.register_buffer("eye_centres", torch.as_tensor(template.eye_centres, dtype=torch.float32), persistent=False)
-        self.register_buffer("eye_boxes", torch.as_tensor(_eye_boxes(template, config.eye_crop_margin), dtype=torch.float32), persistent=False)
+        self.register_buffer(
+            "eye_centres", torch.as_tensor(template.eye_centres, dtype=torch.float32), persistent=False
+        )
+        self.register_buffer(
+            "eye_boxes",
+            torch.as_tensor(_eye_boxes(template, config.eye_crop_margin), dtype=torch.float32),
+            persistent=False,
+        )
         self.register_buffer("head_vertices", head_vertices.float(), persistent=False)
 
         head_anchors = build_uv_anchors(head_uv, head_faces, self.head_size)
@@ -93,7 +105,9 @@ class PriorTemplate(nn.Module):
             for name in _ANCHOR_FIELDS:
                 self.register_buffer(f"{prefix}_{name}", getattr(anchors, name), persistent=False)
         head_discs = gaussians_on_mesh(head_anchors, head_vertices, head_faces, head_uv, BASE_SETTINGS)
-        eye_discs = gaussians_on_mesh(eye_anchors, unit_eye * self.eye_radius, eye_faces, eye_uv, BASE_SETTINGS)
+        eye_discs = gaussians_on_mesh(
+            eye_anchors, unit_eye * self.eye_radius, eye_faces, eye_uv, BASE_SETTINGS
+        )
         self.register_buffer("head_base_scales", head_discs.scales.float(), persistent=False)
         self.register_buffer("eye_base_scales", eye_discs.scales.float(), persistent=False)
         self.num_head_vertices = n_head

@@ -33,24 +33,41 @@ class BiasPyramidEncoder(nn.Module):
         slope: leaky ReLU slope.
     """
 
-    def __init__(self, in_channels: int, input_size: int, channels: tuple[int, ...], targets: dict[str, tuple[tuple[int, int], ...]], slope: float) -> None:
+    def __init__(
+        self,
+        in_channels: int,
+        input_size: int,
+        channels: tuple[int, ...],
+        targets: dict[str, tuple[tuple[int, int], ...]],
+        slope: float,
+    ) -> None:
         super().__init__()
         self.input_size = input_size
         self.channels = channels
         self.slope = slope
         self.inlet = nn.Conv2d(in_channels, channels[0], 3, 1, 1)
-        self.downs = nn.ModuleList(DownBlock(channels[l - 1], channels[l], slope) for l in range(1, len(channels)))
-        self.ups = nn.ModuleList(UpBlock(channels[l + 1], channels[l], slope) for l in range(len(channels) - 1))
+        self.downs = nn.ModuleList(
+            DownBlock(channels[l - 1], channels[l], slope) for l in range(1, len(channels))
+        )
+        self.ups = nn.ModuleList(
+            UpBlock(channels[l + 1], channels[l], slope) for l in range(len(channels) - 1)
+        )
         self.heads = nn.ModuleDict()
         for name, shapes in targets.items():
-            self.heads[name] = nn.ModuleList(nn.Conv2d(channels[self.level_of(side)], c, 1) for c, side in shapes)
-        self._head_levels = {name: tuple(self.level_of(side) for _, side in shapes) for name, shapes in targets.items()}
+            self.heads[name] = nn.ModuleList(
+                nn.Conv2d(channels[self.level_of(side)], c, 1) for c, side in shapes
+            )
+        self._head_levels = {
+            name: tuple(self.level_of(side) for _, side in shapes) for name, shapes in targets.items()
+        }
 
     def level_of(self, side: int) -> int:
         """U-Net level whose maps have this side."""
         level = int(round(math.log2(self.input_size / side)))
         if not 0 <= level < len(self.channels) or self.input_size != side * 2**level:
-            raise ValueError(f"side {side} is not a level of a U-Net from {self.input_size} with {len(self.channels)} levels")
+            raise ValueError(
+                f"side {side} is not a level of a U-Net from {self.input_size} with {len(self.channels)} levels"
+            )
         return level
 
     def features(self, maps: Tensor) -> list[Tensor]:

@@ -41,7 +41,14 @@ from uravatar.training.prior_task import batch_loss, render_batch, reparameteriz
 
 VGG16_LAYERS = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512)  # through relu4_3
 # Parts of the prior that can be kept frozen (UniversalPrior's submodules, Sec. 3.2.5's groups Φ).
-FREEZABLE = ("identity_encoder", "expression_encoder", "geometry_decoder", "view_independent_decoder", "view_dependent_decoder", "eye_model")
+FREEZABLE = (
+    "identity_encoder",
+    "expression_encoder",
+    "geometry_decoder",
+    "view_independent_decoder",
+    "view_dependent_decoder",
+    "eye_model",
+)
 SUBSTITUTE = "gradient L1 + (1 - SSIM) at 1/2 and 1/4 resolution (no pretrained weights)"
 
 
@@ -109,7 +116,13 @@ class VGG16Features(nn.Module):
 def load_vgg(path: Path) -> VGG16Features:
     vgg = VGG16Features()
     state = torch.load(path, map_location="cpu", weights_only=True)
-    vgg.load_state_dict({k: v for k, v in state.items() if k.startswith("features.") and int(k.split(".")[1]) < len(vgg.features)})
+    vgg.load_state_dict(
+        {
+            k: v
+            for k, v in state.items()
+            if k.startswith("features.") and int(k.split(".")[1]) < len(vgg.features)
+        }
+    )
     for p in vgg.parameters():
         p.requires_grad_(False)
     return vgg.eval()
@@ -135,11 +148,28 @@ class FinetuneTask(TrainTask):
     """Args: the subject's frames (one ``SubjectData`` carrying the fitted lights), the prior's
     state dict and config, the template, loss weights, an optional local VGG-16."""
 
-    def __init__(self, corpus: PriorCorpus, prior_state: dict, config: ModelConfig, template, weights: LossWeights = LossWeights(), extra: FinetuneWeights = FinetuneWeights(), vgg: VGG16Features | None = None, frozen: tuple[str, ...] = (), rates: PersonalRates = PersonalRates()) -> None:
+    def __init__(
+        self,
+        corpus: PriorCorpus,
+        prior_state: dict,
+        config: ModelConfig,
+        template,
+        weights: LossWeights = LossWeights(),
+        extra: FinetuneWeights = FinetuneWeights(),
+        vgg: VGG16Features | None = None,
+        frozen: tuple[str, ...] = (),
+        rates: PersonalRates = PersonalRates(),
+    ) -> None:
         unknown = [name for name in frozen if name not in FREEZABLE]
         if unknown:
             raise ValueError(f"cannot freeze {unknown}: the prior's parts are {', '.join(FREEZABLE)}")
-        self.corpus, self.prior_state, self.config, self.template, self.frozen = corpus, prior_state, config, template, tuple(frozen)
+        self.corpus, self.prior_state, self.config, self.template, self.frozen = (
+            corpus,
+            prior_state,
+            config,
+            template,
+            tuple(frozen),
+        )
         self.weights, self.extra, self.vgg, self.rates = weights, extra, vgg, rates
         self.num_samples = corpus.count
         self.step = 0
@@ -158,7 +188,9 @@ class FinetuneTask(TrainTask):
             model: UniversalPrior = PersonalizedPrior(self.config, template, self.corpus.subjects[0].t_mean)
             result = model.load_state_dict(self.prior_state, strict=False)
             if result.unexpected_keys or set(result.missing_keys) != {PARAMETER}:
-                raise RuntimeError(f"the prior's state does not fit the network: missing {result.missing_keys}, unexpected {result.unexpected_keys}")
+                raise RuntimeError(
+                    f"the prior's state does not fit the network: missing {result.missing_keys}, unexpected {result.unexpected_keys}"
+                )
         else:
             model = UniversalPrior(self.config, template)
             model.load_state_dict(self.prior_state)
@@ -171,7 +203,9 @@ class FinetuneTask(TrainTask):
         """The networks at finetune.lr; the personal T_mean, when trained, at its rate."""
         texture = [p for name, p in model.named_parameters() if name == PARAMETER]
         networks = [p for name, p in model.named_parameters() if name != PARAMETER and p.requires_grad]
-        return [{"params": networks}] + ([{"params": texture, "lr_scale": self.rates.texture}] if texture else [])
+        return [{"params": networks}] + (
+            [{"params": texture, "lr_scale": self.rates.texture}] if texture else []
+        )
 
     def begin_step(self, step: int) -> None:
         self.step = step
@@ -194,7 +228,10 @@ class FinetuneTask(TrainTask):
         alpha = (render.alpha - batch.mask).abs().mean()
         perceptual = self.perceptual(render.image, batch.target)
         total = terms.total + self.extra.alpha * alpha + self.extra.perceptual * perceptual
-        logged = {name: float(getattr(terms, name).detach()) for name in ("l1", "ssim", "geometry", "kl", "scale", "negative_color")}
+        logged = {
+            name: float(getattr(terms, name).detach())
+            for name in ("l1", "ssim", "geometry", "kl", "scale", "negative_color")
+        }
         logged.update(alpha=float(alpha.detach()), perceptual=float(perceptual.detach()))
         return total, logged
 
@@ -209,7 +246,12 @@ class FinetuneTask(TrainTask):
             batch.lights = [self.environment]
             _, render = render_batch(model, batch, sample=False)
             weight = batch.mask[..., None].expand_as(render.image)
-            errors.append(float(((render.image - batch.target * weight).abs() * weight).sum() / weight.sum().clamp_min(1.0)))
+            errors.append(
+                float(
+                    ((render.image - batch.target * weight).abs() * weight).sum()
+                    / weight.sum().clamp_min(1.0)
+                )
+            )
         return float(np.mean(errors))
 
     def figures(self, model: nn.Module, out_dir: Path, step: int) -> None:

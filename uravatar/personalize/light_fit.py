@@ -64,7 +64,9 @@ class LightFitResult:
 
 
 @torch.no_grad()
-def decode_frames(model: UniversalPrior, subject: SubjectData) -> tuple[list[PriorGaussians], list[PinholeCamera]]:
+def decode_frames(
+    model: UniversalPrior, subject: SubjectData
+) -> tuple[list[PriorGaussians], list[PinholeCamera]]:
     """Each frame's Gaussians (posterior-mean expression) and body-frame camera, decoded once."""
     model.eval()
     corpus = PriorCorpus([subject])
@@ -73,7 +75,9 @@ def decode_frames(model: UniversalPrior, subject: SubjectData) -> tuple[list[Pri
         batch = corpus.batch(np.array([n]))
         identity = model.encode_identity(batch.t_mean, batch.g_mean)
         expression = model.encode_expression(batch.delta_g, sample=False)
-        gaussians.append(model.decode(identity, expression, batch.gaze, batch.neck, batch.camera_center).gaussians)
+        gaussians.append(
+            model.decode(identity, expression, batch.gaze, batch.neck, batch.camera_center).gaussians
+        )
         cameras.append(batch.cameras[0])
     return gaussians, cameras
 
@@ -97,7 +101,12 @@ def flat_l1(targets: Tensor, masks: Tensor) -> float:
     return float(np.mean(losses)) if losses else float("nan")
 
 
-def fit_lights(model: UniversalPrior, subject: SubjectData, face_masks: np.ndarray, settings: LightFitSettings = LightFitSettings()) -> LightFitResult:
+def fit_lights(
+    model: UniversalPrior,
+    subject: SubjectData,
+    face_masks: np.ndarray,
+    settings: LightFitSettings = LightFitSettings(),
+) -> LightFitResult:
     for p in model.parameters():
         p.requires_grad_(False)
     gaussians, cameras = decode_frames(model, subject)
@@ -122,7 +131,9 @@ def fit_lights(model: UniversalPrior, subject: SubjectData, face_masks: np.ndarr
         batch = rng.choice(subject.count, size=min(settings.batch_frames, subject.count), replace=False)
         optimizer.zero_grad(set_to_none=True)
         lights = DistantLights(directions, intensity)
-        loss = torch.stack([_masked_l1(_render(gaussians[n], cameras[n], lights), targets[n], masks[n]) for n in batch]).mean()
+        loss = torch.stack(
+            [_masked_l1(_render(gaussians[n], cameras[n], lights), targets[n], masks[n]) for n in batch]
+        ).mean()
         loss.backward()
         optimizer.step()
         with torch.no_grad():
@@ -130,4 +141,14 @@ def fit_lights(model: UniversalPrior, subject: SubjectData, face_masks: np.ndarr
         history.append({"step": step, "l1": float(loss)})
     l1_final, renders_final = all_l1(intensity)
     _LOG.info("light fit: %d steps, face-region L1 %.5f -> %.5f", settings.iterations, l1_initial, l1_final)
-    return LightFitResult(directions.numpy(), intensity.detach().numpy(), initial.numpy(), history, l1_initial, l1_final, renders_initial, renders_final, flat_l1(targets, masks))
+    return LightFitResult(
+        directions.numpy(),
+        intensity.detach().numpy(),
+        initial.numpy(),
+        history,
+        l1_initial,
+        l1_final,
+        renders_initial,
+        renders_final,
+        flat_l1(targets, masks),
+    )

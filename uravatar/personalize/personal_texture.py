@@ -35,15 +35,36 @@ class PersonalizedPrior(UniversalPrior):
         super().__init__(config, template)
         self.personal_t_mean = nn.Parameter(t_mean.detach().clone().reshape(1, *t_mean.shape[-3:]))
 
-    def forward(self, t_mean: Tensor, g_mean: Tensor, delta_g: Tensor, gaze: Tensor, neck: Tensor, camera_center: Tensor, sample: bool | None = None, noise: Tensor | None = None) -> PriorOutput:
-        return super().forward(self.personal_t_mean.expand_as(t_mean), g_mean, delta_g, gaze, neck, camera_center, sample=sample, noise=noise)
+    def forward(
+        self,
+        t_mean: Tensor,
+        g_mean: Tensor,
+        delta_g: Tensor,
+        gaze: Tensor,
+        neck: Tensor,
+        camera_center: Tensor,
+        sample: bool | None = None,
+        noise: Tensor | None = None,
+    ) -> PriorOutput:
+        return super().forward(
+            self.personal_t_mean.expand_as(t_mean),
+            g_mean,
+            delta_g,
+            gaze,
+            neck,
+            camera_center,
+            sample=sample,
+            noise=noise,
+        )
 
 
 def split_personal_state(state: dict[str, Tensor]) -> tuple[dict[str, Tensor], np.ndarray | None]:
     """(the ``UniversalPrior`` state dict, T_mean [S, S, 3] or None) of a finetuned state dict."""
     state = dict(state)
     t_mean = state.pop(PARAMETER, None)
-    return state, None if t_mean is None else t_mean[0].detach().cpu().numpy().transpose(1, 2, 0).astype(np.float32)
+    return state, None if t_mean is None else t_mean[0].detach().cpu().numpy().transpose(1, 2, 0).astype(
+        np.float32
+    )
 
 
 def write_personal_texture(folder: Path, t_mean: np.ndarray) -> Path:
@@ -63,4 +84,12 @@ def texture_difference(before: np.ndarray, after: np.ndarray) -> float:
     return float(np.abs(np.asarray(after, np.float64) - np.asarray(before, np.float64)).mean())
 
 
-__all__ = ["PersonalizedPrior", "read_personal_texture", "split_personal_state", "texture_difference", "write_personal_texture", "T_MEAN_FILE", "PARAMETER"]
+__all__ = [
+    "PersonalizedPrior",
+    "read_personal_texture",
+    "split_personal_state",
+    "texture_difference",
+    "write_personal_texture",
+    "T_MEAN_FILE",
+    "PARAMETER",
+]

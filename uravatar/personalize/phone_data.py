@@ -25,26 +25,40 @@ from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_exr, read_png
 from uravatar.tracking.losses import project
-from uravatar.training.prior_data import SubjectData, resize_map_array, body_to_world, head_to_body
+from uravatar.training.prior_data import SubjectData, body_to_world, head_to_body, resize_map_array
 
 
 def _load(path: Path, stage: str, subject: str, rerun: str) -> dict[str, np.ndarray]:
     try:
         return load_npz(path)
     except (OSError, ValueError) as exc:
-        raise StageInputError(stage, subject, f"{path} is missing or unreadable ({exc})", f"rerun {rerun} (delete results/subjects/{subject}/{rerun})") from exc
+        raise StageInputError(
+            stage,
+            subject,
+            f"{path} is missing or unreadable ({exc})",
+            f"rerun {rerun} (delete results/subjects/{subject}/{rerun})",
+        ) from exc
 
 
 def read_prior_maps(uv: Path, subject: str, stage: str) -> tuple[np.ndarray, np.ndarray]:
     """T_mean and G_mean [S, S, 3] of 06_uv/prior/ (the prior's UV layout); unreadable maps are a
     ``StageInputError`` of ``stage``."""
     try:
-        return read_exr(Path(uv) / "prior" / "t_mean.exr")[..., :3], read_exr(Path(uv) / "prior" / "g_mean.exr")[..., :3]
+        return read_exr(Path(uv) / "prior" / "t_mean.exr")[..., :3], read_exr(
+            Path(uv) / "prior" / "g_mean.exr"
+        )[..., :3]
     except Exception as exc:  # noqa: BLE001 - any reader error: the stage must be rerun
-        raise StageInputError(stage, subject, f"{Path(uv) / 'prior'} lacks the prior-layout maps ({type(exc).__name__}: {exc})", f"rerun uv_unwrap with --prior-uv-size (delete results/subjects/{subject}/06_uv)") from exc
+        raise StageInputError(
+            stage,
+            subject,
+            f"{Path(uv) / 'prior'} lacks the prior-layout maps ({type(exc).__name__}: {exc})",
+            f"rerun uv_unwrap with --prior-uv-size (delete results/subjects/{subject}/06_uv)",
+        ) from exc
 
 
-def select_frames(frame_ids: np.ndarray, static: np.ndarray, count: int, neutral_only: bool = True) -> np.ndarray:
+def select_frames(
+    frame_ids: np.ndarray, static: np.ndarray, count: int, neutral_only: bool = True
+) -> np.ndarray:
     """Up to ``count`` of ``frame_ids`` spread evenly over the neutral orbit (every frame when
     not ``neutral_only`` or when the capture has no neutral segment)."""
     pool = frame_ids[static[frame_ids]] if neutral_only and static[frame_ids].any() else frame_ids
@@ -60,7 +74,9 @@ def scaled_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:
     return out
 
 
-def face_region_mask(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
+def face_region_mask(
+    vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, height: int, width: int
+) -> np.ndarray:
     """[H, W] bool pixels covered by ``faces`` of camera-frame vertices [V, 3]."""
     v = torch.as_tensor(vertices_cam, dtype=torch.float32)
     pixels = project(v[None], torch.as_tensor(K[None], dtype=torch.float32))[0]
@@ -68,9 +84,22 @@ def face_region_mask(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray,
 
 
 def load_phone_subject(
-    subject: str, ingest: Path, landmarks: Path, head_pose: Path, mesh_track: Path, uv: Path, lights: Path,
-    template: HeadTemplate, map_size: int, delta_size: int, max_frames: int, stage: str, neutral_only: bool = True, image_scale: float = 1.0,
-    exclude: np.ndarray | None = None, frame_ids: np.ndarray | None = None,
+    subject: str,
+    ingest: Path,
+    landmarks: Path,
+    head_pose: Path,
+    mesh_track: Path,
+    uv: Path,
+    lights: Path,
+    template: HeadTemplate,
+    map_size: int,
+    delta_size: int,
+    max_frames: int,
+    stage: str,
+    neutral_only: bool = True,
+    image_scale: float = 1.0,
+    exclude: np.ndarray | None = None,
+    frame_ids: np.ndarray | None = None,
 ) -> tuple[SubjectData, np.ndarray, np.ndarray]:
     """(the subject's frames as prior samples, face-region masks [N, H, W], the 00_ingest ids of
     the frames [N]). The samples carry 07_light_init's lights as their light. ``image_scale`` < 1
@@ -86,7 +115,12 @@ def load_phone_subject(
     if frame_ids is not None:
         missing = np.setdiff1d(frame_ids, delta_frames)
         if missing.size:
-            raise StageInputError(stage, subject, f"06_uv has no ΔG of frames {missing.tolist()}", "rerun uv_unwrap on the current 04_mesh_track")
+            raise StageInputError(
+                stage,
+                subject,
+                f"06_uv has no ΔG of frames {missing.tolist()}",
+                "rerun uv_unwrap on the current 04_mesh_track",
+            )
         frames = np.asarray(frame_ids, np.int64)
     else:
         pool = delta_frames if exclude is None else delta_frames[~np.asarray(exclude, bool)[delta_frames]]
@@ -106,7 +140,12 @@ def load_phone_subject(
             image = read_exr(image_path)[..., :3].astype(np.float32)
             mask = read_png(mask_path)
         except Exception as exc:  # noqa: BLE001
-            raise StageInputError(stage, subject, f"{image_path} or {mask_path} is missing or unreadable", "rerun ingest and landmarks") from exc
+            raise StageInputError(
+                stage,
+                subject,
+                f"{image_path} or {mask_path} is missing or unreadable",
+                "rerun ingest and landmarks",
+            ) from exc
         mask = (mask if mask.ndim == 2 else mask[..., 0]) > 127
         if image_scale != 1.0:
             size = (max(8, round(image.shape[1] * image_scale)), max(8, round(image.shape[0] * image_scale)))
@@ -117,16 +156,37 @@ def load_phone_subject(
         images.append(image)
         masks.append(mask)
     f32 = dict(dtype=torch.float32)
-    directions, intensities = np.asarray(init["directions"], np.float64), np.asarray(init["intensities"], np.float64)
+    directions, intensities = (
+        np.asarray(init["directions"], np.float64),
+        np.asarray(init["intensities"], np.float64),
+    )
     count = len(frames)
     data = SubjectData(
-        name=subject, t_mean=torch.as_tensor(resize_map_array(t_mean, map_size).transpose(2, 0, 1).copy(), **f32),
+        name=subject,
+        t_mean=torch.as_tensor(resize_map_array(t_mean, map_size).transpose(2, 0, 1).copy(), **f32),
         g_mean=torch.as_tensor(resize_map_array(g_mean, map_size).transpose(2, 0, 1).copy(), **f32),
-        delta_g=torch.as_tensor(np.stack([resize_map_array(d.astype(np.float32), delta_size) for d in delta["delta_g"][rows]]).transpose(0, 3, 1, 2), **f32),
-        tracked=torch.as_tensor(tracked_head[:, :n_head], **f32), images=torch.as_tensor(np.stack(images)), masks=torch.as_tensor(np.stack(masks), **f32),
-        frame=np.arange(count), view=np.zeros(count, np.int64), camera_R=torch.as_tensor(cam_R, **f32), camera_t=torch.as_tensor(cam_t, **f32),
-        camera_K=torch.as_tensor(Ks, **f32), light_directions=torch.as_tensor(np.broadcast_to(directions, (count, *directions.shape)).copy(), **f32),
-        light_irradiance=torch.as_tensor(np.broadcast_to(intensities, (count, *intensities.shape)).copy(), **f32),
-        gaze=torch.as_tensor(gaze, **f32), neck=torch.as_tensor(neck, **f32), full_on=np.ones(count, bool),
+        delta_g=torch.as_tensor(
+            np.stack(
+                [resize_map_array(d.astype(np.float32), delta_size) for d in delta["delta_g"][rows]]
+            ).transpose(0, 3, 1, 2),
+            **f32,
+        ),
+        tracked=torch.as_tensor(tracked_head[:, :n_head], **f32),
+        images=torch.as_tensor(np.stack(images)),
+        masks=torch.as_tensor(np.stack(masks), **f32),
+        frame=np.arange(count),
+        view=np.zeros(count, np.int64),
+        camera_R=torch.as_tensor(cam_R, **f32),
+        camera_t=torch.as_tensor(cam_t, **f32),
+        camera_K=torch.as_tensor(Ks, **f32),
+        light_directions=torch.as_tensor(
+            np.broadcast_to(directions, (count, *directions.shape)).copy(), **f32
+        ),
+        light_irradiance=torch.as_tensor(
+            np.broadcast_to(intensities, (count, *intensities.shape)).copy(), **f32
+        ),
+        gaze=torch.as_tensor(gaze, **f32),
+        neck=torch.as_tensor(neck, **f32),
+        full_on=np.ones(count, bool),
     )
     return data, np.stack(face_masks), frames

@@ -68,7 +68,9 @@ class RadianceTransferConfig:
         if not 0 <= self.sh_degree <= MAX_SH_DEGREE:
             raise ValueError(f"sh_degree must be in 0..{MAX_SH_DEGREE}, got {self.sh_degree}")
         if not 0 <= self.color_degree <= self.sh_degree:
-            raise ValueError(f"color_degree must be in 0..sh_degree={self.sh_degree}, got {self.color_degree}")
+            raise ValueError(
+                f"color_degree must be in 0..sh_degree={self.sh_degree}, got {self.color_degree}"
+            )
 
     @property
     def num_coefficients(self) -> int:
@@ -224,10 +226,15 @@ class PrefilteredEnvironment:
     log_slope: torch.Tensor
     sh: torch.Tensor
 
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> PrefilteredEnvironment:
+    def to(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> PrefilteredEnvironment:
         """All fields moved/cast together."""
         return PrefilteredEnvironment(
-            *(field.to(device=device, dtype=dtype) for field in (self.roughness, self.log_radiance, self.log_slope, self.sh))
+            *(
+                field.to(device=device, dtype=dtype)
+                for field in (self.roughness, self.log_radiance, self.log_slope, self.sh)
+            )
         )
 
     def radiance_maps(self) -> torch.Tensor:
@@ -274,7 +281,9 @@ def _prefilter_level(
     """
     sharpness = float(sg_sharpness_from_roughness(roughness))
     directions, intensities = lights.directions, lights.intensities
-    moments = torch.cat([intensities, (directions[:, :, None] * intensities[:, None, :]).reshape(-1, 9)], 1)  # [K, 12]
+    moments = torch.cat(
+        [intensities, (directions[:, :, None] * intensities[:, None, :]).reshape(-1, 9)], 1
+    )  # [K, 12]
     log_values, log_slopes = [], []
     for start in range(0, axes.shape[0], chunk):
         block = axes[start : start + chunk]
@@ -285,8 +294,12 @@ def _prefilter_level(
         weighted_gap = torch.einsum("pj,pjc->pc", block, sums[:, 3:].reshape(-1, 3, 3)) - total
         lit = total > 0
         safe_total = torch.where(lit, total, torch.ones_like(total))
-        log_values.append(torch.where(lit, torch.log(safe_total) + (shift - sharpness), torch.full_like(total, _LOG_FLOOR)))
-        log_slopes.append(torch.where(lit, -2.0 * sharpness * weighted_gap / safe_total, torch.zeros_like(total)))
+        log_values.append(
+            torch.where(lit, torch.log(safe_total) + (shift - sharpness), torch.full_like(total, _LOG_FLOOR))
+        )
+        log_slopes.append(
+            torch.where(lit, -2.0 * sharpness * weighted_gap / safe_total, torch.zeros_like(total))
+        )
     log_value = torch.cat(log_values).clamp_min(_LOG_FLOOR)
     return log_value, torch.cat(log_slopes)
 
@@ -323,7 +336,11 @@ def prefilter_environment(
         raise ValueError("prefilter_environment needs non-negative radiance (log-domain maps)")
     if isinstance(roughness_levels, torch.Tensor):
         roughness_levels = roughness_levels.detach().cpu().numpy()
-    ladder = config.roughness_ladder() if roughness_levels is None else np.asarray(roughness_levels, dtype=np.float64)
+    ladder = (
+        config.roughness_ladder()
+        if roughness_levels is None
+        else np.asarray(roughness_levels, dtype=np.float64)
+    )
     if ladder.ndim != 1 or ladder.size < 2 or np.any(np.diff(ladder) <= 0) or ladder[0] <= 0:
         raise ValueError(f"roughness_levels must be ≥ 2 positive, strictly ascending values, got {ladder}")
     height, width = config.height, 2 * config.height
@@ -339,7 +356,9 @@ def prefilter_environment(
     )
 
 
-def _latlong_coordinates(directions: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _latlong_coordinates(
+    directions: torch.Tensor, height: int, width: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Torch twin of ``latlong.direction_to_latlong``: unit [N, 3] → continuous (column, row) [N].
 
     At the poles the azimuth is undefined; the masked branches keep atan2/sqrt finite there so
@@ -350,7 +369,9 @@ def _latlong_coordinates(directions: torch.Tensor, height: int, width: int) -> t
     at_pole = radial_sq < _POLE_EPS
     radial = torch.sqrt(torch.where(at_pole, torch.ones_like(radial_sq), radial_sq))
     polar = torch.atan2(torch.where(at_pole, torch.zeros_like(radial), radial), y)
-    azimuth = torch.atan2(torch.where(at_pole, torch.zeros_like(x), x), torch.where(at_pole, torch.ones_like(z), z))
+    azimuth = torch.atan2(
+        torch.where(at_pole, torch.zeros_like(x), x), torch.where(at_pole, torch.ones_like(z), z)
+    )
     column = (azimuth + math.pi) / (2.0 * math.pi) * width - 0.5
     row = polar / math.pi * height - 0.5
     return column, row
@@ -364,10 +385,17 @@ def _catmull_rom_weights(fraction: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """
     f2 = fraction * fraction
     f3 = f2 * fraction
-    return ((-f3 + 2 * f2 - fraction) / 2, (3 * f3 - 5 * f2 + 2) / 2, (-3 * f3 + 4 * f2 + fraction) / 2, (f3 - f2) / 2)
+    return (
+        (-f3 + 2 * f2 - fraction) / 2,
+        (3 * f3 - 5 * f2 + 2) / 2,
+        (-3 * f3 + 4 * f2 + fraction) / 2,
+        (f3 - f2) / 2,
+    )
 
 
-def _bicubic_lookup(maps: torch.Tensor, level: torch.Tensor, column: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+def _bicubic_lookup(
+    maps: torch.Tensor, level: torch.Tensor, column: torch.Tensor, row: torch.Tensor
+) -> torch.Tensor:
     """Catmull–Rom sample of maps [R, H, W, C] at per-query level [N] (int), column/row [N] → [N, C].
 
     Columns wrap around (azimuth is periodic). Taps beyond a pole continue over it on the sphere:
@@ -385,7 +413,9 @@ def _bicubic_lookup(maps: torch.Tensor, level: torch.Tensor, column: torch.Tenso
     for weight_y, offset_y in zip(weights_y, _CUBIC_TAPS):
         tap_row = row0 + offset_y
         over_pole = (tap_row < 0) | (tap_row >= height)
-        tap_row = torch.where(tap_row < 0, -1 - tap_row, torch.where(tap_row >= height, 2 * height - 1 - tap_row, tap_row))
+        tap_row = torch.where(
+            tap_row < 0, -1 - tap_row, torch.where(tap_row >= height, 2 * height - 1 - tap_row, tap_row)
+        )
         column_shift = torch.where(over_pole, width // 2, 0)
         texel_row = base + tap_row.clamp(0, height - 1) * width
         along_row = sum(
@@ -396,7 +426,9 @@ def _bicubic_lookup(maps: torch.Tensor, level: torch.Tensor, column: torch.Tenso
     return result
 
 
-def prefiltered_lookup(prefiltered: PrefilteredEnvironment, axes: torch.Tensor, roughness: torch.Tensor) -> torch.Tensor:
+def prefiltered_lookup(
+    prefiltered: PrefilteredEnvironment, axes: torch.Tensor, roughness: torch.Tensor
+) -> torch.Tensor:
     """∫ L(ω) G(ω; a, σ) dω [N, 3] from a prefiltered environment at unit axes [N, 3], σ [N].
 
     Bicubic (Catmull–Rom) in the map on log radiance and its σ-slope, cubic Hermite in log σ
@@ -539,13 +571,21 @@ def shade_gaussians(
             light_sh = project_lights_to_sh(lighting.to(device=means.device, dtype=means.dtype), degree)
         else:
             if lighting.sh.shape[0] < num_coefficients:
-                raise ValueError(f"prefiltered environment stores {lighting.sh.shape[0]} SH coefficients, transfer needs {num_coefficients}")
+                raise ValueError(
+                    f"prefiltered environment stores {lighting.sh.shape[0]} SH coefficients, transfer needs {num_coefficients}"
+                )
             light_sh = lighting.sh[:num_coefficients].to(means)
-    diffuse = diffuse_radiance(appearance.albedo, appearance.transfer_color, appearance.transfer_mono, light_sh)
+    diffuse = diffuse_radiance(
+        appearance.albedo, appearance.transfer_color, appearance.transfer_mono, light_sh
+    )
     view_dirs = view_directions(means, camera_center)
     normals = specular_normals(mesh_normals, appearance.normal_offset)
     if isinstance(lighting, DistantLights):
-        specular = specular_radiance_point_lights(lighting, view_dirs, normals, appearance.roughness, appearance.visibility)
+        specular = specular_radiance_point_lights(
+            lighting, view_dirs, normals, appearance.roughness, appearance.visibility
+        )
     else:
-        specular = specular_radiance_prefiltered(lighting, view_dirs, normals, appearance.roughness, appearance.visibility)
+        specular = specular_radiance_prefiltered(
+            lighting, view_dirs, normals, appearance.roughness, appearance.visibility
+        )
     return AppearanceOutput(diffuse=diffuse, specular=specular, total=diffuse + specular)

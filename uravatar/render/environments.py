@@ -57,7 +57,9 @@ def procedural_environment(name: str, width: int, seed: int = 0) -> np.ndarray:
         ):
             env = env + np.asarray(colour) * _disc(dirs, _spherical(az_deg, el_deg), size, 2.0)[..., None]
     else:
-        raise ValueError(f"unknown procedural environment {name!r}; choose one of {', '.join(PROCEDURAL_ENVIRONMENTS)}")
+        raise ValueError(
+            f"unknown procedural environment {name!r}; choose one of {', '.join(PROCEDURAL_ENVIRONMENTS)}"
+        )
     return env.astype(np.float32)
 
 

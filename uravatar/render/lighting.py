@@ -65,7 +65,9 @@ def latlong_light_grid(rows: int = GOLIATH_LIGHT_ROWS, cols: int = GOLIATH_LIGHT
     return latlong_directions(rows, cols).reshape(-1, 3)
 
 
-def latlong_light_grid_solid_angles(rows: int = GOLIATH_LIGHT_ROWS, cols: int = GOLIATH_LIGHT_COLS) -> np.ndarray:
+def latlong_light_grid_solid_angles(
+    rows: int = GOLIATH_LIGHT_ROWS, cols: int = GOLIATH_LIGHT_COLS
+) -> np.ndarray:
     """[rows·cols] float64 exact solid angle of each cell of ``latlong_light_grid`` (sums to 4π).
 
     Cell (i, j) spans polar angles [π i/rows, π (i+1)/rows], so its solid angle is
@@ -113,7 +115,9 @@ class DistantLights:
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> DistantLights:
         """Both fields moved/cast together."""
-        return DistantLights(self.directions.to(device=device, dtype=dtype), self.intensities.to(device=device, dtype=dtype))
+        return DistantLights(
+            self.directions.to(device=device, dtype=dtype), self.intensities.to(device=device, dtype=dtype)
+        )
 
     def total_intensity(self) -> torch.Tensor:
         """[3] Σ_k I_k: the total integrated radiance ∫ L dω of the lighting."""
@@ -141,7 +145,9 @@ def _nearest_light(pixel_directions: np.ndarray, light_directions: np.ndarray) -
 
 
 def _unit_rows(directions: np.ndarray | torch.Tensor) -> np.ndarray:
-    array = directions.detach().cpu().numpy() if isinstance(directions, torch.Tensor) else np.asarray(directions)
+    array = (
+        directions.detach().cpu().numpy() if isinstance(directions, torch.Tensor) else np.asarray(directions)
+    )
     array = array.astype(np.float64)
     if array.ndim != 2 or array.shape[1] != 3:
         raise ValueError(f"expected [K, 3] directions, got shape {array.shape}")
@@ -204,11 +210,15 @@ def read_envmap(path: str | Path) -> np.ndarray:
     """
     env = read_linear_image(path)
     if env.shape[1] != _LATLONG_ASPECT * env.shape[0]:
-        raise ValueError(f"environment map {path} is {env.shape[1]}×{env.shape[0]}; a lat-long map must be 2:1")
+        raise ValueError(
+            f"environment map {path} is {env.shape[1]}×{env.shape[0]}; a lat-long map must be 2:1"
+        )
     return env
 
 
-def read_envmap_lights(path: str | Path, directions: np.ndarray | torch.Tensor | None = None) -> DistantLights:
+def read_envmap_lights(
+    path: str | Path, directions: np.ndarray | torch.Tensor | None = None
+) -> DistantLights:
     """Read an environment-map file and reduce it to distant lights (``envmap_to_lights``).
 
     Args:
@@ -252,7 +262,9 @@ def project_envmap_to_sh(env: np.ndarray | torch.Tensor, degree: int) -> np.ndar
         return torch.einsum("hwc,hwk->ck", basis, env)
     radiance = _as_numpy_env(env)
     height, width = radiance.shape[:2]
-    basis = sh_basis(latlong_directions(height, width), degree) * latlong_solid_angles(height, width)[..., None]
+    basis = (
+        sh_basis(latlong_directions(height, width), degree) * latlong_solid_angles(height, width)[..., None]
+    )
     return np.einsum("hwc,hwk->ck", basis, radiance)
 
 
@@ -298,7 +310,9 @@ def sg_integral(sharpness: torch.Tensor | float) -> torch.Tensor:
     return 2.0 * math.pi / sharpness * -torch.expm1(-2.0 * sharpness)
 
 
-def sg_point_lights(lights: DistantLights, axis: torch.Tensor, sharpness: torch.Tensor | float) -> torch.Tensor:
+def sg_point_lights(
+    lights: DistantLights, axis: torch.Tensor, sharpness: torch.Tensor | float
+) -> torch.Tensor:
     """∫ L(ω) G(ω; a, λ) dω for distant lights in closed form: Σ_k I_k G(ω_k; a, λ).
 
     Exact for lights that are Dirac deltas (the limit of their cells). Cost and memory O(N·K).

@@ -149,8 +149,12 @@ def lambert_zonal(
         else:
             half = l // 2
             values.append(
-                2.0 * math.pi * (-1) ** (half - 1) / ((l + 2) * (l - 1))
-                * math.factorial(l) / (2**l * math.factorial(half) ** 2)
+                2.0
+                * math.pi
+                * (-1) ** (half - 1)
+                / ((l + 2) * (l - 1))
+                * math.factorial(l)
+                / (2**l * math.factorial(half) ** 2)
             )
     per_band = torch.tensor(values, dtype=dtype)
     if per_coefficient:

@@ -135,7 +135,9 @@ class SplatSettings:
         if not 0.0 < self.alpha_min <= self.alpha_max < 1.0:
             raise ValueError("SplatSettings needs 0 < alpha_min <= alpha_max < 1")
         if self.tile_size < 1 or self.max_pairs_per_chunk < 1 or self.slab_pairs_per_pixel <= 0:
-            raise ValueError("SplatSettings.tile_size, max_pairs_per_chunk and slab_pairs_per_pixel must be positive")
+            raise ValueError(
+                "SplatSettings.tile_size, max_pairs_per_chunk and slab_pairs_per_pixel must be positive"
+            )
 
 
 @dataclass
@@ -248,7 +250,11 @@ def pair_alpha(exponent: Tensor, settings: SplatSettings) -> Tensor:
 
 
 def composite_weights(
-    alpha: Tensor, pixel: Tensor, pixel_crow: Tensor, transmittance_min: float, log_t_before: Tensor | None = None,
+    alpha: Tensor,
+    pixel: Tensor,
+    pixel_crow: Tensor,
+    transmittance_min: float,
+    log_t_before: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Blending weights ``alpha_k T_k`` for pairs grouped by pixel in depth order.
 
@@ -300,8 +306,15 @@ class _BlendPairs(torch.autograd.Function):
 
     @staticmethod
     def forward(  # noqa: PLR0913 - the sparsity structure in both orders
-        ctx: torch.autograd.function.FunctionCtx, weight: Tensor, values: Tensor, pixel: Tensor, pixel_crow: Tensor,
-        source: Tensor, source_crow: Tensor, pixel_by_source: Tensor, perm: Tensor,
+        ctx: torch.autograd.function.FunctionCtx,
+        weight: Tensor,
+        values: Tensor,
+        pixel: Tensor,
+        pixel_crow: Tensor,
+        source: Tensor,
+        source_crow: Tensor,
+        pixel_by_source: Tensor,
+        perm: Tensor,
     ) -> Tensor:
         num_pixels, num_sources = len(pixel_crow) - 1, len(source_crow) - 1
         ctx.save_for_backward(weight, values, pixel, source, source_crow, pixel_by_source, perm)
@@ -398,8 +411,17 @@ def _ellipse_extents(screen: _Screen, height: int, alpha_min: float) -> _Extents
     # |centre| + half over all rows is at most |mu_u| + |b/a| half_v + half_u (the ellipse's
     # horizontal half extent), which bounds the rounding of the interval ends.
     slack_u = _INTERVAL_SLACK_EPS * eps * (mu[:, 0].abs() + slope.abs() * half_v + half_u + 1.0)
-    terms = (mu[:, 1], mu[:, 0], slope, a * level, det, 1.0 / a, slack_u,
-             box[:, 0].to(_INTERVAL_DTYPE), box[:, 1].to(_INTERVAL_DTYPE))
+    terms = (
+        mu[:, 1],
+        mu[:, 0],
+        slope,
+        a * level,
+        det,
+        1.0 / a,
+        slack_u,
+        box[:, 0].to(_INTERVAL_DTYPE),
+        box[:, 1].to(_INTERVAL_DTYPE),
+    )
     box_cells = (v_hi - v_lo + 1).clamp_min(0) * (box[:, 1] - box[:, 0] + 1)
     estimated = torch.minimum(math.pi * level / torch.sqrt(det), box_cells.to(_INTERVAL_DTYPE))
     return _Extents(v_lo, v_hi, tuple(t.contiguous() for t in terms), estimated)
@@ -448,7 +470,9 @@ def _candidate_rows(ext: _Extents, g_lo: int, g_hi: int, width: int) -> _Rows:
     u_start = torch.maximum(torch.ceil(centre - half), box_u0).clamp_max(width)
     u_end = torch.minimum(torch.floor(centre + half), box_u1).clamp_min(u_start - 1.0)
     index = _INDEX_DTYPE
-    return _Rows(gaussian=(row_g + g_lo).to(index), v=v.to(index), u_start=u_start.to(index), u_end=u_end.to(index))
+    return _Rows(
+        gaussian=(row_g + g_lo).to(index), v=v.to(index), u_start=u_start.to(index), u_end=u_end.to(index)
+    )
 
 
 @torch.no_grad()
@@ -500,7 +524,13 @@ def _live_rows(ext: _Extents, g_lo: int, g_hi: int, stopped: Tensor | None, widt
 
 
 def _render_slab(
-    screen: _Screen, ext: _Extents, g_lo: int, g_hi: int, state: _PixelState, width: int, height: int,
+    screen: _Screen,
+    ext: _Extents,
+    g_lo: int,
+    g_hi: int,
+    state: _PixelState,
+    width: int,
+    height: int,
     settings: SplatSettings,
 ) -> _PixelState:
     """Composite candidates ``[g_lo, g_hi)`` behind everything in ``state``; returns the new state.
@@ -530,7 +560,9 @@ def _render_slab(
         pixel, perm = _sort_by_pixel(pixel_by_source, num_pixels)
         row_sorted = row_of_pair.index_select(0, perm)
         pixel_u = screen.pixel_u.index_select(0, pixel)
-        pixel_crow = torch.cat([zero, torch.cumsum(torch.bincount(pixel, minlength=num_pixels), 0, dtype=index)])
+        pixel_crow = torch.cat(
+            [zero, torch.cumsum(torch.bincount(pixel, minlength=num_pixels), 0, dtype=index)]
+        )
 
     gauss = rows.gaussian
     mu_u, mu_v, a, b, c, log_opacity = (x.index_select(0, gauss) for x in screen.columns)
@@ -547,13 +579,20 @@ def _render_slab(
     alpha = pair_alpha(torch.addcmul(constant, neg_half_a, offset * offset), settings)
     weight, log_t = composite_weights(alpha, pixel, pixel_crow, settings.transmittance_min, state.log_t)
     values = screen.extended.index_select(0, gauss)  # per row, so CSR columns are row ids
-    blended = _BlendPairs.apply(weight, values, pixel, pixel_crow, row_sorted, row_crow, pixel_by_source, perm)
+    blended = _BlendPairs.apply(
+        weight, values, pixel, pixel_crow, row_sorted, row_crow, pixel_by_source, perm
+    )
     return _PixelState(image=state.image + blended, log_t=log_t)
 
 
 def _splat_camera_torch(
-    means: Tensor, cov3d: Tensor, opacities: Tensor, features: Tensor, camera: PinholeCamera,
-    background: Tensor | None, settings: SplatSettings,
+    means: Tensor,
+    cov3d: Tensor,
+    opacities: Tensor,
+    features: Tensor,
+    camera: PinholeCamera,
+    background: Tensor | None,
+    settings: SplatSettings,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Torch path for one camera: ``(features [H, W, C], alpha [H, W], depth [H, W])``."""
     width, height = camera.width, camera.height
@@ -577,7 +616,9 @@ def _splat_camera_torch(
         log_t=torch.zeros(width * height, dtype=_SCAN_DTYPE, device=means.device),
     )
     ext = _ellipse_extents(screen, height, settings.alpha_min)
-    slab_pairs = max(1, min(settings.max_pairs_per_chunk, round(settings.slab_pairs_per_pixel * width * height)))
+    slab_pairs = max(
+        1, min(settings.max_pairs_per_chunk, round(settings.slab_pairs_per_pixel * width * height))
+    )
     for g_lo, g_hi in _slabs(ext.estimated_pairs, slab_pairs):
         state = _render_slab(screen, ext, g_lo, g_hi, state, width, height, settings)
     image = state.image.reshape(height, width, -1)
@@ -629,12 +670,25 @@ def _probe_gsplat(device: torch.device) -> bool:
         size = _PROBE_IMAGE
         centre = (size - 1) / 2.0
         camera = PinholeCamera.look_at(
-            (0.0, 0.0, -1.0), (0.0, 0.0, 0.0), (0.0, -1.0, 0.0), float(size), float(size), centre, centre, size, size
+            (0.0, 0.0, -1.0),
+            (0.0, 0.0, 0.0),
+            (0.0, -1.0, 0.0),
+            float(size),
+            float(size),
+            centre,
+            centre,
+            size,
+            size,
         )
         out = _splat_gsplat(
-            torch.zeros(1, 3, device=device), torch.tensor([[1.0, 0.0, 0.0, 0.0]], device=device),
-            torch.full((1, 3), _PROBE_SCALE, device=device), torch.full((1,), _PROBE_OPACITY, device=device),
-            torch.ones(1, 1, device=device), [camera.to(device=device)], None, SplatSettings(backend="gsplat"),
+            torch.zeros(1, 3, device=device),
+            torch.tensor([[1.0, 0.0, 0.0, 0.0]], device=device),
+            torch.full((1, 3), _PROBE_SCALE, device=device),
+            torch.full((1,), _PROBE_OPACITY, device=device),
+            torch.ones(1, 1, device=device),
+            [camera.to(device=device)],
+            None,
+            SplatSettings(backend="gsplat"),
         )
         torch.cuda.synchronize(device)
         return bool(torch.isfinite(out.features).all()) and float(out.alpha.max()) > 0.0
@@ -644,8 +698,14 @@ def _probe_gsplat(device: torch.device) -> bool:
 
 
 def _splat_gsplat(
-    means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, features: Tensor,
-    cameras: Sequence[PinholeCamera], background: Tensor | None, settings: SplatSettings,
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    features: Tensor,
+    cameras: Sequence[PinholeCamera],
+    background: Tensor | None,
+    settings: SplatSettings,
 ) -> SplatOutput:
     """gsplat ``rasterization(rasterize_mode="classic", render_mode="RGB+D")`` on a batch of cameras.
 
@@ -666,9 +726,21 @@ def _splat_gsplat(
         viewmats.append(view)
         ks.append(k)
     colors, alphas, _ = gsplat.rasterization(
-        means, quats, scales, opacities, features, torch.stack(viewmats), torch.stack(ks), width, height,
-        near_plane=settings.near, eps2d=settings.eps2d, tile_size=settings.tile_size, packed=False,
-        render_mode="RGB+D", rasterize_mode="classic",
+        means,
+        quats,
+        scales,
+        opacities,
+        features,
+        torch.stack(viewmats),
+        torch.stack(ks),
+        width,
+        height,
+        near_plane=settings.near,
+        eps2d=settings.eps2d,
+        tile_size=settings.tile_size,
+        packed=False,
+        render_mode="RGB+D",
+        rasterize_mode="classic",
     )
     feats, depth, alpha = colors[..., :-1], colors[..., -1], alphas[..., 0]
     if background is not None:
@@ -684,7 +756,9 @@ def _use_gsplat(settings: SplatSettings, device: torch.device, dtype: torch.dtyp
     usable = dtype == torch.float32 and _gsplat_constants_match(settings)
     if settings.backend == "gsplat":
         if not usable:
-            raise ValueError(f"backend='gsplat' needs float32 inputs and the compositing constants {_GSPLAT_CONSTANTS}")
+            raise ValueError(
+                f"backend='gsplat' needs float32 inputs and the compositing constants {_GSPLAT_CONSTANTS}"
+            )
         if not gsplat_available(device):
             raise RuntimeError("backend='gsplat' requested but gsplat is not usable on this device")
         return True
@@ -697,8 +771,13 @@ def _use_gsplat(settings: SplatSettings, device: torch.device, dtype: torch.dtyp
 
 
 def _check_inputs(
-    means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, features: Tensor,
-    cameras: Sequence[PinholeCamera], background: Tensor | None,
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    features: Tensor,
+    cameras: Sequence[PinholeCamera],
+    background: Tensor | None,
 ) -> None:
     n = means.shape[0]
     if means.shape != (n, 3) or quats.shape != (n, 4) or scales.shape != (n, 3) or opacities.shape != (n,):
@@ -753,7 +832,13 @@ def splat(
     cov3d = covariance_3d(quats, scales)
     outputs = [
         _splat_camera_torch(
-            means, cov3d, opacities, features if features.dim() == 2 else features[b], cam, background, settings
+            means,
+            cov3d,
+            opacities,
+            features if features.dim() == 2 else features[b],
+            cam,
+            background,
+            settings,
         )
         for b, cam in enumerate(cameras)
     ]

@@ -25,8 +25,14 @@ DEFAULT_MAX_ELEMENTS = 2**24
 
 
 def _render_rows(
-    proj_means2d: Tensor, conics: Tensor, radii: Tensor, opacities: Tensor, extended: Tensor,
-    rows: Tensor, width: int, settings: SplatSettings,
+    proj_means2d: Tensor,
+    conics: Tensor,
+    radii: Tensor,
+    opacities: Tensor,
+    extended: Tensor,
+    rows: Tensor,
+    width: int,
+    settings: SplatSettings,
 ) -> Tensor:
     """Composite depth-sorted Gaussians over the pixels of image ``rows``.
 
@@ -34,7 +40,9 @@ def _render_rows(
     (composited features, depth, then alpha = 1 - T_final).
     """
     dtype = proj_means2d.dtype
-    vv, uu = torch.meshgrid(rows.to(dtype), torch.arange(width, dtype=dtype, device=rows.device), indexing="ij")
+    vv, uu = torch.meshgrid(
+        rows.to(dtype), torch.arange(width, dtype=dtype, device=rows.device), indexing="ij"
+    )
     u, v = uu.reshape(-1, 1), vv.reshape(-1, 1)  # [P, 1]
     mu_u, mu_v = proj_means2d[:, 0], proj_means2d[:, 1]  # [N]
     r = radii.detach()
@@ -94,8 +102,14 @@ def splat_bruteforce(
         rows_per_chunk = max(1, max_elements // max(1, width * len(idx)))
         chunks = [
             _render_rows(
-                proj.means2d[idx], proj.conics[idx], proj.radii[idx], opacities[idx], extended,
-                torch.arange(lo, min(lo + rows_per_chunk, r1), device=means.device), width, settings,
+                proj.means2d[idx],
+                proj.conics[idx],
+                proj.radii[idx],
+                opacities[idx],
+                extended,
+                torch.arange(lo, min(lo + rows_per_chunk, r1), device=means.device),
+                width,
+                settings,
             )
             for lo in range(r0, r1, rows_per_chunk)
         ]
@@ -106,7 +120,9 @@ def splat_bruteforce(
         feats_out.append(feats)
         alpha_out.append(alpha)
         depth_out.append(depth)
-    return SplatOutput(features=torch.stack(feats_out), alpha=torch.stack(alpha_out), depth=torch.stack(depth_out))
+    return SplatOutput(
+        features=torch.stack(feats_out), alpha=torch.stack(alpha_out), depth=torch.stack(depth_out)
+    )
 
 
 __all__ = ["DEFAULT_MAX_ELEMENTS", "splat_bruteforce"]

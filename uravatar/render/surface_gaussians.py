@@ -19,11 +19,11 @@ from uravatar.geometry.uv_anchors import UVAnchors, anchor_frames, anchor_positi
 @dataclass(frozen=True)
 class SurfaceGaussianSettings:
     """Fields:
-        footprint_scale: standard deviation of a disc in units of its texel's surface
-            footprint; 0.6 makes adjacent discs overlap at about their 1σ lines (no holes at
-            opacity near 1 without blurring texture detail much).
-        thickness: standard deviation along the normal in metres (near-flat discs).
-        min_scale: floor on tangent scales in metres, for texels on degenerate triangles.
+    footprint_scale: standard deviation of a disc in units of its texel's surface
+        footprint; 0.6 makes adjacent discs overlap at about their 1σ lines (no holes at
+        opacity near 1 without blurring texture detail much).
+    thickness: standard deviation along the normal in metres (near-flat discs).
+    min_scale: floor on tangent scales in metres, for texels on degenerate triangles.
     """
 
     footprint_scale: float = 0.6
@@ -71,7 +71,13 @@ def rotation_to_quaternion(rot: Tensor) -> Tensor:
     return torch.where(q[..., :1] < 0, -q, q)
 
 
-def gaussians_on_mesh(anchors: UVAnchors, vertices: Tensor, faces: Tensor, uv: Tensor, settings: SurfaceGaussianSettings | None = None) -> SurfaceGaussians:
+def gaussians_on_mesh(
+    anchors: UVAnchors,
+    vertices: Tensor,
+    faces: Tensor,
+    uv: Tensor,
+    settings: SurfaceGaussianSettings | None = None,
+) -> SurfaceGaussians:
     """One flat Gaussian per anchor of `anchors` on the mesh (vertices [V, 3], faces [F, 3],
     uv [V, 2]); tangent scales from the surface length of one texel along u and v."""
     s = settings or SurfaceGaussianSettings()

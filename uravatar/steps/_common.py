@@ -22,12 +22,18 @@ PROFILE_ENV = "URAVATAR_PROFILE_DIR"
 
 def base_parser(description: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=description)
-    parser.add_argument("--threads", type=int, default=1, help="CPU threads for torch (fixed so outputs are reproducible)")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="CPU threads for torch (fixed so outputs are reproducible)"
+    )
     return parser
 
 
 def add_preset_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset-json", required=True, help="the resolved scale preset as JSON (see uravatar.config.ScalePreset)")
+    parser.add_argument(
+        "--preset-json",
+        required=True,
+        help="the resolved scale preset as JSON (see uravatar.config.ScalePreset)",
+    )
 
 
 def start(args: argparse.Namespace, name: str) -> logging.Logger:
@@ -47,7 +53,10 @@ def start_single_threaded(args: argparse.Namespace, name: str) -> logging.Logger
     log = start(args, name)
     torch.set_num_threads(1)
     if args.threads > 1:
-        log.info("torch runs on 1 thread (--threads %d accepted; more threads only slow this step down)", args.threads)
+        log.info(
+            "torch runs on 1 thread (--threads %d accepted; more threads only slow this step down)",
+            args.threads,
+        )
     return log
 
 

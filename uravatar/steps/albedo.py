@@ -37,15 +37,27 @@ OUTPUTS = ("albedo", "shading", "lighting.npz", "vertex_albedo.npz", "albedo_she
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
-    parser.add_argument("--ingest", type=Path, required=True, help="the subject's 00_ingest folder (linear/, frames.csv)")
-    parser.add_argument("--landmarks", type=Path, required=True, help="the subject's 01_landmarks folder (masks/)")
-    parser.add_argument("--mesh-track", type=Path, required=True, help="the subject's 04_mesh_track folder (tracking.npz)")
+    parser.add_argument(
+        "--ingest", type=Path, required=True, help="the subject's 00_ingest folder (linear/, frames.csv)"
+    )
+    parser.add_argument(
+        "--landmarks", type=Path, required=True, help="the subject's 01_landmarks folder (masks/)"
+    )
+    parser.add_argument(
+        "--mesh-track", type=Path, required=True, help="the subject's 04_mesh_track folder (tracking.npz)"
+    )
     parser.add_argument("--template-columns", type=int, required=True)
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
-    parser.add_argument("--min-frames", type=int, default=8, help="fewer valid (tracked) frames than this is an error")
-    parser.add_argument("--expression-tie-weight", type=float, default=IntrinsicSettings().tie_weight,
-                        help="pull of expression-segment frames' SH toward the shared SH (neutral-orbit frames use it exactly)")
+    parser.add_argument(
+        "--min-frames", type=int, default=8, help="fewer valid (tracked) frames than this is an error"
+    )
+    parser.add_argument(
+        "--expression-tie-weight",
+        type=float,
+        default=IntrinsicSettings().tie_weight,
+        help="pull of expression-segment frames' SH toward the shared SH (neutral-orbit frames use it exactly)",
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start_single_threaded(args, STAGE)
@@ -61,20 +73,52 @@ def main(argv: list[str] | None = None) -> None:
     tie = appearance_inputs.tie_weights(tracked.static, args.expression_tie_weight)
     settings = AlbedoSettings()
 
-    run = StageRun(stage=STAGE, subject=args.subject, params={
-        "template": [args.template_columns, args.template_rows, args.eye_segments], "min_frames": args.min_frames,
-        "expression_tie_weight": args.expression_tie_weight, "settings": settings,
-        "input_paths": {"tracking": args.mesh_track / "tracking.npz", "frames_table": args.ingest / "frames.csv", "linear_frames": args.ingest / "linear", "masks": args.landmarks / "masks"},
-    })
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "template": [args.template_columns, args.template_rows, args.eye_segments],
+            "min_frames": args.min_frames,
+            "expression_tie_weight": args.expression_tie_weight,
+            "settings": settings,
+            "input_paths": {
+                "tracking": args.mesh_track / "tracking.npz",
+                "frames_table": args.ingest / "frames.csv",
+                "linear_frames": args.ingest / "linear",
+                "masks": args.landmarks / "masks",
+            },
+        },
+    )
     for name, path in run.params["input_paths"].items():
         run.add_input(name, path)
 
     height, width = frames.shape[1:3]
-    geometries = frame_geometries(tracked.vertices, tracked.faces, tracked.head_R, tracked.head_t, tracked.K, width, height, masks, tracked.weld)
+    geometries = frame_geometries(
+        tracked.vertices,
+        tracked.faces,
+        tracked.head_R,
+        tracked.head_t,
+        tracked.K,
+        width,
+        height,
+        masks,
+        tracked.weld,
+    )
     estimate = estimate_albedo(
-        frames, masks, tracked.vertices, tracked.faces, tracked.face_material, tracked.num_head_vertices,
-        tracked.head_R, tracked.head_t, tracked.K, weld=tracked.weld, settings=settings, tie_weights=tie,
-        geometries=geometries, reference_vertices=template_face_region(template),
+        frames,
+        masks,
+        tracked.vertices,
+        tracked.faces,
+        tracked.face_material,
+        tracked.num_head_vertices,
+        tracked.head_R,
+        tracked.head_t,
+        tracked.K,
+        weld=tracked.weld,
+        settings=settings,
+        tie_weights=tie,
+        geometries=geometries,
+        reference_vertices=template_face_region(template),
     )
 
     with atomic_directory(args.out) as tmp:
@@ -85,7 +129,11 @@ def main(argv: list[str] | None = None) -> None:
         run.write(tmp / MANIFEST_NAME)
     log.info(
         "wrote %s: %d frames (%d neutral, light shared), %d albedo unknowns, inlier fraction %.3f, light direction %s",
-        args.out, len(frame_ids), int(tracked.static.sum()), figures["albedo_unknowns"], figures["inlier_fraction"] or 0.0,
+        args.out,
+        len(frame_ids),
+        int(tracked.static.sum()),
+        figures["albedo_unknowns"],
+        figures["inlier_fraction"] or 0.0,
         [round(v, 3) for v in figures["dominant_direction"]],
     )
 

@@ -31,19 +31,35 @@ import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 
 from uravatar.appearance.screen import camera_from_pose  # noqa: E402
-from uravatar.evaluation.flare_baseline import FlareSettings, PixelSet, fit_flare, head_faces, mesh_pixels, settings_dict  # noqa: E402
+from uravatar.evaluation.flare_baseline import (  # noqa: E402
+    FlareSettings,
+    PixelSet,
+    fit_flare,
+    head_faces,
+    mesh_pixels,
+    settings_dict,
+)
+from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.geometry.head_template import head_template  # noqa: E402
 from uravatar.io.arrays import load_npz, save_npz  # noqa: E402
 from uravatar.io.atomic import atomic_directory  # noqa: E402
 from uravatar.io.color import linear_to_srgb_uint8  # noqa: E402
 from uravatar.io.images import contact_sheet, write_exr, write_png  # noqa: E402
 from uravatar.io.manifest import MANIFEST_NAME, StageRun  # noqa: E402
-from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.personalize.phone_data import load_phone_subject  # noqa: E402
 from uravatar.steps._common import base_parser, run_cli, start_single_threaded  # noqa: E402
 
 STAGE = "baseline_fit"
-OUTPUTS = ("flare.pt", "model.json", "albedo.exr", "albedo.png", "lights.npz", "loss.csv", "loss.png", "renders.png")
+OUTPUTS = (
+    "flare.pt",
+    "model.json",
+    "albedo.exr",
+    "albedo.png",
+    "lights.npz",
+    "loss.csv",
+    "loss.png",
+    "renders.png",
+)
 MAP_SIZE = 64  # the loader's prior-map resampling; the baseline does not use those maps
 
 
@@ -73,55 +89,133 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eye-segments", type=int, required=True)
     parser.add_argument("--iterations", type=int, default=FlareSettings().iterations)
     parser.add_argument("--texture-size", type=int, default=FlareSettings().texture_size)
-    parser.add_argument("--hold-out-reenactment", action="store_true", help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)")
-    parser.add_argument("--frames", type=int, default=16, help="neutral-orbit frames fitted (spread over the orbit)")
+    parser.add_argument(
+        "--hold-out-reenactment",
+        action="store_true",
+        help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)",
+    )
+    parser.add_argument(
+        "--frames", type=int, default=16, help="neutral-orbit frames fitted (spread over the orbit)"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start_single_threaded(args, STAGE)
 
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
     subject, face_masks, frames = load_phone_subject(
-        args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init, template, MAP_SIZE, MAP_SIZE, args.frames, STAGE,
+        args.subject,
+        args.ingest,
+        args.landmarks,
+        args.head_pose,
+        args.mesh_track,
+        args.uv,
+        args.light_init,
+        template,
+        MAP_SIZE,
+        MAP_SIZE,
+        args.frames,
+        STAGE,
         exclude=tracked_split(args.mesh_track) if args.hold_out_reenactment else None,
     )
     init = load_npz(args.light_init / "lights_init.npz")
     settings = FlareSettings(iterations=args.iterations, texture_size=args.texture_size)
-    run = StageRun(stage=STAGE, subject=args.subject, params={"settings": settings_dict(settings), "frames": args.frames, "hold_out_reenactment": args.hold_out_reenactment})
-    for name, path in (("lights_init", args.light_init / "lights_init.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("poses", args.head_pose / "poses.npz")):
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "settings": settings_dict(settings),
+            "frames": args.frames,
+            "hold_out_reenactment": args.hold_out_reenactment,
+        },
+    )
+    for name, path in (
+        ("lights_init", args.light_init / "lights_init.npz"),
+        ("tracking", args.mesh_track / "tracking.npz"),
+        ("poses", args.head_pose / "poses.npz"),
+    ):
         run.add_input(name, path)
 
     faces = head_faces(template)
     height, width = subject.images.shape[1:3]
     sets = []
     for i in range(subject.count):
-        camera = camera_from_pose(subject.camera_R[i].numpy(), subject.camera_t[i].numpy(), subject.camera_K[i].numpy(), width, height)
-        sets.append(mesh_pixels(subject.tracked[i].numpy(), faces, template.uv, camera, face_masks[i], template.rig.weld, subject.images[i].numpy()))
-    result = fit_flare(PixelSet.concat(sets), torch.as_tensor(init["directions"]), torch.as_tensor(init["intensities"]), settings)
+        camera = camera_from_pose(
+            subject.camera_R[i].numpy(),
+            subject.camera_t[i].numpy(),
+            subject.camera_K[i].numpy(),
+            width,
+            height,
+        )
+        sets.append(
+            mesh_pixels(
+                subject.tracked[i].numpy(),
+                faces,
+                template.uv,
+                camera,
+                face_masks[i],
+                template.rig.weld,
+                subject.images[i].numpy(),
+            )
+        )
+    result = fit_flare(
+        PixelSet.concat(sets),
+        torch.as_tensor(init["directions"]),
+        torch.as_tensor(init["intensities"]),
+        settings,
+    )
     model = result.model
     lights = model.lights()
     texture = model.albedo_texture()[0].permute(1, 2, 0).detach().numpy()
     with atomic_directory(args.out) as tmp:
         torch.save(model.state_dict(), tmp / "flare.pt")
-        description = {"settings": settings_dict(settings), "roughness": float(model.roughness.detach()), "f0": float(model.f0.detach()),
-                       "lights": int(lights.count), "frames": [int(f) for f in frames], "l1_initial": result.l1_initial, "l1_final": result.l1_final}
+        description = {
+            "settings": settings_dict(settings),
+            "roughness": float(model.roughness.detach()),
+            "f0": float(model.f0.detach()),
+            "lights": int(lights.count),
+            "frames": [int(f) for f in frames],
+            "l1_initial": result.l1_initial,
+            "l1_final": result.l1_final,
+        }
         (tmp / "model.json").write_text(json.dumps(description, indent=2))
         write_exr(tmp / "albedo.exr", texture.astype(np.float32), half=False)
         write_png(tmp / "albedo.png", linear_to_srgb_uint8(texture))
-        save_npz(tmp / "lights.npz", directions=lights.directions.numpy(), intensities=lights.intensities.numpy(), initial_intensities=np.asarray(init["intensities"]), frame=frames)
+        save_npz(
+            tmp / "lights.npz",
+            directions=lights.directions.numpy(),
+            intensities=lights.intensities.numpy(),
+            initial_intensities=np.asarray(init["intensities"]),
+            frame=frames,
+        )
         pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
         _loss_plot(tmp / "loss.png", result.history, args.subject)
         picks = np.unique(np.linspace(0, subject.count - 1, min(4, subject.count)).round().astype(int))
         tiles, labels = [], []
         for n in picks:
-            tiles += [linear_to_srgb_uint8(subject.images[n].numpy()), linear_to_srgb_uint8(model.render(sets[n]))]
+            tiles += [
+                linear_to_srgb_uint8(subject.images[n].numpy()),
+                linear_to_srgb_uint8(model.render(sets[n])),
+            ]
             labels += [f"frame {frames[n]}", "baseline fit"]
         write_png(tmp / "renders.png", contact_sheet(tiles, 2, labels))
-        run.figures.update(frames=int(subject.count), pixels=int(sum(len(s.index) for s in sets)), l1_initial=result.l1_initial, l1_final=result.l1_final,
-                           roughness=description["roughness"], f0=description["f0"])
+        run.figures.update(
+            frames=int(subject.count),
+            pixels=int(sum(len(s.index) for s in sets)),
+            l1_initial=result.l1_initial,
+            l1_final=result.l1_final,
+            roughness=description["roughness"],
+            f0=description["f0"],
+        )
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
-    log.info("wrote %s: FLARE-style baseline on %d frames, face-region L1 %.5f -> %.5f", args.out, subject.count, result.l1_initial, result.l1_final)
+    log.info(
+        "wrote %s: FLARE-style baseline on %d frames, face-region L1 %.5f -> %.5f",
+        args.out,
+        subject.count,
+        result.l1_initial,
+        result.l1_final,
+    )
 
 
 if __name__ == "__main__":

@@ -48,13 +48,36 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--subject", required=True)
     parser.add_argument("--ingest", type=Path, required=True, help="the subject's 00_ingest folder")
     parser.add_argument("--landmarks", type=Path, required=True, help="the subject's 01_landmarks folder")
-    parser.add_argument("--mask-mode", choices=sfm.MASK_MODES, default=sfm.MASK_STATIC, help="static: ignore the person outside the neutral orbit; head: only the person in the neutral orbit; none")
+    parser.add_argument(
+        "--mask-mode",
+        choices=sfm.MASK_MODES,
+        default=sfm.MASK_STATIC,
+        help="static: ignore the person outside the neutral orbit; head: only the person in the neutral orbit; none",
+    )
     parser.add_argument("--camera-model", choices=sfm.CAMERA_MODELS, default=defaults.camera_model)
-    parser.add_argument("--pairing", choices=sfm.PAIRINGS, default=defaults.pairing, help="auto: exhaustive up to --exhaustive-max-frames frames, else sequential with loop detection")
+    parser.add_argument(
+        "--pairing",
+        choices=sfm.PAIRINGS,
+        default=defaults.pairing,
+        help="auto: exhaustive up to --exhaustive-max-frames frames, else sequential with loop detection",
+    )
     parser.add_argument("--exhaustive-max-frames", type=int, default=defaults.exhaustive_max_frames)
-    parser.add_argument("--neutral-segments", default=",".join(sfm.NEUTRAL_SEGMENTS), help="comma-separated names of segments with a still head")
-    parser.add_argument("--no-landmark-bundle", action="store_true", help="skip the bundle adjustment with the neutral orbit's landmark tracks (for captures with poor landmarks)")
-    parser.add_argument("--colmap-log", choices=tuple(sfm.COLMAP_LOG_LEVELS), default="warning", help="lowest severity of COLMAP's own log lines")
+    parser.add_argument(
+        "--neutral-segments",
+        default=",".join(sfm.NEUTRAL_SEGMENTS),
+        help="comma-separated names of segments with a still head",
+    )
+    parser.add_argument(
+        "--no-landmark-bundle",
+        action="store_true",
+        help="skip the bundle adjustment with the neutral orbit's landmark tracks (for captures with poor landmarks)",
+    )
+    parser.add_argument(
+        "--colmap-log",
+        choices=tuple(sfm.COLMAP_LOG_LEVELS),
+        default="warning",
+        help="lowest severity of COLMAP's own log lines",
+    )
     parser.add_argument("--template-columns", type=int, required=True)
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
@@ -64,14 +87,21 @@ def main(argv: list[str] | None = None) -> None:
     cv2.setNumThreads(max(1, args.threads))
     sfm.set_colmap_log_level(args.colmap_log)
     settings = sfm.SfmSettings(
-        camera_model=args.camera_model, pairing=args.pairing, exhaustive_max_frames=args.exhaustive_max_frames,
+        camera_model=args.camera_model,
+        pairing=args.pairing,
+        exhaustive_max_frames=args.exhaustive_max_frames,
         landmark_bundle=not args.no_landmark_bundle,
     )
     align_settings = sfm.AlignmentSettings()
     neutral_segments = tuple(s for s in args.neutral_segments.split(",") if s)
     problems = settings.problems()
     if problems:
-        raise StageInputError(sfm.STAGE, args.subject, "invalid COLMAP settings: " + "; ".join(problems), "fix the colmap block of the config")
+        raise StageInputError(
+            sfm.STAGE,
+            args.subject,
+            "invalid COLMAP settings: " + "; ".join(problems),
+            "fix the colmap block of the config",
+        )
 
     frames = sfm.read_frame_set(args.subject, args.ingest)
     landmarks = sfm.read_landmark_inputs(args.subject, args.landmarks, frames)
@@ -81,10 +111,21 @@ def main(argv: list[str] | None = None) -> None:
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
     target = template.landmarks[: sfm.SKIN_LANDMARKS]
 
-    run = StageRun(stage=sfm.STAGE, subject=args.subject, params={
-        "mask_mode": args.mask_mode, "neutral_segments": neutral_segments, "sfm": settings, "alignment": align_settings,
-        "template": {"columns": args.template_columns, "rows": args.template_rows, "eye_segments": args.eye_segments},
-    })
+    run = StageRun(
+        stage=sfm.STAGE,
+        subject=args.subject,
+        params={
+            "mask_mode": args.mask_mode,
+            "neutral_segments": neutral_segments,
+            "sfm": settings,
+            "alignment": align_settings,
+            "template": {
+                "columns": args.template_columns,
+                "rows": args.template_rows,
+                "eye_segments": args.eye_segments,
+            },
+        },
+    )
     run.add_input("frames", args.ingest / "frames")
     for name in ("frames.csv", "capture.json"):
         if (args.ingest / name).is_file():
@@ -94,13 +135,18 @@ def main(argv: list[str] | None = None) -> None:
 
     images = [read_png(args.ingest / "frames" / name) for name in frames.names]
     labelled = frames.labels_orbit(neutral_segments)
-    mode = cm.classify(cm.measure_capture_motion(images, landmarks.masks, landmarks.points, landmarks.valid), labelled_orbit=labelled)
+    mode = cm.classify(
+        cm.measure_capture_motion(images, landmarks.masks, landmarks.points, landmarks.valid),
+        labelled_orbit=labelled,
+    )
     run.params["capture_mode"] = mode.settings
     log.info("capture mode %s: %s", mode.mode, mode.reason)
     if mode.mode == cm.MODE_STILL_CAMERA:
         # No baseline can come out of a still camera: COLMAP is not run, the head's poses come
         # from the face (03_head_pose) under one fixed camera.
-        _write_without_cameras(args.out, run, mode, frames, {"frames": len(frames.names), "registered": 0, "colmap_run": False})
+        _write_without_cameras(
+            args.out, run, mode, frames, {"frames": len(frames.names), "registered": 0, "colmap_run": False}
+        )
         log.info("wrote %s: %s, COLMAP not run", args.out, mode.mode)
         return
 
@@ -111,27 +157,71 @@ def main(argv: list[str] | None = None) -> None:
         mask_dir = None
         if args.mask_mode != sfm.MASK_NONE:
             mask_dir = work / "masks"
-            sfm.write_colmap_masks(mask_dir, frames, landmarks.masks, args.mask_mode, settings.mask_margin, neutral_segments)
-        result = sfm.run_sfm(args.ingest / "frames", frames, mask_dir, work, settings, args.threads, capture.get("provided_intrinsics"))
+            sfm.write_colmap_masks(
+                mask_dir, frames, landmarks.masks, args.mask_mode, settings.mask_margin, neutral_segments
+            )
+        result = sfm.run_sfm(
+            args.ingest / "frames",
+            frames,
+            mask_dir,
+            work,
+            settings,
+            args.threads,
+            capture.get("provided_intrinsics"),
+        )
         registered = sfm.registered_frames(result.reconstruction, frames)
         if not labelled and not sfm.enough_registered(registered, neutral, settings):
             # An unlabelled clip whose moving camera COLMAP cannot follow (a hand-held selfie,
             # a blurred room): the face still gives the head's poses.
-            mode = cm.CaptureMode(cm.MODE_HANDHELD, f"{mode.reason}, but structure from motion registered only {len(registered)} of {len(frames.names)} frames: the head's poses come from the face and the camera's rotation from the room", mode.motion, settings=mode.settings)
-            _write_without_cameras(args.out, run, mode, frames, sfm.sfm_report(result, registered, frames, neutral) | {"colmap_run": True})
+            mode = cm.CaptureMode(
+                cm.MODE_HANDHELD,
+                f"{mode.reason}, but structure from motion registered only {len(registered)} of {len(frames.names)} frames: the head's poses come from the face and the camera's rotation from the room",
+                mode.motion,
+                settings=mode.settings,
+            )
+            _write_without_cameras(
+                args.out,
+                run,
+                mode,
+                frames,
+                sfm.sfm_report(result, registered, frames, neutral) | {"colmap_run": True},
+            )
             log.info("wrote %s: %s, COLMAP's model not used", args.out, mode.mode)
             return
         sfm.require_registration(args.subject, registered, neutral, settings)
         rec = result.reconstruction
         landmark_bundle = None
         if settings.landmark_bundle:
-            landmark_bundle = sfm.landmark_bundle_adjustment(rec, frames, neutral, landmarks.points, landmarks.confidence, landmarks.valid, settings, args.threads)
+            landmark_bundle = sfm.landmark_bundle_adjustment(
+                rec,
+                frames,
+                neutral,
+                landmarks.points,
+                landmarks.confidence,
+                landmarks.valid,
+                settings,
+                args.threads,
+            )
             registered = sfm.registered_frames(rec, frames)
-            log.info("landmark bundle adjustment: %d tracks, %d observations, focal %.1f -> %.1f px", landmark_bundle.tracks, landmark_bundle.observations, landmark_bundle.focal_before, landmark_bundle.focal_after)
+            log.info(
+                "landmark bundle adjustment: %d tracks, %d observations, focal %.1f -> %.1f px",
+                landmark_bundle.tracks,
+                landmark_bundle.observations,
+                landmark_bundle.focal_before,
+                landmark_bundle.focal_after,
+            )
         camera = sfm.shared_camera(rec)
         alignment = sfm.align_to_template(
-            args.subject, camera, registered, neutral, landmarks.points, landmarks.confidence, landmarks.valid,
-            target, template.size, align_settings,
+            args.subject,
+            camera,
+            registered,
+            neutral,
+            landmarks.points,
+            landmarks.confidence,
+            landmarks.valid,
+            target,
+            template.size,
+            align_settings,
         )
         cameras = sfm.head_frame_cameras(alignment, camera, registered, frames)
         centres = tri.camera_centres(np.array([c["R"] for c in cameras]), np.array([c["t"] for c in cameras]))
@@ -140,7 +230,12 @@ def main(argv: list[str] | None = None) -> None:
         report.update(colmap_run=True, capture_mode=mode.record())
         if mode.mode != cm.MODE_ORBIT:
             if labelled:
-                raise StageInputError(sfm.STAGE, args.subject, mode.reason, "capture the labelled orbit again, moving the phone around the still head by at least ±30 degrees")
+                raise StageInputError(
+                    sfm.STAGE,
+                    args.subject,
+                    mode.reason,
+                    "capture the labelled orbit again, moving the phone around the still head by at least ±30 degrees",
+                )
             _write_without_cameras(args.out, run, mode, frames, report)
             log.info("wrote %s: %s, COLMAP's model not used", args.out, mode.mode)
             return
@@ -161,13 +256,25 @@ def main(argv: list[str] | None = None) -> None:
             rec.write_binary(tmp / "model")
             atomic_write_json(tmp / "alignment.json", alignment.record())
             atomic_write_json(tmp / cm.MODE_FILE, mode.record())
-            atomic_write_json(tmp / "cameras.json", {
-                "convention": "opencv world->camera in the metric head frame, x_cam = R x + t (metres)",
-                "capture_mode": mode.mode,
-                "camera_model": camera.model.name, "colmap_params": list(map(float, camera.params)), "frames": cameras,
-            })
+            atomic_write_json(
+                tmp / "cameras.json",
+                {
+                    "convention": "opencv world->camera in the metric head frame, x_cam = R x + t (metres)",
+                    "capture_mode": mode.mode,
+                    "camera_model": camera.model.name,
+                    "colmap_params": list(map(float, camera.params)),
+                    "frames": cameras,
+                },
+            )
             atomic_write_json(tmp / "report.json", report)
-            sfm.preview_figure(tmp / "preview.png", alignment, cameras, alignment.transform.apply(sfm.sparse_points(rec)), target, neutral_segments)
+            sfm.preview_figure(
+                tmp / "preview.png",
+                alignment,
+                cameras,
+                alignment.transform.apply(sfm.sparse_points(rec)),
+                target,
+                neutral_segments,
+            )
             run.figures.update(
                 capture_mode=mode.mode,
                 baseline_ratio=mode.baseline_ratio,
@@ -187,29 +294,58 @@ def main(argv: list[str] | None = None) -> None:
                 alignment_residual_rms_m=alignment.rms,
                 alignment_scale=alignment.transform.scale,
             )
-            for name in ("model", "alignment.json", cm.MODE_FILE, "cameras.json", "report.json", "preview.png"):
+            for name in (
+                "model",
+                "alignment.json",
+                cm.MODE_FILE,
+                "cameras.json",
+                "report.json",
+                "preview.png",
+            ):
                 run.add_output(name, tmp / name)
             run.write(tmp / MANIFEST_NAME)
     log.info(
         "wrote %s: %s (baseline %.2f), %d of %d frames registered (%d of %d neutral), reprojection %.2f px, track %.1f, %d points, alignment rms %.1f mm",
-        args.out, mode.mode, mode.baseline_ratio, report["registered"], report["frames"], report["registered_neutral"], report["neutral_frames"],
-        report["mean_reprojection_error_px"], report["mean_track_length"], report["points3D"], alignment.rms * 1000,
+        args.out,
+        mode.mode,
+        mode.baseline_ratio,
+        report["registered"],
+        report["frames"],
+        report["registered_neutral"],
+        report["neutral_frames"],
+        report["mean_reprojection_error_px"],
+        report["mean_track_length"],
+        report["points3D"],
+        alignment.rms * 1000,
     )
 
 
-def _write_without_cameras(out: Path, run: StageRun, mode: cm.CaptureMode, frames: sfm.FrameSet, report: dict) -> None:
+def _write_without_cameras(
+    out: Path, run: StageRun, mode: cm.CaptureMode, frames: sfm.FrameSet, report: dict
+) -> None:
     """The stage folder of a capture whose head poses come from the face: the mode and its
     evidence, no cameras (03_head_pose then keeps one fixed camera or the room's rotation)."""
     report = dict(report, capture_mode=mode.record())
     with atomic_directory(out) as tmp:
         atomic_write_json(tmp / cm.MODE_FILE, mode.record())
-        atomic_write_json(tmp / "cameras.json", {
-            "convention": "opencv world->camera in the metric head frame, x_cam = R x + t (metres)",
-            "capture_mode": mode.mode, "frames": [],
-        })
+        atomic_write_json(
+            tmp / "cameras.json",
+            {
+                "convention": "opencv world->camera in the metric head frame, x_cam = R x + t (metres)",
+                "capture_mode": mode.mode,
+                "frames": [],
+            },
+        )
         atomic_write_json(tmp / "report.json", report)
         cm.mode_figure(tmp / "preview.png", mode, frames.names)
-        run.figures.update(capture_mode=mode.mode, capture_mode_reason=mode.reason, baseline_ratio=mode.baseline_ratio, frames=len(frames.names), registered=int(report.get("registered", 0)), colmap_run=bool(report.get("colmap_run")))
+        run.figures.update(
+            capture_mode=mode.mode,
+            capture_mode_reason=mode.reason,
+            baseline_ratio=mode.baseline_ratio,
+            frames=len(frames.names),
+            registered=int(report.get("registered", 0)),
+            colmap_run=bool(report.get("colmap_run")),
+        )
         for name in (cm.MODE_FILE, "cameras.json", "report.json", "preview.png"):
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)

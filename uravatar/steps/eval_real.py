@@ -47,25 +47,49 @@ CAPTION = "Self-reenactment of the real capture {subject}: {n} held-out frames (
 
 def sample_cameras(subject, width: int, height: int) -> list:
     """Each held-out sample's body → camera pinhole (shared by ours and the baseline)."""
-    return [camera_from_pose(subject.camera_R[i].numpy(), subject.camera_t[i].numpy(), subject.camera_K[i].numpy(), width, height) for i in range(subject.count)]
+    return [
+        camera_from_pose(
+            subject.camera_R[i].numpy(),
+            subject.camera_t[i].numpy(),
+            subject.camera_K[i].numpy(),
+            width,
+            height,
+        )
+        for i in range(subject.count)
+    ]
 
 
 def render_ours(avatar: Avatar, subject, cameras: list) -> list[np.ndarray]:
     """Each held-out sample from its own ΔG, gaze, neck and camera, under the fitted lights."""
     codes = avatar.expression_code(subject.delta_g.permute(0, 2, 3, 1).numpy())
-    return [avatar.render(codes[i], subject.gaze[i], subject.neck[i], cam.to(dtype=torch.float32)).image.numpy().astype(np.float64) for i, cam in enumerate(cameras)]
+    return [
+        avatar.render(codes[i], subject.gaze[i], subject.neck[i], cam.to(dtype=torch.float32))
+        .image.numpy()
+        .astype(np.float64)
+        for i, cam in enumerate(cameras)
+    ]
 
 
 def render_baseline(baseline, subject, template, cameras: list) -> list[np.ndarray]:
     faces = head_faces(template)
-    return [baseline.render(mesh_pixels(subject.tracked[i].numpy(), faces, template.uv, cam, weld=template.rig.weld)).astype(np.float64) for i, cam in enumerate(cameras)]
+    return [
+        baseline.render(
+            mesh_pixels(subject.tracked[i].numpy(), faces, template.uv, cam, weld=template.rig.weld)
+        ).astype(np.float64)
+        for i, cam in enumerate(cameras)
+    ]
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--model", type=Path, required=True, help="the avatar's model folder (09_finetune)")
-    parser.add_argument("--zero-shot-model", type=Path, default=None, help="also evaluate this model folder (the prior) as the zero-shot row")
+    parser.add_argument(
+        "--zero-shot-model",
+        type=Path,
+        default=None,
+        help="also evaluate this model folder (the prior) as the zero-shot row",
+    )
     parser.add_argument("--baseline", type=Path, required=True, help="the baseline_fit output folder")
     for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init", "light-fit"):
         parser.add_argument(f"--{name}", type=Path, required=True)
@@ -76,41 +100,97 @@ def main(argv: list[str] | None = None) -> None:
     held = re.tracked_split(args.mesh_track)
     kinds = re.split_kind(len(held))
     if not held.any():
-        raise StageInputError(STAGE, args.subject, f"the capture has {len(held)} frames, too few to hold any out for self-reenactment", "capture a longer clip (at least 20 selected frames)")
-    models = [(OURS, args.model)] + ([(ZERO_SHOT, args.zero_shot_model)] if args.zero_shot_model is not None else [])
-    avatars = {name: Avatar.from_stages(path, args.uv, args.light_fit, args.subject, STAGE) for name, path in models}
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"the capture has {len(held)} frames, too few to hold any out for self-reenactment",
+            "capture a longer clip (at least 20 selected frames)",
+        )
+    models = [(OURS, args.model)] + (
+        [(ZERO_SHOT, args.zero_shot_model)] if args.zero_shot_model is not None else []
+    )
+    avatars = {
+        name: Avatar.from_stages(path, args.uv, args.light_fit, args.subject, STAGE) for name, path in models
+    }
     avatar = avatars[OURS]
     frames = np.flatnonzero(held)
     subject, face_masks, frames = load_phone_subject(
-        args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init, avatar.template,
-        avatar.model.config.gaussian_map_size, avatar.model.config.expression_input_size, len(frames), STAGE, frame_ids=frames,
+        args.subject,
+        args.ingest,
+        args.landmarks,
+        args.head_pose,
+        args.mesh_track,
+        args.uv,
+        args.light_init,
+        avatar.template,
+        avatar.model.config.gaussian_map_size,
+        avatar.model.config.expression_input_size,
+        len(frames),
+        STAGE,
+        frame_ids=frames,
     )
     height, width = subject.images.shape[1:3]
     cameras = sample_cameras(subject, width, height)
     renders = {name: render_ours(a, subject, cameras) for name, a in avatars.items()}
-    renders[BASELINE] = render_baseline(load_flare(args.baseline, STAGE, args.subject), subject, avatar.template, cameras)
+    renders[BASELINE] = render_baseline(
+        load_flare(args.baseline, STAGE, args.subject), subject, avatar.template, cameras
+    )
     targets = [subject.images[i].numpy().astype(np.float64) for i in range(subject.count)]
 
     order = [BASELINE] + [name for name, _ in models][::-1]
     rows = []
     for name in order:
         for i, k in enumerate(frames):
-            rows.append({"frame": int(k), "split": str(kinds[k]), "method": name, **re.frame_metrics(renders[name][i], targets[i], face_masks[i]), "face_pixels": int(face_masks[i].sum())})
+            rows.append(
+                {
+                    "frame": int(k),
+                    "split": str(kinds[k]),
+                    "method": name,
+                    **re.frame_metrics(renders[name][i], targets[i], face_masks[i]),
+                    "face_pixels": int(face_masks[i].sum()),
+                }
+            )
     per_frame = pd.DataFrame(rows)
     table = re.summary(per_frame, order)
 
-    run = StageRun(stage=STAGE, subject=args.subject, params={"protocol": "self-reenactment, face region, sRGB [0, 1], no gain", "split": re.ReenactmentSettings(), "frames": [int(k) for k in frames]})
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "protocol": "self-reenactment, face region, sRGB [0, 1], no gain",
+            "split": re.ReenactmentSettings(),
+            "frames": [int(k) for k in frames],
+        },
+    )
     for name, path in models:
         run.add_input(f"model_{name}", path / "model.pt")
-    for name, path in (("baseline", args.baseline / "flare.pt"), ("lights", args.light_fit / "lights.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("poses", args.head_pose / "poses.npz"), ("maps", args.uv / "prior")):
+    for name, path in (
+        ("baseline", args.baseline / "flare.pt"),
+        ("lights", args.light_fit / "lights.npz"),
+        ("tracking", args.mesh_track / "tracking.npz"),
+        ("poses", args.head_pose / "poses.npz"),
+        ("maps", args.uv / "prior"),
+    ):
         run.add_input(name, path)
     with atomic_directory(args.out) as tmp:
-        caption = CAPTION.format(subject=args.subject, n=len(frames), tail=int((kinds == "tail").sum()), spread=int((kinds == "spread").sum()))
+        caption = CAPTION.format(
+            subject=args.subject,
+            n=len(frames),
+            tail=int((kinds == "tail").sum()),
+            spread=int((kinds == "spread").sum()),
+        )
         per_frame.to_csv(tmp / "metrics.csv", index=False, float_format="%.6g")
         table.to_csv(tmp / "table.csv", index=False, float_format="%.6g")
-        differences = compare_methods(per_frame, [(OURS, BASELINE), (ZERO_SHOT, BASELINE), (OURS, ZERO_SHOT)], ("PSNR", "SSIM", "L1"), ("frame",))
+        differences = compare_methods(
+            per_frame,
+            [(OURS, BASELINE), (ZERO_SHOT, BASELINE), (OURS, ZERO_SHOT)],
+            ("PSNR", "SSIM", "L1"),
+            ("frame",),
+        )
         differences_frame(differences).to_csv(tmp / "differences.csv", index=False, float_format="%.6g")
-        atomic_write_text(tmp / "table.md", re.markdown(table, caption) + "\n" + differences_markdown(differences))
+        atomic_write_text(
+            tmp / "table.md", re.markdown(table, caption) + "\n" + differences_markdown(differences)
+        )
         tiles, labels = [], []
         for i, k in enumerate(frames):
             for name in [None, *order[::-1]]:
@@ -120,13 +200,36 @@ def main(argv: list[str] | None = None) -> None:
         write_png(tmp / "comparison.png", contact_sheet(tiles, len(order) + 1, labels))
         for _, row in table.iterrows():
             key = {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}[row["Method"]]
-            run.figures.update({f"{key}_psnr": float(row["PSNR"]), f"{key}_ssim": float(row["SSIM"]), f"{key}_l1": float(row["L1"])})
-        warnings = re.reenactment_warnings(table, OURS, BASELINE, ZERO_SHOT if args.zero_shot_model is not None else None, args.subject)
+            run.figures.update(
+                {
+                    f"{key}_psnr": float(row["PSNR"]),
+                    f"{key}_ssim": float(row["SSIM"]),
+                    f"{key}_l1": float(row["L1"]),
+                }
+            )
+        warnings = re.reenactment_warnings(
+            table, OURS, BASELINE, ZERO_SHOT if args.zero_shot_model is not None else None, args.subject
+        )
         for warning in warnings:
             log.warning(warning)
         keys = {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}
-        run.figures.update({f"{keys[d.first]}_minus_{keys[d.second]}_{d.metric.lower()}": {"mean": d.mean, "ci95": [d.low, d.high], "favours": d.verdict} for d in differences})
-        run.figures.update(frames=len(frames), ours_beats_baseline_psnr=bool(table.set_index("Method").loc[OURS, "PSNR"] > table.set_index("Method").loc[BASELINE, "PSNR"]), warnings=warnings)
+        run.figures.update(
+            {
+                f"{keys[d.first]}_minus_{keys[d.second]}_{d.metric.lower()}": {
+                    "mean": d.mean,
+                    "ci95": [d.low, d.high],
+                    "favours": d.verdict,
+                }
+                for d in differences
+            }
+        )
+        run.figures.update(
+            frames=len(frames),
+            ours_beats_baseline_psnr=bool(
+                table.set_index("Method").loc[OURS, "PSNR"] > table.set_index("Method").loc[BASELINE, "PSNR"]
+            ),
+            warnings=warnings,
+        )
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)

@@ -28,19 +28,43 @@ from uravatar.avatar.avatar import Avatar
 from uravatar.avatar.bake import bake_gaussians, baked_ply_error, write_baked_ply
 from uravatar.avatar.bundle import BUNDLE_FORMAT, BUNDLE_VERSION, load_bundle, write_bundle
 from uravatar.avatar.guide_export import guide_mesh, write_guide_mesh
-from uravatar.avatar.relight import FITTED, NamedEnvironment, environment_thumbnail, library_environment, lights_power, relit_sheet
-from uravatar.avatar.sequences import SequenceSettings, driving_states, read_driver_delta_g, render_states, turntable
-from uravatar.io.mp4 import write_mp4
+from uravatar.avatar.relight import (
+    FITTED,
+    NamedEnvironment,
+    environment_thumbnail,
+    library_environment,
+    lights_power,
+    relit_sheet,
+)
+from uravatar.avatar.sequences import (
+    SequenceSettings,
+    driving_states,
+    read_driver_delta_g,
+    render_states,
+    turntable,
+)
 from uravatar.avatar.views import orbit_camera
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, write_exr, write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
-from uravatar.steps._common import base_parser, run_cli, start
+from uravatar.io.mp4 import write_mp4
 from uravatar.render.environments import PROCEDURAL_ENVIRONMENTS
+from uravatar.steps._common import base_parser, run_cli, start
 
 STAGE = "export"
-OUTPUTS = ("bundle", "avatar.ply", "avatar_srgb.ply", "guide_mesh.glb", "environment.exr", "relit.png", "environments.png", "turntable.mp4", "driving.mp4", "driving.png")
+OUTPUTS = (
+    "bundle",
+    "avatar.ply",
+    "avatar_srgb.ply",
+    "guide_mesh.glb",
+    "environment.exr",
+    "relit.png",
+    "environments.png",
+    "turntable.mp4",
+    "driving.mp4",
+    "driving.png",
+)
 ENVIRONMENT_HEIGHT = 64  # lat-long rows of environment.exr (as 08_light_fit's lights.exr)
 RELIT_YAWS = (-40.0, 0.0, 40.0)  # the three views of relit.png: both three-quarter views and frontal
 STRIP_FRAMES = 10  # frames of driving.png, spread over the driving video
@@ -49,43 +73,98 @@ STRIP_FRAMES = 10  # frames of driving.png, spread over the driving video
 def _environments(avatar: Avatar, names: list[str], subject: str) -> list[NamedEnvironment]:
     unknown = [name for name in names if name not in PROCEDURAL_ENVIRONMENTS]
     if unknown:
-        raise StageInputError(STAGE, subject, f"unknown preset environments {unknown}", f"choose among {', '.join(PROCEDURAL_ENVIRONMENTS)}")
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"unknown preset environments {unknown}",
+            f"choose among {', '.join(PROCEDURAL_ENVIRONMENTS)}",
+        )
     power = lights_power(avatar.lights)
-    out = [NamedEnvironment(FITTED, avatar.fitted_environment(), lights_latlong(avatar.lights, ENVIRONMENT_HEIGHT))]
+    out = [
+        NamedEnvironment(
+            FITTED, avatar.fitted_environment(), lights_latlong(avatar.lights, ENVIRONMENT_HEIGHT)
+        )
+    ]
     return out + [library_environment(name, power) for name in names]
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
-    parser.add_argument("--model", type=Path, required=True, help="a model folder (model.pt + model.json): 09_finetune, or results/prior/train for the zero-shot avatar")
+    parser.add_argument(
+        "--model",
+        type=Path,
+        required=True,
+        help="a model folder (model.pt + model.json): 09_finetune, or results/prior/train for the zero-shot avatar",
+    )
     parser.add_argument("--uv", type=Path, required=True, help="the subject's 06_uv folder (prior/ maps)")
     parser.add_argument("--light-fit", type=Path, required=True, help="the subject's 08_light_fit folder")
-    parser.add_argument("--driver-uv", type=Path, default=None, help="a studio subject's 02_uv folder whose ΔG maps drive the demo")
-    parser.add_argument("--preset-environments", nargs="*", default=list(PROCEDURAL_ENVIRONMENTS), help="library environments of relit.png")
-    parser.add_argument("--size", type=int, default=192, help="render size (square pixels) of the previews and the bake")
+    parser.add_argument(
+        "--driver-uv",
+        type=Path,
+        default=None,
+        help="a studio subject's 02_uv folder whose ΔG maps drive the demo",
+    )
+    parser.add_argument(
+        "--preset-environments",
+        nargs="*",
+        default=list(PROCEDURAL_ENVIRONMENTS),
+        help="library environments of relit.png",
+    )
+    parser.add_argument(
+        "--size", type=int, default=192, help="render size (square pixels) of the previews and the bake"
+    )
     parser.add_argument("--turntable-frames", type=int, default=SequenceSettings.turntable_frames)
-    parser.add_argument("--sweep-frames", type=int, default=SequenceSettings.gaze_frames, help="frames of each of the gaze and neck sweeps")
+    parser.add_argument(
+        "--sweep-frames",
+        type=int,
+        default=SequenceSettings.gaze_frames,
+        help="frames of each of the gaze and neck sweeps",
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, STAGE)
     if args.size < 16:
-        raise StageInputError(STAGE, args.subject, f"--size {args.size} is too small to show a face", "pass --size 64 or more")
+        raise StageInputError(
+            STAGE, args.subject, f"--size {args.size} is too small to show a face", "pass --size 64 or more"
+        )
     if min(args.turntable_frames, args.sweep_frames) < 1:
-        raise StageInputError(STAGE, args.subject, f"--turntable-frames {args.turntable_frames} / --sweep-frames {args.sweep_frames} must be at least 1", "pass positive frame counts")
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"--turntable-frames {args.turntable_frames} / --sweep-frames {args.sweep_frames} must be at least 1",
+            "pass positive frame counts",
+        )
 
     sources = Avatar.from_stages(args.model, args.uv, args.light_fit, args.subject, STAGE)
     driver = read_driver_delta_g(args.driver_uv, args.subject, STAGE) if args.driver_uv else None
-    settings = SequenceSettings(turntable_frames=args.turntable_frames, gaze_frames=args.sweep_frames, neck_frames=args.sweep_frames)
-    run = StageRun(stage=STAGE, subject=args.subject, params={"size": args.size, "preset_environments": args.preset_environments, "sequences": settings, "bundle": f"{BUNDLE_FORMAT} v{BUNDLE_VERSION}"})
-    for name, path in (("model", args.model / "model.pt"), ("maps", args.uv / "prior"), ("lights", args.light_fit / "lights.npz")):
+    settings = SequenceSettings(
+        turntable_frames=args.turntable_frames, gaze_frames=args.sweep_frames, neck_frames=args.sweep_frames
+    )
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "size": args.size,
+            "preset_environments": args.preset_environments,
+            "sequences": settings,
+            "bundle": f"{BUNDLE_FORMAT} v{BUNDLE_VERSION}",
+        },
+    )
+    for name, path in (
+        ("model", args.model / "model.pt"),
+        ("maps", args.uv / "prior"),
+        ("lights", args.light_fit / "lights.npz"),
+    ):
         run.add_input(name, path)
     if args.driver_uv:
         run.add_input("driver", args.driver_uv / "delta_g.npz")
 
     with atomic_directory(args.out) as tmp:
         write_bundle(tmp / "bundle", args.subject, args.model, sources.t_mean, sources.g_mean, sources.lights)
-        avatar = load_bundle(tmp / "bundle", STAGE)  # everything below comes from the bundle as a user loads it
+        avatar = load_bundle(
+            tmp / "bundle", STAGE
+        )  # everything below comes from the bundle as a user loads it
         neutral, ahead, straight = avatar.neutral_code(), avatar.forward_gaze(), torch.zeros(3)
         front = orbit_camera(0.0, args.size)
         baked = bake_gaussians(avatar, neutral, ahead, straight, front)
@@ -96,22 +175,46 @@ def main(argv: list[str] | None = None) -> None:
         environments = _environments(avatar, args.preset_environments, args.subject)
         write_exr(tmp / "environment.exr", environments[0].latlong, half=False)
         write_png(tmp / "relit.png", relit_sheet(avatar, environments, RELIT_YAWS, args.size))
-        write_png(tmp / "environments.png", contact_sheet([environment_thumbnail(e.latlong, 2 * args.size) for e in environments], 1, [e.name for e in environments]))
+        write_png(
+            tmp / "environments.png",
+            contact_sheet(
+                [environment_thumbnail(e.latlong, 2 * args.size) for e in environments],
+                1,
+                [e.name for e in environments],
+            ),
+        )
         turntable_frames = turntable(avatar, args.size, settings)
         write_mp4(tmp / "turntable.mp4", turntable_frames, settings.fps)
-        states = driving_states(avatar, avatar.expression_code(driver) if driver is not None else None, settings)
+        states = driving_states(
+            avatar, avatar.expression_code(driver) if driver is not None else None, settings
+        )
         frames = render_states(avatar, states, front)
         write_mp4(tmp / "driving.mp4", frames, settings.fps)
         picks = np.unique(np.linspace(0, len(frames) - 1, min(STRIP_FRAMES, len(frames))).round().astype(int))
-        write_png(tmp / "driving.png", contact_sheet([frames[i] for i in picks], len(picks), [states[i].label or f"frame {i}" for i in picks]))
+        write_png(
+            tmp / "driving.png",
+            contact_sheet(
+                [frames[i] for i in picks], len(picks), [states[i].label or f"frame {i}" for i in picks]
+            ),
+        )
         run.figures.update(
-            gaussians=baked.count, ply_max_abs_error=ply_error, environments=[e.name for e in environments],
-            driver_codes=0 if driver is None else int(len(driver)), turntable_frames=len(turntable_frames), driving_frames=len(frames),
+            gaussians=baked.count,
+            ply_max_abs_error=ply_error,
+            environments=[e.name for e in environments],
+            driver_codes=0 if driver is None else int(len(driver)),
+            turntable_frames=len(turntable_frames),
+            driving_frames=len(frames),
         )
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
-    log.info("wrote %s: %d Gaussians, baked PLY within %.2g of the render, %d driving frames", args.out, baked.count, ply_error, len(frames))
+    log.info(
+        "wrote %s: %d Gaussians, baked PLY within %.2g of the render, %d driving frames",
+        args.out,
+        baked.count,
+        ply_error,
+        len(frames),
+    )
 
 
 if __name__ == "__main__":

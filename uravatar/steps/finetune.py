@@ -29,19 +29,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.io.arrays import load_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.model import LossWeights
+from uravatar.model.checkpoint import load_prior
 from uravatar.personalize.finetune import FREEZABLE, FinetuneTask, FinetuneWeights, PersonalRates, load_vgg
-from uravatar.personalize.personal_texture import split_personal_state, texture_difference, write_personal_texture
-from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
+from uravatar.personalize.personal_texture import (
+    split_personal_state,
+    texture_difference,
+    write_personal_texture,
+)
 from uravatar.personalize.phone_data import load_phone_subject
 from uravatar.steps._common import base_parser, run_cli
-from uravatar.model.checkpoint import load_prior
-from uravatar.training.loop import unwrap_model
 from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, train
+from uravatar.training.loop import unwrap_model
 from uravatar.training.prior_data import PriorCorpus
 
 STAGE = "finetune"
@@ -57,13 +61,43 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch-size", type=int, required=True)
     parser.add_argument("--lr", type=float, required=True)
     parser.add_argument("--checkpoint-every", type=int, required=True)
-    parser.add_argument("--hold-out-reenactment", action="store_true", help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)")
+    parser.add_argument(
+        "--hold-out-reenactment",
+        action="store_true",
+        help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)",
+    )
     parser.add_argument("--frames", type=int, default=24, help="frames trained on (spread over the scan)")
-    parser.add_argument("--image-scale", type=float, default=0.5, help="frames are resampled by this for training (0.5: a quarter of the pixels)")
-    parser.add_argument("--vgg-weights", type=Path, default=None, help="a local VGG-16 state dict (torchvision names); never downloaded")
-    parser.add_argument("--ssim-weight", type=float, default=LossWeights().ssim, help="weight of 1 - SSIM in L_rec (prior_train.ssim_weight)")
-    parser.add_argument("--freeze", nargs="*", default=[], choices=FREEZABLE, help="parts of the prior kept frozen (default: none, as the paper)")
-    parser.add_argument("--texture-lr-scale", type=float, default=PersonalRates().texture, help="train the subject's T_mean at this multiple of --lr (finetune.texture_lr_scale; 0: T_mean fixed, as the paper)")
+    parser.add_argument(
+        "--image-scale",
+        type=float,
+        default=0.5,
+        help="frames are resampled by this for training (0.5: a quarter of the pixels)",
+    )
+    parser.add_argument(
+        "--vgg-weights",
+        type=Path,
+        default=None,
+        help="a local VGG-16 state dict (torchvision names); never downloaded",
+    )
+    parser.add_argument(
+        "--ssim-weight",
+        type=float,
+        default=LossWeights().ssim,
+        help="weight of 1 - SSIM in L_rec (prior_train.ssim_weight)",
+    )
+    parser.add_argument(
+        "--freeze",
+        nargs="*",
+        default=[],
+        choices=FREEZABLE,
+        help="parts of the prior kept frozen (default: none, as the paper)",
+    )
+    parser.add_argument(
+        "--texture-lr-scale",
+        type=float,
+        default=PersonalRates().texture,
+        help="train the subject's T_mean at this multiple of --lr (finetune.texture_lr_scale; 0: T_mean fixed, as the paper)",
+    )
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
@@ -75,30 +109,108 @@ def main(argv: list[str] | None = None) -> None:
     try:
         fitted = load_npz(args.light_fit / "lights.npz")
     except (OSError, ValueError) as exc:
-        raise StageInputError(STAGE, args.subject, f"{args.light_fit / 'lights.npz'} is missing or unreadable ({exc})", f"rerun light_fit (delete results/subjects/{args.subject}/08_light_fit)") from exc
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"{args.light_fit / 'lights.npz'} is missing or unreadable ({exc})",
+            f"rerun light_fit (delete results/subjects/{args.subject}/08_light_fit)",
+        ) from exc
     subject, _, frames = load_phone_subject(
-        args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init,
-        template, prior.config.gaussian_map_size, prior.config.expression_input_size, args.frames, STAGE, neutral_only=False, image_scale=args.image_scale,
+        args.subject,
+        args.ingest,
+        args.landmarks,
+        args.head_pose,
+        args.mesh_track,
+        args.uv,
+        args.light_init,
+        template,
+        prior.config.gaussian_map_size,
+        prior.config.expression_input_size,
+        args.frames,
+        STAGE,
+        neutral_only=False,
+        image_scale=args.image_scale,
         exclude=tracked_split(args.mesh_track) if args.hold_out_reenactment else None,
     )
-    lights = torch.as_tensor(np.broadcast_to(fitted["intensities"], (subject.count, *fitted["intensities"].shape)).copy(), dtype=torch.float32)
-    subject = replace(subject, light_directions=torch.as_tensor(np.broadcast_to(fitted["directions"], lights.shape).copy(), dtype=torch.float32), light_irradiance=lights)
+    lights = torch.as_tensor(
+        np.broadcast_to(fitted["intensities"], (subject.count, *fitted["intensities"].shape)).copy(),
+        dtype=torch.float32,
+    )
+    subject = replace(
+        subject,
+        light_directions=torch.as_tensor(
+            np.broadcast_to(fitted["directions"], lights.shape).copy(), dtype=torch.float32
+        ),
+        light_irradiance=lights,
+    )
     if args.vgg_weights is not None and not args.vgg_weights.is_file():
-        raise StageInputError(STAGE, args.subject, f"--vgg-weights {args.vgg_weights} does not exist", "give a local VGG-16 state dict or leave the option out (a substitute loss is used)")
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"--vgg-weights {args.vgg_weights} does not exist",
+            "give a local VGG-16 state dict or leave the option out (a substitute loss is used)",
+        )
     vgg = load_vgg(args.vgg_weights) if args.vgg_weights is not None else None
     weights = replace(LossWeights(), ssim=args.ssim_weight)
     if args.texture_lr_scale < 0:
-        raise StageInputError(STAGE, args.subject, f"--texture-lr-scale {args.texture_lr_scale} is negative", "set finetune.texture_lr_scale to 0 (T_mean fixed) or a positive multiple of finetune.lr")
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"--texture-lr-scale {args.texture_lr_scale} is negative",
+            "set finetune.texture_lr_scale to 0 (T_mean fixed) or a positive multiple of finetune.lr",
+        )
     rates = PersonalRates(texture=args.texture_lr_scale)
-    task = FinetuneTask(PriorCorpus([subject]), prior.state_dict(), prior.config, template, weights, FinetuneWeights(), vgg, frozen=tuple(args.freeze), rates=rates)
-    settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr, checkpoint_every=args.checkpoint_every, threads=max(1, args.threads))
-    signature = {"prior": description, "subject": args.subject, "frames": frames.tolist(), "perceptual": task.perceptual_kind, "frozen": list(args.freeze), "texture_lr_scale": rates.texture}
+    task = FinetuneTask(
+        PriorCorpus([subject]),
+        prior.state_dict(),
+        prior.config,
+        template,
+        weights,
+        FinetuneWeights(),
+        vgg,
+        frozen=tuple(args.freeze),
+        rates=rates,
+    )
+    settings = TrainSettings(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        checkpoint_every=args.checkpoint_every,
+        threads=max(1, args.threads),
+    )
+    signature = {
+        "prior": description,
+        "subject": args.subject,
+        "frames": frames.tolist(),
+        "perceptual": task.perceptual_kind,
+        "frozen": list(args.freeze),
+        "texture_lr_scale": rates.texture,
+    }
     l1_before = task.frame_l1(task.build_model())
     result = train(task, settings, args.work, signature=signature)
     l1_after = task.frame_l1(result.model)
 
-    run = StageRun(stage=STAGE, subject=args.subject, params={"image_scale": args.image_scale, "settings": settings, "loss_weights": weights, "finetune_weights": FinetuneWeights(), "perceptual": task.perceptual_kind, "frozen": list(args.freeze), "rates": rates, "frames": frames.tolist(), "hold_out_reenactment": args.hold_out_reenactment})
-    for name, path in (("prior", args.prior / MODEL_NAME), ("lights", args.light_fit / "lights.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("maps", args.uv / "prior")):
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "image_scale": args.image_scale,
+            "settings": settings,
+            "loss_weights": weights,
+            "finetune_weights": FinetuneWeights(),
+            "perceptual": task.perceptual_kind,
+            "frozen": list(args.freeze),
+            "rates": rates,
+            "frames": frames.tolist(),
+            "hold_out_reenactment": args.hold_out_reenactment,
+        },
+    )
+    for name, path in (
+        ("prior", args.prior / MODEL_NAME),
+        ("lights", args.light_fit / "lights.npz"),
+        ("tracking", args.mesh_track / "tracking.npz"),
+        ("maps", args.uv / "prior"),
+    ):
         run.add_input(name, path)
     with atomic_directory(args.out) as tmp:
         # model.pt stays a UniversalPrior state dict; a trained T_mean goes beside it as t_mean.exr
@@ -107,7 +219,9 @@ def main(argv: list[str] | None = None) -> None:
         run.add_output(MODEL_NAME, tmp / MODEL_NAME)
         if personal_t_mean is not None:
             run.add_output("t_mean.exr", write_personal_texture(tmp, personal_t_mean))
-            run.figures.update(t_mean_change=texture_difference(subject.t_mean.numpy().transpose(1, 2, 0), personal_t_mean))
+            run.figures.update(
+                t_mean_change=texture_difference(subject.t_mean.numpy().transpose(1, 2, 0), personal_t_mean)
+            )
         for name in (LOSS_CSV_NAME, LOSS_PNG_NAME, "preview.png"):
             if (args.work / name).is_file():
                 shutil.copy2(args.work / name, tmp / name)
@@ -115,9 +229,28 @@ def main(argv: list[str] | None = None) -> None:
         shutil.copy2(args.light_fit / "lights.npz", tmp / "lights.npz")
         atomic_write_json(tmp / "model.json", description)
         first, last = result.history[0], result.history[-1]
-        run.figures.update(frame_l1_prior=l1_before, frame_l1_finetuned=l1_after, steps=result.steps, frames=int(subject.count), l1_first=first["l1"], l1_last=last["l1"], final_loss=result.final_loss, smoothed_final_loss=result.smoothed_final_loss, resumed_from=result.resumed_from, perceptual=task.perceptual_kind)
+        run.figures.update(
+            frame_l1_prior=l1_before,
+            frame_l1_finetuned=l1_after,
+            steps=result.steps,
+            frames=int(subject.count),
+            l1_first=first["l1"],
+            l1_last=last["l1"],
+            final_loss=result.final_loss,
+            smoothed_final_loss=result.smoothed_final_loss,
+            resumed_from=result.resumed_from,
+            perceptual=task.perceptual_kind,
+        )
         run.write(tmp / MANIFEST_NAME)
-    log.info("wrote %s: %d steps on %d frames, matte L1 over all frames %.5f (prior) -> %.5f (finetuned), perceptual loss: %s", args.out, result.steps, subject.count, l1_before, l1_after, task.perceptual_kind)
+    log.info(
+        "wrote %s: %d steps on %d frames, matte L1 over all frames %.5f (prior) -> %.5f (finetuned), perceptual loss: %s",
+        args.out,
+        result.steps,
+        subject.count,
+        l1_before,
+        l1_after,
+        task.perceptual_kind,
+    )
 
 
 if __name__ == "__main__":

@@ -39,7 +39,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--template-columns", type=int, required=True)
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
-    parser.add_argument("--min-frames", type=int, default=8, help="fewer frames with valid landmarks than this is an error")
+    parser.add_argument(
+        "--min-frames", type=int, default=8, help="fewer frames with valid landmarks than this is an error"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, hp.STAGE)
@@ -54,8 +56,15 @@ def main(argv: list[str] | None = None) -> None:
     hp.require_enough_frames(inputs, args.min_frames, args.subject)
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
     run = StageRun(
-        stage=hp.STAGE, subject=args.subject,
-        params={"template": [args.template_columns, args.template_rows, args.eye_segments], "min_frames": args.min_frames, "settings": settings, "background": background, "gaze": gaze_settings},
+        stage=hp.STAGE,
+        subject=args.subject,
+        params={
+            "template": [args.template_columns, args.template_rows, args.eye_segments],
+            "min_frames": args.min_frames,
+            "settings": settings,
+            "background": background,
+            "gaze": gaze_settings,
+        },
     )
     run.add_input("landmarks", args.landmarks / "landmarks.npz")
     for name in ("capture.json", "frames.csv"):
@@ -100,9 +109,15 @@ def main(argv: list[str] | None = None) -> None:
     c = report["consistency"]["subject_pnp_vs_colmap"]
     log.info(
         "wrote %s: %d frames (%s), intrinsics %s (f = %.1f px), median reprojection %.2f px, PnP vs COLMAP %s",
-        args.out, inputs.count, report["frames"]["sources"], report["intrinsics"]["source"], report["intrinsics"]["K"][0][0],
+        args.out,
+        inputs.count,
+        report["frames"]["sources"],
+        report["intrinsics"]["source"],
+        report["intrinsics"]["K"][0][0],
         report["reprojection"]["median_rms_px"],
-        f"{c['rotation_median_deg']:.2f} deg / {c['translation_median_m'] * 1000:.1f} mm over {c['frames']} frames" if c["frames"] else "n/a",
+        f"{c['rotation_median_deg']:.2f} deg / {c['translation_median_m'] * 1000:.1f} mm over {c['frames']} frames"
+        if c["frames"]
+        else "n/a",
     )
 
 

@@ -27,14 +27,28 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--heads", type=Path, required=True, help="the Goliath …--iPhone/Heads folder")
     parser.add_argument("--subject", required=True)
     parser.add_argument("--out", type=Path, required=True, help="the bundle folder to write")
-    parser.add_argument("--segments", type=_segments, default=DEFAULT_SEGMENTS, help="comma-separated segment folders, in output order (default: " + ",".join(DEFAULT_SEGMENTS) + ")")
+    parser.add_argument(
+        "--segments",
+        type=_segments,
+        default=DEFAULT_SEGMENTS,
+        help="comma-separated segment folders, in output order (default: " + ",".join(DEFAULT_SEGMENTS) + ")",
+    )
     args = parser.parse_args(argv)
     log = start(args, STAGE)
-    run = StageRun(stage=STAGE, subject=args.subject, params={"heads": args.heads, "segments": args.segments, "assumptions": GOLIATH_PHONE})
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={"heads": args.heads, "segments": args.segments, "assumptions": GOLIATH_PHONE},
+    )
     capture = import_goliath_phone(args.heads, args.out, args.subject, args.segments, run=run)
     for note in capture["goliath"]["notes"]:
         log.warning("%s", note)
-    log.info("wrote %s: %d frames from %s", args.out, capture["frame_count"], ", ".join(capture["goliath"]["segments_read"]))
+    log.info(
+        "wrote %s: %d frames from %s",
+        args.out,
+        capture["frame_count"],
+        ", ".join(capture["goliath"]["segments_read"]),
+    )
 
 
 if __name__ == "__main__":

@@ -27,10 +27,10 @@ from uravatar.capture.ingest import (
     STAGE,
     analyse_capture,
     assess_capture,
-    needs_assessment,
-    require_usable,
     check_settings,
+    needs_assessment,
     open_capture,
+    require_usable,
     select_capture,
     subset_annotations,
     write_ingest,
@@ -47,14 +47,42 @@ def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--source-kind", required=True, choices=SOURCE_KINDS)
-    parser.add_argument("--source", type=Path, required=True, help="bundle folder, video file or stills folder")
-    parser.add_argument("--max-frames", type=int, default=DEFAULTS["max_frames"], help="cap on selected frames (= time bins)")
-    parser.add_argument("--min-frames", type=int, default=DEFAULTS["min_frames"], help="fewer usable frames fail the stage")
-    parser.add_argument("--fps", type=float, default=None, help="frame rate of a stills folder (sets timestamps); videos and bundles carry their own")
-    parser.add_argument("--blur-fraction", type=float, default=DEFAULTS["blur_fraction"], help="blurry below this fraction of the median sharpness")
-    parser.add_argument("--duplicate-threshold", type=float, default=DEFAULTS["duplicate_threshold"], help="thumbnail distance below which a frame repeats the last kept one")
-    parser.add_argument("--working-pixels", type=int, default=CropSettings().working_pixels, help="pixel budget of the face-centred crop of a plain capture (the preset's phone_width x phone_height)")
-    parser.add_argument("--no-check", action="store_true", help="skip the capture checks and the face crop of a plain capture")
+    parser.add_argument(
+        "--source", type=Path, required=True, help="bundle folder, video file or stills folder"
+    )
+    parser.add_argument(
+        "--max-frames", type=int, default=DEFAULTS["max_frames"], help="cap on selected frames (= time bins)"
+    )
+    parser.add_argument(
+        "--min-frames", type=int, default=DEFAULTS["min_frames"], help="fewer usable frames fail the stage"
+    )
+    parser.add_argument(
+        "--fps",
+        type=float,
+        default=None,
+        help="frame rate of a stills folder (sets timestamps); videos and bundles carry their own",
+    )
+    parser.add_argument(
+        "--blur-fraction",
+        type=float,
+        default=DEFAULTS["blur_fraction"],
+        help="blurry below this fraction of the median sharpness",
+    )
+    parser.add_argument(
+        "--duplicate-threshold",
+        type=float,
+        default=DEFAULTS["duplicate_threshold"],
+        help="thumbnail distance below which a frame repeats the last kept one",
+    )
+    parser.add_argument(
+        "--working-pixels",
+        type=int,
+        default=CropSettings().working_pixels,
+        help="pixel budget of the face-centred crop of a plain capture (the preset's phone_width x phone_height)",
+    )
+    parser.add_argument(
+        "--no-check", action="store_true", help="skip the capture checks and the face crop of a plain capture"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, STAGE)
@@ -66,7 +94,16 @@ def main(argv: list[str] | None = None) -> None:
         duplicate_threshold=args.duplicate_threshold,
     )
     check_settings(args.subject, settings)
-    run = StageRun(stage=STAGE, subject=args.subject, params={"source_kind": args.source_kind, "source": str(args.source), "fps": args.fps, "selection": settings})
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "source_kind": args.source_kind,
+            "source": str(args.source),
+            "fps": args.fps,
+            "selection": settings,
+        },
+    )
 
     # Everything that can reject the input happens before the output folder exists.
     capture = open_capture(args.subject, args.source_kind, args.source, fps=args.fps)
@@ -76,7 +113,9 @@ def main(argv: list[str] | None = None) -> None:
     run.add_input("source", args.source)
     assessment = None
     if needs_assessment(capture) and not args.no_check:
-        assessment = assess_capture(capture, analysis, decisions, CheckSettings(), CropSettings(working_pixels=args.working_pixels))
+        assessment = assess_capture(
+            capture, analysis, decisions, CheckSettings(), CropSettings(working_pixels=args.working_pixels)
+        )
         run.params.update(checks=CheckSettings(), crop=CropSettings(working_pixels=args.working_pixels))
         for c in assessment.checks:
             log.info("check %s: %s%s", c.name, c.message, "" if c.passed else " FAILED")
@@ -98,8 +137,14 @@ def main(argv: list[str] | None = None) -> None:
         run.write(tmp / MANIFEST_NAME)
     log.info(
         "wrote %s: %d of %d frames (%s, %s, %dx%d, rotation %d)",
-        args.out, record["selected_count"], record["source_frame_count"], record["codec"],
-        f"{record['fps']:.3f} fps" if record["fps"] else "no fps", record["width"], record["height"], record["rotation_deg"],
+        args.out,
+        record["selected_count"],
+        record["source_frame_count"],
+        record["codec"],
+        f"{record['fps']:.3f} fps" if record["fps"] else "no fps",
+        record["width"],
+        record["height"],
+        record["rotation_deg"],
     )
 
 

@@ -29,7 +29,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--ingest", type=Path, required=True, help="the subject's 00_ingest folder")
-    parser.add_argument("--min-frames", type=int, required=True, help="fewer frames with a face than this is an error")
+    parser.add_argument(
+        "--min-frames", type=int, required=True, help="fewer frames with a face than this is an error"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, lm.STAGE)
@@ -39,13 +41,17 @@ def main(argv: list[str] | None = None) -> None:
     inputs = lm.read_ingest(args.ingest, args.subject)
     provided70 = lm.provided_uravatar70(inputs)
     if inputs.provided_points is not None and provided70 is None:
-        log.warning("provided landmarks in layout %r cannot be converted; running MediaPipe", inputs.provided_layout)
+        log.warning(
+            "provided landmarks in layout %r cannot be converted; running MediaPipe", inputs.provided_layout
+        )
     source = lm.SOURCE_PROVIDED if provided70 is not None else lm.SOURCE_MEDIAPIPE
     mask_source = lm.SOURCE_PROVIDED if inputs.provided_masks is not None else lm.SOURCE_MEDIAPIPE
     count = len(inputs.frames)
     lm.require_frame_count(count, args.min_frames, args.subject)  # before any detection
 
-    run = StageRun(stage=lm.STAGE, subject=args.subject, params={"min_frames": args.min_frames, "settings": settings})
+    run = StageRun(
+        stage=lm.STAGE, subject=args.subject, params={"min_frames": args.min_frames, "settings": settings}
+    )
     run.add_input("frames", args.ingest / "frames")
     for name in ("capture.json", "provided_landmarks.npz", "provided_masks.npz"):
         if (args.ingest / name).is_file():
@@ -81,7 +87,14 @@ def main(argv: list[str] | None = None) -> None:
         run.add_output("landmarks", tmp / "landmarks.npz")
         run.add_output("masks", tmp / "masks")
         run.write(tmp / "manifest.json")
-    log.info("wrote %s: %d of %d frames with a face (landmarks: %s, masks: %s)", args.out, valid, count, source, mask_source)
+    log.info(
+        "wrote %s: %d of %d frames with a face (landmarks: %s, masks: %s)",
+        args.out,
+        valid,
+        count,
+        source,
+        mask_source,
+    )
 
 
 if __name__ == "__main__":

@@ -32,17 +32,17 @@ import pandas as pd  # noqa: E402
 
 from uravatar.appearance import inputs as appearance_inputs  # noqa: E402
 from uravatar.appearance.light_init import comparison_image, lights_latlong  # noqa: E402
+from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.io.arrays import save_npz  # noqa: E402
 from uravatar.io.atomic import atomic_directory  # noqa: E402
 from uravatar.io.color import linear_to_srgb_uint8  # noqa: E402
 from uravatar.io.images import contact_sheet, write_exr, write_png  # noqa: E402
 from uravatar.io.manifest import MANIFEST_NAME, StageRun  # noqa: E402
+from uravatar.model.checkpoint import load_prior  # noqa: E402
 from uravatar.personalize.light_fit import LightFitSettings, fit_lights  # noqa: E402
-from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.personalize.phone_data import load_phone_subject  # noqa: E402
 from uravatar.render.lighting import DistantLights  # noqa: E402
 from uravatar.steps._common import base_parser, run_cli, start  # noqa: E402
-from uravatar.model.checkpoint import load_prior  # noqa: E402
 
 STAGE = "light_fit"
 # A render must explain the face better than its mean colour does (fraction of that L1).
@@ -67,23 +67,56 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init"):
         parser.add_argument(f"--{name}", type=Path, required=True)
     parser.add_argument("--iterations", type=int, default=LightFitSettings().iterations)
-    parser.add_argument("--hold-out-reenactment", action="store_true", help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)")
-    parser.add_argument("--frames", type=int, default=16, help="neutral-orbit frames fitted (spread over the orbit)")
+    parser.add_argument(
+        "--hold-out-reenactment",
+        action="store_true",
+        help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)",
+    )
+    parser.add_argument(
+        "--frames", type=int, default=16, help="neutral-orbit frames fitted (spread over the orbit)"
+    )
     parser.add_argument("--reference-environment", type=Path, default=None)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, STAGE)
 
     model, template, _ = load_prior(args.prior, args.subject, STAGE)
-    reference = appearance_inputs.read_reference_environment(args.reference_environment, args.subject, STAGE) if args.reference_environment else None
+    reference = (
+        appearance_inputs.read_reference_environment(args.reference_environment, args.subject, STAGE)
+        if args.reference_environment
+        else None
+    )
     subject, face_masks, frames = load_phone_subject(
-        args.subject, args.ingest, args.landmarks, args.head_pose, args.mesh_track, args.uv, args.light_init, template,
-        model.config.gaussian_map_size, model.config.expression_input_size, args.frames, STAGE,
+        args.subject,
+        args.ingest,
+        args.landmarks,
+        args.head_pose,
+        args.mesh_track,
+        args.uv,
+        args.light_init,
+        template,
+        model.config.gaussian_map_size,
+        model.config.expression_input_size,
+        args.frames,
+        STAGE,
         exclude=tracked_split(args.mesh_track) if args.hold_out_reenactment else None,
     )
     settings = LightFitSettings(iterations=args.iterations)
-    run = StageRun(stage=STAGE, subject=args.subject, params={"settings": settings, "frames": args.frames, "hold_out_reenactment": args.hold_out_reenactment})
-    for name, path in (("prior", args.prior / "model.pt"), ("lights_init", args.light_init / "lights_init.npz"), ("tracking", args.mesh_track / "tracking.npz"), ("maps", args.uv / "prior")):
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "settings": settings,
+            "frames": args.frames,
+            "hold_out_reenactment": args.hold_out_reenactment,
+        },
+    )
+    for name, path in (
+        ("prior", args.prior / "model.pt"),
+        ("lights_init", args.light_init / "lights_init.npz"),
+        ("tracking", args.mesh_track / "tracking.npz"),
+        ("maps", args.uv / "prior"),
+    ):
         run.add_input(name, path)
     if args.reference_environment is not None:
         run.add_input("reference_environment", args.reference_environment)
@@ -92,10 +125,18 @@ def main(argv: list[str] | None = None) -> None:
     fitted = DistantLights(result.directions, result.intensities)
     initial = DistantLights(result.directions, result.initial_intensities)
     with atomic_directory(args.out) as tmp:
-        save_npz(tmp / "lights.npz", directions=result.directions, intensities=result.intensities, initial_intensities=result.initial_intensities, frame=frames)
+        save_npz(
+            tmp / "lights.npz",
+            directions=result.directions,
+            intensities=result.intensities,
+            initial_intensities=result.initial_intensities,
+            frame=frames,
+        )
         env = lights_latlong(fitted, PREVIEW_HEIGHT)
         write_exr(tmp / "lights.exr", env, half=False)
-        top = comparison_image(lights_latlong(initial, PREVIEW_HEIGHT), reference, ("light init", "reference"))
+        top = comparison_image(
+            lights_latlong(initial, PREVIEW_HEIGHT), reference, ("light init", "reference")
+        )
         bottom = comparison_image(env, reference, ("light fit", "reference"))
         width = max(top.shape[1], bottom.shape[1])
         pad = lambda im: np.pad(im, ((0, 0), (0, width - im.shape[1]), (0, 0)))  # noqa: E731
@@ -103,21 +144,43 @@ def main(argv: list[str] | None = None) -> None:
         picks = np.unique(np.linspace(0, subject.count - 1, min(4, subject.count)).round().astype(int))
         tiles, labels = [], []
         for n in picks:
-            tiles += [linear_to_srgb_uint8(subject.images[n].numpy()), linear_to_srgb_uint8(result.renders_initial[n]), linear_to_srgb_uint8(result.renders_final[n])]
+            tiles += [
+                linear_to_srgb_uint8(subject.images[n].numpy()),
+                linear_to_srgb_uint8(result.renders_initial[n]),
+                linear_to_srgb_uint8(result.renders_final[n]),
+            ]
             labels += [f"frame {frames[n]}", "light init", "light fit"]
         write_png(tmp / "renders.png", contact_sheet(tiles, 3, labels))
         pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
         _loss_plot(tmp / "loss.png", result.history, args.subject)
         warnings = []
         if not result.flat_ratio < MAX_FLAT_RATIO:
-            warnings.append(f"the fitted renders' face-region L1 {result.l1_final:.4f} is {result.flat_ratio:.2f} of a flat colour's ({result.l1_flat:.4f}; at most {MAX_FLAT_RATIO}): the prior conditioned on this scan does not draw its face (look at renders.png; likely the tracked geometry or 06_uv's maps)")
+            warnings.append(
+                f"the fitted renders' face-region L1 {result.l1_final:.4f} is {result.flat_ratio:.2f} of a flat colour's ({result.l1_flat:.4f}; at most {MAX_FLAT_RATIO}): the prior conditioned on this scan does not draw its face (look at renders.png; likely the tracked geometry or 06_uv's maps)"
+            )
         for warning in warnings:
             log.warning("%s: %s", args.subject, warning)
-        run.figures.update(frames=int(subject.count), lights=int(len(result.directions)), l1_initial=result.l1_initial, l1_final=result.l1_final, l1_flat=result.l1_flat, flat_ratio=result.flat_ratio, warnings=warnings, reference_shown=reference is not None)
+        run.figures.update(
+            frames=int(subject.count),
+            lights=int(len(result.directions)),
+            l1_initial=result.l1_initial,
+            l1_final=result.l1_final,
+            l1_flat=result.l1_flat,
+            flat_ratio=result.flat_ratio,
+            warnings=warnings,
+            reference_shown=reference is not None,
+        )
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
-    log.info("wrote %s: %d lights fitted on %d frames, face-region L1 %.5f -> %.5f", args.out, len(result.directions), subject.count, result.l1_initial, result.l1_final)
+    log.info(
+        "wrote %s: %d lights fitted on %d frames, face-region L1 %.5f -> %.5f",
+        args.out,
+        len(result.directions),
+        subject.count,
+        result.l1_initial,
+        result.l1_final,
+    )
 
 
 if __name__ == "__main__":

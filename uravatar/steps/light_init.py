@@ -36,20 +36,38 @@ REFERENCE_LABEL = "capture environment"
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
-    parser.add_argument("--albedo", type=Path, required=True, help="the subject's 05_albedo folder (lighting.npz)")
-    parser.add_argument("--count", type=int, default=LightInitSettings().count, help="number of distant lights (the paper's N = 512)")
-    parser.add_argument("--reference-environment", type=Path, default=None,
-                        help="lat-long map of the scan's known lighting (head frame of the neutral orbit), for comparison.png only")
+    parser.add_argument(
+        "--albedo", type=Path, required=True, help="the subject's 05_albedo folder (lighting.npz)"
+    )
+    parser.add_argument(
+        "--count",
+        type=int,
+        default=LightInitSettings().count,
+        help="number of distant lights (the paper's N = 512)",
+    )
+    parser.add_argument(
+        "--reference-environment",
+        type=Path,
+        default=None,
+        help="lat-long map of the scan's known lighting (head frame of the neutral orbit), for comparison.png only",
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start_single_threaded(args, STAGE)
 
     if args.count < 1:
-        raise StageInputError(STAGE, args.subject, f"--count is {args.count}", "ask for at least one light (config.yaml light_init/count)")
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"--count is {args.count}",
+            "ask for at least one light (config.yaml light_init/count)",
+        )
     lighting = appearance_inputs.read_albedo(args.albedo, args.subject, STAGE, with_images=False)
     reference = None
     if args.reference_environment is not None:
-        reference = appearance_inputs.read_reference_environment(args.reference_environment, args.subject, STAGE)
+        reference = appearance_inputs.read_reference_environment(
+            args.reference_environment, args.subject, STAGE
+        )
     settings = LightInitSettings(count=args.count)
 
     paths = {"lighting": args.albedo / "lighting.npz"}
@@ -62,15 +80,23 @@ def main(argv: list[str] | None = None) -> None:
     lights = sh_to_lights(lighting["shared_sh"], settings)
 
     with atomic_directory(args.out) as tmp:
-        figures = write_light_init_stage(tmp, lights, lighting["shared_sh"], reference, settings.preview_height, REFERENCE_LABEL)
-        run.figures.update(figures, source_sh_degree=lighting["degree"], reference_shown=reference is not None)
+        figures = write_light_init_stage(
+            tmp, lights, lighting["shared_sh"], reference, settings.preview_height, REFERENCE_LABEL
+        )
+        run.figures.update(
+            figures, source_sh_degree=lighting["degree"], reference_shown=reference is not None
+        )
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
     log.info(
         "wrote %s: %d lights (%d active), total intensity %s, dominant direction %s%s",
-        args.out, figures["lights"], figures["active_lights"], [round(v, 3) for v in figures["total_intensity"]],
-        [round(v, 3) for v in figures["dominant_direction"]], ", reference environment shown" if reference is not None else "",
+        args.out,
+        figures["lights"],
+        figures["active_lights"],
+        [round(v, 3) for v in figures["total_intensity"]],
+        [round(v, 3) for v in figures["dominant_direction"]],
+        ", reference environment shown" if reference is not None else "",
     )
 
 

@@ -19,7 +19,6 @@ import shutil
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from uravatar.geometry.head_template import head_template
@@ -34,7 +33,14 @@ from uravatar.steps._common import base_parser, run_cli, start
 from uravatar.tracking import figures
 from uravatar.tracking.fitting import STAGES, MeshTrackSettings, track_mesh
 from uravatar.tracking.inputs import STAGE, read_inputs
-from uravatar.tracking.report import TrackingGates, gate_problems, camera_vertices, projected_landmarks, save_tracking, tracking_report
+from uravatar.tracking.report import (
+    TrackingGates,
+    camera_vertices,
+    gate_problems,
+    projected_landmarks,
+    save_tracking,
+    tracking_report,
+)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -47,8 +53,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
     parser.add_argument("--stages", default=",".join(STAGES), help="a prefix of rigid,identity,expression")
-    parser.add_argument("--iterations-scale", type=float, default=1.0, help="multiplies every stage's step count")
-    parser.add_argument("--min-frames", type=int, default=8, help="fewer trackable frames than this is an error")
+    parser.add_argument(
+        "--iterations-scale", type=float, default=1.0, help="multiplies every stage's step count"
+    )
+    parser.add_argument(
+        "--min-frames", type=int, default=8, help="fewer trackable frames than this is an error"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, STAGE)
@@ -56,18 +66,38 @@ def main(argv: list[str] | None = None) -> None:
     defaults = MeshTrackSettings()
     try:
         settings = replace(
-            defaults, stages=tuple(s for s in args.stages.split(",") if s),
+            defaults,
+            stages=tuple(s for s in args.stages.split(",") if s),
             iterations={k: max(1, round(v * args.iterations_scale)) for k, v in defaults.iterations.items()},
         )
     except ValueError as exc:
-        raise StageInputError(STAGE, args.subject, str(exc), "pass --stages as a prefix of rigid,identity,expression") from None
-    landmark_source = str(load_npz(args.landmarks / "landmarks.npz").get("source", "provided")) if (args.landmarks / "landmarks.npz").is_file() else "provided"
+        raise StageInputError(
+            STAGE, args.subject, str(exc), "pass --stages as a prefix of rigid,identity,expression"
+        ) from None
+    landmark_source = (
+        str(load_npz(args.landmarks / "landmarks.npz").get("source", "provided"))
+        if (args.landmarks / "landmarks.npz").is_file()
+        else "provided"
+    )
     settings = settings.for_landmark_source(landmark_source)
     inputs = read_inputs(args.ingest, args.landmarks, args.head_pose, args.subject)
     if int(inputs.usable.sum()) < args.min_frames:
-        raise StageInputError(STAGE, args.subject, f"only {int(inputs.usable.sum())} of {inputs.count} frames have both a head pose and landmarks (need {args.min_frames})", "capture a longer scan with the face visible, or lower ingest/min_frames")
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"only {int(inputs.usable.sum())} of {inputs.count} frames have both a head pose and landmarks (need {args.min_frames})",
+            "capture a longer scan with the face visible, or lower ingest/min_frames",
+        )
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
-    run = StageRun(stage=STAGE, subject=args.subject, params={"template": [args.template_columns, args.template_rows, args.eye_segments], "settings": settings, "min_frames": args.min_frames})
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "template": [args.template_columns, args.template_rows, args.eye_segments],
+            "settings": settings,
+            "min_frames": args.min_frames,
+        },
+    )
     run.add_input("poses", args.head_pose / "poses.npz")
     run.add_input("landmarks", args.landmarks / "landmarks.npz")
     run.add_input("masks", args.landmarks / "masks")
@@ -83,9 +113,25 @@ def main(argv: list[str] | None = None) -> None:
         # The rejected fit's overlay and report go beside the stage folder, for a person to look
         # at; the stage folder itself is not written, so nothing downstream trusts the mesh.
         rejected.mkdir(parents=True, exist_ok=True)
-        figures.write_overlays(rejected / "overlay.png", inputs.frames, camera_vertices(result), template.faces, inputs.K, inputs.points[:, :68], projected_landmarks(result, template, inputs), [str(k) for k in range(inputs.count)])
+        figures.write_overlays(
+            rejected / "overlay.png",
+            inputs.frames,
+            camera_vertices(result),
+            template.faces,
+            inputs.K,
+            inputs.points[:, :68],
+            projected_landmarks(result, template, inputs),
+            [str(k) for k in range(inputs.count)],
+        )
         atomic_write_json(rejected / "report.json", report)
-        raise StageInputError(STAGE, args.subject, "the tracked mesh fails its own checks: " + "; ".join(problems) + f" (overlay and report in {rejected})", "look at the overlay; a face that is small, blurred, turned far from the camera or covered (hands, hair over the eyes) cannot be tracked: capture the face larger and unobstructed")
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            "the tracked mesh fails its own checks: "
+            + "; ".join(problems)
+            + f" (overlay and report in {rejected})",
+            "look at the overlay; a face that is small, blurred, turned far from the camera or covered (hands, hair over the eyes) cannot be tracked: capture the face larger and unobstructed",
+        )
 
     with atomic_directory(args.out) as tmp:
         save_tracking(tmp / "tracking.npz", result, template, inputs)
@@ -94,12 +140,23 @@ def main(argv: list[str] | None = None) -> None:
         skin = template.face_material == 0
         save_mesh(tmp / "neutral.glb", result.neutral, template.faces[skin], uv=template.uv, texture=texture)
         labels = [f"{k} neutral" if s else str(k) for k, s in enumerate(inputs.static)]
-        picks = figures.write_overlays(tmp / "overlay.png", inputs.frames, camera_vertices(result), template.faces, inputs.K, inputs.points[:, :68], projected_landmarks(result, template, inputs), labels)
+        picks = figures.write_overlays(
+            tmp / "overlay.png",
+            inputs.frames,
+            camera_vertices(result),
+            template.faces,
+            inputs.K,
+            inputs.points[:, :68],
+            projected_landmarks(result, template, inputs),
+            labels,
+        )
         figures.plot_losses(tmp / "loss.png", result.history, args.subject)
         pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
         atomic_write_json(tmp / "report.json", report)
         run.figures.update(
-            frames=inputs.count, tracked=report["frames"]["tracked"], overlay_frames=picks,
+            frames=inputs.count,
+            tracked=report["frames"]["tracked"],
+            overlay_frames=picks,
             landmark_reprojection_median_px=report["landmark_reprojection_px"]["median"],
             silhouette_iou_median=report["silhouette_iou"]["median"],
             heldout_landmark_reprojection_median_px=report["heldout_landmark_reprojection_px"]["median"],
@@ -107,13 +164,25 @@ def main(argv: list[str] | None = None) -> None:
             expression_offset_median_mm=report["expression_offset_mm"]["median"],
             gates_passed=report["gates"]["passed"],
         )
-        for name in ("tracking.npz", "neutral.glb", "texture.png", "overlay.png", "loss.png", "loss.csv", "report.json"):
+        for name in (
+            "tracking.npz",
+            "neutral.glb",
+            "texture.png",
+            "overlay.png",
+            "loss.png",
+            "loss.csv",
+            "report.json",
+        ):
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
     log.info(
         "wrote %s: %d of %d frames tracked (%s), landmark reprojection %.2f px median, silhouette IoU %.3f median",
-        args.out, report["frames"]["tracked"], inputs.count, "+".join(settings.stages),
-        report["landmark_reprojection_px"]["median"], report["silhouette_iou"]["median"],
+        args.out,
+        report["frames"]["tracked"],
+        inputs.count,
+        "+".join(settings.stages),
+        report["landmark_reprojection_px"]["median"],
+        report["silhouette_iou"]["median"],
     )
 
 

@@ -36,23 +36,46 @@ STAGE = "prior_evaluate"
 def markdown_table(summary) -> str:
     lines = ["| lighting | method | MAE ↓ | MSE ↓ | PSNR ↑ | SSIM ↑ |", "|---|---|---:|---:|---:|---:|"]
     for row in summary.itertuples():
-        lines.append(f"| {row.lighting} | {row.method} | {row.mae:.4f} | {row.mse:.5f} | {row.psnr:.2f} | {row.ssim:.4f} |")
+        lines.append(
+            f"| {row.lighting} | {row.method} | {row.mae:.4f} | {row.mse:.5f} | {row.psnr:.2f} | {row.ssim:.4f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--prior", type=Path, required=True, help="the prior_train output folder")
-    parser.add_argument("--subject", nargs=4, action="append", required=True, metavar=("NAME", "CAPTURE", "TRACK", "UV"), help="a held-out subject")
+    parser.add_argument(
+        "--subject",
+        nargs=4,
+        action="append",
+        required=True,
+        metavar=("NAME", "CAPTURE", "TRACK", "UV"),
+        help="a held-out subject",
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, STAGE)
 
     model, template, _ = load_prior(args.prior, "corpus", STAGE)
     config, num_head = model.config, template.num_head_vertices
-    subjects = [load_subject(name, Path(c), Path(t), Path(u), config.gaussian_map_size, config.expression_input_size, num_head, STAGE) for name, c, t, u in args.subject]
+    subjects = [
+        load_subject(
+            name,
+            Path(c),
+            Path(t),
+            Path(u),
+            config.gaussian_map_size,
+            config.expression_input_size,
+            num_head,
+            STAGE,
+        )
+        for name, c, t, u in args.subject
+    ]
     corpus = PriorCorpus(subjects)
-    run = StageRun(stage=STAGE, subject="corpus", params={"subjects": [s[0] for s in args.subject], "methods": METHODS})
+    run = StageRun(
+        stage=STAGE, subject="corpus", params={"subjects": [s[0] for s in args.subject], "methods": METHODS}
+    )
     run.add_input("model", args.prior / MODEL_NAME)
     for name, _, _, uv in args.subject:
         run.add_input(f"{name}/samples", Path(uv) / "samples.npz")
@@ -63,12 +86,17 @@ def main(argv: list[str] | None = None) -> None:
         result.per_sample.to_csv(tmp / "metrics.csv", index=False, float_format="%.6g")
         result.summary.to_csv(tmp / "summary.csv", index=False, float_format="%.6g")
         atomic_write_text(tmp / "summary.md", markdown_table(result.summary))
-        shown = [np.concatenate(list(result.images[k]), axis=1) for k in ("target", *METHODS) if k in result.images]
+        shown = [
+            np.concatenate(list(result.images[k]), axis=1) for k in ("target", *METHODS) if k in result.images
+        ]
         if shown:
             write_png(tmp / "comparison.png", linear_to_srgb_uint8(np.concatenate(shown, axis=0)))
         write_png(tmp / "expression_transfer.png", linear_to_srgb_uint8(grid))
         overall = result.summary[result.summary["lighting"] == "all"].set_index("method")
-        run.figures.update({f"{m}_{k}": float(overall.loc[m, k]) for m in METHODS for k in ("mae", "mse", "psnr", "ssim")}, samples=corpus.count)
+        run.figures.update(
+            {f"{m}_{k}": float(overall.loc[m, k]) for m in METHODS for k in ("mae", "mse", "psnr", "ssim")},
+            samples=corpus.count,
+        )
         for name in ("metrics.csv", "summary.csv", "summary.md", "comparison.png", "expression_transfer.png"):
             if (tmp / name).exists():
                 run.add_output(name, tmp / name)

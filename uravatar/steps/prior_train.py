@@ -32,7 +32,17 @@ from uravatar.model import LossWeights
 from uravatar.model.checkpoint import model_description
 from uravatar.model.config import from_preset_name
 from uravatar.steps._common import base_parser, run_cli
-from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, block_means, cleanup_distributed, distributed_context, is_monotone_decreasing, train
+from uravatar.training import (
+    LOSS_CSV_NAME,
+    LOSS_PNG_NAME,
+    MODEL_NAME,
+    TrainSettings,
+    block_means,
+    cleanup_distributed,
+    distributed_context,
+    is_monotone_decreasing,
+    train,
+)
 from uravatar.training.prior_data import PriorCorpus, load_subject
 from uravatar.training.prior_task import PriorTask
 
@@ -42,8 +52,20 @@ STAGE = "prior_train"
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--model-preset", required=True, help="tiny, small or paper (uravatar.model.config)")
-    parser.add_argument("--gaussian-map-size", type=int, default=None, help="face Gaussian maps of this side instead of the preset's (a power of two; the subjects' 02_uv maps should be at least this size)")
-    parser.add_argument("--subject", nargs=4, action="append", required=True, metavar=("NAME", "CAPTURE", "TRACK", "UV"), help="a training subject: its capture bundle, 01_track and 02_uv")
+    parser.add_argument(
+        "--gaussian-map-size",
+        type=int,
+        default=None,
+        help="face Gaussian maps of this side instead of the preset's (a power of two; the subjects' 02_uv maps should be at least this size)",
+    )
+    parser.add_argument(
+        "--subject",
+        nargs=4,
+        action="append",
+        required=True,
+        metavar=("NAME", "CAPTURE", "TRACK", "UV"),
+        help="a training subject: its capture bundle, 01_track and 02_uv",
+    )
     parser.add_argument("--template-columns", type=int, required=True)
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
@@ -51,10 +73,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch-size", type=int, required=True, help="global batch (all processes)")
     parser.add_argument("--lr", type=float, required=True)
     parser.add_argument("--checkpoint-every", type=int, required=True)
-    parser.add_argument("--ssim-weight", type=float, default=LossWeights().ssim, help="weight of 1 - SSIM in L_rec (RGCA's 0.2)")
-    parser.add_argument("--lr-final-fraction", type=float, default=1.0, help="cosine-decay the lr to this fraction over --steps (1: constant)")
+    parser.add_argument(
+        "--ssim-weight",
+        type=float,
+        default=LossWeights().ssim,
+        help="weight of 1 - SSIM in L_rec (RGCA's 0.2)",
+    )
+    parser.add_argument(
+        "--lr-final-fraction",
+        type=float,
+        default=1.0,
+        help="cosine-decay the lr to this fraction over --steps (1: constant)",
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--work", type=Path, required=True, help="checkpoint folder (kept across failed runs)")
+    parser.add_argument(
+        "--work", type=Path, required=True, help="checkpoint folder (kept across failed runs)"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -65,21 +99,66 @@ def main(argv: list[str] | None = None) -> None:
     try:
         config = from_preset_name(args.model_preset, args.gaussian_map_size)
         template = head_template(args.template_columns, args.template_rows, args.eye_segments)
-        subjects = [load_subject(name, Path(capture), Path(track), Path(uv), config.gaussian_map_size, config.expression_input_size, template.num_head_vertices) for name, capture, track, uv in args.subject]
+        subjects = [
+            load_subject(
+                name,
+                Path(capture),
+                Path(track),
+                Path(uv),
+                config.gaussian_map_size,
+                config.expression_input_size,
+                template.num_head_vertices,
+            )
+            for name, capture, track, uv in args.subject
+        ]
         corpus = PriorCorpus(subjects)
         weights = replace(LossWeights(), ssim=args.ssim_weight)
         task = PriorTask(corpus, config, template, weights)
         threads = None if context.world_size > 1 else max(1, args.threads)
-        settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr, checkpoint_every=args.checkpoint_every, seed=args.seed, threads=threads,
-                                 lr_decay_steps=args.steps if args.lr_final_fraction < 1.0 else 0, lr_final_fraction=args.lr_final_fraction)
-        description = model_description(args.model_preset, args.template_columns, args.template_rows, args.eye_segments, args.gaussian_map_size)
-        signature = {"model": description, "subjects": [s[0] for s in args.subject], "loss_weights": asdict(weights)}
+        settings = TrainSettings(
+            steps=args.steps,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            checkpoint_every=args.checkpoint_every,
+            seed=args.seed,
+            threads=threads,
+            lr_decay_steps=args.steps if args.lr_final_fraction < 1.0 else 0,
+            lr_final_fraction=args.lr_final_fraction,
+        )
+        description = model_description(
+            args.model_preset,
+            args.template_columns,
+            args.template_rows,
+            args.eye_segments,
+            args.gaussian_map_size,
+        )
+        signature = {
+            "model": description,
+            "subjects": [s[0] for s in args.subject],
+            "loss_weights": asdict(weights),
+        }
         if context.is_main:
-            log.info("training on %d subjects, %d samples, %d process(es)", len(subjects), corpus.count, context.world_size)
+            log.info(
+                "training on %d subjects, %d samples, %d process(es)",
+                len(subjects),
+                corpus.count,
+                context.world_size,
+            )
         result = train(task, settings, args.work, context=context, signature=signature)
         if not context.is_main:
             return
-        run = StageRun(stage=STAGE, subject="corpus", params={"model_preset": args.model_preset, "gaussian_map_size": config.gaussian_map_size, "settings": settings, "loss_weights": weights, "subjects": [s[0] for s in args.subject], "processes": context.world_size})
+        run = StageRun(
+            stage=STAGE,
+            subject="corpus",
+            params={
+                "model_preset": args.model_preset,
+                "gaussian_map_size": config.gaussian_map_size,
+                "settings": settings,
+                "loss_weights": weights,
+                "subjects": [s[0] for s in args.subject],
+                "processes": context.world_size,
+            },
+        )
         for name, capture, track, uv in args.subject:
             run.add_input(f"{name}/samples", Path(uv) / "samples.npz")
             run.add_input(f"{name}/t_mean", Path(uv) / "t_mean.exr")
@@ -91,10 +170,28 @@ def main(argv: list[str] | None = None) -> None:
             atomic_write_json(tmp / "model.json", description)
             losses = [float(row["loss"]) for row in result.history]
             window = max(1, len(losses) // 10)  # ten blocks: the per-step loss swings with the light pattern
-            run.figures.update(loss_block_means=[round(float(v), 6) for v in block_means(losses, window)], loss_falls_monotonically=bool(is_monotone_decreasing(losses, window)))
-            run.figures.update(steps=result.steps, samples=corpus.count, subjects=len(subjects), final_loss=result.final_loss, smoothed_final_loss=result.smoothed_final_loss, resumed_from=result.resumed_from, processes=context.world_size)
+            run.figures.update(
+                loss_block_means=[round(float(v), 6) for v in block_means(losses, window)],
+                loss_falls_monotonically=bool(is_monotone_decreasing(losses, window)),
+            )
+            run.figures.update(
+                steps=result.steps,
+                samples=corpus.count,
+                subjects=len(subjects),
+                final_loss=result.final_loss,
+                smoothed_final_loss=result.smoothed_final_loss,
+                resumed_from=result.resumed_from,
+                processes=context.world_size,
+            )
             run.write(tmp / MANIFEST_NAME)
-        log.info("wrote %s: %d steps, loss %.4f (smoothed %.4f)%s", args.out, result.steps, result.final_loss, result.smoothed_final_loss, f", resumed from step {result.resumed_from}" if result.resumed_from else "")
+        log.info(
+            "wrote %s: %d steps, loss %.4f (smoothed %.4f)%s",
+            args.out,
+            result.steps,
+            result.final_loss,
+            result.smoothed_final_loss,
+            f", resumed from step {result.resumed_from}" if result.resumed_from else "",
+        )
     finally:
         cleanup_distributed()
 

@@ -40,12 +40,18 @@ OUTPUTS = ("tracking.npz", "poses.npz", "overlay.png", "loss.csv", "loss.png", "
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
-    parser.add_argument("--capture", type=Path, required=True, help="the studio capture bundle (capture/ folder)")
+    parser.add_argument(
+        "--capture", type=Path, required=True, help="the studio capture bundle (capture/ folder)"
+    )
     parser.add_argument("--template-columns", type=int, required=True)
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
-    parser.add_argument("--iterations-scale", type=float, default=1.0, help="multiplies every stage's step count")
-    parser.add_argument("--min-frames", type=int, default=3, help="fewer frames with a head pose than this is an error")
+    parser.add_argument(
+        "--iterations-scale", type=float, default=1.0, help="multiplies every stage's step count"
+    )
+    parser.add_argument(
+        "--min-frames", type=int, default=3, help="fewer frames with a head pose than this is an error"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, STAGE)
@@ -55,13 +61,27 @@ def main(argv: list[str] | None = None) -> None:
     pose_settings = StudioPoseSettings()
     poses = estimate_studio_poses(bundle, template, pose_settings)
     if int(poses.valid.sum()) < args.min_frames:
-        raise StageInputError(STAGE, args.subject, f"only {int(poses.valid.sum())} of {bundle.frames} frames have enough landmarks triangulated for a head pose (need {args.min_frames})", "check the capture's landmarks.npz and calibration.json (a wrong calibration leaves nothing triangulated)")
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"only {int(poses.valid.sum())} of {bundle.frames} frames have enough landmarks triangulated for a head pose (need {args.min_frames})",
+            "check the capture's landmarks.npz and calibration.json (a wrong calibration leaves nothing triangulated)",
+        )
     frames = np.arange(bundle.frames)
     images, masks = read_views(bundle, frames, args.subject, STAGE)
     inputs, folded = fold_views(bundle, poses, frames, images, masks)
     settings = studio_track_settings(args.iterations_scale)
 
-    run = StageRun(stage=STAGE, subject=args.subject, params={"template": [args.template_columns, args.template_rows, args.eye_segments], "settings": settings, "pose_settings": pose_settings, "min_frames": args.min_frames})
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "template": [args.template_columns, args.template_rows, args.eye_segments],
+            "settings": settings,
+            "pose_settings": pose_settings,
+            "min_frames": args.min_frames,
+        },
+    )
     for name in ("capture.json", "calibration.json", "lights.json", "landmarks.npz"):
         run.add_input(name, args.capture / name)
     run.add_input("images", args.capture / "images")
@@ -69,18 +89,51 @@ def main(argv: list[str] | None = None) -> None:
 
     result = track_mesh(inputs, template, settings)
     report = tracking_report(result, template, inputs)
-    report["head_pose"] = {"frames_with_pose": int(poses.valid.sum()), "rigid_fit_rms_mm_median": float(np.nanmedian(poses.rms_m) * 1000), "gaze_valid_fraction": float(poses.gaze_valid.mean())}
+    report["head_pose"] = {
+        "frames_with_pose": int(poses.valid.sum()),
+        "rigid_fit_rms_mm_median": float(np.nanmedian(poses.rms_m) * 1000),
+        "gaze_valid_fraction": float(poses.gaze_valid.mean()),
+    }
 
     with atomic_directory(args.out) as tmp:
-        save_tracking(tmp / "tracking.npz", result, template, inputs, frame_of=folded.frame_of.astype(np.int32), view_of=folded.view_of.astype(np.int32))
-        save_npz(tmp / "poses.npz", R=poses.R, t=poses.t, valid=poses.valid, neck=poses.neck, gaze=poses.gaze, gaze_valid=poses.gaze_valid, body_R=poses.body_R, landmarks_world=poses.landmarks_world)
+        save_tracking(
+            tmp / "tracking.npz",
+            result,
+            template,
+            inputs,
+            frame_of=folded.frame_of.astype(np.int32),
+            view_of=folded.view_of.astype(np.int32),
+        )
+        save_npz(
+            tmp / "poses.npz",
+            R=poses.R,
+            t=poses.t,
+            valid=poses.valid,
+            neck=poses.neck,
+            gaze=poses.gaze,
+            gaze_valid=poses.gaze_valid,
+            body_R=poses.body_R,
+            landmarks_world=poses.landmarks_world,
+        )
         labels = [f"f{f} cam{bundle.camera_ids[v]}" for f, v in zip(folded.frame_of, folded.view_of)]
-        picks = figures.write_overlays(tmp / "overlay.png", inputs.frames, camera_vertices(result), template.faces, inputs.K, inputs.points[:, :68], projected_landmarks(result, template, inputs), labels)
+        picks = figures.write_overlays(
+            tmp / "overlay.png",
+            inputs.frames,
+            camera_vertices(result),
+            template.faces,
+            inputs.K,
+            inputs.points[:, :68],
+            projected_landmarks(result, template, inputs),
+            labels,
+        )
         figures.plot_losses(tmp / "loss.png", result.history, args.subject)
         pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
         atomic_write_json(tmp / "report.json", report)
         run.figures.update(
-            frames=bundle.frames, views=bundle.views, frames_with_pose=int(poses.valid.sum()), overlay_frames=picks,
+            frames=bundle.frames,
+            views=bundle.views,
+            frames_with_pose=int(poses.valid.sum()),
+            overlay_frames=picks,
             landmark_reprojection_median_px=report["landmark_reprojection_px"]["median"],
             silhouette_iou_median=report["silhouette_iou"]["median"],
         )
@@ -89,7 +142,12 @@ def main(argv: list[str] | None = None) -> None:
         run.write(tmp / MANIFEST_NAME)
     log.info(
         "wrote %s: %d frames x %d views, %d with a head pose, landmark reprojection %.2f px median, silhouette IoU %.3f median",
-        args.out, bundle.frames, bundle.views, int(poses.valid.sum()), report["landmark_reprojection_px"]["median"], report["silhouette_iou"]["median"],
+        args.out,
+        bundle.frames,
+        bundle.views,
+        int(poses.valid.sum()),
+        report["landmark_reprojection_px"]["median"],
+        report["silhouette_iou"]["median"],
     )
 
 

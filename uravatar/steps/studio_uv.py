@@ -29,7 +29,7 @@ from uravatar.appearance.screen import frame_geometries
 from uravatar.appearance.uv_atlas import atlas_texels
 from uravatar.appearance.uv_bake import BakeSettings, unwrap_frames
 from uravatar.geometry.head_template import head_template
-from uravatar.io.arrays import load_npz, save_npz
+from uravatar.io.arrays import load_npz
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
@@ -39,14 +39,30 @@ from uravatar.studio.samples import write_samples
 from uravatar.studio.uv_layout import template_uv_atlas
 
 STAGE = "studio_uv"
-OUTPUTS = ("t_mean.exr", "t_mean.png", "coverage.png", "weight.exr", "face_region.png", "g_mean.exr", "g_mean.png", "delta_g.npz", "delta_g.png", "albedo_sheet.png", "lighting.npz", "samples.npz")
+OUTPUTS = (
+    "t_mean.exr",
+    "t_mean.png",
+    "coverage.png",
+    "weight.exr",
+    "face_region.png",
+    "g_mean.exr",
+    "g_mean.png",
+    "delta_g.npz",
+    "delta_g.png",
+    "albedo_sheet.png",
+    "lighting.npz",
+    "samples.npz",
+)
 TRACK_KEYS = ("vertices", "head_R", "head_t", "K", "valid", "faces", "frame_of", "view_of")
 
 
 def _read_track(folder: Path, subject: str) -> tuple[dict, dict]:
     fix = f"rerun studio_track (delete results/studio/{subject}/01_track)"
     out = []
-    for name, keys in (("tracking.npz", TRACK_KEYS), ("poses.npz", ("R", "t", "valid", "neck", "gaze", "gaze_valid"))):
+    for name, keys in (
+        ("tracking.npz", TRACK_KEYS),
+        ("poses.npz", ("R", "t", "valid", "neck", "gaze", "gaze_valid")),
+    ):
         path = folder / name
         try:
             data = load_npz(path)
@@ -67,7 +83,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--template-columns", type=int, required=True)
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
-    parser.add_argument("--uv-size", type=int, required=True, help="texels per side of the prior's input maps")
+    parser.add_argument(
+        "--uv-size", type=int, required=True, help="texels per side of the prior's input maps"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start_single_threaded(args, STAGE)
@@ -76,13 +94,32 @@ def main(argv: list[str] | None = None) -> None:
     track, poses = _read_track(args.track, args.subject)
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
     if track["vertices"].shape[1] != template.vertices.shape[0]:
-        raise StageInputError(STAGE, args.subject, f"01_track has {track['vertices'].shape[1]} vertices, the template {template.vertices.shape[0]}", f"rerun studio_track with the same template sizes (delete results/studio/{args.subject}/01_track)")
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"01_track has {track['vertices'].shape[1]} vertices, the template {template.vertices.shape[0]}",
+            f"rerun studio_track with the same template sizes (delete results/studio/{args.subject}/01_track)",
+        )
     frame_of, view_of, valid = track["frame_of"], track["view_of"], track["valid"].astype(bool)
     lit = np.flatnonzero(valid & bundle.lights.full_on[frame_of])
     if lit.size < 2:
-        raise StageInputError(STAGE, args.subject, f"only {lit.size} tracked views have all lights on", "the capture needs fully lit frames (pattern lighting every light) with a head pose")
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"only {lit.size} tracked views have all lights on",
+            "the capture needs fully lit frames (pattern lighting every light) with a head pose",
+        )
 
-    run = StageRun(stage=STAGE, subject=args.subject, params={"template": [args.template_columns, args.template_rows, args.eye_segments], "uv_size": args.uv_size, "albedo": AlbedoSettings(), "bake": BakeSettings()})
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "template": [args.template_columns, args.template_rows, args.eye_segments],
+            "uv_size": args.uv_size,
+            "albedo": AlbedoSettings(),
+            "bake": BakeSettings(),
+        },
+    )
     for name in ("capture.json", "calibration.json", "lights.json"):
         run.add_input(name, args.capture / name)
     run.add_input("images", args.capture / "images")
@@ -98,31 +135,81 @@ def main(argv: list[str] | None = None) -> None:
     faces = np.asarray(track["faces"], np.int64)
     head_R, head_t, K = track["head_R"][lit], track["head_t"][lit], track["K"][lit]
     weld = template.rig.weld
-    geometries = frame_geometries(vertices, faces, head_R, head_t, K, bundle.width, bundle.height, obs_masks, weld)
+    geometries = frame_geometries(
+        vertices, faces, head_R, head_t, K, bundle.width, bundle.height, obs_masks, weld
+    )
     # The rig is fixed in the world: one SH there, seen in frame f's head frame through R_f^T.
     world_to_head = np.transpose(poses["R"][frame_of[lit]], (0, 2, 1))
     estimate = estimate_albedo(
-        obs_images, obs_masks, vertices, faces, template.face_material, template.num_head_vertices, head_R, head_t, K,
-        weld=weld, tie_weights=np.full(lit.size, np.inf), reference_rotations=world_to_head, geometries=geometries,
+        obs_images,
+        obs_masks,
+        vertices,
+        faces,
+        template.face_material,
+        template.num_head_vertices,
+        head_R,
+        head_t,
+        K,
+        weld=weld,
+        tie_weights=np.full(lit.size, np.inf),
+        reference_rotations=world_to_head,
+        geometries=geometries,
         reference_vertices=template_face_region(template),
     )
 
     atlas = template_uv_atlas(template, args.uv_size)
     texels = atlas_texels(atlas)
-    t_mean = unwrap_frames(estimate.screen_albedo, estimate.confidence, vertices, faces, head_R, head_t, K, texels, weld=weld, settings=BakeSettings(), geometries=geometries)
+    t_mean = unwrap_frames(
+        estimate.screen_albedo,
+        estimate.confidence,
+        vertices,
+        faces,
+        head_R,
+        head_t,
+        K,
+        texels,
+        weld=weld,
+        settings=BakeSettings(),
+        geometries=geometries,
+    )
     first_view = np.array([np.flatnonzero(frame_of == f)[0] for f in range(bundle.frames)])
-    g_mean, delta_g = geometry_maps(track["vertices"][first_view], faces, texels, mean_frames=poses["valid"].astype(bool))
+    g_mean, delta_g = geometry_maps(
+        track["vertices"][first_view], faces, texels, mean_frames=poses["valid"].astype(bool)
+    )
     face_texels = face_region_texels(texels.face, texels.barycentrics, faces, template_face_region(template))
 
     with atomic_directory(args.out) as tmp:
         albedo_figures = write_albedo_stage(tmp, estimate, obs_images, lit, per_frame=False)
-        figures = write_uv_stage(tmp, t_mean, g_mean, delta_g, face_texels, texels.covered, None, np.arange(bundle.frames))
-        samples = write_samples(tmp / "samples.npz", bundle, poses, valid.reshape(bundle.frames, bundle.views) if len(valid) == bundle.frames * bundle.views else None)
-        run.figures.update(figures, lit_views=int(lit.size), inlier_fraction=albedo_figures.get("inlier_fraction"), samples=samples, frames=bundle.frames, views=bundle.views)
+        figures = write_uv_stage(
+            tmp, t_mean, g_mean, delta_g, face_texels, texels.covered, None, np.arange(bundle.frames)
+        )
+        samples = write_samples(
+            tmp / "samples.npz",
+            bundle,
+            poses,
+            valid.reshape(bundle.frames, bundle.views)
+            if len(valid) == bundle.frames * bundle.views
+            else None,
+        )
+        run.figures.update(
+            figures,
+            lit_views=int(lit.size),
+            inlier_fraction=albedo_figures.get("inlier_fraction"),
+            samples=samples,
+            frames=bundle.frames,
+            views=bundle.views,
+        )
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
-    log.info("wrote %s: albedo from %d fully lit views, maps %d², %d training samples, face coverage %.1f%%", args.out, lit.size, args.uv_size, samples, 100 * figures["coverage_face"])
+    log.info(
+        "wrote %s: albedo from %d fully lit views, maps %d², %d training samples, face coverage %.1f%%",
+        args.out,
+        lit.size,
+        args.uv_size,
+        samples,
+        100 * figures["coverage_face"],
+    )
 
 
 if __name__ == "__main__":

@@ -10,8 +10,8 @@ from pathlib import Path
 
 from uravatar.io.images import write_exr, write_preview_png
 from uravatar.io.manifest import StageRun
-from uravatar.steps._common import base_parser, run_cli, start
 from uravatar.render.environments import PROCEDURAL_ENVIRONMENTS, procedural_environment
+from uravatar.steps._common import base_parser, run_cli, start
 
 PREVIEW_EXPOSURE = 1.0
 
@@ -26,7 +26,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--manifest", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, "synth_environment")
-    run = StageRun(stage="synth_environment", subject=args.name, params={"name": args.name, "seed": args.seed, "width": args.width})
+    run = StageRun(
+        stage="synth_environment",
+        subject=args.name,
+        params={"name": args.name, "seed": args.seed, "width": args.width},
+    )
     env = procedural_environment(args.name, args.width, args.seed)
     write_exr(args.exr, env, half=False)
     write_preview_png(args.preview, env / max(float(env.mean()) * 4.0, 1e-6), PREVIEW_EXPOSURE)

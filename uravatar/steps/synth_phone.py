@@ -16,7 +16,6 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-
 from tqdm import tqdm
 
 from uravatar.io.atomic import atomic_directory, atomic_write_json
@@ -24,7 +23,13 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_linear_image, write_exr
 from uravatar.io.manifest import StageRun
 from uravatar.steps._common import add_preset_argument, base_parser, preset_from, run_cli, start
-from uravatar.synth.phone_scan import CAPTURE_ORBIT, CAPTURES, PhoneScanSettings, render_heldout, render_phone_scan
+from uravatar.synth.phone_scan import (
+    CAPTURE_ORBIT,
+    CAPTURES,
+    PhoneScanSettings,
+    render_heldout,
+    render_phone_scan,
+)
 from uravatar.synth.subject import build_subject
 from uravatar.synth.writers import subject_record, write_contact_sheet, write_heldout, write_phone_capture
 
@@ -42,12 +47,27 @@ def _load_environment(subject: str, name: str, path: Path):
     try:
         env = read_linear_image(path)
     except Exception as exc:  # noqa: BLE001 - any reader failure is the user's file
-        raise StageInputError(STAGE, subject, f"cannot read environment {name!r} from {path} ({exc})", "point the sheet's environment column at a lat-long EXR or HDR file") from exc
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"cannot read environment {name!r} from {path} ({exc})",
+            "point the sheet's environment column at a lat-long EXR or HDR file",
+        ) from exc
     if env.ndim != 3 or env.shape[1] != 2 * env.shape[0]:
-        raise StageInputError(STAGE, subject, f"environment {path} is {env.shape[1]}x{env.shape[0]}, not a 2:1 lat-long map", "supply an equirectangular (lat-long) EXR/HDR")
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"environment {path} is {env.shape[1]}x{env.shape[0]}, not a 2:1 lat-long map",
+            "supply an equirectangular (lat-long) EXR/HDR",
+        )
     bad = int((~np.isfinite(env)).any(axis=-1).sum())
     if bad:
-        raise StageInputError(STAGE, subject, f"environment {path} has {bad} pixels that are NaN or infinite", "repair or re-export the environment map (every pixel finite, non-negative radiance)")
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"environment {path} has {bad} pixels that are NaN or infinite",
+            "repair or re-export the environment map (every pixel finite, non-negative radiance)",
+        )
     return env
 
 
@@ -55,9 +75,18 @@ def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--seed", type=int, required=True)
-    parser.add_argument("--environment", type=_named_path, required=True, help="NAME=PATH of the scan's lighting")
-    parser.add_argument("--heldout", type=_named_path, action="append", default=[], help="NAME=PATH, repeatable")
-    parser.add_argument("--capture", choices=CAPTURES, default=CAPTURE_ORBIT, help="orbit: the phone orbits a still head, then expressions; still_camera: a still phone, the head turns and talks (no segment labels)")
+    parser.add_argument(
+        "--environment", type=_named_path, required=True, help="NAME=PATH of the scan's lighting"
+    )
+    parser.add_argument(
+        "--heldout", type=_named_path, action="append", default=[], help="NAME=PATH, repeatable"
+    )
+    parser.add_argument(
+        "--capture",
+        choices=CAPTURES,
+        default=CAPTURE_ORBIT,
+        help="orbit: the phone orbits a still head, then expressions; still_camera: a still phone, the head turns and talks (no segment labels)",
+    )
     parser.add_argument("--out", type=Path, required=True)
     add_preset_argument(parser)
     args = parser.parse_args(argv)
@@ -65,7 +94,17 @@ def main(argv: list[str] | None = None) -> None:
     preset = preset_from(args)
     settings = PhoneScanSettings(capture=args.capture)
     env_name, env_path = args.environment
-    run = StageRun(stage=STAGE, subject=args.subject, params={"seed": args.seed, "environment": env_name, "heldout": [n for n, _ in args.heldout], "preset": preset, "settings": settings})
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "seed": args.seed,
+            "environment": env_name,
+            "heldout": [n for n, _ in args.heldout],
+            "preset": preset,
+            "settings": settings,
+        },
+    )
     env = _load_environment(args.subject, env_name, env_path)
     heldout = [(name, _load_environment(args.subject, name, path)) for name, path in args.heldout]
     run.add_input("environment", env_path)
@@ -75,21 +114,49 @@ def main(argv: list[str] | None = None) -> None:
     subject = build_subject(args.seed, preset)
     with atomic_directory(args.out) as tmp:
         total = preset.neutral_frames + preset.expression_frames
-        frames = tqdm(render_phone_scan(subject, env, preset, settings, args.seed), total=total, desc=f"{args.subject} phone scan", mininterval=2.0)
-        previews = write_phone_capture(tmp / "capture", tmp / "ground_truth", args.subject, subject, frames, preset.phone_fps, preset.phone_width, preset.phone_height, settings, args.seed)
+        frames = tqdm(
+            render_phone_scan(subject, env, preset, settings, args.seed),
+            total=total,
+            desc=f"{args.subject} phone scan",
+            mininterval=2.0,
+        )
+        previews = write_phone_capture(
+            tmp / "capture",
+            tmp / "ground_truth",
+            args.subject,
+            subject,
+            frames,
+            preset.phone_fps,
+            preset.phone_width,
+            preset.phone_height,
+            settings,
+            args.seed,
+        )
         write_exr(tmp / "ground_truth" / "environment.exr", env, half=False)
         heldout_previews = []
         exposures = {}
         for name, henv in tqdm(heldout, desc=f"{args.subject} held-out relighting", mininterval=2.0):
             frames_h, exposure = render_heldout(subject, henv, preset, settings.exposure_target)
-            heldout_previews.append(write_heldout(tmp / "heldout" / name, tmp / "ground_truth" / "heldout" / name, name, frames_h, exposure))
+            heldout_previews.append(
+                write_heldout(
+                    tmp / "heldout" / name, tmp / "ground_truth" / "heldout" / name, name, frames_h, exposure
+                )
+            )
             write_exr(tmp / "ground_truth" / "heldout" / name / "environment.exr", henv, half=False)
             exposures[name] = exposure
-        atomic_write_json(tmp / "ground_truth" / "subject.json", subject_record(subject, environment=env_name, heldout_exposure=exposures))
+        atomic_write_json(
+            tmp / "ground_truth" / "subject.json",
+            subject_record(subject, environment=env_name, heldout_exposure=exposures),
+        )
         labels = [f"frame {i}" for i in range(len(previews))] + [f"held-out {n}" for n, _ in heldout]
         # Held-out views are square; the sheet resizes tiles to the first frame's size.
         write_contact_sheet(tmp / "contact_sheet.png", previews + heldout_previews, 4, labels)
-        run.figures.update(frames=total, heldout_environments=len(heldout), head_vertices=subject.rig.num_head_vertices, triangles=int(subject.rig.faces.shape[0]))
+        run.figures.update(
+            frames=total,
+            heldout_environments=len(heldout),
+            head_vertices=subject.rig.num_head_vertices,
+            triangles=int(subject.rig.faces.shape[0]),
+        )
         run.add_output("capture", tmp / "capture")
         run.write(tmp / "manifest.json")
     log.info("wrote %s: %d frames, %d held-out environments", args.out, total, len(heldout))

@@ -31,15 +31,28 @@ def main(argv: list[str] | None = None) -> None:
     log = start(args, STAGE)
     preset = preset_from(args)
     settings = StudioSettings()
-    run = StageRun(stage=STAGE, subject=args.subject, params={"seed": args.seed, "preset": preset, "settings": settings})
+    run = StageRun(
+        stage=STAGE, subject=args.subject, params={"seed": args.seed, "preset": preset, "settings": settings}
+    )
     subject = build_subject(args.seed, preset)
     capture = render_studio(subject, preset, settings, args.seed)
     with atomic_directory(args.out) as tmp:
-        previews = write_studio_capture(tmp / "capture", tmp / "ground_truth", args.subject, subject, capture, args.seed)
+        previews = write_studio_capture(
+            tmp / "capture", tmp / "ground_truth", args.subject, subject, capture, args.seed
+        )
         n_views = len(capture.cameras)
-        labels = [f"f{f} cam{v:02d} {'all lights' if capture.frame_patterns[f] == 0 else '5 lights'}" for f in range(2) for v in range(n_views)]
+        labels = [
+            f"f{f} cam{v:02d} {'all lights' if capture.frame_patterns[f] == 0 else '5 lights'}"
+            for f in range(2)
+            for v in range(n_views)
+        ]
         write_contact_sheet(tmp / "contact_sheet.png", previews, n_views, labels[: len(previews)])
-        run.figures.update(views=n_views, frames=len(capture.poses), lights=len(capture.light_positions), patterns=len(capture.patterns))
+        run.figures.update(
+            views=n_views,
+            frames=len(capture.poses),
+            lights=len(capture.light_positions),
+            patterns=len(capture.patterns),
+        )
         run.add_output("capture", tmp / "capture")
         run.write(tmp / "manifest.json")
     log.info("wrote %s: %d views x %d frames", args.out, n_views, len(capture.poses))

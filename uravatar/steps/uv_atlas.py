@@ -27,7 +27,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--template-columns", type=int, required=True)
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
-    parser.add_argument("--size", type=int, required=True, help="texels per side of the UV maps (the scale preset's texture_size)")
+    parser.add_argument(
+        "--size",
+        type=int,
+        required=True,
+        help="texels per side of the UV maps (the scale preset's texture_size)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="the atlas .npz")
     parser.add_argument("--manifest", type=Path, required=True)
     args = parser.parse_args(argv)
@@ -35,17 +40,36 @@ def main(argv: list[str] | None = None) -> None:
 
     name = f"{args.template_columns}x{args.template_rows}x{args.eye_segments}"
     settings = UVAtlasSettings(size=args.size)
-    run = StageRun(stage=STAGE, subject=name, params={"template": [args.template_columns, args.template_rows, args.eye_segments], "settings": settings})
+    run = StageRun(
+        stage=STAGE,
+        subject=name,
+        params={
+            "template": [args.template_columns, args.template_rows, args.eye_segments],
+            "settings": settings,
+        },
+    )
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
-    atlas = cached_uv_atlas(args.out, template.vertices, template.faces, template.rig.weld, template.face_material, settings)
+    atlas = cached_uv_atlas(
+        args.out, template.vertices, template.faces, template.rig.weld, template.face_material, settings
+    )
     covered = atlas_texels(atlas).covered
     run.figures.update(
-        atlas_vertices=int(len(atlas.uv)), charted_faces=int(len(atlas.face_ids)), template_faces=int(len(template.faces)),
-        chart_fraction=float(covered.mean()), atlas_key=atlas.key,
+        atlas_vertices=int(len(atlas.uv)),
+        charted_faces=int(len(atlas.face_ids)),
+        template_faces=int(len(template.faces)),
+        chart_fraction=float(covered.mean()),
+        atlas_key=atlas.key,
     )
     run.add_output("atlas", args.out)
     run.write(args.manifest)
-    log.info("wrote %s: %d of %d faces charted, %.1f%% of %d² texels in charts", args.out, len(atlas.face_ids), len(template.faces), 100 * covered.mean(), args.size)
+    log.info(
+        "wrote %s: %d of %d faces charted, %.1f%% of %d² texels in charts",
+        args.out,
+        len(atlas.face_ids),
+        len(template.faces),
+        100 * covered.mean(),
+        args.size,
+    )
 
 
 if __name__ == "__main__":

@@ -38,22 +38,44 @@ from uravatar.steps._common import base_parser, run_cli, start_single_threaded
 from uravatar.studio.uv_layout import template_uv_atlas
 
 STAGE = "uv_unwrap"
-OUTPUTS = ("t_mean.exr", "t_mean.png", "coverage.png", "weight.exr", "face_region.png", "g_mean.exr", "g_mean.png", "delta_g.npz", "delta_g.png", "atlas.npz")
+OUTPUTS = (
+    "t_mean.exr",
+    "t_mean.png",
+    "coverage.png",
+    "weight.exr",
+    "face_region.png",
+    "g_mean.exr",
+    "g_mean.png",
+    "delta_g.npz",
+    "delta_g.png",
+    "atlas.npz",
+)
 PRIOR_OUTPUTS = ("prior/t_mean.exr", "prior/t_mean.png", "prior/g_mean.exr", "prior/delta_g.npz")
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
-    parser.add_argument("--landmarks", type=Path, required=True, help="the subject's 01_landmarks folder (masks/)")
-    parser.add_argument("--mesh-track", type=Path, required=True, help="the subject's 04_mesh_track folder (tracking.npz)")
+    parser.add_argument(
+        "--landmarks", type=Path, required=True, help="the subject's 01_landmarks folder (masks/)"
+    )
+    parser.add_argument(
+        "--mesh-track", type=Path, required=True, help="the subject's 04_mesh_track folder (tracking.npz)"
+    )
     parser.add_argument("--albedo", type=Path, required=True, help="the subject's 05_albedo folder")
     parser.add_argument("--atlas", type=Path, required=True, help="the template's UV atlas (uv_atlas rule)")
     parser.add_argument("--template-columns", type=int, required=True)
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
-    parser.add_argument("--uv-size", type=int, required=True, help="texels per side (the scale preset's texture_size)")
-    parser.add_argument("--prior-uv-size", type=int, default=None, help="also write T_mean, G_mean and ΔG in the prior's UV layout at this size (prior/)")
+    parser.add_argument(
+        "--uv-size", type=int, required=True, help="texels per side (the scale preset's texture_size)"
+    )
+    parser.add_argument(
+        "--prior-uv-size",
+        type=int,
+        default=None,
+        help="also write T_mean, G_mean and ΔG in the prior's UV layout at this size (prior/)",
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start_single_threaded(args, STAGE)
@@ -64,37 +86,103 @@ def main(argv: list[str] | None = None) -> None:
     albedo = appearance_inputs.read_albedo(args.albedo, args.subject, STAGE)
     frame_ids = albedo["frame"]
     if not np.isin(frame_ids, tracking.frame[tracking.valid]).all():
-        raise StageInputError(STAGE, args.subject, "05_albedo holds frames that 04_mesh_track does not track", f"rerun albedo on the current 04_mesh_track (delete results/subjects/{args.subject}/05_albedo)")
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            "05_albedo holds frames that 04_mesh_track does not track",
+            f"rerun albedo on the current 04_mesh_track (delete results/subjects/{args.subject}/05_albedo)",
+        )
     tracked = tracking.select(frame_ids)
-    masks = appearance_inputs.read_masks(args.landmarks, frame_ids, args.subject, STAGE, albedo["albedo"].shape[1:3])
+    masks = appearance_inputs.read_masks(
+        args.landmarks, frame_ids, args.subject, STAGE, albedo["albedo"].shape[1:3]
+    )
     atlas = appearance_inputs.read_uv_atlas(args.atlas, template, args.uv_size, args.subject, STAGE)
     settings = BakeSettings()
 
-    run = StageRun(stage=STAGE, subject=args.subject, params={
-        "template": [args.template_columns, args.template_rows, args.eye_segments], "uv_size": args.uv_size, "settings": settings,
-        "input_paths": {"tracking": args.mesh_track / "tracking.npz", "albedo": args.albedo / "albedo", "lighting": args.albedo / "lighting.npz", "masks": args.landmarks / "masks", "atlas": args.atlas},
-    })
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "template": [args.template_columns, args.template_rows, args.eye_segments],
+            "uv_size": args.uv_size,
+            "settings": settings,
+            "input_paths": {
+                "tracking": args.mesh_track / "tracking.npz",
+                "albedo": args.albedo / "albedo",
+                "lighting": args.albedo / "lighting.npz",
+                "masks": args.landmarks / "masks",
+                "atlas": args.atlas,
+            },
+        },
+    )
     for name, path in run.params["input_paths"].items():
         run.add_input(name, path)
 
     height, width = masks.shape[1:3]
     texels = atlas_texels(atlas)
-    geometries = frame_geometries(tracked.vertices, tracked.faces, tracked.head_R, tracked.head_t, tracked.K, width, height, masks, tracked.weld)
-    t_mean = unwrap_frames(albedo["albedo"], albedo["confidence"], tracked.vertices, tracked.faces, tracked.head_R, tracked.head_t, tracked.K, texels, weld=tracked.weld, settings=settings, geometries=geometries)
+    geometries = frame_geometries(
+        tracked.vertices,
+        tracked.faces,
+        tracked.head_R,
+        tracked.head_t,
+        tracked.K,
+        width,
+        height,
+        masks,
+        tracked.weld,
+    )
+    t_mean = unwrap_frames(
+        albedo["albedo"],
+        albedo["confidence"],
+        tracked.vertices,
+        tracked.faces,
+        tracked.head_R,
+        tracked.head_t,
+        tracked.K,
+        texels,
+        weld=tracked.weld,
+        settings=settings,
+        geometries=geometries,
+    )
     # G_mean over the neutral orbit (the identity's rest shape); all frames when there is none.
-    g_mean, delta_g = geometry_maps(tracked.vertices, tracked.faces, texels, mean_frames=tracked.static if tracked.static.any() else None)
-    face_texels = face_region_texels(texels.face, texels.barycentrics, tracked.faces, template_face_region(template))
+    g_mean, delta_g = geometry_maps(
+        tracked.vertices, tracked.faces, texels, mean_frames=tracked.static if tracked.static.any() else None
+    )
+    face_texels = face_region_texels(
+        texels.face, texels.barycentrics, tracked.faces, template_face_region(template)
+    )
     prior_maps = None
     if args.prior_uv_size:
         # The prior reads the template grid's own UV layout (docs/studio_capture.md, 02_uv).
         prior_texels = atlas_texels(template_uv_atlas(template, args.prior_uv_size))
-        prior_t_mean = unwrap_frames(albedo["albedo"], albedo["confidence"], tracked.vertices, tracked.faces, tracked.head_R, tracked.head_t, tracked.K, prior_texels, weld=tracked.weld, settings=settings, geometries=geometries)
-        prior_g_mean, prior_delta_g = geometry_maps(tracked.vertices, tracked.faces, prior_texels, mean_frames=tracked.static if tracked.static.any() else None)
+        prior_t_mean = unwrap_frames(
+            albedo["albedo"],
+            albedo["confidence"],
+            tracked.vertices,
+            tracked.faces,
+            tracked.head_R,
+            tracked.head_t,
+            tracked.K,
+            prior_texels,
+            weld=tracked.weld,
+            settings=settings,
+            geometries=geometries,
+        )
+        prior_g_mean, prior_delta_g = geometry_maps(
+            tracked.vertices,
+            tracked.faces,
+            prior_texels,
+            mean_frames=tracked.static if tracked.static.any() else None,
+        )
         prior_maps = (prior_t_mean, prior_g_mean, prior_delta_g)
 
     with atomic_directory(args.out) as tmp:
         figures = write_uv_stage(tmp, t_mean, g_mean, delta_g, face_texels, texels.covered, atlas, frame_ids)
-        run.figures.update(figures, frames=int(len(frame_ids)), g_mean_frames=int(tracked.static.sum()) or int(len(frame_ids)))
+        run.figures.update(
+            figures,
+            frames=int(len(frame_ids)),
+            g_mean_frames=int(tracked.static.sum()) or int(len(frame_ids)),
+        )
         if prior_maps is not None:
             write_prior_maps(tmp / "prior", *prior_maps, frame_ids)
             run.figures.update(prior_uv_size=args.prior_uv_size)
@@ -103,7 +191,12 @@ def main(argv: list[str] | None = None) -> None:
         run.write(tmp / MANIFEST_NAME)
     log.info(
         "wrote %s: %d frames into %d² texels, face coverage %.1f%%, chart coverage %.1f%%, max |ΔG| %.1f mm",
-        args.out, len(frame_ids), args.uv_size, 100 * figures["coverage_face"], 100 * figures["coverage_charts"], 1000 * figures["delta_g_max_m"],
+        args.out,
+        len(frame_ids),
+        args.uv_size,
+        100 * figures["coverage_face"],
+        100 * figures["coverage_charts"],
+        1000 * figures["delta_g_max_m"],
     )
 
 

@@ -84,7 +84,12 @@ class StudioBundle:
 
 
 def _fail(stage: str, subject: str, problem: str) -> StageInputError:
-    return StageInputError(stage, subject, problem, "regenerate or re-import the studio capture (delete its capture/ folder and rerun synth_studio or import_goliath_studio)")
+    return StageInputError(
+        stage,
+        subject,
+        problem,
+        "regenerate or re-import the studio capture (delete its capture/ folder and rerun synth_studio or import_goliath_studio)",
+    )
 
 
 def _json(path: Path, stage: str, subject: str) -> dict:
@@ -101,21 +106,33 @@ def read_lights(path: Path, frames: int, stage: str, subject: str) -> LightRig:
     try:
         lights = sorted(data["lights"], key=lambda light: int(light["id"]))
         positions = np.array([light["position"] for light in lights], np.float64).reshape(-1, 3)
-        intensity = np.array([np.broadcast_to(light["intensity"], 3) for light in lights], np.float64).reshape(-1, 3)
+        intensity = np.array(
+            [np.broadcast_to(light["intensity"], 3) for light in lights], np.float64
+        ).reshape(-1, 3)
         patterns_by_id = {int(p["id"]): p for p in data["patterns"]}
         patterns = [np.asarray(patterns_by_id[k]["lights"], np.int64) for k in range(len(patterns_by_id))]
         pattern_intensity = np.zeros((len(patterns), len(positions), 3))
         for k, lit in enumerate(patterns):
             own = patterns_by_id[k].get("intensities")
-            pattern_intensity[k, lit] = intensity[lit] if own is None else np.broadcast_to(np.asarray(own, np.float64).reshape(len(lit), -1), (len(lit), 3))
+            pattern_intensity[k, lit] = (
+                intensity[lit]
+                if own is None
+                else np.broadcast_to(np.asarray(own, np.float64).reshape(len(lit), -1), (len(lit), 3))
+            )
         frame_pattern = np.full(frames, -1, np.int64)
         for entry in data["frames"]:
             if 0 <= int(entry["frame"]) < frames:
                 frame_pattern[int(entry["frame"])] = int(entry["pattern"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise _fail(stage, subject, f"{path} lacks a field or has a malformed one ({type(exc).__name__}: {exc})") from exc
+        raise _fail(
+            stage, subject, f"{path} lacks a field or has a malformed one ({type(exc).__name__}: {exc})"
+        ) from exc
     if (frame_pattern < 0).any() or (frame_pattern >= len(patterns)).any():
-        raise _fail(stage, subject, f"{path}: frames {np.flatnonzero((frame_pattern < 0) | (frame_pattern >= len(patterns))).tolist()} have no light pattern")
+        raise _fail(
+            stage,
+            subject,
+            f"{path}: frames {np.flatnonzero((frame_pattern < 0) | (frame_pattern >= len(patterns))).tolist()} have no light pattern",
+        )
     if not len(positions) or any(((p < 0) | (p >= len(positions))).any() for p in patterns):
         raise _fail(stage, subject, f"{path}: a pattern names a light that does not exist")
     return LightRig(positions, intensity, patterns, frame_pattern, pattern_intensity)
@@ -126,7 +143,11 @@ def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBund
     root = Path(root)
     meta = _json(root / "capture.json", stage, subject)
     if meta.get("kind") != "studio":
-        raise _fail(stage, subject, f"{root / 'capture.json'} describes a {meta.get('kind')!r} capture, not a studio one")
+        raise _fail(
+            stage,
+            subject,
+            f"{root / 'capture.json'} describes a {meta.get('kind')!r} capture, not a studio one",
+        )
     calibration = _json(root / "calibration.json", stage, subject)
     try:
         cameras = calibration["cameras"]
@@ -137,11 +158,21 @@ def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBund
         sizes = {(int(c["width"]), int(c["height"])) for c in cameras}
         frames = int(meta["frames"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise _fail(stage, subject, f"{root / 'calibration.json'} lacks a field or has a malformed one ({exc})") from exc
+        raise _fail(
+            stage, subject, f"{root / 'calibration.json'} lacks a field or has a malformed one ({exc})"
+        ) from exc
     if len(ids) < 2:
-        raise _fail(stage, subject, f"{root / 'calibration.json'} has {len(ids)} camera(s); a studio capture needs at least 2 calibrated views")
+        raise _fail(
+            stage,
+            subject,
+            f"{root / 'calibration.json'} has {len(ids)} camera(s); a studio capture needs at least 2 calibrated views",
+        )
     if len(sizes) != 1:
-        raise _fail(stage, subject, f"{root / 'calibration.json'}: the cameras have different image sizes {sorted(sizes)}")
+        raise _fail(
+            stage,
+            subject,
+            f"{root / 'calibration.json'}: the cameras have different image sizes {sorted(sizes)}",
+        )
     width, height = sizes.pop()
     lights = read_lights(root / "lights.json", frames, stage, subject)
     marks_path = root / "landmarks.npz"
@@ -154,20 +185,46 @@ def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBund
     points = np.asarray(marks["points"], np.float32)
     confidence = np.asarray(marks.get("confidence", np.ones(points.shape[:3])), np.float32)
     if points.shape[:2] != (frames, len(ids)):
-        raise _fail(stage, subject, f"{marks_path} holds landmarks of {points.shape[:2]} (frames, views), the capture has {(frames, len(ids))}")
+        raise _fail(
+            stage,
+            subject,
+            f"{marks_path} holds landmarks of {points.shape[:2]} (frames, views), the capture has {(frames, len(ids))}",
+        )
     present = np.ones((frames, len(ids)), bool)
     if (root / "views.npz").is_file():
         try:
             present = np.asarray(load_npz(root / "views.npz")["present"], bool)
         except (OSError, ValueError, KeyError) as exc:
-            raise _fail(stage, subject, f"{root / 'views.npz'} is unreadable or lacks 'present' ({exc})") from exc
+            raise _fail(
+                stage, subject, f"{root / 'views.npz'} is unreadable or lacks 'present' ({exc})"
+            ) from exc
         if present.shape != (frames, len(ids)):
-            raise _fail(stage, subject, f"{root / 'views.npz'} covers {present.shape} (frames, views), the capture has {(frames, len(ids))}")
+            raise _fail(
+                stage,
+                subject,
+                f"{root / 'views.npz'} covers {present.shape} (frames, views), the capture has {(frames, len(ids))}",
+            )
     confidence = np.where(present[..., None], confidence, 0.0).astype(np.float32)
-    return StudioBundle(root, ids, R, t, K, width, height, frames, float(meta.get("exposure", 1.0)), lights, points, confidence, present)
+    return StudioBundle(
+        root,
+        ids,
+        R,
+        t,
+        K,
+        width,
+        height,
+        frames,
+        float(meta.get("exposure", 1.0)),
+        lights,
+        points,
+        confidence,
+        present,
+    )
 
 
-def read_view(bundle: StudioBundle, frame: int, view: int, subject: str, stage: str) -> tuple[np.ndarray, np.ndarray]:
+def read_view(
+    bundle: StudioBundle, frame: int, view: int, subject: str, stage: str
+) -> tuple[np.ndarray, np.ndarray]:
     """One view's linear image [H, W, 3] float32 and mask [H, W] bool."""
     image_path, mask_path = bundle.image_path(frame, view), bundle.mask_path(frame, view)
     for path in (image_path, mask_path):
@@ -177,15 +234,23 @@ def read_view(bundle: StudioBundle, frame: int, view: int, subject: str, stage: 
         image = read_exr(image_path)[..., :3].astype(np.float32)
         mask = read_png(mask_path)
     except Exception as exc:  # noqa: BLE001 - any decoder error is a bad bundle
-        raise _fail(stage, subject, f"{image_path} or {mask_path} is unreadable ({type(exc).__name__}: {exc})") from exc
+        raise _fail(
+            stage, subject, f"{image_path} or {mask_path} is unreadable ({type(exc).__name__}: {exc})"
+        ) from exc
     if image.shape[:2] != (bundle.height, bundle.width) or mask.shape[:2] != (bundle.height, bundle.width):
-        raise _fail(stage, subject, f"{image_path} is {image.shape[:2]}, its mask {mask.shape[:2]}; the calibration says {(bundle.height, bundle.width)}")
+        raise _fail(
+            stage,
+            subject,
+            f"{image_path} is {image.shape[:2]}, its mask {mask.shape[:2]}; the calibration says {(bundle.height, bundle.width)}",
+        )
     if not np.isfinite(image).all():
         raise _fail(stage, subject, f"{image_path} holds NaN or infinite pixels")
     return image, (mask if mask.ndim == 2 else mask[..., 0]) > 127
 
 
-def read_views(bundle: StudioBundle, frames: np.ndarray, subject: str, stage: str) -> tuple[np.ndarray, np.ndarray]:
+def read_views(
+    bundle: StudioBundle, frames: np.ndarray, subject: str, stage: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Images [len(frames), V, H, W, 3] and masks [len(frames), V, H, W] of every view (zeros
     for the absent ones)."""
     images = np.zeros((len(frames), bundle.views, bundle.height, bundle.width, 3), np.float32)

@@ -17,11 +17,23 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from uravatar.capture import landmark_layouts as layouts
-from uravatar.capture.triangulation import TriangulationSettings, robust_similarity, triangulate_landmarks, umeyama
+from uravatar.capture.triangulation import (
+    TriangulationSettings,
+    robust_similarity,
+    triangulate_landmarks,
+    umeyama,
+)
 from uravatar.geometry.head_template import HeadTemplate
 from uravatar.studio.capture import StudioBundle
 
-STABLE_LANDMARKS = np.array(layouts.RIGHT_BROW + layouts.LEFT_BROW + layouts.RIGHT_EYE + layouts.LEFT_EYE + layouts.NOSE_BRIDGE + layouts.NOSE_LOWER)
+STABLE_LANDMARKS = np.array(
+    layouts.RIGHT_BROW
+    + layouts.LEFT_BROW
+    + layouts.RIGHT_EYE
+    + layouts.LEFT_EYE
+    + layouts.NOSE_BRIDGE
+    + layouts.NOSE_LOWER
+)
 IRISES = np.array([layouts.LEFT_IRIS, layouts.RIGHT_IRIS])  # eye 0 is the left eye (+x), as in the template
 
 
@@ -72,7 +84,9 @@ def rotation_mean(rotations: np.ndarray) -> np.ndarray:
     return u @ np.diag([1.0, 1.0, d]) @ vt
 
 
-def estimate_studio_poses(bundle: StudioBundle, template: HeadTemplate, settings: StudioPoseSettings = StudioPoseSettings()) -> StudioPoses:
+def estimate_studio_poses(
+    bundle: StudioBundle, template: HeadTemplate, settings: StudioPoseSettings = StudioPoseSettings()
+) -> StudioPoses:
     frames = bundle.frames
     R = np.tile(np.eye(3), (frames, 1, 1))
     t = np.zeros((frames, 3))

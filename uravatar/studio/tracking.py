@@ -43,12 +43,21 @@ def studio_track_settings(iterations_scale: float = 1.0) -> MeshTrackSettings:
     base = MeshTrackSettings()
     iterations = {"rigid": 0, "identity": 80, "expression": 120}
     return replace(
-        base, iterations={k: max(1, round(v * iterations_scale)) if v else 0 for k, v in iterations.items()},
-        lr_pose=0.0, w_code_temporal=0.0, w_pose_temporal=0.0, w_photometric=0.0, w_contour=0.0, w_inside=0.0, batch_frames=6,
+        base,
+        iterations={k: max(1, round(v * iterations_scale)) if v else 0 for k, v in iterations.items()},
+        lr_pose=0.0,
+        w_code_temporal=0.0,
+        w_pose_temporal=0.0,
+        w_photometric=0.0,
+        w_contour=0.0,
+        w_inside=0.0,
+        batch_frames=6,
     )
 
 
-def fold_views(bundle: StudioBundle, poses: StudioPoses, frames: np.ndarray, images: np.ndarray, masks: np.ndarray) -> tuple[MeshTrackInputs, FoldedViews]:
+def fold_views(
+    bundle: StudioBundle, poses: StudioPoses, frames: np.ndarray, images: np.ndarray, masks: np.ndarray
+) -> tuple[MeshTrackInputs, FoldedViews]:
     """Tracker inputs of ``frames`` (time ids) with their ``images [T, V, H, W, 3]`` and
     ``masks [T, V, H, W]``; frames without a pose are folded in but unusable."""
     T, V = len(frames), bundle.views
@@ -61,11 +70,21 @@ def fold_views(bundle: StudioBundle, poses: StudioPoses, frames: np.ndarray, ima
     points = bundle.points[frame_of, view_of]
     confidence = bundle.confidence[frame_of, view_of]
     inputs = MeshTrackInputs(
-        frames=images.reshape(T * V, *images.shape[2:]), masks=masks.reshape(T * V, *masks.shape[2:]),
-        points=points.astype(np.float32), confidence=confidence.astype(np.float32),
-        landmark_valid=(confidence.max(1) > 0) & bundle.present[frame_of, view_of], head_R=head_R, head_t=head_t, K=bundle.K[view_of],
-        pose_valid=poses.valid[frame_of], pose_source=np.full(T * V, "calibrated"),
-        neck=poses.neck[frame_of], gaze=poses.gaze[frame_of], gaze_valid=poses.gaze_valid[frame_of],
-        timestamps=np.arange(T * V, dtype=float), static=np.zeros(T * V, bool), code_index=time_of,
+        frames=images.reshape(T * V, *images.shape[2:]),
+        masks=masks.reshape(T * V, *masks.shape[2:]),
+        points=points.astype(np.float32),
+        confidence=confidence.astype(np.float32),
+        landmark_valid=(confidence.max(1) > 0) & bundle.present[frame_of, view_of],
+        head_R=head_R,
+        head_t=head_t,
+        K=bundle.K[view_of],
+        pose_valid=poses.valid[frame_of],
+        pose_source=np.full(T * V, "calibrated"),
+        neck=poses.neck[frame_of],
+        gaze=poses.gaze[frame_of],
+        gaze_valid=poses.gaze_valid[frame_of],
+        timestamps=np.arange(T * V, dtype=float),
+        static=np.zeros(T * V, bool),
+        code_index=time_of,
     )
     return inputs, FoldedViews(frame_of, view_of)

@@ -22,6 +22,10 @@ def template_uv_atlas(template: HeadTemplate, size: int) -> UVAtlas:
     n_head = template.num_head_vertices
     face_ids = np.flatnonzero((template.face_material == 0) & (template.faces < n_head).all(1))
     return UVAtlas(
-        size=int(size), uv=np.asarray(template.uv[:n_head], np.float64), faces=np.asarray(template.faces[face_ids], np.int64),
-        face_ids=face_ids.astype(np.int64), vertex_ids=np.asarray(template.rig.weld[:n_head], np.int64), key=f"{TEMPLATE_LAYOUT_KEY}-{size}",
+        size=int(size),
+        uv=np.asarray(template.uv[:n_head], np.float64),
+        faces=np.asarray(template.faces[face_ids], np.int64),
+        face_ids=face_ids.astype(np.int64),
+        vertex_ids=np.asarray(template.rig.weld[:n_head], np.int64),
+        key=f"{TEMPLATE_LAYOUT_KEY}-{size}",
     )

@@ -17,11 +17,16 @@ import torch
 
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.uv_anchors import anchor_positions, build_uv_anchors
-from uravatar.render.appearance import GaussianAppearance, RadianceTransferConfig, lambertian_transfer, shade_gaussians
+from uravatar.headmodel.rig import Pose
+from uravatar.render.appearance import (
+    GaussianAppearance,
+    RadianceTransferConfig,
+    lambertian_transfer,
+    shade_gaussians,
+)
 from uravatar.render.lighting import DistantLights, project_lights_to_sh
 from uravatar.render.splatting import SplatSettings, splat
 from uravatar.render.surface_gaussians import SurfaceGaussianSettings, gaussians_on_mesh
-from uravatar.headmodel.rig import Pose
 from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings
 from uravatar.synth.subject import Subject
 
@@ -49,7 +54,14 @@ def _texel_values(texture: np.ndarray, size: int, texel: torch.Tensor) -> torch.
     return torch.as_tensor(small, dtype=torch.float64)[texel]
 
 
-def relight_check(subject: Subject, camera: PinholeCamera, light_direction: np.ndarray, irradiance: float, uv_size: int, eye_uv_size: int) -> RelightCheck:
+def relight_check(
+    subject: Subject,
+    camera: PinholeCamera,
+    light_direction: np.ndarray,
+    irradiance: float,
+    uv_size: int,
+    eye_uv_size: int,
+) -> RelightCheck:
     mesh, _ = subject.scene(Pose.neutral())
     rig = subject.rig
     vertices = torch.as_tensor(mesh.vertices, dtype=torch.float64)
@@ -60,9 +72,27 @@ def relight_check(subject: Subject, camera: PinholeCamera, light_direction: np.n
     n_head = rig.num_head_vertices
     n_eye = rig.eyeball.unit_positions.shape[0]
     parts = [
-        (torch.as_tensor(rig.topology.faces), uv_size, subject.maps.albedo, subject.maps.roughness, subject.maps.specular),
-        (torch.as_tensor(rig.eyeball.faces + n_head), eye_uv_size, subject.maps.eye_albedo, subject.maps.eye_roughness, subject.maps.eye_specular),
-        (torch.as_tensor(rig.eyeball.faces + n_head + n_eye), eye_uv_size, subject.maps.eye_albedo, subject.maps.eye_roughness, subject.maps.eye_specular),
+        (
+            torch.as_tensor(rig.topology.faces),
+            uv_size,
+            subject.maps.albedo,
+            subject.maps.roughness,
+            subject.maps.specular,
+        ),
+        (
+            torch.as_tensor(rig.eyeball.faces + n_head),
+            eye_uv_size,
+            subject.maps.eye_albedo,
+            subject.maps.eye_roughness,
+            subject.maps.eye_specular,
+        ),
+        (
+            torch.as_tensor(rig.eyeball.faces + n_head + n_eye),
+            eye_uv_size,
+            subject.maps.eye_albedo,
+            subject.maps.eye_roughness,
+            subject.maps.eye_specular,
+        ),
     ]
     means, quats, scales, normals, albedo, rough, f0 = [], [], [], [], [], [], []
     for faces, size, alb, rgh, spec in parts:
@@ -71,7 +101,9 @@ def relight_check(subject: Subject, camera: PinholeCamera, light_direction: np.n
         means.append(g.means)
         quats.append(g.quats)
         scales.append(g.scales)
-        normals.append(torch.nn.functional.normalize(anchor_positions(anchors, smooth_normals, faces), dim=-1))
+        normals.append(
+            torch.nn.functional.normalize(anchor_positions(anchors, smooth_normals, faces), dim=-1)
+        )
         albedo.append(_texel_values(alb, size, anchors.texel))
         rough.append(_texel_values(rgh, size, anchors.texel)[:, 0])
         f0.append(_texel_values(spec, size, anchors.texel)[:, 0])
@@ -82,18 +114,37 @@ def relight_check(subject: Subject, camera: PinholeCamera, light_direction: np.n
     color, mono = lambertian_transfer(normals, config)
     # GGX roughness r has lobe width ≈ α = r² (radians); its mirror peak is F0 / (4π α²).
     alpha_ggx = (rough**2).clamp_min(MIN_SG_ROUGHNESS)
-    appearance = GaussianAppearance(albedo, color, mono, torch.zeros_like(normals), alpha_ggx, (f0 / (4.0 * np.pi * alpha_ggx**2)).clamp(0.0, 1.0))
+    appearance = GaussianAppearance(
+        albedo,
+        color,
+        mono,
+        torch.zeros_like(normals),
+        alpha_ggx,
+        (f0 / (4.0 * np.pi * alpha_ggx**2)).clamp(0.0, 1.0),
+    )
     direction = torch.as_tensor(light_direction / np.linalg.norm(light_direction), dtype=torch.float64)[None]
     lights = DistantLights(direction, torch.full((1, 3), float(irradiance), dtype=torch.float64))
     cam = camera.to(torch.float64)
-    shaded = shade_gaussians(appearance, means, normals, cam.center, lights, project_lights_to_sh(lights, config.sh_degree))
+    shaded = shade_gaussians(
+        appearance, means, normals, cam.center, lights, project_lights_to_sh(lights, config.sh_degree)
+    )
     with torch.no_grad():
-        out = splat(means, quats, scales, torch.full((means.shape[0],), OPACITY, dtype=torch.float64), shaded.total.detach(), [cam], settings=SplatSettings(backend="torch"))
+        out = splat(
+            means,
+            quats,
+            scales,
+            torch.full((means.shape[0],), OPACITY, dtype=torch.float64),
+            shaded.total.detach(),
+            [cam],
+            settings=SplatSettings(backend="torch"),
+        )
     gaussian = out.features[0].numpy()
     g_alpha = out.alpha[0].numpy()
 
     renderer = GroundTruthRenderer(subject.maps, RenderSettings(supersample=1, shadow_map_size=512))
-    truth = renderer.render(renderer.light(mesh, Lights("directional", direction.numpy(), np.full((1, 3), irradiance))), camera)
+    truth = renderer.render(
+        renderer.light(mesh, Lights("directional", direction.numpy(), np.full((1, 3), irradiance))), camera
+    )
     mask = (truth.alpha > 0.99) & (g_alpha > 0.99)
     mae = float(np.abs(gaussian - truth.rgb)[mask].mean())
     baseline = float(np.abs(truth.rgb[mask] - truth.rgb[mask].mean()).mean())

@@ -7,8 +7,12 @@ import numpy as np
 from uravatar.headmodel import topology as tpl
 from uravatar.headmodel.rig import Identity
 
-_HAIR_COLORS = np.array([[0.02, 0.015, 0.01], [0.08, 0.045, 0.02], [0.22, 0.13, 0.05], [0.35, 0.28, 0.16], [0.18, 0.05, 0.02]])
-_IRIS_COLORS = np.array([[0.08, 0.04, 0.015], [0.12, 0.20, 0.30], [0.10, 0.16, 0.06], [0.20, 0.12, 0.04], [0.22, 0.26, 0.30]])
+_HAIR_COLORS = np.array(
+    [[0.02, 0.015, 0.01], [0.08, 0.045, 0.02], [0.22, 0.13, 0.05], [0.35, 0.28, 0.16], [0.18, 0.05, 0.02]]
+)
+_IRIS_COLORS = np.array(
+    [[0.08, 0.04, 0.015], [0.12, 0.20, 0.30], [0.10, 0.16, 0.06], [0.20, 0.12, 0.04], [0.22, 0.26, 0.30]]
+)
 
 
 def sample_identity(seed: int) -> Identity:

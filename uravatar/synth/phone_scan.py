@@ -18,10 +18,10 @@ import torch
 
 from uravatar.config import ScalePreset
 from uravatar.geometry.camera import PinholeCamera, intrinsics_from_fov
-from uravatar.synth.background import Room, build_room
-from uravatar.render.latlong import sample_latlong
-from uravatar.render.environments import DirectionalLights, median_cut_lights
 from uravatar.headmodel.rig import EXPRESSIONS, Pose
+from uravatar.render.environments import DirectionalLights, median_cut_lights
+from uravatar.render.latlong import sample_latlong
+from uravatar.synth.background import Room, build_room
 from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings
 from uravatar.synth.subject import Subject, auto_exposure, project_landmarks
 
@@ -66,7 +66,9 @@ def _smooth_noise(rng: np.random.Generator, n: int, knots: int) -> np.ndarray:
     return np.interp(np.linspace(0.0, 1.0, n), grid, values)
 
 
-def orbit_cameras(preset: ScalePreset, settings: PhoneScanSettings, rng: np.random.Generator) -> list[PinholeCamera]:
+def orbit_cameras(
+    preset: ScalePreset, settings: PhoneScanSettings, rng: np.random.Generator
+) -> list[PinholeCamera]:
     """Cameras of the neutral orbit then the expression segment, looking at the head."""
     n_orbit, n_expr = preset.neutral_frames, preset.expression_frames
     t = np.linspace(0.0, 1.0, n_orbit)
@@ -82,11 +84,26 @@ def orbit_cameras(preset: ScalePreset, settings: PhoneScanSettings, rng: np.rand
     K = intrinsics_from_fov(settings.fov_y_deg, preset.phone_width, preset.phone_height, dtype=torch.float64)
     cams = []
     for i in range(n):
-        direction = np.array([np.sin(yaw[i]) * np.cos(pitch[i]), np.sin(pitch[i]), np.cos(yaw[i]) * np.cos(pitch[i])])
+        direction = np.array(
+            [np.sin(yaw[i]) * np.cos(pitch[i]), np.sin(pitch[i]), np.cos(yaw[i]) * np.cos(pitch[i])]
+        )
         eye = HEAD_CENTRE + distance[i] * direction
         target = HEAD_CENTRE + distance[i] * np.array([jitter[0, i], jitter[1, i], 0.0])
         up = np.array([np.sin(jitter[2, i]), np.cos(jitter[2, i]), 0.0])
-        cams.append(PinholeCamera.look_at(eye, target, up, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), preset.phone_width, preset.phone_height, dtype=torch.float64))
+        cams.append(
+            PinholeCamera.look_at(
+                eye,
+                target,
+                up,
+                float(K[0, 0]),
+                float(K[1, 1]),
+                float(K[0, 2]),
+                float(K[1, 2]),
+                preset.phone_width,
+                preset.phone_height,
+                dtype=torch.float64,
+            )
+        )
     return cams
 
 
@@ -96,7 +113,18 @@ def still_cameras(preset: ScalePreset, settings: PhoneScanSettings) -> list[Pinh
     K = intrinsics_from_fov(settings.fov_y_deg, preset.phone_width, preset.phone_height, dtype=torch.float64)
     pitch = np.radians(5.0)
     eye = HEAD_CENTRE + settings.distance * np.array([0.0, np.sin(pitch), np.cos(pitch)])
-    cam = PinholeCamera.look_at(eye, HEAD_CENTRE, np.array([0.0, 1.0, 0.0]), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), preset.phone_width, preset.phone_height, dtype=torch.float64)
+    cam = PinholeCamera.look_at(
+        eye,
+        HEAD_CENTRE,
+        np.array([0.0, 1.0, 0.0]),
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        preset.phone_width,
+        preset.phone_height,
+        dtype=torch.float64,
+    )
     return [cam] * n
 
 
@@ -113,7 +141,13 @@ def talking_poses(count: int) -> list[Pose]:
         expr[2] = 0.8 * _bump(t, 0.66, 0.03)
         expr[3] = _bump(t, 0.40, 0.01) + _bump(t, 0.90, 0.01)
         expr[4] = _bump(t, 0.40, 0.01)
-        neck = np.array([0.5 * np.sin(2.0 * np.pi * t), 0.15 * np.sin(4.0 * np.pi * t + 0.5), 0.05 * np.sin(2.0 * np.pi * t + 1.0)])
+        neck = np.array(
+            [
+                0.5 * np.sin(2.0 * np.pi * t),
+                0.15 * np.sin(4.0 * np.pi * t + 0.5),
+                0.05 * np.sin(2.0 * np.pi * t + 1.0),
+            ]
+        )
         sweep = 0.3 * np.sin(2.0 * np.pi * (t - 0.55) / 0.2) * (0.55 < t < 0.75)
         gaze_one = np.array([-0.8 * neck[0] + sweep, -0.8 * neck[1]])
         poses.append(Pose(np.clip(expr, 0.0, 1.0), np.stack([gaze_one, gaze_one]), neck))
@@ -139,7 +173,13 @@ def expression_poses(n_orbit: int, n_expr: int) -> list[Pose]:
         gaze_yaw = 0.35 * np.sin(2.0 * np.pi * sweep) * (0.6 < t < 0.9)
         gaze_pitch = 0.2 * _bump(t, 0.75, 0.04)
         gaze = np.array([[gaze_yaw, gaze_pitch], [gaze_yaw, gaze_pitch]])
-        neck = np.array([0.25 * np.sin(2.0 * np.pi * t), 0.10 * np.sin(4.0 * np.pi * t), 0.05 * np.sin(2.0 * np.pi * t + 1.0)])
+        neck = np.array(
+            [
+                0.25 * np.sin(2.0 * np.pi * t),
+                0.10 * np.sin(4.0 * np.pi * t),
+                0.05 * np.sin(2.0 * np.pi * t + 1.0),
+            ]
+        )
         poses.append(Pose(np.clip(expr, 0.0, 1.0), gaze, neck))
     return poses
 
@@ -165,17 +205,27 @@ class PhoneFrame:
     vertices: np.ndarray
 
 
-def render_phone_scan(subject: Subject, env: np.ndarray, preset: ScalePreset, settings: PhoneScanSettings, seed: int) -> Iterator[PhoneFrame]:
+def render_phone_scan(
+    subject: Subject, env: np.ndarray, preset: ScalePreset, settings: PhoneScanSettings, seed: int
+) -> Iterator[PhoneFrame]:
     """Yields the phone scan's frames in order (so callers can stream them to a video)."""
     rng = np.random.default_rng(seed * 4099 + 11)
     if settings.capture not in CAPTURES:
         raise ValueError(f"capture must be one of {CAPTURES}, got {settings.capture!r}")
     still = settings.capture == CAPTURE_STILL
     cams = still_cameras(preset, settings) if still else orbit_cameras(preset, settings, rng)
-    poses = talking_poses(len(cams)) if still else expression_poses(preset.neutral_frames, preset.expression_frames)
+    poses = (
+        talking_poses(len(cams))
+        if still
+        else expression_poses(preset.neutral_frames, preset.expression_frames)
+    )
     lights = environment_lights(env, preset.environment_lights)
-    renderer = GroundTruthRenderer(subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size))
-    room = build_room(seed, settings.room_texture_size, brightness=np.median(env.reshape(-1, 3), axis=0) * 1.5)
+    renderer = GroundTruthRenderer(
+        subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size)
+    )
+    room = build_room(
+        seed, settings.room_texture_size, brightness=np.median(env.reshape(-1, 3), axis=0) * 1.5
+    )
     exposure = None
     lit = None
     for i, (cam, pose) in enumerate(zip(cams, poses)):
@@ -198,12 +248,29 @@ def sensor_noise(rgb: np.ndarray, settings: PhoneScanSettings, rng: np.random.Ge
 
 def heldout_cameras(preset: ScalePreset) -> list[PinholeCamera]:
     """Evaluation views spread over ±35° yaw at 0.6 m, framing head and shoulders."""
-    yaws = np.radians(np.linspace(-35.0, 35.0, preset.heldout_views)) if preset.heldout_views > 1 else np.zeros(1)
+    yaws = (
+        np.radians(np.linspace(-35.0, 35.0, preset.heldout_views))
+        if preset.heldout_views > 1
+        else np.zeros(1)
+    )
     K = intrinsics_from_fov(40.0, preset.studio_width, preset.studio_height, dtype=torch.float64)
     cams = []
     for yaw in yaws:
         eye = HEAD_CENTRE + 0.6 * np.array([np.sin(yaw), 0.05, np.cos(yaw)])
-        cams.append(PinholeCamera.look_at(eye, HEAD_CENTRE - np.array([0.0, 0.03, 0.0]), [0.0, 1.0, 0.0], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), preset.studio_width, preset.studio_height, dtype=torch.float64))
+        cams.append(
+            PinholeCamera.look_at(
+                eye,
+                HEAD_CENTRE - np.array([0.0, 0.03, 0.0]),
+                [0.0, 1.0, 0.0],
+                float(K[0, 0]),
+                float(K[1, 1]),
+                float(K[0, 2]),
+                float(K[1, 2]),
+                preset.studio_width,
+                preset.studio_height,
+                dtype=torch.float64,
+            )
+        )
     return cams
 
 
@@ -226,11 +293,15 @@ class HeldoutFrame:
     vertices: np.ndarray
 
 
-def render_heldout(subject: Subject, env: np.ndarray, preset: ScalePreset, exposure_target: float) -> tuple[list[HeldoutFrame], float]:
+def render_heldout(
+    subject: Subject, env: np.ndarray, preset: ScalePreset, exposure_target: float
+) -> tuple[list[HeldoutFrame], float]:
     """All views × frames of one held-out environment, with the environment as background.
     Returns the frames and the exposure applied (a camera setting the capture records)."""
     lights = environment_lights(env, preset.environment_lights)
-    renderer = GroundTruthRenderer(subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size))
+    renderer = GroundTruthRenderer(
+        subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size)
+    )
     background = lambda origin, dirs: sample_latlong(env, dirs)  # noqa: E731
     frames: list[HeldoutFrame] = []
     exposure = None
@@ -245,4 +316,15 @@ def render_heldout(subject: Subject, env: np.ndarray, preset: ScalePreset, expos
     return frames, float(exposure if exposure is not None else 1.0)
 
 
-__all__ = ["CAPTURES", "CAPTURE_ORBIT", "CAPTURE_STILL", "still_cameras", "talking_poses", "PhoneScanSettings", "render_phone_scan", "render_heldout", "sensor_noise", "Room"]
+__all__ = [
+    "CAPTURES",
+    "CAPTURE_ORBIT",
+    "CAPTURE_STILL",
+    "still_cameras",
+    "talking_poses",
+    "PhoneScanSettings",
+    "render_phone_scan",
+    "render_heldout",
+    "sensor_noise",
+    "Room",
+]

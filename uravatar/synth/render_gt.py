@@ -126,7 +126,15 @@ class _ShadowMap:
     texel_size: Callable[[torch.Tensor], torch.Tensor]  # light-space depth [N] → metres per texel
 
 
-def _shadow_map(lights: Lights, k: int, vertices: torch.Tensor, faces: torch.Tensor, centre: np.ndarray, radius: float, size: int) -> _ShadowMap:
+def _shadow_map(
+    lights: Lights,
+    k: int,
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    centre: np.ndarray,
+    radius: float,
+    size: int,
+) -> _ShadowMap:
     if lights.kind == "directional":
         rot = torch.as_tensor(_frame_looking_along(-lights.vectors[k]), dtype=vertices.dtype)
         ctr = torch.as_tensor(centre, dtype=vertices.dtype)
@@ -146,10 +154,20 @@ def _shadow_map(lights: Lights, k: int, vertices: torch.Tensor, faces: torch.Ten
         dist = float(np.linalg.norm(eye - centre))
         half_fov = np.arcsin(min(radius / dist, 0.99))
         focal = (size - 1) / 2.0 / np.tan(half_fov)
-        helper = np.array([0.0, 1.0, 0.0]) if abs((centre - eye)[1] / dist) < 0.9 else np.array([0.0, 0.0, 1.0])
+        helper = (
+            np.array([0.0, 1.0, 0.0]) if abs((centre - eye)[1] / dist) < 0.9 else np.array([0.0, 0.0, 1.0])
+        )
         cam = PinholeCamera.look_at(
-            torch.as_tensor(eye), torch.as_tensor(centre), torch.as_tensor(helper),
-            focal, focal, (size - 1) / 2.0, (size - 1) / 2.0, size, size, dtype=vertices.dtype,
+            torch.as_tensor(eye),
+            torch.as_tensor(centre),
+            torch.as_tensor(helper),
+            focal,
+            focal,
+            (size - 1) / 2.0,
+            (size - 1) / 2.0,
+            size,
+            size,
+            dtype=vertices.dtype,
         )
         frag = rasterize(vertices, faces, cam)
 
@@ -162,7 +180,9 @@ def _shadow_map(lights: Lights, k: int, vertices: torch.Tensor, faces: torch.Ten
     return _ShadowMap(frag.depth.detach(), project, texel_size)
 
 
-def _shadow_visibility(smap: _ShadowMap, points: torch.Tensor, cos_light: torch.Tensor, bias: float) -> torch.Tensor:
+def _shadow_visibility(
+    smap: _ShadowMap, points: torch.Tensor, cos_light: torch.Tensor, bias: float
+) -> torch.Tensor:
     """[N] fraction of a 3×3 texel neighbourhood in which `points` are lit.
 
     The bias grows with the receiver's slope toward the light (slope-scaled depth bias):
@@ -194,7 +214,14 @@ def _irradiance_terms(lights: Lights, k: int, points: torch.Tensor) -> tuple[tor
     return to_light / d2.sqrt(), power / d2
 
 
-def _ggx_specular(n: torch.Tensor, l: torch.Tensor, v: torch.Tensor, roughness: torch.Tensor, f0: torch.Tensor, min_cos: float) -> torch.Tensor:
+def _ggx_specular(
+    n: torch.Tensor,
+    l: torch.Tensor,
+    v: torch.Tensor,
+    roughness: torch.Tensor,
+    f0: torch.Tensor,
+    min_cos: float,
+) -> torch.Tensor:
     """GGX BRDF × cos(θ_l) for unit n, l, v [N, 3], roughness and F0 [N]: → [N]."""
     h = F.normalize(l + v, dim=-1)
     n_l = (n * l).sum(-1).clamp_min(0.0)
@@ -219,7 +246,9 @@ def _sample(texture: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
 def _pixel_rays(camera: PinholeCamera) -> torch.Tensor:
     """[H, W, 3] world-space unit ray directions through pixel centres."""
     dtype = camera.K.dtype
-    v, u = torch.meshgrid(torch.arange(camera.height, dtype=dtype), torch.arange(camera.width, dtype=dtype), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(camera.height, dtype=dtype), torch.arange(camera.width, dtype=dtype), indexing="ij"
+    )
     pix = torch.stack([u, v, torch.ones_like(u)], -1)
     cam_dirs = pix @ torch.linalg.inv(camera.K).T
     return F.normalize(cam_dirs @ camera.R, dim=-1)
@@ -261,8 +290,24 @@ class GroundTruthRenderer:
         self.settings = settings
         self.dtype = dtype
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)  # noqa: E731
-        self.skin = torch.cat([t(maps.albedo), t(maps.roughness)[..., None], t(maps.specular)[..., None], t(maps.scatter)[..., None]], -1)
-        self.eye = torch.cat([t(maps.eye_albedo), t(maps.eye_roughness)[..., None], t(maps.eye_specular)[..., None], torch.zeros_like(t(maps.eye_roughness))[..., None]], -1)
+        self.skin = torch.cat(
+            [
+                t(maps.albedo),
+                t(maps.roughness)[..., None],
+                t(maps.specular)[..., None],
+                t(maps.scatter)[..., None],
+            ],
+            -1,
+        )
+        self.eye = torch.cat(
+            [
+                t(maps.eye_albedo),
+                t(maps.eye_roughness)[..., None],
+                t(maps.eye_specular)[..., None],
+                torch.zeros_like(t(maps.eye_roughness))[..., None],
+            ],
+            -1,
+        )
 
     def light(self, mesh: SceneMesh, lights: Lights) -> LitFrame:
         s = self.settings
@@ -272,7 +317,10 @@ class GroundTruthRenderer:
         normals = torch.as_tensor(normals_np, dtype=self.dtype)
         centre = 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0))
         radius = float(np.linalg.norm(mesh.vertices - centre, axis=1).max()) * 1.02
-        maps = [_shadow_map(lights, k, verts, faces, centre, radius, s.shadow_map_size) for k in range(len(lights.power))]
+        maps = [
+            _shadow_map(lights, k, verts, faces, centre, radius, s.shadow_map_size)
+            for k in range(len(lights.power))
+        ]
 
         # Vertex irradiance, diffused over the surface per channel.
         offset = verts + s.normal_offset * normals
@@ -289,12 +337,22 @@ class GroundTruthRenderer:
             for _ in range(steps):
                 x = 0.5 * x + 0.5 * (adj @ x)
             diffused[:, c] = x
-        return LitFrame(mesh, lights, verts, faces, normals, maps, torch.as_tensor(diffused, dtype=self.dtype))
+        return LitFrame(
+            mesh, lights, verts, faces, normals, maps, torch.as_tensor(diffused, dtype=self.dtype)
+        )
 
-    def render(self, frame: LitFrame, camera: PinholeCamera, background: Background | None = None) -> RenderResult:
+    def render(
+        self, frame: LitFrame, camera: PinholeCamera, background: Background | None = None
+    ) -> RenderResult:
         s = self.settings
         mesh, lights = frame.mesh, frame.lights
-        verts, faces, normals, maps, diffused = frame.vertices, frame.faces, frame.normals, frame.shadow_maps, frame.diffused_irradiance
+        verts, faces, normals, maps, diffused = (
+            frame.vertices,
+            frame.faces,
+            frame.normals,
+            frame.shadow_maps,
+            frame.diffused_irradiance,
+        )
         cam = camera.scaled(float(s.supersample)).to(self.dtype)
         with torch.no_grad():
             frag = rasterize(verts, faces, cam)
@@ -302,15 +360,24 @@ class GroundTruthRenderer:
             flat_hit = hit.reshape(-1)
             attrs = torch.cat([verts, normals, torch.as_tensor(mesh.uv, dtype=self.dtype), diffused], -1)
             interp = interpolate(attrs, faces, frag).reshape(-1, attrs.shape[1])[flat_hit]
-            p, n, uv, e_sss = interp[:, :3], F.normalize(interp[:, 3:6], dim=-1), interp[:, 6:8], interp[:, 8:11]
-            material = torch.as_tensor(mesh.face_material, dtype=torch.long)[frag.triangle_id.reshape(-1)[flat_hit]]
+            p, n, uv, e_sss = (
+                interp[:, :3],
+                F.normalize(interp[:, 3:6], dim=-1),
+                interp[:, 6:8],
+                interp[:, 8:11],
+            )
+            material = torch.as_tensor(mesh.face_material, dtype=torch.long)[
+                frag.triangle_id.reshape(-1)[flat_hit]
+            ]
             is_eye = (material == 1)[:, None]
             texels = torch.where(is_eye, _sample(self.eye, uv), _sample(self.skin, uv))
             albedo, rough, f0, scatter = texels[:, :3], texels[:, 3], texels[:, 4], texels[:, 5]
 
             view = F.normalize(cam.center.to(self.dtype) - p, dim=-1)
             # Interpolated normals can face away at silhouettes; flip them toward the viewer.
-            n = torch.where(((n * view).sum(-1, keepdim=True) < 0), n - 2 * (n * view).sum(-1, keepdim=True) * view, n)
+            n = torch.where(
+                ((n * view).sum(-1, keepdim=True) < 0), n - 2 * (n * view).sum(-1, keepdim=True) * view, n
+            )
             n = F.normalize(n, dim=-1)
             query = p + s.normal_offset * n
             e_direct = torch.zeros_like(p)
@@ -337,4 +404,8 @@ class GroundTruthRenderer:
             stack = torch.cat([image, flat_hit.to(self.dtype)[:, None], eye_cov[:, None]], -1)
             stack = stack.reshape(height, width, 5).permute(2, 0, 1)[None]
             pooled = F.avg_pool2d(stack, s.supersample)[0].permute(1, 2, 0).numpy()
-        return RenderResult(pooled[..., :3].astype(np.float32), pooled[..., 3].astype(np.float32), pooled[..., 4].astype(np.float32))
+        return RenderResult(
+            pooled[..., :3].astype(np.float32),
+            pooled[..., 3].astype(np.float32),
+            pooled[..., 4].astype(np.float32),
+        )

@@ -49,13 +49,32 @@ class StudioSettings:
 def studio_cameras(preset: ScalePreset, settings: StudioSettings) -> list[PinholeCamera]:
     """Views on two rings (eye level and above/below alternately) over the front."""
     n = preset.studio_views
-    yaws = np.radians(np.linspace(-settings.yaw_range_deg, settings.yaw_range_deg, n)) if n > 1 else np.zeros(1)
-    pitches = np.radians(np.where(np.arange(n) % 2 == 0, 0.0, 22.0) * np.where(np.arange(n) % 4 == 3, -1.0, 1.0))
-    K = intrinsics_from_fov(settings.fov_y_deg, preset.studio_width, preset.studio_height, dtype=torch.float64)
+    yaws = (
+        np.radians(np.linspace(-settings.yaw_range_deg, settings.yaw_range_deg, n)) if n > 1 else np.zeros(1)
+    )
+    pitches = np.radians(
+        np.where(np.arange(n) % 2 == 0, 0.0, 22.0) * np.where(np.arange(n) % 4 == 3, -1.0, 1.0)
+    )
+    K = intrinsics_from_fov(
+        settings.fov_y_deg, preset.studio_width, preset.studio_height, dtype=torch.float64
+    )
     cams = []
     for yaw, pitch in zip(yaws, pitches):
         d = np.array([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)])
-        cams.append(PinholeCamera.look_at(HEAD_CENTRE + settings.camera_distance * d, HEAD_CENTRE, [0.0, 1.0, 0.0], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), preset.studio_width, preset.studio_height, dtype=torch.float64))
+        cams.append(
+            PinholeCamera.look_at(
+                HEAD_CENTRE + settings.camera_distance * d,
+                HEAD_CENTRE,
+                [0.0, 1.0, 0.0],
+                float(K[0, 0]),
+                float(K[1, 1]),
+                float(K[0, 2]),
+                float(K[1, 2]),
+                preset.studio_width,
+                preset.studio_height,
+                dtype=torch.float64,
+            )
+        )
     return cams
 
 
@@ -129,13 +148,17 @@ class StudioCapture:
     frames: list[StudioFrame]
 
 
-def render_studio(subject: Subject, preset: ScalePreset, settings: StudioSettings, seed: int) -> StudioCapture:
+def render_studio(
+    subject: Subject, preset: ScalePreset, settings: StudioSettings, seed: int
+) -> StudioCapture:
     rng = np.random.default_rng(seed * 6151 + 29)
     cams = studio_cameras(preset, settings)
     positions, intensity = light_rig(preset.studio_lights, settings)
     patterns, per_frame = light_patterns(preset.studio_frames, preset.studio_lights, rng)
     poses = studio_poses(preset.studio_frames, rng)
-    renderer = GroundTruthRenderer(subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size))
+    renderer = GroundTruthRenderer(
+        subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size)
+    )
     exposure = None
     out: list[StudioFrame] = []
     vertices = []
@@ -150,4 +173,6 @@ def render_studio(subject: Subject, preset: ScalePreset, settings: StudioSetting
                 exposure = auto_exposure(result.rgb, result.alpha, settings.exposure_target)
             lm, vis = project_landmarks(mesh, landmarks3d, cam)
             out.append(StudioFrame(f, v, result.rgb * exposure, result.alpha, lm, vis))
-    return StudioCapture(cams, positions, intensity, patterns, per_frame, poses, np.stack(vertices), float(exposure), out)
+    return StudioCapture(
+        cams, positions, intensity, patterns, per_frame, poses, np.stack(vertices), float(exposure), out
+    )

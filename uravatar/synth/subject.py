@@ -43,7 +43,9 @@ def build_subject(seed: int, preset: ScalePreset) -> Subject:
     return Subject(identity, rig, maps)
 
 
-def project_landmarks(mesh: SceneMesh, landmarks: np.ndarray, camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
+def project_landmarks(
+    mesh: SceneMesh, landmarks: np.ndarray, camera: PinholeCamera
+) -> tuple[np.ndarray, np.ndarray]:
     """2D landmarks [L, 2] in pixels and visibility [L] (in frame and not occluded)."""
     cam = camera.to(torch.float64)
     frag = rasterize(torch.as_tensor(mesh.vertices), torch.as_tensor(mesh.faces), cam)

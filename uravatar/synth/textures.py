@@ -45,7 +45,9 @@ class MaterialMaps:
     eye_specular: np.ndarray
 
 
-def fractal_noise(rng: np.random.Generator, size: int, base_cells: int, octaves: int, persistence: float = 0.5) -> np.ndarray:
+def fractal_noise(
+    rng: np.random.Generator, size: int, base_cells: int, octaves: int, persistence: float = 0.5
+) -> np.ndarray:
     """[size, size] value noise in about [-1, 1], built by bicubic upsampling of random grids."""
     out = np.zeros((size, size))
     amplitude, total = 1.0, 0.0
@@ -63,7 +65,9 @@ def _smooth_box(x: np.ndarray, lo: float, hi: float, soft: float) -> np.ndarray:
     return np.clip((x - lo) / soft + 0.5, 0, 1) * np.clip((hi - x) / soft + 0.5, 0, 1)
 
 
-def head_maps(identity: Identity, size: int, heights_of_v) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def head_maps(
+    identity: Identity, size: int, heights_of_v
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Albedo, roughness, specular, scatter for the head UV layout.
 
     `heights_of_v` maps the v parameter [N] to the subject's neutral height [N] in metres, so
@@ -84,7 +88,7 @@ def head_maps(identity: Identity, size: int, heights_of_v) -> tuple[np.ndarray, 
         np.exp(-0.5 * (((np.abs(az) - 0.5) / 0.15) ** 2 + ((y + 0.025) / 0.018) ** 2))
         + 0.6 * np.exp(-0.5 * ((az / 0.08) ** 2 + ((y + 0.03) / 0.01) ** 2))
     )
-    albedo *= (1.0 + 0.25 * red[..., None] * np.array([0.3, -0.25, -0.2]))
+    albedo *= 1.0 + 0.25 * red[..., None] * np.array([0.3, -0.25, -0.2])
 
     count = int(identity.freckles * size * size / 150)
     if count:
@@ -113,14 +117,20 @@ def head_maps(identity: Identity, size: int, heights_of_v) -> tuple[np.ndarray, 
     albedo = albedo * (1.0 - 0.45 * lip[..., None] * (1.0 - LIP_TINT))
     roughness -= 0.15 * lip
     specular += 0.008 * lip
-    mouth_line = _smooth_box(az, -0.22, 0.22, 0.04) * _smooth_box(y - tpl.MOUTH_HEIGHT, -0.0016, 0.0016, 0.001)
+    mouth_line = _smooth_box(az, -0.22, 0.22, 0.04) * _smooth_box(
+        y - tpl.MOUTH_HEIGHT, -0.0016, 0.0016, 0.001
+    )
     albedo = albedo * (1 - mouth_line[..., None]) + INNER_MOUTH * mouth_line[..., None]
 
     hairline = 0.058 + identity.hairline - 0.11 * (np.abs(az) / np.pi) ** 1.3
     hair_noise = fractal_noise(rng, size, 16, 3)
     hair = np.clip((y - hairline + 0.004 * hair_noise) / 0.006 + 0.5, 0, 1) * (y > -0.15)
-    streaks = cv2.resize(rng.uniform(-1, 1, (max(size // 8, 2), size)), (size, size), interpolation=cv2.INTER_CUBIC)
-    hair_albedo = np.asarray(identity.hair_color) * (1.0 + 0.35 * streaks[..., None] + 0.2 * hair_noise[..., None])
+    streaks = cv2.resize(
+        rng.uniform(-1, 1, (max(size // 8, 2), size)), (size, size), interpolation=cv2.INTER_CUBIC
+    )
+    hair_albedo = np.asarray(identity.hair_color) * (
+        1.0 + 0.35 * streaks[..., None] + 0.2 * hair_noise[..., None]
+    )
     albedo = albedo * (1 - hair[..., None]) + hair_albedo * hair[..., None]
     roughness = roughness * (1 - hair) + 0.55 * hair
     specular = specular * (1 - hair) + 0.045 * hair
@@ -129,7 +139,9 @@ def head_maps(identity: Identity, size: int, heights_of_v) -> tuple[np.ndarray, 
     shirt = np.clip((SHIRT_HEIGHT - y) / 0.004 + 0.5, 0, 1)
     pattern = np.sin(az * 24.0) * np.sin(y * 180.0)
     weave = fractal_noise(rng, size, size // 2, 2)
-    shirt_albedo = np.asarray(identity.shirt_color) * (1.0 + 0.35 * np.sign(pattern)[..., None] + 0.15 * weave[..., None])
+    shirt_albedo = np.asarray(identity.shirt_color) * (
+        1.0 + 0.35 * np.sign(pattern)[..., None] + 0.15 * weave[..., None]
+    )
     albedo = albedo * (1 - shirt[..., None]) + shirt_albedo * shirt[..., None]
     roughness = roughness * (1 - shirt) + 0.85 * shirt
     specular = specular * (1 - shirt) + 0.02 * shirt
@@ -148,7 +160,9 @@ def eye_maps(identity: Identity, size: int) -> tuple[np.ndarray, np.ndarray, np.
     rng = np.random.default_rng(identity.seed * 104729 + 3)
     texel = (np.arange(size) + 0.5) / size
     uu, vv = np.meshgrid(texel, texel)
-    fibres = cv2.resize(rng.uniform(-1, 1, (1, max(size // 2, 2))), (size, size), interpolation=cv2.INTER_LINEAR)
+    fibres = cv2.resize(
+        rng.uniform(-1, 1, (1, max(size // 2, 2))), (size, size), interpolation=cv2.INTER_LINEAR
+    )
     iris = np.asarray(identity.iris_color) * (1.0 + 0.5 * fibres[..., None]) * (0.6 + 3.0 * vv[..., None])
     limbus = np.exp(-0.5 * ((vv - IRIS_RADIUS) / 0.012) ** 2)[..., None]
     veins = np.clip(fractal_noise(rng, size, 16, 3), 0, 1)[..., None] * (vv[..., None] > 0.25)
@@ -160,7 +174,9 @@ def eye_maps(identity: Identity, size: int) -> tuple[np.ndarray, np.ndarray, np.
     return np.clip(albedo, 0.005, 0.95).astype(np.float32), roughness, specular
 
 
-def build_material_maps(identity: Identity, texture_size: int, eye_texture_size: int, heights_of_v) -> MaterialMaps:
+def build_material_maps(
+    identity: Identity, texture_size: int, eye_texture_size: int, heights_of_v
+) -> MaterialMaps:
     albedo, roughness, specular, scatter = head_maps(identity, texture_size, heights_of_v)
     eye_albedo, eye_roughness, eye_specular = eye_maps(identity, eye_texture_size)
     return MaterialMaps(albedo, roughness, specular, scatter, eye_albedo, eye_roughness, eye_specular)

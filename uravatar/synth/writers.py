@@ -20,14 +20,14 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from uravatar.io.capture_format import CAPTURE_FORMAT, CAPTURE_VERSION
+from uravatar.headmodel import topology as tpl
+from uravatar.headmodel.rig import Pose
 from uravatar.io.arrays import save_npz
 from uravatar.io.atomic import atomic_path, atomic_write_json, atomic_write_text
+from uravatar.io.capture_format import CAPTURE_FORMAT, CAPTURE_VERSION
 from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.images import contact_sheet, write_exr, write_png
 from uravatar.io.mp4 import open_mp4_writer
-from uravatar.headmodel import topology as tpl
-from uravatar.headmodel.rig import Pose
 from uravatar.synth.phone_scan import HeldoutFrame, PhoneFrame, PhoneScanSettings, sensor_noise
 from uravatar.synth.studio import StudioCapture
 from uravatar.synth.subject import Subject
@@ -44,9 +44,13 @@ def write_material_maps(folder: Path, maps: MaterialMaps) -> None:
         write_exr(folder / f"{name}.exr", getattr(maps, name), half=False)
 
 
-def perturb_landmarks(points: np.ndarray, visible: np.ndarray, sigma_px: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def perturb_landmarks(
+    points: np.ndarray, visible: np.ndarray, sigma_px: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     noisy = points + sigma_px * rng.standard_normal(points.shape)
-    confidence = np.where(visible, PROVIDED_CONFIDENCE[0], PROVIDED_CONFIDENCE[1]) * rng.uniform(0.9, 1.0, visible.shape)
+    confidence = np.where(visible, PROVIDED_CONFIDENCE[0], PROVIDED_CONFIDENCE[1]) * rng.uniform(
+        0.9, 1.0, visible.shape
+    )
     return noisy.astype(np.float32), confidence.astype(np.float32)
 
 
@@ -93,7 +97,18 @@ def subject_record(subject: Subject, **extra) -> dict:
     return record
 
 
-def write_phone_capture(capture_dir: Path, truth_dir: Path, subject_id: str, subject: Subject, frames: Iterable[PhoneFrame], fps: float, width: int, height: int, settings: PhoneScanSettings, seed: int) -> list[np.ndarray]:
+def write_phone_capture(
+    capture_dir: Path,
+    truth_dir: Path,
+    subject_id: str,
+    subject: Subject,
+    frames: Iterable[PhoneFrame],
+    fps: float,
+    width: int,
+    height: int,
+    settings: PhoneScanSettings,
+    seed: int,
+) -> list[np.ndarray]:
     """Streams frames into the video and writes both folders; returns contact-sheet frames."""
     rng = np.random.default_rng(seed * 7 + 101)
     capture_dir.mkdir(parents=True, exist_ok=True)
@@ -113,7 +128,9 @@ def write_phone_capture(capture_dir: Path, truth_dir: Path, subject_id: str, sub
                 vertices.append(fr.vertices.astype(np.float32))
                 lm_true.append(fr.landmarks)
                 lm_vis.append(fr.landmarks_visible)
-                noisy, conf = perturb_landmarks(fr.landmarks, fr.landmarks_visible, settings.landmark_noise_px * width / 180.0, rng)
+                noisy, conf = perturb_landmarks(
+                    fr.landmarks, fr.landmarks_visible, settings.landmark_noise_px * width / 180.0, rng
+                )
                 lm_noisy.append(noisy)
                 lm_conf.append(conf)
                 alphas.append(np.round(fr.alpha * 255).astype(np.uint8))
@@ -124,7 +141,8 @@ def write_phone_capture(capture_dir: Path, truth_dir: Path, subject_id: str, sub
     n = len(cameras)
     seg_names = [name for name in dict.fromkeys(segments) if name]  # a still-camera clip has no labels
     seg_ranges = [
-        {"name": s, "start": segments.index(s), "end": len(segments) - 1 - segments[::-1].index(s)} for s in seg_names
+        {"name": s, "start": segments.index(s), "end": len(segments) - 1 - segments[::-1].index(s)}
+        for s in seg_names
     ]
     save_npz(capture_dir / "landmarks.npz", points=np.stack(lm_noisy), confidence=np.stack(lm_conf))
     save_npz(capture_dir / "masks.npz", masks=np.stack(masks))
@@ -142,11 +160,19 @@ def write_phone_capture(capture_dir: Path, truth_dir: Path, subject_id: str, sub
             "width": width,
             "height": height,
             "segments": seg_ranges,
-            "landmarks": {"file": "landmarks.npz", "provided": True, "exact": False, "layout": LANDMARK_LAYOUT, "count": tpl.NUM_LANDMARKS},
+            "landmarks": {
+                "file": "landmarks.npz",
+                "provided": True,
+                "exact": False,
+                "layout": LANDMARK_LAYOUT,
+                "count": tpl.NUM_LANDMARKS,
+            },
             "masks": {"file": "masks.npz", "provided": True, "exact": False},
         },
     )
-    atomic_write_json(truth_dir / "cameras.json", {"convention": "opencv world->camera, x_cam = R x + t", "frames": cameras})
+    atomic_write_json(
+        truth_dir / "cameras.json", {"convention": "opencv world->camera, x_cam = R x + t", "frames": cameras}
+    )
     _write_csv(truth_dir / "poses.csv", _poses_table(poses, {"segment": segments, "frame": list(range(n))}))
     save_npz(truth_dir / "meshes.npz", vertices=np.stack(vertices), **_mesh_arrays(subject))
     save_npz(truth_dir / "landmarks.npz", points=np.stack(lm_true), visible=np.stack(lm_vis))
@@ -156,7 +182,9 @@ def write_phone_capture(capture_dir: Path, truth_dir: Path, subject_id: str, sub
     return [previews[i] for i in picks]
 
 
-def write_heldout(capture_dir: Path, truth_dir: Path, env_name: str, frames: list[HeldoutFrame], exposure: float) -> np.ndarray:
+def write_heldout(
+    capture_dir: Path, truth_dir: Path, env_name: str, frames: list[HeldoutFrame], exposure: float
+) -> np.ndarray:
     """One held-out environment's capture and ground truth; returns a preview of view 0."""
     cams: dict[int, dict] = {}
     poses: dict[int, Pose] = {}
@@ -168,17 +196,42 @@ def write_heldout(capture_dir: Path, truth_dir: Path, env_name: str, frames: lis
         poses[fr.frame] = fr.pose
         vertices[fr.frame] = fr.vertices.astype(np.float32)
         alphas.append(np.round(fr.alpha * 255).astype(np.uint8))
-    atomic_write_json(capture_dir / "calibration.json", {"convention": "opencv world->camera, x_cam = R x + t", "cameras": [cams[k] for k in sorted(cams)], "exposure": exposure})
-    atomic_write_json(capture_dir / "capture.json", {"format": CAPTURE_FORMAT, "version": CAPTURE_VERSION, "source": "synthetic", "kind": "relighting_heldout", "environment": env_name, "views": len(cams), "frames": len(poses)})
+    atomic_write_json(
+        capture_dir / "calibration.json",
+        {
+            "convention": "opencv world->camera, x_cam = R x + t",
+            "cameras": [cams[k] for k in sorted(cams)],
+            "exposure": exposure,
+        },
+    )
+    atomic_write_json(
+        capture_dir / "capture.json",
+        {
+            "format": CAPTURE_FORMAT,
+            "version": CAPTURE_VERSION,
+            "source": "synthetic",
+            "kind": "relighting_heldout",
+            "environment": env_name,
+            "views": len(cams),
+            "frames": len(poses),
+        },
+    )
     frame_ids = sorted(poses)
     _write_csv(truth_dir / "poses.csv", _poses_table([poses[f] for f in frame_ids], {"frame": frame_ids}))
     save_npz(truth_dir / "meshes.npz", vertices=np.stack([vertices[f] for f in frame_ids]))
-    save_npz(truth_dir / "masks.npz", alpha=np.stack(alphas), view=np.array([fr.view for fr in frames]), frame=np.array([fr.frame for fr in frames]))
+    save_npz(
+        truth_dir / "masks.npz",
+        alpha=np.stack(alphas),
+        view=np.array([fr.view for fr in frames]),
+        frame=np.array([fr.frame for fr in frames]),
+    )
     first = next(fr for fr in frames if fr.view == len(cams) // 2)
     return linear_to_srgb_uint8(first.rgb)
 
 
-def write_studio_capture(capture_dir: Path, truth_dir: Path, subject_id: str, subject: Subject, capture: StudioCapture, seed: int) -> list[np.ndarray]:
+def write_studio_capture(
+    capture_dir: Path, truth_dir: Path, subject_id: str, subject: Subject, capture: StudioCapture, seed: int
+) -> list[np.ndarray]:
     rng = np.random.default_rng(seed * 13 + 7)
     n_views, n_frames = len(capture.cameras), len(capture.poses)
     lm_true = np.zeros((n_frames, n_views, tpl.NUM_LANDMARKS, 2), np.float32)
@@ -191,17 +244,25 @@ def write_studio_capture(capture_dir: Path, truth_dir: Path, subject_id: str, su
         write_exr(capture_dir / "images" / f"cam{cid}" / f"{fr.frame:06d}.exr", fr.rgb)
         write_png(capture_dir / "masks" / f"cam{cid}" / f"{fr.frame:06d}.png", perturb_mask(fr.alpha, rng))
         lm_true[fr.frame, fr.view], lm_vis[fr.frame, fr.view] = fr.landmarks, fr.landmarks_visible
-        lm_noisy[fr.frame, fr.view], lm_conf[fr.frame, fr.view] = perturb_landmarks(fr.landmarks, fr.landmarks_visible, 0.6, rng)
+        lm_noisy[fr.frame, fr.view], lm_conf[fr.frame, fr.view] = perturb_landmarks(
+            fr.landmarks, fr.landmarks_visible, 0.6, rng
+        )
         alphas[fr.frame, fr.view] = np.round(fr.alpha * 255).astype(np.uint8)
         if fr.frame < 2:
             previews.append(linear_to_srgb_uint8(fr.rgb))
     cameras = [{"id": f"{v:02d}", **cam.as_dict()} for v, cam in enumerate(capture.cameras)]
-    atomic_write_json(capture_dir / "calibration.json", {"convention": "opencv world->camera, x_cam = R x + t", "cameras": cameras})
+    atomic_write_json(
+        capture_dir / "calibration.json",
+        {"convention": "opencv world->camera, x_cam = R x + t", "cameras": cameras},
+    )
     atomic_write_json(
         capture_dir / "lights.json",
         {
             "units": "metres; intensity is radiant intensity in relative units",
-            "lights": [{"id": i, "position": p.tolist(), "intensity": c.tolist()} for i, (p, c) in enumerate(zip(capture.light_positions, capture.light_intensity))],
+            "lights": [
+                {"id": i, "position": p.tolist(), "intensity": c.tolist()}
+                for i, (p, c) in enumerate(zip(capture.light_positions, capture.light_intensity))
+            ],
             "patterns": [{"id": k, "lights": pat} for k, pat in enumerate(capture.patterns)],
             "frames": [{"frame": f, "pattern": p} for f, p in enumerate(capture.frame_patterns)],
         },
@@ -210,10 +271,23 @@ def write_studio_capture(capture_dir: Path, truth_dir: Path, subject_id: str, su
     atomic_write_json(
         capture_dir / "capture.json",
         {
-            "format": CAPTURE_FORMAT, "version": CAPTURE_VERSION, "subject": subject_id, "source": "synthetic", "kind": "studio",
-            "views": n_views, "frames": n_frames, "exposure": capture.exposure,
-            "images": "images/cam{camera}/{frame:06d}.exr", "masks": "masks/cam{camera}/{frame:06d}.png",
-            "landmarks": {"file": "landmarks.npz", "provided": True, "exact": False, "layout": LANDMARK_LAYOUT, "count": tpl.NUM_LANDMARKS},
+            "format": CAPTURE_FORMAT,
+            "version": CAPTURE_VERSION,
+            "subject": subject_id,
+            "source": "synthetic",
+            "kind": "studio",
+            "views": n_views,
+            "frames": n_frames,
+            "exposure": capture.exposure,
+            "images": "images/cam{camera}/{frame:06d}.exr",
+            "masks": "masks/cam{camera}/{frame:06d}.png",
+            "landmarks": {
+                "file": "landmarks.npz",
+                "provided": True,
+                "exact": False,
+                "layout": LANDMARK_LAYOUT,
+                "count": tpl.NUM_LANDMARKS,
+            },
         },
     )
     _write_csv(truth_dir / "poses.csv", _poses_table(capture.poses, {"frame": list(range(n_frames))}))
@@ -225,7 +299,9 @@ def write_studio_capture(capture_dir: Path, truth_dir: Path, subject_id: str, su
     return previews
 
 
-def write_contact_sheet(path: Path, images: list[np.ndarray], columns: int, labels: list[str] | None = None) -> None:
+def write_contact_sheet(
+    path: Path, images: list[np.ndarray], columns: int, labels: list[str] | None = None
+) -> None:
     write_png(path, contact_sheet(images, columns, labels))
 
 

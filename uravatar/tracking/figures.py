@@ -15,7 +15,14 @@ from uravatar.io.images import contact_sheet, write_png
 from uravatar.tracking.losses import project
 
 
-def overlay_frame(frame_linear: np.ndarray, vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, observed: np.ndarray | None = None, projected: np.ndarray | None = None) -> np.ndarray:
+def overlay_frame(
+    frame_linear: np.ndarray,
+    vertices_cam: np.ndarray,
+    faces: np.ndarray,
+    K: np.ndarray,
+    observed: np.ndarray | None = None,
+    projected: np.ndarray | None = None,
+) -> np.ndarray:
     """The frame (sRGB) with the mesh shaded by n·v blended over it; observed landmarks green,
     the mesh's landmarks red. Returns uint8 [H, W, 3]."""
     h, w = frame_linear.shape[:2]
@@ -41,10 +48,22 @@ def overlay_frame(frame_linear: np.ndarray, vertices_cam: np.ndarray, faces: np.
     return image
 
 
-def write_overlays(path: Path, frames: np.ndarray, vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, observed: np.ndarray, projected: np.ndarray, labels: list[str], tiles: int = 12) -> list[int]:
+def write_overlays(
+    path: Path,
+    frames: np.ndarray,
+    vertices_cam: np.ndarray,
+    faces: np.ndarray,
+    K: np.ndarray,
+    observed: np.ndarray,
+    projected: np.ndarray,
+    labels: list[str],
+    tiles: int = 12,
+) -> list[int]:
     """A contact sheet of up to ``tiles`` frames spread over the capture; returns their indices."""
     picks = np.unique(np.linspace(0, len(frames) - 1, min(tiles, len(frames))).round().astype(int)).tolist()
-    images = [overlay_frame(frames[k], vertices_cam[k], faces, K[k], observed[k], projected[k]) for k in picks]
+    images = [
+        overlay_frame(frames[k], vertices_cam[k], faces, K[k], observed[k], projected[k]) for k in picks
+    ]
     write_png(path, contact_sheet(images, columns=min(6, len(images)), labels=[labels[k] for k in picks]))
     return picks
 

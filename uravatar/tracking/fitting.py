@@ -76,7 +76,9 @@ class MeshTrackSettings:
     """
 
     stages: tuple[str, ...] = STAGES
-    iterations: dict[str, int] = field(default_factory=lambda: {"rigid": 60, "identity": 120, "expression": 140})
+    iterations: dict[str, int] = field(
+        default_factory=lambda: {"rigid": 60, "identity": 120, "expression": 140}
+    )
     batch_frames: int = 4
     render_scale: float = 0.5
     texture_size: int = 128
@@ -113,7 +115,9 @@ class MeshTrackSettings:
         w_expression_prior)."""
         if source != "mediapipe":
             return self
-        return replace(self, contour_one_sided=True, w_expression_prior=0.5, heldout_landmarks=HELDOUT_LANDMARKS)
+        return replace(
+            self, contour_one_sided=True, w_expression_prior=0.5, heldout_landmarks=HELDOUT_LANDMARKS
+        )
 
     def __post_init__(self) -> None:
         if tuple(self.stages) != STAGES[: len(self.stages)] or not self.stages:
@@ -152,18 +156,29 @@ class _Targets:
         scale = settings.render_scale
         self.small_size = (max(8, round(inputs.height * scale)), max(8, round(inputs.width * scale)))
         h, w = self.small_size
-        self.small_frames = torch.as_tensor(np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in inputs.frames]))
-        small_masks = np.stack([cv2.resize(m.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) for m in inputs.masks])
-        self.small_masks = torch.as_tensor(np.stack([cv2.erode(m, np.ones((3, 3), np.uint8)) for m in small_masks]) > 0)
+        self.small_frames = torch.as_tensor(
+            np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in inputs.frames])
+        )
+        small_masks = np.stack(
+            [cv2.resize(m.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) for m in inputs.masks]
+        )
+        self.small_masks = torch.as_tensor(
+            np.stack([cv2.erode(m, np.ones((3, 3), np.uint8)) for m in small_masks]) > 0
+        )
         sx, sy = w / inputs.width, h / inputs.height
         S = torch.tensor([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]], dtype=torch.float32)
         self.small_K = S @ self.K
         self.timestamps = torch.tensor(np.array(inputs.timestamps), dtype=torch.float32)
         gaps = np.diff(inputs.timestamps)
-        self.gaps = torch.as_tensor(np.maximum(gaps / max(np.median(gaps), 1e-6), 1e-3) if len(gaps) else np.ones(0), dtype=torch.float32)
+        self.gaps = torch.as_tensor(
+            np.maximum(gaps / max(np.median(gaps), 1e-6), 1e-3) if len(gaps) else np.ones(0),
+            dtype=torch.float32,
+        )
         self.skin_faces = torch.as_tensor(template.face_material == 0)
         colmap = np.char.startswith(inputs.pose_source.astype(str), "colmap")
-        self.pose_prior = torch.as_tensor(np.where(colmap, settings.w_pose_prior, settings.w_pose_prior_free), dtype=torch.float32)
+        self.pose_prior = torch.as_tensor(
+            np.where(colmap, settings.w_pose_prior, settings.w_pose_prior_free), dtype=torch.float32
+        )
         self.static = torch.as_tensor(inputs.static & inputs.usable)
         rows = inputs.code_rows
         self.code_rows = torch.as_tensor(rows)
@@ -178,7 +193,13 @@ class _Targets:
 
 
 def _in_view(pixels: Tensor, z: Tensor, height: int, width: int) -> Tensor:
-    return (z > 1e-3) & (pixels[..., 0] >= 0) & (pixels[..., 0] <= width - 1) & (pixels[..., 1] >= 0) & (pixels[..., 1] <= height - 1)
+    return (
+        (z > 1e-3)
+        & (pixels[..., 0] >= 0)
+        & (pixels[..., 0] <= width - 1)
+        & (pixels[..., 1] >= 0)
+        & (pixels[..., 1] <= height - 1)
+    )
 
 
 def render_fragments(vertices_cam: Tensor, faces: Tensor, K: Tensor, size: tuple[int, int]) -> Fragments:
@@ -193,7 +214,12 @@ def _outline_points(fragments: Fragments, faces: Tensor, vertices_cam: Tensor, b
     mask = (fragments.triangle_id >= 0).to(torch.float32)[None, None]
     eroded = -F.max_pool2d(-mask, 3, stride=1, padding=1)
     outline = (mask - eroded)[0, 0] > 0
-    outline[:border], outline[-border:], outline[:, :border], outline[:, -border:] = False, False, False, False
+    outline[:border], outline[-border:], outline[:, :border], outline[:, -border:] = (
+        False,
+        False,
+        False,
+        False,
+    )
     rows, cols = outline.nonzero(as_tuple=True)
     tri = fragments.triangle_id[rows, cols]
     bary = fragments.barycentrics[rows, cols].detach()
@@ -204,22 +230,41 @@ def _outline_points(fragments: Fragments, faces: Tensor, vertices_cam: Tensor, b
 class _Fitter:
     def __init__(self, inputs: MeshTrackInputs, template: HeadTemplate, settings: MeshTrackSettings) -> None:
         self.inputs, self.template, self.settings = inputs, template, settings
-        self.model = TrackedHead(template, inputs.head_R, inputs.head_t, inputs.neck, inputs.gaze, inputs.gaze_valid, settings.geometry, inputs.code_rows)
+        self.model = TrackedHead(
+            template,
+            inputs.head_R,
+            inputs.head_t,
+            inputs.neck,
+            inputs.gaze,
+            inputs.gaze_valid,
+            settings.geometry,
+            inputs.code_rows,
+        )
         self.targets = _Targets(inputs, template, settings)
         self.faces = torch.as_tensor(template.faces, dtype=torch.long)
         n_head = template.num_head_vertices
-        self.laplacian = L.uniform_laplacian(template.faces[template.face_material == 0], template.rig.topology.weld, n_head)
+        self.laplacian = L.uniform_laplacian(
+            template.faces[template.face_material == 0], template.rig.topology.weld, n_head
+        )
         frames = inputs.frames[inputs.usable]
-        mean_colour = np.median(frames[inputs.masks[inputs.usable]], axis=0) if frames.size else np.full(3, 0.3)
+        mean_colour = (
+            np.median(frames[inputs.masks[inputs.usable]], axis=0) if frames.size else np.full(3, 0.3)
+        )
         size = settings.texture_size
-        self.texture = torch.nn.Parameter(torch.as_tensor(np.log(np.maximum(mean_colour, 1e-3)), dtype=torch.float32).view(1, 3, 1, 1).repeat(1, 1, size, size))
+        self.texture = torch.nn.Parameter(
+            torch.as_tensor(np.log(np.maximum(mean_colour, 1e-3)), dtype=torch.float32)
+            .view(1, 3, 1, 1)
+            .repeat(1, 1, size, size)
+        )
         self.log_gain = torch.nn.Parameter(torch.zeros(inputs.count, 3))
         self.uv = torch.as_tensor(template.uv, dtype=torch.float32)
         self.rng = np.random.default_rng(settings.seed)
         self.history: list[dict[str, float]] = []
         self.all_frames = torch.arange(inputs.count)
 
-    def _landmark_terms(self, stage: str, frames: Tensor, vertices: Tensor, landmarks: Tensor) -> dict[str, Tensor]:
+    def _landmark_terms(
+        self, stage: str, frames: Tensor, vertices: Tensor, landmarks: Tensor
+    ) -> dict[str, Tensor]:
         t, s = self.targets, self.settings
         projected = L.project(landmarks, t.K[frames])
         weights = t.landmark_weights[frames]
@@ -227,7 +272,9 @@ class _Fitter:
             weights = weights * t.identity_frames[frames, None]
         h, w = self.inputs.height, self.inputs.width
         pixels = L.project(vertices[:, : self.template.num_head_vertices], t.K[frames])
-        in_view = _in_view(pixels, vertices[:, : self.template.num_head_vertices, 2], h, w) & t.usable[frames, None]
+        in_view = (
+            _in_view(pixels, vertices[:, : self.template.num_head_vertices, 2], h, w) & t.usable[frames, None]
+        )
         return {
             "landmarks": L.landmark_loss(projected / t.px, t.points[frames] / t.px, weights, s.huber_px),
             "inside": L.inside_loss(t.sdf[frames] / t.px, pixels, in_view),
@@ -243,24 +290,44 @@ class _Fitter:
             points = _outline_points(fragments, self.faces, verts)
             if points.shape[0]:
                 pixels = L.project(points[None], t.K[k : k + 1])
-                contour.append(L.contour_loss(t.sdf[k : k + 1] / t.px, pixels / t.px, torch.ones(1, points.shape[0]), s.huber_px, one_sided=s.contour_one_sided))
+                contour.append(
+                    L.contour_loss(
+                        t.sdf[k : k + 1] / t.px,
+                        pixels / t.px,
+                        torch.ones(1, points.shape[0]),
+                        s.huber_px,
+                        one_sided=s.contour_one_sided,
+                    )
+                )
             if stage != "rigid":
                 uv = interpolate(self.uv, self.faces, fragments)
                 grid = uv[None] * 2 - 1
-                rendered = F.grid_sample(texture, grid, mode="bilinear", padding_mode="border", align_corners=False)[0].permute(1, 2, 0)
+                rendered = F.grid_sample(
+                    texture, grid, mode="bilinear", padding_mode="border", align_corners=False
+                )[0].permute(1, 2, 0)
                 rendered = rendered * torch.exp(self.log_gain[k])
                 tri = fragments.triangle_id
                 weight = (tri >= 0) & t.small_masks[k] & t.skin_faces[tri.clamp(min=0)]
-                photometric.append(L.photometric_loss(rendered[None], t.small_frames[k : k + 1], weight[None].to(torch.float32)))
+                photometric.append(
+                    L.photometric_loss(
+                        rendered[None], t.small_frames[k : k + 1], weight[None].to(torch.float32)
+                    )
+                )
         terms = {"contour": torch.stack(contour).mean() if contour else vertices.new_zeros(())}
         if photometric:
             terms["photometric"] = torch.stack(photometric).mean()
         return terms
 
     def _regularizers(self, stage: str) -> dict[str, Tensor]:
-        m, t, s = self.model, self.targets, self.settings
+        m, t = self.model, self.targets
         terms = {
-            "pose_prior": (t.pose_prior * ((torch.rad2deg(m.rotation_deltas) ** 2).sum(-1) + ((m.translation_deltas * 1000) ** 2).sum(-1))).mean(),
+            "pose_prior": (
+                t.pose_prior
+                * (
+                    (torch.rad2deg(m.rotation_deltas) ** 2).sum(-1)
+                    + ((m.translation_deltas * 1000) ** 2).sum(-1)
+                )
+            ).mean(),
         }
         if len(t.gaps):
             poses = torch.cat([torch.rad2deg(m.rotation_deltas), m.translation_deltas * 1000], 1)
@@ -279,10 +346,15 @@ class _Fitter:
     def _expression_terms(self, batch: Tensor) -> dict[str, Tensor]:
         """Laplacian of the batch's expression offsets and their magnitude beyond the free radius."""
         m, s = self.model, self.settings
-        maps = m.geometry.expression_maps(m.codes[m.code_index[batch]] * (~self.targets.static[batch])[:, None])
+        maps = m.geometry.expression_maps(
+            m.codes[m.code_index[batch]] * (~self.targets.static[batch])[:, None]
+        )
         offsets = m.geometry.at_vertices(maps) * 1000
         excess = torch.relu(offsets.norm(dim=-1) - s.expression_free_mm)
-        return {"laplacian_expression": L.laplacian_loss(self.laplacian, offsets), "expression_prior": (excess**2).mean()}
+        return {
+            "laplacian_expression": L.laplacian_loss(self.laplacian, offsets),
+            "expression_prior": (excess**2).mean(),
+        }
 
     def _optimizer(self, stage: str) -> torch.optim.Optimizer:
         m, s = self.model, self.settings
@@ -294,19 +366,33 @@ class _Fitter:
                 {"params": [self.texture, self.log_gain], "lr": s.lr_texture},
             ]
         if stage == "expression":
-            groups += [{"params": list(m.geometry.decoder.parameters()), "lr": s.lr_decoder}, {"params": [m.codes], "lr": s.lr_codes}]
+            groups += [
+                {"params": list(m.geometry.decoder.parameters()), "lr": s.lr_decoder},
+                {"params": [m.codes], "lr": s.lr_codes},
+            ]
         return torch.optim.Adam(groups)
 
     def _weights(self) -> dict[str, float]:
         s = self.settings
         return {
-            "landmarks": s.w_landmarks, "inside": s.w_inside, "contour": s.w_contour, "photometric": s.w_photometric,
-            "laplacian_identity": s.w_laplacian_identity, "laplacian_expression": s.w_laplacian_expression,
-            "identity_prior": s.w_identity_prior, "expression_prior": s.w_expression_prior, "code": s.w_code, "code_temporal": s.w_code_temporal, "pose_prior": 1.0, "pose_temporal": s.w_pose_temporal,
+            "landmarks": s.w_landmarks,
+            "inside": s.w_inside,
+            "contour": s.w_contour,
+            "photometric": s.w_photometric,
+            "laplacian_identity": s.w_laplacian_identity,
+            "laplacian_expression": s.w_laplacian_expression,
+            "identity_prior": s.w_identity_prior,
+            "expression_prior": s.w_expression_prior,
+            "code": s.w_code,
+            "code_temporal": s.w_code_temporal,
+            "pose_prior": 1.0,
+            "pose_temporal": s.w_pose_temporal,
         }
 
     def _batch(self, stage: str) -> Tensor:
-        pool = np.flatnonzero((self.targets.identity_frames if stage == "identity" else self.targets.usable).numpy())
+        pool = np.flatnonzero(
+            (self.targets.identity_frames if stage == "identity" else self.targets.usable).numpy()
+        )
         size = min(self.settings.batch_frames, pool.size)
         return torch.as_tensor(np.sort(self.rng.choice(pool, size=size, replace=False)))
 
@@ -341,7 +427,15 @@ class _Fitter:
             self.history.append(record)
         if iterations:
             last = self.history[-1]
-            _LOG.info("stage %s: %d steps, total %.4f, landmarks %.3f, contour %s, photometric %s", stage, iterations, last["total"], last["landmarks"], f"{last.get('contour', float('nan')):.3f}", f"{last.get('photometric', float('nan')):.4f}")
+            _LOG.info(
+                "stage %s: %d steps, total %.4f, landmarks %.3f, contour %s, photometric %s",
+                stage,
+                iterations,
+                last["total"],
+                last["landmarks"],
+                f"{last.get('contour', float('nan')):.3f}",
+                f"{last.get('photometric', float('nan')):.4f}",
+            )
 
     def result(self) -> TrackingResult:
         m = self.model
@@ -357,15 +451,26 @@ class _Fitter:
                 lo = m.num_head_vertices + e * m.eye_vertex_count
                 neutral[lo : lo + m.eye_vertex_count] += m.eye_offsets[e]
             texture = torch.exp(self.texture)[0].permute(1, 2, 0)
-        codes = m.codes.detach() * (~self.targets.code_static)[:, None] if with_expression else torch.zeros_like(m.codes)
+        codes = (
+            m.codes.detach() * (~self.targets.code_static)[:, None]
+            if with_expression
+            else torch.zeros_like(m.codes)
+        )
         return TrackingResult(
-            vertices=vertices.numpy().astype(np.float32), head_R=R.numpy().astype(np.float64), head_t=t.numpy().astype(np.float64),
-            codes=codes.numpy().astype(np.float32), neutral=neutral.numpy().astype(np.float32), texture=texture.numpy().astype(np.float32),
-            history=self.history, model=m,
+            vertices=vertices.numpy().astype(np.float32),
+            head_R=R.numpy().astype(np.float64),
+            head_t=t.numpy().astype(np.float64),
+            codes=codes.numpy().astype(np.float32),
+            neutral=neutral.numpy().astype(np.float32),
+            texture=texture.numpy().astype(np.float32),
+            history=self.history,
+            model=m,
         )
 
 
-def track_mesh(inputs: MeshTrackInputs, template: HeadTemplate, settings: MeshTrackSettings | None = None) -> TrackingResult:
+def track_mesh(
+    inputs: MeshTrackInputs, template: HeadTemplate, settings: MeshTrackSettings | None = None
+) -> TrackingResult:
     """Fits the tracked head to the frames in the configured stages; see the module docstring."""
     settings = settings or MeshTrackSettings()
     torch.manual_seed(settings.seed)

@@ -14,8 +14,8 @@ import torch
 from torch import Tensor, nn
 
 from uravatar.geometry.head_template import HeadTemplate
-from uravatar.model.skinning import axis_angle_to_matrix
 from uravatar.headmodel import topology as tpl
+from uravatar.model.skinning import axis_angle_to_matrix
 from uravatar.tracking.position_maps import PositionMapGeometry, PositionMapSettings
 
 
@@ -66,7 +66,17 @@ class TrackedHead(nn.Module):
     ``eye_offsets [2, 3]`` (identity), ``rotation_deltas [K, 3]``, ``translation_deltas [K, 3]``.
     """
 
-    def __init__(self, template: HeadTemplate, head_R: np.ndarray, head_t: np.ndarray, neck: np.ndarray, gaze: np.ndarray, gaze_valid: np.ndarray, settings: PositionMapSettings, code_index: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        template: HeadTemplate,
+        head_R: np.ndarray,
+        head_t: np.ndarray,
+        neck: np.ndarray,
+        gaze: np.ndarray,
+        gaze_valid: np.ndarray,
+        settings: PositionMapSettings,
+        code_index: np.ndarray | None = None,
+    ) -> None:
         super().__init__()
         count = head_R.shape[0]
         n_head = template.num_head_vertices
@@ -74,15 +84,23 @@ class TrackedHead(nn.Module):
         f32 = dict(dtype=torch.float32)
         self.register_buffer("template_vertices", torch.as_tensor(template.vertices, **f32), persistent=False)
         self.register_buffer("eye_centres", torch.as_tensor(template.eye_centres, **f32), persistent=False)
-        self.register_buffer("head_weight", torch.as_tensor(template.rig.head_weight, **f32), persistent=False)
+        self.register_buffer(
+            "head_weight", torch.as_tensor(template.rig.head_weight, **f32), persistent=False
+        )
         self.register_buffer("pivot", torch.as_tensor(tpl.NECK_PIVOT, **f32), persistent=False)
         head = template.vertices[:n_head]
-        self.register_buffer("centre", torch.as_tensor(head[head[:, 1] > tpl.NECK_PIVOT[1]].mean(0), **f32), persistent=False)
+        self.register_buffer(
+            "centre", torch.as_tensor(head[head[:, 1] > tpl.NECK_PIVOT[1]].mean(0), **f32), persistent=False
+        )
         self.register_buffer("base_R", torch.as_tensor(head_R, **f32), persistent=False)
         self.register_buffer("base_t", torch.as_tensor(head_t, **f32), persistent=False)
         self.register_buffer("shoulder_R", torch.as_tensor(neck_to_head_frame(neck), **f32), persistent=False)
-        self.register_buffer("gaze_R", torch.as_tensor(gaze_rotations(gaze, gaze_valid), **f32), persistent=False)
-        self.register_buffer("landmark_ids", torch.as_tensor(template.landmark_ids, dtype=torch.long), persistent=False)
+        self.register_buffer(
+            "gaze_R", torch.as_tensor(gaze_rotations(gaze, gaze_valid), **f32), persistent=False
+        )
+        self.register_buffer(
+            "landmark_ids", torch.as_tensor(template.landmark_ids, dtype=torch.long), persistent=False
+        )
         eye_count = (template.vertices.shape[0] - n_head) // 2
         self.eye_vertex_count = eye_count
         self.geometry = PositionMapGeometry(template.uv[:n_head], template.rig.topology.weld, settings)
@@ -122,7 +140,11 @@ class TrackedHead(nn.Module):
         """Refined head → camera ``R [B, 3, 3]``, ``t [B, 3]``: x_cam = R x + t."""
         delta = axis_angle_to_matrix(self.rotation_deltas[frames])
         R = self.base_R[frames] @ delta
-        t = self.base_t[frames] + self.translation_deltas[frames] + (self.base_R[frames] @ (self.centre - delta @ self.centre)[..., None])[..., 0]
+        t = (
+            self.base_t[frames]
+            + self.translation_deltas[frames]
+            + (self.base_R[frames] @ (self.centre - delta @ self.centre)[..., None])[..., 0]
+        )
         return R, t
 
     def camera_frame(self, frames: Tensor, with_expression: bool = True) -> tuple[Tensor, Tensor]:

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from uravatar.capture.ingest_frames import read_ingested_frames
 from uravatar.capture.head_pose import static_flags
+from uravatar.capture.ingest_frames import read_ingested_frames
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_exr, read_png
@@ -69,7 +69,9 @@ class MeshTrackInputs:
 
 
 def _fail(subject: str, problem: str, stage: str) -> StageInputError:
-    return StageInputError(STAGE, subject, problem, f"rerun the {stage} stage (delete results/subjects/{subject}/{stage})")
+    return StageInputError(
+        STAGE, subject, problem, f"rerun the {stage} stage (delete results/subjects/{subject}/{stage})"
+    )
 
 
 def _load(path: Path, subject: str, stage: str) -> dict[str, np.ndarray]:
@@ -89,13 +91,20 @@ def _static(segment: np.ndarray, pattern: str) -> np.ndarray:
     return static_flags(segment, pattern)
 
 
-def read_inputs(ingest_dir: Path, landmarks_dir: Path, head_pose_dir: Path, subject: str, static_pattern: str = "neutral") -> MeshTrackInputs:
+def read_inputs(
+    ingest_dir: Path, landmarks_dir: Path, head_pose_dir: Path, subject: str, static_pattern: str = "neutral"
+) -> MeshTrackInputs:
     ingest_dir, landmarks_dir, head_pose_dir = Path(ingest_dir), Path(landmarks_dir), Path(head_pose_dir)
     poses = _load(head_pose_dir / "poses.npz", subject, "03_head_pose")
     marks = _load(landmarks_dir / "landmarks.npz", subject, "01_landmarks")
     count = int(marks["points"].shape[0])
     if poses["head_R"].shape[0] != count:
-        raise StageInputError(STAGE, subject, f"03_head_pose has {poses['head_R'].shape[0]} frames but 01_landmarks has {count}", "rerun 03_head_pose on the current 01_landmarks")
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"03_head_pose has {poses['head_R'].shape[0]} frames but 01_landmarks has {count}",
+            "rerun 03_head_pose on the current 01_landmarks",
+        )
 
     frames, masks = [], []
     for k in range(count):
@@ -109,7 +118,9 @@ def read_inputs(ingest_dir: Path, landmarks_dir: Path, head_pose_dir: Path, subj
         masks.append((m if m.ndim == 2 else m[..., 0]) > 127)
     frames_arr, masks_arr = np.stack(frames), np.stack(masks)
     if frames_arr.shape[1:3] != masks_arr.shape[1:]:
-        raise _fail(subject, f"frames are {frames_arr.shape[1:3]} but masks are {masks_arr.shape[1:]}", "01_landmarks")
+        raise _fail(
+            subject, f"frames are {frames_arr.shape[1:3]} but masks are {masks_arr.shape[1:]}", "01_landmarks"
+        )
     if not np.all(np.isfinite(frames_arr)):
         raise _fail(subject, "the linear frames hold NaN or infinite values", "00_ingest")
 
@@ -122,14 +133,19 @@ def read_inputs(ingest_dir: Path, landmarks_dir: Path, head_pose_dir: Path, subj
         segment = ingested.segment
 
     return MeshTrackInputs(
-        frames=frames_arr, masks=masks_arr,
+        frames=frames_arr,
+        masks=masks_arr,
         points=np.asarray(marks["points"], np.float32),
         confidence=np.asarray(marks.get("confidence", np.ones(marks["points"].shape[:2])), np.float32),
         landmark_valid=np.asarray(marks.get("valid", np.ones(count, bool)), bool),
-        head_R=np.asarray(poses["head_R"], np.float64), head_t=np.asarray(poses["head_t"], np.float64),
-        K=np.asarray(poses["K"], np.float64), pose_valid=np.asarray(poses["valid"], bool),
+        head_R=np.asarray(poses["head_R"], np.float64),
+        head_t=np.asarray(poses["head_t"], np.float64),
+        K=np.asarray(poses["K"], np.float64),
+        pose_valid=np.asarray(poses["valid"], bool),
         pose_source=np.asarray(poses["source"]).astype(str),
-        neck=np.asarray(poses["neck"], np.float64), gaze=np.asarray(poses["gaze"], np.float64),
+        neck=np.asarray(poses["neck"], np.float64),
+        gaze=np.asarray(poses["gaze"], np.float64),
         gaze_valid=np.asarray(poses.get("gaze_valid", np.ones((count, 2), bool)), bool),
-        timestamps=timestamps, static=_static(segment.astype(str), static_pattern),
+        timestamps=timestamps,
+        static=_static(segment.astype(str), static_pattern),
     )

@@ -44,7 +44,9 @@ def sample_image(maps: Tensor, pixels: Tensor) -> Tensor:
     (OpenCV convention: pixel centres at integers)."""
     h, w = maps.shape[-2:]
     grid = torch.stack([(pixels[..., 0] + 0.5) / w * 2 - 1, (pixels[..., 1] + 0.5) / h * 2 - 1], -1)
-    values = F.grid_sample(maps, grid[:, :, None], mode="bilinear", padding_mode="border", align_corners=False)
+    values = F.grid_sample(
+        maps, grid[:, :, None], mode="bilinear", padding_mode="border", align_corners=False
+    )
     return values[..., 0].transpose(1, 2)
 
 
@@ -55,7 +57,9 @@ def inside_loss(sdf: Tensor, pixels: Tensor, in_view: Tensor) -> Tensor:
     return (torch.relu(d) ** 2 * in_view).sum() / in_view.sum().clamp(min=1)
 
 
-def contour_loss(sdf: Tensor, pixels: Tensor, weights: Tensor, huber_px: float, one_sided: bool = False) -> Tensor:
+def contour_loss(
+    sdf: Tensor, pixels: Tensor, weights: Tensor, huber_px: float, one_sided: bool = False
+) -> Tensor:
     """The rendered outline lies on the mask's outline: robust sdf² at the projections
     ``pixels [B, N, 2]`` of surface points on the rendered silhouette (``weights [B, N]``).
     ``one_sided``: only outline points outside the mask count (the mask may extend beyond
@@ -81,7 +85,9 @@ def uniform_laplacian(faces: np.ndarray, weld: np.ndarray, count: int) -> torch.
     # vertex); their rows stay empty instead of penalising the offset itself.
     laplacian = (sp.diags((degree > 0).astype(float)) - inv @ adjacency).tocoo()
     indices = torch.as_tensor(np.vstack([laplacian.row, laplacian.col]), dtype=torch.long)
-    return torch.sparse_coo_tensor(indices, torch.as_tensor(laplacian.data, dtype=torch.float32), (count, count), check_invariants=False).coalesce()
+    return torch.sparse_coo_tensor(
+        indices, torch.as_tensor(laplacian.data, dtype=torch.float32), (count, count), check_invariants=False
+    ).coalesce()
 
 
 def laplacian_loss(laplacian: Tensor, offsets: Tensor) -> Tensor:

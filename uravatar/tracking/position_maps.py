@@ -68,7 +68,9 @@ class ExpressionDecoder(nn.Module):
         nn.init.zeros_(self.head.bias)
 
     def forward(self, codes: Tensor) -> Tensor:
-        x = F.leaky_relu(self.latent(codes), self.settings.leaky_slope).view(codes.shape[0], self.settings.channels, 4, 4)
+        x = F.leaky_relu(self.latent(codes), self.settings.leaky_slope).view(
+            codes.shape[0], self.settings.channels, 4, 4
+        )
         return self.head(self.upsample(x)) * self.settings.offset_scale_m
 
 
@@ -90,7 +92,10 @@ class PositionMapGeometry(nn.Module):
     def identity_full(self) -> Tensor:
         """The identity map upsampled to the decoder's resolution, ``[1, 3, S, S]`` metres."""
         size = self.settings.map_size
-        return F.interpolate(self.identity_map, size=(size, size), mode="bilinear", align_corners=False) * self.settings.offset_scale_m
+        return (
+            F.interpolate(self.identity_map, size=(size, size), mode="bilinear", align_corners=False)
+            * self.settings.offset_scale_m
+        )
 
     def expression_maps(self, codes: Tensor) -> Tensor:
         """D(z) − D(0): ``[B, 3, S, S]`` metres; exactly zero for a zero code."""

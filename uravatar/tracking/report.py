@@ -18,15 +18,28 @@ from uravatar.tracking.inputs import MeshTrackInputs
 from uravatar.tracking.losses import project
 
 
-def save_tracking(path: Path, result: TrackingResult, template: HeadTemplate, inputs: MeshTrackInputs, **extra: np.ndarray) -> None:
+def save_tracking(
+    path: Path, result: TrackingResult, template: HeadTemplate, inputs: MeshTrackInputs, **extra: np.ndarray
+) -> None:
     """tracking.npz, the 04_mesh_track contract (docs/phone_stages.md); ``extra`` arrays are
     stored beside it (studio_track adds frame_of / view_of)."""
     save_npz(
-        path, vertices=result.vertices, head_R=result.head_R, head_t=result.head_t, K=inputs.K,
-        valid=inputs.usable, codes=result.codes, neutral=result.neutral, faces=template.faces.astype(np.int32),
-        uv=template.uv.astype(np.float32), face_material=template.face_material.astype(np.int8),
-        num_head_vertices=np.array(template.num_head_vertices), weld=template.rig.weld.astype(np.int32),
-        landmark_ids=template.landmark_ids.astype(np.int32), static=inputs.static, **extra,
+        path,
+        vertices=result.vertices,
+        head_R=result.head_R,
+        head_t=result.head_t,
+        K=inputs.K,
+        valid=inputs.usable,
+        codes=result.codes,
+        neutral=result.neutral,
+        faces=template.faces.astype(np.int32),
+        uv=template.uv.astype(np.float32),
+        face_material=template.face_material.astype(np.int8),
+        num_head_vertices=np.array(template.num_head_vertices),
+        weld=template.rig.weld.astype(np.int32),
+        landmark_ids=template.landmark_ids.astype(np.int32),
+        static=inputs.static,
+        **extra,
     )
 
 
@@ -35,7 +48,9 @@ def camera_vertices(result: TrackingResult) -> np.ndarray:
     return np.einsum("kij,kvj->kvi", result.head_R, result.vertices) + result.head_t[:, None]
 
 
-def projected_landmarks(result: TrackingResult, template: HeadTemplate, inputs: MeshTrackInputs) -> np.ndarray:
+def projected_landmarks(
+    result: TrackingResult, template: HeadTemplate, inputs: MeshTrackInputs
+) -> np.ndarray:
     """[K, 68, 2] pixels of the tracked mesh's skin landmark vertices."""
     cam = torch.as_tensor(camera_vertices(result)[:, template.landmark_ids], dtype=torch.float32)
     return project(cam, torch.as_tensor(inputs.K, dtype=torch.float32)).numpy()
@@ -49,13 +64,17 @@ def silhouette_iou(result: TrackingResult, template: HeadTemplate, inputs: MeshT
     for k in np.flatnonzero(inputs.usable):
         v = torch.as_tensor(cams[k], dtype=torch.float32)
         pixels = project(v[None], torch.as_tensor(inputs.K[k : k + 1], dtype=torch.float32))[0]
-        rendered = (rasterize_screen(pixels, v[:, 2], faces, inputs.height, inputs.width).triangle_id >= 0).numpy()
+        rendered = (
+            rasterize_screen(pixels, v[:, 2], faces, inputs.height, inputs.width).triangle_id >= 0
+        ).numpy()
         union = (rendered | inputs.masks[k]).sum()
         out[k] = (rendered & inputs.masks[k]).sum() / max(union, 1)
     return out
 
 
-def mask_agreement(result: TrackingResult, template: HeadTemplate, inputs: MeshTrackInputs) -> tuple[np.ndarray, np.ndarray]:
+def mask_agreement(
+    result: TrackingResult, template: HeadTemplate, inputs: MeshTrackInputs
+) -> tuple[np.ndarray, np.ndarray]:
     """Per frame (NaN where unusable): the fraction of the rendered head outside the person mask
     (a flap or a cone sticks out of the person) and the fraction of the face hull (the convex
     hull of the observed skin landmarks) the rendered mesh covers (a mesh over a strip of the
@@ -68,12 +87,16 @@ def mask_agreement(result: TrackingResult, template: HeadTemplate, inputs: MeshT
     for k in np.flatnonzero(inputs.usable):
         v = torch.as_tensor(cams[k], dtype=torch.float32)
         pixels = project(v[None], torch.as_tensor(inputs.K[k : k + 1], dtype=torch.float32))[0]
-        rendered = (rasterize_screen(pixels, v[:, 2], faces, inputs.height, inputs.width).triangle_id >= 0).numpy()
+        rendered = (
+            rasterize_screen(pixels, v[:, 2], faces, inputs.height, inputs.width).triangle_id >= 0
+        ).numpy()
         outside[k] = (rendered & ~inputs.masks[k]).sum() / max(rendered.sum(), 1)
         seen = inputs.confidence[k, :68] >= 0.3
         if seen.sum() >= 3:
             hull = np.zeros((inputs.height, inputs.width), np.uint8)
-            cv2.fillConvexPoly(hull, cv2.convexHull(np.round(inputs.points[k, :68][seen]).astype(np.int32)), 1)
+            cv2.fillConvexPoly(
+                hull, cv2.convexHull(np.round(inputs.points[k, :68][seen]).astype(np.int32)), 1
+            )
             coverage[k] = (rendered & (hull > 0)).sum() / max(int(hull.sum()), 1)
     return outside, coverage
 
@@ -109,24 +132,41 @@ def gate_problems(report: dict, width: int, gates: TrackingGates = TrackingGates
     problems = []
     lm = report["landmark_reprojection_px"]
     if lm["median"] is not None and lm["median"] > gates.max_landmark_median * width:
-        problems.append(f"landmark reprojection median {lm['median']:.1f} px (at most {gates.max_landmark_median * width:.1f}): the head pose or the template's fit is off")
+        problems.append(
+            f"landmark reprojection median {lm['median']:.1f} px (at most {gates.max_landmark_median * width:.1f}): the head pose or the template's fit is off"
+        )
     if lm["p90"] is not None and lm["p90"] > gates.max_landmark_p90 * width:
-        problems.append(f"landmark reprojection p90 {lm['p90']:.1f} px (at most {gates.max_landmark_p90 * width:.1f}): part of the mesh left the face it tracks (a fold, a tear or a wrong pose)")
+        problems.append(
+            f"landmark reprojection p90 {lm['p90']:.1f} px (at most {gates.max_landmark_p90 * width:.1f}): part of the mesh left the face it tracks (a fold, a tear or a wrong pose)"
+        )
     held = report.get("heldout_landmark_reprojection_px", {}).get("median")
     if held is not None and held > gates.max_heldout_landmark_median * width:
-        problems.append(f"landmarks left out of the fit reproject {held:.1f} px off (median; at most {gates.max_heldout_landmark_median * width:.1f}): the mesh fits the fitted points but not the face between them (over-fitting, or a wrong shape)")
+        problems.append(
+            f"landmarks left out of the fit reproject {held:.1f} px off (median; at most {gates.max_heldout_landmark_median * width:.1f}): the mesh fits the fitted points but not the face between them (over-fitting, or a wrong shape)"
+        )
     agree = report["mask_agreement"]
     if agree["outside_median"] is not None and agree["outside_median"] > gates.max_outside_median:
-        problems.append(f"{100 * agree['outside_median']:.0f}% of the rendered head lies outside the person mask (at most {100 * gates.max_outside_median:.0f}%): the mesh sticks out of the person (a flap, a cone over the crown)")
+        problems.append(
+            f"{100 * agree['outside_median']:.0f}% of the rendered head lies outside the person mask (at most {100 * gates.max_outside_median:.0f}%): the mesh sticks out of the person (a flap, a cone over the crown)"
+        )
     if agree["face_coverage_median"] is not None and agree["face_coverage_median"] < gates.min_face_coverage:
-        problems.append(f"the mesh covers {100 * agree['face_coverage_median']:.0f}% of the landmarks' face hull (at least {100 * gates.min_face_coverage:.0f}%): it covers only part of the face")
+        problems.append(
+            f"the mesh covers {100 * agree['face_coverage_median']:.0f}% of the landmarks' face hull (at least {100 * gates.min_face_coverage:.0f}%): it covers only part of the face"
+        )
     offsets = report["expression_offset_mm"]["median"]
     if offsets > gates.max_expression_offset_median_mm:
-        problems.append(f"expression offsets median {offsets:.1f} mm (at most {gates.max_expression_offset_median_mm:.0f}): the expression decoder absorbed pose or hair")
+        problems.append(
+            f"expression offsets median {offsets:.1f} mm (at most {gates.max_expression_offset_median_mm:.0f}): the expression decoder absorbed pose or hair"
+        )
     return problems
 
 
-def tracking_report(result: TrackingResult, template: HeadTemplate, inputs: MeshTrackInputs, settings_heldout: tuple[int, ...] = ()) -> dict:
+def tracking_report(
+    result: TrackingResult,
+    template: HeadTemplate,
+    inputs: MeshTrackInputs,
+    settings_heldout: tuple[int, ...] = (),
+) -> dict:
     usable = inputs.usable
     projected = projected_landmarks(result, template, inputs)
     observed = inputs.points[:, :68]
@@ -146,17 +186,37 @@ def tracking_report(result: TrackingResult, template: HeadTemplate, inputs: Mesh
     for record in result.history:
         last[record["stage"]] = {k: v for k, v in record.items() if k not in ("stage", "step")}
     return {
-        "frames": {"total": inputs.count, "tracked": int(usable.sum()), "static": int((inputs.static & usable).sum())},
-        "landmark_reprojection_px": {"median": float(np.median(errors)) if errors.size else None, "p90": float(np.percentile(errors, 90)) if errors.size else None},
-        "heldout_landmark_reprojection_px": {"landmarks": list(settings_heldout), "median": float(np.median(heldout_errors)) if heldout_errors.size else None, "p90": float(np.percentile(heldout_errors, 90)) if heldout_errors.size else None},
-        "silhouette_iou": {"median": float(np.nanmedian(iou)) if np.isfinite(iou).any() else None, "min": float(np.nanmin(iou)) if np.isfinite(iou).any() else None},
+        "frames": {
+            "total": inputs.count,
+            "tracked": int(usable.sum()),
+            "static": int((inputs.static & usable).sum()),
+        },
+        "landmark_reprojection_px": {
+            "median": float(np.median(errors)) if errors.size else None,
+            "p90": float(np.percentile(errors, 90)) if errors.size else None,
+        },
+        "heldout_landmark_reprojection_px": {
+            "landmarks": list(settings_heldout),
+            "median": float(np.median(heldout_errors)) if heldout_errors.size else None,
+            "p90": float(np.percentile(heldout_errors, 90)) if heldout_errors.size else None,
+        },
+        "silhouette_iou": {
+            "median": float(np.nanmedian(iou)) if np.isfinite(iou).any() else None,
+            "min": float(np.nanmin(iou)) if np.isfinite(iou).any() else None,
+        },
         "mask_agreement": {
             "outside_median": float(np.nanmedian(outside)) if np.isfinite(outside).any() else None,
             "outside_max": float(np.nanmax(outside)) if np.isfinite(outside).any() else None,
             "face_coverage_median": float(np.nanmedian(coverage)) if np.isfinite(coverage).any() else None,
             "face_coverage_min": float(np.nanmin(coverage)) if np.isfinite(coverage).any() else None,
         },
-        "identity_offset_mm": {"median": float(np.median(np.linalg.norm(identity, axis=1))), "max": float(np.linalg.norm(identity, axis=1).max())},
-        "expression_offset_mm": {"median": float(np.median(np.linalg.norm(offsets, axis=-1))), "p99": float(np.percentile(np.linalg.norm(offsets, axis=-1), 99))},
+        "identity_offset_mm": {
+            "median": float(np.median(np.linalg.norm(identity, axis=1))),
+            "max": float(np.linalg.norm(identity, axis=1).max()),
+        },
+        "expression_offset_mm": {
+            "median": float(np.median(np.linalg.norm(offsets, axis=-1))),
+            "p99": float(np.percentile(np.linalg.norm(offsets, axis=-1), 99)),
+        },
         "final_losses": last,
     }

@@ -16,7 +16,14 @@ A training script runs the same way alone (``python -m ...``) and data-parallel
         cleanup_distributed()
 """
 
-from uravatar.training.curves import block_means, is_monotone_decreasing, plot_loss, read_loss_csv, smoothed, write_loss_csv
+from uravatar.training.curves import (
+    block_means,
+    is_monotone_decreasing,
+    plot_loss,
+    read_loss_csv,
+    smoothed,
+    write_loss_csv,
+)
 from uravatar.training.distributed import DistributedContext, cleanup_distributed, distributed_context
 from uravatar.training.loop import (
     CHECKPOINT_NAME,

@@ -104,7 +104,9 @@ def _log_scale_if_positive(ax, values: np.ndarray) -> None:
         ax.set_yscale("log")
 
 
-def plot_loss(path: str | Path, rows: Sequence[Mapping[str, float]], alpha: float = DEFAULT_EMA_ALPHA) -> Path:
+def plot_loss(
+    path: str | Path, rows: Sequence[Mapping[str, float]], alpha: float = DEFAULT_EMA_ALPHA
+) -> Path:
     """``loss.png``: the raw loss and its EMA (top), each term's EMA (bottom); log y.
 
     Written atomically with matplotlib's Agg backend, so it works without a display.
@@ -122,7 +124,9 @@ def plot_loss(path: str | Path, rows: Sequence[Mapping[str, float]], alpha: floa
     try:
         if loss.size:
             top.plot(steps, loss, color="tab:blue", linewidth=0.8, alpha=RAW_ALPHA, label="loss")
-            top.plot(steps, smoothed(loss, alpha), color="tab:blue", linewidth=2.0, label=f"EMA (alpha={alpha:g})")
+            top.plot(
+                steps, smoothed(loss, alpha), color="tab:blue", linewidth=2.0, label=f"EMA (alpha={alpha:g})"
+            )
             _log_scale_if_positive(top, loss)
             top.set_title(f"training loss, {len(rows)} steps, last EMA {smoothed(loss, alpha)[-1]:.4g}")
         top.set_ylabel("loss")
@@ -130,7 +134,11 @@ def plot_loss(path: str | Path, rows: Sequence[Mapping[str, float]], alpha: floa
         top.grid(True, which="both", alpha=0.3)
         all_terms = []
         for name in terms:
-            pairs = [(row["step"], row[name]) for row in rows if name in row and row[name] is not None and math.isfinite(row[name])]
+            pairs = [
+                (row["step"], row[name])
+                for row in rows
+                if name in row and row[name] is not None and math.isfinite(row[name])
+            ]
             if not pairs:
                 continue
             x, y = np.asarray(pairs, dtype=np.float64).T

@@ -55,7 +55,9 @@ def _env_int(name: str, default: int) -> int:
     try:
         return int(value)
     except ValueError as exc:
-        raise ValueError(f"environment variable {name}={value!r} is not an integer (set by torchrun)") from exc
+        raise ValueError(
+            f"environment variable {name}={value!r} is not an integer (set by torchrun)"
+        ) from exc
 
 
 def distributed_context(use_cuda: bool | None = None) -> DistributedContext:

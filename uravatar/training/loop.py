@@ -31,9 +31,22 @@ from torch import nn
 from tqdm import tqdm
 
 from uravatar.io.atomic import atomic_path, to_jsonable
-from uravatar.training.curves import DEFAULT_EMA_ALPHA, LEADING_COLUMNS, TRAILING_COLUMNS, plot_loss, smoothed, write_loss_csv
-from uravatar.training.distributed import DistributedContext, all_gather_objects, all_reduce_mean, barrier, distributed_context
 from uravatar.thread_cap import capped_threads
+from uravatar.training.curves import (
+    DEFAULT_EMA_ALPHA,
+    LEADING_COLUMNS,
+    TRAILING_COLUMNS,
+    plot_loss,
+    smoothed,
+    write_loss_csv,
+)
+from uravatar.training.distributed import (
+    DistributedContext,
+    all_gather_objects,
+    all_reduce_mean,
+    barrier,
+    distributed_context,
+)
 
 logger = logging.getLogger("training")
 
@@ -42,7 +55,19 @@ MODEL_NAME = "model.pt"
 LOSS_CSV_NAME = "loss.csv"
 LOSS_PNG_NAME = "loss.png"
 CHECKPOINT_FORMAT = 1
-CHECKPOINT_KEYS = ("format", "model", "optimizer", "step", "history", "settings", "rng", "seconds", "num_samples", "signature", "world_size")
+CHECKPOINT_KEYS = (
+    "format",
+    "model",
+    "optimizer",
+    "step",
+    "history",
+    "settings",
+    "rng",
+    "seconds",
+    "num_samples",
+    "signature",
+    "world_size",
+)
 # Settings a resumed run may change: they do not alter the trajectory (steps only extends it).
 RESUMABLE_FIELDS = ("steps", "checkpoint_every", "threads", "find_unused_parameters", "ema_alpha")
 PROGRESS_MININTERVAL_S = 5.0
@@ -190,7 +215,9 @@ def batch_indices(seed: int, step: int, batch_size: int, num_samples: int) -> np
     return rng.choice(num_samples, size=batch_size, replace=batch_size > num_samples).astype(np.int64)
 
 
-def rank_indices(seed: int, step: int, batch_size: int, num_samples: int, rank: int, world_size: int) -> np.ndarray:
+def rank_indices(
+    seed: int, step: int, batch_size: int, num_samples: int, rank: int, world_size: int
+) -> np.ndarray:
     """This rank's share of the global batch: ``batch_indices(...)[rank::world_size]``."""
     return batch_indices(seed, step, batch_size, num_samples)[rank::world_size]
 
@@ -200,7 +227,9 @@ def learning_rate(settings: TrainSettings, step: int) -> float:
     lr = settings.lr
     if settings.lr_decay_steps > 0:
         progress = min(1.0, (step - 1) / settings.lr_decay_steps)
-        lr *= settings.lr_final_fraction + (1.0 - settings.lr_final_fraction) * 0.5 * (1.0 + math.cos(math.pi * progress))
+        lr *= settings.lr_final_fraction + (1.0 - settings.lr_final_fraction) * 0.5 * (
+            1.0 + math.cos(math.pi * progress)
+        )
     if settings.lr_warmup_steps > 0:
         lr *= min(1.0, step / settings.lr_warmup_steps)
     return lr
@@ -239,10 +268,16 @@ def _rng_state(context: DistributedContext) -> dict[str, Any]:
     return {"cpu": torch.get_rng_state(), "cuda": cuda}
 
 
-def _restore_rng(states: list[dict[str, Any]], settings: TrainSettings, step: int, context: DistributedContext) -> None:
+def _restore_rng(
+    states: list[dict[str, Any]], settings: TrainSettings, step: int, context: DistributedContext
+) -> None:
     if len(states) != context.world_size:
         # the batches are still the same; only per-rank noise (if the task draws any) differs
-        logger.warning("checkpoint holds RNG states of %d process(es), this run has %d: reseeding", len(states), context.world_size)
+        logger.warning(
+            "checkpoint holds RNG states of %d process(es), this run has %d: reseeding",
+            len(states),
+            context.world_size,
+        )
         torch.manual_seed(_stream_seed(settings.seed, context.rank, step))
         return
     state = states[context.rank]
@@ -260,29 +295,47 @@ def _read_checkpoint(path: Path) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise CheckpointError(f"cannot read training checkpoint {path} ({type(exc).__name__}: {exc}). {delete_hint}") from exc
+        raise CheckpointError(
+            f"cannot read training checkpoint {path} ({type(exc).__name__}: {exc}). {delete_hint}"
+        ) from exc
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path} is not a format-{CHECKPOINT_FORMAT} training checkpoint. {delete_hint}")
+        raise CheckpointError(
+            f"{path} is not a format-{CHECKPOINT_FORMAT} training checkpoint. {delete_hint}"
+        )
     missing = [key for key in CHECKPOINT_KEYS if key not in payload]
     if missing:
         raise CheckpointError(f"training checkpoint {path} lacks {missing}. {delete_hint}")
     return payload
 
 
-def _resumable_checkpoint(path: Path, settings: TrainSettings, num_samples: int, signature: Any) -> dict[str, Any] | None:
+def _resumable_checkpoint(
+    path: Path, settings: TrainSettings, num_samples: int, signature: Any
+) -> dict[str, Any] | None:
     """The checkpoint to continue from, or None (none there, or one of another configuration)."""
     if not path.exists():
         return None
     payload = _read_checkpoint(path)
     mine = {"settings": _comparable(settings.to_dict()), "num_samples": num_samples, "signature": signature}
-    theirs = {"settings": _comparable(payload["settings"]), "num_samples": payload["num_samples"], "signature": payload["signature"]}
+    theirs = {
+        "settings": _comparable(payload["settings"]),
+        "num_samples": payload["num_samples"],
+        "signature": payload["signature"],
+    }
     if mine != theirs:
         differ = sorted(
-            [f"settings.{k}" for k in set(mine["settings"]) | set(theirs["settings"]) if mine["settings"].get(k) != theirs["settings"].get(k)]
+            [
+                f"settings.{k}"
+                for k in set(mine["settings"]) | set(theirs["settings"])
+                if mine["settings"].get(k) != theirs["settings"].get(k)
+            ]
             + [k for k in ("num_samples", "signature") if mine[k] != theirs[k]]
         )
         # a changed configuration asks for a new run; its first checkpoint replaces this one
-        logger.warning("checkpoint %s is of another configuration (%s differ): starting from scratch", path, ", ".join(differ))
+        logger.warning(
+            "checkpoint %s is of another configuration (%s differ): starting from scratch",
+            path,
+            ", ".join(differ),
+        )
         return None
     if payload["step"] > settings.steps:
         raise CheckpointError(
@@ -353,13 +406,17 @@ class _Run:
         self.module.train(training)
 
 
-def _logged_values(loss: torch.Tensor, terms: dict[str, float], context: DistributedContext) -> tuple[float, dict[str, float]]:
+def _logged_values(
+    loss: torch.Tensor, terms: dict[str, float], context: DistributedContext
+) -> tuple[float, dict[str, float]]:
     """The step's loss and terms averaged over ranks (one all-reduce)."""
     names = sorted(terms)
     clash = set(names) & (set(LEADING_COLUMNS) | set(TRAILING_COLUMNS))
     if clash:
         raise ValueError(f"loss term names {sorted(clash)} clash with loss.csv's own columns")
-    values = torch.tensor([float(loss.detach()), *(float(terms[n]) for n in names)], dtype=torch.float64, device=context.device)
+    values = torch.tensor(
+        [float(loss.detach()), *(float(terms[n]) for n in names)], dtype=torch.float64, device=context.device
+    )
     values = all_reduce_mean(values, context).cpu().tolist()
     return values[0], dict(zip(names, values[1:]))
 
@@ -367,7 +424,14 @@ def _logged_values(loss: torch.Tensor, terms: dict[str, float], context: Distrib
 # --------------------------------------------------------------------------- the loop
 
 
-def train(task: TrainTask, settings: TrainSettings, out_dir: str | Path, *, context: DistributedContext | None = None, signature: Any = None) -> TrainResult:
+def train(
+    task: TrainTask,
+    settings: TrainSettings,
+    out_dir: str | Path,
+    *,
+    context: DistributedContext | None = None,
+    signature: Any = None,
+) -> TrainResult:
     """Train ``task``'s model with Adam for ``settings.steps`` steps; resume if a checkpoint allows.
 
     Args:
@@ -409,14 +473,25 @@ def _parameter_groups(task: Any, module: nn.Module) -> list[dict[str, Any]]:
     return TrainTask.parameter_groups(task, module)
 
 
-def _train(task: Any, settings: TrainSettings, out_dir: Path, context: DistributedContext, num_samples: int, signature: Any) -> TrainResult:
+def _train(
+    task: Any,
+    settings: TrainSettings,
+    out_dir: Path,
+    context: DistributedContext,
+    num_samples: int,
+    signature: Any,
+) -> TrainResult:
     checkpoint_path = out_dir / CHECKPOINT_NAME
     state = _resumable_checkpoint(checkpoint_path, settings, num_samples, signature)
     # every rank builds identical initial weights (DDP broadcasts rank 0's as well)
     torch.manual_seed(settings.seed)
     module = task.build_model().to(context.device)
     module.train()
-    groups = [dict(group, lr_scale=float(group.get("lr_scale", 1.0))) for group in _parameter_groups(task, module) if group["params"]]
+    groups = [
+        dict(group, lr_scale=float(group.get("lr_scale", 1.0)))
+        for group in _parameter_groups(task, module)
+        if group["params"]
+    ]
     parameters = [p for group in groups for p in group["params"]]
     if not parameters:
         raise ValueError("the task's model has no parameters that require grad")
@@ -442,24 +517,53 @@ def _train(task: Any, settings: TrainSettings, out_dir: Path, context: Distribut
     model: nn.Module = module
     if context.is_distributed:
         device_ids = [context.device.index] if context.device.type == "cuda" else None
-        model = nn.parallel.DistributedDataParallel(module, device_ids=device_ids, find_unused_parameters=settings.find_unused_parameters)
+        model = nn.parallel.DistributedDataParallel(
+            module, device_ids=device_ids, find_unused_parameters=settings.find_unused_parameters
+        )
     # nobody writes checkpoint.pt before every rank has read it
     barrier(context)
-    run = _Run(task, settings, out_dir, context, module, optimizer, num_samples, signature, history, seconds_before, time.perf_counter())
+    run = _Run(
+        task,
+        settings,
+        out_dir,
+        context,
+        module,
+        optimizer,
+        num_samples,
+        signature,
+        history,
+        seconds_before,
+        time.perf_counter(),
+    )
     if context.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
         how = "from scratch" if resumed_from is None else f"resuming from step {start}"
         logger.info(
             "training %d steps %s: %d process(es) on %s, global batch %d of %d samples, %d torch threads each",
-            settings.steps, how, context.world_size, context.device, settings.batch_size, num_samples, torch.get_num_threads(),
+            settings.steps,
+            how,
+            context.world_size,
+            context.device,
+            settings.batch_size,
+            num_samples,
+            torch.get_num_threads(),
         )
-    progress = tqdm(total=settings.steps, initial=start, desc="train", mininterval=PROGRESS_MININTERVAL_S, disable=not context.is_main, dynamic_ncols=True)
+    progress = tqdm(
+        total=settings.steps,
+        initial=start,
+        desc="train",
+        mininterval=PROGRESS_MININTERVAL_S,
+        disable=not context.is_main,
+        dynamic_ncols=True,
+    )
     try:
         for step in range(start + 1, settings.steps + 1):
             lr = learning_rate(settings, step)
             for group in optimizer.param_groups:
                 group["lr"] = lr * group["lr_scale"]
-            indices = rank_indices(settings.seed, step, settings.batch_size, num_samples, context.rank, context.world_size)
+            indices = rank_indices(
+                settings.seed, step, settings.batch_size, num_samples, context.rank, context.world_size
+            )
             task.begin_step(step)
             batch = task.batch(indices, context.device)
             optimizer.zero_grad(set_to_none=True)
@@ -469,7 +573,9 @@ def _train(task: Any, settings: TrainSettings, out_dir: Path, context: Distribut
                 nn.utils.clip_grad_norm_(parameters, settings.grad_clip)
             value, terms = _logged_values(loss, terms, context)
             if not math.isfinite(value):
-                raise FloatingPointError(f"training loss is {value} at step {step}; the last checkpoint ({checkpoint_path}) is from before it")
+                raise FloatingPointError(
+                    f"training loss is {value} at step {step}; the last checkpoint ({checkpoint_path}) is from before it"
+                )
             optimizer.step()
             history.append({"step": step, "loss": value, **terms, "lr": lr, "seconds": run.seconds()})
             progress.update(1)
@@ -482,7 +588,12 @@ def _train(task: Any, settings: TrainSettings, out_dir: Path, context: Distribut
     if context.is_main:
         with atomic_path(out_dir / MODEL_NAME) as tmp:
             torch.save(_cpu_state_dict(module), tmp)
-        logger.info("trained %d steps: final loss %.6g, model %s", settings.steps, history[-1]["loss"], out_dir / MODEL_NAME)
+        logger.info(
+            "trained %d steps: final loss %.6g, model %s",
+            settings.steps,
+            history[-1]["loss"],
+            out_dir / MODEL_NAME,
+        )
     barrier(context)
     losses = [row["loss"] for row in history]
     return TrainResult(

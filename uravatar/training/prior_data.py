@@ -23,13 +23,13 @@ from scipy.spatial.transform import Rotation
 from torch import Tensor
 
 from uravatar.geometry.camera import PinholeCamera
+from uravatar.headmodel import topology as tpl
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_exr, read_png
 from uravatar.render.lighting import DistantLights
 from uravatar.studio.capture import IMAGE_PATTERN, MASK_PATTERN
 from uravatar.studio.samples import SAMPLE_KEYS
-from uravatar.headmodel import topology as tpl
 
 
 @dataclass
@@ -86,10 +86,21 @@ def head_to_body(vertices: np.ndarray, neck: np.ndarray) -> np.ndarray:
 def resize_map_array(image: np.ndarray, size: int) -> np.ndarray:
     if image.shape[0] == size:
         return image
-    return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA if image.shape[0] > size else cv2.INTER_LINEAR)
+    return cv2.resize(
+        image, (size, size), interpolation=cv2.INTER_AREA if image.shape[0] > size else cv2.INTER_LINEAR
+    )
 
 
-def load_subject(name: str, capture: Path, track: Path, uv: Path, map_size: int, delta_size: int, num_head_vertices: int, stage: str = "prior_train") -> SubjectData:
+def load_subject(
+    name: str,
+    capture: Path,
+    track: Path,
+    uv: Path,
+    map_size: int,
+    delta_size: int,
+    num_head_vertices: int,
+    stage: str = "prior_train",
+) -> SubjectData:
     """Reads one subject's 01_track, 02_uv and capture images (all samples)."""
     fix = f"rerun the studio chain of {name} (delete results/studio/{name})"
     try:
@@ -114,29 +125,48 @@ def load_subject(name: str, capture: Path, track: Path, uv: Path, map_size: int,
     distance = np.linalg.norm(positions, axis=-1, keepdims=True)
     irradiance = table["pattern_intensity"][table["frame_pattern"]] / distance**2  # [F, L, 3]
     first_view = np.array([np.flatnonzero(tracking["frame_of"] == f)[0] for f in range(F)])
-    tracked = head_to_body(tracking["vertices"][first_view][:, :num_head_vertices].astype(np.float64), table["neck"])
+    tracked = head_to_body(
+        tracking["vertices"][first_view][:, :num_head_vertices].astype(np.float64), table["neck"]
+    )
     height, width = (int(v) for v in table["image_size"])
     images = np.zeros((frame.size, height, width, 3), np.float32)
     masks = np.zeros((frame.size, height, width), np.float32)
     ids = [str(c) for c in table["camera_ids"]]
     for n, (f, v) in enumerate(zip(frame, view)):
-        image_path, mask_path = capture / IMAGE_PATTERN.format(camera=ids[v], frame=f), capture / MASK_PATTERN.format(camera=ids[v], frame=f)
+        image_path, mask_path = (
+            capture / IMAGE_PATTERN.format(camera=ids[v], frame=f),
+            capture / MASK_PATTERN.format(camera=ids[v], frame=f),
+        )
         try:
             images[n] = read_exr(image_path)[..., :3]
             m = read_png(mask_path)
         except Exception as exc:  # noqa: BLE001 - any decoder error is a bad capture
-            raise _fail(stage, name, f"{image_path} or its mask is missing or unreadable ({type(exc).__name__})", fix) from exc
+            raise _fail(
+                stage, name, f"{image_path} or its mask is missing or unreadable ({type(exc).__name__})", fix
+            ) from exc
         masks[n] = (m if m.ndim == 2 else m[..., 0]) > 127
-    maps = np.stack([resize_map_array(d.astype(np.float32), delta_size) for d in delta["delta_g"]]).transpose(0, 3, 1, 2)
+    maps = np.stack([resize_map_array(d.astype(np.float32), delta_size) for d in delta["delta_g"]]).transpose(
+        0, 3, 1, 2
+    )
     f32 = dict(dtype=torch.float32)
     return SubjectData(
-        name=name, t_mean=torch.as_tensor(resize_map_array(t_mean, map_size).transpose(2, 0, 1).copy(), **f32),
+        name=name,
+        t_mean=torch.as_tensor(resize_map_array(t_mean, map_size).transpose(2, 0, 1).copy(), **f32),
         g_mean=torch.as_tensor(resize_map_array(g_mean, map_size).transpose(2, 0, 1).copy(), **f32),
-        delta_g=torch.as_tensor(maps, **f32), tracked=torch.as_tensor(tracked, **f32),
-        images=torch.as_tensor(images), masks=torch.as_tensor(masks), frame=frame, view=view,
-        camera_R=torch.as_tensor(cam_R, **f32), camera_t=torch.as_tensor(cam_t, **f32), camera_K=torch.as_tensor(table["camera_K"][view], **f32),
-        light_directions=torch.as_tensor((positions / distance)[frame], **f32), light_irradiance=torch.as_tensor(irradiance[frame], **f32),
-        gaze=torch.as_tensor(table["gaze"], **f32), neck=torch.as_tensor(table["neck"], **f32), full_on=np.asarray(table["full_on"], bool),
+        delta_g=torch.as_tensor(maps, **f32),
+        tracked=torch.as_tensor(tracked, **f32),
+        images=torch.as_tensor(images),
+        masks=torch.as_tensor(masks),
+        frame=frame,
+        view=view,
+        camera_R=torch.as_tensor(cam_R, **f32),
+        camera_t=torch.as_tensor(cam_t, **f32),
+        camera_K=torch.as_tensor(table["camera_K"][view], **f32),
+        light_directions=torch.as_tensor((positions / distance)[frame], **f32),
+        light_irradiance=torch.as_tensor(irradiance[frame], **f32),
+        gaze=torch.as_tensor(table["gaze"], **f32),
+        neck=torch.as_tensor(table["neck"], **f32),
+        full_on=np.asarray(table["full_on"], bool),
     )
 
 
@@ -175,18 +205,47 @@ class PriorCorpus:
         return self.subjects[s], int(index - self.offsets[s])
 
     def batch(self, indices: np.ndarray, device: torch.device | str = "cpu") -> PriorBatch:
-        parts: dict[str, list] = {k: [] for k in ("t_mean", "g_mean", "delta_g", "gaze", "neck", "cameras", "camera_center", "lights", "target", "mask", "tracked")}
+        parts: dict[str, list] = {
+            k: []
+            for k in (
+                "t_mean",
+                "g_mean",
+                "delta_g",
+                "gaze",
+                "neck",
+                "cameras",
+                "camera_center",
+                "lights",
+                "target",
+                "mask",
+                "tracked",
+            )
+        }
         for index in np.asarray(indices).tolist():
             subject, n = self.locate(int(index))
             f = int(subject.frame[n])
             R, t, K = subject.camera_R[n], subject.camera_t[n], subject.camera_K[n]
             height, width = subject.images.shape[1:3]
-            parts["cameras"].append(PinholeCamera(K.to(device), R.to(device), t.to(device), int(width), int(height)))
+            parts["cameras"].append(
+                PinholeCamera(K.to(device), R.to(device), t.to(device), int(width), int(height))
+            )
             parts["camera_center"].append(-(R.T @ t))
             lit = subject.light_irradiance[n].abs().sum(-1) > 0
-            parts["lights"].append(DistantLights(subject.light_directions[n][lit].to(device), subject.light_irradiance[n][lit].to(device)))
-            for key, value in (("t_mean", subject.t_mean), ("g_mean", subject.g_mean), ("delta_g", subject.delta_g[f]), ("gaze", subject.gaze[f]), ("neck", subject.neck[f]),
-                               ("target", subject.images[n]), ("mask", subject.masks[n]), ("tracked", subject.tracked[f])):
+            parts["lights"].append(
+                DistantLights(
+                    subject.light_directions[n][lit].to(device), subject.light_irradiance[n][lit].to(device)
+                )
+            )
+            for key, value in (
+                ("t_mean", subject.t_mean),
+                ("g_mean", subject.g_mean),
+                ("delta_g", subject.delta_g[f]),
+                ("gaze", subject.gaze[f]),
+                ("neck", subject.neck[f]),
+                ("target", subject.images[n]),
+                ("mask", subject.masks[n]),
+                ("tracked", subject.tracked[f]),
+            ):
                 parts[key].append(value)
         stacked = {k: torch.stack(v).to(device) for k, v in parts.items() if k not in ("cameras", "lights")}
         return PriorBatch(cameras=parts["cameras"], lights=parts["lights"], **stacked)

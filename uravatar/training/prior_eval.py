@@ -32,8 +32,8 @@ from uravatar.model.guide_mesh import vertex_normals
 from uravatar.model.losses import ssim_map
 from uravatar.model.prior import UniversalPrior
 from uravatar.model.render import render_prior
-from uravatar.training.prior_data import PriorBatch, PriorCorpus
 from uravatar.tracking.losses import project
+from uravatar.training.prior_data import PriorBatch, PriorCorpus
 
 METHODS = ("prior", "lambertian_mesh", "prior_no_identity")
 
@@ -77,7 +77,12 @@ def image_metrics(image: Tensor, target: Tensor, mask: Tensor) -> dict[str, floa
     diff = (image - target)[m]
     mse = float((diff**2).mean())
     ssim = ssim_map(image[None].clamp(0, 1), target[None].clamp(0, 1))[0].mean(-1)[m]
-    return {"mae": float(diff.abs().mean()), "mse": mse, "psnr": float(10 * np.log10(1.0 / max(mse, 1e-12))), "ssim": float(ssim.mean())}
+    return {
+        "mae": float(diff.abs().mean()),
+        "mse": mse,
+        "psnr": float(10 * np.log10(1.0 / max(mse, 1e-12))),
+        "ssim": float(ssim.mean()),
+    }
 
 
 @dataclass
@@ -90,7 +95,9 @@ class EvaluationResult:
     images: dict[str, np.ndarray]
 
 
-def evaluate_prior(model: UniversalPrior, corpus: PriorCorpus, batch_size: int = 4, preview: int = 4) -> EvaluationResult:
+def evaluate_prior(
+    model: UniversalPrior, corpus: PriorCorpus, batch_size: int = 4, preview: int = 4
+) -> EvaluationResult:
     model.eval()
     template = model.template
     faces, uv, weld = template.head_faces, template.head_uv, template.head_weld
@@ -107,15 +114,33 @@ def evaluate_prior(model: UniversalPrior, corpus: PriorCorpus, batch_size: int =
             subject, n = corpus.locate(int(index))
             f = int(subject.frame[n])
             for method, images in renders.items():
-                rows.append({"subject": subject.name, "frame": f, "view": int(subject.view[n]), "lighting": "full_on" if subject.full_on[f] else "partial", "method": method, **image_metrics(images[b], batch.target[b], batch.mask[b])})
+                rows.append(
+                    {
+                        "subject": subject.name,
+                        "frame": f,
+                        "view": int(subject.view[n]),
+                        "lighting": "full_on" if subject.full_on[f] else "partial",
+                        "method": method,
+                        **image_metrics(images[b], batch.target[b], batch.mask[b]),
+                    }
+                )
             if len(shown["target"]) < preview and not subject.full_on[f]:
                 shown["target"].append(batch.target[b].numpy())
                 for method, images in renders.items():
                     shown[method].append(images[b].clamp(0, 1).numpy())
     per_sample = pd.DataFrame(rows)
     overall = per_sample.groupby("method")[["mae", "mse", "psnr", "ssim"]].mean().assign(lighting="all")
-    by_light = per_sample.groupby(["method", "lighting"])[["mae", "mse", "psnr", "ssim"]].mean().reset_index("lighting")
-    summary = pd.concat([overall, by_light]).reset_index().sort_values(["lighting", "method"]).reset_index(drop=True)
+    by_light = (
+        per_sample.groupby(["method", "lighting"])[["mae", "mse", "psnr", "ssim"]]
+        .mean()
+        .reset_index("lighting")
+    )
+    summary = (
+        pd.concat([overall, by_light])
+        .reset_index()
+        .sort_values(["lighting", "method"])
+        .reset_index(drop=True)
+    )
     return EvaluationResult(per_sample, summary, {k: np.stack(v) for k, v in shown.items() if v})
 
 
@@ -135,14 +160,18 @@ def expression_transfer_grid(model: UniversalPrior, corpus: PriorCorpus, frames:
     model.eval()
     source = corpus.subjects[0]
     motion = source.delta_g.flatten(1).abs().amax(1).numpy()
-    picks = np.concatenate([[0], [f for f in np.argsort(-motion, kind="stable") if f != 0][: max(frames - 1, 0)]]).astype(int)
+    picks = np.concatenate(
+        [[0], [f for f in np.argsort(-motion, kind="stable") if f != 0][: max(frames - 1, 0)]]
+    ).astype(int)
     codes = model.encode_expression(source.delta_g[picks], sample=False)
     rows = []
     for s, subject in enumerate(corpus.subjects):
         base = corpus.batch(np.array([corpus.offsets[s] + frontal_sample(subject)]))
         k = len(picks)
         identity = model.encode_identity(base.t_mean.expand(k, -1, -1, -1), base.g_mean.expand(k, -1, -1, -1))
-        out = model.decode(identity, codes, source.gaze[picks], torch.zeros(k, 3), base.camera_center.expand(k, -1))
+        out = model.decode(
+            identity, codes, source.gaze[picks], torch.zeros(k, 3), base.camera_center.expand(k, -1)
+        )
         image = render_prior(out.gaussians, base.cameras * k, base.lights * k).image.clamp(0, 1)
         rows.append(np.concatenate(list(image.numpy()), axis=1))
     return np.concatenate(rows, axis=0)

@@ -30,32 +30,66 @@ PREVIEW_SAMPLES = 4
 def reparameterization_noise(step: int, indices: np.ndarray, dim: int) -> Tensor:
     """ε [B, dim] of the reparameterisation, drawn from (step, sample index): the same for a
     sample whichever process holds it, so 2 processes × B/2 take 1 process × B's step."""
-    return torch.stack([torch.randn(dim, generator=torch.Generator().manual_seed(int(step) * 1_000_003 + int(i))) for i in indices])
+    return torch.stack(
+        [
+            torch.randn(dim, generator=torch.Generator().manual_seed(int(step) * 1_000_003 + int(i)))
+            for i in indices
+        ]
+    )
 
 
-def render_batch(model: nn.Module, batch: PriorBatch, sample: bool | None = None, noise: Tensor | None = None):
+def render_batch(
+    model: nn.Module, batch: PriorBatch, sample: bool | None = None, noise: Tensor | None = None
+):
     """Forward (through ``model``, so DDP sees it) and render; returns (output, render)."""
-    out = model(batch.t_mean, batch.g_mean, batch.delta_g, batch.gaze, batch.neck, batch.camera_center, sample=sample, noise=noise)
+    out = model(
+        batch.t_mean,
+        batch.g_mean,
+        batch.delta_g,
+        batch.gaze,
+        batch.neck,
+        batch.camera_center,
+        sample=sample,
+        noise=noise,
+    )
     return out, render_prior(out.gaussians, batch.cameras, batch.lights)
 
 
 def batch_loss(out, render, batch: PriorBatch, weights: LossWeights):
     g = out.gaussians
     return prior_loss(
-        render.image, batch.target, out.guide.head_vertices, batch.tracked, g.scales, g.opacities, g.visibility, g.is_eye,
-        render.diffuse, out.expression.mu, out.expression.logvar, weights,
+        render.image,
+        batch.target,
+        out.guide.head_vertices,
+        batch.tracked,
+        g.scales,
+        g.opacities,
+        g.visibility,
+        g.is_eye,
+        render.diffuse,
+        out.expression.mu,
+        out.expression.logvar,
+        weights,
     )
 
 
 class PriorTask(TrainTask):
     """Args: corpus (the training subjects), model config, the head template, loss weights."""
 
-    def __init__(self, corpus: PriorCorpus, config: ModelConfig, template: HeadTemplate, weights: LossWeights = LossWeights()) -> None:
+    def __init__(
+        self,
+        corpus: PriorCorpus,
+        config: ModelConfig,
+        template: HeadTemplate,
+        weights: LossWeights = LossWeights(),
+    ) -> None:
         self.corpus, self.config, self.template, self.weights = corpus, config, template, weights
         self.num_samples = corpus.count
         self.step = 0
         rng = np.random.default_rng(0)
-        self.preview = np.sort(rng.choice(corpus.count, size=min(PREVIEW_SAMPLES, corpus.count), replace=False))
+        self.preview = np.sort(
+            rng.choice(corpus.count, size=min(PREVIEW_SAMPLES, corpus.count), replace=False)
+        )
 
     def build_model(self) -> nn.Module:
         return UniversalPrior(self.config, PriorTemplate(self.template, self.config))
@@ -64,7 +98,9 @@ class PriorTask(TrainTask):
         self.step = step
 
     def batch(self, indices: np.ndarray, device: torch.device) -> tuple[PriorBatch, Tensor]:
-        return self.corpus.batch(indices, device), reparameterization_noise(self.step, indices, self.config.latent_dim).to(device)
+        return self.corpus.batch(indices, device), reparameterization_noise(
+            self.step, indices, self.config.latent_dim
+        ).to(device)
 
     def loss(self, model: nn.Module, batch: tuple[PriorBatch, Tensor]) -> tuple[Tensor, dict[str, float]]:
         batch, noise = batch
