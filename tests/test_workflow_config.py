@@ -106,6 +106,9 @@ def test_sheet_rules(tmp_path):
     assert table.loc["ok_1", "seed"] == "0"
     with pytest.raises(ConfigurationError, match="does not exist"):
         read_sheet(tmp_path / "missing.tsv", SCHEMAS / "studio.schema.yaml")
+    sheet.write_text("subject_id\tsource\tsplit\ngoliath_a\tgoliath_studio\ttrain\n")
+    with pytest.raises(ConfigurationError, match="path"):
+        read_sheet(sheet, SCHEMAS / "studio.schema.yaml")  # an import needs the capture's folder
 
 
 def test_user_environment_file_replaces_procedural_generation(tmp_path):

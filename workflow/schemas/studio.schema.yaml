@@ -3,6 +3,10 @@ description: one row of the studio corpus sheet (config/studio.tsv)
 type: object
 additionalProperties: false
 required: [subject_id, source, split]
+if:
+  properties: {source: {not: {const: synthetic}}}
+then:
+  required: [path]
 properties:
   subject_id:
     description: "a subject id may use only letters, digits, '_' and '-' (it becomes a folder name)"
