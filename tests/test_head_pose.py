@@ -31,7 +31,34 @@ from scipy.spatial.transform import Rotation
 
 from conftest import REPO
 from uravatar.capture import gaze as gz
-from uravatar.capture import head_pose as hp
+from uravatar.capture.background_alignment import _pyramid, align_rotation
+from uravatar.capture.focal_search import choose_intrinsics
+from uravatar.capture.head_pose_inputs import HeadPoseInputs
+from uravatar.capture.head_pose_settings import (
+    INTRINSICS_COLMAP,
+    INTRINSICS_ESTIMATED,
+    INTRINSICS_PROVIDED,
+    IRISES,
+    SKIN,
+    SOURCE_COLMAP,
+    SOURCE_INTERPOLATED,
+    SOURCE_PNP,
+    SOURCES,
+    STAGE,
+    WORLD_BACKGROUND,
+    WORLD_COLMAP,
+    BackgroundSettings,
+    HeadPoseSettings,
+)
+from uravatar.capture.landmark_pnp import solve_frame_pnp
+from uravatar.capture.pose_geometry import (
+    centred_intrinsics,
+    intrinsics_matrix,
+    project,
+    rotation_angle_deg,
+    similarity,
+)
+from uravatar.capture.pose_smoothing import ici_smooth
 from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
 from uravatar.headmodel import topology as tpl
@@ -289,9 +316,9 @@ def _errors(out: Path, truth: Truth, size: float) -> dict[str, np.ndarray]:
     poses = load_npz(out / "poses.npz")
     neck = Rotation.from_rotvec(poses["neck"]).as_matrix()
     return {
-        "rotation_deg": hp.rotation_angle_deg(truth.head_R, poses["head_R"]),
+        "rotation_deg": rotation_angle_deg(truth.head_R, poses["head_R"]),
         "translation_fraction": np.linalg.norm(truth.head_t - poses["head_t"], axis=1) / size,
-        "neck_deg": hp.rotation_angle_deg(truth.neck, neck),
+        "neck_deg": rotation_angle_deg(truth.neck, neck),
         "gaze_deg": np.degrees(np.arccos(np.clip(np.sum(truth.gaze * poses["gaze"], axis=-1), -1.0, 1.0))),
     }
 
@@ -346,17 +373,15 @@ def test_outputs_follow_the_contract(with_colmap, truth):
     )
     np.testing.assert_allclose(np.linalg.det(poses["head_R"]), 1.0, atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(poses["gaze"], axis=-1), 1.0, atol=1e-9)
-    assert set(poses["source"]) <= set(hp.SOURCES)
-    assert (poses["source"][truth.neutral] == hp.SOURCE_COLMAP).all()
-    assert (
-        np.mean(poses["source"][~truth.neutral] == hp.SOURCE_PNP) >= 0.9
-    )  # the rest: outliers, interpolated
+    assert set(poses["source"]) <= set(SOURCES)
+    assert (poses["source"][truth.neutral] == SOURCE_COLMAP).all()
+    assert np.mean(poses["source"][~truth.neutral] == SOURCE_PNP) >= 0.9  # the rest: outliers, interpolated
     np.testing.assert_allclose(poses["K"], truth.K, rtol=1e-9)  # COLMAP's shared camera
     assert np.all(poses["neck"][truth.neutral] == 0.0) and np.abs(poses["neck"][~truth.neutral]).max() > 0.05
     assert (poses["head_t"][:, 2] > 0).all()
 
     report = json.loads((with_colmap / "report.json").read_text())
-    assert report["intrinsics"]["source"] == hp.INTRINSICS_COLMAP
+    assert report["intrinsics"]["source"] == INTRINSICS_COLMAP
     assert report["frames"]["colmap_registered"] == int(truth.neutral.sum())
     for key in ("template_pnp_vs_colmap", "subject_pnp_vs_colmap"):
         c = report["consistency"][key]
@@ -369,10 +394,10 @@ def test_outputs_follow_the_contract(with_colmap, truth):
     sub, avg = report["consistency"]["subject_pnp_vs_colmap"], report["consistency"]["template_pnp_vs_colmap"]
     assert sub["translation_median_m"] < avg["translation_median_m"]
     assert report["subject_landmarks"]["source"] == "colmap" and all(report["eyeballs"]["fitted"])
-    assert report["world_cameras"].get(hp.WORLD_BACKGROUND, 0) >= 0.8 * (~truth.neutral).sum()
+    assert report["world_cameras"].get(WORLD_BACKGROUND, 0) >= 0.8 * (~truth.neutral).sum()
 
     manifest = read_manifest(with_colmap)
-    assert manifest["stage"] == hp.STAGE and manifest["figures"]["frames"] == count
+    assert manifest["stage"] == STAGE and manifest["figures"]["frames"] == count
     assert manifest["figures"]["colmap_frames"] == int(truth.neutral.sum())
     assert manifest["figures"]["median_reprojection_px"] < 2.0
     assert set(manifest["outputs"]) == {"poses.npz", "report.json", "poses.png"}
@@ -391,17 +416,17 @@ def test_poses_gaze_and_neck_meet_the_targets_with_colmap(with_colmap, truth, te
 def test_without_colmap_the_focal_is_estimated_and_lost_frames_interpolated(without_colmap, truth, template):
     poses = load_npz(without_colmap / "poses.npz")
     report = json.loads((without_colmap / "report.json").read_text())
-    assert report["intrinsics"]["source"] == hp.INTRINSICS_ESTIMATED
+    assert report["intrinsics"]["source"] == INTRINSICS_ESTIMATED
     focal = poses["K"][0, 0, 0]
     FIGURES["focal_error_pct"] = float(100 * (focal / truth.K[0, 0, 0] - 1))
     assert abs(focal / truth.K[0, 0, 0] - 1) < 0.06
     assert report["consistency"]["subject_pnp_vs_colmap"]["frames"] == 0
     assert (
-        set(poses["source"][list(INVALID_FRAMES)]) == {hp.SOURCE_INTERPOLATED}
+        set(poses["source"][list(INVALID_FRAMES)]) == {SOURCE_INTERPOLATED}
         and poses["valid"][list(INVALID_FRAMES)].all()
     )
     assert (
-        poses["source"][[k for k in range(len(truth.neutral)) if k not in INVALID_FRAMES]] != hp.SOURCE_COLMAP
+        poses["source"][[k for k in range(len(truth.neutral)) if k not in INVALID_FRAMES]] != SOURCE_COLMAP
     ).all()
     assert np.all(poses["neck"][truth.neutral] == 0.0)
 
@@ -435,8 +460,8 @@ def test_colmap_cameras_of_expression_frames_give_the_world(scan, truth, preset,
     out = tmp_path / "03_head_pose"
     _run(scan, out, preset, colmap=tmp_path / "02_colmap")
     poses = load_npz(out / "poses.npz")
-    assert (poses["world_source"] == hp.WORLD_COLMAP).all()
-    assert (poses["source"][truth.neutral] == hp.SOURCE_COLMAP).all() and hp.SOURCE_COLMAP not in set(
+    assert (poses["world_source"] == WORLD_COLMAP).all()
+    assert (poses["source"][truth.neutral] == SOURCE_COLMAP).all() and SOURCE_COLMAP not in set(
         poses["source"][~truth.neutral]
     )
     neck = _errors(out, truth, template.size)["neck_deg"][~truth.neutral]
@@ -445,7 +470,7 @@ def test_colmap_cameras_of_expression_frames_give_the_world(scan, truth, preset,
 
 
 def test_provided_intrinsics_are_rescaled_to_the_frames():
-    inputs = hp.HeadPoseInputs(
+    inputs = HeadPoseInputs(
         points=np.zeros((1, 70, 2)),
         confidence=np.ones((1, 70)),
         valid=np.ones(1, bool),
@@ -463,9 +488,9 @@ def test_provided_intrinsics_are_rescaled_to_the_frames():
             "height": 1920,
         },
     )
-    intrinsics = hp.choose_intrinsics(inputs, np.zeros((70, 3)), hp.HeadPoseSettings())
-    assert intrinsics.source == hp.INTRINSICS_PROVIDED
-    np.testing.assert_allclose(intrinsics.K, hp.intrinsics_matrix(240.0, 240.0, 89.5, 159.5), atol=1e-9)
+    intrinsics = choose_intrinsics(inputs, np.zeros((70, 3)), HeadPoseSettings())
+    assert intrinsics.source == INTRINSICS_PROVIDED
+    np.testing.assert_allclose(intrinsics.K, intrinsics_matrix(240.0, 240.0, 89.5, 159.5), atol=1e-9)
 
 
 def test_too_few_valid_frames_fail_without_output(scan, preset, tmp_path):
@@ -478,7 +503,7 @@ def test_too_few_valid_frames_fail_without_output(scan, preset, tmp_path):
     out = tmp_path / "03_head_pose"
     with pytest.raises(StageInputError) as caught:
         _run(scan, out, preset, landmarks_dir=lm_dir, min_frames=8)
-    assert caught.value.stage == hp.STAGE and "only 5 of" in caught.value.problem
+    assert caught.value.stage == STAGE and "only 5 of" in caught.value.problem
     assert sorted(p.name for p in tmp_path.iterdir()) == ["01_landmarks"]  # no output, no temp folder
 
     # the command line reports it in one line with exit status 2
@@ -535,22 +560,20 @@ def test_gaze_and_pnp_are_exact_on_noise_free_projections(template):
     """The template posed by the synthetic rig (gaze turned, head seen obliquely): PnP returns
     the pose and the ray-sphere gaze returns the rig's gaze."""
     rng = np.random.default_rng(0)
-    K = hp.centred_intrinsics(260.0, 180, 320)
-    settings = hp.HeadPoseSettings()
+    K = centred_intrinsics(260.0, 180, 320)
+    settings = HeadPoseSettings()
     for _ in range(5):
         yaw_pitch = rng.uniform(-0.35, 0.35, (2, 2))
         _, irises = pose_rig(template.rig, Pose(np.zeros(len(EXPRESSIONS)), yaw_pitch, np.zeros(3)))
         model = template.landmarks.copy()
-        model[hp.IRISES] = irises
+        model[IRISES] = irises
         R = gz.FRONTAL @ Rotation.from_rotvec(rng.normal(0, 0.3, 3)).as_matrix()
         t = np.array([rng.normal(0, 0.02), rng.normal(0, 0.02), rng.uniform(0.35, 0.5)])
-        uv = hp.project(model, R, t, K)
-        pose = hp.solve_frame_pnp(
-            uv[hp.SKIN], np.ones(68, bool), template.landmarks[hp.SKIN], K, 3.0, settings
-        )
-        assert pose.ok and hp.rotation_angle_deg(pose.R, R) < 1e-4 and np.linalg.norm(pose.t - t) < 1e-6
+        uv = project(model, R, t, K)
+        pose = solve_frame_pnp(uv[SKIN], np.ones(68, bool), template.landmarks[SKIN], K, 3.0, settings)
+        assert pose.ok and rotation_angle_deg(pose.R, R) < 1e-4 and np.linalg.norm(pose.t - t) < 1e-6
         gaze, valid, spread = gz.gaze_directions(
-            uv[None, hp.IRISES],
+            uv[None, IRISES],
             np.ones((1, 2), bool),
             R[None],
             t[None],
@@ -582,8 +605,8 @@ def test_similarity_recovers_scale_rotation_translation():
     src = rng.normal(size=(20, 3))
     R = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
     dst = 1.7 * src @ R.T + [0.1, -0.2, 0.3]
-    s, R_est, t_est = hp.similarity(src, dst)
-    assert abs(s - 1.7) < 1e-9 and hp.rotation_angle_deg(R_est, R) < 1e-6
+    s, R_est, t_est = similarity(src, dst)
+    assert abs(s - 1.7) < 1e-9 and rotation_angle_deg(R_est, R) < 1e-6
     np.testing.assert_allclose(t_est, [0.1, -0.2, 0.3], atol=1e-9)
 
 
@@ -592,21 +615,21 @@ def test_ici_smoothing_averages_steady_stretches_and_keeps_a_step():
     times = np.arange(60) / 30.0
     clean = np.where(np.arange(60) < 30, 0.0, 1.0)[:, None]
     noisy = clean + rng.normal(0.0, 0.05, clean.shape)
-    smoothed, bandwidth = hp.ici_smooth(times, noisy, np.ones(60, bool), (0.0, 0.5, 1.0, 2.0, 4.0, 8.0), 2.0)
+    smoothed, bandwidth = ici_smooth(times, noisy, np.ones(60, bool), (0.0, 0.5, 1.0, 2.0, 4.0, 8.0), 2.0)
     steady = np.r_[0:25, 35:60]
     assert np.abs(smoothed - clean)[steady].mean() < 0.5 * np.abs(noisy - clean)[steady].mean()
     assert np.abs(smoothed - clean)[[29, 30]].max() < 0.2  # the step is not smeared
     assert bandwidth[steady].mean() > bandwidth[[29, 30]].mean()
     missing = np.ones(60, bool)
     missing[10] = False
-    filled, _ = hp.ici_smooth(times, noisy, missing, (0.0, 1.0, 2.0), 2.0)
+    filled, _ = ici_smooth(times, noisy, missing, (0.0, 1.0, 2.0), 2.0)
     assert abs(filled[10, 0]) < 0.1
 
 
 def test_background_alignment_recovers_a_camera_rotation():
     """A textured room seen by a rotating camera (pure rotation: an exact homography)."""
     rng = np.random.default_rng(4)
-    K = hp.centred_intrinsics(200.0, 160, 200)
+    K = centred_intrinsics(200.0, 160, 200)
     texture = cv2.GaussianBlur(rng.uniform(0, 1, (200, 160)).astype(np.float32), (0, 0), 2.0)
     texture = (texture - texture.min()) / np.ptp(texture)
     R_true = Rotation.from_rotvec(np.radians([1.5, -4.0, 1.0])).as_matrix()
@@ -614,10 +637,10 @@ def test_background_alignment_recovers_a_camera_rotation():
     target = cv2.warpPerspective(
         texture, H, (160, 200), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
     )
-    settings = hp.BackgroundSettings()
+    settings = BackgroundSettings()
     mask = np.ones(texture.shape, bool)
     mask[60:140, 50:110] = False  # a "person" in the middle
-    R, pixels, rms = hp.align_rotation(
-        hp._pyramid(texture, mask, settings), hp._pyramid(target, mask, settings), K, np.eye(3), settings
+    R, pixels, rms = align_rotation(
+        _pyramid(texture, mask, settings), _pyramid(target, mask, settings), K, np.eye(3), settings
     )
-    assert hp.rotation_angle_deg(R, R_true) < 0.1 and pixels > 1000 and rms < 0.02
+    assert rotation_angle_deg(R, R_true) < 0.1 and pixels > 1000 and rms < 0.02

@@ -22,7 +22,8 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from conftest import REPO
-from uravatar.capture import head_pose as hp
+from uravatar.capture.head_pose_settings import WORLD_FIXED
+from uravatar.capture.pose_geometry import rotation_angle_deg
 from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
 from uravatar.headmodel.rig import EXPRESSIONS, Pose, neck_rotation, pose_rig
@@ -191,7 +192,7 @@ def test_the_scan_is_unlabelled_and_the_camera_is_found_still(scan):
     assert mode["mode"] == "still_camera" and mode["motion"]["room_still_fraction"] > 0.9, mode["reason"]
     assert not (scan["subject"] / "02_colmap" / "model").exists()
     report = json.loads((scan["subject"] / "03_head_pose" / "report.json").read_text())
-    assert report["capture_mode"] == "still_camera" and set(report["world_cameras"]) == {hp.WORLD_FIXED}
+    assert report["capture_mode"] == "still_camera" and set(report["world_cameras"]) == {WORLD_FIXED}
     assert (
         report["found_segments"].get("neutral", 0) >= 8
         and report["neck"]["measured_frames"] == report["frames"]["count"]
@@ -202,8 +203,8 @@ def test_head_pose_gaze_and_neck_meet_the_tolerances(scan, preset, capsys):
     template = head_template(preset.template_columns, preset.template_rows, preset.eye_segments)
     truth = _truth(scan, template)
     poses = load_npz(scan["subject"] / "03_head_pose" / "poses.npz")
-    rotation = hp.rotation_angle_deg(truth["head_R"], poses["head_R"])
-    neck = hp.rotation_angle_deg(truth["neck"], Rotation.from_rotvec(poses["neck"]).as_matrix())
+    rotation = rotation_angle_deg(truth["head_R"], poses["head_R"])
+    neck = rotation_angle_deg(truth["neck"], Rotation.from_rotvec(poses["neck"]).as_matrix())
     gaze = np.degrees(np.arccos(np.clip(np.sum(truth["gaze"] * poses["gaze"], axis=-1), -1.0, 1.0)))
     figures = {
         "rotation_median_deg": float(np.median(rotation)),

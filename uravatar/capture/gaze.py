@@ -30,16 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from uravatar.capture.head_pose import (
-    IRISES,
-    SOURCE_COLMAP,
-    SOURCE_PNP,
-    HeadPoseInputs,
-    HeadPoseSettings,
-    TrackedHead,
-    ici_smooth,
-    undistort,
-)
+from uravatar.capture.head_pose import TrackedHead
+from uravatar.capture.head_pose_inputs import HeadPoseInputs
+from uravatar.capture.head_pose_settings import IRISES, SOURCE_COLMAP, SOURCE_PNP, HeadPoseSettings
+from uravatar.capture.pose_geometry import undistort
+from uravatar.capture.pose_smoothing import ici_smooth
 from uravatar.geometry.head_template import HeadTemplate
 
 # Head → camera of a frontal view: the subject's left (+x) on image right, up (+y) on image
@@ -66,7 +61,7 @@ class GazeSettings:
         binocular: True; smooth the eyes' common direction (version) and their slowly varying
             vergence offsets separately (`smooth_binocular`).
         bandwidths: (0, 0.5, 1, 2, 4, 8) frame spacings tried by the adaptive ICI smoothing
-            (`uravatar.capture.head_pose.ici_smooth`); ici_gamma: 2.0, its interval width.
+            (`uravatar.capture.pose_smoothing.ici_smooth`); ici_gamma: 2.0, its interval width.
     """
 
     min_confidence: float = 0.3

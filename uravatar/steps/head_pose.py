@@ -21,8 +21,11 @@ from pathlib import Path
 
 import cv2
 
-from uravatar.capture import head_pose as hp
 from uravatar.capture.gaze import GazeSettings, measure_gaze_and_neck
+from uravatar.capture.head_pose import pose_arrays, track_head
+from uravatar.capture.head_pose_inputs import read_inputs, require_enough_frames
+from uravatar.capture.head_pose_report import plausibility_warnings, plot_poses, stage_report
+from uravatar.capture.head_pose_settings import STAGE, BackgroundSettings, HeadPoseSettings
 from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import load_npz, save_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json
@@ -44,19 +47,19 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
-    log = start(args, hp.STAGE)
+    log = start(args, STAGE)
     cv2.setNumThreads(max(1, args.threads))
-    settings, background, gaze_settings = hp.HeadPoseSettings(), hp.BackgroundSettings(), GazeSettings()
+    settings, background, gaze_settings = HeadPoseSettings(), BackgroundSettings(), GazeSettings()
     lm_path = args.landmarks / "landmarks.npz"
     if lm_path.is_file():
         settings = settings.for_landmark_source(str(load_npz(lm_path).get("source", "provided")))
 
     # Everything that can reject the input happens before the output folder exists.
-    inputs = hp.read_inputs(args.ingest, args.landmarks, args.colmap, args.subject, settings)
-    hp.require_enough_frames(inputs, args.min_frames, args.subject)
+    inputs = read_inputs(args.ingest, args.landmarks, args.colmap, args.subject, settings)
+    require_enough_frames(inputs, args.min_frames, args.subject)
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
     run = StageRun(
-        stage=hp.STAGE,
+        stage=STAGE,
         subject=args.subject,
         params={
             "template": [args.template_columns, args.template_rows, args.eye_segments],
@@ -76,17 +79,17 @@ def main(argv: list[str] | None = None) -> None:
         if path.is_dir():  # the room behind the person locates cameras COLMAP missed
             run.add_input(name, path)
 
-    tracked = hp.track_head(inputs, template, settings, background)
+    tracked = track_head(inputs, template, settings, background)
     measured = measure_gaze_and_neck(inputs, tracked, template, gaze_settings, settings)
-    report = hp.stage_report(inputs, tracked, measured, template)
-    report["warnings"] = hp.plausibility_warnings(report, inputs.width, inputs.height, inputs.labelled)
+    report = stage_report(inputs, tracked, measured, template)
+    report["warnings"] = plausibility_warnings(report, inputs.width, inputs.height, inputs.labelled)
     for warning in report["warnings"]:
         log.warning("%s: %s", args.subject, warning)
 
     with atomic_directory(args.out) as tmp:
-        save_npz(tmp / "poses.npz", **hp.pose_arrays(tracked, measured))
+        save_npz(tmp / "poses.npz", **pose_arrays(tracked, measured))
         atomic_write_json(tmp / "report.json", report)
-        hp.plot_poses(tmp / "poses.png", inputs, tracked, measured, args.subject)
+        plot_poses(tmp / "poses.png", inputs, tracked, measured, args.subject)
         run.figures.update(
             frames=inputs.count,
             valid_frames=report["frames"]["valid"],

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uravatar.capture.head_pose import static_flags
+from uravatar.capture.head_pose_inputs import static_flags
 from uravatar.capture.ingest_frames import read_ingested_frames
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
