@@ -17,7 +17,7 @@ import numpy as np
 from uravatar.appearance.uv_atlas import UVAtlas, UVAtlasSettings, atlas_key, load_uv_atlas
 from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.io.arrays import load_npz
-from uravatar.io.errors import StageInputError
+from uravatar.io.errors import StageInputError, rerun_fix, upstream_error
 from uravatar.io.images import read_exr, read_linear_image, read_png
 
 TRACKING_KEYS = (
@@ -79,24 +79,18 @@ class Tracking:
         )
 
 
-def _rerun(subject: str, folder: str) -> str:
-    return f"rerun the stage that writes {folder} (delete results/subjects/{subject}/{folder} and run snakemake again)"
-
-
-def _fail(stage: str, subject: str, problem: str, folder: str) -> StageInputError:
-    return StageInputError(stage, subject, problem, _rerun(subject, folder))
-
-
 def _load(path: Path, stage: str, subject: str, folder: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     if not path.is_file():
-        raise _fail(stage, subject, f"{path} does not exist", folder)
+        raise upstream_error(stage, subject, f"{path} does not exist", folder)
     try:
         data = load_npz(path)
     except Exception as exc:  # noqa: BLE001  (a corrupt archive raises BadZipFile, ValueError, OSError, EOFError...)
-        raise _fail(stage, subject, f"{path} is unreadable ({type(exc).__name__}: {exc})", folder) from exc
+        raise upstream_error(
+            stage, subject, f"{path} is unreadable ({type(exc).__name__}: {exc})", folder
+        ) from exc
     missing = [k for k in keys if k not in data]
     if missing:
-        raise _fail(stage, subject, f"{path} lacks {', '.join(missing)}", folder)
+        raise upstream_error(stage, subject, f"{path} lacks {', '.join(missing)}", folder)
     return data
 
 
@@ -106,7 +100,7 @@ def read_tracking(mesh_track_dir: str | Path, subject: str, stage: str) -> Track
     z = _load(path, stage, subject, "04_mesh_track", TRACKING_KEYS)
     vertices = np.asarray(z["vertices"], np.float64)
     if vertices.ndim != 3 or vertices.shape[2] != 3:
-        raise _fail(
+        raise upstream_error(
             stage, subject, f"{path}: vertices have shape {vertices.shape}, not [K, V, 3]", "04_mesh_track"
         )
     count, num_vertices = vertices.shape[:2]
@@ -121,7 +115,7 @@ def read_tracking(mesh_track_dir: str | Path, subject: str, stage: str) -> Track
     }
     for key, shape in shapes.items():
         if z[key].shape != shape:
-            raise _fail(
+            raise upstream_error(
                 stage, subject, f"{path}: {key} has shape {z[key].shape}, expected {shape}", "04_mesh_track"
             )
     faces = np.asarray(z["faces"], np.int64)
@@ -132,7 +126,7 @@ def read_tracking(mesh_track_dir: str | Path, subject: str, stage: str) -> Track
         or faces.max() >= num_vertices
         or z["face_material"].shape != (faces.shape[0],)
     ):
-        raise _fail(
+        raise upstream_error(
             stage,
             subject,
             f"{path}: faces {faces.shape} / face_material {z['face_material'].shape} do not fit {num_vertices} vertices",
@@ -141,7 +135,7 @@ def read_tracking(mesh_track_dir: str | Path, subject: str, stage: str) -> Track
     valid = np.asarray(z["valid"], bool)
     for key in ("vertices", "head_R", "head_t", "K"):
         if not np.isfinite(z[key][valid]).all():
-            raise _fail(
+            raise upstream_error(
                 stage, subject, f"{path}: {key} holds NaN or infinite values on valid frames", "04_mesh_track"
             )
     return Tracking(
@@ -178,14 +172,14 @@ def check_ingest_frames(ingest_dir: str | Path, tracking: Tracking, subject: str
     """00_ingest's ``frames.csv`` must list as many selected frames as 04_mesh_track tracked."""
     ingested = read_ingested_frames(ingest_dir, subject, stage)
     if ingested is None:
-        raise _fail(stage, subject, f"{Path(ingest_dir) / FRAMES_CSV} does not exist", "00_ingest")
+        raise upstream_error(stage, subject, f"{Path(ingest_dir) / FRAMES_CSV} does not exist", "00_ingest")
     selected = ingested.count
     if selected != tracking.count:
         raise StageInputError(
             stage,
             subject,
             f"00_ingest selected {selected} frames but 04_mesh_track has {tracking.count}",
-            _rerun(subject, "04_mesh_track"),
+            rerun_fix(subject, "04_mesh_track"),
         )
 
 
@@ -214,14 +208,14 @@ def read_masks(
     for k in frames:
         path = Path(landmarks_dir) / "masks" / f"{int(k):05d}.png"
         if not path.is_file():
-            raise _fail(stage, subject, f"{path} does not exist", "01_landmarks")
+            raise upstream_error(stage, subject, f"{path} does not exist", "01_landmarks")
         try:
             mask = read_png(path)
         except (OSError, ValueError) as exc:
-            raise _fail(stage, subject, f"{path} is unreadable ({exc})", "01_landmarks") from exc
+            raise upstream_error(stage, subject, f"{path} is unreadable ({exc})", "01_landmarks") from exc
         mask = mask if mask.ndim == 2 else mask[..., 0]
         if shape is not None and mask.shape != tuple(shape):
-            raise _fail(
+            raise upstream_error(
                 stage,
                 subject,
                 f"{path} is {mask.shape[1]}x{mask.shape[0]}, the frames are {shape[1]}x{shape[0]}",
@@ -237,15 +231,15 @@ def read_linear_frames(ingest_dir: str | Path, frames: np.ndarray, subject: str,
     for k in frames:
         path = Path(ingest_dir) / "linear" / f"{int(k):05d}.exr"
         if not path.is_file():
-            raise _fail(stage, subject, f"{path} does not exist", "00_ingest")
+            raise upstream_error(stage, subject, f"{path} does not exist", "00_ingest")
         try:
             image = read_exr(path)
         except Exception as exc:  # noqa: BLE001  (OpenEXR raises plain Exceptions on corrupt files)
-            raise _fail(
+            raise upstream_error(
                 stage, subject, f"{path} is unreadable ({type(exc).__name__}: {exc})", "00_ingest"
             ) from exc
         if image.ndim != 3 or image.shape[2] < 3 or (out and image.shape[:2] != out[0].shape[:2]):
-            raise _fail(
+            raise upstream_error(
                 stage,
                 subject,
                 f"{path} has shape {image.shape}, not [H, W, 3] like the other frames",
@@ -254,7 +248,7 @@ def read_linear_frames(ingest_dir: str | Path, frames: np.ndarray, subject: str,
         out.append(image[..., :3].astype(np.float32))
     stack = np.stack(out)
     if not np.isfinite(stack).all():
-        raise _fail(stage, subject, "the linear frames hold NaN or infinite values", "00_ingest")
+        raise upstream_error(stage, subject, "the linear frames hold NaN or infinite values", "00_ingest")
     return stack
 
 
@@ -275,7 +269,7 @@ def read_albedo(
     shared = np.asarray(light["shared_sh"], np.float64)
     degree = int(light["degree"])
     if shared.shape != ((degree + 1) ** 2, 3) or not np.isfinite(shared).all():
-        raise _fail(
+        raise upstream_error(
             stage,
             subject,
             f"{folder / 'lighting.npz'}: shared_sh has shape {shared.shape} (degree {degree}) or is not finite",
@@ -292,15 +286,15 @@ def read_albedo(
         for k in out["frame"]:
             path = folder / "albedo" / f"{int(k):05d}.exr"
             if not path.is_file():
-                raise _fail(stage, subject, f"{path} does not exist", "05_albedo")
+                raise upstream_error(stage, subject, f"{path} does not exist", "05_albedo")
             try:
                 image = read_exr(path)
             except Exception as exc:  # noqa: BLE001
-                raise _fail(
+                raise upstream_error(
                     stage, subject, f"{path} is unreadable ({type(exc).__name__}: {exc})", "05_albedo"
                 ) from exc
             if image.ndim != 3 or image.shape[2] != 4:
-                raise _fail(stage, subject, f"{path} has shape {image.shape}, not RGBA", "05_albedo")
+                raise upstream_error(stage, subject, f"{path} has shape {image.shape}, not RGBA", "05_albedo")
             rgba.append(image)
         stack = np.stack(rgba)
         out["albedo"], out["confidence"] = stack[..., :3], stack[..., 3]

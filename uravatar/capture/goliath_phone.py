@@ -198,10 +198,6 @@ class _Segment:
     fps_record: dict
 
 
-def _fail(subject: str, problem: str, fix: str) -> StageInputError:
-    return StageInputError(STAGE, subject, problem, fix)
-
-
 def _warn(warnings: list[str], subject: str, problem: str, fix: str) -> None:
     """A checked guess that did not hold but need not stop the import: logged, and kept for
     capture.json in the StageInputError message format."""
@@ -926,7 +922,8 @@ def _write_segment_frames(
             if size is None:
                 size = rgb.shape[:2]
             if rgb.shape[:2] != size:
-                raise _fail(
+                raise StageInputError(
+                    STAGE,
                     subject,
                     f"frame {key} of segment {name} is {rgb.shape[1]}x{rgb.shape[0]}, not {size[1]}x{size[0]} like the frames before it",
                     "import segments of one capture session only",
@@ -934,13 +931,16 @@ def _write_segment_frames(
             write_png(out_frames / FRAME_NAME.format(i=first_index + len(keys)), rgb)
             keys.append(key)
     except (ValueError, zipfile.BadZipFile, OSError) as exc:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"cannot read the frames of segment {name} ({exc})",
             f"check {folder}; re-extract the capture",
         ) from exc
     if not keys:
-        raise _fail(subject, f"segment {name} has no frames in {source}", f"check {folder / source}")
+        raise StageInputError(
+            STAGE, subject, f"segment {name} has no frames in {source}", f"check {folder / source}"
+        )
     frame_ids = (
         [frame_number(k, assumptions) for k in keys]
         if source == assumptions.rgb_zip
@@ -949,7 +949,8 @@ def _write_segment_frames(
     try:
         fps, fps_record = _segment_fps(folder, name, source, frame_ids, subject, assumptions, warnings)
     except (zipfile.BadZipFile, OSError) as exc:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"cannot read the frame times of segment {name} ({exc})",
             f"check {folder}; re-extract the capture",
@@ -982,7 +983,8 @@ def _segment_keypoints(
                 )
                 if not covered:
                     raw = ", ".join(assumptions.keypoint_raw_suffixes)
-                    raise _fail(
+                    raise StageInputError(
+                        STAGE,
                         subject,
                         f"{found}; its {len(names)} readable entries do not cover the {frames} frames of segment {seg.name}; we read {', '.join(understood)} ({raw}: raw {assumptions.keypoint_dtype} (x, y, confidence) triples)",
                         f"convert the entries to one of {', '.join(understood)}; if they are raw {assumptions.keypoint_dtype} (x, y, confidence) triples, add {', '.join(s for s in suffixes if s != '(none)') or 'their suffix'} to GoliathPhoneAssumptions.keypoint_raw_suffixes; or remove {path.name} to have landmarks detected",
@@ -1144,7 +1146,8 @@ def import_goliath_phone(
     """
     heads_dir = Path(heads_dir)
     if not heads_dir.is_dir():
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"Goliath phone folder {heads_dir} does not exist",
             "point the subject sheet's path at a …--iPhone/Heads folder",
@@ -1161,7 +1164,8 @@ def import_goliath_phone(
             notes.append(f"{name}: skipped, no {assumptions.rgb_zip} or {assumptions.rgb_video}")
     if not present:
         found = sorted(p.name for p in root.iterdir() if p.is_dir())
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"none of the segments {list(segments)} has frames under {root} (folders there: {found})",
             f"expected segment folders such as {list(assumptions.known_segments)} each with {assumptions.rgb_zip} or {assumptions.rgb_video}",

@@ -248,10 +248,6 @@ class _Lights:
     per_frame: dict[int, int]  # goliath frame → pattern index
 
 
-def _fail(subject: str, problem: str, fix: str) -> StageInputError:
-    return StageInputError(STAGE, subject, problem, fix)
-
-
 def _note(notes: list[str], counter: Counter, kind: str, text: str) -> None:
     """Append a per-item note, keeping at most MAX_NOTES of each kind (the rest are counted)."""
     counter[kind] += 1
@@ -430,7 +426,8 @@ def _read_json(path: Path, subject: str, what: str):
     try:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"cannot read {what} {path} ({exc})",
             "re-download or re-extract the Goliath capture; the file must be valid JSON",
@@ -444,7 +441,8 @@ def read_calibration(
     Raises StageInputError when the file is missing, unreadable or has no entry."""
     path = capture_dir / assumptions.calibration
     if not path.is_file():
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"{path} does not exist",
             f"point --capture at a Goliath …--Head folder holding {assumptions.calibration}",
@@ -452,7 +450,8 @@ def read_calibration(
     content = _read_json(path, subject, "the camera calibration")
     entries = content.get(assumptions.krt_key) if isinstance(content, dict) else None
     if not isinstance(entries, list) or not entries:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"{path} has no {assumptions.krt_key!r} list of cameras",
             f'expected {{"{assumptions.krt_key}": [{{"{assumptions.camera_key}", "K", "T"}}, …]}}',
@@ -467,7 +466,8 @@ def read_calibration(
                 f"calibration entry {entry.get(assumptions.camera_key, '?') if isinstance(entry, dict) else '?'} skipped ({exc})"
             )
     if not cameras:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"no camera in {path} has a usable K and T",
             "re-download the capture's camera_calibration.json",
@@ -482,7 +482,8 @@ def read_lights(capture_dir: Path, subject: str, assumptions: GoliathStudioAssum
     meta_path = capture_dir / assumptions.light_pattern_metadata
     for path in (per_frame_path, meta_path):
         if not path.is_file():
-            raise _fail(
+            raise StageInputError(
+                STAGE,
                 subject,
                 f"{path} does not exist; without light patterns no frame can be relit",
                 "re-extract the capture's lights/ folder",
@@ -503,10 +504,13 @@ def read_lights(capture_dir: Path, subject: str, assumptions: GoliathStudioAssum
         ]
         table = {int(frame): int(pattern) for frame, pattern in per_frame}
     except (KeyError, TypeError, ValueError) as exc:
-        raise _fail(subject, f"the light files in {meta_path.parent} are malformed ({exc!r})", fix) from exc
+        raise StageInputError(
+            STAGE, subject, f"the light files in {meta_path.parent} are malformed ({exc!r})", fix
+        ) from exc
     bad = [i for i, p in enumerate(patterns) if any(not 0 <= light < len(positions) for light, _ in p)]
     if bad or not patterns:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"light patterns {bad[:5]} name lights outside the {len(positions)} light positions"
             if bad
@@ -527,7 +531,8 @@ def read_splits(
         table = pd.read_csv(path, dtype={"split": str})
         return {int(f): str(s) for f, s in zip(table["frame"], table["split"])}
     except (OSError, KeyError, ValueError, pd.errors.ParserError) as exc:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"cannot read {path} ({exc!r})",
             "the file needs columns frame, split; delete it to import every frame",
@@ -615,7 +620,8 @@ def _usable_cameras(
     ]
     figures.update(cameras_in_calibration=len(calibration), cameras_with_images=len(with_images))
     if not with_images:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"none of the {len(calibration)} calibrated cameras has an image zip in {image_dir}",
             f"expected {assumptions.image_folder}/{assumptions.image_zip.format(camera='<cameraId>')} for the cameraIds of {assumptions.calibration}",
@@ -634,7 +640,8 @@ def _usable_cameras(
             f"cameras without {assumptions.segmentation_folder} skipped (no masks): {', '.join(unsegmented[:MAX_NOTES])}{' …' if len(unsegmented) > MAX_NOTES else ''}"
         )
     if not usable:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"none of the {len(with_images)} cameras with images has a {assumptions.segmentation_folder}/{assumptions.segmentation_zip.format(camera='<cameraId>')}",
             "masks come only from the capture's part segmentation; re-extract segmentation_parts/",
@@ -1017,7 +1024,8 @@ def import_goliath_studio(
     """
     capture_dir = Path(capture_dir)
     if not capture_dir.is_dir():
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"Goliath capture folder {capture_dir} does not exist",
             "point --capture at a m--…--Head folder",
@@ -1030,7 +1038,8 @@ def import_goliath_studio(
     lights = read_lights(capture_dir, subject, assumptions)
     splits = read_splits(capture_dir, subject, assumptions)
     if settings.splits is not None and splits is None:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"splits {list(settings.splits)} were asked for but {capture_dir / assumptions.frame_splits} does not exist",
             "leave out --split to import every frame",
@@ -1053,7 +1062,8 @@ def import_goliath_studio(
                 cam.masks = _frame_entries(cam.mask_archive, assumptions.mask_suffixes, assumptions)
             pose_zip = stack.enter_context(zipfile.ZipFile(pose_path)) if pose_path.is_file() else None
         except (zipfile.BadZipFile, OSError) as exc:
-            raise _fail(
+            raise StageInputError(
+                STAGE,
                 subject,
                 f"a zip of {capture_dir} cannot be opened ({exc})",
                 "re-download the capture; the zip is truncated or corrupt",
@@ -1061,7 +1071,8 @@ def import_goliath_studio(
 
         cameras = [cam for cam in cameras if _fit_camera(cam, settings, assumptions, notes)]
         if not cameras:
-            raise _fail(
+            raise StageInputError(
+                STAGE,
                 subject,
                 f"no camera of {capture_dir} has images that fit its calibration ({'; '.join(notes[-3:])})",
                 f"check {assumptions.image_folder}/ and {assumptions.calibration} (sensor assumed {assumptions.sensor_size[0]}x{assumptions.sensor_size[1]}, see --sensor-size)",
@@ -1082,7 +1093,8 @@ def import_goliath_studio(
         counts["frames_not_selected"] = len(plans) - len(chosen)
         plans = [plans[i] for i in chosen]
         if not plans:
-            raise _fail(
+            raise StageInputError(
+                STAGE,
                 subject,
                 f"no frame of {capture_dir} has a light pattern and an image and mask in at least {settings.min_views} of the {len(cameras)} cameras ({dict(counts)})",
                 "check the capture's image/, segmentation_parts/ and lights/ folders, or import more cameras",
@@ -1093,7 +1105,8 @@ def import_goliath_studio(
                 tmp / "capture", cameras, plans, settings, assumptions, notes, note_counts, counts
             )
             if not written.kept:
-                raise _fail(
+                raise StageInputError(
+                    STAGE,
                     subject,
                     f"no frame of {capture_dir} has {settings.min_views} readable views ({dict(counts)})",
                     "re-download the capture's image/ and segmentation_parts/ zips",

@@ -15,7 +15,7 @@ from uravatar.capture.capture_mode import MODE_FILE, MODE_HANDHELD, MODE_STILL_C
 from uravatar.capture.head_pose_settings import STAGE, HeadPoseSettings
 from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.io.arrays import load_npz
-from uravatar.io.errors import StageInputError
+from uravatar.io.errors import StageInputError, rerun_fix
 
 
 @dataclass
@@ -63,14 +63,6 @@ class HeadPoseInputs:
         return self.static if self.rigid is None else self.rigid
 
 
-def _fail(subject: str, problem: str, fix: str) -> StageInputError:
-    return StageInputError(STAGE, subject, problem, fix)
-
-
-def _rerun(subject: str, stage: str) -> str:
-    return f"rerun the {stage} stage (delete results/subjects/{subject}/{stage})"
-
-
 def read_colmap_cameras(path: Path, count: int, subject: str) -> dict[int, dict]:
     """02_colmap/cameras.json → {output k: {"K" [3,3], "dist" [n], "R" [3,3], "t" [3]}}."""
     try:
@@ -88,8 +80,8 @@ def read_colmap_cameras(path: Path, count: int, subject: str) -> dict[int, dict]
                 "t": np.asarray(frame["t"], float).reshape(3),
             }
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise _fail(
-            subject, f"cannot read COLMAP cameras {path} ({exc})", _rerun(subject, "02_colmap")
+        raise StageInputError(
+            STAGE, subject, f"cannot read COLMAP cameras {path} ({exc})", rerun_fix(subject, "02_colmap")
         ) from exc
     return cams
 
@@ -111,7 +103,7 @@ def read_inputs(
     ingest_dir, landmarks_dir = Path(ingest_dir), Path(landmarks_dir)
     lm_path = landmarks_dir / "landmarks.npz"
     if not lm_path.is_file():
-        raise _fail(subject, f"{lm_path} does not exist", _rerun(subject, "01_landmarks"))
+        raise StageInputError(STAGE, subject, f"{lm_path} does not exist", rerun_fix(subject, "01_landmarks"))
     arrays = load_npz(lm_path)
     points = np.asarray(arrays["points"], np.float64)
     count = points.shape[0]
@@ -123,23 +115,27 @@ def read_inputs(
         or confidence.shape != points.shape[:2]
         or valid.shape != (count,)
     ):
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"{lm_path} holds points {points.shape}, confidence {confidence.shape}, valid {valid.shape}; expected [K, 70, 2], [K, 70], [K]",
-            _rerun(subject, "01_landmarks"),
+            rerun_fix(subject, "01_landmarks"),
         )
 
     capture_path = ingest_dir / "capture.json"
     if not capture_path.is_file():
-        raise _fail(subject, f"{capture_path} does not exist", _rerun(subject, "00_ingest"))
+        raise StageInputError(
+            STAGE, subject, f"{capture_path} does not exist", rerun_fix(subject, "00_ingest")
+        )
     try:
         capture = json.loads(capture_path.read_text())
         width, height = int(capture["width"]), int(capture["height"])
     except (ValueError, KeyError, TypeError) as exc:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"{capture_path} is unreadable or lacks width/height ({exc})",
-            _rerun(subject, "00_ingest"),
+            rerun_fix(subject, "00_ingest"),
         ) from exc
 
     timestamps = np.arange(count, dtype=float)
@@ -147,7 +143,8 @@ def read_inputs(
     ingested = read_ingested_frames(ingest_dir, subject, STAGE)
     if ingested is not None:
         if ingested.count != count:
-            raise _fail(
+            raise StageInputError(
+                STAGE,
                 subject,
                 f"{ingest_dir / FRAMES_CSV} selects {ingested.count} frames but {lm_path} has {count}",
                 "rerun 01_landmarks on the current 00_ingest",
@@ -163,10 +160,11 @@ def read_inputs(
     if colmap_dir is not None:
         cam_path = Path(colmap_dir) / "cameras.json"
         if not cam_path.is_file():
-            raise _fail(
+            raise StageInputError(
+                STAGE,
                 subject,
                 f"{cam_path} does not exist",
-                _rerun(subject, "02_colmap") + ", or run without --colmap",
+                rerun_fix(subject, "02_colmap") + ", or run without --colmap",
             )
         colmap = read_colmap_cameras(cam_path, count, subject)
     capture_mode = ""
@@ -174,8 +172,11 @@ def read_inputs(
         try:
             capture_mode = str(json.loads((Path(colmap_dir) / MODE_FILE).read_text())["mode"])
         except (ValueError, KeyError, TypeError) as exc:
-            raise _fail(
-                subject, f"{Path(colmap_dir) / MODE_FILE} is unreadable ({exc})", _rerun(subject, "02_colmap")
+            raise StageInputError(
+                STAGE,
+                subject,
+                f"{Path(colmap_dir) / MODE_FILE} is unreadable ({exc})",
+                rerun_fix(subject, "02_colmap"),
             ) from exc
     static = static_flags(segment, settings.static_segment_pattern)
     if capture_mode in (MODE_STILL_CAMERA, MODE_HANDHELD) and not any(segment):
@@ -202,7 +203,8 @@ def require_enough_frames(inputs: HeadPoseInputs, min_frames: int, subject: str)
     """StageInputError unless at least `min_frames` frames have valid landmarks."""
     valid = int(inputs.valid.sum())
     if valid < min_frames:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"only {valid} of {inputs.count} frames have valid landmarks; head tracking needs at least {min_frames}",
             "capture again with the face in view, or lower ingest.min_frames in the config",

@@ -114,10 +114,6 @@ class FrameLandmarks:
     mediapipe: np.ndarray | None = None
 
 
-def _fail(subject: str, problem: str, fix: str) -> StageInputError:
-    return StageInputError(STAGE, subject, problem, fix)
-
-
 def _string_value(value: np.ndarray | str | None) -> str | None:
     if value is None:
         return None
@@ -134,15 +130,20 @@ def read_ingest(ingest_dir: str | Path, subject: str) -> IngestInputs:
     frames_dir = ingest_dir / "frames"
     rerun = "rerun the ingest stage (delete results/subjects/{s}/00_ingest)".format(s=subject)
     if not frames_dir.is_dir():
-        raise _fail(subject, f"{frames_dir} does not exist", rerun)
+        raise StageInputError(STAGE, subject, f"{frames_dir} does not exist", rerun)
     frames = sorted(frames_dir.glob("*.png"))
     expected = [frames_dir / FRAME_NAME.format(k=k) for k in range(len(frames))]
     if frames != expected:
-        raise _fail(
-            subject, f"{frames_dir} does not hold frames named 00000.png..{len(frames) - 1:05d}.png", rerun
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"{frames_dir} does not hold frames named 00000.png..{len(frames) - 1:05d}.png",
+            rerun,
         )
     if not frames:
-        raise _fail(subject, f"{frames_dir} holds no frames", "check the capture; ingest selected no frames")
+        raise StageInputError(
+            STAGE, subject, f"{frames_dir} holds no frames", "check the capture; ingest selected no frames"
+        )
     first = read_png(frames[0])
     capture_path = ingest_dir / "capture.json"
     capture = json.loads(capture_path.read_text()) if capture_path.is_file() else {}
@@ -161,7 +162,8 @@ def read_ingest(ingest_dir: str | Path, subject: str) -> IngestInputs:
             or points.shape[2] != 2
             or confidence.shape != points.shape[:2]
         ):
-            raise _fail(
+            raise StageInputError(
+                STAGE,
                 subject,
                 f"{lm_path} has points {points.shape} / confidence {confidence.shape} for {len(frames)} frames",
                 rerun,
@@ -177,7 +179,9 @@ def read_ingest(ingest_dir: str | Path, subject: str) -> IngestInputs:
     if mask_path.is_file():
         masks = load_npz(mask_path)["masks"]
         if masks.ndim != 3 or masks.shape[0] != len(frames):
-            raise _fail(subject, f"{mask_path} has masks {masks.shape} for {len(frames)} frames", rerun)
+            raise StageInputError(
+                STAGE, subject, f"{mask_path} has masks {masks.shape} for {len(frames)} frames", rerun
+            )
         inputs.provided_masks = masks
     return inputs
 
@@ -347,7 +351,8 @@ def landmark_arrays(frames: Sequence[FrameLandmarks], source: str) -> dict[str, 
 def require_frame_count(count: int, min_frames: int, subject: str) -> None:
     """StageInputError when 00_ingest selected fewer than `min_frames` frames at all."""
     if count < min_frames:
-        raise _fail(
+        raise StageInputError(
+            STAGE,
             subject,
             f"00_ingest holds only {count} frames; at least {min_frames} with a face are needed",
             "record a longer scan, or lower ingest.min_frames in the config",
@@ -361,7 +366,8 @@ def require_enough_frames(frames: Sequence[FrameLandmarks], min_frames: int, sub
         return
     reasons = pd.Series([f.reason for f in frames if not f.valid]).value_counts().to_dict()
     summary = ", ".join(f"{n} {r}" for r, n in reasons.items()) or "none dropped"
-    raise _fail(
+    raise StageInputError(
+        STAGE,
         subject,
         f"only {valid} of {len(frames)} frames show a usable face (dropped: {summary}); at least {min_frames} are needed",
         "capture again with the whole face in view and well lit, or lower ingest.min_frames in the config",

@@ -72,10 +72,6 @@ def world_to_head(
     return mean, spread
 
 
-def _fail(stage: str, subject: str, problem: str, fix: str) -> StageInputError:
-    return StageInputError(stage, subject, problem, fix)
-
-
 def phone_alignment(
     mesh_track: Path, ingest: Path, truth: Path, subject: str, stage: str
 ) -> tuple[Rigid, dict]:
@@ -86,7 +82,7 @@ def phone_alignment(
         track = load_npz(Path(mesh_track) / "tracking.npz")
         cameras = json.loads((Path(truth) / "cameras.json").read_text())["frames"]
     except (OSError, ValueError, KeyError) as exc:
-        raise _fail(
+        raise StageInputError(
             stage,
             subject,
             f"alignment inputs are missing or unreadable ({exc})",
@@ -94,7 +90,7 @@ def phone_alignment(
         ) from exc
     ingested = read_ingested_frames(ingest, subject, stage)
     if ingested is None:
-        raise _fail(stage, subject, f"{Path(ingest) / FRAMES_CSV} does not exist", "rerun ingest")
+        raise StageInputError(stage, subject, f"{Path(ingest) / FRAMES_CSV} does not exist", "rerun ingest")
     video_index = ingested.source_index
     by_frame = {int(c["frame"]): c for c in cameras}
     static = np.asarray(track["static"], bool)
@@ -102,7 +98,7 @@ def phone_alignment(
     picks = np.flatnonzero(usable if usable.any() else np.ones_like(static))
     picks = picks[[int(video_index[k]) in by_frame for k in picks]]
     if len(picks) == 0:
-        raise _fail(
+        raise StageInputError(
             stage,
             subject,
             "no tracked frame matches a ground-truth camera",
@@ -190,7 +186,7 @@ def read_heldout(
         poses = pd.read_csv(truth_dir / "poses.csv")
         env = read_exr(truth_dir / "environment.exr")[..., :3]
     except (OSError, ValueError, KeyError) as exc:
-        raise _fail(
+        raise StageInputError(
             stage,
             subject,
             f"held-out capture {capture_dir} or its ground truth {truth_dir} is incomplete ({exc})",
@@ -206,7 +202,7 @@ def read_heldout(
         try:
             image = read_exr(capture_dir / "images" / f"cam{view:02d}" / f"{frame:06d}.exr")[..., :3]
         except Exception as exc:  # noqa: BLE001 - any reader error: the capture is incomplete
-            raise _fail(
+            raise StageInputError(
                 stage,
                 subject,
                 f"held-out image cam{view:02d}/{frame:06d} of {capture_dir} is unreadable",

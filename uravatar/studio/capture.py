@@ -83,7 +83,7 @@ class StudioBundle:
         return self.root / MASK_PATTERN.format(camera=self.camera_ids[view], frame=frame)
 
 
-def _fail(stage: str, subject: str, problem: str) -> StageInputError:
+def _bundle_error(stage: str, subject: str, problem: str) -> StageInputError:
     return StageInputError(
         stage,
         subject,
@@ -94,11 +94,11 @@ def _fail(stage: str, subject: str, problem: str) -> StageInputError:
 
 def _json(path: Path, stage: str, subject: str) -> dict:
     if not path.is_file():
-        raise _fail(stage, subject, f"{path} does not exist")
+        raise _bundle_error(stage, subject, f"{path} does not exist")
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        raise _fail(stage, subject, f"{path} is not readable JSON ({exc})") from exc
+        raise _bundle_error(stage, subject, f"{path} is not readable JSON ({exc})") from exc
 
 
 def read_lights(path: Path, frames: int, stage: str, subject: str) -> LightRig:
@@ -124,17 +124,17 @@ def read_lights(path: Path, frames: int, stage: str, subject: str) -> LightRig:
             if 0 <= int(entry["frame"]) < frames:
                 frame_pattern[int(entry["frame"])] = int(entry["pattern"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise _fail(
+        raise _bundle_error(
             stage, subject, f"{path} lacks a field or has a malformed one ({type(exc).__name__}: {exc})"
         ) from exc
     if (frame_pattern < 0).any() or (frame_pattern >= len(patterns)).any():
-        raise _fail(
+        raise _bundle_error(
             stage,
             subject,
             f"{path}: frames {np.flatnonzero((frame_pattern < 0) | (frame_pattern >= len(patterns))).tolist()} have no light pattern",
         )
     if not len(positions) or any(((p < 0) | (p >= len(positions))).any() for p in patterns):
-        raise _fail(stage, subject, f"{path}: a pattern names a light that does not exist")
+        raise _bundle_error(stage, subject, f"{path}: a pattern names a light that does not exist")
     return LightRig(positions, intensity, patterns, frame_pattern, pattern_intensity)
 
 
@@ -143,7 +143,7 @@ def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBund
     root = Path(root)
     meta = _json(root / "capture.json", stage, subject)
     if meta.get("kind") != "studio":
-        raise _fail(
+        raise _bundle_error(
             stage,
             subject,
             f"{root / 'capture.json'} describes a {meta.get('kind')!r} capture, not a studio one",
@@ -158,17 +158,17 @@ def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBund
         sizes = {(int(c["width"]), int(c["height"])) for c in cameras}
         frames = int(meta["frames"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise _fail(
+        raise _bundle_error(
             stage, subject, f"{root / 'calibration.json'} lacks a field or has a malformed one ({exc})"
         ) from exc
     if len(ids) < 2:
-        raise _fail(
+        raise _bundle_error(
             stage,
             subject,
             f"{root / 'calibration.json'} has {len(ids)} camera(s); a studio capture needs at least 2 calibrated views",
         )
     if len(sizes) != 1:
-        raise _fail(
+        raise _bundle_error(
             stage,
             subject,
             f"{root / 'calibration.json'}: the cameras have different image sizes {sorted(sizes)}",
@@ -177,15 +177,15 @@ def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBund
     lights = read_lights(root / "lights.json", frames, stage, subject)
     marks_path = root / "landmarks.npz"
     if not marks_path.is_file():
-        raise _fail(stage, subject, f"{marks_path} does not exist")
+        raise _bundle_error(stage, subject, f"{marks_path} does not exist")
     try:
         marks = load_npz(marks_path)
     except (OSError, ValueError) as exc:
-        raise _fail(stage, subject, f"{marks_path} is unreadable ({exc})") from exc
+        raise _bundle_error(stage, subject, f"{marks_path} is unreadable ({exc})") from exc
     points = np.asarray(marks["points"], np.float32)
     confidence = np.asarray(marks.get("confidence", np.ones(points.shape[:3])), np.float32)
     if points.shape[:2] != (frames, len(ids)):
-        raise _fail(
+        raise _bundle_error(
             stage,
             subject,
             f"{marks_path} holds landmarks of {points.shape[:2]} (frames, views), the capture has {(frames, len(ids))}",
@@ -195,11 +195,11 @@ def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBund
         try:
             present = np.asarray(load_npz(root / "views.npz")["present"], bool)
         except (OSError, ValueError, KeyError) as exc:
-            raise _fail(
+            raise _bundle_error(
                 stage, subject, f"{root / 'views.npz'} is unreadable or lacks 'present' ({exc})"
             ) from exc
         if present.shape != (frames, len(ids)):
-            raise _fail(
+            raise _bundle_error(
                 stage,
                 subject,
                 f"{root / 'views.npz'} covers {present.shape} (frames, views), the capture has {(frames, len(ids))}",
@@ -229,22 +229,22 @@ def read_view(
     image_path, mask_path = bundle.image_path(frame, view), bundle.mask_path(frame, view)
     for path in (image_path, mask_path):
         if not path.is_file():
-            raise _fail(stage, subject, f"{path} does not exist")
+            raise _bundle_error(stage, subject, f"{path} does not exist")
     try:
         image = read_exr(image_path)[..., :3].astype(np.float32)
         mask = read_png(mask_path)
     except Exception as exc:  # noqa: BLE001 - any decoder error is a bad bundle
-        raise _fail(
+        raise _bundle_error(
             stage, subject, f"{image_path} or {mask_path} is unreadable ({type(exc).__name__}: {exc})"
         ) from exc
     if image.shape[:2] != (bundle.height, bundle.width) or mask.shape[:2] != (bundle.height, bundle.width):
-        raise _fail(
+        raise _bundle_error(
             stage,
             subject,
             f"{image_path} is {image.shape[:2]}, its mask {mask.shape[:2]}; the calibration says {(bundle.height, bundle.width)}",
         )
     if not np.isfinite(image).all():
-        raise _fail(stage, subject, f"{image_path} holds NaN or infinite pixels")
+        raise _bundle_error(stage, subject, f"{image_path} holds NaN or infinite pixels")
     return image, (mask if mask.ndim == 2 else mask[..., 0]) > 127
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from uravatar.capture.head_pose_inputs import static_flags
 from uravatar.capture.ingest_frames import read_ingested_frames
 from uravatar.io.arrays import load_npz
-from uravatar.io.errors import StageInputError
+from uravatar.io.errors import StageInputError, upstream_error
 from uravatar.io.images import read_exr, read_png
 
 STAGE = "mesh_track"
@@ -68,19 +68,13 @@ class MeshTrackInputs:
         return self.pose_valid & self.landmark_valid
 
 
-def _fail(subject: str, problem: str, stage: str) -> StageInputError:
-    return StageInputError(
-        STAGE, subject, problem, f"rerun the {stage} stage (delete results/subjects/{subject}/{stage})"
-    )
-
-
 def _load(path: Path, subject: str, stage: str) -> dict[str, np.ndarray]:
     if not path.is_file():
-        raise _fail(subject, f"{path} does not exist", stage)
+        raise upstream_error(STAGE, subject, f"{path} does not exist", stage)
     try:
         return load_npz(path)
     except (OSError, ValueError) as exc:
-        raise _fail(subject, f"{path} is unreadable ({exc})", stage) from exc
+        raise upstream_error(STAGE, subject, f"{path} is unreadable ({exc})", stage) from exc
 
 
 def _static(segment: np.ndarray, pattern: str) -> np.ndarray:
@@ -110,19 +104,22 @@ def read_inputs(
     for k in range(count):
         linear, mask = ingest_dir / "linear" / f"{k:05d}.exr", landmarks_dir / "masks" / f"{k:05d}.png"
         if not linear.is_file():
-            raise _fail(subject, f"{linear} does not exist", "00_ingest")
+            raise upstream_error(STAGE, subject, f"{linear} does not exist", "00_ingest")
         if not mask.is_file():
-            raise _fail(subject, f"{mask} does not exist", "01_landmarks")
+            raise upstream_error(STAGE, subject, f"{mask} does not exist", "01_landmarks")
         frames.append(read_exr(linear)[..., :3].astype(np.float32))
         m = read_png(mask)
         masks.append((m if m.ndim == 2 else m[..., 0]) > 127)
     frames_arr, masks_arr = np.stack(frames), np.stack(masks)
     if frames_arr.shape[1:3] != masks_arr.shape[1:]:
-        raise _fail(
-            subject, f"frames are {frames_arr.shape[1:3]} but masks are {masks_arr.shape[1:]}", "01_landmarks"
+        raise upstream_error(
+            STAGE,
+            subject,
+            f"frames are {frames_arr.shape[1:3]} but masks are {masks_arr.shape[1:]}",
+            "01_landmarks",
         )
     if not np.all(np.isfinite(frames_arr)):
-        raise _fail(subject, "the linear frames hold NaN or infinite values", "00_ingest")
+        raise upstream_error(STAGE, subject, "the linear frames hold NaN or infinite values", "00_ingest")
 
     timestamps = np.arange(count, dtype=float)
     segment = np.array([""] * count, dtype=object)

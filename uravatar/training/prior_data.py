@@ -63,10 +63,6 @@ class SubjectData:
         return int(self.frame.size)
 
 
-def _fail(stage: str, subject: str, problem: str, fix: str) -> StageInputError:
-    return StageInputError(stage, subject, problem, fix)
-
-
 def body_to_world(head_R: np.ndarray, head_t: np.ndarray, neck: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per frame [F, 3, 3], [F, 3] body → world from head → world and the neck rotation."""
     pivot = np.asarray(tpl.NECK_PIVOT, np.float64)
@@ -110,10 +106,12 @@ def load_subject(
         t_mean = read_exr(uv / "t_mean.exr")[..., :3]
         g_mean = read_exr(uv / "g_mean.exr")[..., :3]
     except (OSError, ValueError, KeyError) as exc:
-        raise _fail(stage, name, f"a studio artifact is missing or unreadable ({exc})", fix) from exc
+        raise StageInputError(
+            stage, name, f"a studio artifact is missing or unreadable ({exc})", fix
+        ) from exc
     missing = [k for k in SAMPLE_KEYS if k not in table]
     if missing:
-        raise _fail(stage, name, f"{uv / 'samples.npz'} lacks {missing}", fix)
+        raise StageInputError(stage, name, f"{uv / 'samples.npz'} lacks {missing}", fix)
     frame, view = table["frame"].astype(np.int64), table["view"].astype(np.int64)
     F = int(table["head_R"].shape[0])
     R_bw, t_bw = body_to_world(table["head_R"], table["head_t"], table["neck"])
@@ -141,7 +139,7 @@ def load_subject(
             images[n] = read_exr(image_path)[..., :3]
             m = read_png(mask_path)
         except Exception as exc:  # noqa: BLE001 - any decoder error is a bad capture
-            raise _fail(
+            raise StageInputError(
                 stage, name, f"{image_path} or its mask is missing or unreadable ({type(exc).__name__})", fix
             ) from exc
         masks[n] = (m if m.ndim == 2 else m[..., 0]) > 127
