@@ -12,7 +12,7 @@ import torch
 from uravatar.io.arrays import save_npz
 from uravatar.io.errors import StageInputError
 from uravatar.personalize.finetune import VGG16Features, gradient_l1, perceptual_substitute
-from uravatar.personalize.phone_data import load_phone_subject, scaled_intrinsics, select_frames
+from uravatar.personalize.phone_data import PhoneStages, load_phone_subject, scaled_intrinsics, select_frames
 
 
 def test_frames_come_from_the_neutral_orbit_spread_evenly():
@@ -58,12 +58,19 @@ def test_missing_prior_layout_maps_name_the_stage_to_rerun(tmp_path):
     with pytest.raises(StageInputError) as caught:
         load_phone_subject(
             "demo",
-            tmp_path / "00_ingest",
-            tmp_path / "01_landmarks",
-            tmp_path / "03_head_pose",
-            tmp_path / "04_mesh_track",
-            tmp_path / "06_uv",
-            tmp_path / "07_light_init",
+            PhoneStages(
+                *(
+                    tmp_path / name
+                    for name in (
+                        "00_ingest",
+                        "01_landmarks",
+                        "03_head_pose",
+                        "04_mesh_track",
+                        "06_uv",
+                        "07_light_init",
+                    )
+                )
+            ),
             None,
             64,
             64,

@@ -12,7 +12,9 @@ subject does: only the neck turns), so the same lights hold in the body frame.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -83,14 +85,32 @@ def face_region_mask(
     return (rasterize_screen(pixels, v[:, 2], torch.as_tensor(faces), height, width).triangle_id >= 0).numpy()
 
 
+# The step arguments (argparse dests) that name those folders, in PhoneStages' field order.
+PHONE_STAGE_ARGUMENTS = ("ingest", "landmarks", "head_pose", "mesh_track", "uv", "light_init")
+
+
+@dataclass(frozen=True)
+class PhoneStages:
+    """The stage folders of one phone subject that the avatar's stages (light_fit, finetune,
+    baseline_fit, eval_real) read: 00_ingest, 01_landmarks, 03_head_pose, 04_mesh_track, 06_uv,
+    07_light_init."""
+
+    ingest: Path
+    landmarks: Path
+    head_pose: Path
+    mesh_track: Path
+    uv: Path
+    light_init: Path
+
+    @classmethod
+    def from_args(cls, args: Any) -> PhoneStages:
+        """From a step's parsed ``--ingest --landmarks --head-pose --mesh-track --uv --light-init``."""
+        return cls(*(Path(getattr(args, name)) for name in PHONE_STAGE_ARGUMENTS))
+
+
 def load_phone_subject(
     subject: str,
-    ingest: Path,
-    landmarks: Path,
-    head_pose: Path,
-    mesh_track: Path,
-    uv: Path,
-    lights: Path,
+    stages: PhoneStages,
     template: HeadTemplate,
     map_size: int,
     delta_size: int,
@@ -106,6 +126,14 @@ def load_phone_subject(
     resamples frames and masks (area filter) and scales the intrinsics to match. ``exclude``
     [K] bool: frames never taken (the self-reenactment hold-out, uravatar.evaluation.
     reenactment); ``frame_ids``: exactly these frames instead of a selection."""
+    ingest, landmarks, head_pose, mesh_track, uv, lights = (
+        stages.ingest,
+        stages.landmarks,
+        stages.head_pose,
+        stages.mesh_track,
+        stages.uv,
+        stages.light_init,
+    )
     track = _load(mesh_track / "tracking.npz", stage, subject, "04_mesh_track")
     poses = _load(head_pose / "poses.npz", stage, subject, "03_head_pose")
     delta = _load(uv / "prior" / "delta_g.npz", stage, subject, "06_uv")

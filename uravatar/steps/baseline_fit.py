@@ -46,7 +46,7 @@ from uravatar.io.atomic import atomic_directory  # noqa: E402
 from uravatar.io.color import linear_to_srgb_uint8  # noqa: E402
 from uravatar.io.images import contact_sheet, write_exr, write_png  # noqa: E402
 from uravatar.io.manifest import MANIFEST_NAME, StageRun  # noqa: E402
-from uravatar.personalize.phone_data import load_phone_subject  # noqa: E402
+from uravatar.personalize.phone_data import PhoneStages, load_phone_subject  # noqa: E402
 from uravatar.steps._common import base_parser, run_cli, start_single_threaded  # noqa: E402
 
 STAGE = "baseline_fit"
@@ -104,12 +104,7 @@ def main(argv: list[str] | None = None) -> None:
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
     subject, face_masks, frames = load_phone_subject(
         args.subject,
-        args.ingest,
-        args.landmarks,
-        args.head_pose,
-        args.mesh_track,
-        args.uv,
-        args.light_init,
+        PhoneStages.from_args(args),
         template,
         MAP_SIZE,
         MAP_SIZE,

@@ -35,7 +35,7 @@ from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, outline, write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
-from uravatar.personalize.phone_data import load_phone_subject
+from uravatar.personalize.phone_data import PhoneStages, load_phone_subject
 from uravatar.steps._common import base_parser, run_cli, start
 
 STAGE = "eval_real"
@@ -116,12 +116,7 @@ def main(argv: list[str] | None = None) -> None:
     frames = np.flatnonzero(held)
     subject, face_masks, frames = load_phone_subject(
         args.subject,
-        args.ingest,
-        args.landmarks,
-        args.head_pose,
-        args.mesh_track,
-        args.uv,
-        args.light_init,
+        PhoneStages.from_args(args),
         avatar.template,
         avatar.model.config.gaussian_map_size,
         avatar.model.config.expression_input_size,

@@ -42,7 +42,7 @@ from uravatar.personalize.personal_texture import (
     texture_difference,
     write_personal_texture,
 )
-from uravatar.personalize.phone_data import load_phone_subject
+from uravatar.personalize.phone_data import PhoneStages, load_phone_subject
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, train
 from uravatar.training.loop import unwrap_model
@@ -117,12 +117,7 @@ def main(argv: list[str] | None = None) -> None:
         ) from exc
     subject, _, frames = load_phone_subject(
         args.subject,
-        args.ingest,
-        args.landmarks,
-        args.head_pose,
-        args.mesh_track,
-        args.uv,
-        args.light_init,
+        PhoneStages.from_args(args),
         template,
         prior.config.gaussian_map_size,
         prior.config.expression_input_size,

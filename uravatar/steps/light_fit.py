@@ -40,7 +40,7 @@ from uravatar.io.images import contact_sheet, write_exr, write_png  # noqa: E402
 from uravatar.io.manifest import MANIFEST_NAME, StageRun  # noqa: E402
 from uravatar.model.checkpoint import load_prior  # noqa: E402
 from uravatar.personalize.light_fit import LightFitSettings, fit_lights  # noqa: E402
-from uravatar.personalize.phone_data import load_phone_subject  # noqa: E402
+from uravatar.personalize.phone_data import PhoneStages, load_phone_subject  # noqa: E402
 from uravatar.render.lighting import DistantLights  # noqa: E402
 from uravatar.steps._common import base_parser, run_cli, start  # noqa: E402
 
@@ -88,12 +88,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     subject, face_masks, frames = load_phone_subject(
         args.subject,
-        args.ingest,
-        args.landmarks,
-        args.head_pose,
-        args.mesh_track,
-        args.uv,
-        args.light_init,
+        PhoneStages.from_args(args),
         template,
         model.config.gaussian_map_size,
         model.config.expression_input_size,
