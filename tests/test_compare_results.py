@@ -54,3 +54,11 @@ def test_a_changed_or_missing_output_fails_and_is_named(tmp_path):
         _compare(a, b, "--ignore", "subjects/demo/eval/*", "--ignore", "subjects/demo/10_export/*").returncode
         == 0
     )
+
+
+def test_a_loss_curve_that_differs_only_in_wall_clock_is_the_same_result(tmp_path):
+    a = _tree(tmp_path / "a", **{"prior/train/loss.csv": "step,loss,seconds\n1,0.5,1.2\n"})
+    b = _tree(tmp_path / "b", **{"prior/train/loss.csv": "step,loss,seconds\n1,0.5,1.9\n"})
+    assert _compare(a, b).returncode == 0
+    c = _tree(tmp_path / "c", **{"prior/train/loss.csv": "step,loss,seconds\n1,0.6,1.2\n"})
+    assert _compare(a, c).returncode == 1
