@@ -1,4 +1,4 @@
-"""Prefiltering an environment for the specular lobe (``render.appearance.prefilter_environment``,
+"""Prefiltering an environment for the specular lobe (``render.radiance_transfer.prefilter_environment``,
 what eval, export and the finetune pay per environment): the current level kernel beside the
 previous formulation (two matmuls and an elementwise product per chunk, 4096-axis chunks), same
 inputs, side by side, with the largest difference of their outputs.
@@ -23,11 +23,11 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from uravatar.render import appearance  # noqa: E402
-from uravatar.render.appearance import _LOG_FLOOR, PrefilterConfig, _env_to_block_lights  # noqa: E402
+from uravatar.render import radiance_transfer  # noqa: E402
 from uravatar.render.environments import procedural_environment  # noqa: E402
 from uravatar.render.latlong import latlong_directions  # noqa: E402
 from uravatar.render.lighting import DistantLights, sg_sharpness_from_roughness  # noqa: E402
+from uravatar.render.radiance_transfer import _LOG_FLOOR, PrefilterConfig, _env_to_block_lights  # noqa: E402
 
 PREVIOUS_CHUNK = 4096  # the previous PrefilterConfig.chunk_pixels
 
@@ -101,7 +101,8 @@ def main() -> None:
             lambda: ladder(lights, previous_level, PREVIOUS_CHUNK, config), args.repeats
         )
         t_new, (v_new, s_new) = best_time(
-            lambda: ladder(lights, appearance._prefilter_level, config.chunk_pixels, config), args.repeats
+            lambda: ladder(lights, radiance_transfer._prefilter_level, config.chunk_pixels, config),
+            args.repeats,
         )
         print(
             f"{name:>20} {lights.directions.shape[0]:>6} {t_old:>10.2f} {t_new:>9.2f} {t_old / t_new:>7.1f}x"

@@ -8,7 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from uravatar.render.appearance import (
+from uravatar.render.environments import procedural_environment
+from uravatar.render.latlong import latlong_directions, latlong_solid_angles
+from uravatar.render.lighting import (
+    DistantLights,
+    envmap_to_lights,
+    fibonacci_sphere,
+    latlong_light_grid,
+    project_lights_to_sh,
+    sg_integral,
+    sg_point_lights,
+    sg_sharpness_from_roughness,
+)
+from uravatar.render.radiance_transfer import (
     AppearanceOutput,
     GaussianAppearance,
     PrefilterConfig,
@@ -23,18 +35,6 @@ from uravatar.render.appearance import (
     specular_radiance_point_lights,
     specular_radiance_prefiltered,
     view_directions,
-)
-from uravatar.render.environments import procedural_environment
-from uravatar.render.latlong import latlong_directions, latlong_solid_angles
-from uravatar.render.lighting import (
-    DistantLights,
-    envmap_to_lights,
-    fibonacci_sphere,
-    latlong_light_grid,
-    project_lights_to_sh,
-    sg_integral,
-    sg_point_lights,
-    sg_sharpness_from_roughness,
 )
 
 F64 = torch.float64

@@ -27,8 +27,8 @@ from uravatar.model.prior import IdentityCode, PriorOutput, UniversalPrior
 from uravatar.model.render import Lighting, render_prior
 from uravatar.personalize.personal_texture import read_personal_texture
 from uravatar.personalize.phone_data import read_prior_maps
-from uravatar.render.appearance import PrefilteredEnvironment, prefilter_environment
 from uravatar.render.lighting import DistantLights
+from uravatar.render.radiance_transfer import PrefilteredEnvironment, prefilter_environment
 from uravatar.training.prior_data import resize_map_array
 
 FORWARD_GAZE = (0.0, 0.0, 1.0)  # the head frame's +z: straight ahead (uravatar.capture.gaze)

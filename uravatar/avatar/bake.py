@@ -29,7 +29,7 @@ from uravatar.geometry.camera import PinholeCamera
 from uravatar.io.color import linear_to_srgb
 from uravatar.io.ply import GaussianPly, read_gaussian_ply, rgb_to_sh_dc, sh_dc_to_rgb, write_gaussian_ply
 from uravatar.model.render import Lighting
-from uravatar.render.appearance import shade_gaussians
+from uravatar.render.radiance_transfer import shade_gaussians
 from uravatar.render.splatting import SplatOutput, SplatSettings, splat
 
 COLOUR_SPACES = ("linear", "srgb")

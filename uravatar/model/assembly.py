@@ -4,7 +4,7 @@ Face Gaussians (one per covered texel of the head UV layout):
 
     t_k = t̂_k + F_k δt_k        (t̂_k the texel's surface point on the posed guide mesh)
     q_k = q(F_k) ⊗ q_local,k     s_k = s_base,k · scale_factor_k
-    n_k = n̂_k + F_k δn_k        (applied in shading, ``uravatar.render.appearance``)
+    n_k = n̂_k + F_k δn_k        (applied in shading, ``uravatar.render.radiance_transfer``)
 
 F_k is the tangent frame (tangent along +u, bitangent, normal n̂_k) at the anchor on the *posed*
 guide mesh, so δt, q and δn are local to the surface and follow the neck skinning (the local
@@ -27,7 +27,7 @@ from uravatar.model.eye_model import NUM_EYES, EyeMaps
 from uravatar.model.guide_mesh import GuideMesh, vertex_normals
 from uravatar.model.identity_encoder import FaceIdentityCode
 from uravatar.model.template import PriorTemplate
-from uravatar.render.appearance import GaussianAppearance, lambertian_transfer
+from uravatar.render.radiance_transfer import GaussianAppearance, lambertian_transfer
 from uravatar.render.surface_gaussians import rotation_to_quaternion
 
 _DEGENERATE_UV = 1e-20  # |det| of a triangle's UV edges below this: a zero-area UV triangle

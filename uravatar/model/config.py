@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from uravatar.render.appearance import RadianceTransferConfig
+from uravatar.render.radiance_transfer import RadianceTransferConfig
 
 
 def _is_power_of_two(value: int) -> bool:

@@ -14,8 +14,8 @@ from torch import Tensor
 
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.model.assembly import PriorGaussians
-from uravatar.render.appearance import PrefilteredEnvironment, shade_gaussians
 from uravatar.render.lighting import DistantLights
+from uravatar.render.radiance_transfer import PrefilteredEnvironment, shade_gaussians
 from uravatar.render.splatting import SplatSettings, splat
 
 Lighting = DistantLights | PrefilteredEnvironment

@@ -33,8 +33,8 @@ from uravatar.model import LossWeights, PriorTemplate, UniversalPrior
 from uravatar.model.config import ModelConfig
 from uravatar.model.losses import ssim_loss
 from uravatar.personalize.personal_texture import PARAMETER, PersonalizedPrior
-from uravatar.render.appearance import prefilter_environment
 from uravatar.render.lighting import DistantLights
+from uravatar.render.radiance_transfer import prefilter_environment
 from uravatar.training.loop import TrainTask, unwrap_model
 from uravatar.training.prior_data import PriorBatch, PriorCorpus
 from uravatar.training.prior_task import batch_loss, render_batch, reparameterization_noise

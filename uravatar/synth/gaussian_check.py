@@ -18,13 +18,13 @@ import torch
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.uv_anchors import anchor_positions, build_uv_anchors
 from uravatar.headmodel.rig import Pose
-from uravatar.render.appearance import (
+from uravatar.render.lighting import DistantLights, project_lights_to_sh
+from uravatar.render.radiance_transfer import (
     GaussianAppearance,
     RadianceTransferConfig,
     lambertian_transfer,
     shade_gaussians,
 )
-from uravatar.render.lighting import DistantLights, project_lights_to_sh
 from uravatar.render.splatting import SplatSettings, splat
 from uravatar.render.surface_gaussians import SurfaceGaussianSettings, gaussians_on_mesh
 from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings
