@@ -15,7 +15,7 @@ from uravatar.capture.head_pose import TrackedHead
 from uravatar.capture.head_pose_inputs import HeadPoseInputs
 from uravatar.capture.head_pose_settings import SOURCE_COLMAP
 
-if TYPE_CHECKING:  # gaze builds on this module; only its result type is named here
+if TYPE_CHECKING:  # type names only: gaze imports the head-pose modules
     from uravatar.capture.gaze import GazeAndNeck
     from uravatar.geometry.head_template import HeadTemplate
 
