@@ -5,6 +5,13 @@ Every encoder and decoder is frozen, so each frame's Gaussians (geometry, albedo
 transfer, visibility) are decoded once; a step only shades them under the current lights and
 splats them. Intensities start from 07_light_init and stay non-negative (projected after every
 Adam step); the loss is the L1 between render and capture over the face region.
+
+Both shading terms are linear in the intensities I [K, 3] (Eqs. (2)–(3)): the diffuse term
+through the lights' SH projection, the specular one as c_spec = W I with W_nk = v_n G_s(ω_k;
+a_n, σ_n), whose lobe axes and sharpness are fixed while the prior is frozen. So W is built once
+per frame (``FrameShading``) and a step costs a matrix product and the splat, not N·K
+exponentials and their gradients: the profiled main job spent 224 of light_fit's 398 s in them.
+W is N·K floats a frame (32 MB for 16k Gaussians and 512 lights).
 """
 
 from __future__ import annotations
@@ -20,8 +27,14 @@ from tqdm import tqdm
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.model.assembly import PriorGaussians
 from uravatar.model.prior import UniversalPrior
-from uravatar.model.render import render_prior
-from uravatar.render.lighting import DistantLights
+from uravatar.render.lighting import DistantLights, project_lights_to_sh, sg_sharpness_from_roughness
+from uravatar.render.radiance_transfer import (
+    diffuse_radiance,
+    reflect,
+    specular_normals,
+    view_directions,
+)
+from uravatar.render.splatting import splat
 from uravatar.training.prior_data import PriorCorpus, SubjectData
 
 _LOG = logging.getLogger("light_fit")
@@ -87,8 +100,48 @@ def _masked_l1(image: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     return ((image - target).abs() * weight).sum() / (weight.sum() * 3).clamp_min(1.0)
 
 
-def _render(gaussians: PriorGaussians, camera: PinholeCamera, lights: DistantLights) -> Tensor:
-    return render_prior(gaussians, [camera], [lights]).image[0]
+@dataclass
+class FrameShading:
+    """One frame's frozen Gaussians with the lighting-independent parts of their shading.
+
+    Fields: gaussians (batch of one), camera (cast to the Gaussians' dtype), specular_weights
+    [N, K] W_nk = v_n G_s(ω_k; a_n, σ_n), so c_spec = W I; sh_degree of the diffuse transfer.
+    """
+
+    gaussians: PriorGaussians
+    camera: PinholeCamera
+    specular_weights: Tensor
+    sh_degree: int
+
+    @classmethod
+    @torch.no_grad()
+    def build(cls, gaussians: PriorGaussians, camera: PinholeCamera, directions: Tensor) -> FrameShading:
+        means = gaussians.means[0]
+        camera = camera.to(dtype=means.dtype, device=means.device)
+        appearance = gaussians.appearance(0)
+        normals = specular_normals(gaussians.mesh_normals[0], appearance.normal_offset)
+        axes = reflect(view_directions(means, camera.center), normals)
+        sharpness = sg_sharpness_from_roughness(appearance.roughness.reshape(-1))
+        lobes = torch.exp(sharpness.reshape(-1, 1) * (axes @ directions.to(axes).T - 1.0))
+        weights = appearance.visibility.reshape(-1, 1) * lobes
+        coefficients = appearance.transfer_color.shape[1] + appearance.transfer_mono.shape[1]
+        return cls(gaussians, camera, weights, int(round(coefficients**0.5)) - 1)
+
+    def render(self, directions: Tensor, intensities: Tensor) -> Tensor:
+        """[H, W, 3] the frame under lights (directions [K, 3], intensities [K, 3]); equal to
+        ``render_prior`` of the same Gaussians and lights, differentiable in the intensities."""
+        g = self.gaussians
+        appearance = g.appearance(0)
+        intensities = intensities.to(self.specular_weights)
+        light_sh = project_lights_to_sh(
+            DistantLights(directions.to(intensities), intensities), self.sh_degree
+        )
+        diffuse = diffuse_radiance(
+            appearance.albedo, appearance.transfer_color, appearance.transfer_mono, light_sh
+        )
+        colour = diffuse.clamp_min(0.0) + self.specular_weights @ intensities
+        out = splat(g.means[0], g.quats[0], g.scales[0], g.opacities[0], colour, [self.camera])
+        return out.features[0]
 
 
 def flat_l1(targets: Tensor, masks: Tensor) -> float:
@@ -112,6 +165,8 @@ def fit_lights(
     gaussians, cameras = decode_frames(model, subject)
     targets, masks = subject.images, torch.as_tensor(face_masks)
     directions = subject.light_directions[0]
+    frames = [FrameShading.build(g, c, directions) for g, c in zip(gaussians, cameras)]
+    del gaussians
     initial = subject.light_irradiance[0].clone()
     intensity = torch.nn.Parameter(initial.clone())
     scale = float(initial.mean().clamp_min(1e-6))
@@ -119,9 +174,8 @@ def fit_lights(
     rng = np.random.default_rng(settings.seed)
 
     def all_l1(values: Tensor) -> tuple[float, np.ndarray]:
-        lights = DistantLights(directions, values.detach())
         with torch.no_grad():
-            renders = torch.stack([_render(g, c, lights) for g, c in zip(gaussians, cameras)])
+            renders = torch.stack([frame.render(directions, values) for frame in frames])
             losses = [float(_masked_l1(r, t, m)) for r, t, m in zip(renders, targets, masks)]
         return float(np.mean(losses)), renders.clamp(0, 1).numpy()
 
@@ -130,9 +184,8 @@ def fit_lights(
     for step in tqdm(range(settings.iterations), desc="light_fit", mininterval=5.0, leave=False):
         batch = rng.choice(subject.count, size=min(settings.batch_frames, subject.count), replace=False)
         optimizer.zero_grad(set_to_none=True)
-        lights = DistantLights(directions, intensity)
         loss = torch.stack(
-            [_masked_l1(_render(gaussians[n], cameras[n], lights), targets[n], masks[n]) for n in batch]
+            [_masked_l1(frames[n].render(directions, intensity), targets[n], masks[n]) for n in batch]
         ).mean()
         loss.backward()
         optimizer.step()
