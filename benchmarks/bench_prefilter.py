@@ -27,7 +27,7 @@ from uravatar.render import radiance_transfer  # noqa: E402
 from uravatar.render.environments import procedural_environment  # noqa: E402
 from uravatar.render.latlong import latlong_directions  # noqa: E402
 from uravatar.render.lighting import DistantLights, sg_sharpness_from_roughness  # noqa: E402
-from uravatar.render.radiance_transfer import _LOG_FLOOR, PrefilterConfig, _env_to_block_lights  # noqa: E402
+from uravatar.render.radiance_transfer import _LOG_FLOOR, PrefilterConfig, latlong_block_lights  # noqa: E402
 
 PREVIOUS_CHUNK = 4096  # the previous PrefilterConfig.chunk_pixels
 
@@ -83,7 +83,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     random_dirs = rng.normal(size=(512, 3))
     sources = {
-        name: _env_to_block_lights(procedural_environment(name, 256).astype(np.float64), config.source_width)
+        name: latlong_block_lights(procedural_environment(name, 256).astype(np.float64), config.source_width)
         for name in ("indoor_window", "sky_sun")
     }
     sources["512 random lights"] = DistantLights(

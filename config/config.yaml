@@ -91,12 +91,14 @@ baseline_fit:
   frames: 16
 
 # Export (10_export): library environments the avatar is relit under in relit.png, the side of
-# the exported renders and videos, turntable frames and frames per driving sweep.
+# the exported renders and videos, turntable frames, frames per driving sweep, and the driving
+# frames the browser viewer (viewer/, `uravatar view SUBJECT`) can show, about 6.4 MB each.
 export:
   environments: [sky_sun, indoor_window, studio_colored]
   size: 192
   turntable_frames: 32
   sweep_frames: 12
+  viewer_frames: 6
 
 # Every size in the pipeline derives from the chosen preset.
 presets:

@@ -29,6 +29,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from debian_packages import PackagesUnavailable, install_missing
+
 PACKAGES = ("slurm-wlm", "munge")
 DAEMONS = ("munged", "slurmctld", "slurmd")
 CLIENTS = ("sbatch", "squeue", "sinfo", "scontrol", "srun", "scancel")
@@ -52,55 +54,11 @@ def _missing_programs() -> list[str]:
 
 
 def ensure_installed(timeout: float = INSTALL_TIMEOUT_S) -> None:
-    """Install slurm-wlm and munge with apt-get when their programs are missing (root only).
-
-    Package scripts are kept from starting the distribution's own services (a policy-rc.d that
-    denies them, only while installing and only where none exists)."""
-    missing = _missing_programs()
-    if not missing:
-        return
-    what = f"Slurm/munge programs missing ({', '.join(missing)})"
-    if os.geteuid() != 0:
-        raise ClusterUnavailable(f"{what} and not root, so apt-get cannot install {' '.join(PACKAGES)}")
-    apt = shutil.which("apt-get")
-    if apt is None:
-        raise ClusterUnavailable(f"{what} and no apt-get to install {' '.join(PACKAGES)}")
-    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    policy = Path("/usr/sbin/policy-rc.d")
-    made_policy = False
-    deadline = time.monotonic() + timeout
-    log: list[str] = []
+    """Install slurm-wlm and munge with apt-get when their programs are missing (root only)."""
     try:
-        if not policy.exists():
-            try:
-                policy.write_text("#!/bin/sh\nexit 101\n")
-                policy.chmod(0o755)
-                made_policy = True
-            except OSError:
-                pass
-        install = [apt, "install", "-y", "-q", "--no-install-recommends", *PACKAGES]
-        for cmd in (install, [apt, "update", "-q"], install):
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise ClusterUnavailable(f"{what}; apt-get did not finish in {timeout:.0f} s")
-            try:
-                result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=left)
-            except subprocess.TimeoutExpired:
-                raise ClusterUnavailable(
-                    f"{what}; `{' '.join(cmd)}` did not finish in {timeout:.0f} s"
-                ) from None
-            log.append(f"$ {' '.join(cmd)} -> {result.returncode}\n{result.stderr[-1500:]}")
-            if cmd is install and result.returncode == 0:
-                break
-    finally:
-        if made_policy:
-            policy.unlink(missing_ok=True)
-    still = _missing_programs()
-    if still:
-        raise ClusterUnavailable(
-            f"{what}; apt-get install {' '.join(PACKAGES)} failed, still missing {', '.join(still)}:\n"
-            + "\n".join(log)
-        )
+        install_missing(PACKAGES, _missing_programs, timeout)
+    except PackagesUnavailable as why:
+        raise ClusterUnavailable(f"Slurm/munge {why}") from None
 
 
 def _free_ports(count: int) -> list[int]:

@@ -172,6 +172,8 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
         "turntable.mp4",
         "driving.mp4",
         "driving.png",
+        "viewer/index.html",
+        "viewer/data/avatar.js",
     ):
         assert (subject / "10_export" / name).is_file(), f"10_export/{name}"
     assert read_manifest(subject / "10_export" / "manifest.json")["figures"]["ply_max_abs_error"] < 1e-4
@@ -288,6 +290,166 @@ def test_exported_ply_has_the_standard_3dgs_attributes(finished_run):
             "figures"
         ]["gaussians"]
     )
+
+
+# A lat-long image made in the page and dropped on it as a user drops a file: `fill` paints it.
+_DROP_IMAGE = """
+const [name, fill] = arguments;
+const canvas = document.createElement("canvas"); canvas.width = 64; canvas.height = 32;
+const ctx = canvas.getContext("2d"); new Function("ctx", fill)(ctx);
+const before = viewerState.environment;
+canvas.toBlob((blob) => {
+  const data = new DataTransfer(); data.items.add(new File([blob], name, {type: "image/png"}));
+  window.dispatchEvent(new DragEvent("drop", {dataTransfer: data, cancelable: true}));
+});
+"""
+
+
+def _face_box(mask):
+    import numpy as np
+
+    rows, cols = np.nonzero(mask)
+    return rows.min(), rows.max(), cols.min(), cols.max()
+
+
+def test_the_exported_viewer_relights_and_drives_the_avatar_in_chromium(finished_run):
+    """10_export/viewer in headless Chromium (SwiftShader WebGL2), through its controls: the image
+    is the Python renderer's, a red light reddens the face, turning the light moves the lit side,
+    the frame slider moves the mouth, and the frame rate is reported."""
+    import base64
+
+    import numpy as np
+    import torch
+
+    from browser import BrowserUnavailable, canvas_pixels, start_browser, wait_for
+    from uravatar.avatar.bundle import load_bundle
+    from uravatar.avatar.viewer_data import DATA_GLOBAL
+    from uravatar.geometry.camera import PinholeCamera
+    from uravatar.io.color import linear_to_srgb
+    from uravatar.model import render_prior
+    from uravatar.render.lighting import DistantLights
+
+    export = finished_run / "results" / "subjects" / "demo" / "10_export"
+    viewer = export / "viewer"
+    assert (viewer / "index.html").is_file() and (viewer / "viewer.js").is_file()
+    text = (viewer / "data" / "avatar.js").read_text()
+    meta = json.loads(text[len(f"window.{DATA_GLOBAL} = ") : text.index(";\n")])
+    try:
+        driver = start_browser()
+    except BrowserUnavailable as why:
+        pytest.skip(str(why))
+    scale = 2
+    try:
+        driver.get((viewer / "index.html").as_uri() + f"?scale={scale}")
+        state = wait_for(
+            driver,
+            "return window.viewerState && (viewerState.error || viewerState.renders > 0) && viewerState",
+        )
+        assert state["error"] is None, state["error"]
+        assert state["gaussians"] == meta["gaussians"]
+
+        # The Python renderer's image of frame 0 from the export camera, under each exported environment.
+        avatar = load_bundle(export / "bundle", "test")
+        record = meta["camera"]
+        camera = PinholeCamera(
+            torch.tensor(record["K"]), torch.tensor(record["R"]), torch.tensor(record["t"]),
+            record["width"], record["height"],
+        ).scaled(scale)  # fmt: skip
+        first = meta["frames"][0]
+        gaussians = avatar.decode(
+            torch.tensor(first["z"]), torch.tensor(first["gaze"]), torch.tensor(first["neck"]), camera
+        )
+
+        def exported(field: str) -> torch.Tensor:
+            return torch.from_numpy(np.frombuffer(base64.b64decode(field), "<f4").reshape(-1, 3).copy())
+
+        # the fitted lights, then the library environments' exported lights as the page reads them
+        environment_lights = [avatar.lights] + [
+            DistantLights(exported(e["directions"]), exported(e["intensities"]))
+            for e in meta["environments"][1:]
+        ]
+        select = "const s = document.getElementById('environment'); s.value = arguments[0]; s.dispatchEvent(new Event('change'));"
+        mask = None
+        for index, lights in enumerate(environment_lights):
+            driver.execute_script(select + " viewer.renderNow();", str(index))
+            shot = canvas_pixels(driver)
+            reference = render_prior(gaussians, [camera], [lights])
+            mask = reference.alpha[0].numpy() > 0.5 if mask is None else mask
+            srgb = linear_to_srgb(np.clip(reference.image[0].numpy(), 0.0, 1.0))
+            psnr = 10 * np.log10(1.0 / float(((shot / 255.0 - srgb) ** 2)[mask].mean()))
+            print(
+                f"viewer vs renderer, {meta['environments'][index]['name']}: {psnr:.2f} dB on {int(mask.sum())} face pixels"
+            )
+            assert psnr >= 30.0, f"{meta['environments'][index]['name']}: {psnr:.2f} dB"
+        assert mask.sum() > 500
+        driver.execute_script(select + " viewer.renderNow();", "0")
+        fitted = canvas_pixels(driver).astype(np.float64)
+        assert fitted[mask].mean() > 20 and fitted[mask].std() > 5, "the face is drawn"
+
+        # A red-dominant environment, dropped on the page as a file, raises the red channel.
+        driver.execute_script(
+            _DROP_IMAGE, "red.png", "ctx.fillStyle = 'rgb(255, 40, 40)'; ctx.fillRect(0, 0, 64, 32);"
+        )
+        wait_for(driver, f"return viewerState.environment === {len(environment_lights)}")
+        driver.execute_script("viewer.renderNow();")
+        red = canvas_pixels(driver).astype(np.float64)
+        redness = lambda image: image[mask][:, 0].mean() / image[mask][:, 1:].mean()  # noqa: E731
+        assert redness(red) > 1.5 * redness(fitted), (redness(red), redness(fitted))
+
+        # A light from one side only (the image's left half, azimuth -180..0°: the avatar's right,
+        # -x): turning it half round with the slider moves the bright side across the face.
+        driver.execute_script(
+            _DROP_IMAGE,
+            "side.png",
+            "ctx.fillStyle = '#000'; ctx.fillRect(0, 0, 64, 32); ctx.fillStyle = '#fff'; ctx.fillRect(0, 0, 32, 32);",
+        )
+        wait_for(driver, f"return viewerState.environment === {len(environment_lights) + 1}")
+        top, bottom, left, right = _face_box(mask)
+        middle = (left + right) // 2
+
+        def side_contrast(degrees: int) -> float:
+            driver.execute_script(
+                "const r = document.getElementById('rotation'); r.value = arguments[0];"
+                " r.dispatchEvent(new Event('input')); viewer.renderNow();", str(degrees),
+            )  # fmt: skip
+            image = canvas_pixels(driver).mean(-1)
+            face = np.where(mask, image, np.nan)[top : bottom + 1]
+            return float(np.nanmean(face[:, left:middle]) - np.nanmean(face[:, middle : right + 1]))
+
+        before, after = side_contrast(0), side_contrast(180)
+        print(f"left - right brightness: {before:+.1f} at 0°, {after:+.1f} at 180°")
+        assert before * after < 0 and min(abs(before), abs(after)) > 5
+
+        # The frame slider drives the mouth: some exported frame moves the lower face.
+        driver.execute_script(select + " viewer.renderNow();", "0")
+        slider = "const f = document.getElementById('frame'); f.value = arguments[0]; f.dispatchEvent(new Event('input')); viewer.renderNow();"
+        driver.execute_script(slider, "0")
+        neutral = canvas_pixels(driver).astype(np.float64)
+        height = bottom - top
+        mouth = (
+            slice(top + int(0.55 * height), top + int(0.85 * height)),
+            slice(left + (right - left) // 4, right - (right - left) // 4),
+        )
+        changes = {}
+        for index, frame in enumerate(meta["frames"][1:], start=1):
+            if frame["label"].startswith(("gaze", "neck")):
+                continue  # the expression frames, not the eyes or the head turning
+            driver.execute_script(slider, str(index))
+            changes[frame["label"]] = float(
+                np.abs(canvas_pixels(driver).astype(np.float64) - neutral)[mouth].mean()
+            )
+        print("mouth region change per frame:", {k: round(v, 2) for k, v in changes.items()})
+        assert max(changes.values()) > 2.0
+        assert driver.execute_script("return document.getElementById('frame-label').textContent").startswith(
+            f"{len(meta['frames'])}/"
+        )
+
+        state = driver.execute_script("return viewerState")
+        overlay = driver.execute_script("return document.getElementById('overlay').textContent")
+        print(f"viewer: {state['fps']:.1f} frames/s (render) in headless Chromium, {overlay}")
+        assert state["fps"] > 0 and "fps" in overlay and str(meta["gaussians"]) in overlay
+    finally:
+        driver.quit()
 
 
 def _planned_jobs(output: str) -> dict[str, int]:

@@ -1,4 +1,4 @@
-"""The operator CLI: ``uravatar run | status | dag | clean``, a thin layer over Snakemake.
+"""The operator CLI: ``uravatar run | status | dag | clean | check | view``, a thin layer over Snakemake.
 
     uravatar run demo                     # one subject's chain (to 10_export and its evaluation)
     uravatar run --all --cores 8          # every target of the config
@@ -7,6 +7,7 @@
     uravatar dag [--rulegraph] > dag.dot  # Snakemake's DAG (or rule graph) as dot
     uravatar clean demo --stage 04_mesh_track
     uravatar check VIDEO|FOLDER           # can this capture make an avatar? (seconds)
+    uravatar view demo [--port 8000]      # serve the subject's browser viewer on localhost
 
 Every command runs in the current directory (the workflow's working directory: config/,
 results/, logs/); ``--snakefile`` points at the workflow (default: the package's checkout).
@@ -357,6 +358,40 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0 if usable else 1
 
 
+def viewer_folder(subject: str, workdir: Path) -> Path:
+    """A subject's exported viewer (10_export/viewer with its index.html); ``FileNotFoundError``
+    saying what to run where it has not been exported."""
+    folder = workdir / "results" / "subjects" / subject / "10_export" / "viewer"
+    if not (folder / "index.html").is_file():
+        raise FileNotFoundError(
+            f"{folder.relative_to(workdir)}/index.html does not exist: run `uravatar run {subject}` first "
+            "(10_export writes the viewer)"
+        )
+    return folder
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    import functools
+    import http.server
+
+    try:
+        folder = viewer_folder(args.subject, Path.cwd())
+    except FileNotFoundError as missing:
+        print(f"error: uravatar view: {missing}", file=sys.stderr)
+        return 2
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(folder))
+    with http.server.ThreadingHTTPServer(("127.0.0.1", args.port), handler) as server:
+        print(
+            f"viewer of {args.subject}: http://127.0.0.1:{server.server_address[1]}/index.html (Ctrl-C stops)"
+        )
+        sys.stdout.flush()
+        try:
+            server.serve_forever()
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(
         prog="uravatar", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -411,6 +446,10 @@ def parser() -> argparse.ArgumentParser:
         help="pixel budget of the face crop (the preset's phone_width x phone_height)",
     )
     check.set_defaults(func=cmd_check)
+    view = sub.add_parser("view", help="serve a subject's browser viewer (10_export/viewer) on localhost")
+    view.add_argument("subject")
+    view.add_argument("--port", type=int, default=8000, help="0 picks a free port")
+    view.set_defaults(func=cmd_view)
     return top
 
 

@@ -173,17 +173,21 @@ def _decode(path: str | Path, flags: int) -> np.ndarray:
     return image
 
 
+def encode_png(image: np.ndarray) -> bytes:
+    """PNG bytes of a uint8 or uint16 image, [H, W] (grey) or [H, W, 3|4] RGB(A)."""
+    image = _squeeze_single_channel(image)
+    if image.dtype not in PNG_DTYPES:
+        raise TypeError(f"PNG images must be uint8 or uint16, got {image.dtype}")
+    return _encode(".png", _rgb_to_bgr(image), (cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION_LEVEL))
+
+
 def write_png(path: str | Path, image: np.ndarray) -> Path:
     """Write a PNG atomically.
 
     Args:
         image: uint8 or uint16, [H, W] (grey) or [H, W, 3|4] RGB(A).
     """
-    image = _squeeze_single_channel(image)
-    if image.dtype not in PNG_DTYPES:
-        raise TypeError(f"write_png expects uint8 or uint16, got {image.dtype}")
-    data = _encode(".png", _rgb_to_bgr(image), (cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION_LEVEL))
-    return atomic_write_bytes(path, data)
+    return atomic_write_bytes(path, encode_png(image))
 
 
 def read_png(path: str | Path) -> np.ndarray:

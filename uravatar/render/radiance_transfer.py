@@ -242,7 +242,7 @@ class PrefilteredEnvironment:
         return torch.exp(self.log_radiance)
 
 
-def _env_to_block_lights(env: np.ndarray, width: int) -> DistantLights:
+def latlong_block_lights(env: np.ndarray, width: int) -> DistantLights:
     """Area-reduce a lat-long map to ≤ ``width`` columns; one light per block.
 
     Each block's light carries Σ radiance × solid angle of its pixels (energy exact) and sits at
@@ -329,7 +329,7 @@ def prefilter_environment(
         sh = project_lights_to_sh(lights, config.sh_degree)
     else:
         env = source.detach().cpu().numpy() if isinstance(source, torch.Tensor) else np.asarray(source)
-        lights = _env_to_block_lights(env, config.source_width)
+        lights = latlong_block_lights(env, config.source_width)
         # The diffuse SH comes from the full-resolution map, not from its blocks.
         sh = torch.from_numpy(project_envmap_to_sh(env, config.sh_degree))
     if bool((lights.intensities < 0).any()):

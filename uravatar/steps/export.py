@@ -12,8 +12,9 @@ the bundle as loaded back: avatar.ply and avatar_srgb.ply (the neutral avatar ba
 frontal view under the fitted lights, 3DGS degree 0, linear / sRGB colours), guide_mesh.glb,
 environment.exr (the fitted lights, lat-long), relit.png (the avatar under each environment from
 three views), environments.png, turntable.mp4, driving.mp4 + driving.png (expression codes of
---driver-uv's ΔG maps, a gaze sweep, a neck sweep) and manifest.json (figures: gaussians,
-ply_max_abs_error, frame counts).
+--driver-uv's ΔG maps, a gaze sweep, a neck sweep), viewer/ (a static web page that relights and
+drives the avatar: ``uravatar.avatar.viewer_data``; ``uravatar view SUBJECT`` serves it) and
+manifest.json (figures: gaussians, ply_max_abs_error, frame counts).
 """
 
 from __future__ import annotations
@@ -43,13 +44,15 @@ from uravatar.avatar.sequences import (
     render_states,
     turntable,
 )
-from uravatar.avatar.views import orbit_camera
+from uravatar.avatar.viewer_data import ViewerSettings, write_viewer
+from uravatar.avatar.views import ViewSettings, orbit_camera
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, write_exr, write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.io.mp4 import write_mp4
 from uravatar.render.environments import PROCEDURAL_ENVIRONMENTS
+from uravatar.render.radiance_transfer import latlong_block_lights
 from uravatar.steps._common import base_parser, run_cli, start
 
 STAGE = "export"
@@ -64,6 +67,7 @@ OUTPUTS = (
     "turntable.mp4",
     "driving.mp4",
     "driving.png",
+    "viewer",
 )
 ENVIRONMENT_HEIGHT = 64  # lat-long rows of environment.exr (as 08_light_fit's lights.exr)
 RELIT_YAWS = (-40.0, 0.0, 40.0)  # the three views of relit.png: both three-quarter views and frontal
@@ -121,6 +125,12 @@ def main(argv: list[str] | None = None) -> None:
         default=SequenceSettings.gaze_frames,
         help="frames of each of the gaze and neck sweeps",
     )
+    parser.add_argument(
+        "--viewer-frames",
+        type=int,
+        default=ViewerSettings.frames,
+        help="driving frames the browser viewer can show (about 6.4 MB each)",
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     log = start(args, STAGE)
@@ -128,11 +138,12 @@ def main(argv: list[str] | None = None) -> None:
         raise StageInputError(
             STAGE, args.subject, f"--size {args.size} is too small to show a face", "pass --size 64 or more"
         )
-    if min(args.turntable_frames, args.sweep_frames) < 1:
+    if min(args.turntable_frames, args.sweep_frames, args.viewer_frames) < 1:
         raise StageInputError(
             STAGE,
             args.subject,
-            f"--turntable-frames {args.turntable_frames} / --sweep-frames {args.sweep_frames} must be at least 1",
+            f"--turntable-frames {args.turntable_frames} / --sweep-frames {args.sweep_frames} / "
+            f"--viewer-frames {args.viewer_frames} must be at least 1",
             "pass positive frame counts",
         )
 
@@ -197,6 +208,22 @@ def main(argv: list[str] | None = None) -> None:
                 [frames[i] for i in picks], len(picks), [states[i].label or f"frame {i}" for i in picks]
             ),
         )
+        viewer_environments = [
+            (FITTED, avatar.lights, environment_thumbnail(environments[0].latlong, 256))
+        ] + [
+            (e.name, latlong_block_lights(e.latlong, 32), environment_thumbnail(e.latlong, 256))
+            for e in environments[1:]
+        ]
+        viewer = write_viewer(
+            tmp / "viewer",
+            args.subject,
+            avatar,
+            states,
+            front,
+            viewer_environments,
+            ViewSettings().target,
+            ViewerSettings(frames=args.viewer_frames),
+        )
         run.figures.update(
             gaussians=baked.count,
             ply_max_abs_error=ply_error,
@@ -204,6 +231,7 @@ def main(argv: list[str] | None = None) -> None:
             driver_codes=0 if driver is None else int(len(driver)),
             turntable_frames=len(turntable_frames),
             driving_frames=len(frames),
+            viewer_frames=len(viewer["frames"]),
         )
         for name in OUTPUTS:
             run.add_output(name, tmp / name)

@@ -1,6 +1,6 @@
 # Export of the personalized avatar (URAvatar Sec. 3.3, Fig. 1): 10_export (the avatar bundle,
 # a baked 3DGS PLY, the guide mesh, the fitted environment, relit renders, turntable and driving
-# videos). Contracts: docs/export.md.
+# videos, the browser viewer). Contracts: docs/export.md.
 
 
 rule export:
@@ -23,6 +23,7 @@ rule export:
         size=lookup(dpath="export/size", within=config),
         turntable_frames=lookup(dpath="export/turntable_frames", within=config),
         sweep_frames=lookup(dpath="export/sweep_frames", within=config),
+        viewer_frames=lookup(dpath="export/viewer_frames", within=config),
     log:
         "logs/export/{subject}.log",
     benchmark:
@@ -35,4 +36,4 @@ rule export:
         "--light-fit {input.light_fit} --driver-uv {input.driver_uv} "
         "--preset-environments {params.environments} --size {params.size} "
         "--turntable-frames {params.turntable_frames} --sweep-frames {params.sweep_frames} "
-        "--out {output.export} --threads {threads} 2> {log}"
+        "--viewer-frames {params.viewer_frames} --out {output.export} --threads {threads} 2> {log}"

@@ -243,6 +243,11 @@ properties:
         type: integer
         minimum: 2
         default: 12
+      viewer_frames:
+        description: "driving frames of the browser viewer (viewer/), spread over driving.mp4's"
+        type: integer
+        minimum: 1
+        default: 6
   presets:
     description: sizes of each scale preset
     type: object
