@@ -502,6 +502,7 @@ def test_report_has_the_captioned_figures_and_the_metrics_table(finished_run):
         "PiCA-style",
         "relit.png",
         "table.csv",
+        "results/subjects/demo/10_export/viewer/index.html",
     ):
         assert fragment in html, fragment
 
