@@ -22,6 +22,7 @@ from debian_packages import PackagesUnavailable, install_missing
 PACKAGES = ("chromium", "chromium-driver")
 PROGRAMS = ("chromium", "chromedriver")
 INSTALL_TIMEOUT_S = 420
+SCRIPT_TIMEOUT_S = 120  # one script call (software GL renders large canvases slowly)
 CHROMIUM_FLAGS = (
     "--headless=new",
     "--no-sandbox",  # root in a container has no user namespaces for Chromium's sandbox
@@ -56,9 +57,11 @@ def start_browser():
     for flag in CHROMIUM_FLAGS:
         options.add_argument(flag)
     try:
-        return webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
+        driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
     except Exception as exc:  # selenium wraps every start failure in its own exception types
         raise BrowserUnavailable(f"Chromium did not start: {exc}") from None
+    driver.set_script_timeout(SCRIPT_TIMEOUT_S)
+    return driver
 
 
 def wait_for(driver, script: str, timeout: float = 60.0, poll: float = 0.1) -> Any:
