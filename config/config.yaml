@@ -39,10 +39,10 @@ studio_track:
 # global batch; the lr decays by a cosine to lr_final_fraction of itself over the steps;
 # ssim_weight weighs 1 - SSIM in L_rec (RGCA's is 0.2; 2.0 measured better on the held-out
 # studio subjects of prior_evaluate, benchmarks/RESULTS.md); gaussian_map_size: side of the face
-# Gaussian maps instead of the preset's (null: tiny's 64). 128 was chosen on the demo's Table 1,
-# which is the test split, so it is a test-set choice until it is re-chosen on a validation
-# subject (issue 17; on the validation subject val_a the baseline leads at 128:
-# docs/personalize.md); processes > 1 trains data-parallel under torchrun: one
+# Gaussian maps instead of the preset's (null: tiny's 64). 128 was first picked on the demo's
+# Table 1 (the test split); re-measured on the validation subject val_a with 1000-step priors,
+# 128 leads 64 on every metric for ours (MAE 0.0824 / 0.0891, SSIM 0.7992 / 0.7502), though the
+# FLARE-style baseline leads both (MAE 0.0502; benchmarks/RESULTS.md); processes > 1 trains data-parallel under torchrun: one
 # worker per GPU (set it to the GPU count), or one thread each on CPU (2 on a 2-core machine:
 # 1.53x faster per step at 128², benchmarks/RESULTS.md; the rule takes that many cores); gpus is
 # the rule's resource (1: the job takes one free GPU of the machine, so set processes to 1).
