@@ -52,7 +52,9 @@ def _exported(field: str) -> torch.Tensor:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--export", type=Path, default=REPO / "results" / "subjects" / "demo" / "10_export")
     parser.add_argument("--scales", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--renders", type=int, default=20)
@@ -68,17 +70,27 @@ def main() -> None:
     avatar = load_bundle(args.export / "bundle", "bench")
     record, first = meta["camera"], meta["frames"][0]
     print(f"{meta['subject']}: {meta['gaussians']} Gaussians, {len(meta['frames'])} frames")
-    print("| canvas | orbit (frames/s) | light change (frames/s) | frame change (frames/s) | Python render (s) | PSNR fitted (dB) | PSNR " + meta["environments"][-1]["name"] + " (dB) |")
+    print(
+        "| canvas | orbit (frames/s) | light change (frames/s) | frame change (frames/s) | Python render (s) | PSNR fitted (dB) | PSNR "
+        + meta["environments"][-1]["name"]
+        + " (dB) |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|")
     try:
         for scale in args.scales:
             driver.get((viewer / "index.html").as_uri() + f"?scale={scale}")
-            state = wait_for(driver, "return window.viewerState && (viewerState.error || viewerState.renders > 0) && viewerState", 120)
+            state = wait_for(
+                driver,
+                "return window.viewerState && (viewerState.error || viewerState.renders > 0) && viewerState",
+                120,
+            )
             if state["error"]:
                 sys.exit(f"the page failed: {state['error']}")
             rates = {}
             for name, script in ACTIONS.items():
-                driver.execute_script("viewer.resetView(); viewer.setFrame(0); viewer.setRotation(0); viewer.renderNow();")
+                driver.execute_script(
+                    "viewer.resetView(); viewer.setFrame(0); viewer.setRotation(0); viewer.renderNow();"
+                )
                 times = []
                 for _ in range(args.renders):
                     start = time.perf_counter()
@@ -89,11 +101,21 @@ def main() -> None:
                 torch.tensor(record["K"]), torch.tensor(record["R"]), torch.tensor(record["t"]),
                 record["width"], record["height"],
             ).scaled(scale)  # fmt: skip
-            gaussians = avatar.decode(torch.tensor(first["z"]), torch.tensor(first["gaze"]), torch.tensor(first["neck"]), camera)
-            environments = [avatar.lights, DistantLights(_exported(meta["environments"][-1]["directions"]), _exported(meta["environments"][-1]["intensities"]))]
+            gaussians = avatar.decode(
+                torch.tensor(first["z"]), torch.tensor(first["gaze"]), torch.tensor(first["neck"]), camera
+            )
+            environments = [
+                avatar.lights,
+                DistantLights(
+                    _exported(meta["environments"][-1]["directions"]),
+                    _exported(meta["environments"][-1]["intensities"]),
+                ),
+            ]
             psnrs, python_s = [], 0.0
             for index, lights in zip((0, len(meta["environments"]) - 1), environments):
-                driver.execute_script(f"viewer.resetView(); viewer.setFrame(0); viewer.setRotation(0); viewer.setEnvironment({index}); viewer.renderNow();")
+                driver.execute_script(
+                    f"viewer.resetView(); viewer.setFrame(0); viewer.setRotation(0); viewer.setEnvironment({index}); viewer.renderNow();"
+                )
                 shot = canvas_pixels(driver)
                 start = time.perf_counter()
                 reference = render_prior(gaussians, [camera], [lights])
@@ -102,7 +124,9 @@ def main() -> None:
                 srgb = linear_to_srgb(np.clip(reference.image[0].numpy(), 0.0, 1.0))
                 psnrs.append(10 * np.log10(1.0 / float(((shot / 255.0 - srgb) ** 2)[mask].mean())))
             size = f"{camera.width}×{camera.height}"
-            print(f"| {size} | {rates['orbit']:.1f} | {rates['light']:.1f} | {rates['frame']:.1f} | {python_s:.2f} | {psnrs[0]:.2f} | {psnrs[1]:.2f} |")
+            print(
+                f"| {size} | {rates['orbit']:.1f} | {rates['light']:.1f} | {rates['frame']:.1f} | {python_s:.2f} | {psnrs[0]:.2f} | {psnrs[1]:.2f} |"
+            )
     finally:
         driver.quit()
 
