@@ -35,10 +35,13 @@ from uravatar.io.color import linear_to_srgb  # noqa: E402
 from uravatar.model import render_prior  # noqa: E402
 from uravatar.render.lighting import DistantLights  # noqa: E402
 
+# Each action as a person does it (the page's interactive specular set), and orbiting once more
+# with every light (the still frame the page refines to).
 ACTIONS = {
-    "orbit": "viewer.orbitBy(0.02, 0.0); viewer.renderNow();",
-    "light": "viewer.setRotation((viewerState.rotation + 5) % 360); viewer.renderNow();",
-    "frame": "viewer.setFrame((viewerState.frame + 1) % arguments[0]); viewer.renderNow();",
+    "orbit": "viewer.orbitBy(0.02, 0.0); viewer.renderNow(true);",
+    "light": "viewer.setRotation((viewerState.rotation + 5) % 360); viewer.renderNow(true);",
+    "frame": "viewer.setFrame((viewerState.frame + 1) % arguments[0]); viewer.renderNow(true);",
+    "still": "viewer.orbitBy(0.02, 0.0); viewer.renderNow(false);",
 }
 
 
@@ -71,11 +74,11 @@ def main() -> None:
     record, first = meta["camera"], meta["frames"][0]
     print(f"{meta['subject']}: {meta['gaussians']} Gaussians, {len(meta['frames'])} frames")
     print(
-        "| canvas | orbit (frames/s) | light change (frames/s) | frame change (frames/s) | Python render (s) | PSNR fitted (dB) | PSNR "
+        "| canvas | orbit (frames/s) | light change (frames/s) | frame change (frames/s) | still, every light (frames/s) | Python render (s) | PSNR fitted (dB) | PSNR "
         + meta["environments"][-1]["name"]
         + " (dB) |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     try:
         for scale in args.scales:
             driver.get((viewer / "index.html").as_uri() + f"?scale={scale}")
@@ -125,7 +128,7 @@ def main() -> None:
                 psnrs.append(10 * np.log10(1.0 / float(((shot / 255.0 - srgb) ** 2)[mask].mean())))
             size = f"{camera.width}×{camera.height}"
             print(
-                f"| {size} | {rates['orbit']:.1f} | {rates['light']:.1f} | {rates['frame']:.1f} | {python_s:.2f} | {psnrs[0]:.2f} | {psnrs[1]:.2f} |"
+                f"| {size} | {rates['orbit']:.1f} | {rates['light']:.1f} | {rates['frame']:.1f} | {rates['still']:.1f} | {python_s:.2f} | {psnrs[0]:.2f} | {psnrs[1]:.2f} |"
             )
     finally:
         driver.quit()

@@ -43,7 +43,7 @@ def _states(avatar) -> list[DrivingState]:
     ahead, straight = avatar.forward_gaze(), torch.zeros(3)
     return [
         DrivingState(avatar.neutral_code(), ahead, straight, "neutral"),
-        DrivingState(0.8 * torch.randn(avatar.latent_dim, generator=generator), ahead, straight, "talking"),
+        DrivingState(3.0 * torch.randn(avatar.latent_dim, generator=generator), ahead, straight, "talking"),
         DrivingState(avatar.neutral_code(), ahead, torch.tensor([0.0, 0.3, 0.0]), "neck"),
     ]
 
@@ -144,6 +144,21 @@ def test_the_page_in_chromium_draws_what_the_python_renderer_draws(avatar, tmp_p
             psnr = _psnr_face(shot, ref.image[0].numpy(), mask)
             print(f"frame {frame} environment {env}: page vs renderer {psnr:.2f} dB")
             assert psnr >= 30.0, f"frame {frame} environment {env}: {psnr:.2f} dB"
+        # The talking frame moves the mouth: the lower middle of the face changes from neutral.
+        rows, cols = np.nonzero(mask)
+        top, height = rows.min(), rows.max() - rows.min()
+        left, width = cols.min(), cols.max() - cols.min()
+        mouth = (
+            slice(top + int(0.6 * height), top + int(0.9 * height)),
+            slice(left + width // 4, left + 3 * width // 4),
+        )
+        driver.execute_script("viewer.setEnvironment(0); viewer.setFrame(0); viewer.renderNow();")
+        neutral = canvas_pixels(driver).astype(np.float64)
+        driver.execute_script("viewer.setFrame(1); viewer.renderNow();")
+        talking = canvas_pixels(driver).astype(np.float64)
+        change = float(np.abs(talking - neutral)[mouth].mean())
+        print(f"mouth region change, talking against neutral: {change:.2f} levels")
+        assert change > 2.0
     finally:
         driver.quit()
 

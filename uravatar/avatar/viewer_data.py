@@ -11,8 +11,9 @@ approximations:
   but for the coefficients' float16 rounding (cutting the degree from 8 to 4 or 3 cost 10-25 dB:
   docs/export.md);
 - specular: c_s = v Σ_k I_k exp(λ (a·ω_k − 1)), a the view reflected about the specular normal,
-  over the ``specular_lights`` brightest lights only, with the visibility v decoded for the
-  export camera (the renderer decodes it for every view).
+  over the ``specular_lights`` brightest lights (by default all 512 of an environment, skipping
+  lobe weights under e^-20), with the visibility v decoded for the export camera (the renderer
+  decodes it for every view).
 
 Geometry (centres, covariances, opacities) is the decoder's output for each frame, so driving
 is a choice among precomputed frames, not the network.
@@ -53,13 +54,19 @@ class ViewerSettings:
     """Fields:
     frames: 6 driving frames spread over the export's driving sequence (each 4.8 MB of
         coefficients at 17k Gaussians, 6.4 MB as base64).
-    specular_lights: 64. The brightest lights of an environment that the page's specular term
-        sums over (the renderer: all of them); 64 of 512 cost under 1/100 of the face's
-        brightness (docs/export.md).
+    specular_lights: 512. The brightest lights of an environment that the page's specular term
+        sums over: all of the fitted lights and of the library environments' block lights. The
+        64 brightest matched the renderer to 42.7 dB on a trained avatar but 28.4 dB on the
+        end-to-end run's barely trained one, whose wide lobes gather many lights
+        (docs/export.md).
+    interactive_specular_lights: 64. The specular set while the view, light or frame moves;
+        the page redraws with ``specular_lights`` once the scene has been still for 250 ms
+        (all 512 lights cost about 3× the frame time of 64 on a 2-core machine in software GL).
     """
 
     frames: int = 6
-    specular_lights: int = 64
+    specular_lights: int = 512
+    interactive_specular_lights: int = 64
 
 
 # Per-Gaussian fields of a frame blob, in order: (name, components, dtype). float16 where the
@@ -269,6 +276,7 @@ def write_viewer(
         "sh_degree": sh_degree(transfer.num_color + transfer.num_mono),
         "color_coefficients": int(transfer.num_color),
         "specular_lights": settings.specular_lights,
+        "interactive_specular_lights": settings.interactive_specular_lights,
         "layout": [{"name": n, "components": c, "dtype": d} for n, c, d in layout],
         "camera": camera_record(camera, target),
         "splat": splat_record(SplatSettings()),

@@ -71,6 +71,7 @@
 
   // ------------------------------------------------------------------ lighting
 
+  const LOBE_CUTOFF = -20;
   const SH_DEGREE = META.sh_degree, SH_COUNT = (SH_DEGREE + 1) * (SH_DEGREE + 1);
   const RECURRENCE = new Map(META.sh_recurrence.map(([l, m, a, b]) => [l * 100 + m, [a, b]]));
 
@@ -159,7 +160,9 @@
       const ax = 2 * dot * nx - vx, ay = 2 * dot * ny - vy, az = 2 * dot * nz - vz;
       let r = 0, gr = 0, b = 0;
       for (const k of top) {
-        const w = Math.exp(lam[g] * (ax * lights.directions[3 * k] + ay * lights.directions[3 * k + 1] + az * lights.directions[3 * k + 2] - 1));
+        const exponent = lam[g] * (ax * lights.directions[3 * k] + ay * lights.directions[3 * k + 1] + az * lights.directions[3 * k + 2] - 1);
+        if (exponent < LOBE_CUTOFF) continue;  // a lobe weight under e^-20 (2e-9) is below float32's resolution of the sum
+        const w = Math.exp(exponent);
         r += w * lights.intensities[3 * k]; gr += w * lights.intensities[3 * k + 1]; b += w * lights.intensities[3 * k + 2];
       }
       out[3 * g] = vis[g] * r; out[3 * g + 1] = vis[g] * gr; out[3 * g + 2] = vis[g] * b;
@@ -323,13 +326,13 @@
     return texture;
   }
 
-  const target16 = gl.createTexture();
-  gl.bindTexture(gl.TEXTURE_2D, target16);
+  const linearTarget = gl.createTexture();
+  gl.bindTexture(gl.TEXTURE_2D, linearTarget);
   gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST); gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
   gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, canvas.width, canvas.height, 0, gl.RGBA, gl.FLOAT, null);
   const framebuffer = gl.createFramebuffer();
   gl.bindFramebuffer(gl.FRAMEBUFFER, framebuffer);
-  gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, target16, 0);
+  gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, linearTarget, 0);
   if (gl.checkFramebufferStatus(gl.FRAMEBUFFER) !== gl.FRAMEBUFFER_COMPLETE) fail("float framebuffer incomplete");
   if (!gl.getExtension("EXT_float_blend")) fail("this browser cannot blend float32 render targets (EXT_float_blend)");
   gl.bindFramebuffer(gl.FRAMEBUFFER, null);
@@ -381,13 +384,16 @@
     return order;
   }
 
-  function render() {
+  // interactive: while the view, light or frame is moving, the specular sums only the brightest
+  // META.interactive_specular_lights; once still for REFINE_MS the frame is redrawn with all.
+  function render(interactive = false) {
     const frame = frames[state.frame];
     const view = viewMatrix();
     const env = environments[state.environment], lights = rotatedLights(env, state.rotation);
     if (dirty.geometry) uploadGeometry(frame);
     if (dirty.shading || dirty.geometry) diffuse = diffuseColours(frame, lightSH(lights));
-    const specular = specularColours(frame, lights, brightest(lights, META.specular_lights), view.eye);
+    const count = interactive ? META.interactive_specular_lights : META.specular_lights;
+    const specular = specularColours(frame, lights, brightest(lights, count), view.eye);
     const n = META.gaussians, colours = new Float32Array(4 * n);
     for (let g = 0; g < n; g++)
       for (let c = 0; c < 3; c++) colours[4 * g + c] = diffuse[3 * g + c] + specular[3 * g + c];
@@ -419,7 +425,7 @@
     gl.disable(gl.BLEND);
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
     gl.useProgram(encodeProgram);
-    gl.activeTexture(gl.TEXTURE0); gl.bindTexture(gl.TEXTURE_2D, target16);
+    gl.activeTexture(gl.TEXTURE0); gl.bindTexture(gl.TEXTURE_2D, linearTarget);
     gl.uniform1i(gl.getUniformLocation(encodeProgram, "u_image"), 0);
     gl.bindVertexArray(encodeVAO);
     gl.drawArrays(gl.TRIANGLES, 0, 3);
@@ -430,7 +436,8 @@
 
   // ------------------------------------------------------------------ user interface
 
-  let needsRender = true, playing = false, lastPlay = 0;
+  const REFINE_MS = 250;
+  let needsRender = true, playing = false, lastPlay = 0, refineAt = 0;
   const frameTimes = [];
   function loop(now) {
     if (playing && now - lastPlay > 1000 / 12) {
@@ -438,14 +445,18 @@
     }
     if (needsRender) {
       const start = performance.now();
-      render();
+      render(true);
       needsRender = false;
+      refineAt = now + REFINE_MS;
       frameTimes.push(performance.now() - start);
       if (frameTimes.length > 20) frameTimes.shift();
       const mean = frameTimes.reduce((a, b) => a + b, 0) / frameTimes.length;
       state.fps = 1000 / Math.max(mean, 1e-3);
+    } else if (refineAt && now > refineAt) {
+      render(false);
+      refineAt = 0;
     }
-    $("overlay").textContent = `${state.fps.toFixed(1)} fps (render)  ·  ${META.gaussians} Gaussians  ·  ${canvas.width}×${canvas.height}`;
+    $("overlay").textContent = `${state.fps.toFixed(1)} fps (render)  ·  ${META.gaussians} Gaussians  ·  ${canvas.width}×${canvas.height}${refineAt ? "" : "  ·  full specular"}`;
     requestAnimationFrame(loop);
   }
 
@@ -512,7 +523,7 @@
   window.viewer = {
     setEnvironment, setFrame, setRotation, resetView, addEnvironment, environmentFromImage,
     orbitBy(yaw, pitch) { orbit.yaw += yaw; orbit.pitch += pitch; needsRender = true; },
-    renderNow() { render(); needsRender = false; },
+    renderNow(interactive = false) { render(interactive); needsRender = false; refineAt = 0; },
   };
 
   let loaded = 0;
