@@ -86,6 +86,39 @@ def run_snakemake(workdir: Path, *args: str, timeout: float = 1800) -> subproces
     return subprocess.run(cmd, capture_output=True, text=True, env=snakemake_env(), timeout=timeout)
 
 
+def synthesize_environment(folder: Path, name: str, width: int) -> Path:
+    """The synthetic world's environment ``name`` as its rule writes it: folder/name.exr, with the
+    .png preview and .json manifest beside it."""
+    from uravatar.steps import synth_environment
+
+    exr = folder / f"{name}.exr"
+    synth_environment.main(
+        [
+            "--name", name, "--width", str(width), "--exr", str(exr),
+            "--preview", str(folder / f"{name}.png"), "--manifest", str(folder / f"{name}.json"),
+        ]
+    )  # fmt: skip
+    return exr
+
+
+def synthesize_phone_scan(
+    root: Path, subject: str, seed: int, preset: ScalePreset, threads: int = 2, extra: tuple[str, ...] = ()
+) -> Path:
+    """sky_sun under ``root`` and one synthetic phone scan of ``subject`` under it in root/phone
+    (``extra``: more synth_phone arguments, e.g. the capture mode), made by the synth steps as the
+    workflow runs them; returns the environment's EXR."""
+    from uravatar.steps import synth_phone
+
+    env = synthesize_environment(root, "sky_sun", preset.environment_width)
+    synth_phone.main(
+        [
+            "--subject", subject, "--seed", str(seed), *extra, "--environment", f"sky_sun={env}",
+            "--preset-json", preset.to_json(), "--out", str(root / "phone"), "--threads", str(threads),
+        ]
+    )  # fmt: skip
+    return env
+
+
 def make_workdir(
     tmp_path: Path, config_changes: dict | None = None, subjects: str | None = None, studio: str | None = None
 ) -> Path:

@@ -30,7 +30,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from conftest import MICRO_PRESET, REPO, snakemake_env
+from conftest import MICRO_PRESET, REPO, snakemake_env, synthesize_phone_scan
 from uravatar.appearance.artifacts import read_lights
 from uravatar.appearance.illumination import angle_degrees, dominant_direction, sh_correlation
 from uravatar.appearance.light_init import lights_sh
@@ -46,7 +46,6 @@ from uravatar.io.manifest import read_manifest
 from uravatar.render.lighting import project_envmap_to_sh
 from uravatar.steps import albedo as albedo_step
 from uravatar.steps import light_init as light_init_step
-from uravatar.steps import synth_environment, synth_phone
 from uravatar.steps import uv_atlas as uv_atlas_step
 from uravatar.steps import uv_unwrap as uv_unwrap_step
 
@@ -124,37 +123,7 @@ def world(tmp_path_factory) -> World:
             return World(DEMO, env, (p["template_columns"], p["template_rows"], p["eye_segments"]))
     root = tmp_path_factory.mktemp("appearance_world")
     preset = ScalePreset.from_dict("appearance", FALLBACK_PRESET)
-    env = root / "sky_sun.exr"
-    synth_environment.main(
-        [
-            "--name",
-            "sky_sun",
-            "--width",
-            str(preset.environment_width),
-            "--exr",
-            str(env),
-            "--preview",
-            str(root / "sky_sun.png"),
-            "--manifest",
-            str(root / "sky_sun.json"),
-        ]
-    )
-    synth_phone.main(
-        [
-            "--subject",
-            SUBJECT,
-            "--seed",
-            "7",
-            "--environment",
-            f"sky_sun={env}",
-            "--preset-json",
-            preset.to_json(),
-            "--out",
-            str(root / "phone"),
-            "--threads",
-            "1",
-        ]
-    )
+    env = synthesize_phone_scan(root, SUBJECT, 7, preset, threads=1)
     return World(root / "phone", env, (preset.template_columns, preset.template_rows, preset.eye_segments))
 
 

@@ -23,7 +23,7 @@ import pycolmap
 import pytest
 import yaml
 
-from conftest import REPO
+from conftest import REPO, synthesize_phone_scan
 from uravatar.capture import colmap_sfm as sfm
 from uravatar.capture import triangulation as tri
 from uravatar.config import ScalePreset
@@ -34,7 +34,7 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.images import write_png
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import colmap as colmap_step
-from uravatar.steps import ingest, landmarks, synth_environment, synth_phone
+from uravatar.steps import ingest, landmarks
 
 SUBJECT = "p1"
 SEED = 5
@@ -91,37 +91,7 @@ def preset() -> ScalePreset:
 def scan(tmp_path_factory, preset) -> dict:
     """The synthetic scan, its 00_ingest / 01_landmarks and the 02_colmap output."""
     root = tmp_path_factory.mktemp("colmap_world")
-    env = root / "sky_sun.exr"
-    synth_environment.main(
-        [
-            "--name",
-            "sky_sun",
-            "--width",
-            str(preset.environment_width),
-            "--exr",
-            str(env),
-            "--preview",
-            str(root / "sky_sun.png"),
-            "--manifest",
-            str(root / "sky_sun.json"),
-        ]
-    )
-    synth_phone.main(
-        [
-            "--subject",
-            SUBJECT,
-            "--seed",
-            str(SEED),
-            "--environment",
-            f"sky_sun={env}",
-            "--preset-json",
-            preset.to_json(),
-            "--out",
-            str(root / "phone"),
-            "--threads",
-            str(THREADS),
-        ]
-    )
+    synthesize_phone_scan(root, SUBJECT, SEED, preset, threads=THREADS)
     subject_dir = root / "subjects" / SUBJECT
     ingest_dir, landmarks_dir, out = (
         subject_dir / "00_ingest",

@@ -29,7 +29,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from conftest import REPO
+from conftest import REPO, synthesize_phone_scan
 from uravatar.capture import gaze as gz
 from uravatar.capture.background_alignment import _pyramid, align_rotation
 from uravatar.capture.focal_search import choose_intrinsics
@@ -68,7 +68,7 @@ from uravatar.io.atomic import atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import head_pose as head_pose_step
-from uravatar.steps import ingest, landmarks, synth_environment, synth_phone
+from uravatar.steps import ingest, landmarks
 
 SEED = 5
 SUBJECT = "hp1"
@@ -112,37 +112,7 @@ class Scan:
 @pytest.fixture(scope="module")
 def scan(tmp_path_factory, preset) -> Scan:
     root = tmp_path_factory.mktemp("head_pose_world")
-    env = root / "sky_sun.exr"
-    synth_environment.main(
-        [
-            "--name",
-            "sky_sun",
-            "--width",
-            str(preset.environment_width),
-            "--exr",
-            str(env),
-            "--preview",
-            str(root / "sky_sun.png"),
-            "--manifest",
-            str(root / "sky_sun.json"),
-        ]
-    )
-    synth_phone.main(
-        [
-            "--subject",
-            SUBJECT,
-            "--seed",
-            str(SEED),
-            "--environment",
-            f"sky_sun={env}",
-            "--preset-json",
-            preset.to_json(),
-            "--out",
-            str(root / "phone"),
-            "--threads",
-            "2",
-        ]
-    )
+    synthesize_phone_scan(root, SUBJECT, SEED, preset)
     subject_dir = root / "subjects" / SUBJECT
     ingest.main(
         [

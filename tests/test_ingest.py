@@ -23,7 +23,7 @@ import pandas as pd
 import pytest
 import rawpy
 
-from conftest import REAL_DATA, REPO
+from conftest import REAL_DATA, REPO, synthesize_phone_scan
 from uravatar.capture.frame_sources import VideoSource
 from uravatar.capture.ingest import CSV_COLUMNS
 from uravatar.capture.selection import (
@@ -40,7 +40,7 @@ from uravatar.io.arrays import load_npz
 from uravatar.io.color import linear_to_srgb_uint8, srgb_uint8_to_linear
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_exr, read_png, write_exr, write_png
-from uravatar.steps import ingest, synth_environment, synth_phone
+from uravatar.steps import ingest
 
 SEED = 5
 SUBJECT = "p1"
@@ -99,37 +99,7 @@ def _decode_all(path: Path) -> list[np.ndarray]:
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory, micro_preset) -> Path:
     root = tmp_path_factory.mktemp("ingest_world")
-    env = root / "sky_sun.exr"
-    synth_environment.main(
-        [
-            "--name",
-            "sky_sun",
-            "--width",
-            str(micro_preset.environment_width),
-            "--exr",
-            str(env),
-            "--preview",
-            str(root / "sky_sun.png"),
-            "--manifest",
-            str(root / "sky_sun.json"),
-        ]
-    )
-    synth_phone.main(
-        [
-            "--subject",
-            SUBJECT,
-            "--seed",
-            str(SEED),
-            "--environment",
-            f"sky_sun={env}",
-            "--preset-json",
-            micro_preset.to_json(),
-            "--out",
-            str(root / "phone"),
-            "--threads",
-            "2",
-        ]
-    )
+    synthesize_phone_scan(root, SUBJECT, SEED, micro_preset)
     return root / "phone" / "capture"
 
 

@@ -29,7 +29,7 @@ import trimesh
 import yaml
 from scipy.spatial import cKDTree
 
-from conftest import REPO
+from conftest import REPO, synthesize_phone_scan
 from uravatar.appearance.face_region import template_face_region
 from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
@@ -37,7 +37,7 @@ from uravatar.io.arrays import load_npz, save_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import head_pose as head_pose_step
-from uravatar.steps import ingest, landmarks, mesh_track, synth_environment, synth_phone
+from uravatar.steps import ingest, landmarks, mesh_track
 from uravatar.tracking import losses as L
 from uravatar.tracking.position_maps import PositionMapGeometry, PositionMapSettings
 
@@ -81,37 +81,7 @@ def _template_args(preset: ScalePreset) -> list[str]:
 @pytest.fixture(scope="module")
 def scan(tmp_path_factory, preset) -> Path:
     root = tmp_path_factory.mktemp("mesh_track_world")
-    env = root / "sky_sun.exr"
-    synth_environment.main(
-        [
-            "--name",
-            "sky_sun",
-            "--width",
-            str(preset.environment_width),
-            "--exr",
-            str(env),
-            "--preview",
-            str(root / "sky_sun.png"),
-            "--manifest",
-            str(root / "sky_sun.json"),
-        ]
-    )
-    synth_phone.main(
-        [
-            "--subject",
-            SUBJECT,
-            "--seed",
-            str(SEED),
-            "--environment",
-            f"sky_sun={env}",
-            "--preset-json",
-            preset.to_json(),
-            "--out",
-            str(root / "phone"),
-            "--threads",
-            "2",
-        ]
-    )
+    synthesize_phone_scan(root, SUBJECT, SEED, preset)
     subject = root / "subjects" / SUBJECT
     ingest.main(
         [

@@ -21,14 +21,14 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from conftest import REPO
+from conftest import REPO, synthesize_phone_scan
 from uravatar.capture.head_pose_settings import WORLD_FIXED
 from uravatar.capture.pose_geometry import rotation_angle_deg
 from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
 from uravatar.headmodel.rig import EXPRESSIONS, Pose, neck_rotation, pose_rig
 from uravatar.io.arrays import load_npz
-from uravatar.steps import colmap, head_pose, ingest, landmarks, synth_environment, synth_phone
+from uravatar.steps import colmap, head_pose, ingest, landmarks
 
 SUBJECT, SEED = "still1", 11
 # tiny's geometry, cameras, landmark noise and frame size; cheaper shading; 60 frames (2 s)
@@ -56,39 +56,7 @@ def preset() -> ScalePreset:
 @pytest.fixture(scope="module")
 def scan(tmp_path_factory, preset) -> dict:
     root = tmp_path_factory.mktemp("still_camera")
-    env = root / "sky_sun.exr"
-    synth_environment.main(
-        [
-            "--name",
-            "sky_sun",
-            "--width",
-            str(preset.environment_width),
-            "--exr",
-            str(env),
-            "--preview",
-            str(root / "sky_sun.png"),
-            "--manifest",
-            str(root / "sky_sun.json"),
-        ]
-    )
-    synth_phone.main(
-        [
-            "--subject",
-            SUBJECT,
-            "--seed",
-            str(SEED),
-            "--capture",
-            "still_camera",
-            "--environment",
-            f"sky_sun={env}",
-            "--preset-json",
-            preset.to_json(),
-            "--out",
-            str(root / "phone"),
-            "--threads",
-            "2",
-        ]
-    )
+    synthesize_phone_scan(root, SUBJECT, SEED, preset, extra=("--capture", "still_camera"))
     s = root / "subjects" / SUBJECT
     template = [
         "--template-columns",

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import synthesize_environment
 from uravatar.config import ScalePreset
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.rasterizer import rasterize
@@ -24,7 +25,7 @@ from uravatar.io.images import read_exr, read_png
 from uravatar.io.manifest import read_manifest
 from uravatar.render.environments import median_cut_lights, procedural_environment
 from uravatar.render.latlong import direction_to_latlong, latlong_directions, latlong_solid_angles
-from uravatar.steps import synth_environment, synth_phone, synth_studio
+from uravatar.steps import synth_phone, synth_studio
 from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings, SceneMesh
 from uravatar.synth.subject import build_subject
 from uravatar.synth.textures import MaterialMaps
@@ -32,27 +33,11 @@ from uravatar.synth.textures import MaterialMaps
 SEED = 11
 
 
-def _write_env(folder: Path, name: str, width: int) -> Path:
-    exr = folder / f"{name}.exr"
-    synth_environment.main(
-        [
-            "--name",
-            name,
-            "--width",
-            str(width),
-            "--exr",
-            str(exr),
-            "--preview",
-            str(folder / f"{name}.png"),
-            "--manifest",
-            str(folder / f"{name}.json"),
-        ]
-    )
-    return exr
-
-
 def _generate(root: Path, preset: ScalePreset) -> dict[str, Path]:
-    envs = {n: _write_env(root / "envs", n, preset.environment_width) for n in ("sky_sun", "indoor_window")}
+    envs = {
+        n: synthesize_environment(root / "envs", n, preset.environment_width)
+        for n in ("sky_sun", "indoor_window")
+    }
     phone = root / "phone" / "p1"
     synth_phone.main(
         [
