@@ -39,7 +39,7 @@ from uravatar.model.assembly import PriorGaussians
 from uravatar.render.gaussians import covariance_3d
 from uravatar.render.lighting import DistantLights, sg_sharpness_from_roughness
 from uravatar.render.radiance_transfer import specular_normals
-from uravatar.render.sh import _recurrence_coefficients, sh_basis, sh_count
+from uravatar.render.sh import recurrence_coefficients, sh_basis, sh_degree_of
 from uravatar.render.splatting import SplatSettings
 
 VIEWER_FORMAT = "uravatar-viewer"
@@ -128,7 +128,7 @@ def viewer_colours(
     f = {name: np.asarray(value, np.float64) for name, value in fields.items()}
     count = len(f["means"])
     color_coefficients = f["transfer_color"].shape[1] // 3
-    degree = sh_degree(color_coefficients + f["transfer_mono"].shape[1])
+    degree = sh_degree_of(color_coefficients + f["transfer_mono"].shape[1])
     directions = torch.as_tensor(lights.directions, dtype=torch.float64)
     intensities = torch.as_tensor(lights.intensities, dtype=torch.float64)
     light_sh = (sh_basis(directions, degree).T @ intensities).numpy()  # [S, 3]
@@ -213,17 +213,10 @@ def environment_record(name: str, lights: DistantLights, thumbnail: np.ndarray) 
     }
 
 
-def sh_degree(coefficients: int) -> int:
-    degree = round(coefficients**0.5) - 1
-    if sh_count(degree) != coefficients:
-        raise ValueError(f"{coefficients} is not a square number of SH coefficients")
-    return degree
-
-
 def sh_recurrence(degree: int) -> list[list[float]]:
     """[[l, m, a, b], ...] of ``uravatar.render.sh``'s Legendre recurrence, so the page evaluates
     the same real SH basis (index l² + l + m) from the same numbers."""
-    return [[l, m, a, b] for (l, m), (a, b) in sorted(_recurrence_coefficients(degree).items())]
+    return [[l, m, a, b] for (l, m), (a, b) in sorted(recurrence_coefficients(degree).items())]
 
 
 def write_viewer(
@@ -242,11 +235,10 @@ def write_viewer(
     ``environments``: (name, lights, thumbnail) with the fitted lights first; ``target``: the
     point the camera looks at.
     """
-    for name in PAGE_FILES:
-        Path(folder).mkdir(parents=True, exist_ok=True)
-        shutil.copy2(PAGE_DIR / name, Path(folder) / name)
     data = Path(folder) / "data"
     data.mkdir(parents=True, exist_ok=True)
+    for name in PAGE_FILES:
+        shutil.copy2(PAGE_DIR / name, Path(folder) / name)
     picks = np.unique(np.linspace(0, len(states) - 1, min(settings.frames, len(states))).round().astype(int))
     transfer = avatar.model.config.transfer
     layout = frame_layout(transfer.num_color, transfer.num_mono)
@@ -273,14 +265,14 @@ def write_viewer(
         "version": VIEWER_VERSION,
         "subject": subject,
         "gaussians": int(count or 0),
-        "sh_degree": sh_degree(transfer.num_color + transfer.num_mono),
+        "sh_degree": sh_degree_of(transfer.num_color + transfer.num_mono),
         "color_coefficients": int(transfer.num_color),
         "specular_lights": settings.specular_lights,
         "interactive_specular_lights": settings.interactive_specular_lights,
         "layout": [{"name": n, "components": c, "dtype": d} for n, c, d in layout],
         "camera": camera_record(camera, target),
         "splat": splat_record(SplatSettings()),
-        "sh_recurrence": sh_recurrence(sh_degree(transfer.num_color + transfer.num_mono)),
+        "sh_recurrence": sh_recurrence(sh_degree_of(transfer.num_color + transfer.num_mono)),
         "frames": frames,
         "environments": [environment_record(*env) for env in environments],
     }

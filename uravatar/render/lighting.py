@@ -27,7 +27,7 @@ import torch
 
 from uravatar.io.images import read_linear_image
 from uravatar.render.latlong import direction_to_latlong, latlong_directions, latlong_solid_angles
-from uravatar.render.sh import lambert_zonal, sh_basis
+from uravatar.render.sh import lambert_zonal, sh_basis, sh_degree_of
 
 # Goliath / URAvatar capture-light layout: the centres of a 16 × 32 lat-long grid (512 lights).
 GOLIATH_LIGHT_ROWS = 16
@@ -231,13 +231,6 @@ def read_envmap_lights(
 # --------------------------------------------------------------------------- SH projection
 
 
-def _sh_degree_of(num_coefficients: int) -> int:
-    degree = math.isqrt(num_coefficients) - 1
-    if (degree + 1) ** 2 != num_coefficients:
-        raise ValueError(f"{num_coefficients} is not a square number of SH coefficients")
-    return degree
-
-
 def project_lights_to_sh(lights: DistantLights, degree: int) -> torch.Tensor:
     """[(degree+1)², 3] SH coefficients of the lighting: L_i = Σ_k I_k Y_i(ω_k).
 
@@ -270,7 +263,7 @@ def project_envmap_to_sh(env: np.ndarray | torch.Tensor, degree: int) -> np.ndar
 
 def sh_to_radiance(sh: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
     """[..., 3] radiance of SH lighting [(d+1)², 3] evaluated at [..., 3] unit directions."""
-    basis = sh_basis(directions, _sh_degree_of(sh.shape[0]))
+    basis = sh_basis(directions, sh_degree_of(sh.shape[0]))
     return basis @ sh
 
 
@@ -281,7 +274,7 @@ def sh_irradiance(sh: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
     Lambertian outgoing radiance is ρ/π · E. Band-limited: with degree 2 the error is a few percent
     of the peak away from the terminator (the clamped cosine's kink is not representable).
     """
-    degree = _sh_degree_of(sh.shape[0])
+    degree = sh_degree_of(sh.shape[0])
     zonal = lambert_zonal(degree, per_coefficient=True, dtype=sh.dtype).to(sh.device)
     return sh_basis(normals, degree) @ (zonal[:, None] * sh)
 

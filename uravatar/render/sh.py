@@ -38,6 +38,14 @@ def sh_count(degree: int) -> int:
     return (degree + 1) ** 2
 
 
+def sh_degree_of(num_coefficients: int) -> int:
+    """The degree d of (d+1)² coefficients; ValueError if the count is not a square."""
+    degree = math.isqrt(num_coefficients) - 1
+    if (degree + 1) ** 2 != num_coefficients:
+        raise ValueError(f"{num_coefficients} is not a square number of SH coefficients")
+    return degree
+
+
 def sh_index(l: int, m: int) -> int:  # noqa: E741 - l is the standard name of the SH band
     """Flat index of coefficient (l, m): l*l + l + m."""
     if not -l <= m <= l:
@@ -62,7 +70,7 @@ def _normalisation(l: int, m: int) -> float:  # noqa: E741
 
 
 @lru_cache(maxsize=None)
-def _recurrence_coefficients(degree: int) -> dict[tuple[int, int], tuple[float, float]]:
+def recurrence_coefficients(degree: int) -> dict[tuple[int, int], tuple[float, float]]:
     """Coefficients of the *normalised* associated Legendre recurrence.
 
     With P̄_l^m(z) = K_lm · P_l^m(z) / sin^m θ (a polynomial in z; CS phase included):
@@ -102,7 +110,7 @@ def sh_basis(directions: torch.Tensor | np.ndarray, degree: int) -> torch.Tensor
     if directions.shape[-1] != 3:
         raise ValueError(f"directions must have shape [..., 3], got {tuple(directions.shape)}")
     x, y, z = directions.unbind(-1)
-    coefficients = _recurrence_coefficients(degree)
+    coefficients = recurrence_coefficients(degree)
     columns: list[torch.Tensor | None] = [None] * sh_count(degree)
     # (x + iy)^m = sin^m θ (cos mφ + i sin mφ), built by complex multiplication to stay polynomial.
     cos_m, sin_m = torch.ones_like(x), torch.zeros_like(x)
