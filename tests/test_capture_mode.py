@@ -162,11 +162,11 @@ def test_real_still_clips_are_found_still(tmp_path, clip):
             str(tmp_path / "01_landmarks"),
         ]
     )
-    from uravatar.capture import colmap_sfm as sfm
+    from uravatar.capture.colmap_sfm.inputs import read_frame_set, read_landmark_inputs
     from uravatar.io.images import read_png
 
-    frames = sfm.read_frame_set("clip", tmp_path / "00_ingest")
-    marks = sfm.read_landmark_inputs("clip", tmp_path / "01_landmarks", frames)
+    frames = read_frame_set("clip", tmp_path / "00_ingest")
+    marks = read_landmark_inputs("clip", tmp_path / "01_landmarks", frames)
     images = [read_png(tmp_path / "00_ingest" / "frames" / name) for name in frames.names]
     mode = cm.classify(
         cm.measure_capture_motion(images, marks.masks, marks.points, marks.valid), labelled_orbit=False

@@ -24,8 +24,19 @@ import pytest
 import yaml
 
 from conftest import REPO, synthesize_phone_scan
-from uravatar.capture import colmap_sfm as sfm
 from uravatar.capture import triangulation as tri
+from uravatar.capture.colmap_sfm.inputs import read_frame_set, read_landmark_inputs
+from uravatar.capture.colmap_sfm.masks import colmap_mask, write_colmap_masks
+from uravatar.capture.colmap_sfm.model import normalised_points, opencv_intrinsics, registered_frames
+from uravatar.capture.colmap_sfm.reconstruction import camera_params_from_intrinsics, resolve_pairing, run_sfm
+from uravatar.capture.colmap_sfm.settings import (
+    MASK_HEAD,
+    MASK_NONE,
+    MASK_STATIC,
+    PAIRING_EXHAUSTIVE,
+    PAIRING_SEQUENTIAL,
+    SfmSettings,
+)
 from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import save_npz
@@ -258,14 +269,14 @@ def test_cameras_match_ground_truth(scan, preset):
 def test_sequential_matching_with_loop_detection(scan, tmp_path):
     """The long-capture path: sequential matching plus COLMAP loop detection against a
     vocabulary tree of the capture's own descriptors closes the orbit too."""
-    frames = sfm.read_frame_set(SUBJECT, scan["ingest"])
-    masks = sfm.read_landmark_inputs(SUBJECT, scan["landmarks"], frames).masks
-    settings = sfm.SfmSettings(pairing=sfm.PAIRING_SEQUENTIAL)
-    sfm.write_colmap_masks(tmp_path / "masks", frames, masks, sfm.MASK_STATIC, settings.mask_margin)
-    result = sfm.run_sfm(scan["ingest"] / "frames", frames, tmp_path / "masks", tmp_path, settings, THREADS)
-    assert result.pairing == sfm.PAIRING_SEQUENTIAL and result.loop_pairs > 0
+    frames = read_frame_set(SUBJECT, scan["ingest"])
+    masks = read_landmark_inputs(SUBJECT, scan["landmarks"], frames).masks
+    settings = SfmSettings(pairing=PAIRING_SEQUENTIAL)
+    write_colmap_masks(tmp_path / "masks", frames, masks, MASK_STATIC, settings.mask_margin)
+    result = run_sfm(scan["ingest"] / "frames", frames, tmp_path / "masks", tmp_path, settings, THREADS)
+    assert result.pairing == PAIRING_SEQUENTIAL and result.loop_pairs > 0
     assert result.matched_pairs < len(frames.names) * (len(frames.names) - 1) // 2
-    registered = sfm.registered_frames(result.reconstruction, frames)
+    registered = registered_frames(result.reconstruction, frames)
     neutral = frames.neutral()
     assert sum(neutral[f.k] for f in registered) >= 0.95 * neutral.sum()
     truth, _ = _ground_truth(scan)
@@ -283,12 +294,12 @@ def test_sequential_matching_with_loop_detection(scan, tmp_path):
 def test_head_mask_mode_maps_the_head_alone(scan, tmp_path):
     """mask mode head: features only on the (eroded) person in the neutral orbit; the other
     segments get none and stay unregistered."""
-    frames = sfm.read_frame_set(SUBJECT, scan["ingest"])
-    masks = sfm.read_landmark_inputs(SUBJECT, scan["landmarks"], frames).masks
-    settings = sfm.SfmSettings()
-    sfm.write_colmap_masks(tmp_path / "masks", frames, masks, sfm.MASK_HEAD, settings.mask_margin)
-    result = sfm.run_sfm(scan["ingest"] / "frames", frames, tmp_path / "masks", tmp_path, settings, THREADS)
-    registered = sfm.registered_frames(result.reconstruction, frames)
+    frames = read_frame_set(SUBJECT, scan["ingest"])
+    masks = read_landmark_inputs(SUBJECT, scan["landmarks"], frames).masks
+    settings = SfmSettings()
+    write_colmap_masks(tmp_path / "masks", frames, masks, MASK_HEAD, settings.mask_margin)
+    result = run_sfm(scan["ingest"] / "frames", frames, tmp_path / "masks", tmp_path, settings, THREADS)
+    registered = registered_frames(result.reconstruction, frames)
     neutral = frames.neutral()
     print(
         f"\nhead mask mode: {sum(neutral[f.k] for f in registered)} of {neutral.sum()} neutral frames registered, {result.reconstruction.num_points3D()} points"
@@ -467,40 +478,38 @@ def test_colmap_masks_per_mode():
     person[30:70, 20:40] = 255
     margin = 0.05  # 5 px
     for neutral in (True, False):
-        assert (sfm.colmap_mask(person, neutral, sfm.MASK_NONE, margin) == 255).all()
-    neutral_static = sfm.colmap_mask(person, True, sfm.MASK_STATIC, margin)
+        assert (colmap_mask(person, neutral, MASK_NONE, margin) == 255).all()
+    neutral_static = colmap_mask(person, True, MASK_STATIC, margin)
     assert neutral_static[50, 30] == 255 and neutral_static[5, 5] == 255  # head and room kept
     assert (
         neutral_static[50, 20] == 0 and neutral_static[50, 17] == 0 and neutral_static[50, 23] == 0
     )  # silhouette band
-    assert (sfm.colmap_mask(person, True, sfm.MASK_STATIC, 0.0) == 255).all()
-    static = sfm.colmap_mask(person, False, sfm.MASK_STATIC, margin)
+    assert (colmap_mask(person, True, MASK_STATIC, 0.0) == 255).all()
+    static = colmap_mask(person, False, MASK_STATIC, margin)
     assert (
         static[50, 30] == 0 and static[50, 17] == 0 and static[50, 10] == 255 and static[5, 5] == 255
     )  # dilated person ignored
-    head = sfm.colmap_mask(person, True, sfm.MASK_HEAD, margin)
+    head = colmap_mask(person, True, MASK_HEAD, margin)
     assert head[50, 30] == 255 and head[50, 21] == 0 and head[5, 5] == 0  # eroded person kept
-    assert (sfm.colmap_mask(person, False, sfm.MASK_HEAD, margin) == 0).all()
+    assert (colmap_mask(person, False, MASK_HEAD, margin) == 0).all()
     with pytest.raises(ValueError):
-        sfm.colmap_mask(person, True, "everything", margin)
+        colmap_mask(person, True, "everything", margin)
 
 
 def test_intrinsics_conversions():
     camera = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 300.0, 180, 320)
     camera.params = [300.0, 90.5, 160.0, -0.05]
-    K, dist = sfm.opencv_intrinsics(camera)
+    K, dist = opencv_intrinsics(camera)
     np.testing.assert_allclose(K, [[300.0, 0.0, 90.0], [0.0, 300.0, 159.5], [0.0, 0.0, 1.0]])
     assert dist == [-0.05, 0.0, 0.0, 0.0, 0.0]
     # OpenCV pixel (cx, cy) is the optical axis; a radially distorted point unprojects as OpenCV's would
-    np.testing.assert_allclose(
-        sfm.normalised_points(camera, np.array([[90.0, 159.5]])), [[0.0, 0.0]], atol=1e-12
-    )
+    np.testing.assert_allclose(normalised_points(camera, np.array([[90.0, 159.5]])), [[0.0, 0.0]], atol=1e-12)
     normalised = np.array([[0.2, -0.4], [-0.1, 0.3]])
     pixels, _ = cv2.projectPoints(np.c_[normalised, np.ones(2)], np.zeros(3), np.zeros(3), K, np.array(dist))
-    np.testing.assert_allclose(sfm.normalised_points(camera, pixels.reshape(-1, 2)), normalised, atol=1e-9)
-    assert np.isnan(sfm.normalised_points(camera, np.full((1, 2), np.nan))).all()
+    np.testing.assert_allclose(normalised_points(camera, pixels.reshape(-1, 2)), normalised, atol=1e-9)
+    assert np.isnan(normalised_points(camera, np.full((1, 2), np.nan))).all()
     assert (
-        sfm.camera_params_from_intrinsics(
+        camera_params_from_intrinsics(
             "SIMPLE_RADIAL",
             {"fx": 250, "fy": 252, "cx": 89.5, "cy": 159.5, "width": 180, "height": 320, "plausible": True},
             180,
@@ -509,7 +518,7 @@ def test_intrinsics_conversions():
         == "251.000000,90.000000,160.000000,0.000000"
     )
     assert (
-        sfm.camera_params_from_intrinsics(
+        camera_params_from_intrinsics(
             "SIMPLE_RADIAL",
             {"fx": 250, "fy": 252, "cx": 89.5, "cy": 159.5, "width": 360, "height": 640},
             180,
@@ -517,12 +526,12 @@ def test_intrinsics_conversions():
         )
         == ""
     )
-    assert sfm.camera_params_from_intrinsics("OPENCV", None, 180, 320) == ""
+    assert camera_params_from_intrinsics("OPENCV", None, 180, 320) == ""
 
 
 def test_settings_problems_and_pairing():
-    assert sfm.SfmSettings().problems() == []
-    assert sfm.SfmSettings(camera_model="FISHEYE", pairing="random").problems()
-    assert sfm.resolve_pairing(sfm.SfmSettings(exhaustive_max_frames=100), 100) == sfm.PAIRING_EXHAUSTIVE
-    assert sfm.resolve_pairing(sfm.SfmSettings(exhaustive_max_frames=100), 101) == sfm.PAIRING_SEQUENTIAL
-    assert sfm.resolve_pairing(sfm.SfmSettings(pairing=sfm.PAIRING_SEQUENTIAL), 10) == sfm.PAIRING_SEQUENTIAL
+    assert SfmSettings().problems() == []
+    assert SfmSettings(camera_model="FISHEYE", pairing="random").problems()
+    assert resolve_pairing(SfmSettings(exhaustive_max_frames=100), 100) == PAIRING_EXHAUSTIVE
+    assert resolve_pairing(SfmSettings(exhaustive_max_frames=100), 101) == PAIRING_SEQUENTIAL
+    assert resolve_pairing(SfmSettings(pairing=PAIRING_SEQUENTIAL), 10) == PAIRING_SEQUENTIAL

@@ -15,6 +15,11 @@ import pytest
 
 from uravatar.capture import goliath_phone as gp
 from uravatar.capture import landmark_layouts as layouts
+from uravatar.capture.goliath_phone.archive import frame_number
+from uravatar.capture.goliath_phone.assumptions import GOLIATH_PHONE, GoliathPhoneAssumptions
+from uravatar.capture.goliath_phone.calib import parse_calib
+from uravatar.capture.goliath_phone.keypoints import keypoints_to_bundle, parse_keypoints
+from uravatar.capture.goliath_phone.masks import classify_segmentation
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_png
@@ -196,7 +201,7 @@ def test_import_writes_a_capture_bundle(tmp_path):
     )
     assert capture["frames"] == "frames" and capture["frame_count"] == 7
     assert (capture["width"], capture["height"]) == (WIDTH, HEIGHT)
-    assert capture["fps"] == gp.GOLIATH_PHONE.default_fps
+    assert capture["fps"] == GOLIATH_PHONE.default_fps
     assert capture["goliath"]["fps"]["source"] == "default"  # no rgb.mov, no frame times: said so
     assert any("30 fps assumed" in w for w in capture["goliath"]["warnings"])
     assert capture["segments"] == [
@@ -289,24 +294,24 @@ def test_video_frames_unknown_keypoints_and_missing_masks(tmp_path):
 
 def test_keypoint_formats_and_normalised_coordinates():
     triples = np.array([[0.25, 0.5, 0.9], [0.75, 0.1, 0.2]], np.float32)
-    assert gp.parse_keypoints(triples.tobytes(), "a.bin").tolist() == triples.tolist()
+    assert parse_keypoints(triples.tobytes(), "a.bin").tolist() == triples.tolist()
     buffer = io.BytesIO()
     np.save(buffer, triples[:, :2])
-    np.testing.assert_array_equal(gp.parse_keypoints(buffer.getvalue(), "a.npy")[:, 2], [1, 1])
+    np.testing.assert_array_equal(parse_keypoints(buffer.getvalue(), "a.npy")[:, 2], [1, 1])
     text = "0.25, 0.5, 0.9\n0.75, 0.1, 0.2\n"
-    np.testing.assert_allclose(gp.parse_keypoints(text.encode(), "a.txt"), triples)
+    np.testing.assert_allclose(parse_keypoints(text.encode(), "a.txt"), triples)
     as_json = json.dumps({"keypoints": triples.tolist()}).encode()
-    np.testing.assert_allclose(gp.parse_keypoints(as_json, "a.json"), triples)
+    np.testing.assert_allclose(parse_keypoints(as_json, "a.json"), triples)
     with pytest.raises(ValueError):
-        gp.parse_keypoints(np.zeros(4, np.float32).tobytes(), "a.bin")
-    points, conf, entry = gp.keypoints_to_bundle(triples[None], 100, 200)
+        parse_keypoints(np.zeros(4, np.float32).tobytes(), "a.bin")
+    points, conf, entry = keypoints_to_bundle(triples[None], 100, 200)
     assert entry["coordinates"] == "normalised"
     np.testing.assert_allclose(points[0], [[25, 100], [75, 20]])
 
 
 def test_478_keypoints_map_like_mediapipe():
     kp = np.concatenate([np.random.default_rng(0).uniform(10, 90, (1, 478, 2)), np.ones((1, 478, 1))], axis=2)
-    points, conf, entry = gp.keypoints_to_bundle(kp.astype(np.float32), 100, 100)
+    points, conf, entry = keypoints_to_bundle(kp.astype(np.float32), 100, 100)
     assert entry["source_layout"] == "mediapipe-478" and points.shape == (1, 70, 2)
     np.testing.assert_allclose(points, layouts.mediapipe_to_uravatar70(kp[..., :2].astype(np.float32)))
 
@@ -320,10 +325,10 @@ def test_478_keypoints_map_like_mediapipe():
     ],
 )
 def test_calib_formats(text, parsed_as, expected):
-    out = gp.parse_calib(text, 100, 120)
+    out = parse_calib(text, 100, 120)
     assert out["parsed_as"] == parsed_as
     assert (out["fx"], out["fy"], out["cx"], out["cy"]) == pytest.approx(expected)
-    assert gp.parse_calib("no numbers here", 100, 120) is None
+    assert parse_calib("no numbers here", 100, 120) is None
 
 
 def test_unusable_input_is_a_stage_input_error(tmp_path):
@@ -340,9 +345,9 @@ def test_unusable_input_is_a_stage_input_error(tmp_path):
 
 
 def test_frame_number():
-    assert gp.frame_number("rgb/000123.png") == 123
-    assert gp.frame_number("cam401645/frame_7_v2.png") == 2
-    assert gp.frame_number("rgb/first.png") is None
+    assert frame_number("rgb/000123.png") == 123
+    assert frame_number("cam401645/frame_7_v2.png") == 2
+    assert frame_number("rgb/first.png") is None
 
 
 def test_unreadable_keypoints_are_left_out_with_a_note(tmp_path):
@@ -434,15 +439,15 @@ def test_classify_segmentation():
     rng = np.random.default_rng(0)
     binary = np.where(rng.uniform(size=(50, 60)) > 0.5, 255, 0).astype(np.uint8)
     soft = cv2.GaussianBlur(np.pad(np.full((30, 40), 255, np.uint8), 10), (5, 5), 0)  # anti-aliased edge
-    assert gp.classify_segmentation(binary)[0] == "mask"
-    assert gp.classify_segmentation(cv2.merge([soft, soft, soft]))[0] == "mask"  # RGB, equal channels
-    assert gp.classify_segmentation((binary.astype(np.uint16) * 257))[0] == "mask"
-    assert gp.classify_segmentation(_visualization(0))[0] == "visualization"
+    assert classify_segmentation(binary)[0] == "mask"
+    assert classify_segmentation(cv2.merge([soft, soft, soft]))[0] == "mask"  # RGB, equal channels
+    assert classify_segmentation((binary.astype(np.uint16) * 257))[0] == "mask"
+    assert classify_segmentation(_visualization(0))[0] == "visualization"
     photo = rng.integers(0, 256, (50, 60), dtype=np.uint8)
-    assert gp.classify_segmentation(photo)[0] == "unclear"  # grey, many levels, not near-binary
+    assert classify_segmentation(photo)[0] == "unclear"  # grey, many levels, not near-binary
     coded = np.zeros((50, 60, 3), np.uint8)
     coded[binary > 0] = (0, 0, 255)
-    kind, why = gp.classify_segmentation(coded)
+    kind, why = classify_segmentation(coded)
     assert kind == "unclear" and "colour-coded mask" in why
 
 
@@ -464,7 +469,7 @@ RGB_DEPTH_MATRIX = "rgb 64 80\ndepth 16 20\n{fx} 0.0 {cx}\n0.0 {fy} {cy}\n0.0 0.
     ],
 )
 def test_calib_with_rgb_and_depth_sizes_is_scaled_to_the_rgb_frames(text, calib_size):
-    out = gp.parse_calib(text, WIDTH, HEIGHT)
+    out = parse_calib(text, WIDTH, HEIGHT)
     assert out["calib_size"] == calib_size and out["scaled"] and out["plausible"] and out["problem"] is None
     assert sorted((s["width"], s["height"]) for s in out["calib_sizes"]) == [(16, 20), (64, 80)]
     assert (out["fx"], out["fy"], out["cx"], out["cy"]) == pytest.approx((30.5, 31.0, 15.5, 19.5))
@@ -472,13 +477,13 @@ def test_calib_with_rgb_and_depth_sizes_is_scaled_to_the_rgb_frames(text, calib_
 
 
 def test_calib_with_sizes_the_intrinsics_fit_none_or_both_of_is_implausible(tmp_path):
-    both = gp.parse_calib("rgb 64 80\ndepth 60 76\n61 62 31 39\n", WIDTH, HEIGHT)
+    both = parse_calib("rgb 64 80\ndepth 60 76\n61 62 31 39\n", WIDTH, HEIGHT)
     assert not both["plausible"] and not both["scaled"] and both["calib_size"] is None
     assert (
         "lists 2 image sizes (64x80 (rgb), 60x76 (depth))" in both["problem"]
         and "near the centre of 2 of them" in both["problem"]
     )
-    neither = gp.parse_calib("rgb 64 80\ndepth 16 20\n61 62 5 5\n", WIDTH, HEIGHT)
+    neither = parse_calib("rgb 64 80\ndepth 16 20\n61 62 5 5\n", WIDTH, HEIGHT)
     assert not neither["plausible"] and "near the centre of none of them" in neither["problem"]
 
     heads, _, _ = _write_capture(tmp_path)
@@ -504,7 +509,7 @@ def test_calib_with_sizes_the_intrinsics_fit_none_or_both_of_is_implausible(tmp_
 
 def test_unknown_keypoint_suffix_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"suffix \.kp is not a keypoint format we read \(\.bin, \.npy"):
-        gp.parse_keypoints(np.zeros(6, np.float32).tobytes(), "000010.kp")
+        parse_keypoints(np.zeros(6, np.float32).tobytes(), "000010.kp")
     heads, keypoints, _ = _write_capture(tmp_path)
     kp_zip = heads / "Expression" / "keypoints_2d.zip"
     _write_zip(kp_zip, {f"kp/{i:06d}.kp": keypoints[4 + n].tobytes() for n, i in enumerate(EXPRESSION_IDS)})
@@ -520,7 +525,7 @@ def test_unknown_keypoint_suffix_is_refused(tmp_path):
     assert not (tmp_path / "bundle").exists()
 
     # the suffix made known: read as raw float32 triples
-    raw_kp = gp.GoliathPhoneAssumptions(keypoint_raw_suffixes=(".bin", ".kp"))
+    raw_kp = GoliathPhoneAssumptions(keypoint_raw_suffixes=(".bin", ".kp"))
     capture = gp.import_goliath_phone(heads, tmp_path / "bundle", "s", assumptions=raw_kp)
     np.testing.assert_array_equal(
         load_npz(tmp_path / "bundle" / "landmarks.npz")["points"][:, :68], keypoints[..., :2]
@@ -546,12 +551,12 @@ def test_unknown_keypoint_suffix_is_refused(tmp_path):
 def test_70_points_must_look_like_ibug_plus_irises(tmp_path):
     faces = np.stack([_face70(n) for n in range(4)])
     faces[1, :, 2] = 0  # a frame without a face is not checked
-    points, _, entry = gp.keypoints_to_bundle(faces, WIDTH, HEIGHT)
+    points, _, entry = keypoints_to_bundle(faces, WIDTH, HEIGHT)
     assert entry["layout"] == "uravatar-70" and entry["usable"] and entry["source_layout"] == "uravatar-70"
     assert entry["layout_check"]["passed"] and entry["layout_check"]["frames_checked"] == 3
     np.testing.assert_allclose(points, faces[..., :2])
     swapped = np.stack([_face70(n, swap_irises=True) for n in range(4)])
-    _, _, entry = gp.keypoints_to_bundle(swapped, WIDTH, HEIGHT)
+    _, _, entry = keypoints_to_bundle(swapped, WIDTH, HEIGHT)
     assert (
         entry["layout"] == "goliath-unknown"
         and entry["layout_check"]["failed"] == ["irises_in_eyes"]

@@ -24,6 +24,16 @@ from PIL import Image
 from conftest import MICRO_PRESET
 from uravatar.capture import goliath_studio as gs
 from uravatar.capture import landmark_layouts as layouts
+from uravatar.capture.goliath_studio.assumptions import GOLIATH_STUDIO, StudioImportSettings
+from uravatar.capture.goliath_studio.rig_math import (
+    scale_intrinsics,
+    sensor_scale,
+    spread_cameras,
+    spread_indices,
+    subject_distance,
+    to_linear,
+)
+from uravatar.capture.goliath_studio.writing import SKIP_COUNTERS
 from uravatar.config import ScalePreset
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.io.arrays import load_npz
@@ -59,7 +69,7 @@ def _duration(pattern: int, light: int) -> int:
 
 def _raw(linear: np.ndarray) -> np.ndarray:
     """Linear RGB → Goliath code values: the inverse of black level and white balance."""
-    a = gs.GOLIATH_STUDIO
+    a = GOLIATH_STUDIO
     code = np.clip(linear, 0.0, 1.0) * a.code_max / np.asarray(a.white_balance) + np.asarray(a.black_level)
     return np.clip(np.rint(code), 0, 255).astype(np.uint8)
 
@@ -105,7 +115,7 @@ def _write_goliath(root: Path, capture) -> Path:
     head.mkdir(parents=True)
     krt = []
     for cid, cam in zip(CAMERAS + (UNIMAGED_CAMERA,), capture.cameras + [capture.cameras[0]]):
-        K = gs.scale_intrinsics(cam.K.numpy(), 2.0, 2.0)  # the native sensor's K
+        K = scale_intrinsics(cam.K.numpy(), 2.0, 2.0)  # the native sensor's K
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = cam.R.numpy(), cam.t.numpy() * MM
         krt.append({"cameraId": cid, "K": K.T.tolist(), "T": T.T.tolist(), "distortion": [0.0] * 5})
@@ -286,7 +296,7 @@ def test_images_are_linear_after_black_level_and_gains(world, imported):
             assert np.abs(image - np.clip(truth, 0, 1)).max() < 0.5 * 1.6 / 255 + 2e-3
     raw = np.array([[[0, 0, 0], [2, 1, 2], [255, 255, 255], [102, 101, 52]]], np.uint8)
     np.testing.assert_allclose(
-        gs.to_linear(raw)[0],
+        to_linear(raw)[0],
         [[0, 0, 0], [0, 0, 0], [1, 1, 1], [1.4 * 100 / 255, 1.1 * 100 / 255, 1.6 * 50 / 255]],
         rtol=1e-6,
     )
@@ -328,7 +338,7 @@ def test_skipped_assets_are_counted(world, imported):
     assert figures["cameras_in_calibration"] == 3 and figures["cameras_with_images"] == 2
     assert figures["cameras"] == list(CAMERAS) and figures["frames"] == len(KEPT)
     assert figures["release_scale"] == [0.5] and figures["image_sizes"] == [f"{SIZE}x{SIZE}"]
-    assert {k: figures[k] for k in gs.SKIP_COUNTERS} == {
+    assert {k: figures[k] for k in SKIP_COUNTERS} == {
         "frames_candidate": 6,
         "frames_outside_splits": 0,
         "frames_not_selected": 0,
@@ -386,9 +396,9 @@ def test_landmarks_are_detected_on_the_synthetic_faces(world, imported):
 
 def test_subsets_and_downscaling_keep_the_calibration_consistent(world, tmp_path):
     out = tmp_path / "small"
-    settings = gs.StudioImportSettings(cameras=2, frames=2, max_size=SIZE // 2, splits=("train",))
+    settings = StudioImportSettings(cameras=2, frames=2, max_size=SIZE // 2, splits=("train",))
     capture = gs.import_goliath_studio(
-        world["head"], out, "AXE977", settings, replace(gs.GOLIATH_STUDIO, sensor_size=(2 * SIZE, 2 * SIZE))
+        world["head"], out, "AXE977", settings, replace(GOLIATH_STUDIO, sensor_size=(2 * SIZE, 2 * SIZE))
     )
     counts = capture["goliath"]["counts"]
     # train frames: 200, 201, 203, 204 → 200 and 203 usable; both kept
@@ -415,12 +425,12 @@ def test_unit_guess_is_checked_against_the_rig(world, tmp_path):
     cams = world["capture"].cameras
     centres = np.stack([c.center.numpy() for c in cams])
     axes = np.stack([c.R.numpy()[2] for c in cams])
-    assert gs.subject_distance(centres, axes) == pytest.approx(1.0, abs=1e-6)
+    assert subject_distance(centres, axes) == pytest.approx(1.0, abs=1e-6)
     assumptions = replace(
-        gs.GOLIATH_STUDIO, sensor_size=(2 * SIZE, 2 * SIZE), length_scale=1.0
+        GOLIATH_STUDIO, sensor_size=(2 * SIZE, 2 * SIZE), length_scale=1.0
     )  # "already metres"
     capture = gs.import_goliath_studio(
-        world["head"], tmp_path / "out", "s", gs.StudioImportSettings(frames=1), assumptions
+        world["head"], tmp_path / "out", "s", StudioImportSettings(frames=1), assumptions
     )
     assert capture["frames"] == 1 and any("millimetre guess" in n for n in capture["goliath"]["notes"])
 
@@ -434,7 +444,7 @@ def test_unreadable_image_drops_its_frame_and_the_views_written(world, tmp_path)
     entries[f"cam{CAMERAS[1]}/000203.avif"] = b"not an avif"  # read after cam401645's view of 203
     _write_zip(path, entries)
     capture = gs.import_goliath_studio(
-        head, tmp_path / "out", "s", assumptions=replace(gs.GOLIATH_STUDIO, sensor_size=(2 * SIZE, 2 * SIZE))
+        head, tmp_path / "out", "s", assumptions=replace(GOLIATH_STUDIO, sensor_size=(2 * SIZE, 2 * SIZE))
     )
     assert capture["frames"] == 2 and capture["goliath"]["counts"]["skipped_unreadable"] == 1
     assert capture["goliath"]["counts"]["skipped_few_views"] == 3
@@ -447,13 +457,13 @@ def test_unreadable_image_drops_its_frame_and_the_views_written(world, tmp_path)
 def test_spread_cameras_covers_the_rig():
     angles = np.radians(np.arange(0, 360, 15))
     ring = np.stack([np.sin(angles), np.zeros_like(angles), np.cos(angles)], axis=1)
-    picked = gs.spread_cameras(ring, 4)
+    picked = spread_cameras(ring, 4)
     gaps = np.diff(np.sort(np.degrees(angles[picked])))
     assert len(picked) == 4 and np.allclose(gaps, 90.0)
-    assert gs.spread_cameras(ring, 100) == list(range(len(ring)))
-    assert gs.spread_indices(10, 3) == [0, 4, 9] and gs.spread_indices(3, None) == [0, 1, 2]
-    assert gs.sensor_scale(2048, 1334) == (0.5, 0.5) and gs.sensor_scale(1334, 2048) == (0.5, 0.5)
-    assert gs.sensor_scale(2048, 2048) is None
+    assert spread_cameras(ring, 100) == list(range(len(ring)))
+    assert spread_indices(10, 3) == [0, 4, 9] and spread_indices(3, None) == [0, 1, 2]
+    assert sensor_scale(2048, 1334) == (0.5, 0.5) and sensor_scale(1334, 2048) == (0.5, 0.5)
+    assert sensor_scale(2048, 2048) is None
 
 
 def _break_calibration(head: Path) -> str:
@@ -486,7 +496,7 @@ def test_bad_input_is_a_stage_input_error_and_writes_nothing(world, tmp_path, mo
     out = tmp_path / "imports" / "s" / "studio"
     with pytest.raises(StageInputError, match=expected) as error:
         gs.import_goliath_studio(
-            head, out, "s", assumptions=replace(gs.GOLIATH_STUDIO, sensor_size=(2 * SIZE, 2 * SIZE))
+            head, out, "s", assumptions=replace(GOLIATH_STUDIO, sensor_size=(2 * SIZE, 2 * SIZE))
         )
     assert error.value.stage == "import_goliath_studio" and error.value.subject == "s" and error.value.fix
     assert not out.exists() and (not out.parent.exists() or not any(out.parent.iterdir()))

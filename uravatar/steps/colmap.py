@@ -32,8 +32,41 @@ import cv2
 import numpy as np
 
 from uravatar.capture import capture_mode as cm
-from uravatar.capture import colmap_sfm as sfm
 from uravatar.capture import triangulation as tri
+from uravatar.capture.colmap_sfm.alignment import (
+    AlignmentSettings,
+    align_to_template,
+    head_frame_cameras,
+    landmark_bundle_adjustment,
+)
+from uravatar.capture.colmap_sfm.inputs import SKIN_LANDMARKS, read_frame_set, read_landmark_inputs
+from uravatar.capture.colmap_sfm.masks import write_colmap_masks
+from uravatar.capture.colmap_sfm.model import (
+    opencv_intrinsics,
+    registered_frames,
+    shared_camera,
+    sparse_points,
+)
+from uravatar.capture.colmap_sfm.reconstruction import run_sfm
+from uravatar.capture.colmap_sfm.report import (
+    enough_registered,
+    preview_figure,
+    require_registration,
+    sfm_report,
+)
+from uravatar.capture.colmap_sfm.settings import (
+    CAMERA_MODELS,
+    COLMAP_LOG_LEVELS,
+    MASK_MODES,
+    MASK_NONE,
+    MASK_STATIC,
+    NEUTRAL_SEGMENTS,
+    PAIRINGS,
+    STAGE,
+    FrameSet,
+    SfmSettings,
+    set_colmap_log_level,
+)
 from uravatar.geometry.head_template import head_template
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
@@ -43,28 +76,28 @@ from uravatar.steps._common import base_parser, run_cli, start
 
 
 def main(argv: list[str] | None = None) -> None:
-    defaults = sfm.SfmSettings()
+    defaults = SfmSettings()
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--ingest", type=Path, required=True, help="the subject's 00_ingest folder")
     parser.add_argument("--landmarks", type=Path, required=True, help="the subject's 01_landmarks folder")
     parser.add_argument(
         "--mask-mode",
-        choices=sfm.MASK_MODES,
-        default=sfm.MASK_STATIC,
+        choices=MASK_MODES,
+        default=MASK_STATIC,
         help="static: ignore the person outside the neutral orbit; head: only the person in the neutral orbit; none",
     )
-    parser.add_argument("--camera-model", choices=sfm.CAMERA_MODELS, default=defaults.camera_model)
+    parser.add_argument("--camera-model", choices=CAMERA_MODELS, default=defaults.camera_model)
     parser.add_argument(
         "--pairing",
-        choices=sfm.PAIRINGS,
+        choices=PAIRINGS,
         default=defaults.pairing,
         help="auto: exhaustive up to --exhaustive-max-frames frames, else sequential with loop detection",
     )
     parser.add_argument("--exhaustive-max-frames", type=int, default=defaults.exhaustive_max_frames)
     parser.add_argument(
         "--neutral-segments",
-        default=",".join(sfm.NEUTRAL_SEGMENTS),
+        default=",".join(NEUTRAL_SEGMENTS),
         help="comma-separated names of segments with a still head",
     )
     parser.add_argument(
@@ -74,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument(
         "--colmap-log",
-        choices=tuple(sfm.COLMAP_LOG_LEVELS),
+        choices=tuple(COLMAP_LOG_LEVELS),
         default="warning",
         help="lowest severity of COLMAP's own log lines",
     )
@@ -83,36 +116,36 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eye-segments", type=int, required=True)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
-    log = start(args, sfm.STAGE)
+    log = start(args, STAGE)
     cv2.setNumThreads(max(1, args.threads))
-    sfm.set_colmap_log_level(args.colmap_log)
-    settings = sfm.SfmSettings(
+    set_colmap_log_level(args.colmap_log)
+    settings = SfmSettings(
         camera_model=args.camera_model,
         pairing=args.pairing,
         exhaustive_max_frames=args.exhaustive_max_frames,
         landmark_bundle=not args.no_landmark_bundle,
     )
-    align_settings = sfm.AlignmentSettings()
+    align_settings = AlignmentSettings()
     neutral_segments = tuple(s for s in args.neutral_segments.split(",") if s)
     problems = settings.problems()
     if problems:
         raise StageInputError(
-            sfm.STAGE,
+            STAGE,
             args.subject,
             "invalid COLMAP settings: " + "; ".join(problems),
             "fix the colmap block of the config",
         )
 
-    frames = sfm.read_frame_set(args.subject, args.ingest)
-    landmarks = sfm.read_landmark_inputs(args.subject, args.landmarks, frames)
+    frames = read_frame_set(args.subject, args.ingest)
+    landmarks = read_landmark_inputs(args.subject, args.landmarks, frames)
     neutral = frames.neutral(neutral_segments)
     capture_path = args.ingest / "capture.json"
     capture = json.loads(capture_path.read_text()) if capture_path.is_file() else {}
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
-    target = template.landmarks[: sfm.SKIN_LANDMARKS]
+    target = template.landmarks[:SKIN_LANDMARKS]
 
     run = StageRun(
-        stage=sfm.STAGE,
+        stage=STAGE,
         subject=args.subject,
         params={
             "mask_mode": args.mask_mode,
@@ -155,12 +188,12 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory(prefix=f".{args.out.name}.work-", dir=args.out.parent) as scratch:
         work = Path(scratch)
         mask_dir = None
-        if args.mask_mode != sfm.MASK_NONE:
+        if args.mask_mode != MASK_NONE:
             mask_dir = work / "masks"
-            sfm.write_colmap_masks(
+            write_colmap_masks(
                 mask_dir, frames, landmarks.masks, args.mask_mode, settings.mask_margin, neutral_segments
             )
-        result = sfm.run_sfm(
+        result = run_sfm(
             args.ingest / "frames",
             frames,
             mask_dir,
@@ -169,8 +202,8 @@ def main(argv: list[str] | None = None) -> None:
             args.threads,
             capture.get("provided_intrinsics"),
         )
-        registered = sfm.registered_frames(result.reconstruction, frames)
-        if not labelled and not sfm.enough_registered(registered, neutral, settings):
+        registered = registered_frames(result.reconstruction, frames)
+        if not labelled and not enough_registered(registered, neutral, settings):
             # An unlabelled clip whose moving camera COLMAP cannot follow (a hand-held selfie,
             # a blurred room): the face still gives the head's poses.
             mode = cm.CaptureMode(
@@ -184,15 +217,15 @@ def main(argv: list[str] | None = None) -> None:
                 run,
                 mode,
                 frames,
-                sfm.sfm_report(result, registered, frames, neutral) | {"colmap_run": True},
+                sfm_report(result, registered, frames, neutral) | {"colmap_run": True},
             )
             log.info("wrote %s: %s, COLMAP's model not used", args.out, mode.mode)
             return
-        sfm.require_registration(args.subject, registered, neutral, settings)
+        require_registration(args.subject, registered, neutral, settings)
         rec = result.reconstruction
         landmark_bundle = None
         if settings.landmark_bundle:
-            landmark_bundle = sfm.landmark_bundle_adjustment(
+            landmark_bundle = landmark_bundle_adjustment(
                 rec,
                 frames,
                 neutral,
@@ -202,7 +235,7 @@ def main(argv: list[str] | None = None) -> None:
                 settings,
                 args.threads,
             )
-            registered = sfm.registered_frames(rec, frames)
+            registered = registered_frames(rec, frames)
             log.info(
                 "landmark bundle adjustment: %d tracks, %d observations, focal %.1f -> %.1f px",
                 landmark_bundle.tracks,
@@ -210,8 +243,8 @@ def main(argv: list[str] | None = None) -> None:
                 landmark_bundle.focal_before,
                 landmark_bundle.focal_after,
             )
-        camera = sfm.shared_camera(rec)
-        alignment = sfm.align_to_template(
+        camera = shared_camera(rec)
+        alignment = align_to_template(
             args.subject,
             camera,
             registered,
@@ -223,15 +256,15 @@ def main(argv: list[str] | None = None) -> None:
             template.size,
             align_settings,
         )
-        cameras = sfm.head_frame_cameras(alignment, camera, registered, frames)
+        cameras = head_frame_cameras(alignment, camera, registered, frames)
         centres = tri.camera_centres(np.array([c["R"] for c in cameras]), np.array([c["t"] for c in cameras]))
         mode = cm.after_colmap(mode, cm.baseline_ratio(centres, np.zeros(3)))
-        report = sfm.sfm_report(result, registered, frames, neutral)
+        report = sfm_report(result, registered, frames, neutral)
         report.update(colmap_run=True, capture_mode=mode.record())
         if mode.mode != cm.MODE_ORBIT:
             if labelled:
                 raise StageInputError(
-                    sfm.STAGE,
+                    STAGE,
                     args.subject,
                     mode.reason,
                     "capture the labelled orbit again, moving the phone around the still head by at least ±30 degrees",
@@ -249,7 +282,7 @@ def main(argv: list[str] | None = None) -> None:
             landmarks_triangulated=int(alignment.triangulated.sum()),
             template_size_m=template.size,
         )
-        K, dist = sfm.opencv_intrinsics(camera)
+        K, dist = opencv_intrinsics(camera)
 
         with atomic_directory(args.out) as tmp:
             (tmp / "model").mkdir()
@@ -267,11 +300,11 @@ def main(argv: list[str] | None = None) -> None:
                 },
             )
             atomic_write_json(tmp / "report.json", report)
-            sfm.preview_figure(
+            preview_figure(
                 tmp / "preview.png",
                 alignment,
                 cameras,
-                alignment.transform.apply(sfm.sparse_points(rec)),
+                alignment.transform.apply(sparse_points(rec)),
                 target,
                 neutral_segments,
             )
@@ -321,7 +354,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _write_without_cameras(
-    out: Path, run: StageRun, mode: cm.CaptureMode, frames: sfm.FrameSet, report: dict
+    out: Path, run: StageRun, mode: cm.CaptureMode, frames: FrameSet, report: dict
 ) -> None:
     """The stage folder of a capture whose head poses come from the face: the mode and its
     evidence, no cameras (03_head_pose then keeps one fixed camera or the room's rotation)."""
