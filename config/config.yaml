@@ -66,23 +66,28 @@ light_fit:
 # Finetuning (URAvatar Sec. 3.3.2; the paper: lr 1e-4, 10k iterations): the prior's encoders and
 # decoders on the scan's frames under the frozen fitted lights. frames are spread over the whole
 # scan (orbit and expressions), resampled by image_scale; freeze keeps parts of the prior frozen
-# (the expression encoder by default, so driving codes keep their meaning; docs/personalize.md
-# has the measurements behind steps, lr and freeze); vgg_weights: a local VGG-16 state dict
-# (torchvision names) for L_perc, empty for the documented substitute. texture_lr_scale trains
-# the subject's T_mean at that multiple of lr (0: fixed, as the paper); 50 and 150 steps were
-# chosen on the validation clip glasses_talking (self-reenactment 20.92 -> 23.06 dB) and the
-# validation subject val_a (held-out relighting SSIM 0.768 -> 0.799; docs/personalize.md).
+# (none, as the paper); vgg_weights: a local VGG-16 state dict (torchvision names) for L_perc,
+# empty for the documented substitute. texture_lr_scale trains the subject's T_mean at that
+# multiple of lr (0: fixed, as the paper); 50 (at 150 steps) was chosen on the validation clip
+# glasses_talking (self-reenactment 20.92 -> 23.06 dB) and the validation subject val_a (held-out
+# relighting SSIM 0.768 -> 0.799). part_lr_scales trains named parts of the prior at a multiple
+# of lr and geometry_weight weighs L_geo (the guide mesh against the tracked meshes): with the
+# guide-mesh decoder at 30x, L_geo at 1.0 and 300 steps, glasses_talking went from 23.06 to
+# 23.68 dB with val_a's relighting MAE unchanged (0.0824 -> 0.0821); the expression encoder at
+# 30x too reached 24.61 dB but relit val_a worse (MAE 0.0972) (validation only; docs/personalize.md).
 finetune:
-  steps: 150
+  steps: 300
   batch_size: 2
   lr: 1.0e-4
   checkpoint_every: 20
   frames: 24
   image_scale: 0.5
   ssim_weight: 0.2
-  freeze: [expression_encoder]
+  freeze: []
   vgg_weights: ""
   texture_lr_scale: 50
+  part_lr_scales: {geometry_decoder: 30}
+  geometry_weight: 1.0
 
 # The FLARE-style baseline of the evaluation (a mesh with a fitted albedo texture, Lambertian +
 # Cook-Torrance under 512 distant lights, no learned transfer): Adam steps, neutral-orbit frames.

@@ -5,13 +5,24 @@ environment)."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
 
 from uravatar.io.arrays import save_npz
 from uravatar.io.errors import StageInputError
-from uravatar.personalize.finetune import VGG16Features, gradient_l1, perceptual_substitute
+from uravatar.model import UniversalPrior
+from uravatar.model.config import from_preset_name
+from uravatar.personalize.finetune import (
+    FinetuneTask,
+    PersonalRates,
+    VGG16Features,
+    gradient_l1,
+    parse_part_rates,
+    perceptual_substitute,
+)
 from uravatar.personalize.phone_data import PhoneStages, load_phone_subject, scaled_intrinsics, select_frames
 
 
@@ -48,6 +59,33 @@ def test_vgg_trunk_uses_torchvision_parameter_names():
         "features.21.weight",
         "features.21.bias",
     ]  # conv4_3, the last before relu4_3
+
+
+def test_named_parts_of_the_prior_train_at_their_own_rate():
+    with torch.device("meta"):
+        model = UniversalPrior(from_preset_name("tiny"))
+    rates = PersonalRates(
+        texture=0.0, parts=parse_part_rates(["expression_encoder=30", "geometry_decoder=30"])
+    )
+    groups = FinetuneTask.parameter_groups(SimpleNamespace(rates=rates), model)
+    fast = {id(p) for g in groups if g.get("lr_scale") == 30.0 for p in g["params"]}
+    plain = {id(p) for g in groups if "lr_scale" not in g for p in g["params"]}
+    expected = {
+        id(p)
+        for name in ("expression_encoder", "geometry_decoder")
+        for p in getattr(model, name).parameters()
+    }
+    assert fast == expected
+    assert plain == {id(p) for p in model.parameters()} - expected
+    assert len(groups) == 2
+
+
+@pytest.mark.parametrize(
+    "items", [["expression_encoder"], ["expression_encoder=fast"], ["encoder=3"], ["eye_model=0"]]
+)
+def test_part_rates_that_name_no_part_or_no_positive_scale_are_refused(items):
+    with pytest.raises(ValueError):
+        PersonalRates(parts=parse_part_rates(items))
 
 
 def test_missing_prior_layout_maps_name_the_stage_to_rerun(tmp_path):

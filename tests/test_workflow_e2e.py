@@ -57,7 +57,7 @@ def finished_run(tmp_path_factory):
             "frames": 4,
             "image_scale": 0.5,
             "ssim_weight": 0.2,
-            "freeze": ["expression_encoder"],
+            "freeze": [],
             "vgg_weights": "",
             "texture_lr_scale": 50,
         },

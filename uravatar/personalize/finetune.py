@@ -72,17 +72,47 @@ class PersonalRates:
             as the paper.
             (Training E_id itself 10x faster gained nothing on the validation clip:
             docs/personalize.md.)
+        parts: (part, multiple) pairs for parts of the prior (``FREEZABLE``'s names); parts not
+            named train at 1x. The config's default trains the guide-mesh decoder at 30x: at 1x,
+            the guide mesh of held-out expressions stayed far from the tracked meshes, which the
+            FLARE-style baseline renders directly; the expression encoder at 30x too fitted the
+            validation clip better still but relit the synthetic validation subject worse
+            (docs/personalize.md).
     """
 
     texture: float = 50.0
+    parts: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.texture < 0:
             raise ValueError(f"PersonalRates.texture must be >= 0, got {self.texture}")
+        for name, scale in self.parts:
+            if name not in FREEZABLE or scale <= 0:
+                raise ValueError(
+                    f"PersonalRates.parts: {name}={scale} (parts: {', '.join(FREEZABLE)}; scale > 0)"
+                )
+
+    def part_scale(self, parameter_name: str) -> float:
+        """The rate multiple of a network parameter, by the prior part its name starts with."""
+        return next((scale for name, scale in self.parts if parameter_name.startswith(name + ".")), 1.0)
 
     @property
     def trains_texture(self) -> bool:
         return self.texture > 0.0
+
+
+def parse_part_rates(items: list[str]) -> tuple[tuple[str, float], ...]:
+    """``PART=SCALE`` items (the step's --part-lr-scale) as ``PersonalRates.parts``."""
+    parts = []
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            parts.append((name, float(value)))
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ValueError(f"{item!r} is not PART=SCALE")
+    return tuple(parts)
 
 
 class VGG16Features(nn.Module):
@@ -202,10 +232,15 @@ class FinetuneTask(TrainTask):
     def parameter_groups(self, model: nn.Module) -> list[dict]:
         """The networks at finetune.lr; the personal T_mean, when trained, at its rate."""
         texture = [p for name, p in model.named_parameters() if name == PARAMETER]
-        networks = [p for name, p in model.named_parameters() if name != PARAMETER and p.requires_grad]
-        return [{"params": networks}] + (
-            [{"params": texture, "lr_scale": self.rates.texture}] if texture else []
-        )
+        by_scale: dict[float, list] = {}
+        for name, p in model.named_parameters():
+            if name != PARAMETER and p.requires_grad:
+                by_scale.setdefault(self.rates.part_scale(name), []).append(p)
+        groups = [
+            {"params": ps} if scale == 1.0 else {"params": ps, "lr_scale": scale}
+            for scale, ps in by_scale.items()
+        ]
+        return groups + ([{"params": texture, "lr_scale": self.rates.texture}] if texture else [])
 
     def begin_step(self, step: int) -> None:
         self.step = step

@@ -6,7 +6,8 @@
         --head-pose results/subjects/S/03_head_pose --mesh-track results/subjects/S/04_mesh_track \
         --uv results/subjects/S/06_uv --light-init results/subjects/S/07_light_init \
         --light-fit results/subjects/S/08_light_fit \
-        --steps 150 --batch-size 2 --lr 1e-4 --checkpoint-every 25 --frames 24 \
+        --steps 300 --batch-size 2 --lr 1e-4 --checkpoint-every 25 --frames 24 \
+        --texture-lr-scale 50 --part-lr-scale geometry_decoder=30 --geometry-weight 1.0 \
         --work results/cache/finetune/S --out results/subjects/S/09_finetune [--vgg-weights vgg16.pth]
 
 Every encoder and decoder trains on the scan's frames (neutral orbit and expressions) with the
@@ -15,7 +16,9 @@ fitted lights frozen: L_rec + L_reg + λ_kl L_kl + L_alpha + L_perc
 local file, else a documented substitute, recorded in the manifest). Checkpoints go to --work so
 a killed run resumes. With --texture-lr-scale above 0 the subject's T_mean is trained too
 (``uravatar.personalize.personal_texture``) and written as <out>/t_mean.exr, which the avatar
-reads in place of 06_uv's. <out>/ appears atomically with model.pt, model.json, lights.npz (the
+reads in place of 06_uv's; --part-lr-scale trains named parts of the prior faster (the
+guide-mesh decoder, so held-out expressions' guide mesh follows the tracking) and
+--geometry-weight weighs L_geo. <out>/ appears atomically with model.pt, model.json, lights.npz (the
 frozen lights), [t_mean.exr,] loss.csv, loss.png, preview.png and manifest.json.
 """
 
@@ -36,7 +39,14 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.model import LossWeights
 from uravatar.model.checkpoint import load_prior
-from uravatar.personalize.finetune import FREEZABLE, FinetuneTask, FinetuneWeights, PersonalRates, load_vgg
+from uravatar.personalize.finetune import (
+    FREEZABLE,
+    FinetuneTask,
+    FinetuneWeights,
+    PersonalRates,
+    load_vgg,
+    parse_part_rates,
+)
 from uravatar.personalize.personal_texture import (
     split_personal_state,
     texture_difference,
@@ -86,6 +96,12 @@ def main(argv: list[str] | None = None) -> None:
         help="weight of 1 - SSIM in L_rec (prior_train.ssim_weight)",
     )
     parser.add_argument(
+        "--geometry-weight",
+        type=float,
+        default=LossWeights().geometry,
+        help="weight of L_geo, the guide mesh against the tracked meshes (finetune.geometry_weight)",
+    )
+    parser.add_argument(
         "--freeze",
         nargs="*",
         default=[],
@@ -97,6 +113,13 @@ def main(argv: list[str] | None = None) -> None:
         type=float,
         default=PersonalRates().texture,
         help="train the subject's T_mean at this multiple of --lr (finetune.texture_lr_scale; 0: T_mean fixed, as the paper)",
+    )
+    parser.add_argument(
+        "--part-lr-scale",
+        nargs="*",
+        default=[],
+        metavar="PART=SCALE",
+        help="train a part of the prior at SCALE times --lr (finetune.part_lr_scales)",
     )
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
@@ -146,7 +169,7 @@ def main(argv: list[str] | None = None) -> None:
             "give a local VGG-16 state dict or leave the option out (a substitute loss is used)",
         )
     vgg = load_vgg(args.vgg_weights) if args.vgg_weights is not None else None
-    weights = replace(LossWeights(), ssim=args.ssim_weight)
+    weights = replace(LossWeights(), ssim=args.ssim_weight, geometry=args.geometry_weight)
     if args.texture_lr_scale < 0:
         raise StageInputError(
             STAGE,
@@ -154,7 +177,15 @@ def main(argv: list[str] | None = None) -> None:
             f"--texture-lr-scale {args.texture_lr_scale} is negative",
             "set finetune.texture_lr_scale to 0 (T_mean fixed) or a positive multiple of finetune.lr",
         )
-    rates = PersonalRates(texture=args.texture_lr_scale)
+    try:
+        rates = PersonalRates(texture=args.texture_lr_scale, parts=parse_part_rates(args.part_lr_scale))
+    except ValueError as exc:
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"--part-lr-scale {' '.join(args.part_lr_scale)}: {exc}",
+            f"set finetune.part_lr_scales to positive multiples of lr for parts among {', '.join(FREEZABLE)}",
+        ) from None
     task = FinetuneTask(
         PriorCorpus([subject]),
         prior.state_dict(),
@@ -180,6 +211,8 @@ def main(argv: list[str] | None = None) -> None:
         "perceptual": task.perceptual_kind,
         "frozen": list(args.freeze),
         "texture_lr_scale": rates.texture,
+        "part_lr_scales": dict(rates.parts),
+        "geometry_weight": weights.geometry,
     }
     l1_before = task.frame_l1(task.build_model())
     result = train(task, settings, args.work, signature=signature)

@@ -122,6 +122,11 @@ def get_finetune_freeze_arg(wildcards):
     return ("--freeze " + " ".join(parts)) if parts else ""
 
 
+def get_finetune_part_rates_arg(wildcards):
+    scales = config["finetune"].get("part_lr_scales") or {}
+    return ("--part-lr-scale " + " ".join(f"{k}={v}" for k, v in sorted(scales.items()))) if scales else ""
+
+
 def get_synthetic_seed(sheet):
     return lambda wildcards: int(sheet.loc[wildcards.subject, "seed"])
 

@@ -154,7 +154,7 @@ properties:
         description: "training steps (the paper's 10k)"
         type: integer
         minimum: 1
-        default: 150
+        default: 300
       batch_size:
         description: "frames per step"
         type: integer
@@ -190,7 +190,7 @@ properties:
         description: "parts of the prior kept frozen while finetuning"
         type: array
         items: {type: string, enum: [identity_encoder, expression_encoder, geometry_decoder, view_independent_decoder, view_dependent_decoder, eye_model]}
-        default: [expression_encoder]
+        default: []
       vgg_weights:
         description: "local VGG-16 state dict for the perceptual loss; empty: the documented substitute"
         type: string
@@ -200,6 +200,23 @@ properties:
         type: number
         minimum: 0
         default: 50
+      part_lr_scales:
+        description: "parts of the prior trained at a multiple of lr"
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          identity_encoder: {type: number, exclusiveMinimum: 0, default: 1}
+          expression_encoder: {type: number, exclusiveMinimum: 0, default: 1}
+          geometry_decoder: {type: number, exclusiveMinimum: 0, default: 30}
+          view_independent_decoder: {type: number, exclusiveMinimum: 0, default: 1}
+          view_dependent_decoder: {type: number, exclusiveMinimum: 0, default: 1}
+          eye_model: {type: number, exclusiveMinimum: 0, default: 1}
+      geometry_weight:
+        description: "weight of L_geo, the guide mesh against the tracked meshes (the prior's is 0.1)"
+        type: number
+        minimum: 0
+        default: 1.0
   baseline_fit:
     description: the FLARE-style baseline the evaluation compares with
     type: object
