@@ -19,7 +19,7 @@ about 7 s, most of it in the per-light specular terms and their gradients).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,10 +54,13 @@ SUBSTITUTE = "gradient L1 + (1 - SSIM) at 1/2 and 1/4 resolution (no pretrained 
 
 @dataclass(frozen=True)
 class FinetuneWeights:
-    """Fields: alpha 1.0 (L1 of rendered alpha against the matte); perceptual 0.1."""
+    """Fields: alpha 1.0 (L1 of rendered alpha against the matte); perceptual 0.1; geometry 1.0,
+    L_geo's weight in the finetune in place of the prior's ``LossWeights.geometry`` (0.1), so the
+    guide mesh follows the subject's tracked meshes (docs/personalize.md)."""
 
     alpha: float = 1.0
     perceptual: float = 0.1
+    geometry: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -73,7 +76,7 @@ class PersonalRates:
             (Training E_id itself 10x faster gained nothing on the validation clip:
             docs/personalize.md.)
         parts: (part, multiple) pairs for parts of the prior (``FREEZABLE``'s names); parts not
-            named train at 1x. The config's default trains the guide-mesh decoder at 30x: at 1x,
+            named train at 1x. The default trains the guide-mesh decoder at 30x: at 1x,
             the guide mesh of held-out expressions stayed far from the tracked meshes, which the
             FLARE-style baseline renders directly; the expression encoder at 30x too fitted the
             validation clip better still but relit the synthetic validation subject worse
@@ -81,7 +84,7 @@ class PersonalRates:
     """
 
     texture: float = 50.0
-    parts: tuple[tuple[str, float], ...] = ()
+    parts: tuple[tuple[str, float], ...] = (("geometry_decoder", 30.0),)
 
     def __post_init__(self) -> None:
         if self.texture < 0:
@@ -105,13 +108,11 @@ def parse_part_rates(items: list[str]) -> tuple[tuple[str, float], ...]:
     """``PART=SCALE`` items (the step's --part-lr-scale) as ``PersonalRates.parts``."""
     parts = []
     for item in items:
-        name, sep, value = item.partition("=")
+        name, _, value = item.partition("=")
         try:
             parts.append((name, float(value)))
-        except ValueError:
-            sep = ""
-        if not sep:
-            raise ValueError(f"{item!r} is not PART=SCALE")
+        except ValueError:  # no "=", or no number after it
+            raise ValueError(f"{item!r} is not PART=SCALE") from None
     return tuple(parts)
 
 
@@ -200,7 +201,8 @@ class FinetuneTask(TrainTask):
             template,
             tuple(frozen),
         )
-        self.weights, self.extra, self.vgg, self.rates = weights, extra, vgg, rates
+        self.weights = replace(weights, geometry=extra.geometry)
+        self.extra, self.vgg, self.rates = extra, vgg, rates
         self.num_samples = corpus.count
         self.step = 0
         self.preview = np.unique(np.linspace(0, corpus.count - 1, min(4, corpus.count)).round().astype(int))

@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--geometry-weight",
         type=float,
-        default=LossWeights().geometry,
+        default=FinetuneWeights().geometry,
         help="weight of L_geo, the guide mesh against the tracked meshes (finetune.geometry_weight)",
     )
     parser.add_argument(
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--part-lr-scale",
         nargs="*",
-        default=[],
+        default=None,
         metavar="PART=SCALE",
         help="train a part of the prior at SCALE times --lr (finetune.part_lr_scales)",
     )
@@ -169,7 +169,8 @@ def main(argv: list[str] | None = None) -> None:
             "give a local VGG-16 state dict or leave the option out (a substitute loss is used)",
         )
     vgg = load_vgg(args.vgg_weights) if args.vgg_weights is not None else None
-    weights = replace(LossWeights(), ssim=args.ssim_weight, geometry=args.geometry_weight)
+    weights = replace(LossWeights(), ssim=args.ssim_weight)
+    extra = FinetuneWeights(geometry=args.geometry_weight)
     if args.texture_lr_scale < 0:
         raise StageInputError(
             STAGE,
@@ -178,12 +179,13 @@ def main(argv: list[str] | None = None) -> None:
             "set finetune.texture_lr_scale to 0 (T_mean fixed) or a positive multiple of finetune.lr",
         )
     try:
-        rates = PersonalRates(texture=args.texture_lr_scale, parts=parse_part_rates(args.part_lr_scale))
+        parts = PersonalRates().parts if args.part_lr_scale is None else parse_part_rates(args.part_lr_scale)
+        rates = PersonalRates(texture=args.texture_lr_scale, parts=parts)
     except ValueError as exc:
         raise StageInputError(
             STAGE,
             args.subject,
-            f"--part-lr-scale {' '.join(args.part_lr_scale)}: {exc}",
+            f"--part-lr-scale {' '.join(args.part_lr_scale or [])}: {exc}",
             f"set finetune.part_lr_scales to positive multiples of lr for parts among {', '.join(FREEZABLE)}",
         ) from None
     task = FinetuneTask(
@@ -192,7 +194,7 @@ def main(argv: list[str] | None = None) -> None:
         prior.config,
         template,
         weights,
-        FinetuneWeights(),
+        extra,
         vgg,
         frozen=tuple(args.freeze),
         rates=rates,
@@ -212,7 +214,7 @@ def main(argv: list[str] | None = None) -> None:
         "frozen": list(args.freeze),
         "texture_lr_scale": rates.texture,
         "part_lr_scales": dict(rates.parts),
-        "geometry_weight": weights.geometry,
+        "geometry_weight": extra.geometry,
     }
     l1_before = task.frame_l1(task.build_model())
     result = train(task, settings, args.work, signature=signature)
@@ -224,8 +226,8 @@ def main(argv: list[str] | None = None) -> None:
         params={
             "image_scale": args.image_scale,
             "settings": settings,
-            "loss_weights": weights,
-            "finetune_weights": FinetuneWeights(),
+            "loss_weights": task.weights,
+            "finetune_weights": extra,
             "perceptual": task.perceptual_kind,
             "frozen": list(args.freeze),
             "rates": rates,
