@@ -186,11 +186,24 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
         "| Ours |",
         "| Ours − FLARE-style baseline | MAE |",
         "MAE ratio ours / baseline",
+        "| FLARE-style baseline, oracle geometry |",
+        "| Ours, oracle geometry |",
+        "| Ours − Ours, oracle geometry | MAE |",
     ):
         assert row in table, row
+    # the full-pipeline rows come from the pipeline's own tracking of the held-out captures,
+    # which must be close to the truth for them to measure relighting
+    for name, figures in read_manifest(subject / "eval" / "manifest.json")["figures"][
+        "heldout_tracking"
+    ].items():
+        assert figures["landmark_source"] == "provided", name
+        assert figures["face_error_mm_median"] < 5.0 and figures["silhouette_iou_median"] > 0.8, (
+            name,
+            figures,
+        )
     differences = pd.read_csv(subject / "eval" / "differences.csv")
     assert (
-        len(differences) == 9
+        len(differences) == 15
         and (differences["ci_low"] <= differences["mean_difference"]).all()
         and (differences["mean_difference"] <= differences["ci_high"]).all()
     )

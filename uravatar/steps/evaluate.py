@@ -10,15 +10,24 @@
 
 Both methods were built from the phone scan under one environment; here they are relit with each
 held-out environment (ground truth, rotated into the body frame) and rendered at the held-out
-cameras in the held-out state (the ground-truth mesh's expression as ΔG, the neck rotation, gaze
-forward), then compared with the captures on the face region after one least-squares gain per
+cameras. Two protocols on the same images:
+
+- full pipeline (the reported one): each held-out capture is tracked by the pipeline's own code
+  (``uravatar.evaluation.heldout_tracking``: its landmarks and masks, triangulated head poses,
+  the mesh tracker); ours is driven by the tracked ΔG, neck and gaze and placed where the
+  tracker put the head, the baseline renders the tracked mesh;
+- oracle (labelled so): ours driven by the ground-truth mesh's ΔG and neck with gaze forward,
+  the baseline on the ground-truth mesh.
+
+Renders are compared with the captures on the face region after one least-squares gain per
 method and channel. Evaluation may read ground truth (the alignment of the world with the body
 frame, the environments, meshes, mattes). Writes <out>/metrics.csv (per image and method),
-<out>/table.csv, <out>/table.md (Table 1 shape, the MAE ratio and the paired differences),
+<out>/table.csv, <out>/table.md (both tables, their MAE ratios and the paired differences),
 <out>/differences.csv (per pair of methods and metric: the mean per-image difference and its 95 %
-bootstrap interval, ``uravatar.evaluation.paired_differences``), <out>/comparison.png (GT | ours | baseline per
-held-out image, face region outlined), <out>/alignment.png (ours with the GT matte's outline) and
-<out>/manifest.json; the folder appears atomically.
+bootstrap interval, ``uravatar.evaluation.paired_differences``), <out>/comparison.png (GT, then
+every method, per held-out image, face region outlined), <out>/alignment.png (ours as the
+pipeline placed it, with the GT matte's outline) and <out>/manifest.json (with the held-out
+tracking's own figures); the folder appears atomically.
 """
 
 from __future__ import annotations
@@ -32,8 +41,15 @@ from uravatar.appearance.face_region import template_face_region
 from uravatar.avatar.avatar import Avatar
 from uravatar.evaluation.flare_baseline import head_faces, load_flare, mesh_pixels
 from uravatar.evaluation.heldout import HeldoutImage, phone_alignment, prior_delta_g, read_heldout
+from uravatar.evaluation.heldout_tracking import PlacedState, place_state, track_heldout
 from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
-from uravatar.evaluation.relighting import MethodRenders, evaluate_methods, to_compared, write_tables
+from uravatar.evaluation.relighting import (
+    MethodRenders,
+    evaluate_methods,
+    markdown_table,
+    summary_table,
+    to_compared,
+)
 from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, outline, write_png
@@ -45,12 +61,31 @@ from uravatar.steps._common import base_parser, run_cli, start
 STAGE = "evaluate"
 OUTPUTS = ("metrics.csv", "table.csv", "table.md", "differences.csv", "comparison.png", "alignment.png")
 OURS, ZERO_SHOT, BASELINE = "Ours", "Ours (zero-shot prior, no finetune)", "FLARE-style baseline"
-TILE_LABELS = {OURS: "ours", ZERO_SHOT: "ours zero-shot", BASELINE: "FLARE-style"}  # fit a 128-px tile
-CAPTION = "Environment relighting of the phone-captured subject {subject} on held-out environments ({envs}); face region, {n} images (URAvatar Table 1 protocol, docs/evaluate.md)."
-
-
-def _figure_key(method: str) -> str:
-    return {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}[method]
+OURS_ORACLE, BASELINE_ORACLE = "Ours, oracle geometry", "FLARE-style baseline, oracle geometry"
+FIGURE_KEYS = {
+    OURS: "ours",
+    ZERO_SHOT: "zero_shot",
+    BASELINE: "baseline",
+    OURS_ORACLE: "ours_oracle",
+    BASELINE_ORACLE: "baseline_oracle",
+}
+TILE_LABELS = {  # fit a 128-px tile
+    OURS: "ours",
+    ZERO_SHOT: "ours zero-shot",
+    BASELINE: "FLARE-style",
+    OURS_ORACLE: "ours oracle",
+    BASELINE_ORACLE: "FLARE oracle",
+}
+PAIRS = (
+    (OURS, BASELINE),
+    (ZERO_SHOT, BASELINE),
+    (OURS, ZERO_SHOT),
+    (OURS_ORACLE, BASELINE_ORACLE),
+    (OURS, OURS_ORACLE),
+)
+MAX_TRACKING_ERROR_MM = 5.0  # the held-out tracking's face error above which evaluate warns
+CAPTION = "Environment relighting of the phone-captured subject {subject} on held-out environments ({envs}); face region, {n} images (URAvatar Table 1 protocol, docs/evaluate.md). Full pipeline: both methods are driven and placed by the pipeline's own tracking of the held-out captures."
+ORACLE_CAPTION = "Oracle (not the pipeline): the same images with both methods driven and placed by the ground-truth meshes; the gap to the table above is what tracking costs."
 
 
 def face_mask(image: HeldoutImage, template) -> np.ndarray:
@@ -69,9 +104,25 @@ def relight_lights(directions: np.ndarray, env: np.ndarray, world_to_body: np.nd
     return DistantLights(torch.as_tensor(d, dtype=torch.float32), world.intensities.to(torch.float32))
 
 
-def render_ours(
+def heldout_tracking_error(
+    images: list[HeldoutImage], states: list[PlacedState], template
+) -> dict[str, float]:
+    """Per environment: the median over its images of the median distance (mm) between the
+    tracked and the ground-truth face-region vertices in the body frame."""
+    n = template.num_head_vertices
+    face = template_face_region(template)[:n]
+    errors: dict[str, list[float]] = {}
+    for im, state in zip(images, states):
+        distance = np.linalg.norm(state.vertices_body[:n] - im.vertices[:n], axis=1)[face]
+        errors.setdefault(im.environment, []).append(float(np.median(distance) * 1000))
+    return {name: float(np.median(values)) for name, values in errors.items()}
+
+
+def render_ours_oracle(
     avatar: Avatar, images: list[HeldoutImage], env_lighting: dict, neutral_head: dict
 ) -> list[np.ndarray]:
+    """The oracle: driven by the ground-truth mesh's ΔG and neck, gaze forward, at the held-out
+    camera."""
     size = avatar.g_mean.shape[0]
     out = []
     for im in images:
@@ -86,6 +137,41 @@ def render_ours(
         )
         out.append(frame.image.numpy().astype(np.float64))
     return out
+
+
+def render_ours_tracked(
+    avatar: Avatar, images: list[HeldoutImage], states: list[PlacedState], env_lighting: dict
+) -> list[np.ndarray]:
+    """The pipeline: driven by the held-out capture's own tracking (ΔG against its tracked
+    identity, neck, gaze) and placed where the tracker put the head."""
+    size = avatar.g_mean.shape[0]
+    out = []
+    for im, state in zip(images, states):
+        delta = prior_delta_g(state.vertices_head, state.neutral_head, avatar.template, size)
+        z = avatar.expression_code(delta[None])[0]
+        frame = avatar.render(
+            z,
+            torch.as_tensor(state.gaze, dtype=torch.float32),
+            torch.as_tensor(state.neck, dtype=torch.float32),
+            state.camera,
+            env_lighting[im.environment],
+        )
+        out.append(frame.image.numpy().astype(np.float64))
+    return out
+
+
+def render_baseline(baseline, template, vertices: list[np.ndarray], images: list[HeldoutImage], lights: dict):
+    """The baseline's mesh (body-frame vertices per image) at each held-out camera."""
+    faces = head_faces(template)
+    return [
+        baseline.render(
+            mesh_pixels(
+                v[: template.num_head_vertices], faces, template.uv, im.camera, weld=template.rig.weld
+            ),
+            lights[im.environment],
+        ).astype(np.float64)
+        for v, im in zip(vertices, images)
+    ]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -149,29 +235,46 @@ def main(argv: list[str] | None = None) -> None:
     neutral_head = {
         env.name: next(im for im in env.images if im.frame == 0).vertices_head for env in environments
     }
-    renders = {
-        name: render_ours(avatar, images, env_lighting, neutral_head) for name, avatar in avatars.items()
+    tracked = {
+        env.name: track_heldout(d, template, args.subject, STAGE) for d, env in zip(env_dirs, environments)
     }
-    faces = head_faces(template)
+    states = [
+        place_state(
+            tracked[im.environment], im.frame, world_to_body, im.camera, Avatar.forward_gaze().numpy()
+        )
+        for im in images
+    ]
+    tracking_error = heldout_tracking_error(images, states, template)
+    for name, error in tracking_error.items():
+        tracked[name].figures["face_error_mm_median"] = error
+        if error > MAX_TRACKING_ERROR_MM:
+            log.warning(
+                "%s: the pipeline's tracking of held-out capture %s is %.1f mm (median over the face) from "
+                "the ground truth, above %.1f mm: the full-pipeline rows measure tracking as much as relighting "
+                "(check the capture's landmarks and the mesh tracker)",
+                args.subject,
+                name,
+                error,
+                MAX_TRACKING_ERROR_MM,
+            )
+    renders = {
+        name: render_ours_tracked(avatar, images, states, env_lighting) for name, avatar in avatars.items()
+    }
+    renders[OURS_ORACLE] = render_ours_oracle(avatars[OURS], images, env_lighting, neutral_head)
     base_lights = {
         env.name: relight_lights(baseline.light_directions.numpy(), env.env * env.exposure, env.env_rotation)
         for env in environments
     }
-    renders[BASELINE] = [
-        baseline.render(
-            mesh_pixels(
-                im.vertices[: template.num_head_vertices],
-                faces,
-                template.uv,
-                im.camera,
-                weld=template.rig.weld,
-            ),
-            base_lights[im.environment],
-        ).astype(np.float64)
-        for im in images
-    ]
+    renders[BASELINE] = render_baseline(
+        baseline, template, [s.vertices_body for s in states], images, base_lights
+    )
+    renders[BASELINE_ORACLE] = render_baseline(
+        baseline, template, [im.vertices for im in images], images, base_lights
+    )
 
-    order = [BASELINE] + [name for name, _ in models][::-1]
+    pipeline = [BASELINE] + [name for name, _ in models][::-1]
+    oracle = [BASELINE_ORACLE, OURS_ORACLE]
+    order = pipeline + oracle
     keys = [{"environment": im.environment, "view": im.view, "frame": im.frame} for im in images]
     per_image, gains = evaluate_methods(
         [MethodRenders(name, renders[name]) for name in order], targets, masks, keys
@@ -198,25 +301,27 @@ def main(argv: list[str] | None = None) -> None:
         caption = CAPTION.format(
             subject=args.subject, envs=", ".join(e.name for e in environments), n=len(images)
         )
-        table = write_tables(per_image, order, tmp, caption)
+        per_image.to_csv(tmp / "metrics.csv", index=False, float_format="%.6g")
+        table = summary_table(per_image, order)
+        table.to_csv(tmp / "table.csv", index=False, float_format="%.6g")
         differences = compare_methods(
-            per_image,
-            [(OURS, BASELINE), (ZERO_SHOT, BASELINE), (OURS, ZERO_SHOT)],
-            ("MAE", "MSE", "SSIM"),
-            ("environment", "view", "frame"),
+            per_image, list(PAIRS), ("MAE", "MSE", "SSIM"), ("environment", "view", "frame")
         )
         differences_frame(differences).to_csv(tmp / "differences.csv", index=False, float_format="%.6g")
         means = table.set_index("Method")
         mae_ratio = float(means.loc[OURS, "MAE"] / means.loc[BASELINE, "MAE"])
+        oracle_ratio = float(means.loc[OURS_ORACLE, "MAE"] / means.loc[BASELINE_ORACLE, "MAE"])
         atomic_write_text(
             tmp / "table.md",
-            (tmp / "table.md").read_text()
+            markdown_table(table[table["Method"].isin(pipeline)], caption)
             + f"\nMAE ratio ours / baseline: {mae_ratio:.3f} (the paper's Table 1: 0.42 against FLARE).\n\n"
+            + markdown_table(table[table["Method"].isin(oracle)], ORACLE_CAPTION)
+            + f"\nMAE ratio with oracle geometry: {oracle_ratio:.3f}.\n\n"
             + differences_markdown(differences),
         )
         tiles, labels, checks = [], [], []
         for k, im in enumerate(images):
-            for name in [None, *order[::-1]]:
+            for name in [None, *pipeline[::-1], *oracle[::-1]]:
                 shown = (
                     to_compared(targets[k])
                     if name is None
@@ -226,18 +331,12 @@ def main(argv: list[str] | None = None) -> None:
                 labels.append(
                     f"GT {im.environment[:8]} v{im.view}f{im.frame}" if name is None else TILE_LABELS[name]
                 )
-            ours_u8 = (
-                (to_compared(renders[order[-1]][k], np.asarray(gains[order[-1]])) * 255)
-                .round()
-                .astype(np.uint8)
-            )
+            ours_u8 = (to_compared(renders[OURS][k], np.asarray(gains[OURS])) * 255).round().astype(np.uint8)
             checks.append(outline(ours_u8, im.alpha > 0.5, (255, 0, 255)))
         write_png(tmp / "comparison.png", contact_sheet(tiles, len(order) + 1, labels))
         write_png(tmp / "alignment.png", contact_sheet(checks, max(1, len(images) // len(environments))))
         for _, row in table.iterrows():
-            key = row["Method"].split(" (")[0].lower().replace(" ", "_").replace("-", "_") + (
-                "_zero_shot" if "zero-shot" in row["Method"] else ""
-            )
+            key = FIGURE_KEYS[row["Method"]]
             run.figures.update(
                 {
                     f"{key}_mae": float(row["MAE"]),
@@ -251,10 +350,12 @@ def main(argv: list[str] | None = None) -> None:
             lpips="unavailable",
             gains=gains,
             mae_ratio_ours_to_baseline=mae_ratio,
+            mae_ratio_oracle=oracle_ratio,
+            heldout_tracking={name: track.figures for name, track in tracked.items()},
         )
         run.figures.update(
             {
-                f"{_figure_key(d.first)}_minus_{_figure_key(d.second)}_{d.metric.lower()}": {
+                f"{FIGURE_KEYS[d.first]}_minus_{FIGURE_KEYS[d.second]}_{d.metric.lower()}": {
                     "mean": d.mean,
                     "ci95": [d.low, d.high],
                     "favours": d.verdict,

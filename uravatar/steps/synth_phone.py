@@ -139,7 +139,13 @@ def main(argv: list[str] | None = None) -> None:
             frames_h, exposure = render_heldout(subject, henv, preset, settings.exposure_target)
             heldout_previews.append(
                 write_heldout(
-                    tmp / "heldout" / name, tmp / "ground_truth" / "heldout" / name, name, frames_h, exposure
+                    tmp / "heldout" / name,
+                    tmp / "ground_truth" / "heldout" / name,
+                    name,
+                    frames_h,
+                    exposure,
+                    settings.landmark_noise_px,
+                    args.seed,
                 )
             )
             write_exr(tmp / "ground_truth" / "heldout" / name / "environment.exr", henv, half=False)

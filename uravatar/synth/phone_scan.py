@@ -284,6 +284,10 @@ def heldout_poses(count: int) -> list[Pose]:
 
 @dataclass
 class HeldoutFrame:
+    """One held-out image: view, frame, linear rgb, alpha, camera, pose, GT vertices, and the 2D
+    landmarks [L, 2] with their visibility [L] (the capture provides perturbed copies, as a phone
+    scan does)."""
+
     view: int
     frame: int
     rgb: np.ndarray
@@ -291,6 +295,8 @@ class HeldoutFrame:
     camera: PinholeCamera
     pose: Pose
     vertices: np.ndarray
+    landmarks: np.ndarray
+    landmarks_visible: np.ndarray
 
 
 def render_heldout(
@@ -306,13 +312,16 @@ def render_heldout(
     frames: list[HeldoutFrame] = []
     exposure = None
     for f, pose in enumerate(heldout_poses(preset.heldout_frames)):
-        mesh, _ = subject.scene(pose)
+        mesh, landmarks3d = subject.scene(pose)
         lit = renderer.light(mesh, lights)
         for v, cam in enumerate(heldout_cameras(preset)):
             result = renderer.render(lit, cam, background)
             if exposure is None:
                 exposure = auto_exposure(result.rgb, result.alpha, exposure_target)
-            frames.append(HeldoutFrame(v, f, result.rgb * exposure, result.alpha, cam, pose, mesh.vertices))
+            lm, vis = project_landmarks(lit.mesh, landmarks3d, cam)
+            frames.append(
+                HeldoutFrame(v, f, result.rgb * exposure, result.alpha, cam, pose, mesh.vertices, lm, vis)
+            )
     return frames, float(exposure if exposure is not None else 1.0)
 
 

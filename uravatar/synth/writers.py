@@ -13,6 +13,7 @@ maps, lights, exact landmarks and masks.
 from __future__ import annotations
 
 import json
+import zlib
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -52,6 +53,24 @@ def perturb_landmarks(
         0.9, 1.0, visible.shape
     )
     return noisy.astype(np.float32), confidence.astype(np.float32)
+
+
+def provided_entries(**shapes: str) -> dict:
+    """capture.json's entries for the bundle's provided landmarks.npz and masks.npz (perturbed,
+    so not exact); ``landmarks_shape`` / ``masks_shape`` describe arrays with more than one view."""
+    landmarks = {
+        "file": "landmarks.npz",
+        "provided": True,
+        "exact": False,
+        "layout": LANDMARK_LAYOUT,
+        "count": tpl.NUM_LANDMARKS,
+    }
+    masks = {"file": "masks.npz", "provided": True, "exact": False}
+    if "landmarks_shape" in shapes:
+        landmarks["shape"] = shapes["landmarks_shape"]
+    if "masks_shape" in shapes:
+        masks["shape"] = shapes["masks_shape"]
+    return {"landmarks": landmarks, "masks": masks}
 
 
 def perturb_mask(alpha: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -160,14 +179,7 @@ def write_phone_capture(
             "width": width,
             "height": height,
             "segments": seg_ranges,
-            "landmarks": {
-                "file": "landmarks.npz",
-                "provided": True,
-                "exact": False,
-                "layout": LANDMARK_LAYOUT,
-                "count": tpl.NUM_LANDMARKS,
-            },
-            "masks": {"file": "masks.npz", "provided": True, "exact": False},
+            **provided_entries(),
         },
     )
     atomic_write_json(
@@ -183,9 +195,19 @@ def write_phone_capture(
 
 
 def write_heldout(
-    capture_dir: Path, truth_dir: Path, env_name: str, frames: list[HeldoutFrame], exposure: float
+    capture_dir: Path,
+    truth_dir: Path,
+    env_name: str,
+    frames: list[HeldoutFrame],
+    exposure: float,
+    landmark_noise_px: float,
+    seed: int,
 ) -> np.ndarray:
-    """One held-out environment's capture and ground truth; returns a preview of view 0."""
+    """One held-out environment's capture and ground truth; returns a preview of view 0. The
+    capture provides perturbed landmarks ([F, V, L] in landmarks.npz) and masks ([F, V, H, W] in
+    masks.npz), as the phone scan's bundle does, so the pipeline tracks it as it tracks the
+    scan."""
+    rng = np.random.default_rng([seed, zlib.crc32(env_name.encode())])  # each capture its own noise
     cams: dict[int, dict] = {}
     poses: dict[int, Pose] = {}
     vertices: dict[int, np.ndarray] = {}
@@ -214,9 +236,23 @@ def write_heldout(
             "environment": env_name,
             "views": len(cams),
             "frames": len(poses),
+            **provided_entries(
+                landmarks_shape="frames, views, landmarks", masks_shape="frames, views, height, width"
+            ),
         },
     )
     frame_ids = sorted(poses)
+    views = sorted(cams)
+    points = np.zeros((len(frame_ids), len(views), tpl.NUM_LANDMARKS, 2), np.float32)
+    confidence = np.zeros((len(frame_ids), len(views), tpl.NUM_LANDMARKS), np.float32)
+    masks = np.zeros((len(frame_ids), len(views), *frames[0].alpha.shape), np.uint8)
+    for fr in frames:
+        f, v = frame_ids.index(fr.frame), views.index(fr.view)
+        sigma = landmark_noise_px * fr.camera.width / 180.0
+        points[f, v], confidence[f, v] = perturb_landmarks(fr.landmarks, fr.landmarks_visible, sigma, rng)
+        masks[f, v] = perturb_mask(fr.alpha, rng)
+    save_npz(capture_dir / "landmarks.npz", points=points, confidence=confidence)
+    save_npz(capture_dir / "masks.npz", masks=masks)
     _write_csv(truth_dir / "poses.csv", _poses_table([poses[f] for f in frame_ids], {"frame": frame_ids}))
     save_npz(truth_dir / "meshes.npz", vertices=np.stack([vertices[f] for f in frame_ids]))
     save_npz(
