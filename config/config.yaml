@@ -122,7 +122,7 @@ presets:
     studio_height: 128
     studio_lights: 32
     heldout_views: 3
-    heldout_frames: 2
+    heldout_frames: 5
     template_columns: 96
     template_rows: 72
     eye_segments: 16

@@ -29,7 +29,7 @@ from uravatar.evaluation.relighting import (
 )
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.headmodel import topology as tpl
-from uravatar.headmodel.rig import neck_rotation
+from uravatar.headmodel.rig import gaze_directions, neck_rotation
 from uravatar.render.lighting import DistantLights
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,6 +130,14 @@ def test_neck_convention_matches_the_synthetic_rig():
     np.testing.assert_allclose(
         Rotation.from_rotvec(neck_axis_angle(ypr, A)).as_matrix(), A @ N @ A.T, atol=1e-12
     )
+
+
+def test_heldout_gaze_is_the_rigs_iris_direction():
+    """The oracle's gaze: the synthetic rig's R_y(yaw) R_x(−pitch) applied to +z (pose_rig's iris
+    direction), positive yaw toward the subject's left (+x), positive pitch up (+y)."""
+    angles = np.array([[0.3, 0.1], [-0.2, -0.15]])
+    expected = [[np.sin(a) * np.cos(p), np.sin(p), np.cos(a) * np.cos(p)] for a, p in angles]
+    np.testing.assert_allclose(gaze_directions(angles), expected, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------- baseline renderer

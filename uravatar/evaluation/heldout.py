@@ -27,13 +27,14 @@ from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.head_template import HeadTemplate
 from uravatar.headmodel import topology as tpl
-from uravatar.headmodel.rig import neck_rotation
+from uravatar.headmodel.rig import gaze_directions, neck_rotation
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_exr
 from uravatar.studio.uv_layout import template_uv_atlas
 
 NECK_COLUMNS = ("neck_yaw", "neck_pitch", "neck_roll")
+GAZE_COLUMNS = ("gaze_left_yaw", "gaze_left_pitch", "gaze_right_yaw", "gaze_right_pitch")
 
 
 @dataclass(frozen=True)
@@ -131,6 +132,7 @@ class HeldoutImage:
     vertices: np.ndarray  # [V, 3] GT mesh, body frame (posed: neck applied)
     vertices_head: np.ndarray  # [V, 3] GT mesh, head frame (neck undone)
     neck: np.ndarray  # [3] axis-angle, body frame, about tpl.NECK_PIVOT
+    gaze: np.ndarray  # [2, 3] unit directions, head frame expressed in the body frame
     exposure: float
 
 
@@ -208,7 +210,9 @@ def read_heldout(
                 f"held-out image cam{view:02d}/{frame:06d} of {capture_dir} is unreadable",
                 "regenerate the synthetic subject",
             ) from exc
-        ypr = poses.loc[poses["frame"] == frame, list(NECK_COLUMNS)].to_numpy(np.float64)[0]
+        row = poses.loc[poses["frame"] == frame]
+        ypr = row[list(NECK_COLUMNS)].to_numpy(np.float64)[0]
+        eyes = row[list(GAZE_COLUMNS)].to_numpy(np.float64)[0].reshape(2, 2)
         world = np.asarray(meshes[frame], np.float64)
         images.append(
             HeldoutImage(
@@ -221,6 +225,7 @@ def read_heldout(
                 vertices=A.apply(world),
                 vertices_head=A.apply(unpose_neck(world, ypr)),
                 neck=neck_axis_angle(ypr, A.R),
+                gaze=gaze_directions(eyes) @ A.R.T,
                 exposure=exposure,
             )
         )

@@ -298,6 +298,12 @@ def _gaze_rotation(gaze: np.ndarray) -> np.ndarray:
     return _rotation_y(gaze[0]) @ _rotation_x(-gaze[1])
 
 
+def gaze_directions(gaze: np.ndarray) -> np.ndarray:
+    """Unit gaze directions [2, 3] in the head frame (+z straight ahead) of a pose's per-eye
+    yaw and pitch [2, 2]."""
+    return np.stack([_gaze_rotation(np.asarray(g, np.float64)) @ np.array([0.0, 0.0, 1.0]) for g in gaze])
+
+
 def pose_rig(rig: HeadRig, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     """Posed vertices [V_total, 3] (head, left eye, right eye) and iris centres [2, 3]."""
     e = np.clip(pose.expression, 0.0, 1.0)

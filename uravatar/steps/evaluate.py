@@ -121,8 +121,7 @@ def heldout_tracking_error(
 def render_ours_oracle(
     avatar: Avatar, images: list[HeldoutImage], env_lighting: dict, neutral_head: dict
 ) -> list[np.ndarray]:
-    """The oracle: driven by the ground-truth mesh's ΔG and neck, gaze forward, at the held-out
-    camera."""
+    """The oracle: driven by the ground-truth mesh's ΔG, neck and gaze, at the held-out camera."""
     size = avatar.g_mean.shape[0]
     out = []
     for im in images:
@@ -130,7 +129,7 @@ def render_ours_oracle(
         z = avatar.expression_code(delta[None])[0]
         frame = avatar.render(
             z,
-            Avatar.forward_gaze(),
+            torch.as_tensor(im.gaze, dtype=torch.float32),
             torch.as_tensor(im.neck, dtype=torch.float32),
             im.camera,
             env_lighting[im.environment],

@@ -274,11 +274,31 @@ def heldout_cameras(preset: ScalePreset) -> list[PinholeCamera]:
     return cams
 
 
+# Held-out expressions the phone scan never shows: the scan's segment has each expression alone,
+# one after the other (expression_poses); these mix two or three at once (jaw_open, smile,
+# brow_raise, blink_left, blink_right).
+HELDOUT_EXPRESSIONS = (
+    (0.6, 0.5, 0.0, 0.0, 0.0),
+    (0.5, 0.0, 0.7, 0.0, 0.0),
+    (0.0, 0.6, 0.6, 0.0, 0.0),
+    (0.8, 0.3, 0.4, 0.0, 0.0),
+    (0.3, 0.7, 0.0, 0.6, 0.0),
+    (0.4, 0.0, 0.5, 0.0, 0.7),
+)
+
+
 def heldout_poses(count: int) -> list[Pose]:
-    """Neutral first, then expressions from the phone segment's repertoire."""
+    """Neutral first; then mixes of expressions the scan shows only one at a time
+    (HELDOUT_EXPRESSIONS, cycled), each with its own head turn: yaw over ±20°, pitch ±8° and a
+    little roll, beyond the scan's expression segment (±14° yaw, ±6° pitch); the gaze follows
+    the turn half-way back toward the cameras."""
     poses = [Pose.neutral()]
-    repertoire = expression_poses(0, 8)[1::2]
-    poses += repertoire[: max(count - 1, 0)]
+    for k in range(1, count):
+        phase = 2.0 * np.pi * (k - 1) / max(count - 1, 1)
+        neck = np.radians([20.0 * np.sin(phase), 8.0 * np.cos(1.7 * phase), 4.0 * np.sin(0.5 * phase)])
+        gaze = np.tile(-0.5 * neck[:2], (2, 1))
+        expression = np.asarray(HELDOUT_EXPRESSIONS[(k - 1) % len(HELDOUT_EXPRESSIONS)], np.float64)
+        poses.append(Pose(expression, gaze, neck))
     return poses[:count]
 
 

@@ -158,6 +158,15 @@ def synthetic_phone_subjects():
     return SUBJECTS.index[SUBJECTS["source"] == "synthetic"].tolist()
 
 
+def evaluated_subjects(split=None):
+    """Synthetic phone subjects with held-out captures (Table 1's evaluation), of one split."""
+    return [
+        s
+        for s in synthetic_phone_subjects()
+        if _heldout_specs(s) and (split is None or SUBJECTS.loc[s, "split"] == split)
+    ]
+
+
 def real_phone_subjects():
     """Phone subjects with no ground truth (videos, stills, imports): self-reenactment evaluates them."""
     return SUBJECTS.index[SUBJECTS["source"] != "synthetic"].tolist()
@@ -262,7 +271,9 @@ def get_final_output():
         expand("results/subjects/{subject}/{stage}", subject=SUBJECTS.index, stage=["06_uv", "07_light_init", "08_light_fit", "09_finetune", "10_export"])
     )
     # Table 1 needs held-out relighting captures with ground truth: synthetic subjects with some.
-    targets.extend(f"results/subjects/{subject}/eval" for subject in synthetic_phone_subjects() if _heldout_specs(subject))
+    targets.extend(f"results/subjects/{subject}/eval" for subject in evaluated_subjects())
+    # ... and pooled over the subjects of each split (validation: settings are chosen on it).
+    targets.extend(f"results/evaluation/{split}" for split in sorted({SUBJECTS.loc[s, "split"] for s in evaluated_subjects()}))
     # Real captures have no ground truth: self-reenactment on frames held out of the avatar.
     targets.extend(f"results/subjects/{subject}/eval_real" for subject in real_phone_subjects())
     # The studio corpus is reached through the prior's evaluation (which needs every subject's

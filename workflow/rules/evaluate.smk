@@ -74,6 +74,33 @@ rule evaluate:
         "--threads {threads} 2> {log}"
 
 
+rule eval_pooled:
+    input:
+        evaluations=lambda wildcards: [f"results/subjects/{s}/eval" for s in evaluated_subjects(wildcards.split)],
+    output:
+        pooled=report(
+            directory("results/evaluation/{split}"),
+            patterns=["table.csv"],
+            caption="../report/evaluation.rst",
+            category="Evaluation",
+            subcategory="pooled {split}",
+        ),
+    params:
+        step=step_command("eval_pooled"),
+        evaluations=lambda wildcards: " ".join(
+            f"--eval {s}=results/subjects/{s}/eval" for s in evaluated_subjects(wildcards.split)
+        ),
+    log:
+        "logs/eval_pooled/{split}.log",
+    conda:
+        ENV
+    threads: 1
+    wildcard_constraints:
+        split="validation|test",
+    shell:
+        "{params.step} --split {wildcards.split} {params.evaluations} --out {output.pooled} --threads {threads} 2> {log}"
+
+
 rule eval_real:
     input:
         model="results/subjects/{subject}/09_finetune",

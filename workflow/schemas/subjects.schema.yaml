@@ -40,3 +40,8 @@ properties:
     type: string
     enum: [orbit, still_camera]
     default: orbit
+  split:
+    description: "the evaluation split of a synthetic subject: validation (settings are chosen on it) or test (nothing is chosen on it); eval_pooled pools each split's evaluations"
+    type: string
+    enum: [validation, test]
+    default: test
