@@ -233,7 +233,7 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     ):
         assert any((finished_run / "logs" / rule).iterdir()), f"{rule} wrote no log"
     pooled = (finished_run / "results" / "evaluation" / "test" / "table.md").read_text()
-    assert "1 synthetic subjects (demo)" in pooled and "MAE ratio ours / baseline" in pooled
+    assert "1 synthetic subject (demo)" in pooled and "MAE ratio ours / baseline" in pooled
 
 
 def test_light_fit_lowers_the_face_l1_and_its_sh_matches_the_environment(finished_run):

@@ -100,7 +100,8 @@ def main(argv: list[str] | None = None) -> None:
     subjects = per_subject_means(per_image)
     subject_names = [name for name, _ in args.eval]
     caption = (
-        f"Environment relighting pooled over the {args.split} split: {len(subject_names)} synthetic subjects "
+        f"Environment relighting pooled over the {args.split} split: {len(subject_names)} synthetic "
+        f"subject{'' if len(subject_names) == 1 else 's'} "
         f"({', '.join(subject_names)}), {int((per_image['method'] == OURS).sum())} held-out images; full "
         "pipeline (docs/evaluate.md)."
     )
