@@ -35,13 +35,21 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 
 from uravatar.appearance.face_region import template_face_region
 from uravatar.avatar.avatar import Avatar
 from uravatar.evaluation.flare_baseline import head_faces, load_flare, mesh_pixels
-from uravatar.evaluation.heldout import HeldoutImage, phone_alignment, prior_delta_g, read_heldout
-from uravatar.evaluation.heldout_tracking import PlacedState, place_state, track_heldout
+from uravatar.evaluation.heldout import (
+    HeldoutEnvironment,
+    HeldoutImage,
+    Rigid,
+    phone_alignment,
+    prior_delta_g,
+    read_heldout,
+)
+from uravatar.evaluation.heldout_tracking import PlacedState, TrackedHeldout, place_state, track_heldout
 from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
 from uravatar.evaluation.relighting import (
     MethodRenders,
@@ -173,7 +181,7 @@ def render_baseline(baseline, template, vertices: list[np.ndarray], images: list
     ]
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser():
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument(
@@ -195,9 +203,11 @@ def main(argv: list[str] | None = None) -> None:
         "--truth", type=Path, required=True, help="the synthetic subject's ground_truth folder"
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
-    log = start(args, STAGE)
+    return parser
 
+
+def read_environments(args) -> tuple[Rigid, dict, list[Path], list[HeldoutEnvironment]]:
+    """World → body, its figures, and every held-out capture folder with its environment."""
     world_to_body, alignment = phone_alignment(args.mesh_track, args.ingest, args.truth, args.subject, STAGE)
     env_dirs = (
         sorted(p for p in args.heldout.iterdir() if (p / "calibration.json").is_file())
@@ -214,18 +224,49 @@ def main(argv: list[str] | None = None) -> None:
     environments = [
         read_heldout(d, args.truth / "heldout" / d.name, world_to_body, args.subject, STAGE) for d in env_dirs
     ]
-    images = [im for env in environments for im in env.images]
-    models = [(OURS, args.model)] + (
-        [(ZERO_SHOT, args.zero_shot_model)] if args.zero_shot_model is not None else []
-    )
-    avatars = {
-        name: Avatar.from_stages(path, args.uv, args.light_fit, args.subject, STAGE) for name, path in models
-    }
-    template = next(iter(avatars.values())).template
-    baseline = load_flare(args.baseline, STAGE, args.subject)
+    return world_to_body, alignment, env_dirs, environments
 
-    masks = [face_mask(im, template) for im in images]
-    targets = [im.image.astype(np.float64) for im in images]
+
+def track_environments(
+    env_dirs: list[Path],
+    environments: list[HeldoutEnvironment],
+    template,
+    world_to_body: Rigid,
+    subject: str,
+    log,
+) -> tuple[dict[str, TrackedHeldout], list[PlacedState]]:
+    """The pipeline's tracking of every held-out capture and each image's placed state; warns
+    where the tracking is far from the truth."""
+    tracked = {env.name: track_heldout(d, template, subject, STAGE) for d, env in zip(env_dirs, environments)}
+    images = [im for env in environments for im in env.images]
+    forward = Avatar.forward_gaze().numpy()
+    states = [
+        place_state(tracked[im.environment], im.frame, world_to_body, im.camera, forward) for im in images
+    ]
+    for name, error in heldout_tracking_error(images, states, template).items():
+        tracked[name].figures["face_error_mm_median"] = error
+        if error > MAX_TRACKING_ERROR_MM:
+            log.warning(
+                "%s: the pipeline's tracking of held-out capture %s is %.1f mm (median over the face) from "
+                "the ground truth, above %.1f mm: the full-pipeline rows measure tracking as much as relighting "
+                "(check the capture's landmarks and the mesh tracker)",
+                subject,
+                name,
+                error,
+                MAX_TRACKING_ERROR_MM,
+            )
+    return tracked, states
+
+
+def render_methods(
+    avatars: dict[str, Avatar],
+    baseline,
+    template,
+    environments: list[HeldoutEnvironment],
+    states: list[PlacedState],
+) -> dict[str, list[np.ndarray]]:
+    """Every method's renders of every held-out image, pipeline-driven and oracle."""
+    images = [im for env in environments for im in env.images]
     # the capture's recorded exposure scales its environment into its image units
     env_lighting = {
         env.name: Avatar.environment_lighting(env.env * env.exposure, env.env_rotation)
@@ -234,28 +275,6 @@ def main(argv: list[str] | None = None) -> None:
     neutral_head = {
         env.name: next(im for im in env.images if im.frame == 0).vertices_head for env in environments
     }
-    tracked = {
-        env.name: track_heldout(d, template, args.subject, STAGE) for d, env in zip(env_dirs, environments)
-    }
-    states = [
-        place_state(
-            tracked[im.environment], im.frame, world_to_body, im.camera, Avatar.forward_gaze().numpy()
-        )
-        for im in images
-    ]
-    tracking_error = heldout_tracking_error(images, states, template)
-    for name, error in tracking_error.items():
-        tracked[name].figures["face_error_mm_median"] = error
-        if error > MAX_TRACKING_ERROR_MM:
-            log.warning(
-                "%s: the pipeline's tracking of held-out capture %s is %.1f mm (median over the face) from "
-                "the ground truth, above %.1f mm: the full-pipeline rows measure tracking as much as relighting "
-                "(check the capture's landmarks and the mesh tracker)",
-                args.subject,
-                name,
-                error,
-                MAX_TRACKING_ERROR_MM,
-            )
     renders = {
         name: render_ours_tracked(avatar, images, states, env_lighting) for name, avatar in avatars.items()
     }
@@ -270,13 +289,88 @@ def main(argv: list[str] | None = None) -> None:
     renders[BASELINE_ORACLE] = render_baseline(
         baseline, template, [im.vertices for im in images], images, base_lights
     )
+    return renders
+
+
+def write_tables(
+    tmp: Path, per_image, pipeline: list[str], oracle: list[str], caption: str
+) -> tuple[pd.DataFrame, list, float, float]:
+    """metrics.csv, table.csv, differences.csv and table.md; returns the table, the paired
+    differences and both MAE ratios."""
+    per_image.to_csv(tmp / "metrics.csv", index=False, float_format="%.6g")
+    table = summary_table(per_image, pipeline + oracle)
+    table.to_csv(tmp / "table.csv", index=False, float_format="%.6g")
+    differences = compare_methods(
+        per_image, list(PAIRS), ("MAE", "MSE", "SSIM"), ("environment", "view", "frame")
+    )
+    differences_frame(differences).to_csv(tmp / "differences.csv", index=False, float_format="%.6g")
+    means = table.set_index("Method")
+    mae_ratio = float(means.loc[OURS, "MAE"] / means.loc[BASELINE, "MAE"])
+    oracle_ratio = float(means.loc[OURS_ORACLE, "MAE"] / means.loc[BASELINE_ORACLE, "MAE"])
+    atomic_write_text(
+        tmp / "table.md",
+        markdown_table(table[table["Method"].isin(pipeline)], caption)
+        + f"\nMAE ratio ours / baseline: {mae_ratio:.3f} (the paper's Table 1: 0.42 against FLARE).\n\n"
+        + markdown_table(table[table["Method"].isin(oracle)], ORACLE_CAPTION)
+        + f"\nMAE ratio with oracle geometry: {oracle_ratio:.3f}.\n\n"
+        + differences_markdown(differences),
+    )
+    return table, differences, mae_ratio, oracle_ratio
+
+
+def write_sheets(
+    tmp: Path,
+    images: list[HeldoutImage],
+    renders: dict,
+    gains: dict,
+    targets,
+    masks,
+    methods: list[str],
+    columns: int,
+) -> None:
+    """comparison.png (GT then each method per image) and alignment.png (ours as placed)."""
+    tiles, labels, checks = [], [], []
+    for k, im in enumerate(images):
+        for name in [None, *methods]:
+            shown = (
+                to_compared(targets[k])
+                if name is None
+                else to_compared(renders[name][k], np.asarray(gains[name]))
+            )
+            tiles.append(outline((shown * 255).round().astype(np.uint8), masks[k]))
+            labels.append(
+                f"GT {im.environment[:8]} v{im.view}f{im.frame}" if name is None else TILE_LABELS[name]
+            )
+        ours_u8 = (to_compared(renders[OURS][k], np.asarray(gains[OURS])) * 255).round().astype(np.uint8)
+        checks.append(outline(ours_u8, im.alpha > 0.5, (255, 0, 255)))
+    write_png(tmp / "comparison.png", contact_sheet(tiles, len(methods) + 1, labels))
+    write_png(tmp / "alignment.png", contact_sheet(checks, columns))
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    log = start(args, STAGE)
+
+    world_to_body, alignment, env_dirs, environments = read_environments(args)
+    images = [im for env in environments for im in env.images]
+    models = [(OURS, args.model)] + (
+        [(ZERO_SHOT, args.zero_shot_model)] if args.zero_shot_model is not None else []
+    )
+    avatars = {
+        name: Avatar.from_stages(path, args.uv, args.light_fit, args.subject, STAGE) for name, path in models
+    }
+    template = next(iter(avatars.values())).template
+    baseline = load_flare(args.baseline, STAGE, args.subject)
+    masks = [face_mask(im, template) for im in images]
+    targets = [im.image.astype(np.float64) for im in images]
+    tracked, states = track_environments(env_dirs, environments, template, world_to_body, args.subject, log)
+    renders = render_methods(avatars, baseline, template, environments, states)
 
     pipeline = [BASELINE] + [name for name, _ in models][::-1]
     oracle = [BASELINE_ORACLE, OURS_ORACLE]
-    order = pipeline + oracle
     keys = [{"environment": im.environment, "view": im.view, "frame": im.frame} for im in images]
     per_image, gains = evaluate_methods(
-        [MethodRenders(name, renders[name]) for name in order], targets, masks, keys
+        [MethodRenders(name, renders[name]) for name in pipeline + oracle], targets, masks, keys
     )
 
     run = StageRun(
@@ -300,48 +394,13 @@ def main(argv: list[str] | None = None) -> None:
         caption = CAPTION.format(
             subject=args.subject, envs=", ".join(e.name for e in environments), n=len(images)
         )
-        per_image.to_csv(tmp / "metrics.csv", index=False, float_format="%.6g")
-        table = summary_table(per_image, order)
-        table.to_csv(tmp / "table.csv", index=False, float_format="%.6g")
-        differences = compare_methods(
-            per_image, list(PAIRS), ("MAE", "MSE", "SSIM"), ("environment", "view", "frame")
-        )
-        differences_frame(differences).to_csv(tmp / "differences.csv", index=False, float_format="%.6g")
-        means = table.set_index("Method")
-        mae_ratio = float(means.loc[OURS, "MAE"] / means.loc[BASELINE, "MAE"])
-        oracle_ratio = float(means.loc[OURS_ORACLE, "MAE"] / means.loc[BASELINE_ORACLE, "MAE"])
-        atomic_write_text(
-            tmp / "table.md",
-            markdown_table(table[table["Method"].isin(pipeline)], caption)
-            + f"\nMAE ratio ours / baseline: {mae_ratio:.3f} (the paper's Table 1: 0.42 against FLARE).\n\n"
-            + markdown_table(table[table["Method"].isin(oracle)], ORACLE_CAPTION)
-            + f"\nMAE ratio with oracle geometry: {oracle_ratio:.3f}.\n\n"
-            + differences_markdown(differences),
-        )
-        tiles, labels, checks = [], [], []
-        for k, im in enumerate(images):
-            for name in [None, *pipeline[::-1], *oracle[::-1]]:
-                shown = (
-                    to_compared(targets[k])
-                    if name is None
-                    else to_compared(renders[name][k], np.asarray(gains[name]))
-                )
-                tiles.append(outline((shown * 255).round().astype(np.uint8), masks[k]))
-                labels.append(
-                    f"GT {im.environment[:8]} v{im.view}f{im.frame}" if name is None else TILE_LABELS[name]
-                )
-            ours_u8 = (to_compared(renders[OURS][k], np.asarray(gains[OURS])) * 255).round().astype(np.uint8)
-            checks.append(outline(ours_u8, im.alpha > 0.5, (255, 0, 255)))
-        write_png(tmp / "comparison.png", contact_sheet(tiles, len(order) + 1, labels))
-        write_png(tmp / "alignment.png", contact_sheet(checks, max(1, len(images) // len(environments))))
+        table, differences, mae_ratio, oracle_ratio = write_tables(tmp, per_image, pipeline, oracle, caption)
+        columns = max(1, len(images) // len(environments))
+        write_sheets(tmp, images, renders, gains, targets, masks, pipeline[::-1] + oracle[::-1], columns)
         for _, row in table.iterrows():
             key = FIGURE_KEYS[row["Method"]]
             run.figures.update(
-                {
-                    f"{key}_mae": float(row["MAE"]),
-                    f"{key}_mse": float(row["MSE"]),
-                    f"{key}_ssim": float(row["SSIM"]),
-                }
+                {f"{key}_{metric.lower()}": float(row[metric]) for metric in ("MAE", "MSE", "SSIM")}
             )
         run.figures.update(
             alignment,
