@@ -32,33 +32,15 @@ import cv2
 import numpy as np
 
 from uravatar.capture import capture_mode as cm
-from uravatar.capture import triangulation as tri
-from uravatar.capture.colmap_sfm.alignment import (
-    AlignmentSettings,
-    align_to_template,
-    head_frame_cameras,
-    landmark_bundle_adjustment,
-)
+from uravatar.capture.colmap_sfm.alignment import AlignmentSettings
 from uravatar.capture.colmap_sfm.inputs import SKIN_LANDMARKS, read_frame_set, read_landmark_inputs
-from uravatar.capture.colmap_sfm.masks import write_colmap_masks
-from uravatar.capture.colmap_sfm.model import (
-    opencv_intrinsics,
-    registered_frames,
-    shared_camera,
-    sparse_points,
-)
-from uravatar.capture.colmap_sfm.reconstruction import run_sfm
-from uravatar.capture.colmap_sfm.report import (
-    enough_registered,
-    preview_figure,
-    require_registration,
-    sfm_report,
-)
+from uravatar.capture.colmap_sfm.model import opencv_intrinsics, sparse_points
+from uravatar.capture.colmap_sfm.pipeline import SfmInputs, SfmOutcome, reconstruct
+from uravatar.capture.colmap_sfm.report import preview_figure
 from uravatar.capture.colmap_sfm.settings import (
     CAMERA_MODELS,
     COLMAP_LOG_LEVELS,
     MASK_MODES,
-    MASK_NONE,
     MASK_STATIC,
     NEUTRAL_SEGMENTS,
     PAIRINGS,
@@ -75,7 +57,7 @@ from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.steps._common import base_parser, run_cli, start
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser():
     defaults = SfmSettings()
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
@@ -115,7 +97,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--template-rows", type=int, required=True)
     parser.add_argument("--eye-segments", type=int, required=True)
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
     log = start(args, STAGE)
     cv2.setNumThreads(max(1, args.threads))
     set_colmap_log_level(args.colmap_log)
@@ -142,7 +128,6 @@ def main(argv: list[str] | None = None) -> None:
     capture_path = args.ingest / "capture.json"
     capture = json.loads(capture_path.read_text()) if capture_path.is_file() else {}
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
-    target = template.landmarks[:SKIN_LANDMARKS]
 
     run = StageRun(
         stage=STAGE,
@@ -183,160 +168,30 @@ def main(argv: list[str] | None = None) -> None:
         log.info("wrote %s: %s, COLMAP not run", args.out, mode.mode)
         return
 
+    sfm_inputs = SfmInputs(
+        subject=args.subject,
+        frames_dir=args.ingest / "frames",
+        frames=frames,
+        landmarks=landmarks,
+        neutral=neutral,
+        labelled=labelled,
+        neutral_segments=neutral_segments,
+        mask_mode=args.mask_mode,
+        intrinsics=capture.get("provided_intrinsics"),
+        template=template,
+        settings=settings,
+        alignment=align_settings,
+    )
     # Everything that can reject the input happens before the output folder exists.
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f".{args.out.name}.work-", dir=args.out.parent) as scratch:
-        work = Path(scratch)
-        mask_dir = None
-        if args.mask_mode != MASK_NONE:
-            mask_dir = work / "masks"
-            write_colmap_masks(
-                mask_dir, frames, landmarks.masks, args.mask_mode, settings.mask_margin, neutral_segments
-            )
-        result = run_sfm(
-            args.ingest / "frames",
-            frames,
-            mask_dir,
-            work,
-            settings,
-            args.threads,
-            capture.get("provided_intrinsics"),
-        )
-        registered = registered_frames(result.reconstruction, frames)
-        if not labelled and not enough_registered(registered, neutral, settings):
-            # An unlabelled clip whose moving camera COLMAP cannot follow (a hand-held selfie,
-            # a blurred room): the face still gives the head's poses.
-            mode = cm.CaptureMode(
-                cm.MODE_HANDHELD,
-                f"{mode.reason}, but structure from motion registered only {len(registered)} of {len(frames.names)} frames: the head's poses come from the face and the camera's rotation from the room",
-                mode.motion,
-                settings=mode.settings,
-            )
-            _write_without_cameras(
-                args.out,
-                run,
-                mode,
-                frames,
-                sfm_report(result, registered, frames, neutral) | {"colmap_run": True},
-            )
-            log.info("wrote %s: %s, COLMAP's model not used", args.out, mode.mode)
+        outcome = reconstruct(sfm_inputs, mode, Path(scratch), args.threads)
+        if not outcome.has_cameras:
+            _write_without_cameras(args.out, run, outcome.mode, frames, outcome.report)
+            log.info("wrote %s: %s, COLMAP's model not used", args.out, outcome.mode.mode)
             return
-        require_registration(args.subject, registered, neutral, settings)
-        rec = result.reconstruction
-        landmark_bundle = None
-        if settings.landmark_bundle:
-            landmark_bundle = landmark_bundle_adjustment(
-                rec,
-                frames,
-                neutral,
-                landmarks.points,
-                landmarks.confidence,
-                landmarks.valid,
-                settings,
-                args.threads,
-            )
-            registered = registered_frames(rec, frames)
-            log.info(
-                "landmark bundle adjustment: %d tracks, %d observations, focal %.1f -> %.1f px",
-                landmark_bundle.tracks,
-                landmark_bundle.observations,
-                landmark_bundle.focal_before,
-                landmark_bundle.focal_after,
-            )
-        camera = shared_camera(rec)
-        alignment = align_to_template(
-            args.subject,
-            camera,
-            registered,
-            neutral,
-            landmarks.points,
-            landmarks.confidence,
-            landmarks.valid,
-            target,
-            template.size,
-            align_settings,
-        )
-        cameras = head_frame_cameras(alignment, camera, registered, frames)
-        centres = tri.camera_centres(np.array([c["R"] for c in cameras]), np.array([c["t"] for c in cameras]))
-        mode = cm.after_colmap(mode, cm.baseline_ratio(centres, np.zeros(3)))
-        report = sfm_report(result, registered, frames, neutral)
-        report.update(colmap_run=True, capture_mode=mode.record())
-        if mode.mode != cm.MODE_ORBIT:
-            if labelled:
-                raise StageInputError(
-                    STAGE,
-                    args.subject,
-                    mode.reason,
-                    "capture the labelled orbit again, moving the phone around the still head by at least ±30 degrees",
-                )
-            _write_without_cameras(args.out, run, mode, frames, report)
-            log.info("wrote %s: %s, COLMAP's model not used", args.out, mode.mode)
-            return
-        report.update(
-            mask_mode=args.mask_mode,
-            landmark_bundle=landmark_bundle,
-            alignment_residual_rms_m=alignment.rms,
-            alignment_residual_median_m=alignment.median,
-            alignment_residual_rms_head_size=alignment.rms / template.size,
-            alignment_scale=alignment.transform.scale,
-            landmarks_triangulated=int(alignment.triangulated.sum()),
-            template_size_m=template.size,
-        )
-        K, dist = opencv_intrinsics(camera)
-
-        with atomic_directory(args.out) as tmp:
-            (tmp / "model").mkdir()
-            rec.write_binary(tmp / "model")
-            atomic_write_json(tmp / "alignment.json", alignment.record())
-            atomic_write_json(tmp / cm.MODE_FILE, mode.record())
-            atomic_write_json(
-                tmp / "cameras.json",
-                {
-                    "convention": "opencv world->camera in the metric head frame, x_cam = R x + t (metres)",
-                    "capture_mode": mode.mode,
-                    "camera_model": camera.model.name,
-                    "colmap_params": list(map(float, camera.params)),
-                    "frames": cameras,
-                },
-            )
-            atomic_write_json(tmp / "report.json", report)
-            preview_figure(
-                tmp / "preview.png",
-                alignment,
-                cameras,
-                alignment.transform.apply(sparse_points(rec)),
-                target,
-                neutral_segments,
-            )
-            run.figures.update(
-                capture_mode=mode.mode,
-                baseline_ratio=mode.baseline_ratio,
-                frames=report["frames"],
-                registered=report["registered"],
-                registered_neutral=report["registered_neutral"],
-                neutral_frames=report["neutral_frames"],
-                segments=report["segments"],
-                mean_reprojection_error_px=report["mean_reprojection_error_px"],
-                mean_track_length=report["mean_track_length"],
-                points3D=report["points3D"],
-                focal_px=float(K[0, 0]),
-                distortion=dist,
-                pairing=result.pairing,
-                verified_pairs=result.verified_pairs,
-                loop_pairs=result.loop_pairs,
-                alignment_residual_rms_m=alignment.rms,
-                alignment_scale=alignment.transform.scale,
-            )
-            for name in (
-                "model",
-                "alignment.json",
-                cm.MODE_FILE,
-                "cameras.json",
-                "report.json",
-                "preview.png",
-            ):
-                run.add_output(name, tmp / name)
-            run.write(tmp / MANIFEST_NAME)
+        _write_model(args.out, run, outcome, template.landmarks[:SKIN_LANDMARKS], neutral_segments)
+    report, mode = outcome.report, outcome.mode
     log.info(
         "wrote %s: %s (baseline %.2f), %d of %d frames registered (%d of %d neutral), reprojection %.2f px, track %.1f, %d points, alignment rms %.1f mm",
         args.out,
@@ -349,8 +204,68 @@ def main(argv: list[str] | None = None) -> None:
         report["mean_reprojection_error_px"],
         report["mean_track_length"],
         report["points3D"],
-        alignment.rms * 1000,
+        outcome.alignment.rms * 1000,
     )
+
+
+def _write_model(
+    out: Path, run: StageRun, outcome: SfmOutcome, target: np.ndarray, neutral_segments: tuple[str, ...]
+) -> None:
+    """The stage folder of a capture whose cameras are COLMAP's, in the metric head frame."""
+    rec, camera, alignment, cameras = (
+        outcome.reconstruction,
+        outcome.camera,
+        outcome.alignment,
+        outcome.cameras,
+    )
+    mode, report, result = outcome.mode, outcome.report, outcome.result
+    K, dist = opencv_intrinsics(camera)
+    with atomic_directory(out) as tmp:
+        (tmp / "model").mkdir()
+        rec.write_binary(tmp / "model")
+        atomic_write_json(tmp / "alignment.json", alignment.record())
+        atomic_write_json(tmp / cm.MODE_FILE, mode.record())
+        atomic_write_json(
+            tmp / "cameras.json",
+            {
+                "convention": "opencv world->camera in the metric head frame, x_cam = R x + t (metres)",
+                "capture_mode": mode.mode,
+                "camera_model": camera.model.name,
+                "colmap_params": list(map(float, camera.params)),
+                "frames": cameras,
+            },
+        )
+        atomic_write_json(tmp / "report.json", report)
+        preview_figure(
+            tmp / "preview.png",
+            alignment,
+            cameras,
+            alignment.transform.apply(sparse_points(rec)),
+            target,
+            neutral_segments,
+        )
+        run.figures.update(
+            capture_mode=mode.mode,
+            baseline_ratio=mode.baseline_ratio,
+            frames=report["frames"],
+            registered=report["registered"],
+            registered_neutral=report["registered_neutral"],
+            neutral_frames=report["neutral_frames"],
+            segments=report["segments"],
+            mean_reprojection_error_px=report["mean_reprojection_error_px"],
+            mean_track_length=report["mean_track_length"],
+            points3D=report["points3D"],
+            focal_px=float(K[0, 0]),
+            distortion=dist,
+            pairing=result.pairing,
+            verified_pairs=result.verified_pairs,
+            loop_pairs=result.loop_pairs,
+            alignment_residual_rms_m=alignment.rms,
+            alignment_scale=alignment.transform.scale,
+        )
+        for name in ("model", "alignment.json", cm.MODE_FILE, "cameras.json", "report.json", "preview.png"):
+            run.add_output(name, tmp / name)
+        run.write(tmp / MANIFEST_NAME)
 
 
 def _write_without_cameras(

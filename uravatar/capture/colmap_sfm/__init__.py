@@ -1,7 +1,8 @@
 """Stage 02_colmap: structure from motion over the ingested frames with pycolmap, and the
 similarity that puts the model into the metric head frame.
 
-Pipeline (:func:`run_sfm`, :func:`landmark_bundle_adjustment`, then :func:`align_to_template`):
+The stage's library entry is ``pipeline.reconstruct`` (what the step calls); it runs, in order
+(:func:`run_sfm`, :func:`landmark_bundle_adjustment`, then :func:`align_to_template`):
 
 1. COLMAP masks (:func:`colmap_mask`) from the 01_landmarks person masks, per
    :data:`MASK_MODES`: ``static`` (default) keeps everything in the neutral orbit, where the
