@@ -208,6 +208,18 @@ def main(argv: list[str] | None = None) -> None:
     )
 
 
+REPORTED = (  # report.json's figures the manifest repeats
+    "frames",
+    "registered",
+    "registered_neutral",
+    "neutral_frames",
+    "segments",
+    "mean_reprojection_error_px",
+    "mean_track_length",
+    "points3D",
+)
+
+
 def _write_model(
     out: Path, run: StageRun, outcome: SfmOutcome, target: np.ndarray, neutral_segments: tuple[str, ...]
 ) -> None:
@@ -247,14 +259,7 @@ def _write_model(
         run.figures.update(
             capture_mode=mode.mode,
             baseline_ratio=mode.baseline_ratio,
-            frames=report["frames"],
-            registered=report["registered"],
-            registered_neutral=report["registered_neutral"],
-            neutral_frames=report["neutral_frames"],
-            segments=report["segments"],
-            mean_reprojection_error_px=report["mean_reprojection_error_px"],
-            mean_track_length=report["mean_track_length"],
-            points3D=report["points3D"],
+            **{key: report[key] for key in REPORTED},
             focal_px=float(K[0, 0]),
             distortion=dist,
             pairing=result.pairing,
