@@ -239,14 +239,63 @@ def estimate_albedo(
     """
     st = settings or AlbedoSettings()
     frames = np.asarray(frames)
-    num_frames, height, width = frames.shape[:3]
+    num_frames = frames.shape[0]
     faces = np.asarray(faces, np.int64)
     num_vertices = vertices.shape[1]
     ids = np.arange(num_vertices) if weld is None else np.asarray(weld, np.int64)
     usable_face = head_skin_faces(faces, face_material, num_head_vertices)
     if geometries is None:
+        height, width = frames.shape[1:3]
         geometries = frame_geometries(vertices, faces, head_R, head_t, K, width, height, masks, weld)
     occlusion = _vertex_occlusion(vertices, faces, weld, st) if st.occlusion else [None] * num_frames
+    samples, lookup, edges = _intrinsic_samples(frames, geometries, faces, ids, usable_face, occlusion, st)
+    result = solve_intrinsic(samples, edges, st.intrinsic, tie_weights, reference_rotations)
+    reference = _reference_unknowns(reference_vertices, lookup, ids, samples.num_vertices)
+    gain = _normalization_gain(result, samples, reference, st)
+    sh = result.sh / gain
+
+    vertex_albedo = np.zeros((num_vertices, 3))
+    canonical = lookup[ids]
+    observed = canonical >= 0
+    vertex_albedo[observed] = (result.albedo * gain)[canonical[observed]]
+    delit = (
+        _delight_all(frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion)
+        if delight
+        else (None, None, None)
+    )
+    figures = {
+        "samples": int(samples.colour.shape[0]),
+        "albedo_unknowns": int(samples.num_vertices),
+        "inlier_fraction": result.history[-1]["inlier_fraction"] if result.history else None,
+        "median_abs_log_residual": result.history[-1]["median_abs_log_residual"] if result.history else None,
+        "normalization_gain": gain.tolist(),
+        "history": result.history,
+    }
+    return AlbedoEstimate(
+        screen_albedo=delit[0],
+        confidence=delit[1],
+        shading=delit[2],
+        foreground=np.stack([g.foreground for g in geometries]),
+        sh=sh,
+        shared_sh=result.shared_sh / gain,
+        vertex_albedo=vertex_albedo,
+        vertex_observed=observed,
+        degree=st.intrinsic.degree,
+        figures=figures,
+    )
+
+
+def _intrinsic_samples(
+    frames: np.ndarray,
+    geometries: list[ScreenGeometry],
+    faces: np.ndarray,
+    ids: np.ndarray,
+    usable_face: np.ndarray,
+    occlusion: list,
+    st: AlbedoSettings,
+) -> tuple[IntrinsicSamples, np.ndarray, np.ndarray]:
+    """The solver's samples over every frame, the vertex → unknown lookup [V] (−1: no sample
+    touches it) and the edges [E, 2] of the head surface among the unknowns."""
     parts: dict[str, list] = {
         k: [] for k in ("colour", "normal", "frame", "corners", "bary", "weight", "occlusion")
     }
@@ -268,7 +317,7 @@ def estimate_albedo(
 
     # Unknowns: the (welded) vertices that samples touch; edges of the head surface among them.
     used, compact = np.unique(cat["corners"], return_inverse=True)
-    lookup = np.full(num_vertices, -1)
+    lookup = np.full(len(ids), -1)
     lookup[used] = np.arange(used.size)
     head_faces = ids[faces[usable_face]]
     edges = np.concatenate([head_faces[:, [0, 1]], head_faces[:, [1, 2]], head_faces[:, [2, 0]]])
@@ -281,69 +330,49 @@ def estimate_albedo(
         corners=compact.reshape(-1, 3),
         barycentrics=cat["bary"],
         weight=cat["weight"],
-        num_frames=num_frames,
+        num_frames=len(geometries),
         num_vertices=used.size,
         occlusion=cat.get("occlusion"),
     )
-    result = solve_intrinsic(samples, edges, st.intrinsic, tie_weights, reference_rotations)
-    reference = np.ones(used.size, bool)
+    return samples, lookup, edges
+
+
+def _reference_unknowns(
+    reference_vertices: np.ndarray | None, lookup: np.ndarray, ids: np.ndarray, count: int
+) -> np.ndarray:
+    """[count] the unknowns whose albedo fixes the normalisation: those of ``reference_vertices``
+    where any has a sample, else all."""
+    reference = np.ones(count, bool)
     if reference_vertices is not None:
-        reference = np.zeros(used.size, bool)
-        ref_ids = lookup[ids[np.flatnonzero(reference_vertices)]]
-        reference[ref_ids[ref_ids >= 0]] = True
-        if not reference.any():
-            reference[:] = True
-    gain = _normalization_gain(result, samples, reference, st)
-    sh = result.sh / gain
-    shared = result.shared_sh / gain
-    unknown_albedo = result.albedo * gain
+        chosen = lookup[ids[np.flatnonzero(reference_vertices)]]
+        if (chosen >= 0).any():
+            reference[:] = False
+            reference[chosen[chosen >= 0]] = True
+    return reference
 
-    vertex_albedo = np.zeros((num_vertices, 3))
-    observed = np.zeros(num_vertices, bool)
-    canonical = lookup[ids]
-    has = canonical >= 0
-    vertex_albedo[has] = unknown_albedo[canonical[has]]
-    observed[has] = True
 
-    screen_albedo = confidence = shading_out = None
-    if delight:
-        screen_albedo = np.zeros((num_frames, height, width, 3), np.float32)
-        confidence = np.zeros((num_frames, height, width), np.float32)
-        shading_out = np.zeros((num_frames, height, width, 3), np.float32)
-        for k, geo in enumerate(geometries):
-            albedo_k, conf_k, shade_k = delight_frame(
-                np.asarray(frames[k], np.float64),
-                geo,
-                sh[k],
-                faces,
-                vertex_albedo,
-                observed,
-                usable_face,
-                st,
-                occlusion[k],
-            )
-            screen_albedo[k], confidence[k], shading_out[k] = albedo_k, conf_k, shade_k
-    foreground = np.stack([g.foreground for g in geometries])
-    figures = {
-        "samples": int(samples.colour.shape[0]),
-        "albedo_unknowns": int(used.size),
-        "inlier_fraction": result.history[-1]["inlier_fraction"] if result.history else None,
-        "median_abs_log_residual": result.history[-1]["median_abs_log_residual"] if result.history else None,
-        "normalization_gain": gain.tolist(),
-        "history": result.history,
-    }
-    return AlbedoEstimate(
-        screen_albedo=screen_albedo,
-        confidence=confidence,
-        shading=shading_out,
-        foreground=foreground,
-        sh=sh,
-        shared_sh=shared,
-        vertex_albedo=vertex_albedo,
-        vertex_observed=observed,
-        degree=st.intrinsic.degree,
-        figures=figures,
-    )
+def _delight_all(
+    frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every frame de-lit (``delight_frame``): albedo [K, H, W, 3], confidence [K, H, W],
+    shading [K, H, W, 3]."""
+    num_frames, height, width = np.asarray(frames).shape[:3]
+    screen_albedo = np.zeros((num_frames, height, width, 3), np.float32)
+    confidence = np.zeros((num_frames, height, width), np.float32)
+    shading = np.zeros((num_frames, height, width, 3), np.float32)
+    for k, geo in enumerate(geometries):
+        screen_albedo[k], confidence[k], shading[k] = delight_frame(
+            np.asarray(frames[k], np.float64),
+            geo,
+            sh[k],
+            faces,
+            vertex_albedo,
+            observed,
+            usable_face,
+            st,
+            occlusion[k],
+        )
+    return screen_albedo, confidence, shading
 
 
 def delight_frame(
