@@ -54,6 +54,100 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import StageRun
 
 
+def _has_frames(folder: Path, assumptions: GoliathPhoneAssumptions) -> bool:
+    return (folder / assumptions.rgb_zip).is_file() or (folder / assumptions.rgb_video).is_file()
+
+
+def _segment_intrinsics(
+    seg,
+    width: int,
+    height: int,
+    subject: str,
+    assumptions: GoliathPhoneAssumptions,
+    notes: list,
+    warnings: list,
+) -> dict | None:
+    """A segment's calib.txt parsed for the frames' size (None: not parseable), with a note or a
+    warning where the guess about which size it describes is not certain."""
+    calib_path = seg.folder / assumptions.calib
+    parsed = parse_calib(calib_path.read_text(errors="replace"), width, height, assumptions)
+    if parsed is None:
+        notes.append(f"{seg.name}: {assumptions.calib} not parseable")
+    elif parsed["problem"]:
+        warn_guess(
+            warnings,
+            subject,
+            f"segment {seg.name}: {parsed['problem']}; intrinsics marked implausible (not used)",
+            f"leave only the size the intrinsics are for in {calib_path}, or label it (rgb: W H)",
+        )
+    elif len(parsed["calib_sizes"]) > 1:
+        notes.append(
+            f"{seg.name}: {assumptions.calib} intrinsics taken as for {parsed['calib_size_from']}, rescaled to the {width}x{height} frames"
+        )
+    return parsed
+
+
+def _capture_fps(
+    read: list, subject: str, assumptions: GoliathPhoneAssumptions, warnings: list
+) -> tuple[float, str]:
+    """The capture's frame rate (the first segment that knows one, else the default) and where it
+    came from; warns where segments disagree."""
+    known = [s for s in read if s.fps]
+    fps = known[0].fps if known else assumptions.default_fps
+    fps_source = f"{known[0].name}: {known[0].fps_record['source']}" if known else "default"
+    differing = [
+        f"{s.name} {s.fps:g} fps ({s.fps_record['source']})" for s in known if abs(s.fps - fps) > 0.01 * fps
+    ]
+    if differing:
+        warn_guess(
+            warnings,
+            subject,
+            f"segments disagree on the frame rate: {fps:g} fps taken from {fps_source}, but {', '.join(differing)}",
+            "import segments of one frame rate together (--segments)",
+        )
+    return fps, fps_source
+
+
+def _write_landmarks(
+    tmp: Path,
+    keypoints: list,
+    width: int,
+    height: int,
+    subject: str,
+    assumptions: GoliathPhoneAssumptions,
+    notes: list,
+    warnings: list,
+) -> dict | None:
+    """landmarks.npz from every segment's keypoints where all have them in one point count;
+    returns capture.json's landmarks entry (None: no landmarks provided)."""
+    kp_counts = {k.shape[1] for k in keypoints if k is not None}
+    if len(kp_counts) > 1:
+        notes.append(f"keypoint counts differ between segments ({sorted(kp_counts)}); no landmarks provided")
+    if keypoints and all(k is not None for k in keypoints) and len(kp_counts) == 1:
+        points, confidence, entry = keypoints_to_bundle(np.concatenate(keypoints), width, height, assumptions)
+        save_npz(tmp / "landmarks.npz", points=points, confidence=confidence)
+        check = entry.get("layout_check")
+        if check is not None and not check["passed"]:
+            rates = ", ".join(f"{k} {v:.0%}" for k, v in check["pass_rates"].items())
+            swapped = (
+                "; points 68 and 69 sit in each other's eyes (the irises in the other order, as in OpenPose's face-70?)"
+                if check["irises_swapped"]
+                else ""
+            )
+            warn_guess(
+                warnings,
+                subject,
+                f"keypoints have 70 points per frame but do not look like iBUG-68 + irises: {', '.join(check['failed'])} (share of the {check['frames_checked']} frames with all points valid passing: {rates or 'none'}, needed {assumptions.keypoint_layout_min_pass:.0%}){swapped}; kept raw as {assumptions.unknown_layout}",
+                "check the keypoint layout of keypoints_2d.zip; if it is another 70-point layout, convert it to uravatar-70 (iBUG-68, then the subject's left and right iris centres)",
+            )
+        if not entry["usable"]:
+            notes.append(
+                f"keypoints have {entry['count']} points per frame, a layout we do not know; kept raw"
+            )
+        return entry
+    return None
+
+
 def import_goliath_phone(
     heads_dir: str | Path,
     out_bundle_dir: str | Path,
@@ -89,13 +183,12 @@ def import_goliath_phone(
     root = heads_folder(heads_dir, assumptions)
     notes: list[str] = []
     warnings: list[str] = []
-    present = []
-    for name in segments:
-        folder = root / name
-        if (folder / assumptions.rgb_zip).is_file() or (folder / assumptions.rgb_video).is_file():
-            present.append(name)
-        else:
-            notes.append(f"{name}: skipped, no {assumptions.rgb_zip} or {assumptions.rgb_video}")
+    present = [name for name in segments if _has_frames(root / name, assumptions)]
+    notes.extend(
+        f"{name}: skipped, no {assumptions.rgb_zip} or {assumptions.rgb_video}"
+        for name in segments
+        if name not in present
+    )
     if not present:
         found = sorted(p.name for p in root.iterdir() if p.is_dir())
         raise StageInputError(
@@ -134,23 +227,10 @@ def import_goliath_phone(
             notes.extend([note] if note else [])
             if record is not None:
                 mask_records[seg.name] = record
-            calib_path = seg.folder / assumptions.calib
-            if calib_path.is_file():
-                parsed = parse_calib(calib_path.read_text(errors="replace"), width, height, assumptions)
-                intrinsics[seg.name] = parsed
-                if parsed is None:
-                    notes.append(f"{seg.name}: {assumptions.calib} not parseable")
-                elif parsed["problem"]:
-                    warn_guess(
-                        warnings,
-                        subject,
-                        f"segment {seg.name}: {parsed['problem']}; intrinsics marked implausible (not used)",
-                        f"leave only the size the intrinsics are for in {calib_path}, or label it (rgb: W H)",
-                    )
-                elif len(parsed["calib_sizes"]) > 1:
-                    notes.append(
-                        f"{seg.name}: {assumptions.calib} intrinsics taken as for {parsed['calib_size_from']}, rescaled to the {width}x{height} frames"
-                    )
+            if (seg.folder / assumptions.calib).is_file():
+                intrinsics[seg.name] = _segment_intrinsics(
+                    seg, width, height, subject, assumptions, notes, warnings
+                )
             count = len(seg.frame_keys)
             segments_out.append({"name": seg.name, "start": start, "end": start + count - 1})
             rows.extend(
@@ -159,21 +239,7 @@ def import_goliath_phone(
             )
             start += count
 
-        known = [s for s in read if s.fps]
-        fps = known[0].fps if known else assumptions.default_fps
-        fps_source = f"{known[0].name}: {known[0].fps_record['source']}" if known else "default"
-        differing = [
-            f"{s.name} {s.fps:g} fps ({s.fps_record['source']})"
-            for s in known
-            if abs(s.fps - fps) > 0.01 * fps
-        ]
-        if differing:
-            warn_guess(
-                warnings,
-                subject,
-                f"segments disagree on the frame rate: {fps:g} fps taken from {fps_source}, but {', '.join(differing)}",
-                "import segments of one frame rate together (--segments)",
-            )
+        fps, fps_source = _capture_fps(read, subject, assumptions, warnings)
         capture.update(
             fps=float(fps), frame_count=start, width=int(width), height=int(height), segments=segments_out
         )
@@ -181,35 +247,9 @@ def import_goliath_phone(
         if parsed_intrinsics:
             capture["provided_intrinsics"] = {**parsed_intrinsics[0], "segments": intrinsics}
 
-        kp_counts = {k.shape[1] for k in keypoints if k is not None}
-        if len(kp_counts) > 1:
-            notes.append(
-                f"keypoint counts differ between segments ({sorted(kp_counts)}); no landmarks provided"
-            )
-        if keypoints and all(k is not None for k in keypoints) and len(kp_counts) == 1:
-            points, confidence, entry = keypoints_to_bundle(
-                np.concatenate(keypoints), width, height, assumptions
-            )
-            save_npz(tmp / "landmarks.npz", points=points, confidence=confidence)
-            capture["landmarks"] = entry
-            check = entry.get("layout_check")
-            if check is not None and not check["passed"]:
-                rates = ", ".join(f"{k} {v:.0%}" for k, v in check["pass_rates"].items())
-                swapped = (
-                    "; points 68 and 69 sit in each other's eyes (the irises in the other order, as in OpenPose's face-70?)"
-                    if check["irises_swapped"]
-                    else ""
-                )
-                warn_guess(
-                    warnings,
-                    subject,
-                    f"keypoints have 70 points per frame but do not look like iBUG-68 + irises: {', '.join(check['failed'])} (share of the {check['frames_checked']} frames with all points valid passing: {rates or 'none'}, needed {assumptions.keypoint_layout_min_pass:.0%}){swapped}; kept raw as {assumptions.unknown_layout}",
-                    "check the keypoint layout of keypoints_2d.zip; if it is another 70-point layout, convert it to uravatar-70 (iBUG-68, then the subject's left and right iris centres)",
-                )
-            if not entry["usable"]:
-                notes.append(
-                    f"keypoints have {entry['count']} points per frame, a layout we do not know; kept raw"
-                )
+        landmarks = _write_landmarks(tmp, keypoints, width, height, subject, assumptions, notes, warnings)
+        if landmarks is not None:
+            capture["landmarks"] = landmarks
         if masks and all(m is not None for m in masks):
             save_npz(tmp / "masks.npz", masks=np.stack([m for seg_masks in masks for m in seg_masks]))
             capture["masks"] = {"file": "masks.npz", "provided": True, "exact": False}
