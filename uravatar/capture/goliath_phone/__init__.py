@@ -25,7 +25,7 @@ the import can go on without the guessed part.
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -58,17 +58,21 @@ def _has_frames(folder: Path, assumptions: GoliathPhoneAssumptions) -> bool:
     return (folder / assumptions.rgb_zip).is_file() or (folder / assumptions.rgb_video).is_file()
 
 
-def _segment_intrinsics(
-    seg,
-    width: int,
-    height: int,
-    subject: str,
-    assumptions: GoliathPhoneAssumptions,
-    notes: list,
-    warnings: list,
-) -> dict | None:
+@dataclass
+class _Import:
+    """What every part of one import shares: the subject, the layout assumptions, and the notes
+    and warnings capture.json will carry."""
+
+    subject: str
+    assumptions: GoliathPhoneAssumptions
+    notes: list[str]
+    warnings: list[str]
+
+
+def _segment_intrinsics(seg, width: int, height: int, job: _Import) -> dict | None:
     """A segment's calib.txt parsed for the frames' size (None: not parseable), with a note or a
     warning where the guess about which size it describes is not certain."""
+    subject, assumptions, notes, warnings = job.subject, job.assumptions, job.notes, job.warnings
     calib_path = seg.folder / assumptions.calib
     parsed = parse_calib(calib_path.read_text(errors="replace"), width, height, assumptions)
     if parsed is None:
@@ -87,11 +91,10 @@ def _segment_intrinsics(
     return parsed
 
 
-def _capture_fps(
-    read: list, subject: str, assumptions: GoliathPhoneAssumptions, warnings: list
-) -> tuple[float, str]:
+def _capture_fps(read: list, job: _Import) -> tuple[float, str]:
     """The capture's frame rate (the first segment that knows one, else the default) and where it
     came from; warns where segments disagree."""
+    subject, assumptions, warnings = job.subject, job.assumptions, job.warnings
     known = [s for s in read if s.fps]
     fps = known[0].fps if known else assumptions.default_fps
     fps_source = f"{known[0].name}: {known[0].fps_record['source']}" if known else "default"
@@ -108,18 +111,10 @@ def _capture_fps(
     return fps, fps_source
 
 
-def _write_landmarks(
-    tmp: Path,
-    keypoints: list,
-    width: int,
-    height: int,
-    subject: str,
-    assumptions: GoliathPhoneAssumptions,
-    notes: list,
-    warnings: list,
-) -> dict | None:
+def _write_landmarks(tmp: Path, keypoints: list, width: int, height: int, job: _Import) -> dict | None:
     """landmarks.npz from every segment's keypoints where all have them in one point count;
     returns capture.json's landmarks entry (None: no landmarks provided)."""
+    subject, assumptions, notes, warnings = job.subject, job.assumptions, job.notes, job.warnings
     kp_counts = {k.shape[1] for k in keypoints if k is not None}
     if len(kp_counts) > 1:
         notes.append(f"keypoint counts differ between segments ({sorted(kp_counts)}); no landmarks provided")
@@ -189,6 +184,7 @@ def import_goliath_phone(
         for name in segments
         if name not in present
     )
+    job = _Import(subject, assumptions, notes, warnings)
     if not present:
         found = sorted(p.name for p in root.iterdir() if p.is_dir())
         raise StageInputError(
@@ -228,9 +224,7 @@ def import_goliath_phone(
             if record is not None:
                 mask_records[seg.name] = record
             if (seg.folder / assumptions.calib).is_file():
-                intrinsics[seg.name] = _segment_intrinsics(
-                    seg, width, height, subject, assumptions, notes, warnings
-                )
+                intrinsics[seg.name] = _segment_intrinsics(seg, width, height, job)
             count = len(seg.frame_keys)
             segments_out.append({"name": seg.name, "start": start, "end": start + count - 1})
             rows.extend(
@@ -239,7 +233,7 @@ def import_goliath_phone(
             )
             start += count
 
-        fps, fps_source = _capture_fps(read, subject, assumptions, warnings)
+        fps, fps_source = _capture_fps(read, job)
         capture.update(
             fps=float(fps), frame_count=start, width=int(width), height=int(height), segments=segments_out
         )
@@ -247,7 +241,7 @@ def import_goliath_phone(
         if parsed_intrinsics:
             capture["provided_intrinsics"] = {**parsed_intrinsics[0], "segments": intrinsics}
 
-        landmarks = _write_landmarks(tmp, keypoints, width, height, subject, assumptions, notes, warnings)
+        landmarks = _write_landmarks(tmp, keypoints, width, height, job)
         if landmarks is not None:
             capture["landmarks"] = landmarks
         if masks and all(m is not None for m in masks):
