@@ -44,8 +44,12 @@ def _sheet_error(tmp_path, text: str) -> str:
         ),
         ("subject_id\tsource\na\tsynthetic\na\tsynthetic\n", ["subject_id 'a' appears more than once"]),
         (
+            "subject_id\tsource\trole\na\tsynthetic\ttrain\n",
+            ["unknown key(s): 'role'", "allowed keys: capture, environment"],
+        ),
+        (
             "subject_id\tsource\tsplit\na\tsynthetic\ttrain\n",
-            ["unknown key(s): 'split'", "allowed keys: capture, environment"],
+            ["column 'split' 'train' is not allowed", "'validation', 'test'"],
         ),
         (
             "subject_id\tsource\tpath\na\tcamera\t/x.mp4\n",
@@ -64,6 +68,7 @@ def _sheet_error(tmp_path, text: str) -> str:
         "no_path_for_video",
         "duplicate_id",
         "unknown_column",
+        "unknown_split",
         "unknown_source",
         "environment_not_exr",
         "empty_sheet",

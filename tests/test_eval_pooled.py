@@ -6,10 +6,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from uravatar.evaluation.relighting import BASELINE, OURS, OURS_ORACLE
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import eval_pooled
-from uravatar.steps.evaluate import BASELINE, OURS, OURS_ORACLE
 
 
 def _metrics(folder, offset: float, seed: int) -> None:

@@ -485,7 +485,12 @@ def _planned_jobs(output: str) -> dict[str, int]:
     ("block", "key", "value", "expected"),
     [
         ("export", "size", 48, {"export", "all"}),
-        ("light_fit", "iterations", 41, {"light_fit", "finetune", "export", "evaluate", "all"}),
+        (
+            "light_fit",
+            "iterations",
+            41,
+            {"light_fit", "finetune", "export", "evaluate", "eval_pooled", "all"},
+        ),
     ],
 )
 def test_changing_one_parameter_plans_only_that_stage_and_what_depends_on_it(

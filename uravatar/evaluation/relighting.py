@@ -22,6 +22,25 @@ import torch
 from uravatar.io.color import linear_to_srgb
 from uravatar.model.losses import ssim_map
 
+# Table 1's rows: the pipeline-driven methods, the oracle-geometry ones (docs/evaluate.md), their
+# manifest keys, and the pairs whose per-image differences are reported.
+OURS, ZERO_SHOT, BASELINE = "Ours", "Ours (zero-shot prior, no finetune)", "FLARE-style baseline"
+OURS_ORACLE, BASELINE_ORACLE = "Ours, oracle geometry", "FLARE-style baseline, oracle geometry"
+FIGURE_KEYS = {
+    OURS: "ours",
+    ZERO_SHOT: "zero_shot",
+    BASELINE: "baseline",
+    OURS_ORACLE: "ours_oracle",
+    BASELINE_ORACLE: "baseline_oracle",
+}
+PAIRS = (
+    (OURS, BASELINE),
+    (ZERO_SHOT, BASELINE),
+    (OURS, ZERO_SHOT),
+    (OURS_ORACLE, BASELINE_ORACLE),
+    (OURS, OURS_ORACLE),
+)
+
 LPIPS_UNAVAILABLE = "unavailable"
 METRICS = ("MAE", "MSE", "SSIM", "LPIPS")
 
@@ -128,7 +147,14 @@ def write_tables(per_image: pd.DataFrame, order: list[str], out: Path, caption: 
 
 
 __all__ = [
+    "BASELINE",
+    "BASELINE_ORACLE",
+    "FIGURE_KEYS",
     "LPIPS_UNAVAILABLE",
+    "OURS",
+    "OURS_ORACLE",
+    "PAIRS",
+    "ZERO_SHOT",
     "METRICS",
     "MethodRenders",
     "evaluate_methods",

@@ -20,21 +20,13 @@ from pathlib import Path
 
 import pandas as pd
 
+from uravatar.evaluation import relighting as methods
 from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
 from uravatar.evaluation.relighting import markdown_table, summary_table
 from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.steps._common import base_parser, run_cli, start
-from uravatar.steps.evaluate import (
-    BASELINE,
-    BASELINE_ORACLE,
-    FIGURE_KEYS,
-    OURS,
-    OURS_ORACLE,
-    PAIRS,
-    ZERO_SHOT,
-)
 
 STAGE = "eval_pooled"
 OUTPUTS = ("metrics.csv", "table.csv", "table.md", "differences.csv", "subjects.csv")
@@ -59,11 +51,11 @@ def read_metrics(evaluations: list[tuple[str, Path]], split: str) -> pd.DataFram
             raise StageInputError(
                 STAGE, subject, f"{path} is missing or unreadable ({exc})", "rerun the evaluate step"
             ) from exc
-        if "method" not in table or not {OURS, BASELINE} <= set(table["method"]):
+        if "method" not in table or not {methods.OURS, methods.BASELINE} <= set(table["method"]):
             raise StageInputError(
                 STAGE,
                 subject,
-                f"{path} has no {OURS!r} and {BASELINE!r} rows (an evaluation older than the full-pipeline protocol?)",
+                f"{path} has no {methods.OURS!r} and {methods.BASELINE!r} rows (an evaluation older than the full-pipeline protocol?)",
                 "rerun the evaluate step",
             )
         frames.append(table.assign(subject=subject))
@@ -91,23 +83,25 @@ def main(argv: list[str] | None = None) -> None:
     log = start(args, STAGE)
 
     per_image = read_metrics(args.eval, args.split)
-    pipeline = [m for m in (BASELINE, ZERO_SHOT, OURS) if m in set(per_image["method"])]
-    oracle = [m for m in (BASELINE_ORACLE, OURS_ORACLE) if m in set(per_image["method"])]
+    pipeline = [
+        m for m in (methods.BASELINE, methods.ZERO_SHOT, methods.OURS) if m in set(per_image["method"])
+    ]
+    oracle = [m for m in (methods.BASELINE_ORACLE, methods.OURS_ORACLE) if m in set(per_image["method"])]
     table = summary_table(per_image, pipeline + oracle)
     means = table.set_index("Method")
-    mae_ratio = float(means.loc[OURS, "MAE"] / means.loc[BASELINE, "MAE"])
-    differences = compare_methods(per_image, list(PAIRS), ("MAE", "MSE", "SSIM"), KEYS)
+    mae_ratio = float(means.loc[methods.OURS, "MAE"] / means.loc[methods.BASELINE, "MAE"])
+    differences = compare_methods(per_image, list(methods.PAIRS), ("MAE", "MSE", "SSIM"), KEYS)
     subjects = per_subject_means(per_image)
     subject_names = [name for name, _ in args.eval]
     caption = (
         f"Environment relighting pooled over the {args.split} split: {len(subject_names)} synthetic "
         f"subject{'' if len(subject_names) == 1 else 's'} "
-        f"({', '.join(subject_names)}), {int((per_image['method'] == OURS).sum())} held-out images; full "
+        f"({', '.join(subject_names)}), {int((per_image['method'] == methods.OURS).sum())} held-out images; full "
         "pipeline (docs/evaluate.md)."
     )
     by_subject = subjects.pivot(index="subject", columns="method", values="MAE")
     ratio_lines = "\n".join(
-        f"- {s}: MAE ours {row[OURS]:.4f}, baseline {row[BASELINE]:.4f}, ratio {row[OURS] / row[BASELINE]:.3f}"
+        f"- {s}: MAE ours {row[methods.OURS]:.4f}, baseline {row[methods.BASELINE]:.4f}, ratio {row[methods.OURS] / row[methods.BASELINE]:.3f}"
         for s, row in by_subject.iterrows()
     )
     run = StageRun(stage=STAGE, subject=args.split, params={"split": args.split, "subjects": subject_names})
@@ -133,14 +127,14 @@ def main(argv: list[str] | None = None) -> None:
         )
         run.figures.update(
             subjects=len(subject_names),
-            images=int((per_image["method"] == OURS).sum()),
+            images=int((per_image["method"] == methods.OURS).sum()),
             mae_ratio_ours_to_baseline=mae_ratio,
-            ours_mae=float(means.loc[OURS, "MAE"]),
-            baseline_mae=float(means.loc[BASELINE, "MAE"]),
+            ours_mae=float(means.loc[methods.OURS, "MAE"]),
+            baseline_mae=float(means.loc[methods.BASELINE, "MAE"]),
         )
         run.figures.update(
             {
-                f"{FIGURE_KEYS[d.first]}_minus_{FIGURE_KEYS[d.second]}_{d.metric.lower()}": {
+                f"{methods.FIGURE_KEYS[d.first]}_minus_{methods.FIGURE_KEYS[d.second]}_{d.metric.lower()}": {
                     "mean": d.mean,
                     "ci95": [d.low, d.high],
                     "favours": d.verdict,

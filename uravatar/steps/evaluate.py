@@ -52,6 +52,13 @@ from uravatar.evaluation.heldout import (
 from uravatar.evaluation.heldout_tracking import PlacedState, TrackedHeldout, place_state, track_heldout
 from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
 from uravatar.evaluation.relighting import (
+    BASELINE,
+    BASELINE_ORACLE,
+    FIGURE_KEYS,
+    OURS,
+    OURS_ORACLE,
+    PAIRS,
+    ZERO_SHOT,
     MethodRenders,
     evaluate_methods,
     markdown_table,
@@ -68,15 +75,6 @@ from uravatar.steps._common import base_parser, run_cli, start
 
 STAGE = "evaluate"
 OUTPUTS = ("metrics.csv", "table.csv", "table.md", "differences.csv", "comparison.png", "alignment.png")
-OURS, ZERO_SHOT, BASELINE = "Ours", "Ours (zero-shot prior, no finetune)", "FLARE-style baseline"
-OURS_ORACLE, BASELINE_ORACLE = "Ours, oracle geometry", "FLARE-style baseline, oracle geometry"
-FIGURE_KEYS = {
-    OURS: "ours",
-    ZERO_SHOT: "zero_shot",
-    BASELINE: "baseline",
-    OURS_ORACLE: "ours_oracle",
-    BASELINE_ORACLE: "baseline_oracle",
-}
 TILE_LABELS = {  # fit a 128-px tile
     OURS: "ours",
     ZERO_SHOT: "ours zero-shot",
@@ -84,13 +82,6 @@ TILE_LABELS = {  # fit a 128-px tile
     OURS_ORACLE: "ours oracle",
     BASELINE_ORACLE: "FLARE oracle",
 }
-PAIRS = (
-    (OURS, BASELINE),
-    (ZERO_SHOT, BASELINE),
-    (OURS, ZERO_SHOT),
-    (OURS_ORACLE, BASELINE_ORACLE),
-    (OURS, OURS_ORACLE),
-)
 MAX_TRACKING_ERROR_MM = 5.0  # the held-out tracking's face error above which evaluate warns
 CAPTION = "Environment relighting of the phone-captured subject {subject} on held-out environments ({envs}); face region, {n} images (URAvatar Table 1 protocol, docs/evaluate.md). Full pipeline: both methods are driven and placed by the pipeline's own tracking of the held-out captures."
 ORACLE_CAPTION = "Oracle (not the pipeline): the same images with both methods driven and placed by the ground-truth meshes; the gap to the table above is what tracking costs."
