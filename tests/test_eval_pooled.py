@@ -72,3 +72,20 @@ def test_an_evaluation_without_the_pipeline_rows_is_refused(tmp_path):
     with pytest.raises(StageInputError, match="rerun the evaluate step"):
         eval_pooled.main(["--split", "test", "--eval", f"old={folder}", "--out", str(tmp_path / "out")])
     assert not (tmp_path / "out").exists()
+
+
+def test_the_pooled_evaluation_warns_where_ours_loses(tmp_path):
+    """Ours 0.01 worse than the baseline on every image: the warning names the split, the
+    figure and the likely cause; a win warns nothing."""
+    _metrics(tmp_path / "a" / "eval", +0.01, 0)
+    _metrics(tmp_path / "b" / "eval", -0.01, 1)
+    for name, expected in (("a", 1), ("b", 0)):
+        out = tmp_path / f"pooled_{name}"
+        eval_pooled.main(
+            ["--split", "test", "--eval", f"{name}={tmp_path / name / 'eval'}", "--out", str(out)]
+        )
+        warnings = read_manifest(out / "manifest.json")["figures"]["warnings"]
+        assert len(warnings) == expected, warnings
+        if expected:
+            assert warnings[0].startswith("the test split: ours relights the held-out captures worse")
+            assert "95 % interval" in warnings[0] and "larger preset" in warnings[0]

@@ -136,6 +136,30 @@ def markdown_table(table: pd.DataFrame, caption: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def relighting_warnings(differences: list, subject: str) -> list[str]:
+    """Where the paired MAE intervals (``paired_differences``) say ours lost: to the FLARE-style
+    baseline, or to the zero-shot prior through finetuning; each with the likely cause."""
+    out = []
+    for d in differences:
+        if d.metric != "MAE" or d.verdict != "second":
+            continue
+        interval = f"MAE {d.mean:+.4f}, 95 % interval [{d.low:+.4f}, {d.high:+.4f}] over {d.pairs} images"
+        if (d.first, d.second) == (OURS, BASELINE):
+            out.append(
+                f"{subject}: ours relights the held-out captures worse than the FLARE-style baseline ({interval}): "
+                "the universal prior at this preset separates the scan's light from the albedo less well than a "
+                "fitted texture does (look at comparison.png for a colour cast); a larger preset or a prior trained "
+                "on a larger corpus"
+            )
+        elif (d.first, d.second) == (OURS, ZERO_SHOT):
+            out.append(
+                f"{subject}: finetuning made held-out relighting worse than the zero-shot prior ({interval}): the "
+                "appearance decoders absorb the scan's light; fewer finetune steps or frozen appearance decoders "
+                "(finetune.freeze)"
+            )
+    return out
+
+
 def write_tables(per_image: pd.DataFrame, order: list[str], out: Path, caption: str) -> pd.DataFrame:
     """metrics.csv (per image and method), table.csv and table.md under ``out``."""
     out = Path(out)
@@ -161,6 +185,7 @@ __all__ = [
     "face_metrics",
     "least_squares_gain",
     "markdown_table",
+    "relighting_warnings",
     "summary_table",
     "to_compared",
     "write_tables",

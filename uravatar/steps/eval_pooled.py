@@ -22,7 +22,7 @@ import pandas as pd
 
 from uravatar.evaluation import relighting as methods
 from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
-from uravatar.evaluation.relighting import markdown_table, summary_table
+from uravatar.evaluation.relighting import markdown_table, relighting_warnings, summary_table
 from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
@@ -125,7 +125,11 @@ def main(argv: list[str] | None = None) -> None:
             + "\n"
             + differences_markdown(differences),
         )
+        warnings = relighting_warnings(differences, f"the {args.split} split")
+        for warning in warnings:
+            log.warning(warning)
         run.figures.update(
+            warnings=warnings,
             subjects=len(subject_names),
             images=int((per_image["method"] == methods.OURS).sum()),
             mae_ratio_ours_to_baseline=mae_ratio,

@@ -62,6 +62,7 @@ from uravatar.evaluation.relighting import (
     MethodRenders,
     evaluate_methods,
     markdown_table,
+    relighting_warnings,
     summary_table,
     to_compared,
 )
@@ -393,8 +394,12 @@ def main(argv: list[str] | None = None) -> None:
             run.figures.update(
                 {f"{key}_{metric.lower()}": float(row[metric]) for metric in ("MAE", "MSE", "SSIM")}
             )
+        warnings = relighting_warnings(differences, args.subject)
+        for warning in warnings:
+            log.warning(warning)
         run.figures.update(
             alignment,
+            warnings=warnings,
             images=len(images),
             lpips="unavailable",
             gains=gains,
