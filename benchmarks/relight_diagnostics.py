@@ -30,7 +30,7 @@ from uravatar.evaluation.flare_baseline import head_faces, load_flare, mesh_pixe
 from uravatar.evaluation.heldout import phone_alignment, read_heldout  # noqa: E402
 from uravatar.evaluation.relighting import least_squares_gain, to_compared  # noqa: E402
 from uravatar.model.losses import SSIM_C1, SSIM_C2, ssim_map, ssim_statistics  # noqa: E402
-from uravatar.steps.evaluate import face_mask, relight_lights, render_ours_oracle  # noqa: E402
+from uravatar.steps.evaluate import face_mask, oracle_state, relight_lights, render_ours  # noqa: E402
 
 STAGE = "relight_diagnostics"
 WINDOW, SIGMA = 11, 1.5  # the evaluation's SSIM window
@@ -105,9 +105,8 @@ def main() -> None:
     environments = [im.environment for im in images]
     lighting = {e.name: Avatar.environment_lighting(e.env * e.exposure, e.env_rotation) for e in envs}
     neutral = {e.name: next(im for im in e.images if im.frame == 0).vertices_head for e in envs}
-    renders = {
-        name: render_ours_oracle(avatar, images, lighting, neutral) for name, avatar in avatars.items()
-    }
+    states = [oracle_state(im, neutral[im.environment]) for im in images]
+    renders = {name: render_ours(avatar, images, states, lighting) for name, avatar in avatars.items()}
 
     baseline = load_flare(sub / "baseline_flare", STAGE, subject)
     faces = head_faces(template)

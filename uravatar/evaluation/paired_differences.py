@@ -123,6 +123,19 @@ def differences_frame(differences: list[PairedDifference]) -> pd.DataFrame:
     )
 
 
+def differences_figures(differences: list[PairedDifference], keys: dict[str, str]) -> dict[str, dict]:
+    """Manifest figures ``<first>_minus_<second>_<metric>`` (method names through ``keys``):
+    mean, 95 % interval and the method it favours."""
+    return {
+        f"{keys[d.first]}_minus_{keys[d.second]}_{d.metric.lower()}": {
+            "mean": d.mean,
+            "ci95": [d.low, d.high],
+            "favours": d.verdict,
+        }
+        for d in differences
+    }
+
+
 def differences_markdown(
     differences: list[PairedDifference], settings: BootstrapSettings = BootstrapSettings()
 ) -> str:
@@ -148,6 +161,7 @@ __all__ = [
     "PairedDifference",
     "bootstrap_mean_interval",
     "compare_methods",
+    "differences_figures",
     "differences_frame",
     "differences_markdown",
     "paired_differences",

@@ -21,7 +21,12 @@ from pathlib import Path
 import pandas as pd
 
 from uravatar.evaluation import relighting as methods
-from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
+from uravatar.evaluation.paired_differences import (
+    compare_methods,
+    differences_figures,
+    differences_frame,
+    differences_markdown,
+)
 from uravatar.evaluation.relighting import markdown_table, relighting_warnings, summary_table
 from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
@@ -136,16 +141,7 @@ def main(argv: list[str] | None = None) -> None:
             ours_mae=float(means.loc[methods.OURS, "MAE"]),
             baseline_mae=float(means.loc[methods.BASELINE, "MAE"]),
         )
-        run.figures.update(
-            {
-                f"{methods.FIGURE_KEYS[d.first]}_minus_{methods.FIGURE_KEYS[d.second]}_{d.metric.lower()}": {
-                    "mean": d.mean,
-                    "ci95": [d.low, d.high],
-                    "favours": d.verdict,
-                }
-                for d in differences
-            }
-        )
+        run.figures.update(differences_figures(differences, methods.FIGURE_KEYS))
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)

@@ -30,7 +30,12 @@ from uravatar.appearance.screen import camera_from_pose
 from uravatar.avatar.avatar import Avatar
 from uravatar.evaluation import reenactment as re
 from uravatar.evaluation.flare_baseline import head_faces, load_flare, mesh_pixels
-from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
+from uravatar.evaluation.paired_differences import (
+    compare_methods,
+    differences_figures,
+    differences_frame,
+    differences_markdown,
+)
 from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, outline, write_png
@@ -208,16 +213,7 @@ def main(argv: list[str] | None = None) -> None:
         for warning in warnings:
             log.warning(warning)
         keys = {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}
-        run.figures.update(
-            {
-                f"{keys[d.first]}_minus_{keys[d.second]}_{d.metric.lower()}": {
-                    "mean": d.mean,
-                    "ci95": [d.low, d.high],
-                    "favours": d.verdict,
-                }
-                for d in differences
-            }
-        )
+        run.figures.update(differences_figures(differences, keys))
         run.figures.update(
             frames=len(frames),
             ours_beats_baseline_psnr=bool(

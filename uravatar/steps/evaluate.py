@@ -50,7 +50,12 @@ from uravatar.evaluation.heldout import (
     read_heldout,
 )
 from uravatar.evaluation.heldout_tracking import PlacedState, TrackedHeldout, place_state, track_heldout
-from uravatar.evaluation.paired_differences import compare_methods, differences_frame, differences_markdown
+from uravatar.evaluation.paired_differences import (
+    compare_methods,
+    differences_figures,
+    differences_frame,
+    differences_markdown,
+)
 from uravatar.evaluation.relighting import (
     BASELINE,
     BASELINE_ORACLE,
@@ -118,31 +123,24 @@ def heldout_tracking_error(
     return {name: float(np.median(values)) for name, values in errors.items()}
 
 
-def render_ours_oracle(
-    avatar: Avatar, images: list[HeldoutImage], env_lighting: dict, neutral_head: dict
-) -> list[np.ndarray]:
-    """The oracle: driven by the ground-truth mesh's ΔG, neck and gaze, at the held-out camera."""
-    size = avatar.g_mean.shape[0]
-    out = []
-    for im in images:
-        delta = prior_delta_g(im.vertices_head, neutral_head[im.environment], avatar.template, size)
-        z = avatar.expression_code(delta[None])[0]
-        frame = avatar.render(
-            z,
-            torch.as_tensor(im.gaze, dtype=torch.float32),
-            torch.as_tensor(im.neck, dtype=torch.float32),
-            im.camera,
-            env_lighting[im.environment],
-        )
-        out.append(frame.image.numpy().astype(np.float64))
-    return out
+def oracle_state(image: HeldoutImage, neutral_head: np.ndarray) -> PlacedState:
+    """The oracle's state of a held-out image: the ground-truth mesh's ΔG (against the
+    environment's neutral frame), neck and gaze, at the held-out camera."""
+    return PlacedState(
+        vertices_head=image.vertices_head,
+        neutral_head=neutral_head,
+        vertices_body=image.vertices,
+        neck=image.neck,
+        gaze=image.gaze,
+        camera=image.camera,
+    )
 
 
-def render_ours_tracked(
+def render_ours(
     avatar: Avatar, images: list[HeldoutImage], states: list[PlacedState], env_lighting: dict
 ) -> list[np.ndarray]:
-    """The pipeline: driven by the held-out capture's own tracking (ΔG against its tracked
-    identity, neck, gaze) and placed where the tracker put the head."""
+    """Each held-out image with the avatar driven by its state (ΔG, neck, gaze) and seen by its
+    state's camera: the tracked one (the pipeline) or the truth's (``oracle_state``)."""
     size = avatar.g_mean.shape[0]
     out = []
     for im, state in zip(images, states):
@@ -159,17 +157,21 @@ def render_ours_tracked(
     return out
 
 
-def render_baseline(baseline, template, vertices: list[np.ndarray], images: list[HeldoutImage], lights: dict):
-    """The baseline's mesh (body-frame vertices per image) at each held-out camera."""
+def render_baseline(baseline, template, states: list[PlacedState], images: list[HeldoutImage], lights: dict):
+    """The baseline's mesh (each state's body-frame vertices) at each held-out camera."""
     faces = head_faces(template)
     return [
         baseline.render(
             mesh_pixels(
-                v[: template.num_head_vertices], faces, template.uv, im.camera, weld=template.rig.weld
+                state.vertices_body[: template.num_head_vertices],
+                faces,
+                template.uv,
+                im.camera,  # the state's vertices are in the body frame already
+                weld=template.rig.weld,
             ),
             lights[im.environment],
         ).astype(np.float64)
-        for v, im in zip(vertices, images)
+        for state, im in zip(states, images)
     ]
 
 
@@ -267,20 +269,15 @@ def render_methods(
     neutral_head = {
         env.name: next(im for im in env.images if im.frame == 0).vertices_head for env in environments
     }
-    renders = {
-        name: render_ours_tracked(avatar, images, states, env_lighting) for name, avatar in avatars.items()
-    }
-    renders[OURS_ORACLE] = render_ours_oracle(avatars[OURS], images, env_lighting, neutral_head)
+    oracle = [oracle_state(im, neutral_head[im.environment]) for im in images]
+    renders = {name: render_ours(avatar, images, states, env_lighting) for name, avatar in avatars.items()}
+    renders[OURS_ORACLE] = render_ours(avatars[OURS], images, oracle, env_lighting)
     base_lights = {
         env.name: relight_lights(baseline.light_directions.numpy(), env.env * env.exposure, env.env_rotation)
         for env in environments
     }
-    renders[BASELINE] = render_baseline(
-        baseline, template, [s.vertices_body for s in states], images, base_lights
-    )
-    renders[BASELINE_ORACLE] = render_baseline(
-        baseline, template, [im.vertices for im in images], images, base_lights
-    )
+    renders[BASELINE] = render_baseline(baseline, template, states, images, base_lights)
+    renders[BASELINE_ORACLE] = render_baseline(baseline, template, oracle, images, base_lights)
     return renders
 
 
@@ -407,16 +404,7 @@ def main(argv: list[str] | None = None) -> None:
             mae_ratio_oracle=oracle_ratio,
             heldout_tracking={name: track.figures for name, track in tracked.items()},
         )
-        run.figures.update(
-            {
-                f"{FIGURE_KEYS[d.first]}_minus_{FIGURE_KEYS[d.second]}_{d.metric.lower()}": {
-                    "mean": d.mean,
-                    "ci95": [d.low, d.high],
-                    "favours": d.verdict,
-                }
-                for d in differences
-            }
-        )
+        run.figures.update(differences_figures(differences, FIGURE_KEYS))
         for name in OUTPUTS:
             run.add_output(name, tmp / name)
         run.write(tmp / MANIFEST_NAME)
