@@ -28,9 +28,14 @@ sys.path.insert(0, str(REPO))
 from uravatar.avatar.avatar import Avatar  # noqa: E402
 from uravatar.evaluation.flare_baseline import head_faces, load_flare, mesh_pixels  # noqa: E402
 from uravatar.evaluation.heldout import phone_alignment, read_heldout  # noqa: E402
+from uravatar.evaluation.heldout_render import (  # noqa: E402
+    face_mask,
+    oracle_state,
+    relight_lights,
+    render_ours,
+)
 from uravatar.evaluation.relighting import least_squares_gain, to_compared  # noqa: E402
 from uravatar.model.losses import SSIM_C1, SSIM_C2, ssim_map, ssim_statistics  # noqa: E402
-from uravatar.steps.evaluate import face_mask, oracle_state, relight_lights, render_ours  # noqa: E402
 
 STAGE = "relight_diagnostics"
 WINDOW, SIGMA = 11, 1.5  # the evaluation's SSIM window

@@ -18,13 +18,12 @@ from torch import Tensor
 
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.head_template import HeadTemplate
-from uravatar.io.arrays import load_npz
-from uravatar.io.errors import StageInputError
 from uravatar.model.assembly import PriorGaussians
 from uravatar.model.checkpoint import load_prior
 from uravatar.model.expression_encoder import ExpressionCode
 from uravatar.model.prior import IdentityCode, PriorOutput, UniversalPrior
 from uravatar.model.render import Lighting, render_prior
+from uravatar.personalize.light_fit import read_fitted_lights
 from uravatar.personalize.personal_texture import read_personal_texture
 from uravatar.personalize.phone_data import read_prior_maps
 from uravatar.render.lighting import DistantLights
@@ -100,22 +99,8 @@ class Avatar:
         t_mean, g_mean = read_prior_maps(Path(uv_dir), subject, stage)
         personal = read_personal_texture(model_dir)
         t_mean = t_mean if personal is None else personal
-        try:
-            fitted = load_npz(Path(light_fit_dir) / "lights.npz")
-        except (OSError, ValueError) as exc:
-            raise StageInputError(
-                stage,
-                subject,
-                f"{Path(light_fit_dir) / 'lights.npz'} is missing or unreadable ({exc})",
-                f"rerun light_fit (delete results/subjects/{subject}/08_light_fit)",
-            ) from exc
-        return cls(
-            model,
-            template,
-            t_mean,
-            g_mean,
-            DistantLights(torch.as_tensor(fitted["directions"]), torch.as_tensor(fitted["intensities"])),
-        )
+        lights = read_fitted_lights(Path(light_fit_dir), subject, stage)
+        return cls(model, template, t_mean, g_mean, lights)
 
     # ------------------------------------------------------------------ driving signals
 

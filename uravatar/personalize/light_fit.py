@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -25,6 +26,8 @@ from torch import Tensor
 from tqdm import tqdm
 
 from uravatar.geometry.camera import PinholeCamera
+from uravatar.io.arrays import load_npz, save_npz
+from uravatar.io.errors import StageInputError
 from uravatar.model.assembly import PriorGaussians
 from uravatar.model.prior import UniversalPrior
 from uravatar.render.lighting import DistantLights, project_lights_to_sh, sg_sharpness_from_roughness
@@ -38,6 +41,9 @@ from uravatar.render.splatting import splat
 from uravatar.training.prior_data import PriorCorpus, SubjectData
 
 _LOG = logging.getLogger("light_fit")
+# 08_light_fit's fitted lights: directions, intensities, initial_intensities [N, 3] (body frame),
+# frame [F] (the 00_ingest ids fitted on).
+LIGHTS_FILE = "lights.npz"
 
 
 @dataclass(frozen=True)
@@ -205,3 +211,30 @@ def fit_lights(
         renders_final,
         flat_l1(targets, masks),
     )
+
+
+def write_fitted_lights(folder: Path, result: LightFitResult, frames: np.ndarray) -> Path:
+    """08_light_fit's ``lights.npz`` in ``folder``: the one writer of the artifact."""
+    return save_npz(
+        Path(folder) / LIGHTS_FILE,
+        directions=result.directions,
+        intensities=result.intensities,
+        initial_intensities=result.initial_intensities,
+        frame=frames,
+    )
+
+
+def read_fitted_lights(folder: Path, subject: str, stage: str) -> DistantLights:
+    """The fitted lights of an 08_light_fit (or 09_finetune, which copies them) folder, with the
+    file's dtype; a missing or unreadable file is a ``StageInputError`` of ``stage``."""
+    path = Path(folder) / LIGHTS_FILE
+    try:
+        fitted = load_npz(path)
+        return DistantLights(torch.as_tensor(fitted["directions"]), torch.as_tensor(fitted["intensities"]))
+    except (OSError, ValueError, KeyError) as exc:
+        raise StageInputError(
+            stage,
+            subject,
+            f"{path} is missing or unreadable ({exc})",
+            f"rerun light_fit (delete results/subjects/{subject}/08_light_fit)",
+        ) from exc

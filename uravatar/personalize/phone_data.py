@@ -21,6 +21,8 @@ import numpy as np
 import torch
 
 from uravatar.appearance.face_region import template_face_region
+from uravatar.appearance.screen import camera_from_pose
+from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.head_template import HeadTemplate
 from uravatar.geometry.rasterizer import rasterize_screen
 from uravatar.io.arrays import load_npz
@@ -218,3 +220,18 @@ def load_phone_subject(
         full_on=np.ones(count, bool),
     )
     return data, np.stack(face_masks), frames
+
+
+def sample_cameras(subject: SubjectData) -> list[PinholeCamera]:
+    """Each sample's body → camera pinhole at the samples' image size (float64)."""
+    height, width = subject.images.shape[1:3]
+    return [
+        camera_from_pose(
+            subject.camera_R[i].numpy(),
+            subject.camera_t[i].numpy(),
+            subject.camera_K[i].numpy(),
+            width,
+            height,
+        )
+        for i in range(subject.count)
+    ]

@@ -17,6 +17,7 @@ appears atomically. Missing or corrupt inputs, too few valid frames: exit status
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from uravatar.appearance import inputs as appearance_inputs
@@ -24,7 +25,7 @@ from uravatar.appearance.albedo import AlbedoSettings, estimate_albedo
 from uravatar.appearance.artifacts import write_albedo_stage
 from uravatar.appearance.face_region import template_face_region
 from uravatar.appearance.intrinsic import IntrinsicSettings
-from uravatar.appearance.screen import frame_geometries
+from uravatar.appearance.uv_maps import tracked_geometries
 from uravatar.geometry.head_template import head_template
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
@@ -34,7 +35,7 @@ STAGE = "albedo"
 OUTPUTS = ("albedo", "shading", "lighting.npz", "vertex_albedo.npz", "albedo_sheet.png")
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument(
@@ -59,7 +60,11 @@ def main(argv: list[str] | None = None) -> None:
         help="pull of expression-segment frames' SH toward the shared SH (neutral-orbit frames use it exactly)",
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
     log = start_single_threaded(args, STAGE)
 
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
@@ -92,18 +97,7 @@ def main(argv: list[str] | None = None) -> None:
     for name, path in run.params["input_paths"].items():
         run.add_input(name, path)
 
-    height, width = frames.shape[1:3]
-    geometries = frame_geometries(
-        tracked.vertices,
-        tracked.faces,
-        tracked.head_R,
-        tracked.head_t,
-        tracked.K,
-        width,
-        height,
-        masks,
-        tracked.weld,
-    )
+    geometries = tracked_geometries(tracked, masks)
     estimate = estimate_albedo(
         frames,
         masks,

@@ -19,6 +19,7 @@ fitted on sampled training frames) and <out>/manifest.json; the folder appears a
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -30,8 +31,8 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 
-from uravatar.appearance.screen import camera_from_pose  # noqa: E402
 from uravatar.evaluation.flare_baseline import (  # noqa: E402
+    FlareFit,
     FlareSettings,
     PixelSet,
     fit_flare,
@@ -40,14 +41,15 @@ from uravatar.evaluation.flare_baseline import (  # noqa: E402
     settings_dict,
 )
 from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
-from uravatar.geometry.head_template import head_template  # noqa: E402
+from uravatar.geometry.head_template import HeadTemplate, head_template  # noqa: E402
 from uravatar.io.arrays import load_npz, save_npz  # noqa: E402
 from uravatar.io.atomic import atomic_directory  # noqa: E402
 from uravatar.io.color import linear_to_srgb_uint8  # noqa: E402
 from uravatar.io.images import contact_sheet, write_exr, write_png  # noqa: E402
 from uravatar.io.manifest import MANIFEST_NAME, StageRun  # noqa: E402
-from uravatar.personalize.phone_data import PhoneStages, load_phone_subject  # noqa: E402
+from uravatar.personalize.phone_data import PhoneStages, load_phone_subject, sample_cameras  # noqa: E402
 from uravatar.steps._common import base_parser, run_cli, start_single_threaded  # noqa: E402
+from uravatar.training.prior_data import SubjectData  # noqa: E402
 
 STAGE = "baseline_fit"
 OUTPUTS = (
@@ -79,7 +81,7 @@ def _loss_plot(path: Path, history: list[dict], subject: str) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init"):
@@ -98,7 +100,75 @@ def main(argv: list[str] | None = None) -> None:
         "--frames", type=int, default=16, help="neutral-orbit frames fitted (spread over the orbit)"
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _pixel_sets(subject: SubjectData, template: HeadTemplate, face_masks: np.ndarray) -> list[PixelSet]:
+    """Each frame's face-region pixels of the tracked mesh, with their captured colours."""
+    faces = head_faces(template)
+    return [
+        mesh_pixels(
+            subject.tracked[i].numpy(),
+            faces,
+            template.uv,
+            camera,
+            face_masks[i],
+            template.rig.weld,
+            subject.images[i].numpy(),
+        )
+        for i, camera in enumerate(sample_cameras(subject))
+    ]
+
+
+def _write(
+    tmp: Path,
+    result: FlareFit,
+    settings: FlareSettings,
+    init: dict[str, np.ndarray],
+    subject: SubjectData,
+    frames: np.ndarray,
+    sets: list[PixelSet],
+) -> dict:
+    """Every output but the manifest; returns model.json's description."""
+    model = result.model
+    lights = model.lights()
+    texture = model.albedo_texture()[0].permute(1, 2, 0).detach().numpy()
+    torch.save(model.state_dict(), tmp / "flare.pt")
+    description = {
+        "settings": settings_dict(settings),
+        "roughness": float(model.roughness.detach()),
+        "f0": float(model.f0.detach()),
+        "lights": int(lights.count),
+        "frames": [int(f) for f in frames],
+        "l1_initial": result.l1_initial,
+        "l1_final": result.l1_final,
+    }
+    (tmp / "model.json").write_text(json.dumps(description, indent=2))
+    write_exr(tmp / "albedo.exr", texture.astype(np.float32), half=False)
+    write_png(tmp / "albedo.png", linear_to_srgb_uint8(texture))
+    save_npz(
+        tmp / "lights.npz",
+        directions=lights.directions.numpy(),
+        intensities=lights.intensities.numpy(),
+        initial_intensities=np.asarray(init["intensities"]),
+        frame=frames,
+    )
+    pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
+    _loss_plot(tmp / "loss.png", result.history, subject.name)
+    picks = np.unique(np.linspace(0, subject.count - 1, min(4, subject.count)).round().astype(int))
+    tiles, labels = [], []
+    for n in picks:
+        tiles += [
+            linear_to_srgb_uint8(subject.images[n].numpy()),
+            linear_to_srgb_uint8(model.render(sets[n])),
+        ]
+        labels += [f"frame {frames[n]}", "baseline fit"]
+    write_png(tmp / "renders.png", contact_sheet(tiles, 2, labels))
+    return description
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
     log = start_single_threaded(args, STAGE)
 
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
@@ -130,69 +200,15 @@ def main(argv: list[str] | None = None) -> None:
     ):
         run.add_input(name, path)
 
-    faces = head_faces(template)
-    height, width = subject.images.shape[1:3]
-    sets = []
-    for i in range(subject.count):
-        camera = camera_from_pose(
-            subject.camera_R[i].numpy(),
-            subject.camera_t[i].numpy(),
-            subject.camera_K[i].numpy(),
-            width,
-            height,
-        )
-        sets.append(
-            mesh_pixels(
-                subject.tracked[i].numpy(),
-                faces,
-                template.uv,
-                camera,
-                face_masks[i],
-                template.rig.weld,
-                subject.images[i].numpy(),
-            )
-        )
+    sets = _pixel_sets(subject, template, face_masks)
     result = fit_flare(
         PixelSet.concat(sets),
         torch.as_tensor(init["directions"]),
         torch.as_tensor(init["intensities"]),
         settings,
     )
-    model = result.model
-    lights = model.lights()
-    texture = model.albedo_texture()[0].permute(1, 2, 0).detach().numpy()
     with atomic_directory(args.out) as tmp:
-        torch.save(model.state_dict(), tmp / "flare.pt")
-        description = {
-            "settings": settings_dict(settings),
-            "roughness": float(model.roughness.detach()),
-            "f0": float(model.f0.detach()),
-            "lights": int(lights.count),
-            "frames": [int(f) for f in frames],
-            "l1_initial": result.l1_initial,
-            "l1_final": result.l1_final,
-        }
-        (tmp / "model.json").write_text(json.dumps(description, indent=2))
-        write_exr(tmp / "albedo.exr", texture.astype(np.float32), half=False)
-        write_png(tmp / "albedo.png", linear_to_srgb_uint8(texture))
-        save_npz(
-            tmp / "lights.npz",
-            directions=lights.directions.numpy(),
-            intensities=lights.intensities.numpy(),
-            initial_intensities=np.asarray(init["intensities"]),
-            frame=frames,
-        )
-        pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
-        _loss_plot(tmp / "loss.png", result.history, args.subject)
-        picks = np.unique(np.linspace(0, subject.count - 1, min(4, subject.count)).round().astype(int))
-        tiles, labels = [], []
-        for n in picks:
-            tiles += [
-                linear_to_srgb_uint8(subject.images[n].numpy()),
-                linear_to_srgb_uint8(model.render(sets[n])),
-            ]
-            labels += [f"frame {frames[n]}", "baseline fit"]
-        write_png(tmp / "renders.png", contact_sheet(tiles, 2, labels))
+        description = _write(tmp, result, settings, init, subject, frames, sets)
         run.figures.update(
             frames=int(subject.count),
             pixels=int(sum(len(s.index) for s in sets)),

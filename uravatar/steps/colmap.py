@@ -24,6 +24,7 @@ baseline is an error.
 
 from __future__ import annotations
 
+import argparse
 import json
 import tempfile
 from pathlib import Path
@@ -57,7 +58,7 @@ from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.steps._common import base_parser, run_cli, start
 
 
-def _parser():
+def _parser() -> argparse.ArgumentParser:
     defaults = SfmSettings()
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
@@ -100,19 +101,13 @@ def _parser():
     return parser
 
 
-def main(argv: list[str] | None = None) -> None:
-    args = _parser().parse_args(argv)
-    log = start(args, STAGE)
-    cv2.setNumThreads(max(1, args.threads))
-    set_colmap_log_level(args.colmap_log)
+def _settings(args: argparse.Namespace) -> SfmSettings:
     settings = SfmSettings(
         camera_model=args.camera_model,
         pairing=args.pairing,
         exhaustive_max_frames=args.exhaustive_max_frames,
         landmark_bundle=not args.no_landmark_bundle,
     )
-    align_settings = AlignmentSettings()
-    neutral_segments = tuple(s for s in args.neutral_segments.split(",") if s)
     problems = settings.problems()
     if problems:
         raise StageInputError(
@@ -121,14 +116,15 @@ def main(argv: list[str] | None = None) -> None:
             "invalid COLMAP settings: " + "; ".join(problems),
             "fix the colmap block of the config",
         )
+    return settings
 
-    frames = read_frame_set(args.subject, args.ingest)
-    landmarks = read_landmark_inputs(args.subject, args.landmarks, frames)
-    neutral = frames.neutral(neutral_segments)
-    capture_path = args.ingest / "capture.json"
-    capture = json.loads(capture_path.read_text()) if capture_path.is_file() else {}
-    template = head_template(args.template_columns, args.template_rows, args.eye_segments)
 
+def _stage_run(
+    args: argparse.Namespace,
+    settings: SfmSettings,
+    align_settings: AlignmentSettings,
+    neutral_segments: tuple[str, ...],
+) -> StageRun:
     run = StageRun(
         stage=STAGE,
         subject=args.subject,
@@ -150,6 +146,26 @@ def main(argv: list[str] | None = None) -> None:
             run.add_input(name, args.ingest / name)
     run.add_input("landmarks", args.landmarks / "landmarks.npz")
     run.add_input("masks", args.landmarks / "masks")
+    return run
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    log = start(args, STAGE)
+    cv2.setNumThreads(max(1, args.threads))
+    set_colmap_log_level(args.colmap_log)
+    settings = _settings(args)
+    align_settings = AlignmentSettings()
+    neutral_segments = tuple(s for s in args.neutral_segments.split(",") if s)
+
+    frames = read_frame_set(args.subject, args.ingest)
+    landmarks = read_landmark_inputs(args.subject, args.landmarks, frames)
+    neutral = frames.neutral(neutral_segments)
+    capture_path = args.ingest / "capture.json"
+    capture = json.loads(capture_path.read_text()) if capture_path.is_file() else {}
+    template = head_template(args.template_columns, args.template_rows, args.eye_segments)
+
+    run = _stage_run(args, settings, align_settings, neutral_segments)
 
     images = [read_png(args.ingest / "frames" / name) for name in frames.names]
     labelled = frames.labels_orbit(neutral_segments)

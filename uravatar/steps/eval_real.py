@@ -20,13 +20,13 @@ atomically. No held-out frame (a clip too short to spare any): exit status 2, no
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
 
-from uravatar.appearance.screen import camera_from_pose
 from uravatar.avatar.avatar import Avatar
 from uravatar.evaluation import reenactment as re
 from uravatar.evaluation.flare_baseline import head_faces, load_flare, mesh_pixels
@@ -40,28 +40,16 @@ from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, outline, write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
-from uravatar.personalize.phone_data import PhoneStages, load_phone_subject
+from uravatar.personalize.light_fit import LIGHTS_FILE
+from uravatar.personalize.phone_data import PhoneStages, load_phone_subject, sample_cameras
 from uravatar.steps._common import base_parser, run_cli, start
 
 STAGE = "eval_real"
 OURS, ZERO_SHOT, BASELINE = "Ours", "Ours (zero-shot prior, no finetune)", "FLARE-style baseline"
 TILE_LABELS = {OURS: "ours", ZERO_SHOT: "ours zero-shot", BASELINE: "FLARE-style"}
+METHOD_KEYS = {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}
 OUTPUTS = ("metrics.csv", "table.csv", "table.md", "differences.csv", "comparison.png")
 CAPTION = "Self-reenactment of the real capture {subject}: {n} held-out frames ({tail} of the tail, {spread} spread), face region, sRGB, no gain (docs/evaluate.md)."
-
-
-def sample_cameras(subject, width: int, height: int) -> list:
-    """Each held-out sample's body → camera pinhole (shared by ours and the baseline)."""
-    return [
-        camera_from_pose(
-            subject.camera_R[i].numpy(),
-            subject.camera_t[i].numpy(),
-            subject.camera_K[i].numpy(),
-            width,
-            height,
-        )
-        for i in range(subject.count)
-    ]
 
 
 def render_ours(avatar: Avatar, subject, cameras: list) -> list[np.ndarray]:
@@ -85,7 +73,7 @@ def render_baseline(baseline, subject, template, cameras: list) -> list[np.ndarr
     ]
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--model", type=Path, required=True, help="the avatar's model folder (09_finetune)")
@@ -99,11 +87,12 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init", "light-fit"):
         parser.add_argument(f"--{name}", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
-    log = start(args, STAGE)
+    return parser
 
+
+def _held_out_frames(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray]:
+    """(the held-out frames' 00_ingest ids, every frame's split kind)."""
     held = re.tracked_split(args.mesh_track)
-    kinds = re.split_kind(len(held))
     if not held.any():
         raise StageInputError(
             STAGE,
@@ -111,33 +100,17 @@ def main(argv: list[str] | None = None) -> None:
             f"the capture has {len(held)} frames, too few to hold any out for self-reenactment",
             "capture a longer clip (at least 20 selected frames)",
         )
-    models = [(OURS, args.model)] + (
-        [(ZERO_SHOT, args.zero_shot_model)] if args.zero_shot_model is not None else []
-    )
-    avatars = {
-        name: Avatar.from_stages(path, args.uv, args.light_fit, args.subject, STAGE) for name, path in models
-    }
-    avatar = avatars[OURS]
-    frames = np.flatnonzero(held)
-    subject, face_masks, frames = load_phone_subject(
-        args.subject,
-        PhoneStages.from_args(args),
-        avatar.template,
-        avatar.model.config.gaussian_map_size,
-        avatar.model.config.expression_input_size,
-        len(frames),
-        STAGE,
-        frame_ids=frames,
-    )
-    height, width = subject.images.shape[1:3]
-    cameras = sample_cameras(subject, width, height)
-    renders = {name: render_ours(a, subject, cameras) for name, a in avatars.items()}
-    renders[BASELINE] = render_baseline(
-        load_flare(args.baseline, STAGE, args.subject), subject, avatar.template, cameras
-    )
-    targets = [subject.images[i].numpy().astype(np.float64) for i in range(subject.count)]
+    return np.flatnonzero(held), re.split_kind(len(held))
 
-    order = [BASELINE] + [name for name, _ in models][::-1]
+
+def _per_frame_metrics(
+    order: list[str],
+    renders: dict,
+    targets: list,
+    face_masks: np.ndarray,
+    frames: np.ndarray,
+    kinds: np.ndarray,
+) -> pd.DataFrame:
     rows = []
     for name in order:
         for i, k in enumerate(frames):
@@ -150,9 +123,28 @@ def main(argv: list[str] | None = None) -> None:
                     "face_pixels": int(face_masks[i].sum()),
                 }
             )
-    per_frame = pd.DataFrame(rows)
-    table = re.summary(per_frame, order)
+    return pd.DataFrame(rows)
 
+
+def _comparison_sheet(
+    order: list[str],
+    renders: dict,
+    targets: list,
+    face_masks: np.ndarray,
+    frames: np.ndarray,
+    kinds: np.ndarray,
+) -> np.ndarray:
+    """Per held-out frame: the real frame, then each method, the face region outlined."""
+    tiles, labels = [], []
+    for i, k in enumerate(frames):
+        for name in [None, *order[::-1]]:
+            shown = re.to_srgb(targets[i] if name is None else renders[name][i])
+            tiles.append(outline((shown * 255).round().astype(np.uint8), face_masks[i]))
+            labels.append(f"real {k} ({kinds[k]})" if name is None else TILE_LABELS[name])
+    return contact_sheet(tiles, len(order) + 1, labels)
+
+
+def _stage_run(args: argparse.Namespace, models: list[tuple[str, Path]], frames: np.ndarray) -> StageRun:
     run = StageRun(
         stage=STAGE,
         subject=args.subject,
@@ -166,12 +158,64 @@ def main(argv: list[str] | None = None) -> None:
         run.add_input(f"model_{name}", path / "model.pt")
     for name, path in (
         ("baseline", args.baseline / "flare.pt"),
-        ("lights", args.light_fit / "lights.npz"),
+        ("lights", args.light_fit / LIGHTS_FILE),
         ("tracking", args.mesh_track / "tracking.npz"),
         ("poses", args.head_pose / "poses.npz"),
         ("maps", args.uv / "prior"),
     ):
         run.add_input(name, path)
+    return run
+
+
+def _table_figures(table: pd.DataFrame) -> dict[str, float | bool]:
+    figures: dict[str, float | bool] = {}
+    for _, row in table.iterrows():
+        key = METHOD_KEYS[row["Method"]]
+        figures.update(
+            {
+                f"{key}_psnr": float(row["PSNR"]),
+                f"{key}_ssim": float(row["SSIM"]),
+                f"{key}_l1": float(row["L1"]),
+            }
+        )
+    by_method = table.set_index("Method")
+    figures["ours_beats_baseline_psnr"] = bool(by_method.loc[OURS, "PSNR"] > by_method.loc[BASELINE, "PSNR"])
+    return figures
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    log = start(args, STAGE)
+
+    frames, kinds = _held_out_frames(args)
+    models = [(OURS, args.model)] + (
+        [(ZERO_SHOT, args.zero_shot_model)] if args.zero_shot_model is not None else []
+    )
+    avatars = {
+        name: Avatar.from_stages(path, args.uv, args.light_fit, args.subject, STAGE) for name, path in models
+    }
+    avatar = avatars[OURS]
+    subject, face_masks, frames = load_phone_subject(
+        args.subject,
+        PhoneStages.from_args(args),
+        avatar.template,
+        avatar.model.config.gaussian_map_size,
+        avatar.model.config.expression_input_size,
+        len(frames),
+        STAGE,
+        frame_ids=frames,
+    )
+    cameras = sample_cameras(subject)
+    renders = {name: render_ours(a, subject, cameras) for name, a in avatars.items()}
+    renders[BASELINE] = render_baseline(
+        load_flare(args.baseline, STAGE, args.subject), subject, avatar.template, cameras
+    )
+    targets = [subject.images[i].numpy().astype(np.float64) for i in range(subject.count)]
+
+    order = [BASELINE] + [name for name, _ in models][::-1]
+    per_frame = _per_frame_metrics(order, renders, targets, face_masks, frames, kinds)
+    table = re.summary(per_frame, order)
+    run = _stage_run(args, models, frames)
     with atomic_directory(args.out) as tmp:
         caption = CAPTION.format(
             subject=args.subject,
@@ -191,34 +235,20 @@ def main(argv: list[str] | None = None) -> None:
         atomic_write_text(
             tmp / "table.md", re.markdown(table, caption) + "\n" + differences_markdown(differences)
         )
-        tiles, labels = [], []
-        for i, k in enumerate(frames):
-            for name in [None, *order[::-1]]:
-                shown = re.to_srgb(targets[i] if name is None else renders[name][i])
-                tiles.append(outline((shown * 255).round().astype(np.uint8), face_masks[i]))
-                labels.append(f"real {k} ({kinds[k]})" if name is None else TILE_LABELS[name])
-        write_png(tmp / "comparison.png", contact_sheet(tiles, len(order) + 1, labels))
-        for _, row in table.iterrows():
-            key = {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}[row["Method"]]
-            run.figures.update(
-                {
-                    f"{key}_psnr": float(row["PSNR"]),
-                    f"{key}_ssim": float(row["SSIM"]),
-                    f"{key}_l1": float(row["L1"]),
-                }
-            )
+        write_png(
+            tmp / "comparison.png", _comparison_sheet(order, renders, targets, face_masks, frames, kinds)
+        )
         warnings = re.reenactment_warnings(
             table, OURS, BASELINE, ZERO_SHOT if args.zero_shot_model is not None else None, args.subject
         )
         for warning in warnings:
             log.warning(warning)
-        keys = {OURS: "ours", ZERO_SHOT: "zero_shot", BASELINE: "baseline"}
-        run.figures.update(differences_figures(differences, keys))
+        figures = _table_figures(table)
+        run.figures.update({k: v for k, v in figures.items() if k != "ours_beats_baseline_psnr"})
+        run.figures.update(differences_figures(differences, METHOD_KEYS))
         run.figures.update(
             frames=len(frames),
-            ours_beats_baseline_psnr=bool(
-                table.set_index("Method").loc[OURS, "PSNR"] > table.set_index("Method").loc[BASELINE, "PSNR"]
-            ),
+            ours_beats_baseline_psnr=figures["ours_beats_baseline_psnr"],
             warnings=warnings,
         )
         for name in OUTPUTS:

@@ -19,6 +19,7 @@ manifest.json (figures: gaussians, ply_max_abs_error, frame counts).
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ import torch
 
 from uravatar.appearance.light_init import lights_latlong
 from uravatar.avatar.avatar import Avatar
-from uravatar.avatar.bake import bake_gaussians, baked_ply_error, write_baked_ply
+from uravatar.avatar.bake import BakedGaussians, bake_gaussians, baked_ply_error, write_baked_ply
 from uravatar.avatar.bundle import BUNDLE_FORMAT, BUNDLE_VERSION, load_bundle, write_bundle
 from uravatar.avatar.guide_export import guide_mesh, write_guide_mesh
 from uravatar.avatar.relight import (
@@ -38,6 +39,7 @@ from uravatar.avatar.relight import (
     relit_sheet,
 )
 from uravatar.avatar.sequences import (
+    DrivingState,
     SequenceSettings,
     driving_states,
     read_driver_delta_g,
@@ -46,11 +48,13 @@ from uravatar.avatar.sequences import (
 )
 from uravatar.avatar.viewer_data import ViewerSettings, write_viewer
 from uravatar.avatar.views import ViewSettings, orbit_camera
+from uravatar.geometry.camera import PinholeCamera
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, write_exr, write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.io.mp4 import write_mp4
+from uravatar.personalize.light_fit import LIGHTS_FILE
 from uravatar.render.environments import PROCEDURAL_ENVIRONMENTS
 from uravatar.render.radiance_transfer import latlong_block_lights
 from uravatar.steps._common import base_parser, run_cli, start
@@ -92,7 +96,7 @@ def _environments(avatar: Avatar, names: list[str], subject: str) -> list[NamedE
     return out + [library_environment(name, power) for name in names]
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument(
@@ -132,8 +136,10 @@ def main(argv: list[str] | None = None) -> None:
         help="driving frames the browser viewer can show (about 6.4 MB each)",
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
-    log = start(args, STAGE)
+    return parser
+
+
+def _check_sizes(args: argparse.Namespace) -> None:
     if args.size < 16:
         raise StageInputError(
             STAGE, args.subject, f"--size {args.size} is too small to show a face", "pass --size 64 or more"
@@ -146,6 +152,76 @@ def main(argv: list[str] | None = None) -> None:
             f"--viewer-frames {args.viewer_frames} must be at least 1",
             "pass positive frame counts",
         )
+
+
+def _write_bake(tmp: Path, avatar: Avatar, size: int) -> tuple[BakedGaussians, float]:
+    """avatar.ply, avatar_srgb.ply and guide_mesh.glb of the neutral avatar seen from the front;
+    the baked PLY's largest error against the render."""
+    neutral, ahead, straight = avatar.neutral_code(), avatar.forward_gaze(), torch.zeros(3)
+    front = orbit_camera(0.0, size)
+    baked = bake_gaussians(avatar, neutral, ahead, straight, front)
+    write_baked_ply(tmp / "avatar.ply", baked)
+    write_baked_ply(tmp / "avatar_srgb.ply", baked, colour_space="srgb")
+    ply_error = baked_ply_error(avatar, tmp / "avatar.ply", neutral, ahead, straight, front)
+    write_guide_mesh(tmp / "guide_mesh.glb", guide_mesh(avatar, neutral, ahead, straight))
+    return baked, ply_error
+
+
+def _write_relit(tmp: Path, avatar: Avatar, args: argparse.Namespace) -> list[NamedEnvironment]:
+    """environment.exr, relit.png and environments.png; the environments, the fitted one first."""
+    environments = _environments(avatar, args.preset_environments, args.subject)
+    write_exr(tmp / "environment.exr", environments[0].latlong, half=False)
+    write_png(tmp / "relit.png", relit_sheet(avatar, environments, RELIT_YAWS, args.size))
+    thumbnails = [environment_thumbnail(e.latlong, 2 * args.size) for e in environments]
+    write_png(tmp / "environments.png", contact_sheet(thumbnails, 1, [e.name for e in environments]))
+    return environments
+
+
+def _write_driving(
+    tmp: Path, avatar: Avatar, driver: np.ndarray | None, settings: SequenceSettings, front: PinholeCamera
+) -> tuple[list[DrivingState], list[np.ndarray]]:
+    """driving.mp4 and driving.png; the driving states and their frames."""
+    states = driving_states(avatar, avatar.expression_code(driver) if driver is not None else None, settings)
+    frames = render_states(avatar, states, front)
+    write_mp4(tmp / "driving.mp4", frames, settings.fps)
+    picks = np.unique(np.linspace(0, len(frames) - 1, min(STRIP_FRAMES, len(frames))).round().astype(int))
+    write_png(
+        tmp / "driving.png",
+        contact_sheet(
+            [frames[i] for i in picks], len(picks), [states[i].label or f"frame {i}" for i in picks]
+        ),
+    )
+    return states, frames
+
+
+def _write_viewer(
+    tmp: Path,
+    args: argparse.Namespace,
+    avatar: Avatar,
+    states: list[DrivingState],
+    front: PinholeCamera,
+    environments: list[NamedEnvironment],
+) -> dict:
+    viewer_environments = [(FITTED, avatar.lights, environment_thumbnail(environments[0].latlong, 256))] + [
+        (e.name, latlong_block_lights(e.latlong, 32), environment_thumbnail(e.latlong, 256))
+        for e in environments[1:]
+    ]
+    return write_viewer(
+        tmp / "viewer",
+        args.subject,
+        avatar,
+        states,
+        front,
+        viewer_environments,
+        ViewSettings().target,
+        ViewerSettings(frames=args.viewer_frames),
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    log = start(args, STAGE)
+    _check_sizes(args)
 
     sources = Avatar.from_stages(args.model, args.uv, args.light_fit, args.subject, STAGE)
     driver = read_driver_delta_g(args.driver_uv, args.subject, STAGE) if args.driver_uv else None
@@ -165,7 +241,7 @@ def main(argv: list[str] | None = None) -> None:
     for name, path in (
         ("model", args.model / "model.pt"),
         ("maps", args.uv / "prior"),
-        ("lights", args.light_fit / "lights.npz"),
+        ("lights", args.light_fit / LIGHTS_FILE),
     ):
         run.add_input(name, path)
     if args.driver_uv:
@@ -173,57 +249,15 @@ def main(argv: list[str] | None = None) -> None:
 
     with atomic_directory(args.out) as tmp:
         write_bundle(tmp / "bundle", args.subject, args.model, sources.t_mean, sources.g_mean, sources.lights)
-        avatar = load_bundle(
-            tmp / "bundle", STAGE
-        )  # everything below comes from the bundle as a user loads it
-        neutral, ahead, straight = avatar.neutral_code(), avatar.forward_gaze(), torch.zeros(3)
-        front = orbit_camera(0.0, args.size)
-        baked = bake_gaussians(avatar, neutral, ahead, straight, front)
-        write_baked_ply(tmp / "avatar.ply", baked)
-        write_baked_ply(tmp / "avatar_srgb.ply", baked, colour_space="srgb")
-        ply_error = baked_ply_error(avatar, tmp / "avatar.ply", neutral, ahead, straight, front)
-        write_guide_mesh(tmp / "guide_mesh.glb", guide_mesh(avatar, neutral, ahead, straight))
-        environments = _environments(avatar, args.preset_environments, args.subject)
-        write_exr(tmp / "environment.exr", environments[0].latlong, half=False)
-        write_png(tmp / "relit.png", relit_sheet(avatar, environments, RELIT_YAWS, args.size))
-        write_png(
-            tmp / "environments.png",
-            contact_sheet(
-                [environment_thumbnail(e.latlong, 2 * args.size) for e in environments],
-                1,
-                [e.name for e in environments],
-            ),
-        )
+        # everything below comes from the bundle as a user loads it
+        avatar = load_bundle(tmp / "bundle", STAGE)
+        baked, ply_error = _write_bake(tmp, avatar, args.size)
+        environments = _write_relit(tmp, avatar, args)
         turntable_frames = turntable(avatar, args.size, settings)
         write_mp4(tmp / "turntable.mp4", turntable_frames, settings.fps)
-        states = driving_states(
-            avatar, avatar.expression_code(driver) if driver is not None else None, settings
-        )
-        frames = render_states(avatar, states, front)
-        write_mp4(tmp / "driving.mp4", frames, settings.fps)
-        picks = np.unique(np.linspace(0, len(frames) - 1, min(STRIP_FRAMES, len(frames))).round().astype(int))
-        write_png(
-            tmp / "driving.png",
-            contact_sheet(
-                [frames[i] for i in picks], len(picks), [states[i].label or f"frame {i}" for i in picks]
-            ),
-        )
-        viewer_environments = [
-            (FITTED, avatar.lights, environment_thumbnail(environments[0].latlong, 256))
-        ] + [
-            (e.name, latlong_block_lights(e.latlong, 32), environment_thumbnail(e.latlong, 256))
-            for e in environments[1:]
-        ]
-        viewer = write_viewer(
-            tmp / "viewer",
-            args.subject,
-            avatar,
-            states,
-            front,
-            viewer_environments,
-            ViewSettings().target,
-            ViewerSettings(frames=args.viewer_frames),
-        )
+        front = orbit_camera(0.0, args.size)
+        states, frames = _write_driving(tmp, avatar, driver, settings, front)
+        viewer = _write_viewer(tmp, args, avatar, states, front, environments)
         run.figures.update(
             gaussians=baked.count,
             ply_max_abs_error=ply_error,

@@ -24,6 +24,7 @@ frozen lights), [t_mean.exr,] loss.csv, loss.png, preview.png and manifest.json.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import shutil
 from dataclasses import replace
@@ -33,20 +34,23 @@ import numpy as np
 import torch
 
 from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
-from uravatar.io.arrays import load_npz
+from uravatar.geometry.head_template import HeadTemplate
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.model import LossWeights
 from uravatar.model.checkpoint import load_prior
+from uravatar.model.config import ModelConfig
 from uravatar.personalize.finetune import (
     FREEZABLE,
     FinetuneTask,
     FinetuneWeights,
     PersonalRates,
+    VGG16Features,
     load_vgg,
     parse_part_rates,
 )
+from uravatar.personalize.light_fit import LIGHTS_FILE, read_fitted_lights
 from uravatar.personalize.personal_texture import (
     split_personal_state,
     texture_difference,
@@ -55,13 +59,13 @@ from uravatar.personalize.personal_texture import (
 from uravatar.personalize.phone_data import PhoneStages, load_phone_subject
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, train
-from uravatar.training.loop import unwrap_model
-from uravatar.training.prior_data import PriorCorpus
+from uravatar.training.loop import TrainResult, unwrap_model
+from uravatar.training.prior_data import PriorCorpus, SubjectData
 
 STAGE = "finetune"
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--prior", type=Path, required=True)
@@ -123,54 +127,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    torch.use_deterministic_algorithms(True)
-    log = logging.getLogger(STAGE)
+    return parser
 
-    prior, template, description = load_prior(args.prior, args.subject, STAGE)
-    try:
-        fitted = load_npz(args.light_fit / "lights.npz")
-    except (OSError, ValueError) as exc:
-        raise StageInputError(
-            STAGE,
-            args.subject,
-            f"{args.light_fit / 'lights.npz'} is missing or unreadable ({exc})",
-            f"rerun light_fit (delete results/subjects/{args.subject}/08_light_fit)",
-        ) from exc
-    subject, _, frames = load_phone_subject(
-        args.subject,
-        PhoneStages.from_args(args),
-        template,
-        prior.config.gaussian_map_size,
-        prior.config.expression_input_size,
-        args.frames,
-        STAGE,
-        neutral_only=False,
-        image_scale=args.image_scale,
-        exclude=tracked_split(args.mesh_track) if args.hold_out_reenactment else None,
-    )
-    lights = torch.as_tensor(
-        np.broadcast_to(fitted["intensities"], (subject.count, *fitted["intensities"].shape)).copy(),
-        dtype=torch.float32,
-    )
-    subject = replace(
-        subject,
-        light_directions=torch.as_tensor(
-            np.broadcast_to(fitted["directions"], lights.shape).copy(), dtype=torch.float32
-        ),
-        light_irradiance=lights,
-    )
-    if args.vgg_weights is not None and not args.vgg_weights.is_file():
-        raise StageInputError(
-            STAGE,
-            args.subject,
-            f"--vgg-weights {args.vgg_weights} does not exist",
-            "give a local VGG-16 state dict or leave the option out (a substitute loss is used)",
-        )
-    vgg = load_vgg(args.vgg_weights) if args.vgg_weights is not None else None
-    weights = replace(LossWeights(), ssim=args.ssim_weight)
-    extra = FinetuneWeights(geometry=args.geometry_weight)
+
+def _personal_rates(args: argparse.Namespace) -> PersonalRates:
+    """--texture-lr-scale and --part-lr-scale, checked."""
     if args.texture_lr_scale < 0:
         raise StageInputError(
             STAGE,
@@ -180,7 +141,6 @@ def main(argv: list[str] | None = None) -> None:
         )
     try:
         parts = PersonalRates().parts if args.part_lr_scale is None else parse_part_rates(args.part_lr_scale)
-        rates = PersonalRates(texture=args.texture_lr_scale, parts=parts)
     except ValueError as exc:
         raise StageInputError(
             STAGE,
@@ -188,6 +148,122 @@ def main(argv: list[str] | None = None) -> None:
             f"--part-lr-scale {' '.join(args.part_lr_scale or [])}: {exc}",
             f"set finetune.part_lr_scales to positive multiples of lr for parts among {', '.join(FREEZABLE)}",
         ) from None
+    return PersonalRates(texture=args.texture_lr_scale, parts=parts)
+
+
+def _perceptual_network(args: argparse.Namespace) -> VGG16Features | None:
+    if args.vgg_weights is None:
+        return None
+    if not args.vgg_weights.is_file():
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            f"--vgg-weights {args.vgg_weights} does not exist",
+            "give a local VGG-16 state dict or leave the option out (a substitute loss is used)",
+        )
+    return load_vgg(args.vgg_weights)
+
+
+def _scan_under_fitted_lights(
+    args: argparse.Namespace, template: HeadTemplate, config: ModelConfig
+) -> tuple[SubjectData, np.ndarray]:
+    """The scan's training frames (and their 00_ingest ids), lit by 08_light_fit's lights."""
+    fitted = read_fitted_lights(args.light_fit, args.subject, STAGE)
+    subject, _, frames = load_phone_subject(
+        args.subject,
+        PhoneStages.from_args(args),
+        template,
+        config.gaussian_map_size,
+        config.expression_input_size,
+        args.frames,
+        STAGE,
+        neutral_only=False,
+        image_scale=args.image_scale,
+        exclude=tracked_split(args.mesh_track) if args.hold_out_reenactment else None,
+    )
+    shape = (subject.count, *fitted.intensities.shape)
+    subject = replace(
+        subject,
+        light_directions=torch.as_tensor(
+            np.broadcast_to(fitted.directions.numpy(), shape).copy(), dtype=torch.float32
+        ),
+        light_irradiance=torch.as_tensor(
+            np.broadcast_to(fitted.intensities.numpy(), shape).copy(), dtype=torch.float32
+        ),
+    )
+    return subject, frames
+
+
+def _write(
+    tmp: Path,
+    args: argparse.Namespace,
+    run: StageRun,
+    result: TrainResult,
+    subject: SubjectData,
+    description: dict,
+) -> None:
+    """model.pt (a UniversalPrior state dict; a trained T_mean goes beside it as t_mean.exr),
+    the training figures, the frozen lights and model.json."""
+    prior_state, personal_t_mean = split_personal_state(unwrap_model(result.model).state_dict())
+    torch.save(prior_state, tmp / MODEL_NAME)
+    run.add_output(MODEL_NAME, tmp / MODEL_NAME)
+    if personal_t_mean is not None:
+        run.add_output("t_mean.exr", write_personal_texture(tmp, personal_t_mean))
+        run.figures.update(
+            t_mean_change=texture_difference(subject.t_mean.numpy().transpose(1, 2, 0), personal_t_mean)
+        )
+    for name in (LOSS_CSV_NAME, LOSS_PNG_NAME, "preview.png"):
+        if (args.work / name).is_file():
+            shutil.copy2(args.work / name, tmp / name)
+            run.add_output(name, tmp / name)
+    shutil.copy2(args.light_fit / LIGHTS_FILE, tmp / LIGHTS_FILE)
+    atomic_write_json(tmp / "model.json", description)
+
+
+def _stage_run(
+    args: argparse.Namespace,
+    settings: TrainSettings,
+    task: FinetuneTask,
+    rates: PersonalRates,
+    frames: np.ndarray,
+) -> StageRun:
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "image_scale": args.image_scale,
+            "settings": settings,
+            "loss_weights": task.weights,
+            "finetune_weights": task.extra,
+            "perceptual": task.perceptual_kind,
+            "frozen": list(args.freeze),
+            "rates": rates,
+            "frames": frames.tolist(),
+            "hold_out_reenactment": args.hold_out_reenactment,
+        },
+    )
+    for name, path in (
+        ("prior", args.prior / MODEL_NAME),
+        ("lights", args.light_fit / LIGHTS_FILE),
+        ("tracking", args.mesh_track / "tracking.npz"),
+        ("maps", args.uv / "prior"),
+    ):
+        run.add_input(name, path)
+    return run
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    torch.use_deterministic_algorithms(True)
+    log = logging.getLogger(STAGE)
+
+    prior, template, description = load_prior(args.prior, args.subject, STAGE)
+    subject, frames = _scan_under_fitted_lights(args, template, prior.config)
+    vgg = _perceptual_network(args)
+    weights = replace(LossWeights(), ssim=args.ssim_weight)
+    extra = FinetuneWeights(geometry=args.geometry_weight)
+    rates = _personal_rates(args)
     task = FinetuneTask(
         PriorCorpus([subject]),
         prior.state_dict(),
@@ -220,44 +296,9 @@ def main(argv: list[str] | None = None) -> None:
     result = train(task, settings, args.work, signature=signature)
     l1_after = task.frame_l1(result.model)
 
-    run = StageRun(
-        stage=STAGE,
-        subject=args.subject,
-        params={
-            "image_scale": args.image_scale,
-            "settings": settings,
-            "loss_weights": task.weights,
-            "finetune_weights": extra,
-            "perceptual": task.perceptual_kind,
-            "frozen": list(args.freeze),
-            "rates": rates,
-            "frames": frames.tolist(),
-            "hold_out_reenactment": args.hold_out_reenactment,
-        },
-    )
-    for name, path in (
-        ("prior", args.prior / MODEL_NAME),
-        ("lights", args.light_fit / "lights.npz"),
-        ("tracking", args.mesh_track / "tracking.npz"),
-        ("maps", args.uv / "prior"),
-    ):
-        run.add_input(name, path)
+    run = _stage_run(args, settings, task, rates, frames)
     with atomic_directory(args.out) as tmp:
-        # model.pt stays a UniversalPrior state dict; a trained T_mean goes beside it as t_mean.exr
-        prior_state, personal_t_mean = split_personal_state(unwrap_model(result.model).state_dict())
-        torch.save(prior_state, tmp / MODEL_NAME)
-        run.add_output(MODEL_NAME, tmp / MODEL_NAME)
-        if personal_t_mean is not None:
-            run.add_output("t_mean.exr", write_personal_texture(tmp, personal_t_mean))
-            run.figures.update(
-                t_mean_change=texture_difference(subject.t_mean.numpy().transpose(1, 2, 0), personal_t_mean)
-            )
-        for name in (LOSS_CSV_NAME, LOSS_PNG_NAME, "preview.png"):
-            if (args.work / name).is_file():
-                shutil.copy2(args.work / name, tmp / name)
-                run.add_output(name, tmp / name)
-        shutil.copy2(args.light_fit / "lights.npz", tmp / "lights.npz")
-        atomic_write_json(tmp / "model.json", description)
+        _write(tmp, args, run, result, subject, description)
         first, last = result.history[0], result.history[-1]
         run.figures.update(
             frame_l1_prior=l1_before,

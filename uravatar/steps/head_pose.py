@@ -17,6 +17,7 @@ frames with valid landmarks: exit status 2, nothing written.
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import cv2
@@ -33,7 +34,7 @@ from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.steps._common import base_parser, run_cli, start
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--ingest", type=Path, required=True, help="the subject's 00_ingest folder")
@@ -46,7 +47,11 @@ def main(argv: list[str] | None = None) -> None:
         "--min-frames", type=int, default=8, help="fewer frames with valid landmarks than this is an error"
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
     log = start(args, STAGE)
     cv2.setNumThreads(max(1, args.threads))
     settings, background, gaze_settings = HeadPoseSettings(), BackgroundSettings(), GazeSettings()

@@ -12,6 +12,7 @@ atomically and only when the capture is usable (see docs/phone_stages.md).
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import fields
 from pathlib import Path
 
@@ -43,7 +44,7 @@ from uravatar.steps._common import base_parser, run_cli, start
 DEFAULTS = {f.name: f.default for f in fields(SelectionSettings)}
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--source-kind", required=True, choices=SOURCE_KINDS)
@@ -84,7 +85,11 @@ def main(argv: list[str] | None = None) -> None:
         "--no-check", action="store_true", help="skip the capture checks and the face crop of a plain capture"
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
     log = start(args, STAGE)
     cv2.setNumThreads(max(1, args.threads))
     settings = SelectionSettings(

@@ -21,6 +21,7 @@ rendered with the initial and the fitted lights), <out>/loss.csv, <out>/loss.png
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import matplotlib
@@ -33,21 +34,27 @@ import pandas as pd  # noqa: E402
 from uravatar.appearance import inputs as appearance_inputs  # noqa: E402
 from uravatar.appearance.light_init import comparison_image, lights_latlong  # noqa: E402
 from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
-from uravatar.io.arrays import save_npz  # noqa: E402
 from uravatar.io.atomic import atomic_directory  # noqa: E402
 from uravatar.io.color import linear_to_srgb_uint8  # noqa: E402
 from uravatar.io.images import contact_sheet, write_exr, write_png  # noqa: E402
 from uravatar.io.manifest import MANIFEST_NAME, StageRun  # noqa: E402
 from uravatar.model.checkpoint import load_prior  # noqa: E402
-from uravatar.personalize.light_fit import LightFitSettings, fit_lights  # noqa: E402
+from uravatar.personalize.light_fit import (  # noqa: E402
+    LIGHTS_FILE,
+    LightFitResult,
+    LightFitSettings,
+    fit_lights,
+    write_fitted_lights,
+)
 from uravatar.personalize.phone_data import PhoneStages, load_phone_subject  # noqa: E402
 from uravatar.render.lighting import DistantLights  # noqa: E402
 from uravatar.steps._common import base_parser, run_cli, start  # noqa: E402
+from uravatar.training.prior_data import SubjectData  # noqa: E402
 
 STAGE = "light_fit"
 # A render must explain the face better than its mean colour does (fraction of that L1).
 MAX_FLAT_RATIO = 0.9
-OUTPUTS = ("lights.npz", "lights.exr", "comparison.png", "renders.png", "loss.csv", "loss.png")
+OUTPUTS = (LIGHTS_FILE, "lights.exr", "comparison.png", "renders.png", "loss.csv", "loss.png")
 PREVIEW_HEIGHT = 64
 
 
@@ -60,7 +67,7 @@ def _loss_plot(path: Path, history: list[dict], subject: str) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--prior", type=Path, required=True, help="the prior_train output folder")
@@ -77,7 +84,45 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--reference-environment", type=Path, default=None)
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _write_figures(
+    tmp: Path, result: LightFitResult, subject: SubjectData, frames: np.ndarray, reference: np.ndarray | None
+) -> None:
+    """lights.exr, comparison.png, renders.png, loss.csv and loss.png."""
+    env = lights_latlong(DistantLights(result.directions, result.intensities), PREVIEW_HEIGHT)
+    write_exr(tmp / "lights.exr", env, half=False)
+    initial = DistantLights(result.directions, result.initial_intensities)
+    top = comparison_image(lights_latlong(initial, PREVIEW_HEIGHT), reference, ("light init", "reference"))
+    bottom = comparison_image(env, reference, ("light fit", "reference"))
+    width = max(top.shape[1], bottom.shape[1])
+    pad = lambda im: np.pad(im, ((0, 0), (0, width - im.shape[1]), (0, 0)))  # noqa: E731
+    write_png(tmp / "comparison.png", np.concatenate([pad(top), pad(bottom)], axis=0))
+    picks = np.unique(np.linspace(0, subject.count - 1, min(4, subject.count)).round().astype(int))
+    tiles, labels = [], []
+    for n in picks:
+        tiles += [
+            linear_to_srgb_uint8(subject.images[n].numpy()),
+            linear_to_srgb_uint8(result.renders_initial[n]),
+            linear_to_srgb_uint8(result.renders_final[n]),
+        ]
+        labels += [f"frame {frames[n]}", "light init", "light fit"]
+    write_png(tmp / "renders.png", contact_sheet(tiles, 3, labels))
+    pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
+    _loss_plot(tmp / "loss.png", result.history, subject.name)
+
+
+def _warnings(result: LightFitResult) -> list[str]:
+    if result.flat_ratio < MAX_FLAT_RATIO:
+        return []
+    return [
+        f"the fitted renders' face-region L1 {result.l1_final:.4f} is {result.flat_ratio:.2f} of a flat colour's ({result.l1_flat:.4f}; at most {MAX_FLAT_RATIO}): the prior conditioned on this scan does not draw its face (look at renders.png; likely the tracked geometry or 06_uv's maps)"
+    ]
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
     log = start(args, STAGE)
 
     model, template, _ = load_prior(args.prior, args.subject, STAGE)
@@ -117,42 +162,10 @@ def main(argv: list[str] | None = None) -> None:
         run.add_input("reference_environment", args.reference_environment)
 
     result = fit_lights(model, subject, face_masks, settings)
-    fitted = DistantLights(result.directions, result.intensities)
-    initial = DistantLights(result.directions, result.initial_intensities)
     with atomic_directory(args.out) as tmp:
-        save_npz(
-            tmp / "lights.npz",
-            directions=result.directions,
-            intensities=result.intensities,
-            initial_intensities=result.initial_intensities,
-            frame=frames,
-        )
-        env = lights_latlong(fitted, PREVIEW_HEIGHT)
-        write_exr(tmp / "lights.exr", env, half=False)
-        top = comparison_image(
-            lights_latlong(initial, PREVIEW_HEIGHT), reference, ("light init", "reference")
-        )
-        bottom = comparison_image(env, reference, ("light fit", "reference"))
-        width = max(top.shape[1], bottom.shape[1])
-        pad = lambda im: np.pad(im, ((0, 0), (0, width - im.shape[1]), (0, 0)))  # noqa: E731
-        write_png(tmp / "comparison.png", np.concatenate([pad(top), pad(bottom)], axis=0))
-        picks = np.unique(np.linspace(0, subject.count - 1, min(4, subject.count)).round().astype(int))
-        tiles, labels = [], []
-        for n in picks:
-            tiles += [
-                linear_to_srgb_uint8(subject.images[n].numpy()),
-                linear_to_srgb_uint8(result.renders_initial[n]),
-                linear_to_srgb_uint8(result.renders_final[n]),
-            ]
-            labels += [f"frame {frames[n]}", "light init", "light fit"]
-        write_png(tmp / "renders.png", contact_sheet(tiles, 3, labels))
-        pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
-        _loss_plot(tmp / "loss.png", result.history, args.subject)
-        warnings = []
-        if not result.flat_ratio < MAX_FLAT_RATIO:
-            warnings.append(
-                f"the fitted renders' face-region L1 {result.l1_final:.4f} is {result.flat_ratio:.2f} of a flat colour's ({result.l1_flat:.4f}; at most {MAX_FLAT_RATIO}): the prior conditioned on this scan does not draw its face (look at renders.png; likely the tracked geometry or 06_uv's maps)"
-            )
+        write_fitted_lights(tmp, result, frames)
+        _write_figures(tmp, result, subject, frames, reference)
+        warnings = _warnings(result)
         for warning in warnings:
             log.warning("%s: %s", args.subject, warning)
         run.figures.update(

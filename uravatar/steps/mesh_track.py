@@ -15,13 +15,12 @@ the folder appears atomically. Too few trackable frames: exit status 2, nothing 
 
 from __future__ import annotations
 
+import argparse
 import shutil
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import pandas as pd
-
-from uravatar.geometry.head_template import head_template
+from uravatar.geometry.head_template import HeadTemplate, head_template
 from uravatar.io.arrays import load_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.color import linear_to_srgb_uint8
@@ -31,19 +30,17 @@ from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.io.meshes import save_mesh
 from uravatar.steps._common import base_parser, run_cli, start
 from uravatar.tracking import figures
-from uravatar.tracking.fitting import STAGES, MeshTrackSettings, track_mesh
-from uravatar.tracking.inputs import STAGE, read_inputs
+from uravatar.tracking.fitting import STAGES, MeshTrackSettings, TrackingResult, track_mesh
+from uravatar.tracking.inputs import STAGE, MeshTrackInputs, read_inputs
 from uravatar.tracking.report import (
     TrackingGates,
-    camera_vertices,
     gate_problems,
-    projected_landmarks,
     save_tracking,
     tracking_report,
 )
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--ingest", type=Path, required=True, help="the subject's 00_ingest folder")
@@ -60,9 +57,12 @@ def main(argv: list[str] | None = None) -> None:
         "--min-frames", type=int, default=8, help="fewer trackable frames than this is an error"
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
-    log = start(args, STAGE)
+    return parser
 
+
+def _settings(args: argparse.Namespace) -> MeshTrackSettings:
+    """The tracker's settings: --stages and --iterations-scale over the defaults, then those of
+    the landmarks' source (a detector's landmarks weigh less than provided ones)."""
     defaults = MeshTrackSettings()
     try:
         settings = replace(
@@ -79,7 +79,43 @@ def main(argv: list[str] | None = None) -> None:
         if (args.landmarks / "landmarks.npz").is_file()
         else "provided"
     )
-    settings = settings.for_landmark_source(landmark_source)
+    return settings.for_landmark_source(landmark_source)
+
+
+def _reject_if_failing(
+    args: argparse.Namespace,
+    report: dict,
+    result: TrackingResult,
+    template: HeadTemplate,
+    inputs: MeshTrackInputs,
+) -> None:
+    """Writes nothing to the stage folder and raises where the tracked mesh fails its gates."""
+    problems = gate_problems(report, inputs.width)
+    report["gates"] = {"passed": not problems, "problems": problems, "thresholds": asdict(TrackingGates())}
+    rejected = args.out.parent / f"{args.out.name}.rejected"
+    shutil.rmtree(rejected, ignore_errors=True)
+    if problems:
+        # The rejected fit's overlay and report go beside the stage folder, for a person to look
+        # at; the stage folder itself is not written, so nothing downstream trusts the mesh.
+        rejected.mkdir(parents=True, exist_ok=True)
+        labels = [str(k) for k in range(inputs.count)]
+        figures.write_tracking_figures(rejected, result, template, inputs, labels, args.subject, losses=False)
+        atomic_write_json(rejected / "report.json", report)
+        raise StageInputError(
+            STAGE,
+            args.subject,
+            "the tracked mesh fails its own checks: "
+            + "; ".join(problems)
+            + f" (overlay and report in {rejected})",
+            "look at the overlay; a face that is small, blurred, turned far from the camera or covered (hands, hair over the eyes) cannot be tracked: capture the face larger and unobstructed",
+        )
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    log = start(args, STAGE)
+
+    settings = _settings(args)
     inputs = read_inputs(args.ingest, args.landmarks, args.head_pose, args.subject)
     if int(inputs.usable.sum()) < args.min_frames:
         raise StageInputError(
@@ -105,34 +141,7 @@ def main(argv: list[str] | None = None) -> None:
 
     result = track_mesh(inputs, template, settings)
     report = tracking_report(result, template, inputs, settings.heldout_landmarks)
-    problems = gate_problems(report, inputs.width)
-    report["gates"] = {"passed": not problems, "problems": problems, "thresholds": asdict(TrackingGates())}
-    rejected = args.out.parent / f"{args.out.name}.rejected"
-    shutil.rmtree(rejected, ignore_errors=True)
-    if problems:
-        # The rejected fit's overlay and report go beside the stage folder, for a person to look
-        # at; the stage folder itself is not written, so nothing downstream trusts the mesh.
-        rejected.mkdir(parents=True, exist_ok=True)
-        figures.write_overlays(
-            rejected / "overlay.png",
-            inputs.frames,
-            camera_vertices(result),
-            template.faces,
-            inputs.K,
-            inputs.points[:, :68],
-            projected_landmarks(result, template, inputs),
-            [str(k) for k in range(inputs.count)],
-        )
-        atomic_write_json(rejected / "report.json", report)
-        raise StageInputError(
-            STAGE,
-            args.subject,
-            "the tracked mesh fails its own checks: "
-            + "; ".join(problems)
-            + f" (overlay and report in {rejected})",
-            "look at the overlay; a face that is small, blurred, turned far from the camera or covered (hands, hair over the eyes) cannot be tracked: capture the face larger and unobstructed",
-        )
-
+    _reject_if_failing(args, report, result, template, inputs)
     with atomic_directory(args.out) as tmp:
         save_tracking(tmp / "tracking.npz", result, template, inputs)
         texture = linear_to_srgb_uint8(result.texture)
@@ -140,18 +149,7 @@ def main(argv: list[str] | None = None) -> None:
         skin = template.face_material == 0
         save_mesh(tmp / "neutral.glb", result.neutral, template.faces[skin], uv=template.uv, texture=texture)
         labels = [f"{k} neutral" if s else str(k) for k, s in enumerate(inputs.static)]
-        picks = figures.write_overlays(
-            tmp / "overlay.png",
-            inputs.frames,
-            camera_vertices(result),
-            template.faces,
-            inputs.K,
-            inputs.points[:, :68],
-            projected_landmarks(result, template, inputs),
-            labels,
-        )
-        figures.plot_losses(tmp / "loss.png", result.history, args.subject)
-        pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
+        picks = figures.write_tracking_figures(tmp, result, template, inputs, labels, args.subject)
         atomic_write_json(tmp / "report.json", report)
         run.figures.update(
             frames=inputs.count,

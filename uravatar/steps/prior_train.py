@@ -18,6 +18,7 @@ loss.csv, loss.png, preview.png and manifest.json.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import shutil
 from dataclasses import asdict, replace
@@ -25,12 +26,12 @@ from pathlib import Path
 
 import torch
 
-from uravatar.geometry.head_template import head_template
+from uravatar.geometry.head_template import HeadTemplate, head_template
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.model import LossWeights
 from uravatar.model.checkpoint import model_description
-from uravatar.model.config import from_preset_name
+from uravatar.model.config import ModelConfig, from_preset_name
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.training import (
     LOSS_CSV_NAME,
@@ -43,13 +44,14 @@ from uravatar.training import (
     is_monotone_decreasing,
     train,
 )
+from uravatar.training.loop import TrainResult
 from uravatar.training.prior_data import PriorCorpus, load_subject
 from uravatar.training.prior_task import PriorTask
 
 STAGE = "prior_train"
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--model-preset", required=True, help="tiny, small or paper (uravatar.model.config)")
     parser.add_argument(
@@ -90,16 +92,13 @@ def main(argv: list[str] | None = None) -> None:
         "--work", type=Path, required=True, help="checkpoint folder (kept across failed runs)"
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    torch.use_deterministic_algorithms(True)
-    log = logging.getLogger(STAGE)
+    return parser
 
-    context = distributed_context()
-    try:
-        config = from_preset_name(args.model_preset, args.gaussian_map_size)
-        template = head_template(args.template_columns, args.template_rows, args.eye_segments)
-        subjects = [
+
+def _corpus(args: argparse.Namespace, config: ModelConfig, template: HeadTemplate) -> PriorCorpus:
+    """The training subjects' samples (capture, 01_track, 02_uv), at the model's map sizes."""
+    return PriorCorpus(
+        [
             load_subject(
                 name,
                 Path(capture),
@@ -111,20 +110,53 @@ def main(argv: list[str] | None = None) -> None:
             )
             for name, capture, track, uv in args.subject
         ]
-        corpus = PriorCorpus(subjects)
+    )
+
+
+def _settings(args: argparse.Namespace, world_size: int) -> TrainSettings:
+    return TrainSettings(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        checkpoint_every=args.checkpoint_every,
+        seed=args.seed,
+        threads=None if world_size > 1 else max(1, args.threads),
+        lr_decay_steps=args.steps if args.lr_final_fraction < 1.0 else 0,
+        lr_final_fraction=args.lr_final_fraction,
+    )
+
+
+def _write(
+    tmp: Path, args: argparse.Namespace, run: StageRun, result: TrainResult, description: dict
+) -> None:
+    """The trained model and its figures out of --work, model.json and the loss's shape."""
+    for name in (MODEL_NAME, LOSS_CSV_NAME, LOSS_PNG_NAME, "preview.png"):
+        if (args.work / name).is_file():
+            shutil.copy2(args.work / name, tmp / name)
+            run.add_output(name, tmp / name)
+    atomic_write_json(tmp / "model.json", description)
+    losses = [float(row["loss"]) for row in result.history]
+    window = max(1, len(losses) // 10)  # ten blocks: the per-step loss swings with the light pattern
+    run.figures.update(
+        loss_block_means=[round(float(v), 6) for v in block_means(losses, window)],
+        loss_falls_monotonically=bool(is_monotone_decreasing(losses, window)),
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    torch.use_deterministic_algorithms(True)
+    log = logging.getLogger(STAGE)
+
+    context = distributed_context()
+    try:
+        config = from_preset_name(args.model_preset, args.gaussian_map_size)
+        template = head_template(args.template_columns, args.template_rows, args.eye_segments)
+        corpus = _corpus(args, config, template)
         weights = replace(LossWeights(), ssim=args.ssim_weight)
         task = PriorTask(corpus, config, template, weights)
-        threads = None if context.world_size > 1 else max(1, args.threads)
-        settings = TrainSettings(
-            steps=args.steps,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            checkpoint_every=args.checkpoint_every,
-            seed=args.seed,
-            threads=threads,
-            lr_decay_steps=args.steps if args.lr_final_fraction < 1.0 else 0,
-            lr_final_fraction=args.lr_final_fraction,
-        )
+        settings = _settings(args, context.world_size)
         description = model_description(
             args.model_preset,
             args.template_columns,
@@ -140,7 +172,7 @@ def main(argv: list[str] | None = None) -> None:
         if context.is_main:
             log.info(
                 "training on %d subjects, %d samples, %d process(es)",
-                len(subjects),
+                len(corpus.subjects),
                 corpus.count,
                 context.world_size,
             )
@@ -163,21 +195,11 @@ def main(argv: list[str] | None = None) -> None:
             run.add_input(f"{name}/samples", Path(uv) / "samples.npz")
             run.add_input(f"{name}/t_mean", Path(uv) / "t_mean.exr")
         with atomic_directory(args.out) as tmp:
-            for name in (MODEL_NAME, LOSS_CSV_NAME, LOSS_PNG_NAME, "preview.png"):
-                if (args.work / name).is_file():
-                    shutil.copy2(args.work / name, tmp / name)
-                    run.add_output(name, tmp / name)
-            atomic_write_json(tmp / "model.json", description)
-            losses = [float(row["loss"]) for row in result.history]
-            window = max(1, len(losses) // 10)  # ten blocks: the per-step loss swings with the light pattern
-            run.figures.update(
-                loss_block_means=[round(float(v), 6) for v in block_means(losses, window)],
-                loss_falls_monotonically=bool(is_monotone_decreasing(losses, window)),
-            )
+            _write(tmp, args, run, result, description)
             run.figures.update(
                 steps=result.steps,
                 samples=corpus.count,
-                subjects=len(subjects),
+                subjects=len(corpus.subjects),
                 final_loss=result.final_loss,
                 smoothed_final_loss=result.smoothed_final_loss,
                 resumed_from=result.resumed_from,

@@ -15,29 +15,28 @@ orientation), <out>/overlay.png, <out>/loss.csv, <out>/loss.png, <out>/report.js
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from uravatar.geometry.head_template import head_template
-from uravatar.io.arrays import save_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.steps._common import base_parser, run_cli, start
 from uravatar.studio.capture import read_studio_bundle, read_views
-from uravatar.studio.head_pose import StudioPoseSettings, estimate_studio_poses
+from uravatar.studio.head_pose import StudioPoseSettings, estimate_studio_poses, save_studio_poses
 from uravatar.studio.tracking import fold_views, studio_track_settings
 from uravatar.tracking import figures
 from uravatar.tracking.fitting import track_mesh
-from uravatar.tracking.report import camera_vertices, projected_landmarks, save_tracking, tracking_report
+from uravatar.tracking.report import save_tracking, tracking_report
 
 STAGE = "studio_track"
 OUTPUTS = ("tracking.npz", "poses.npz", "overlay.png", "loss.csv", "loss.png", "report.json")
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument(
@@ -53,7 +52,11 @@ def main(argv: list[str] | None = None) -> None:
         "--min-frames", type=int, default=3, help="fewer frames with a head pose than this is an error"
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
     log = start(args, STAGE)
 
     bundle = read_studio_bundle(args.capture, args.subject, STAGE)
@@ -104,30 +107,9 @@ def main(argv: list[str] | None = None) -> None:
             frame_of=folded.frame_of.astype(np.int32),
             view_of=folded.view_of.astype(np.int32),
         )
-        save_npz(
-            tmp / "poses.npz",
-            R=poses.R,
-            t=poses.t,
-            valid=poses.valid,
-            neck=poses.neck,
-            gaze=poses.gaze,
-            gaze_valid=poses.gaze_valid,
-            body_R=poses.body_R,
-            landmarks_world=poses.landmarks_world,
-        )
+        save_studio_poses(tmp / "poses.npz", poses)
         labels = [f"f{f} cam{bundle.camera_ids[v]}" for f, v in zip(folded.frame_of, folded.view_of)]
-        picks = figures.write_overlays(
-            tmp / "overlay.png",
-            inputs.frames,
-            camera_vertices(result),
-            template.faces,
-            inputs.K,
-            inputs.points[:, :68],
-            projected_landmarks(result, template, inputs),
-            labels,
-        )
-        figures.plot_losses(tmp / "loss.png", result.history, args.subject)
-        pd.DataFrame(result.history).to_csv(tmp / "loss.csv", index=False, float_format="%.6g")
+        picks = figures.write_tracking_figures(tmp, result, template, inputs, labels, args.subject)
         atomic_write_json(tmp / "report.json", report)
         run.figures.update(
             frames=bundle.frames,

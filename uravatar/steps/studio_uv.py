@@ -17,24 +17,25 @@ and manifest.json (docs/studio_capture.md); the folder appears atomically.
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
 
-from uravatar.appearance.albedo import AlbedoSettings, estimate_albedo
+from uravatar.appearance.albedo import AlbedoEstimate, AlbedoSettings, estimate_albedo
 from uravatar.appearance.artifacts import write_albedo_stage, write_uv_stage
 from uravatar.appearance.face_region import face_region_texels, template_face_region
 from uravatar.appearance.geometry_maps import geometry_maps
-from uravatar.appearance.screen import frame_geometries
+from uravatar.appearance.screen import ScreenGeometry, frame_geometries
 from uravatar.appearance.uv_atlas import atlas_texels
-from uravatar.appearance.uv_bake import BakeSettings, unwrap_frames
-from uravatar.geometry.head_template import head_template
+from uravatar.appearance.uv_bake import BakeSettings, UnwrapResult, unwrap_frames
+from uravatar.geometry.head_template import HeadTemplate, head_template
 from uravatar.io.arrays import load_npz
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.steps._common import base_parser, run_cli, start_single_threaded
-from uravatar.studio.capture import read_studio_bundle, read_views
+from uravatar.studio.capture import StudioBundle, read_studio_bundle, read_views
 from uravatar.studio.samples import write_samples
 from uravatar.studio.uv_layout import template_uv_atlas
 
@@ -75,7 +76,7 @@ def _read_track(folder: Path, subject: str) -> tuple[dict, dict]:
     return out[0], out[1]
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--capture", type=Path, required=True, help="the studio capture bundle")
@@ -87,12 +88,13 @@ def main(argv: list[str] | None = None) -> None:
         "--uv-size", type=int, required=True, help="texels per side of the prior's input maps"
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
-    log = start_single_threaded(args, STAGE)
+    return parser
 
-    bundle = read_studio_bundle(args.capture, args.subject, STAGE)
-    track, poses = _read_track(args.track, args.subject)
-    template = head_template(args.template_columns, args.template_rows, args.eye_segments)
+
+def _lit_views(
+    args: argparse.Namespace, bundle: StudioBundle, track: dict, template: HeadTemplate
+) -> np.ndarray:
+    """The tracked observations (frame × view) lit by every light, checked against the template."""
     if track["vertices"].shape[1] != template.vertices.shape[0]:
         raise StageInputError(
             STAGE,
@@ -100,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
             f"01_track has {track['vertices'].shape[1]} vertices, the template {template.vertices.shape[0]}",
             f"rerun studio_track with the same template sizes (delete results/studio/{args.subject}/01_track)",
         )
-    frame_of, view_of, valid = track["frame_of"], track["view_of"], track["valid"].astype(bool)
+    frame_of, valid = track["frame_of"], track["valid"].astype(bool)
     lit = np.flatnonzero(valid & bundle.lights.full_on[frame_of])
     if lit.size < 2:
         raise StageInputError(
@@ -109,23 +111,20 @@ def main(argv: list[str] | None = None) -> None:
             f"only {lit.size} tracked views have all lights on",
             "the capture needs fully lit frames (pattern lighting every light) with a head pose",
         )
+    return lit
 
-    run = StageRun(
-        stage=STAGE,
-        subject=args.subject,
-        params={
-            "template": [args.template_columns, args.template_rows, args.eye_segments],
-            "uv_size": args.uv_size,
-            "albedo": AlbedoSettings(),
-            "bake": BakeSettings(),
-        },
-    )
-    for name in ("capture.json", "calibration.json", "lights.json"):
-        run.add_input(name, args.capture / name)
-    run.add_input("images", args.capture / "images")
-    run.add_input("tracking", args.track / "tracking.npz")
-    run.add_input("poses", args.track / "poses.npz")
 
+def _albedo(
+    args: argparse.Namespace,
+    bundle: StudioBundle,
+    track: dict,
+    poses: dict,
+    template: HeadTemplate,
+    lit: np.ndarray,
+) -> tuple[AlbedoEstimate, np.ndarray, list[ScreenGeometry]]:
+    """The fully lit observations' shared albedo (the rig's light one SH in the world), their
+    images and screen geometry."""
+    frame_of, view_of = track["frame_of"], track["view_of"]
     frames_lit = np.unique(frame_of[lit])
     images, masks = read_views(bundle, frames_lit, args.subject, STAGE)
     row = {int(f): i for i, f in enumerate(frames_lit)}
@@ -156,9 +155,27 @@ def main(argv: list[str] | None = None) -> None:
         geometries=geometries,
         reference_vertices=template_face_region(template),
     )
+    return estimate, obs_images, geometries
 
-    atlas = template_uv_atlas(template, args.uv_size)
-    texels = atlas_texels(atlas)
+
+def _maps(
+    args: argparse.Namespace,
+    bundle: StudioBundle,
+    track: dict,
+    poses: dict,
+    template: HeadTemplate,
+    lit: np.ndarray,
+    estimate: AlbedoEstimate,
+    geometries: list[ScreenGeometry],
+) -> tuple[UnwrapResult, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(T_mean baked from the lit views' albedo, G_mean over the frames with a head pose, ΔG of
+    every frame's first view, the face region's texels, the covered texels) in the template grid's
+    UV layout."""
+    frame_of = track["frame_of"]
+    vertices = track["vertices"][lit].astype(np.float64)
+    faces = np.asarray(track["faces"], np.int64)
+    head_R, head_t, K = track["head_R"][lit], track["head_t"][lit], track["K"][lit]
+    texels = atlas_texels(template_uv_atlas(template, args.uv_size))
     t_mean = unwrap_frames(
         estimate.screen_albedo,
         estimate.confidence,
@@ -168,7 +185,7 @@ def main(argv: list[str] | None = None) -> None:
         head_t,
         K,
         texels,
-        weld=weld,
+        weld=template.rig.weld,
         settings=BakeSettings(),
         geometries=geometries,
     )
@@ -177,11 +194,43 @@ def main(argv: list[str] | None = None) -> None:
         track["vertices"][first_view], faces, texels, mean_frames=poses["valid"].astype(bool)
     )
     face_texels = face_region_texels(texels.face, texels.barycentrics, faces, template_face_region(template))
+    return t_mean, g_mean, delta_g, face_texels, texels.covered
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    log = start_single_threaded(args, STAGE)
+
+    bundle = read_studio_bundle(args.capture, args.subject, STAGE)
+    track, poses = _read_track(args.track, args.subject)
+    template = head_template(args.template_columns, args.template_rows, args.eye_segments)
+    lit = _lit_views(args, bundle, track, template)
+    run = StageRun(
+        stage=STAGE,
+        subject=args.subject,
+        params={
+            "template": [args.template_columns, args.template_rows, args.eye_segments],
+            "uv_size": args.uv_size,
+            "albedo": AlbedoSettings(),
+            "bake": BakeSettings(),
+        },
+    )
+    for name in ("capture.json", "calibration.json", "lights.json"):
+        run.add_input(name, args.capture / name)
+    run.add_input("images", args.capture / "images")
+    run.add_input("tracking", args.track / "tracking.npz")
+    run.add_input("poses", args.track / "poses.npz")
+
+    estimate, obs_images, geometries = _albedo(args, bundle, track, poses, template, lit)
+    t_mean, g_mean, delta_g, face_texels, covered = _maps(
+        args, bundle, track, poses, template, lit, estimate, geometries
+    )
+    valid = track["valid"].astype(bool)
 
     with atomic_directory(args.out) as tmp:
         albedo_figures = write_albedo_stage(tmp, estimate, obs_images, lit, per_frame=False)
         figures = write_uv_stage(
-            tmp, t_mean, g_mean, delta_g, face_texels, texels.covered, None, np.arange(bundle.frames)
+            tmp, t_mean, g_mean, delta_g, face_texels, covered, None, np.arange(bundle.frames)
         )
         samples = write_samples(
             tmp / "samples.npz",

@@ -71,7 +71,7 @@ def _load_environment(subject: str, name: str, path: Path):
     return env
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--seed", type=int, required=True)
@@ -89,7 +89,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--out", type=Path, required=True)
     add_preset_argument(parser)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
     log = start(args, STAGE)
     preset = preset_from(args)
     settings = PhoneScanSettings(capture=args.capture)

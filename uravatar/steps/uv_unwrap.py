@@ -19,6 +19,7 @@ atomically. Missing, corrupt or stale inputs: exit status 2, nothing written.
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -26,11 +27,11 @@ import numpy as np
 from uravatar.appearance import inputs as appearance_inputs
 from uravatar.appearance.artifacts import write_prior_maps, write_uv_stage
 from uravatar.appearance.face_region import face_region_texels, template_face_region
-from uravatar.appearance.geometry_maps import geometry_maps
-from uravatar.appearance.screen import frame_geometries
-from uravatar.appearance.uv_atlas import atlas_texels
-from uravatar.appearance.uv_bake import BakeSettings, unwrap_frames
-from uravatar.geometry.head_template import head_template
+from uravatar.appearance.inputs import Tracking
+from uravatar.appearance.uv_atlas import UVAtlas, atlas_texels
+from uravatar.appearance.uv_bake import BakeSettings
+from uravatar.appearance.uv_maps import bake_subject_maps, tracked_geometries
+from uravatar.geometry.head_template import HeadTemplate, head_template
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
@@ -53,7 +54,7 @@ OUTPUTS = (
 PRIOR_OUTPUTS = ("prior/t_mean.exr", "prior/t_mean.png", "prior/g_mean.exr", "prior/delta_g.npz")
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument(
@@ -77,9 +78,12 @@ def main(argv: list[str] | None = None) -> None:
         help="also write T_mean, G_mean and ΔG in the prior's UV layout at this size (prior/)",
     )
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args(argv)
-    log = start_single_threaded(args, STAGE)
+    return parser
 
+
+def _read_inputs(args: argparse.Namespace) -> tuple[HeadTemplate, Tracking, dict, np.ndarray, UVAtlas]:
+    """(template, 05_albedo's frames' tracking, 05_albedo, their masks, the UV atlas), checked
+    against each other."""
     template = head_template(args.template_columns, args.template_rows, args.eye_segments)
     tracking = appearance_inputs.read_tracking(args.mesh_track, args.subject, STAGE)
     appearance_inputs.check_template(tracking, template, args.subject, STAGE)
@@ -97,8 +101,16 @@ def main(argv: list[str] | None = None) -> None:
         args.landmarks, frame_ids, args.subject, STAGE, albedo["albedo"].shape[1:3]
     )
     atlas = appearance_inputs.read_uv_atlas(args.atlas, template, args.uv_size, args.subject, STAGE)
-    settings = BakeSettings()
+    return template, tracked, albedo, masks, atlas
 
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    log = start_single_threaded(args, STAGE)
+
+    template, tracked, albedo, masks, atlas = _read_inputs(args)
+    frame_ids = albedo["frame"]
+    settings = BakeSettings()
     run = StageRun(
         stage=STAGE,
         subject=args.subject,
@@ -118,35 +130,10 @@ def main(argv: list[str] | None = None) -> None:
     for name, path in run.params["input_paths"].items():
         run.add_input(name, path)
 
-    height, width = masks.shape[1:3]
     texels = atlas_texels(atlas)
-    geometries = frame_geometries(
-        tracked.vertices,
-        tracked.faces,
-        tracked.head_R,
-        tracked.head_t,
-        tracked.K,
-        width,
-        height,
-        masks,
-        tracked.weld,
-    )
-    t_mean = unwrap_frames(
-        albedo["albedo"],
-        albedo["confidence"],
-        tracked.vertices,
-        tracked.faces,
-        tracked.head_R,
-        tracked.head_t,
-        tracked.K,
-        texels,
-        weld=tracked.weld,
-        settings=settings,
-        geometries=geometries,
-    )
-    # G_mean over the neutral orbit (the identity's rest shape); all frames when there is none.
-    g_mean, delta_g = geometry_maps(
-        tracked.vertices, tracked.faces, texels, mean_frames=tracked.static if tracked.static.any() else None
+    geometries = tracked_geometries(tracked, masks)
+    t_mean, g_mean, delta_g = bake_subject_maps(
+        albedo["albedo"], albedo["confidence"], tracked, texels, settings, geometries
     )
     face_texels = face_region_texels(
         texels.face, texels.barycentrics, tracked.faces, template_face_region(template)
@@ -155,26 +142,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.prior_uv_size:
         # The prior reads the template grid's own UV layout (docs/studio_capture.md, 02_uv).
         prior_texels = atlas_texels(template_uv_atlas(template, args.prior_uv_size))
-        prior_t_mean = unwrap_frames(
-            albedo["albedo"],
-            albedo["confidence"],
-            tracked.vertices,
-            tracked.faces,
-            tracked.head_R,
-            tracked.head_t,
-            tracked.K,
-            prior_texels,
-            weld=tracked.weld,
-            settings=settings,
-            geometries=geometries,
+        prior_maps = bake_subject_maps(
+            albedo["albedo"], albedo["confidence"], tracked, prior_texels, settings, geometries
         )
-        prior_g_mean, prior_delta_g = geometry_maps(
-            tracked.vertices,
-            tracked.faces,
-            prior_texels,
-            mean_frames=tracked.static if tracked.static.any() else None,
-        )
-        prior_maps = (prior_t_mean, prior_g_mean, prior_delta_g)
 
     with atomic_directory(args.out) as tmp:
         figures = write_uv_stage(tmp, t_mean, g_mean, delta_g, face_texels, texels.covered, atlas, frame_ids)

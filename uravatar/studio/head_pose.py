@@ -12,6 +12,7 @@ template's eyeball centre to the triangulated iris in the head frame.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -24,6 +25,7 @@ from uravatar.capture.triangulation import (
     umeyama,
 )
 from uravatar.geometry.head_template import HeadTemplate
+from uravatar.io.arrays import save_npz
 from uravatar.studio.capture import StudioBundle
 
 STABLE_LANDMARKS = np.array(
@@ -129,3 +131,18 @@ def estimate_studio_poses(
             if direction[2] >= cos_max:
                 gaze[f, e], gaze_valid[f, e] = direction, True
     return StudioPoses(R, t, valid, neck, gaze, gaze_valid, world, rms, body)
+
+
+def save_studio_poses(path: Path, poses: StudioPoses) -> Path:
+    """01_track's poses.npz (docs/studio_capture.md): the one writer of the artifact."""
+    return save_npz(
+        path,
+        R=poses.R,
+        t=poses.t,
+        valid=poses.valid,
+        neck=poses.neck,
+        gaze=poses.gaze,
+        gaze_valid=poses.gaze_valid,
+        body_R=poses.body_R,
+        landmarks_world=poses.landmarks_world,
+    )

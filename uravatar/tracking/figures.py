@@ -6,13 +6,18 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pandas as pd
 import torch
 
 from uravatar.appearance.screen import vertex_normals
+from uravatar.geometry.head_template import HeadTemplate
 from uravatar.geometry.rasterizer import rasterize_screen
 from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.images import contact_sheet, write_png
+from uravatar.tracking.fitting import TrackingResult
+from uravatar.tracking.inputs import MeshTrackInputs
 from uravatar.tracking.losses import project
+from uravatar.tracking.report import camera_vertices, projected_landmarks
 
 
 def overlay_frame(
@@ -94,3 +99,30 @@ def plot_losses(path: Path, history: list[dict], subject: str) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def write_tracking_figures(
+    folder: Path,
+    result: TrackingResult,
+    template: HeadTemplate,
+    inputs: MeshTrackInputs,
+    labels: list[str],
+    subject: str,
+    losses: bool = True,
+) -> list[int]:
+    """overlay.png (the tracked mesh and landmarks on frames spread over the capture) and, with
+    ``losses``, loss.png and loss.csv; returns the overlay's frame indices."""
+    picks = write_overlays(
+        folder / "overlay.png",
+        inputs.frames,
+        camera_vertices(result),
+        template.faces,
+        inputs.K,
+        inputs.points[:, :68],
+        projected_landmarks(result, template, inputs),
+        labels,
+    )
+    if losses:
+        plot_losses(folder / "loss.png", result.history, subject)
+        pd.DataFrame(result.history).to_csv(folder / "loss.csv", index=False, float_format="%.6g")
+    return picks
