@@ -1,4 +1,4 @@
-"""Prefiltering an environment for the specular lobe (``render.radiance_transfer.prefilter_environment``,
+"""Prefiltering an environment for the specular lobe (``render.prefiltered_environment.prefilter_environment``,
 what eval, export and the finetune pay per environment): the current level kernel beside the
 previous formulation (two matmuls and an elementwise product per chunk, 4096-axis chunks), same
 inputs, side by side, with the largest difference of their outputs.
@@ -23,11 +23,15 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from uravatar.render import radiance_transfer  # noqa: E402
+from uravatar.render import prefiltered_environment  # noqa: E402
 from uravatar.render.environments import procedural_environment  # noqa: E402
 from uravatar.render.latlong import latlong_directions  # noqa: E402
 from uravatar.render.lighting import DistantLights, sg_sharpness_from_roughness  # noqa: E402
-from uravatar.render.radiance_transfer import _LOG_FLOOR, PrefilterConfig, latlong_block_lights  # noqa: E402
+from uravatar.render.prefiltered_environment import (  # noqa: E402
+    _LOG_FLOOR,
+    PrefilterConfig,
+    latlong_block_lights,
+)
 
 PREVIOUS_CHUNK = 4096  # the previous PrefilterConfig.chunk_pixels
 
@@ -101,7 +105,7 @@ def main() -> None:
             lambda: ladder(lights, previous_level, PREVIOUS_CHUNK, config), args.repeats
         )
         t_new, (v_new, s_new) = best_time(
-            lambda: ladder(lights, radiance_transfer._prefilter_level, config.chunk_pixels, config),
+            lambda: ladder(lights, prefiltered_environment._prefilter_level, config.chunk_pixels, config),
             args.repeats,
         )
         print(

@@ -20,7 +20,8 @@ import pytest
 import torch
 import trimesh
 
-from uravatar.appearance.albedo import AlbedoEstimate, estimate_albedo
+from uravatar.appearance.albedo import estimate_albedo
+from uravatar.appearance.albedo_settings import AlbedoEstimate
 from uravatar.appearance.artifacts import (
     read_albedo_stage,
     read_lights,

@@ -20,15 +20,13 @@ from uravatar.render.lighting import (
     sg_point_lights,
     sg_sharpness_from_roughness,
 )
+from uravatar.render.prefiltered_environment import PrefilterConfig, prefilter_environment, prefiltered_lookup
 from uravatar.render.radiance_transfer import (
     AppearanceOutput,
     GaussianAppearance,
-    PrefilterConfig,
     RadianceTransferConfig,
     diffuse_radiance,
     lambertian_transfer,
-    prefilter_environment,
-    prefiltered_lookup,
     reflect,
     shade_gaussians,
     specular_normals,

@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 from conftest import REPO
 from uravatar.capture import capture_mode as cm
 from uravatar.capture import segments as seg
-from uravatar.capture.gaze import FRONTAL, gaze_convergence
+from uravatar.capture.gaze import gaze_convergence
+from uravatar.capture.pose_angles import FRONTAL
 from uravatar.tracking.report import TrackingGates, gate_problems
 
 REAL = REPO.parent / "shared" / "data" / "real"

@@ -129,7 +129,7 @@ def test_status_tells_a_running_job_from_a_pending_and_an_interrupted_one(tmp_pa
 
     import pandas as pd
 
-    from uravatar.cli import stage_statuses, started_outputs, workflow_locked
+    from uravatar.workflow_status import stage_statuses, started_outputs, workflow_locked
 
     (tmp_path / "Snakefile").write_text(
         'rule all:\n    input: "results/subjects/demo/04_mesh_track", "results/subjects/demo/05_albedo"\n'

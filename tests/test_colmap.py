@@ -24,6 +24,7 @@ import pytest
 import yaml
 
 from conftest import REPO, synthesize_phone_scan
+from uravatar.capture import similarity as sim
 from uravatar.capture import triangulation as tri
 from uravatar.capture.colmap_sfm.inputs import read_frame_set, read_landmark_inputs
 from uravatar.capture.colmap_sfm.masks import colmap_mask, write_colmap_masks
@@ -174,7 +175,7 @@ def _poses(cameras: list[dict], truth: dict[int, dict]) -> tuple[np.ndarray, ...
 
 
 def _errors(
-    R: np.ndarray, C: np.ndarray, R_gt: np.ndarray, C_gt: np.ndarray, align: tri.Similarity | None
+    R: np.ndarray, C: np.ndarray, R_gt: np.ndarray, C_gt: np.ndarray, align: sim.Similarity | None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-camera rotation error (degrees) and centre error (metres), after mapping the
     estimate by ``align`` (a similarity of its frame onto the GT frame) if given."""
@@ -237,7 +238,7 @@ def test_cameras_match_ground_truth(scan, preset):
 
     R, t, R_gt, t_gt = _poses(neutral, truth)
     C, C_gt = tri.camera_centres(R, t), tri.camera_centres(R_gt, t_gt)
-    gt_align = tri.umeyama(C, C_gt)
+    gt_align = sim.umeyama(C, C_gt)
     rot_a, centre_a = _errors(R, C, R_gt, C_gt, gt_align)
     rot_m, centre_m = _errors(R, C, R_gt, C_gt, None)
     Re, te, Re_gt, te_gt = _poses(expression, truth)
@@ -284,7 +285,7 @@ def test_sequential_matching_with_loop_detection(scan, tmp_path):
     R, t = np.stack([f.R for f in reg]), np.stack([f.t for f in reg])
     R_gt = np.array([truth[f.k]["R"] for f in reg])
     C, C_gt = tri.camera_centres(R, t), tri.camera_centres(R_gt, np.array([truth[f.k]["t"] for f in reg]))
-    rot, _ = _errors(R, C, R_gt, C_gt, tri.umeyama(C, C_gt))
+    rot, _ = _errors(R, C, R_gt, C_gt, sim.umeyama(C, C_gt))
     print(
         f"\nsequential + loop detection: {result.matched_pairs} pairs matched, {result.loop_pairs} loop pairs, neutral median rotation error {np.median(rot):.3f} deg"
     )
@@ -425,39 +426,39 @@ def test_robust_triangulation_rejects_outlying_views():
 
 def test_umeyama_recovers_a_similarity():
     rng = np.random.default_rng(1)
-    truth = tri.Similarity(2.7, _random_rotation(rng), rng.normal(size=3))
+    truth = sim.Similarity(2.7, _random_rotation(rng), rng.normal(size=3))
     src = rng.normal(size=(15, 3))
-    fit = tri.umeyama(src, truth.apply(src))
+    fit = sim.umeyama(src, truth.apply(src))
     assert fit.scale == pytest.approx(truth.scale, rel=1e-12)
     np.testing.assert_allclose(fit.R, truth.R, atol=1e-12)
     np.testing.assert_allclose(fit.t, truth.t, atol=1e-12)
     np.testing.assert_allclose(fit.inverse().apply(truth.apply(src)), src, atol=1e-12)
     mirrored = truth.apply(src) * np.array([-1.0, 1.0, 1.0])
-    assert np.linalg.det(tri.umeyama(src, mirrored).R) > 0  # never a reflection
+    assert np.linalg.det(sim.umeyama(src, mirrored).R) > 0  # never a reflection
 
 
 def test_robust_similarity_trims_outliers_and_tolerates_shape_noise():
     rng = np.random.default_rng(2)
-    truth = tri.Similarity(0.01, _random_rotation(rng), np.array([0.1, -0.2, 0.3]))
+    truth = sim.Similarity(0.01, _random_rotation(rng), np.array([0.1, -0.2, 0.3]))
     src = rng.normal(size=(68, 3)) * 5.0
     dst = truth.apply(src) + rng.normal(size=(68, 3)) * 1e-3  # the subject is not the template
     dst[:5] += 0.05  # five gross outliers
-    fit = tri.robust_similarity(src, dst)
+    fit = sim.robust_similarity(src, dst)
     assert not fit.kept[:5].any() and fit.kept[5:].mean() > 0.9
     assert fit.transform.scale == pytest.approx(truth.scale, rel=5e-3)
     assert tri.rotation_angle_deg(fit.transform.R, truth.R) < 0.2
     assert fit.rms < 3e-3
-    plain = tri.umeyama(src, dst)
+    plain = sim.umeyama(src, dst)
     assert abs(plain.scale - truth.scale) > abs(fit.transform.scale - truth.scale)
     with pytest.raises(ValueError):
-        tri.robust_similarity(src[:4], dst[:4])
+        sim.robust_similarity(src[:4], dst[:4])
 
 
 def test_cameras_follow_the_similarity():
     """A camera moved by transform_camera sees the mapped points at the same pixels, with
     camera coordinates scaled by the similarity's scale (metric depths)."""
     rng = np.random.default_rng(3)
-    s = tri.Similarity(0.2, _random_rotation(rng), rng.normal(size=3))
+    s = sim.Similarity(0.2, _random_rotation(rng), rng.normal(size=3))
     R, t = _ring_cameras(3)
     X = rng.normal(size=(10, 3)) * 0.05
     for Ri, ti in zip(R, t):

@@ -25,7 +25,7 @@ import rawpy
 
 from conftest import REAL_DATA, REPO, synthesize_phone_scan
 from uravatar.capture.frame_sources import VideoSource
-from uravatar.capture.ingest import CSV_COLUMNS
+from uravatar.capture.ingest_writer import CSV_COLUMNS
 from uravatar.capture.selection import (
     REASON_BLURRY,
     REASON_DUPLICATE,

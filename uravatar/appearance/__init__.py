@@ -14,7 +14,8 @@ Modules, one job each:
     artifacts      the stage folders' files (docs/appearance_stages.md)
 """
 
-from uravatar.appearance.albedo import AlbedoEstimate, AlbedoSettings, estimate_albedo
+from uravatar.appearance.albedo import estimate_albedo
+from uravatar.appearance.albedo_settings import AlbedoEstimate, AlbedoSettings
 from uravatar.appearance.face_region import (
     FaceRegionSettings,
     face_region_texels,

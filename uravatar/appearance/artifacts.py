@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import torch
 
-from uravatar.appearance.albedo import AlbedoEstimate
+from uravatar.appearance.albedo_settings import AlbedoEstimate
 from uravatar.appearance.geometry_maps import position_preview
 from uravatar.appearance.illumination import dominant_direction
 from uravatar.appearance.light_init import comparison_image, lights_latlong, lights_sh

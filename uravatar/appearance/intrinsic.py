@@ -37,6 +37,12 @@ from scipy.optimize import nnls
 from scipy.sparse.linalg import splu
 
 from uravatar.appearance.illumination import cone_basis, fit_sh_cone, shading_bands
+from uravatar.appearance.mesh_operators import (
+    edge_weights,
+    interpolation_matrix,
+    mesh_laplacian,
+    unique_edges,
+)
 from uravatar.appearance.transfer import shaded_basis
 from uravatar.render.sh import sh_basis
 
@@ -147,41 +153,6 @@ class IntrinsicResult:
     shared_sh: np.ndarray
     robust_weight: np.ndarray
     history: list[dict] = field(default_factory=list)
-
-
-def unique_edges(edges: np.ndarray) -> np.ndarray:
-    """[E', 2] undirected edges without duplicates and self-loops, sorted."""
-    e = np.unique(np.sort(np.asarray(edges), axis=1), axis=0)
-    return e[e[:, 0] != e[:, 1]]
-
-
-def mesh_laplacian(edges: np.ndarray, num_vertices: int, weights: np.ndarray | None = None) -> sp.csr_matrix:
-    """[U, U] weighted graph Laplacian D − A of unique undirected ``edges [E, 2]``
-    (``unique_edges``) with edge ``weights [E]`` (default 1)."""
-    w = np.ones(len(edges)) if weights is None else np.asarray(weights, np.float64)
-    rows = np.concatenate([edges[:, 0], edges[:, 1]])
-    cols = np.concatenate([edges[:, 1], edges[:, 0]])
-    adj = sp.coo_matrix((np.concatenate([w, w]), (rows, cols)), shape=(num_vertices, num_vertices)).tocsr()
-    return (sp.diags(np.asarray(adj.sum(1)).ravel()) - adj).tocsr()
-
-
-def edge_weights(albedo: np.ndarray, edges: np.ndarray, scale: float) -> np.ndarray:
-    """[E] Welsch weights exp(−½ (Δ/σ)²) of edges from the log-albedo difference Δ across them.
-
-    Welsch rather than Cauchy: a material border must decouple almost completely, or a strong
-    smoothness prior still drags the light to hide it."""
-    if not np.isfinite(scale):
-        return np.ones(len(edges))
-    log = np.log(np.maximum(albedo, 1e-4))
-    diff = np.linalg.norm(log[edges[:, 0]] - log[edges[:, 1]], axis=1)
-    return np.exp(-0.5 * (diff / scale) ** 2)
-
-
-def interpolation_matrix(corners: np.ndarray, barycentrics: np.ndarray, num_vertices: int) -> sp.csr_matrix:
-    """[N, U] sparse barycentric interpolation: (M @ values)[p] = Σ_k b_pk values[corner_pk]."""
-    n = corners.shape[0]
-    rows = np.repeat(np.arange(n), 3)
-    return sp.csr_matrix((barycentrics.ravel(), (rows, corners.ravel())), shape=(n, num_vertices))
 
 
 def cauchy_weight(residual: np.ndarray, scale: float) -> np.ndarray:

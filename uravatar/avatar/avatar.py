@@ -27,7 +27,7 @@ from uravatar.personalize.light_fit import read_fitted_lights
 from uravatar.personalize.personal_texture import read_personal_texture
 from uravatar.personalize.phone_data import read_prior_maps
 from uravatar.render.lighting import DistantLights
-from uravatar.render.radiance_transfer import PrefilteredEnvironment, prefilter_environment
+from uravatar.render.prefiltered_environment import PrefilteredEnvironment, prefilter_environment
 from uravatar.training.prior_data import resize_map_array
 
 FORWARD_GAZE = (0.0, 0.0, 1.0)  # the head frame's +z: straight ahead (uravatar.capture.gaze)

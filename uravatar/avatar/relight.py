@@ -26,7 +26,7 @@ from uravatar.model.render import Lighting
 from uravatar.render.environments import procedural_environment
 from uravatar.render.latlong import latlong_solid_angles
 from uravatar.render.lighting import DistantLights
-from uravatar.render.radiance_transfer import PrefilterConfig, prefilter_environment
+from uravatar.render.prefiltered_environment import PrefilterConfig, prefilter_environment
 
 FITTED = "fitted"  # the label of the fitted lights among environments
 LIBRARY_WIDTH = 256  # lat-long width library maps are built at: a 2° sun covers pixels (1.4° each)

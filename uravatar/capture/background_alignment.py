@@ -124,14 +124,13 @@ def align_rotation(
     return R, count, rms
 
 
-def world_cameras(
-    inputs: HeadPoseInputs, track: PoseTrack, K: np.ndarray, settings: BackgroundSettings
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World → camera of every frame (module docstring, step 6), in the head frame of the
-    static segment. Returns R [K, 3, 3], t [K, 3] and the source [K] (WORLD_*)."""
+def _posed_frames(
+    inputs: HeadPoseInputs, track: PoseTrack
+) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray, np.ndarray]:
+    """The frames whose world → camera is known before any alignment (COLMAP's, the static
+    head's PnP, else the first tracked frame as the rest pose): (those poses, R [K, 3, 3] and
+    t [K, 3] with them filled in, the source [K])."""
     count = inputs.count
-    if inputs.capture_mode == MODE_STILL_CAMERA and not inputs.static.any():
-        return (*fixed_world(track), np.full(count, WORLD_FIXED, dtype=object))
     world: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     source = np.full(count, WORLD_HELD, dtype=object)
     for k in range(count):
@@ -156,6 +155,18 @@ def world_cameras(
         world[first] = (track.R[first], track.t[first])
         source[first] = WORLD_STATIC_HEAD
         R[first], t[first] = world[first]
+    return world, R, t, source
+
+
+def world_cameras(
+    inputs: HeadPoseInputs, track: PoseTrack, K: np.ndarray, settings: BackgroundSettings
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World → camera of every frame (module docstring, step 6), in the head frame of the
+    static segment. Returns R [K, 3, 3], t [K, 3] and the source [K] (WORLD_*)."""
+    count = inputs.count
+    if inputs.capture_mode == MODE_STILL_CAMERA and not inputs.static.any():
+        return (*fixed_world(track), np.full(count, WORLD_FIXED, dtype=object))
+    world, R, t, source = _posed_frames(inputs, track)
     posed = np.array(sorted(world), int)
     if len(posed) == 0:
         return R, t, source

@@ -174,15 +174,8 @@ def face_quality(image: np.ndarray, box: np.ndarray, settings: CheckSettings) ->
     return blur_metric(grey), clipped
 
 
-def assess(
-    images: list[np.ndarray],
-    results: list[FaceMeshResult | None],
-    duration_s: float | None,
-    fps: float | None,
-    settings: CheckSettings = CheckSettings(),
-) -> Assessment:
-    """The checks of the module docstring on the selected frames (sRGB uint8) and their
-    Face Mesh results."""
+def _clip_checks(duration_s: float | None, fps: float | None, settings: CheckSettings) -> list[Check]:
+    """The clip's duration and frame rate, where the source knows them."""
     checks: list[Check] = []
     if duration_s is not None:
         checks.append(
@@ -206,6 +199,19 @@ def assess(
                 "record video at 24 frames/s or more",
             )
         )
+    return checks
+
+
+def assess(
+    images: list[np.ndarray],
+    results: list[FaceMeshResult | None],
+    duration_s: float | None,
+    fps: float | None,
+    settings: CheckSettings = CheckSettings(),
+) -> Assessment:
+    """The checks of the module docstring on the selected frames (sRGB uint8) and their
+    Face Mesh results."""
+    checks = _clip_checks(duration_s, fps, settings)
     boxes = np.stack([face_box(r) for r in results]) if results else np.zeros((0, 4))
     found = np.isfinite(boxes).all(1)
     fraction = float(found.mean()) if len(found) else 0.0

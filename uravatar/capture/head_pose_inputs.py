@@ -96,12 +96,8 @@ def static_flags(segment: np.ndarray, pattern: str) -> np.ndarray:
     return np.array([bool(regex.search(n)) for n in names])
 
 
-def read_inputs(
-    ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, subject: str, settings: HeadPoseSettings
-) -> HeadPoseInputs:
-    """Loads and checks the 00_ingest, 01_landmarks and (optional) 02_colmap folders."""
-    ingest_dir, landmarks_dir = Path(ingest_dir), Path(landmarks_dir)
-    lm_path = landmarks_dir / "landmarks.npz"
+def _read_landmarks(lm_path: Path, subject: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """01_landmarks' points [K, 70, 2], confidence [K, 70] and valid [K], checked."""
     if not lm_path.is_file():
         raise StageInputError(STAGE, subject, f"{lm_path} does not exist", rerun_fix(subject, "01_landmarks"))
     arrays = load_npz(lm_path)
@@ -121,15 +117,18 @@ def read_inputs(
             f"{lm_path} holds points {points.shape}, confidence {confidence.shape}, valid {valid.shape}; expected [K, 70, 2], [K, 70], [K]",
             rerun_fix(subject, "01_landmarks"),
         )
+    return points, confidence, valid
 
-    capture_path = ingest_dir / "capture.json"
+
+def _read_capture(capture_path: Path, subject: str) -> tuple[dict, int, int]:
+    """00_ingest's capture.json, its frame width and height."""
     if not capture_path.is_file():
         raise StageInputError(
             STAGE, subject, f"{capture_path} does not exist", rerun_fix(subject, "00_ingest")
         )
     try:
         capture = json.loads(capture_path.read_text())
-        width, height = int(capture["width"]), int(capture["height"])
+        return capture, int(capture["width"]), int(capture["height"])
     except (ValueError, KeyError, TypeError) as exc:
         raise StageInputError(
             STAGE,
@@ -138,6 +137,11 @@ def read_inputs(
             rerun_fix(subject, "00_ingest"),
         ) from exc
 
+
+def _frame_times_and_segments(
+    ingest_dir: Path, capture: dict, count: int, lm_path: Path, subject: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each frame's timestamp (or index) and segment name, from frames.csv or capture.json."""
     timestamps = np.arange(count, dtype=float)
     segment = np.array([""] * count, dtype=object)
     ingested = read_ingested_frames(ingest_dir, subject, STAGE)
@@ -149,35 +153,48 @@ def read_inputs(
                 f"{ingest_dir / FRAMES_CSV} selects {ingested.count} frames but {lm_path} has {count}",
                 "rerun 01_landmarks on the current 00_ingest",
             )
-        timestamps = ingested.times_or_indices()
-        segment = ingested.segment
-    else:
-        for seg in capture.get("segments") or []:
-            if seg.get("start") is not None:
-                segment[int(seg["start"]) : int(seg["end"]) + 1] = str(seg["name"])
+        return ingested.times_or_indices(), ingested.segment
+    for seg in capture.get("segments") or []:
+        if seg.get("start") is not None:
+            segment[int(seg["start"]) : int(seg["end"]) + 1] = str(seg["name"])
+    return timestamps, segment
 
-    colmap = {}
-    if colmap_dir is not None:
-        cam_path = Path(colmap_dir) / "cameras.json"
-        if not cam_path.is_file():
-            raise StageInputError(
-                STAGE,
-                subject,
-                f"{cam_path} does not exist",
-                rerun_fix(subject, "02_colmap") + ", or run without --colmap",
-            )
-        colmap = read_colmap_cameras(cam_path, count, subject)
-    capture_mode = ""
-    if colmap_dir is not None and (Path(colmap_dir) / MODE_FILE).is_file():
-        try:
-            capture_mode = str(json.loads((Path(colmap_dir) / MODE_FILE).read_text())["mode"])
-        except (ValueError, KeyError, TypeError) as exc:
-            raise StageInputError(
-                STAGE,
-                subject,
-                f"{Path(colmap_dir) / MODE_FILE} is unreadable ({exc})",
-                rerun_fix(subject, "02_colmap"),
-            ) from exc
+
+def _read_colmap(colmap_dir: Path | None, count: int, subject: str) -> tuple[dict, str]:
+    """02_colmap's cameras and capture mode ("" without a 02_colmap folder or mode file)."""
+    if colmap_dir is None:
+        return {}, ""
+    cam_path = Path(colmap_dir) / "cameras.json"
+    if not cam_path.is_file():
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"{cam_path} does not exist",
+            rerun_fix(subject, "02_colmap") + ", or run without --colmap",
+        )
+    colmap = read_colmap_cameras(cam_path, count, subject)
+    mode_path = Path(colmap_dir) / MODE_FILE
+    if not mode_path.is_file():
+        return colmap, ""
+    try:
+        return colmap, str(json.loads(mode_path.read_text())["mode"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise StageInputError(
+            STAGE, subject, f"{mode_path} is unreadable ({exc})", rerun_fix(subject, "02_colmap")
+        ) from exc
+
+
+def read_inputs(
+    ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, subject: str, settings: HeadPoseSettings
+) -> HeadPoseInputs:
+    """Loads and checks the 00_ingest, 01_landmarks and (optional) 02_colmap folders."""
+    ingest_dir, landmarks_dir = Path(ingest_dir), Path(landmarks_dir)
+    lm_path = landmarks_dir / "landmarks.npz"
+    points, confidence, valid = _read_landmarks(lm_path, subject)
+    count = points.shape[0]
+    capture, width, height = _read_capture(ingest_dir / "capture.json", subject)
+    timestamps, segment = _frame_times_and_segments(ingest_dir, capture, count, lm_path, subject)
+    colmap, capture_mode = _read_colmap(colmap_dir, count, subject)
     static = static_flags(segment, settings.static_segment_pattern)
     if capture_mode in (MODE_STILL_CAMERA, MODE_HANDHELD) and not any(segment):
         static = np.zeros(count, bool)  # the head moves in front of the camera: never the world

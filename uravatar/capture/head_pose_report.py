@@ -25,6 +25,35 @@ def _counts(values: np.ndarray) -> dict[str, int]:
     return {str(n): int(c) for n, c in zip(names, counts)}
 
 
+def _frames_section(inputs: HeadPoseInputs, tracked: TrackedHead) -> dict:
+    track = tracked.track
+    return {
+        "count": inputs.count,
+        "valid": int(track.valid.sum()),
+        "landmarks_valid": int(inputs.valid.sum()),
+        "static_head": int(inputs.static.sum()),
+        "colmap_registered": len(inputs.colmap),
+        "colmap_static_head": int(sum(inputs.static[k] for k in inputs.colmap)),
+        "pnp_solved": int(tracked.have.sum()),
+        "sources": _counts(track.source),
+        "segments": _counts(inputs.segment),
+    }
+
+
+def _intrinsics_section(inputs: HeadPoseInputs, tracked: TrackedHead) -> dict:
+    return {
+        "source": tracked.intrinsics.source,
+        "K": tracked.intrinsics.K.tolist(),
+        "dist": np.asarray(tracked.intrinsics.dist).tolist(),
+        "focal_over_long_side": float(tracked.intrinsics.K[0, 0] / max(inputs.width, inputs.height)),
+        "provided": inputs.provided_intrinsics,
+        "focal_search": tracked.intrinsics.search,
+        "focal_interval_over_long_side": focal_interval(
+            tracked.intrinsics.search, max(inputs.width, inputs.height)
+        ),
+    }
+
+
 def stage_report(
     inputs: HeadPoseInputs, tracked: TrackedHead, measured: "GazeAndNeck", template: "HeadTemplate"
 ) -> dict:
@@ -35,7 +64,8 @@ def stage_report(
     independent of COLMAP) and `subject_pnp_vs_colmap` (against the subject landmarks, which
     COLMAP's cameras helped triangulate), each the smoothed PnP track on the static-head
     frames COLMAP registered."""
-    from uravatar.capture.gaze import gaze_convergence, head_yaw_pitch_roll
+    from uravatar.capture.gaze import gaze_convergence
+    from uravatar.capture.pose_angles import head_yaw_pitch_roll
 
     track = tracked.track
     rms = track.rms_px[np.isfinite(track.rms_px)]
@@ -43,28 +73,8 @@ def stage_report(
     subject_shift = np.linalg.norm(tracked.subject.landmarks - template.landmarks, axis=1)
     neck_deg = np.degrees(np.linalg.norm(measured.neck, axis=1))
     return {
-        "frames": {
-            "count": inputs.count,
-            "valid": int(track.valid.sum()),
-            "landmarks_valid": int(inputs.valid.sum()),
-            "static_head": int(inputs.static.sum()),
-            "colmap_registered": len(inputs.colmap),
-            "colmap_static_head": int(sum(inputs.static[k] for k in inputs.colmap)),
-            "pnp_solved": int(tracked.have.sum()),
-            "sources": _counts(track.source),
-            "segments": _counts(inputs.segment),
-        },
-        "intrinsics": {
-            "source": tracked.intrinsics.source,
-            "K": tracked.intrinsics.K.tolist(),
-            "dist": np.asarray(tracked.intrinsics.dist).tolist(),
-            "focal_over_long_side": float(tracked.intrinsics.K[0, 0] / max(inputs.width, inputs.height)),
-            "provided": inputs.provided_intrinsics,
-            "focal_search": tracked.intrinsics.search,
-            "focal_interval_over_long_side": focal_interval(
-                tracked.intrinsics.search, max(inputs.width, inputs.height)
-            ),
-        },
+        "frames": _frames_section(inputs, tracked),
+        "intrinsics": _intrinsics_section(inputs, tracked),
         "reprojection": {
             "median_rms_px": float(np.median(rms)) if len(rms) else None,
             "template_median_rms_px": float(np.nanmedian(tracked.template_track.rms_px))
@@ -184,7 +194,7 @@ def plot_poses(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from uravatar.capture.gaze import gaze_yaw_pitch, head_yaw_pitch_roll, yaw_pitch_roll
+    from uravatar.capture.pose_angles import gaze_yaw_pitch, head_yaw_pitch_roll, yaw_pitch_roll
 
     k = np.arange(inputs.count)
     head = np.degrees(head_yaw_pitch_roll(tracked.track.R))

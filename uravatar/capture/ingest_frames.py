@@ -1,6 +1,6 @@
 """00_ingest's ``frames.csv``, read in one place.
 
-The table has one row per source frame (``uravatar.capture.ingest.CSV_COLUMNS``); the rows with
+The table has one row per source frame (``uravatar.capture.ingest_writer.CSV_COLUMNS``); the rows with
 ``output`` ≥ 0 are the frames 00_ingest wrote, as ``frames/{output:05d}.png``. Every later stage
 that needs the source frame index, the timestamps or the segment labels of those frames reads
 them through :func:`read_ingested_frames`, so the table is parsed and checked the same way

@@ -129,6 +129,28 @@ def ici_smooth(
     return out, chosen
 
 
+def _flag_outliers(
+    R: np.ndarray,
+    t: np.ndarray,
+    times: np.ndarray,
+    frames: np.ndarray,
+    rot_limit: float,
+    trans_limit: float,
+    outlier: np.ndarray,
+) -> None:
+    """Sets ``outlier`` of the poses of ``frames`` far from the interpolation of both their
+    neighbours; the tolerance grows with how far the neighbours are apart, so a fast orbit does
+    not flag its own frames."""
+    for prev, k, nxt in zip(frames[:-2], frames[1:-1], frames[2:]):
+        pred_R = Slerp(times[[prev, nxt]], Rotation.from_matrix(R[[prev, nxt]]))(times[k]).as_matrix()
+        lam = (times[k] - times[prev]) / (times[nxt] - times[prev])
+        pred_t = (1 - lam) * t[prev] + lam * t[nxt]
+        rot_tol = max(rot_limit, 0.5 * float(rotation_angle_deg(R[prev], R[nxt])))
+        trans_tol = max(trans_limit, 0.5 * float(np.linalg.norm(t[nxt] - t[prev])))
+        if rotation_angle_deg(pred_R, R[k]) > rot_tol or np.linalg.norm(pred_t - t[k]) > trans_tol:
+            outlier[k] = True
+
+
 def smooth_poses(
     R: np.ndarray,
     t: np.ndarray,
@@ -161,16 +183,7 @@ def smooth_poses(
     spacing = np.median(np.diff(times)) if len(times) > 1 else 1.0
     for g in np.unique(groups):
         frames = np.flatnonzero((groups == g) & have)
-        # outliers: far from the interpolation of both neighbours (tolerance grows with how far
-        # the neighbours are apart, so a fast orbit does not flag its own frames)
-        for prev, k, nxt in zip(frames[:-2], frames[1:-1], frames[2:]):
-            pred_R = Slerp(times[[prev, nxt]], Rotation.from_matrix(R[[prev, nxt]]))(times[k]).as_matrix()
-            lam = (times[k] - times[prev]) / (times[nxt] - times[prev])
-            pred_t = (1 - lam) * t[prev] + lam * t[nxt]
-            rot_tol = max(rot_limit, 0.5 * float(rotation_angle_deg(R[prev], R[nxt])))
-            trans_tol = max(trans_limit, 0.5 * float(np.linalg.norm(t[nxt] - t[prev])))
-            if rotation_angle_deg(pred_R, R[k]) > rot_tol or np.linalg.norm(pred_t - t[k]) > trans_tol:
-                outlier[k] = True
+        _flag_outliers(R, t, times, frames, rot_limit, trans_limit, outlier)
         keep = frames[~outlier[frames]]
         if len(keep) < 3:
             continue

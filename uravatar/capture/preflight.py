@@ -18,7 +18,8 @@ from uravatar.capture import capture_check as check
 from uravatar.capture import capture_mode as cm
 from uravatar.capture import landmark_layouts as layouts
 from uravatar.capture.frame_sources import VIDEO, folder_kind
-from uravatar.capture.ingest import analyse_capture, assess_capture, open_capture, select_capture
+from uravatar.capture.ingest import analyse_capture, assess_capture, select_capture
+from uravatar.capture.ingest_sources import open_capture
 from uravatar.capture.landmarks import yaw_proxy
 from uravatar.capture.selection import SelectionSettings
 from uravatar.io.errors import StageInputError

@@ -147,7 +147,7 @@ class HeldoutEnvironment:
 
 def neck_axis_angle(yaw_pitch_roll: np.ndarray, world_to_body: np.ndarray | None = None) -> np.ndarray:
     """The synthetic neck (yaw, pitch, roll; uravatar.headmodel.rig.neck_rotation, a head → world
-    rotation about NECK_PIVOT) as our axis-angle [3] (uravatar.capture.gaze.neck_rotations),
+    rotation about NECK_PIVOT) as our axis-angle [3] (uravatar.capture.pose_angles.neck_rotations),
     expressed in the body frame when ``world_to_body`` [3, 3] is given (conjugation)."""
     N = neck_rotation(np.asarray(yaw_pitch_roll, np.float64))
     if world_to_body is not None:

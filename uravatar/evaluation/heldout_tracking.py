@@ -35,8 +35,9 @@ from uravatar.io.images import read_exr
 from uravatar.studio.capture import StudioBundle
 from uravatar.studio.head_pose import StudioPoseSettings, estimate_studio_poses
 from uravatar.studio.tracking import fold_views, studio_track_settings
-from uravatar.tracking.fitting import MeshTrackSettings, track_mesh
+from uravatar.tracking.fitting import track_mesh
 from uravatar.tracking.report import tracking_report
+from uravatar.tracking.settings import MeshTrackSettings
 
 IMAGE_PATTERN = "images/cam{camera}/{frame:06d}.exr"
 

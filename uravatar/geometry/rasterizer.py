@@ -23,6 +23,10 @@ i.e. its vertices appear counter-clockwise in the image as a viewer sees it
 (equivalently, its right-hand-rule normal ``(v1 - v0) x (v2 - v0)`` points
 towards the camera). In pixel coordinates (v down) this is a *negative* signed
 area ``(u1 - u0)(v2 - v0) - (v1 - v0)(u2 - u0) < 0``.
+
+Why this is long: the two passes are one algorithm (cull and box, split into memory-bounded
+bands, cover, z-merge, recompute with autograd) over private work-item types, with the three
+public entries (screen, perspective, orthographic) and the interpolation every caller uses.
 """
 
 from __future__ import annotations

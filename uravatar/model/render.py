@@ -15,7 +15,8 @@ from torch import Tensor
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.model.assembly import PriorGaussians
 from uravatar.render.lighting import DistantLights
-from uravatar.render.radiance_transfer import PrefilteredEnvironment, shade_gaussians
+from uravatar.render.prefiltered_environment import PrefilteredEnvironment
+from uravatar.render.radiance_transfer import shade_gaussians
 from uravatar.render.splatting import SplatSettings, splat
 
 Lighting = DistantLights | PrefilteredEnvironment

@@ -34,10 +34,11 @@ from uravatar.model.config import ModelConfig
 from uravatar.model.losses import ssim_loss
 from uravatar.personalize.personal_texture import PARAMETER, PersonalizedPrior
 from uravatar.render.lighting import DistantLights
-from uravatar.render.radiance_transfer import prefilter_environment
-from uravatar.training.loop import TrainTask, unwrap_model
+from uravatar.render.prefiltered_environment import prefilter_environment
+from uravatar.training.loop import unwrap_model
 from uravatar.training.prior_data import PriorBatch, PriorCorpus
 from uravatar.training.prior_task import batch_loss, render_batch, reparameterization_noise
+from uravatar.training.task import TrainTask
 
 VGG16_LAYERS = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512)  # through relu4_3
 # Parts of the prior that can be kept frozen (UniversalPrior's submodules, Sec. 3.2.5's groups Φ).

@@ -110,6 +110,65 @@ class PhoneStages:
         return cls(*(Path(getattr(args, name)) for name in PHONE_STAGE_ARGUMENTS))
 
 
+def _chosen_frames(
+    delta_frames: np.ndarray,
+    static: np.ndarray,
+    max_frames: int,
+    neutral_only: bool,
+    exclude: np.ndarray | None,
+    frame_ids: np.ndarray | None,
+    subject: str,
+    stage: str,
+) -> np.ndarray:
+    """``frame_ids`` when given (each must have a ΔG), else up to ``max_frames`` spread over the
+    frames with a ΔG, less ``exclude``."""
+    if frame_ids is not None:
+        missing = np.setdiff1d(frame_ids, delta_frames)
+        if missing.size:
+            raise StageInputError(
+                stage,
+                subject,
+                f"06_uv has no ΔG of frames {missing.tolist()}",
+                "rerun uv_unwrap on the current 04_mesh_track",
+            )
+        return np.asarray(frame_ids, np.int64)
+    pool = delta_frames if exclude is None else delta_frames[~np.asarray(exclude, bool)[delta_frames]]
+    return select_frames(pool, static, max_frames, neutral_only)
+
+
+def _read_frame(
+    stages: PhoneStages, k: int, image_scale: float, subject: str, stage: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """00_ingest's linear image [H, W, 3] and 01_landmarks' person mask [H, W] of frame ``k``,
+    resampled by ``image_scale`` (area filter)."""
+    image_path, mask_path = (
+        stages.ingest / "linear" / f"{k:05d}.exr",
+        stages.landmarks / "masks" / f"{k:05d}.png",
+    )
+    try:
+        image = read_exr(image_path)[..., :3].astype(np.float32)
+        mask = read_png(mask_path)
+    except Exception as exc:  # noqa: BLE001
+        raise StageInputError(
+            stage,
+            subject,
+            f"{image_path} or {mask_path} is missing or unreadable",
+            "rerun ingest and landmarks",
+        ) from exc
+    mask = (mask if mask.ndim == 2 else mask[..., 0]) > 127
+    if image_scale != 1.0:
+        size = (max(8, round(image.shape[1] * image_scale)), max(8, round(image.shape[0] * image_scale)))
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        mask = cv2.resize(mask.astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0.5
+    return image, mask
+
+
+def _per_sample(array: np.ndarray, count: int) -> torch.Tensor:
+    """One light set [K, 3] repeated for ``count`` samples, float32."""
+    array = np.asarray(array, np.float64)
+    return torch.as_tensor(np.broadcast_to(array, (count, *array.shape)).copy(), dtype=torch.float32)
+
+
 def load_phone_subject(
     subject: str,
     stages: PhoneStages,
@@ -128,80 +187,39 @@ def load_phone_subject(
     resamples frames and masks (area filter) and scales the intrinsics to match. ``exclude``
     [K] bool: frames never taken (the self-reenactment hold-out, uravatar.evaluation.
     reenactment); ``frame_ids``: exactly these frames instead of a selection."""
-    ingest, landmarks, head_pose, mesh_track, uv, lights = (
-        stages.ingest,
-        stages.landmarks,
-        stages.head_pose,
-        stages.mesh_track,
-        stages.uv,
-        stages.light_init,
-    )
-    track = _load(mesh_track / "tracking.npz", stage, subject, "04_mesh_track")
-    poses = _load(head_pose / "poses.npz", stage, subject, "03_head_pose")
-    delta = _load(uv / "prior" / "delta_g.npz", stage, subject, "06_uv")
-    init = _load(lights / "lights_init.npz", stage, subject, "07_light_init")
-    t_mean, g_mean = read_prior_maps(uv, subject, stage)
+    track = _load(stages.mesh_track / "tracking.npz", stage, subject, "04_mesh_track")
+    poses = _load(stages.head_pose / "poses.npz", stage, subject, "03_head_pose")
+    delta = _load(stages.uv / "prior" / "delta_g.npz", stage, subject, "06_uv")
+    init = _load(stages.light_init / "lights_init.npz", stage, subject, "07_light_init")
+    t_mean, g_mean = read_prior_maps(stages.uv, subject, stage)
     delta_frames = np.asarray(delta["frame"], np.int64)
-    if frame_ids is not None:
-        missing = np.setdiff1d(frame_ids, delta_frames)
-        if missing.size:
-            raise StageInputError(
-                stage,
-                subject,
-                f"06_uv has no ΔG of frames {missing.tolist()}",
-                "rerun uv_unwrap on the current 04_mesh_track",
-            )
-        frames = np.asarray(frame_ids, np.int64)
-    else:
-        pool = delta_frames if exclude is None else delta_frames[~np.asarray(exclude, bool)[delta_frames]]
-        frames = select_frames(pool, np.asarray(track["static"], bool), max_frames, neutral_only)
+    static = np.asarray(track["static"], bool)
+    frames = _chosen_frames(
+        delta_frames, static, max_frames, neutral_only, exclude, frame_ids, subject, stage
+    )
     rows = np.searchsorted(delta_frames, frames)
     neck, gaze = np.asarray(poses["neck"], np.float64)[frames], np.asarray(poses["gaze"], np.float64)[frames]
     cam_R, cam_t = body_to_world(track["head_R"][frames], track["head_t"][frames], neck)  # body → camera
-    n_head = template.num_head_vertices
     tracked_head = head_to_body(track["vertices"][frames].astype(np.float64), neck)
-    images, masks, face_masks = [], [], []
     Ks = np.stack([scaled_intrinsics(track["K"][k], image_scale) for k in frames])
     region = template_face_region(template)
     face_faces = template.faces[(template.face_material == 0) & region[template.faces].all(1)]
+    images, masks, face_masks = [], [], []
     for i, k in enumerate(frames):
-        image_path, mask_path = ingest / "linear" / f"{k:05d}.exr", landmarks / "masks" / f"{k:05d}.png"
-        try:
-            image = read_exr(image_path)[..., :3].astype(np.float32)
-            mask = read_png(mask_path)
-        except Exception as exc:  # noqa: BLE001
-            raise StageInputError(
-                stage,
-                subject,
-                f"{image_path} or {mask_path} is missing or unreadable",
-                "rerun ingest and landmarks",
-            ) from exc
-        mask = (mask if mask.ndim == 2 else mask[..., 0]) > 127
-        if image_scale != 1.0:
-            size = (max(8, round(image.shape[1] * image_scale)), max(8, round(image.shape[0] * image_scale)))
-            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-            mask = cv2.resize(mask.astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0.5
+        image, mask = _read_frame(stages, int(k), image_scale, subject, stage)
         vertices_cam = tracked_head[i] @ cam_R[i].T + cam_t[i]
         face_masks.append(face_region_mask(vertices_cam, face_faces, Ks[i], *image.shape[:2]) & mask)
         images.append(image)
         masks.append(mask)
     f32 = dict(dtype=torch.float32)
-    directions, intensities = (
-        np.asarray(init["directions"], np.float64),
-        np.asarray(init["intensities"], np.float64),
-    )
     count = len(frames)
+    deltas = [resize_map_array(d.astype(np.float32), delta_size) for d in delta["delta_g"][rows]]
     data = SubjectData(
         name=subject,
         t_mean=torch.as_tensor(resize_map_array(t_mean, map_size).transpose(2, 0, 1).copy(), **f32),
         g_mean=torch.as_tensor(resize_map_array(g_mean, map_size).transpose(2, 0, 1).copy(), **f32),
-        delta_g=torch.as_tensor(
-            np.stack(
-                [resize_map_array(d.astype(np.float32), delta_size) for d in delta["delta_g"][rows]]
-            ).transpose(0, 3, 1, 2),
-            **f32,
-        ),
-        tracked=torch.as_tensor(tracked_head[:, :n_head], **f32),
+        delta_g=torch.as_tensor(np.stack(deltas).transpose(0, 3, 1, 2), **f32),
+        tracked=torch.as_tensor(tracked_head[:, : template.num_head_vertices], **f32),
         images=torch.as_tensor(np.stack(images)),
         masks=torch.as_tensor(np.stack(masks), **f32),
         frame=np.arange(count),
@@ -209,12 +227,8 @@ def load_phone_subject(
         camera_R=torch.as_tensor(cam_R, **f32),
         camera_t=torch.as_tensor(cam_t, **f32),
         camera_K=torch.as_tensor(Ks, **f32),
-        light_directions=torch.as_tensor(
-            np.broadcast_to(directions, (count, *directions.shape)).copy(), **f32
-        ),
-        light_irradiance=torch.as_tensor(
-            np.broadcast_to(intensities, (count, *intensities.shape)).copy(), **f32
-        ),
+        light_directions=_per_sample(init["directions"], count),
+        light_irradiance=_per_sample(init["intensities"], count),
         gaze=torch.as_tensor(gaze, **f32),
         neck=torch.as_tensor(neck, **f32),
         full_on=np.ones(count, bool),

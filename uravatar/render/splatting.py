@@ -42,6 +42,12 @@ sparse gather-scatter, :class:`_BlendPairs`, whose transpose is written out):
 
 Pixel centres follow :class:`~uravatar.geometry.camera.PinholeCamera`: pixel
 (row i, col j) is sampled at ``(u, v) = (j, i)``.
+
+Why this is long: the torch path is one algorithm, the numbered steps above, whose private
+types (screen, rows, extents, per-pixel state) pass between its steps and whose one
+hand-written backward sits beside the forward it transposes; the gsplat backend must match it
+constant for constant. Split across modules, the derivation above would no longer sit next to
+the code it explains (the design's CPU rasterizer is ours to own, not a library's).
 """
 
 from __future__ import annotations

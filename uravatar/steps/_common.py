@@ -28,6 +28,14 @@ def base_parser(description: str) -> argparse.ArgumentParser:
     return parser
 
 
+def add_template_arguments(parser: argparse.ArgumentParser) -> None:
+    """--template-columns, --template-rows, --eye-segments: the head template's sizes (the
+    workflow's TEMPLATE_ARGS, from the scale preset)."""
+    parser.add_argument("--template-columns", type=int, required=True)
+    parser.add_argument("--template-rows", type=int, required=True)
+    parser.add_argument("--eye-segments", type=int, required=True)
+
+
 def add_preset_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preset-json",

@@ -21,7 +21,8 @@ import argparse
 from pathlib import Path
 
 from uravatar.appearance import inputs as appearance_inputs
-from uravatar.appearance.albedo import AlbedoSettings, estimate_albedo
+from uravatar.appearance.albedo import estimate_albedo
+from uravatar.appearance.albedo_settings import AlbedoSettings
 from uravatar.appearance.artifacts import write_albedo_stage
 from uravatar.appearance.face_region import template_face_region
 from uravatar.appearance.intrinsic import IntrinsicSettings
@@ -29,7 +30,7 @@ from uravatar.appearance.uv_maps import tracked_geometries
 from uravatar.geometry.head_template import head_template
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
-from uravatar.steps._common import base_parser, run_cli, start_single_threaded
+from uravatar.steps._common import add_template_arguments, base_parser, run_cli, start_single_threaded
 
 STAGE = "albedo"
 OUTPUTS = ("albedo", "shading", "lighting.npz", "vertex_albedo.npz", "albedo_sheet.png")
@@ -47,9 +48,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--mesh-track", type=Path, required=True, help="the subject's 04_mesh_track folder (tracking.npz)"
     )
-    parser.add_argument("--template-columns", type=int, required=True)
-    parser.add_argument("--template-rows", type=int, required=True)
-    parser.add_argument("--eye-segments", type=int, required=True)
+    add_template_arguments(parser)
     parser.add_argument(
         "--min-frames", type=int, default=8, help="fewer valid (tracked) frames than this is an error"
     )

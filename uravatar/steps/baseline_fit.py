@@ -48,7 +48,12 @@ from uravatar.io.color import linear_to_srgb_uint8  # noqa: E402
 from uravatar.io.images import contact_sheet, write_exr, write_png  # noqa: E402
 from uravatar.io.manifest import MANIFEST_NAME, StageRun  # noqa: E402
 from uravatar.personalize.phone_data import PhoneStages, load_phone_subject, sample_cameras  # noqa: E402
-from uravatar.steps._common import base_parser, run_cli, start_single_threaded  # noqa: E402
+from uravatar.steps._common import (  # noqa: E402
+    add_template_arguments,
+    base_parser,
+    run_cli,
+    start_single_threaded,
+)
 from uravatar.training.prior_data import SubjectData  # noqa: E402
 
 STAGE = "baseline_fit"
@@ -86,9 +91,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--subject", required=True)
     for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init"):
         parser.add_argument(f"--{name}", type=Path, required=True)
-    parser.add_argument("--template-columns", type=int, required=True)
-    parser.add_argument("--template-rows", type=int, required=True)
-    parser.add_argument("--eye-segments", type=int, required=True)
+    add_template_arguments(parser)
     parser.add_argument("--iterations", type=int, default=FlareSettings().iterations)
     parser.add_argument("--texture-size", type=int, default=FlareSettings().texture_size)
     parser.add_argument(

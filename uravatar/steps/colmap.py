@@ -55,7 +55,7 @@ from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
-from uravatar.steps._common import base_parser, run_cli, start
+from uravatar.steps._common import add_template_arguments, base_parser, run_cli, start
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -94,9 +94,7 @@ def _parser() -> argparse.ArgumentParser:
         default="warning",
         help="lowest severity of COLMAP's own log lines",
     )
-    parser.add_argument("--template-columns", type=int, required=True)
-    parser.add_argument("--template-rows", type=int, required=True)
-    parser.add_argument("--eye-segments", type=int, required=True)
+    add_template_arguments(parser)
     parser.add_argument("--out", type=Path, required=True)
     return parser
 

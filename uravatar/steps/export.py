@@ -56,7 +56,7 @@ from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.io.mp4 import write_mp4
 from uravatar.personalize.light_fit import LIGHTS_FILE
 from uravatar.render.environments import PROCEDURAL_ENVIRONMENTS
-from uravatar.render.radiance_transfer import latlong_block_lights
+from uravatar.render.prefiltered_environment import latlong_block_lights
 from uravatar.steps._common import base_parser, run_cli, start
 
 STAGE = "export"

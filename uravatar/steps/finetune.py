@@ -59,8 +59,9 @@ from uravatar.personalize.personal_texture import (
 from uravatar.personalize.phone_data import PhoneStages, load_phone_subject
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, train
-from uravatar.training.loop import TrainResult, unwrap_model
+from uravatar.training.loop import unwrap_model
 from uravatar.training.prior_data import PriorCorpus, SubjectData
+from uravatar.training.task import TrainResult
 
 STAGE = "finetune"
 

@@ -31,7 +31,7 @@ from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import load_npz, save_npz
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
-from uravatar.steps._common import base_parser, run_cli, start
+from uravatar.steps._common import add_template_arguments, base_parser, run_cli, start
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -40,9 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--ingest", type=Path, required=True, help="the subject's 00_ingest folder")
     parser.add_argument("--landmarks", type=Path, required=True, help="the subject's 01_landmarks folder")
     parser.add_argument("--colmap", type=Path, default=None, help="the subject's 02_colmap folder (optional)")
-    parser.add_argument("--template-columns", type=int, required=True)
-    parser.add_argument("--template-rows", type=int, required=True)
-    parser.add_argument("--eye-segments", type=int, required=True)
+    add_template_arguments(parser)
     parser.add_argument(
         "--min-frames", type=int, default=8, help="fewer frames with valid landmarks than this is an error"
     )

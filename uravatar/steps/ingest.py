@@ -20,22 +20,18 @@ import cv2
 
 from uravatar.capture.capture_check import CheckSettings, CropSettings
 from uravatar.capture.ingest import (
-    CAPTURE_JSON,
-    FRAMES_CSV,
-    FRAMES_DIR,
-    LINEAR_DIR,
-    SOURCE_KINDS,
     STAGE,
     analyse_capture,
     assess_capture,
     check_settings,
     needs_assessment,
-    open_capture,
     require_usable,
     select_capture,
     subset_annotations,
-    write_ingest,
 )
+from uravatar.capture.ingest_frames import FRAMES_CSV
+from uravatar.capture.ingest_sources import SOURCE_KINDS, open_capture
+from uravatar.capture.ingest_writer import CAPTURE_JSON, FRAMES_DIR, LINEAR_DIR, write_ingest
 from uravatar.capture.selection import SelectionSettings
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.manifest import MANIFEST_NAME, StageRun

@@ -28,9 +28,9 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.images import write_png
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.io.meshes import save_mesh
-from uravatar.steps._common import base_parser, run_cli, start
+from uravatar.steps._common import add_template_arguments, base_parser, run_cli, start
 from uravatar.tracking import figures
-from uravatar.tracking.fitting import STAGES, MeshTrackSettings, TrackingResult, track_mesh
+from uravatar.tracking.fitting import TrackingResult, track_mesh
 from uravatar.tracking.inputs import STAGE, MeshTrackInputs, read_inputs
 from uravatar.tracking.report import (
     TrackingGates,
@@ -38,6 +38,7 @@ from uravatar.tracking.report import (
     save_tracking,
     tracking_report,
 )
+from uravatar.tracking.settings import STAGES, MeshTrackSettings
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -46,9 +47,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--ingest", type=Path, required=True, help="the subject's 00_ingest folder")
     parser.add_argument("--landmarks", type=Path, required=True, help="the subject's 01_landmarks folder")
     parser.add_argument("--head-pose", type=Path, required=True, help="the subject's 03_head_pose folder")
-    parser.add_argument("--template-columns", type=int, required=True)
-    parser.add_argument("--template-rows", type=int, required=True)
-    parser.add_argument("--eye-segments", type=int, required=True)
+    add_template_arguments(parser)
     parser.add_argument("--stages", default=",".join(STAGES), help="a prefix of rigid,identity,expression")
     parser.add_argument(
         "--iterations-scale", type=float, default=1.0, help="multiplies every stage's step count"

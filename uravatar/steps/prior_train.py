@@ -32,7 +32,7 @@ from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.model import LossWeights
 from uravatar.model.checkpoint import model_description
 from uravatar.model.config import ModelConfig, from_preset_name
-from uravatar.steps._common import base_parser, run_cli
+from uravatar.steps._common import add_template_arguments, base_parser, run_cli
 from uravatar.training import (
     LOSS_CSV_NAME,
     LOSS_PNG_NAME,
@@ -44,9 +44,9 @@ from uravatar.training import (
     is_monotone_decreasing,
     train,
 )
-from uravatar.training.loop import TrainResult
 from uravatar.training.prior_data import PriorCorpus, load_subject
 from uravatar.training.prior_task import PriorTask
+from uravatar.training.task import TrainResult
 
 STAGE = "prior_train"
 
@@ -68,9 +68,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar=("NAME", "CAPTURE", "TRACK", "UV"),
         help="a training subject: its capture bundle, 01_track and 02_uv",
     )
-    parser.add_argument("--template-columns", type=int, required=True)
-    parser.add_argument("--template-rows", type=int, required=True)
-    parser.add_argument("--eye-segments", type=int, required=True)
+    add_template_arguments(parser)
     parser.add_argument("--steps", type=int, required=True)
     parser.add_argument("--batch-size", type=int, required=True, help="global batch (all processes)")
     parser.add_argument("--lr", type=float, required=True)

@@ -24,7 +24,7 @@ from uravatar.geometry.head_template import head_template
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
-from uravatar.steps._common import base_parser, run_cli, start
+from uravatar.steps._common import add_template_arguments, base_parser, run_cli, start
 from uravatar.studio.capture import read_studio_bundle, read_views
 from uravatar.studio.head_pose import StudioPoseSettings, estimate_studio_poses, save_studio_poses
 from uravatar.studio.tracking import fold_views, studio_track_settings
@@ -42,9 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--capture", type=Path, required=True, help="the studio capture bundle (capture/ folder)"
     )
-    parser.add_argument("--template-columns", type=int, required=True)
-    parser.add_argument("--template-rows", type=int, required=True)
-    parser.add_argument("--eye-segments", type=int, required=True)
+    add_template_arguments(parser)
     parser.add_argument(
         "--iterations-scale", type=float, default=1.0, help="multiplies every stage's step count"
     )

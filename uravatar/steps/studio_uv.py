@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from uravatar.appearance.albedo import AlbedoEstimate, AlbedoSettings, estimate_albedo
+from uravatar.appearance.albedo import estimate_albedo
+from uravatar.appearance.albedo_settings import AlbedoEstimate, AlbedoSettings
 from uravatar.appearance.artifacts import write_albedo_stage, write_uv_stage
 from uravatar.appearance.face_region import face_region_texels, template_face_region
 from uravatar.appearance.geometry_maps import geometry_maps
@@ -34,7 +35,7 @@ from uravatar.io.arrays import load_npz
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
-from uravatar.steps._common import base_parser, run_cli, start_single_threaded
+from uravatar.steps._common import add_template_arguments, base_parser, run_cli, start_single_threaded
 from uravatar.studio.capture import StudioBundle, read_studio_bundle, read_views
 from uravatar.studio.samples import write_samples
 from uravatar.studio.uv_layout import template_uv_atlas
@@ -81,9 +82,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--subject", required=True)
     parser.add_argument("--capture", type=Path, required=True, help="the studio capture bundle")
     parser.add_argument("--track", type=Path, required=True, help="the subject's 01_track folder")
-    parser.add_argument("--template-columns", type=int, required=True)
-    parser.add_argument("--template-rows", type=int, required=True)
-    parser.add_argument("--eye-segments", type=int, required=True)
+    add_template_arguments(parser)
     parser.add_argument(
         "--uv-size", type=int, required=True, help="texels per side of the prior's input maps"
     )

@@ -17,16 +17,14 @@ from pathlib import Path
 from uravatar.appearance.uv_atlas import UVAtlasSettings, atlas_texels, cached_uv_atlas
 from uravatar.geometry.head_template import head_template
 from uravatar.io.manifest import StageRun
-from uravatar.steps._common import base_parser, run_cli, start_single_threaded
+from uravatar.steps._common import add_template_arguments, base_parser, run_cli, start_single_threaded
 
 STAGE = "uv_atlas"
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
-    parser.add_argument("--template-columns", type=int, required=True)
-    parser.add_argument("--template-rows", type=int, required=True)
-    parser.add_argument("--eye-segments", type=int, required=True)
+    add_template_arguments(parser)
     parser.add_argument(
         "--size",
         type=int,

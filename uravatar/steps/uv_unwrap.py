@@ -35,7 +35,7 @@ from uravatar.geometry.head_template import HeadTemplate, head_template
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
-from uravatar.steps._common import base_parser, run_cli, start_single_threaded
+from uravatar.steps._common import add_template_arguments, base_parser, run_cli, start_single_threaded
 from uravatar.studio.uv_layout import template_uv_atlas
 
 STAGE = "uv_unwrap"
@@ -65,9 +65,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--albedo", type=Path, required=True, help="the subject's 05_albedo folder")
     parser.add_argument("--atlas", type=Path, required=True, help="the template's UV atlas (uv_atlas rule)")
-    parser.add_argument("--template-columns", type=int, required=True)
-    parser.add_argument("--template-rows", type=int, required=True)
-    parser.add_argument("--eye-segments", type=int, required=True)
+    add_template_arguments(parser)
     parser.add_argument(
         "--uv-size", type=int, required=True, help="texels per side (the scale preset's texture_size)"
     )

@@ -138,6 +138,25 @@ def read_lights(path: Path, frames: int, stage: str, subject: str) -> LightRig:
     return LightRig(positions, intensity, patterns, frame_pattern, pattern_intensity)
 
 
+def _present_views(root: Path, frames: int, views: int, stage: str, subject: str) -> np.ndarray:
+    """[frames, views] bool: which views a frame has (views.npz; every one without it)."""
+    present = np.ones((frames, views), bool)
+    if (root / "views.npz").is_file():
+        try:
+            present = np.asarray(load_npz(root / "views.npz")["present"], bool)
+        except (OSError, ValueError, KeyError) as exc:
+            raise _bundle_error(
+                stage, subject, f"{root / 'views.npz'} is unreadable or lacks 'present' ({exc})"
+            ) from exc
+        if present.shape != (frames, views):
+            raise _bundle_error(
+                stage,
+                subject,
+                f"{root / 'views.npz'} covers {present.shape} (frames, views), the capture has {(frames, views)}",
+            )
+    return present
+
+
 def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBundle:
     """Reads and checks the bundle's tables; images and masks load on demand."""
     root = Path(root)
@@ -190,20 +209,7 @@ def read_studio_bundle(root: str | Path, subject: str, stage: str) -> StudioBund
             subject,
             f"{marks_path} holds landmarks of {points.shape[:2]} (frames, views), the capture has {(frames, len(ids))}",
         )
-    present = np.ones((frames, len(ids)), bool)
-    if (root / "views.npz").is_file():
-        try:
-            present = np.asarray(load_npz(root / "views.npz")["present"], bool)
-        except (OSError, ValueError, KeyError) as exc:
-            raise _bundle_error(
-                stage, subject, f"{root / 'views.npz'} is unreadable or lacks 'present' ({exc})"
-            ) from exc
-        if present.shape != (frames, len(ids)):
-            raise _bundle_error(
-                stage,
-                subject,
-                f"{root / 'views.npz'} covers {present.shape} (frames, views), the capture has {(frames, len(ids))}",
-            )
+    present = _present_views(root, frames, len(ids), stage, subject)
     confidence = np.where(present[..., None], confidence, 0.0).astype(np.float32)
     return StudioBundle(
         root,

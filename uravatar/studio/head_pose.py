@@ -18,12 +18,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from uravatar.capture import landmark_layouts as layouts
-from uravatar.capture.triangulation import (
-    TriangulationSettings,
-    robust_similarity,
-    triangulate_landmarks,
-    umeyama,
-)
+from uravatar.capture.similarity import robust_similarity, umeyama
+from uravatar.capture.triangulation import TriangulationSettings, triangulate_landmarks
 from uravatar.geometry.head_template import HeadTemplate
 from uravatar.io.arrays import save_npz
 from uravatar.studio.capture import StudioBundle

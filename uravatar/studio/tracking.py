@@ -22,8 +22,8 @@ import numpy as np
 
 from uravatar.studio.capture import StudioBundle
 from uravatar.studio.head_pose import StudioPoses
-from uravatar.tracking.fitting import MeshTrackSettings
 from uravatar.tracking.inputs import MeshTrackInputs
+from uravatar.tracking.settings import MeshTrackSettings
 
 
 @dataclass(frozen=True)

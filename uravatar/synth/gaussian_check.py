@@ -27,7 +27,7 @@ from uravatar.render.radiance_transfer import (
 )
 from uravatar.render.splatting import SplatSettings, splat
 from uravatar.render.surface_gaussians import SurfaceGaussianSettings, gaussians_on_mesh
-from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings
+from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings, SceneMesh
 from uravatar.synth.subject import Subject
 
 OPACITY = 0.99
@@ -54,15 +54,11 @@ def _texel_values(texture: np.ndarray, size: int, texel: torch.Tensor) -> torch.
     return torch.as_tensor(small, dtype=torch.float64)[texel]
 
 
-def relight_check(
-    subject: Subject,
-    camera: PinholeCamera,
-    light_direction: np.ndarray,
-    irradiance: float,
-    uv_size: int,
-    eye_uv_size: int,
-) -> RelightCheck:
-    mesh, _ = subject.scene(Pose.neutral())
+def _surface_gaussians(
+    subject: Subject, mesh: SceneMesh, uv_size: int, eye_uv_size: int
+) -> tuple[torch.Tensor, ...]:
+    """Gaussians on the GT mesh's skin and eyeballs, one per texel: means, quaternions, scales,
+    smooth normals, albedo, roughness and F0 from the subject's material maps."""
     rig = subject.rig
     vertices = torch.as_tensor(mesh.vertices, dtype=torch.float64)
     uv = torch.as_tensor(mesh.uv, dtype=torch.float64)
@@ -109,6 +105,19 @@ def relight_check(
         f0.append(_texel_values(spec, size, anchors.texel)[:, 0])
     means, quats, scales, normals = (torch.cat(x) for x in (means, quats, scales, normals))
     albedo, rough, f0 = torch.cat(albedo), torch.cat(rough), torch.cat(f0)
+    return means, quats, scales, normals, albedo, rough, f0
+
+
+def relight_check(
+    subject: Subject,
+    camera: PinholeCamera,
+    light_direction: np.ndarray,
+    irradiance: float,
+    uv_size: int,
+    eye_uv_size: int,
+) -> RelightCheck:
+    mesh, _ = subject.scene(Pose.neutral())
+    means, quats, scales, normals, albedo, rough, f0 = _surface_gaussians(subject, mesh, uv_size, eye_uv_size)
 
     config = RadianceTransferConfig()
     color, mono = lambertian_transfer(normals, config)

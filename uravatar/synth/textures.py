@@ -65,6 +65,37 @@ def _smooth_box(x: np.ndarray, lo: float, hi: float, soft: float) -> np.ndarray:
     return np.clip((x - lo) / soft + 0.5, 0, 1) * np.clip((hi - x) / soft + 0.5, 0, 1)
 
 
+def _freckle_factor(
+    rng: np.random.Generator, identity: Identity, size: int, az: np.ndarray, y: np.ndarray
+) -> np.ndarray | None:
+    """The albedo multiplier [size, size, 3] of the identity's freckles over the face (None
+    without freckles); draws from ``rng`` only when there are some."""
+    count = int(identity.freckles * size * size / 150)
+    if not count:
+        return None
+    fy = rng.integers(0, size, count)
+    fx = rng.integers(0, size, count)
+    strength = rng.uniform(0.15, 0.45, count)
+    freckle_map = np.zeros((size, size))
+    np.maximum.at(freckle_map, (fy, fx), strength)
+    freckle_map = cv2.GaussianBlur(freckle_map, (0, 0), 0.7) * 2.5
+    facial = np.exp(-0.5 * ((az / 0.7) ** 2 + ((y + 0.01) / 0.04) ** 2))
+    return (1.0 - np.clip(freckle_map * facial, 0, 0.6))[..., None] ** np.array([0.8, 1.0, 1.2])
+
+
+def _shirt(
+    rng: np.random.Generator, identity: Identity, size: int, az: np.ndarray, y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where the shirt covers the head layout [size, size] (soft edge) and its woven albedo."""
+    shirt = np.clip((SHIRT_HEIGHT - y) / 0.004 + 0.5, 0, 1)
+    pattern = np.sin(az * 24.0) * np.sin(y * 180.0)
+    weave = fractal_noise(rng, size, size // 2, 2)
+    shirt_albedo = np.asarray(identity.shirt_color) * (
+        1.0 + 0.35 * np.sign(pattern)[..., None] + 0.15 * weave[..., None]
+    )
+    return shirt, shirt_albedo
+
+
 def head_maps(
     identity: Identity, size: int, heights_of_v
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -90,16 +121,9 @@ def head_maps(
     )
     albedo *= 1.0 + 0.25 * red[..., None] * np.array([0.3, -0.25, -0.2])
 
-    count = int(identity.freckles * size * size / 150)
-    if count:
-        fy = rng.integers(0, size, count)
-        fx = rng.integers(0, size, count)
-        strength = rng.uniform(0.15, 0.45, count)
-        freckle_map = np.zeros((size, size))
-        np.maximum.at(freckle_map, (fy, fx), strength)
-        freckle_map = cv2.GaussianBlur(freckle_map, (0, 0), 0.7) * 2.5
-        facial = np.exp(-0.5 * ((az / 0.7) ** 2 + ((y + 0.01) / 0.04) ** 2))
-        albedo *= (1.0 - np.clip(freckle_map * facial, 0, 0.6))[..., None] ** np.array([0.8, 1.0, 1.2])
+    freckles = _freckle_factor(rng, identity, size, az, y)
+    if freckles is not None:
+        albedo *= freckles
 
     roughness = 0.48 + 0.04 * mottling
     specular = 0.028 * (1.0 + 0.15 * pores)
@@ -136,12 +160,7 @@ def head_maps(
     specular = specular * (1 - hair) + 0.045 * hair
     scatter = scatter * (1 - 0.8 * hair)
 
-    shirt = np.clip((SHIRT_HEIGHT - y) / 0.004 + 0.5, 0, 1)
-    pattern = np.sin(az * 24.0) * np.sin(y * 180.0)
-    weave = fractal_noise(rng, size, size // 2, 2)
-    shirt_albedo = np.asarray(identity.shirt_color) * (
-        1.0 + 0.35 * np.sign(pattern)[..., None] + 0.15 * weave[..., None]
-    )
+    shirt, shirt_albedo = _shirt(rng, identity, size, az, y)
     albedo = albedo * (1 - shirt[..., None]) + shirt_albedo * shirt[..., None]
     roughness = roughness * (1 - shirt) + 0.85 * shirt
     specular = specular * (1 - shirt) + 0.02 * shirt

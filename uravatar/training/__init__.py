@@ -16,6 +16,7 @@ A training script runs the same way alone (``python -m ...``) and data-parallel
         cleanup_distributed()
 """
 
+from uravatar.training.checkpoints import CHECKPOINT_NAME, CheckpointError
 from uravatar.training.curves import (
     block_means,
     is_monotone_decreasing,
@@ -25,21 +26,9 @@ from uravatar.training.curves import (
     write_loss_csv,
 )
 from uravatar.training.distributed import DistributedContext, cleanup_distributed, distributed_context
-from uravatar.training.loop import (
-    CHECKPOINT_NAME,
-    LOSS_CSV_NAME,
-    LOSS_PNG_NAME,
-    MODEL_NAME,
-    CheckpointError,
-    TrainResult,
-    TrainSettings,
-    TrainTask,
-    batch_indices,
-    learning_rate,
-    rank_indices,
-    train,
-    unwrap_model,
-)
+from uravatar.training.loop import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, train, unwrap_model
+from uravatar.training.schedule import TrainSettings, batch_indices, learning_rate, rank_indices
+from uravatar.training.task import TrainResult, TrainTask
 
 __all__ = [
     "CHECKPOINT_NAME",

@@ -21,8 +21,9 @@ from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.images import write_png
 from uravatar.model import LossWeights, PriorTemplate, UniversalPrior, prior_loss, render_prior
 from uravatar.model.config import ModelConfig
-from uravatar.training.loop import TrainTask, unwrap_model
+from uravatar.training.loop import unwrap_model
 from uravatar.training.prior_data import PriorBatch, PriorCorpus
+from uravatar.training.task import TrainTask
 
 PREVIEW_SAMPLES = 4
 

@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import pycolmap
 
+from uravatar.capture import similarity as sim
 from uravatar.capture import triangulation as tri
 from uravatar.capture.colmap_sfm.model import (
     RegisteredFrame,
@@ -44,7 +45,7 @@ class AlignmentSettings:
     """
 
     triangulation: tri.TriangulationSettings = field(default_factory=tri.TriangulationSettings)
-    similarity: tri.SimilaritySettings = field(default_factory=tri.SimilaritySettings)
+    similarity: sim.SimilaritySettings = field(default_factory=sim.SimilaritySettings)
     max_error_px: float = 4.0
     min_views: int = 3
     min_landmarks: int = 20
@@ -66,7 +67,7 @@ class Alignment:
         reprojection_rms_px: rms reprojection error of the triangulated landmarks.
     """
 
-    transform: tri.Similarity
+    transform: sim.Similarity
     landmarks_colmap: np.ndarray
     triangulated: np.ndarray
     views: int
@@ -275,7 +276,7 @@ def align_to_template(
         )
     rms_px = float(np.sqrt(np.nanmean([r.rms**2 for r in results if r.ok]))) * focal
     try:
-        fit = tri.robust_similarity(X, template_landmarks, np.where(ok, 1.0, 0.0), settings.similarity)
+        fit = sim.robust_similarity(X, template_landmarks, np.where(ok, 1.0, 0.0), settings.similarity)
     except ValueError as exc:
         raise _alignment_error(
             subject, f"no similarity maps the triangulated landmarks onto the template ({exc})"

@@ -153,6 +153,36 @@ def _mapping_options(settings: SfmSettings, threads: int) -> pycolmap.Incrementa
     return options
 
 
+def _match(
+    database: Path, work_dir: Path, pairing: str, settings: SfmSettings, threads: int, keypoints: int
+) -> None:
+    """Feature matching into ``database``: exhaustive, or sequential with loop detection through a
+    vocabulary tree built on the capture's own features (when it has any)."""
+    matching, verification = _matching_options(threads), _verification_options(settings)
+    if pairing == PAIRING_EXHAUSTIVE:
+        pycolmap.match_exhaustive(
+            database, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
+        )
+    else:
+        pairs = pycolmap.SequentialPairingOptions()
+        pairs.overlap = settings.sequential_overlap
+        pairs.quadratic_overlap = True
+        pairs.num_threads = threads
+        words = build_vocab_tree(database, work_dir / VOCAB_TREE_NAME, settings, threads) if keypoints else 0
+        if words:
+            pairs.loop_detection = True
+            pairs.loop_detection_period = settings.loop_period
+            pairs.loop_detection_num_images = settings.loop_num_images
+            pairs.vocab_tree_path = str(work_dir / VOCAB_TREE_NAME)
+        pycolmap.match_sequential(
+            database,
+            matching_options=matching,
+            pairing_options=pairs,
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
+        )
+
+
 def run_sfm(
     frames_dir: Path,
     frames: FrameSet,
@@ -198,29 +228,7 @@ def run_sfm(
         keypoints = db.num_keypoints()
         images = max(db.num_images(), 1)
     pairing = resolve_pairing(settings, len(frames.names))
-    matching, verification = _matching_options(threads), _verification_options(settings)
-    if pairing == PAIRING_EXHAUSTIVE:
-        pycolmap.match_exhaustive(
-            database, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
-        )
-    else:
-        pairs = pycolmap.SequentialPairingOptions()
-        pairs.overlap = settings.sequential_overlap
-        pairs.quadratic_overlap = True
-        pairs.num_threads = threads
-        words = build_vocab_tree(database, work_dir / VOCAB_TREE_NAME, settings, threads) if keypoints else 0
-        if words:
-            pairs.loop_detection = True
-            pairs.loop_detection_period = settings.loop_period
-            pairs.loop_detection_num_images = settings.loop_num_images
-            pairs.vocab_tree_path = str(work_dir / VOCAB_TREE_NAME)
-        pycolmap.match_sequential(
-            database,
-            matching_options=matching,
-            pairing_options=pairs,
-            verification_options=verification,
-            device=pycolmap.Device.cpu,
-        )
+    _match(database, work_dir, pairing, settings, threads, keypoints)
     matched, verified, loops = verified_pairs(database, frames, settings)
     LOG.info(
         "%d images, %.0f features each, %s matching: %d pairs matched, %d verified (%d loop pairs, over %d frames apart)",

@@ -25,7 +25,7 @@ the import can go on without the guessed part.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -143,6 +143,106 @@ def _write_landmarks(tmp: Path, keypoints: list, width: int, height: int, job: _
     return None
 
 
+@dataclass
+class _Annotations:
+    """Every read segment's keypoints, masks, intrinsics and rows, in output order."""
+
+    keypoints: list = field(default_factory=list)
+    masks: list = field(default_factory=list)
+    segments: list[dict] = field(default_factory=list)
+    rows: list[dict] = field(default_factory=list)
+    intrinsics: dict = field(default_factory=dict)
+    mask_records: dict = field(default_factory=dict)
+    frames: int = 0
+
+
+def _present_segments(root: Path, segments: tuple[str, ...], job: _Import) -> list[str]:
+    """The asked-for segments that have frames (the others noted); none is a ``StageInputError``."""
+    assumptions = job.assumptions
+    present = [name for name in segments if _has_frames(root / name, assumptions)]
+    job.notes.extend(
+        f"{name}: skipped, no {assumptions.rgb_zip} or {assumptions.rgb_video}"
+        for name in segments
+        if name not in present
+    )
+    if not present:
+        found = sorted(p.name for p in root.iterdir() if p.is_dir())
+        raise StageInputError(
+            STAGE,
+            job.subject,
+            f"none of the segments {list(segments)} has frames under {root} (folders there: {found})",
+            f"expected segment folders such as {list(assumptions.known_segments)} each with {assumptions.rgb_zip} or {assumptions.rgb_video}",
+        )
+    return present
+
+
+def _annotations(read: list, width: int, height: int, job: _Import) -> _Annotations:
+    """Keypoints, masks and intrinsics of every read segment, checked against the frames' size."""
+    out = _Annotations()
+    start = 0
+    for seg in read:
+        kp, note = segment_keypoints(seg, job.subject, job.assumptions, job.warnings)
+        out.keypoints.append(kp)
+        job.notes.extend([note] if note else [])
+        mk, note, record = segment_masks(seg, width, height, job.subject, job.assumptions, job.warnings)
+        out.masks.append(mk)
+        job.notes.extend([note] if note else [])
+        if record is not None:
+            out.mask_records[seg.name] = record
+        if (seg.folder / job.assumptions.calib).is_file():
+            out.intrinsics[seg.name] = _segment_intrinsics(seg, width, height, job)
+        count = len(seg.frame_keys)
+        out.segments.append({"name": seg.name, "start": start, "end": start + count - 1})
+        out.rows.extend(
+            {"index": start + i, "segment": seg.name, "source": seg.frames_from, "entry": key}
+            for i, key in enumerate(seg.frame_keys)
+        )
+        start += count
+    out.frames = start
+    return out
+
+
+def _record(
+    run: StageRun,
+    tmp: Path,
+    capture: dict,
+    segments_out: list[dict],
+    frames: int,
+    fps_source: str,
+    job: _Import,
+) -> None:
+    """The import's figures and the manifest inside the bundle."""
+    run.figures.update(
+        frames=frames,
+        segments={seg["name"]: seg["end"] - seg["start"] + 1 for seg in segments_out},
+        landmarks=capture.get("landmarks", {}).get("layout"),
+        masks="masks" in capture,
+        intrinsics="provided_intrinsics" in capture,
+        fps_source=fps_source,
+        notes=job.notes,
+        warnings=job.warnings,
+    )
+    run.add_output("capture", tmp)
+    run.write(tmp / "manifest.json")
+
+
+def _goliath_record(
+    heads_dir: Path, present: list[str], read: list, fps_source: str, mask_records: dict, job: _Import
+) -> dict:
+    """capture.json's ``goliath`` entry: where the frames, frame rate and masks came from, what
+    was left out and which layout guesses did not hold."""
+    return {
+        "heads_dir": str(heads_dir),
+        "segments_read": present,
+        "frames_from": {s.name: s.frames_from for s in read},
+        "fps": {"source": fps_source, "segments": {s.name: s.fps_record for s in read}},
+        "segmentations": mask_records,
+        "notes": job.notes,
+        "warnings": job.warnings,
+        "assumptions": asdict(job.assumptions),
+    }
+
+
 def import_goliath_phone(
     heads_dir: str | Path,
     out_bundle_dir: str | Path,
@@ -178,30 +278,11 @@ def import_goliath_phone(
     root = heads_folder(heads_dir, assumptions)
     notes: list[str] = []
     warnings: list[str] = []
-    present = [name for name in segments if _has_frames(root / name, assumptions)]
-    notes.extend(
-        f"{name}: skipped, no {assumptions.rgb_zip} or {assumptions.rgb_video}"
-        for name in segments
-        if name not in present
-    )
     job = _Import(subject, assumptions, notes, warnings)
-    if not present:
-        found = sorted(p.name for p in root.iterdir() if p.is_dir())
-        raise StageInputError(
-            STAGE,
-            subject,
-            f"none of the segments {list(segments)} has frames under {root} (folders there: {found})",
-            f"expected segment folders such as {list(assumptions.known_segments)} each with {assumptions.rgb_zip} or {assumptions.rgb_video}",
-        )
+    present = _present_segments(root, segments, job)
 
-    capture = {
-        "format": CAPTURE_FORMAT,
-        "version": CAPTURE_VERSION,
-        "subject": subject,
-        "source": SOURCE,
-        "kind": "phone_frames",
-        "frames": "frames",
-    }
+    capture = {"format": CAPTURE_FORMAT, "version": CAPTURE_VERSION, "subject": subject, "source": SOURCE}
+    capture.update(kind="phone_frames", frames="frames")
     with atomic_directory(out_bundle_dir) as tmp:
         read, size, start = [], None, 0
         for name in present:
@@ -212,26 +293,9 @@ def import_goliath_phone(
             start += len(seg.frame_keys)
         height, width = size
 
-        keypoints, masks, segments_out, rows, intrinsics, mask_records = [], [], [], [], {}, {}
-        start = 0
-        for seg in read:
-            kp, note = segment_keypoints(seg, subject, assumptions, warnings)
-            keypoints.append(kp)
-            notes.extend([note] if note else [])
-            mk, note, record = segment_masks(seg, width, height, subject, assumptions, warnings)
-            masks.append(mk)
-            notes.extend([note] if note else [])
-            if record is not None:
-                mask_records[seg.name] = record
-            if (seg.folder / assumptions.calib).is_file():
-                intrinsics[seg.name] = _segment_intrinsics(seg, width, height, job)
-            count = len(seg.frame_keys)
-            segments_out.append({"name": seg.name, "start": start, "end": start + count - 1})
-            rows.extend(
-                {"index": start + i, "segment": seg.name, "source": seg.frames_from, "entry": key}
-                for i, key in enumerate(seg.frame_keys)
-            )
-            start += count
+        ann = _annotations(read, width, height, job)
+        keypoints, masks, segments_out, rows = ann.keypoints, ann.masks, ann.segments, ann.rows
+        intrinsics, mask_records, start = ann.intrinsics, ann.mask_records, ann.frames
 
         fps, fps_source = _capture_fps(read, job)
         capture.update(
@@ -251,28 +315,8 @@ def import_goliath_phone(
             tmp / "source_frames.csv",
             pd.DataFrame(rows, columns=["index", "segment", "source", "entry"]).to_csv(index=False),
         )
-        capture["goliath"] = {
-            "heads_dir": str(heads_dir),
-            "segments_read": present,
-            "frames_from": {s.name: s.frames_from for s in read},
-            "fps": {"source": fps_source, "segments": {s.name: s.fps_record for s in read}},
-            "segmentations": mask_records,
-            "notes": notes,
-            "warnings": warnings,
-            "assumptions": asdict(assumptions),
-        }
+        capture["goliath"] = _goliath_record(heads_dir, present, read, fps_source, mask_records, job)
         atomic_write_json(tmp / "capture.json", capture)
         if run is not None:
-            run.figures.update(
-                frames=start,
-                segments={seg["name"]: seg["end"] - seg["start"] + 1 for seg in segments_out},
-                landmarks=capture.get("landmarks", {}).get("layout"),
-                masks="masks" in capture,
-                intrinsics="provided_intrinsics" in capture,
-                fps_source=fps_source,
-                notes=notes,
-                warnings=warnings,
-            )
-            run.add_output("capture", tmp)
-            run.write(tmp / "manifest.json")
+            _record(run, tmp, capture, segments_out, start, fps_source, job)
     return capture

@@ -149,6 +149,70 @@ def segment_keypoints(
     return np.stack(points), ""
 
 
+def _sorted_segmentations(
+    path: Path, width: int, height: int, assumptions: GoliathPhoneAssumptions
+) -> tuple[dict[str, np.ndarray], list[str], list[str], list[str]]:
+    """segmentations_fgbg.zip's PNGs sorted by name and content: (masks by entry name,
+    visualizations by name, visualizations by content, entries that are neither, with why)."""
+    masks: dict[str, np.ndarray] = {}
+    named_vis, content_vis, unclear = [], [], []
+    with zipfile.ZipFile(path) as archive:
+        for name in zip_entries(archive, assumptions.mask_suffixes, assumptions):
+            if named_visualization(name, assumptions):
+                named_vis.append(name)
+                continue
+            image = decode_image(archive.read(name), f"{path}:{name}")
+            kind, why = classify_segmentation(image, assumptions)
+            if kind == "mask":
+                masks[name] = mask_from_image(image, width, height, assumptions)
+            elif kind == "visualization":
+                content_vis.append(name)
+            else:
+                unclear.append(f"{name} ({why})")
+    return masks, named_vis, content_vis, unclear
+
+
+def _masks_by_frame_number(
+    masks: dict[str, np.ndarray], assumptions: GoliathPhoneAssumptions
+) -> tuple[dict[int, str], set[int]]:
+    """Frame number → mask entry, and the numbers more than one mask claims."""
+    by_id: dict[int, str] = {}
+    repeated = set()
+    for name in masks:
+        number = frame_number(name, assumptions)
+        if number is not None and number in by_id:
+            repeated.add(number)
+        elif number is not None:
+            by_id[number] = name
+    return by_id, repeated
+
+
+def _warn_visualizations(
+    seg: Segment,
+    path: Path,
+    named_vis: list[str],
+    content_vis: list[str],
+    mask_count: int,
+    subject: str,
+    warnings: list[str],
+) -> None:
+    visualizations = named_vis + content_vis
+    how = ", ".join(
+        t
+        for t in (
+            f"{len(named_vis)} by name" if named_vis else "",
+            f"{len(content_vis)} by content (colour overlays)" if content_vis else "",
+        )
+        if t
+    )
+    warn_guess(
+        warnings,
+        subject,
+        f"segment {seg.name}: skipped {len(visualizations)} visualization PNGs of {path.name} ({how}: {some_names(visualizations)}); {mask_count} PNGs read as masks",
+        "nothing, if these are visualizations; if they are masks, store them as grey PNGs",
+    )
+
+
 def segment_masks(
     seg: Segment,
     width: int,
@@ -166,22 +230,8 @@ def segment_masks(
     path = seg.folder / assumptions.masks_zip
     if not path.is_file():
         return None, f"{seg.name}: no {assumptions.masks_zip}", None
-    masks: dict[str, np.ndarray] = {}
-    named_vis, content_vis, unclear = [], [], []
     try:
-        with zipfile.ZipFile(path) as archive:
-            for name in zip_entries(archive, assumptions.mask_suffixes, assumptions):
-                if named_visualization(name, assumptions):
-                    named_vis.append(name)
-                    continue
-                image = decode_image(archive.read(name), f"{path}:{name}")
-                kind, why = classify_segmentation(image, assumptions)
-                if kind == "mask":
-                    masks[name] = mask_from_image(image, width, height, assumptions)
-                elif kind == "visualization":
-                    content_vis.append(name)
-                else:
-                    unclear.append(f"{name} ({why})")
+        masks, named_vis, content_vis, unclear = _sorted_segmentations(path, width, height, assumptions)
     except (ValueError, zipfile.BadZipFile, cv2.error) as exc:
         return None, f"{seg.name}: {assumptions.masks_zip} unreadable ({exc})", None
     visualizations = named_vis + content_vis
@@ -193,28 +243,8 @@ def segment_masks(
         "paired_by": None,
     }
     if visualizations:
-        how = ", ".join(
-            t
-            for t in (
-                f"{len(named_vis)} by name" if named_vis else "",
-                f"{len(content_vis)} by content (colour overlays)" if content_vis else "",
-            )
-            if t
-        )
-        warn_guess(
-            warnings,
-            subject,
-            f"segment {seg.name}: skipped {len(visualizations)} visualization PNGs of {path.name} ({how}: {some_names(visualizations)}); {len(masks)} PNGs read as masks",
-            "nothing, if these are visualizations; if they are masks, store them as grey PNGs",
-        )
-    by_id: dict[int, str] = {}
-    repeated = set()
-    for name in masks:
-        number = frame_number(name, assumptions)
-        if number is not None and number in by_id:
-            repeated.add(number)
-        elif number is not None:
-            by_id[number] = name
+        _warn_visualizations(seg, path, named_vis, content_vis, len(masks), subject, warnings)
+    by_id, repeated = _masks_by_frame_number(masks, assumptions)
     unpaired = [
         key
         for key, number in zip(seg.frame_keys, seg.frame_ids)

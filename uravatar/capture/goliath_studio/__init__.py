@@ -36,14 +36,182 @@ from uravatar.capture.goliath_studio.assumptions import (
     GoliathStudioAssumptions,
     StudioImportSettings,
 )
-from uravatar.capture.goliath_studio.planning import describe_rig, fit_camera, plan_frames, usable_cameras
+from uravatar.capture.goliath_studio.planning import (
+    describe_rig,
+    fit_camera,
+    plan_frames,
+    usable_cameras,
+)
 from uravatar.capture.goliath_studio.reading import frame_entries, read_calibration, read_lights, read_splits
+from uravatar.capture.goliath_studio.records import Camera, FramePlan, Lights
 from uravatar.capture.goliath_studio.rig_math import rig_focus, spread_cameras, spread_indices
-from uravatar.capture.goliath_studio.writing import SKIP_COUNTERS, write_frames, write_metadata
+from uravatar.capture.goliath_studio.writing import SKIP_COUNTERS, Written, write_frames, write_metadata
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, write_png
 from uravatar.io.manifest import StageRun
+
+
+def _open_archives(
+    stack: ExitStack,
+    cameras: list[Camera],
+    pose_path: Path,
+    capture_dir: Path,
+    subject: str,
+    assumptions: GoliathStudioAssumptions,
+) -> zipfile.ZipFile | None:
+    """Every camera's image and mask zips opened on ``stack`` with their frame entries listed;
+    the head-pose zip, when there is one."""
+    try:
+        for cam in cameras:
+            cam.image_archive = stack.enter_context(zipfile.ZipFile(cam.image_zip))
+            cam.mask_archive = stack.enter_context(zipfile.ZipFile(cam.mask_zip))
+            cam.images = frame_entries(cam.image_archive, assumptions.image_suffixes, assumptions)
+            cam.masks = frame_entries(cam.mask_archive, assumptions.mask_suffixes, assumptions)
+        pose_zip = stack.enter_context(zipfile.ZipFile(pose_path)) if pose_path.is_file() else None
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"a zip of {capture_dir} cannot be opened ({exc})",
+            "re-download the capture; the zip is truncated or corrupt",
+        ) from exc
+    return pose_zip
+
+
+def _fitting_cameras(
+    cameras: list[Camera],
+    capture_dir: Path,
+    subject: str,
+    settings: StudioImportSettings,
+    assumptions: GoliathStudioAssumptions,
+    notes: list[str],
+) -> list[Camera]:
+    """The cameras whose images fit their calibration, with notes on odd release scales and the
+    rig; none is a ``StageInputError``."""
+    cameras = [cam for cam in cameras if fit_camera(cam, settings, assumptions, notes)]
+    if not cameras:
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"no camera of {capture_dir} has images that fit its calibration ({'; '.join(notes[-3:])})",
+            f"check {assumptions.image_folder}/ and {assumptions.calibration} (sensor assumed {assumptions.sensor_size[0]}x{assumptions.sensor_size[1]}, see --sensor-size)",
+        )
+    odd = [cam.id for cam in cameras if abs(cam.release_scale - 1.0 / assumptions.release_downsample) > 1e-6]
+    if odd:
+        notes.append(
+            f"cameras {', '.join(odd[:MAX_NOTES])}: images are {cameras[0].release_scale:g} of the sensor size, not 1/{assumptions.release_downsample:g} as released; K scaled to the decoded size"
+        )
+    rig_note = describe_rig(cameras, assumptions)
+    if rig_note:
+        notes.append(rig_note)
+    return cameras
+
+
+def _record(
+    run: StageRun,
+    tmp: Path,
+    figures: dict,
+    cameras: list[Camera],
+    written: Written,
+    lights: Lights,
+    assumptions: GoliathStudioAssumptions,
+    counts: Counter,
+    notes: list[str],
+) -> None:
+    """The import's figures (the skip counters among them) and its manifest."""
+    run.figures.update(
+        figures,
+        cameras=[cam.id for cam in cameras],
+        views=len(cameras),
+        frames=len(written.kept),
+        full_on_frames=sum(p.pattern == assumptions.full_on_pattern for p in written.kept),
+        lights=len(lights.positions),
+        patterns=len(lights.patterns),
+        image_sizes=sorted({f"{cam.out.width}x{cam.out.height}" for cam in cameras}),
+        release_scale=sorted({cam.release_scale for cam in cameras}),
+        landmark_views=dict(written.reasons),
+        **{k: int(counts[k]) for k in SKIP_COUNTERS},
+        notes=notes,
+    )
+    run.add_output("capture", tmp / "capture")
+    run.write(tmp / "manifest.json")
+
+
+def _spread_subset(cameras: list[Camera], count: int) -> list[Camera]:
+    """``count`` cameras spread over the rig around the point they look at."""
+    centres = np.stack([-cam.R.T @ cam.t for cam in cameras])
+    axes = np.stack([cam.R[2] for cam in cameras])
+    return [cameras[i] for i in spread_cameras(centres, count, rig_focus(centres, axes))]
+
+
+def _chosen_plans(
+    cameras: list[Camera],
+    lights: Lights,
+    splits: dict[int, str] | None,
+    settings: StudioImportSettings,
+    counts: Counter,
+    capture_dir: Path,
+    subject: str,
+) -> list[FramePlan]:
+    """The frames to import (a light pattern and enough views each), spread over the capture."""
+    plans = plan_frames(cameras, lights, splits, settings, counts)
+    chosen = spread_indices(len(plans), settings.frames)
+    counts["frames_not_selected"] = len(plans) - len(chosen)
+    plans = [plans[i] for i in chosen]
+    if not plans:
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"no frame of {capture_dir} has a light pattern and an image and mask in at least {settings.min_views} of the {len(cameras)} cameras ({dict(counts)})",
+            "check the capture's image/, segmentation_parts/ and lights/ folders, or import more cameras",
+        )
+    return plans
+
+
+def _write_bundle(
+    tmp: Path,
+    cameras: list[Camera],
+    plans: list[FramePlan],
+    lights: Lights,
+    pose_zip: zipfile.ZipFile | None,
+    capture_dir: Path,
+    subject: str,
+    settings: StudioImportSettings,
+    assumptions: GoliathStudioAssumptions,
+    notes: list[str],
+    counts: Counter,
+) -> tuple[Written, dict]:
+    """The bundle under ``tmp``/capture and its contact sheet; (what was written, capture.json)."""
+    note_counts: Counter = Counter()
+    written = write_frames(tmp / "capture", cameras, plans, settings, assumptions, notes, note_counts, counts)
+    if not written.kept:
+        raise StageInputError(
+            STAGE,
+            subject,
+            f"no frame of {capture_dir} has {settings.min_views} readable views ({dict(counts)})",
+            "re-download the capture's image/ and segmentation_parts/ zips",
+        )
+    if note_counts["unreadable"] > MAX_NOTES:
+        notes.append(f"… and {note_counts['unreadable'] - MAX_NOTES} more unreadable views")
+    capture = write_metadata(
+        tmp / "capture",
+        subject,
+        capture_dir,
+        cameras,
+        written,
+        lights,
+        pose_zip,
+        assumptions,
+        notes,
+        counts,
+    )
+    if written.tiles:
+        write_png(
+            tmp / "contact_sheet.png",
+            contact_sheet(written.tiles, min(len(written.tiles), settings.sheet_views), written.labels),
+        )
+    return written, capture
 
 
 def import_goliath_studio(
@@ -82,7 +250,6 @@ def import_goliath_studio(
     notes: list[str] = []
     figures: dict = {}
     counts: Counter = Counter()
-    note_counts: Counter = Counter()
     calibration = read_calibration(capture_dir, subject, assumptions, notes)
     lights = read_lights(capture_dir, subject, assumptions)
     splits = read_splits(capture_dir, subject, assumptions)
@@ -95,107 +262,32 @@ def import_goliath_studio(
         )
     cameras = usable_cameras(capture_dir, calibration, subject, assumptions, notes, figures)
     if settings.cameras is not None:
-        centres = np.stack([-cam.R.T @ cam.t for cam in cameras])
-        axes = np.stack([cam.R[2] for cam in cameras])
-        cameras = [cameras[i] for i in spread_cameras(centres, settings.cameras, rig_focus(centres, axes))]
+        cameras = _spread_subset(cameras, settings.cameras)
     pose_path = capture_dir / assumptions.head_pose_zip
     if not pose_path.is_file():
         notes.append(f"no {assumptions.head_pose_zip}: every head pose is invalid")
 
     with ExitStack() as stack:
-        try:
-            for cam in cameras:
-                cam.image_archive = stack.enter_context(zipfile.ZipFile(cam.image_zip))
-                cam.mask_archive = stack.enter_context(zipfile.ZipFile(cam.mask_zip))
-                cam.images = frame_entries(cam.image_archive, assumptions.image_suffixes, assumptions)
-                cam.masks = frame_entries(cam.mask_archive, assumptions.mask_suffixes, assumptions)
-            pose_zip = stack.enter_context(zipfile.ZipFile(pose_path)) if pose_path.is_file() else None
-        except (zipfile.BadZipFile, OSError) as exc:
-            raise StageInputError(
-                STAGE,
-                subject,
-                f"a zip of {capture_dir} cannot be opened ({exc})",
-                "re-download the capture; the zip is truncated or corrupt",
-            ) from exc
+        pose_zip = _open_archives(stack, cameras, pose_path, capture_dir, subject, assumptions)
 
-        cameras = [cam for cam in cameras if fit_camera(cam, settings, assumptions, notes)]
-        if not cameras:
-            raise StageInputError(
-                STAGE,
-                subject,
-                f"no camera of {capture_dir} has images that fit its calibration ({'; '.join(notes[-3:])})",
-                f"check {assumptions.image_folder}/ and {assumptions.calibration} (sensor assumed {assumptions.sensor_size[0]}x{assumptions.sensor_size[1]}, see --sensor-size)",
-            )
-        odd = [
-            cam.id for cam in cameras if abs(cam.release_scale - 1.0 / assumptions.release_downsample) > 1e-6
-        ]
-        if odd:
-            notes.append(
-                f"cameras {', '.join(odd[:MAX_NOTES])}: images are {cameras[0].release_scale:g} of the sensor size, not 1/{assumptions.release_downsample:g} as released; K scaled to the decoded size"
-            )
-        rig_note = describe_rig(cameras, assumptions)
-        if rig_note:
-            notes.append(rig_note)
+        cameras = _fitting_cameras(cameras, capture_dir, subject, settings, assumptions, notes)
 
-        plans = plan_frames(cameras, lights, splits, settings, counts)
-        chosen = spread_indices(len(plans), settings.frames)
-        counts["frames_not_selected"] = len(plans) - len(chosen)
-        plans = [plans[i] for i in chosen]
-        if not plans:
-            raise StageInputError(
-                STAGE,
-                subject,
-                f"no frame of {capture_dir} has a light pattern and an image and mask in at least {settings.min_views} of the {len(cameras)} cameras ({dict(counts)})",
-                "check the capture's image/, segmentation_parts/ and lights/ folders, or import more cameras",
-            )
+        plans = _chosen_plans(cameras, lights, splits, settings, counts, capture_dir, subject)
 
         with atomic_directory(out_dir) as tmp:
-            written = write_frames(
-                tmp / "capture", cameras, plans, settings, assumptions, notes, note_counts, counts
-            )
-            if not written.kept:
-                raise StageInputError(
-                    STAGE,
-                    subject,
-                    f"no frame of {capture_dir} has {settings.min_views} readable views ({dict(counts)})",
-                    "re-download the capture's image/ and segmentation_parts/ zips",
-                )
-            if note_counts["unreadable"] > MAX_NOTES:
-                notes.append(f"… and {note_counts['unreadable'] - MAX_NOTES} more unreadable views")
-            capture = write_metadata(
-                tmp / "capture",
-                subject,
-                capture_dir,
+            written, capture = _write_bundle(
+                tmp,
                 cameras,
-                written,
+                plans,
                 lights,
                 pose_zip,
+                capture_dir,
+                subject,
+                settings,
                 assumptions,
                 notes,
                 counts,
             )
-            if written.tiles:
-                write_png(
-                    tmp / "contact_sheet.png",
-                    contact_sheet(
-                        written.tiles, min(len(written.tiles), settings.sheet_views), written.labels
-                    ),
-                )
             if run is not None:
-                run.figures.update(
-                    figures,
-                    cameras=[cam.id for cam in cameras],
-                    views=len(cameras),
-                    frames=len(written.kept),
-                    full_on_frames=sum(p.pattern == assumptions.full_on_pattern for p in written.kept),
-                    lights=len(lights.positions),
-                    patterns=len(lights.patterns),
-                    image_sizes=sorted({f"{cam.out.width}x{cam.out.height}" for cam in cameras}),
-                    release_scale=sorted({cam.release_scale for cam in cameras}),
-                    landmark_views=dict(written.reasons),
-                    **{k: int(counts[k]) for k in SKIP_COUNTERS},
-                    notes=notes,
-                )
-                run.add_output("capture", tmp / "capture")
-                run.write(tmp / "manifest.json")
+                _record(run, tmp, figures, cameras, written, lights, assumptions, counts, notes)
     return capture
