@@ -88,6 +88,7 @@ finetune:
   texture_lr_scale: 50
   part_lr_scales: {geometry_decoder: 30}
   geometry_weight: 1.0
+  guide_geometry: tracked
 
 # The FLARE-style baseline of the evaluation (a mesh with a fitted albedo texture, Lambertian +
 # Cook-Torrance under 512 distant lights, no learned transfer): Adam steps, neutral-orbit frames.

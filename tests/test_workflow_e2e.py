@@ -163,6 +163,12 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
         finetune["t_mean_change"] > 0.0 and (subject / "09_finetune" / "t_mean.exr").is_file()
     )  # the personal texture trained
     assert (finished_run / "results" / "cache" / "finetune" / "demo" / "checkpoint.pt").is_file()
+    # the default finetune places the guide mesh's head by the driving ΔG, and says so
+    assert json.loads((subject / "09_finetune" / "model.json").read_text())["guide_geometry"] == "tracked"
+    assert (
+        json.loads((subject / "10_export" / "bundle" / "model.json").read_text())["guide_geometry"]
+        == "tracked"
+    )
     for name in (
         "bundle/bundle.json",
         "avatar.ply",

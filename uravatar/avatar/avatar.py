@@ -21,7 +21,7 @@ from uravatar.geometry.head_template import HeadTemplate
 from uravatar.model.assembly import PriorGaussians
 from uravatar.model.checkpoint import load_prior
 from uravatar.model.expression_encoder import ExpressionCode
-from uravatar.model.prior import IdentityCode, PriorOutput, UniversalPrior
+from uravatar.model.prior import GUIDE_TRACKED, IdentityCode, PriorOutput, UniversalPrior
 from uravatar.model.render import Lighting, render_prior
 from uravatar.personalize.light_fit import read_fitted_lights
 from uravatar.personalize.personal_texture import read_personal_texture
@@ -146,10 +146,30 @@ class Avatar:
 
     # ------------------------------------------------------------------ decoding and rendering
 
+    @property
+    def guide_geometry(self) -> str:
+        """Where the guide mesh's head comes from when a driving ΔG is given
+        (``uravatar.model.prior.GUIDE_GEOMETRIES``, from the model's model.json)."""
+        return self.model.guide_geometry
+
+    def _head_offsets(self, delta_g: np.ndarray | Tensor | None) -> Tensor | None:
+        """The driving ΔG [S, S, 3] (head frame, prior UV layout) as the guide mesh's head
+        offsets [1, 3, S, S], for an avatar finetuned on tracked geometry; else None (D_g's)."""
+        if delta_g is None or self.guide_geometry != GUIDE_TRACKED:
+            return None
+        delta = torch.as_tensor(
+            np.asarray(delta_g.detach().cpu() if isinstance(delta_g, Tensor) else delta_g)
+        )
+        return delta.to(torch.float32).reshape(1, *delta.shape[-3:]).permute(0, 3, 1, 2)
+
     @torch.no_grad()
-    def decode_output(self, z: Tensor, gaze: Tensor, neck: Tensor, camera_center: Tensor) -> PriorOutput:
+    def decode_output(
+        self, z: Tensor, gaze: Tensor, neck: Tensor, camera_center: Tensor, delta_g: np.ndarray | None = None
+    ) -> PriorOutput:
         """The prior's whole output (Gaussians, guide mesh, maps; batch of one) for code z [D],
-        gaze [2, 3], neck [3] axis-angle, seen from ``camera_center`` [3] (body frame)."""
+        gaze [2, 3], neck [3] axis-angle, seen from ``camera_center`` [3] (body frame). With the
+        driving ΔG [S, S, 3] (the tracked mesh z was encoded from) an avatar whose
+        ``guide_geometry`` is tracked places its head by it."""
         z = torch.as_tensor(z, dtype=torch.float32).reshape(1, -1)
         expression = ExpressionCode(mu=z, logvar=torch.zeros_like(z), z=z)
         centre = torch.as_tensor(camera_center, dtype=torch.float32).reshape(1, 3)
@@ -159,13 +179,17 @@ class Avatar:
             torch.as_tensor(gaze, dtype=torch.float32).reshape(1, 2, 3),
             torch.as_tensor(neck, dtype=torch.float32).reshape(1, 3),
             centre,
+            self._head_offsets(delta_g),
         )
 
     @torch.no_grad()
-    def decode(self, z: Tensor, gaze: Tensor, neck: Tensor, camera: PinholeCamera) -> PriorGaussians:
+    def decode(
+        self, z: Tensor, gaze: Tensor, neck: Tensor, camera: PinholeCamera, delta_g: np.ndarray | None = None
+    ) -> PriorGaussians:
         """Gaussians (batch of one) for code z [D], gaze [2, 3], neck [3] axis-angle, as seen
-        from ``camera`` (body frame; the view-dependent decoders take its centre)."""
-        return self.decode_output(z, gaze, neck, camera.to(dtype=torch.float32).center).gaussians
+        from ``camera`` (body frame; the view-dependent decoders take its centre), with the
+        driving ΔG as in ``decode_output``."""
+        return self.decode_output(z, gaze, neck, camera.to(dtype=torch.float32).center, delta_g).gaussians
 
     @torch.no_grad()
     def render(
@@ -176,10 +200,12 @@ class Avatar:
         camera: PinholeCamera,
         lighting: Lighting | None = None,
         background: Tensor | None = None,
+        delta_g: np.ndarray | Tensor | None = None,
     ) -> AvatarFrame:
         """Render the avatar in state (z, gaze, neck) for ``camera`` under ``lighting`` (body frame;
-        default: the fitted lights, prefiltered)."""
-        gaussians = self.decode(z, gaze, neck, camera)
+        default: the fitted lights, prefiltered); ``delta_g`` [S, S, 3]: the driving ΔG z was
+        encoded from, which places the head of an avatar finetuned on tracked geometry."""
+        gaussians = self.decode(z, gaze, neck, camera, delta_g)
         light = self.fitted_environment() if lighting is None else lighting
         out = render_prior(gaussians, [camera.to(dtype=torch.float32)], [light], background)
         return AvatarFrame(out.image[0], out.alpha[0], gaussians)

@@ -64,7 +64,8 @@ def render_ours(
     avatar: Avatar, images: list[HeldoutImage], states: list[PlacedState], env_lighting: dict
 ) -> list[np.ndarray]:
     """Each held-out image with the avatar driven by its state (ΔG, neck, gaze) and seen by its
-    state's camera: the tracked one (the pipeline) or the truth's (``oracle_state``)."""
+    state's camera: the tracked one (the pipeline) or the truth's (``oracle_state``). The ΔG
+    also places the head of an avatar whose guide geometry is tracked."""
     size = avatar.g_mean.shape[0]
     out = []
     for im, state in zip(images, states):
@@ -76,6 +77,7 @@ def render_ours(
             torch.as_tensor(state.neck, dtype=torch.float32),
             state.camera,
             env_lighting[im.environment],
+            delta_g=delta,
         )
         out.append(frame.image.numpy().astype(np.float64))
     return out

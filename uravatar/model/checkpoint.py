@@ -13,7 +13,7 @@ import torch
 from uravatar.geometry.head_template import HeadTemplate, head_template
 from uravatar.io.errors import StageInputError
 from uravatar.model.config import ModelConfig, from_preset_name
-from uravatar.model.prior import UniversalPrior
+from uravatar.model.prior import GUIDE_DECODED, GUIDE_GEOMETRIES, UniversalPrior
 from uravatar.model.template import PriorTemplate
 
 MODEL_FORMAT = "uravatar-prior"
@@ -39,6 +39,14 @@ def model_description(
     return description
 
 
+def with_guide_geometry(description: dict, guide_geometry: str) -> dict:
+    """A finetuned model's model.json: the prior's description and where its guide mesh's head
+    comes from (``uravatar.model.prior.GUIDE_GEOMETRIES``; absent: decoded)."""
+    return (
+        description if guide_geometry == GUIDE_DECODED else {**description, "guide_geometry": guide_geometry}
+    )
+
+
 def description_config(description: dict) -> ModelConfig:
     """The ``ModelConfig`` a model.json describes."""
     return from_preset_name(description["model_preset"], description.get("gaussian_map_size"))
@@ -58,6 +66,9 @@ def load_prior(folder: Path, subject: str, stage: str) -> tuple[UniversalPrior, 
         template = head_template(*description["template"])
         model = UniversalPrior(config, PriorTemplate(template, config))
         model.load_state_dict(state)
+        model.guide_geometry = str(description.get("guide_geometry", GUIDE_DECODED))
+        if model.guide_geometry not in GUIDE_GEOMETRIES:
+            raise ValueError(f"guide_geometry {model.guide_geometry!r} is none of {GUIDE_GEOMETRIES}")
     except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
         raise StageInputError(
             stage,

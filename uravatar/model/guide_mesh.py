@@ -67,7 +67,12 @@ class GuideMesh:
 
 
 def build_guide_mesh(
-    geometry: GeometryMaps, g_mean: Tensor, gaze: Tensor, neck: Tensor, template: PriorTemplate
+    geometry: GeometryMaps,
+    g_mean: Tensor,
+    gaze: Tensor,
+    neck: Tensor,
+    template: PriorTemplate,
+    head_offsets: Tensor | None = None,
 ) -> GuideMesh:
     """Guide mesh from D_g's output (Eq. (7)) posed by the neck rotation.
 
@@ -77,9 +82,13 @@ def build_guide_mesh(
         gaze: [B, 2, 3] unit gaze directions (canonical head frame).
         neck: [B, 3] axis-angle neck rotation r_n.
         template: topology, weld, skinning weights, eyeball sphere.
+        head_offsets: [B, 3, H', W'] a position-offset map from G_mean (any size) to place the
+            head by instead of D_g's: the driving ΔG, when the avatar is driven by a tracked
+            mesh (``uravatar.model.prior.GUIDE_GEOMETRIES``). D_g still places the eyeballs.
     """
     uv = template.head_uv
-    canonical = sample_uv_map(g_mean, uv) + sample_uv_map(geometry.offsets, uv)
+    offsets = geometry.offsets if head_offsets is None else head_offsets.to(geometry.offsets)
+    canonical = sample_uv_map(g_mean, uv) + sample_uv_map(offsets, uv)
     canonical = weld_average(canonical, template.head_weld)
     centres = template.eye_centres.to(canonical)[None] + geometry.eye_centre_offsets
     eyes = eyeball_vertices(centres, gaze, template.eye_unit_positions, template.eye_radius)

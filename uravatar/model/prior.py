@@ -41,6 +41,13 @@ from uravatar.model.identity_encoder import FaceIdentityCode, IdentityEncoder
 from uravatar.model.losses import kl_divergence
 from uravatar.model.template import PriorTemplate
 
+# Where the guide mesh's head comes from: D_g's offsets decoded from the code (the paper,
+# Eq. (7)), or the driving ΔG itself, the tracked mesh, when the avatar is driven by one (an
+# avatar driven by a code alone always decodes it). A finetune setting, recorded in model.json.
+GUIDE_DECODED = "decoded"
+GUIDE_TRACKED = "tracked"
+GUIDE_GEOMETRIES = (GUIDE_DECODED, GUIDE_TRACKED)
+
 
 @dataclass
 class IdentityCode:
@@ -73,10 +80,13 @@ class PriorOutput:
 
     Fields:
         gaussians: face then eye Gaussians, [B, N, ...] (``PriorGaussians``).
-        guide: the posed and canonical guide mesh (supervised by the tracked meshes, L_geo).
+        guide: the posed and canonical guide mesh the Gaussians are anchored to.
         expression: μ, log σ², z of E_exp.
         maps: the decoded UV maps.
         kl: scalar KL(q(z | ΔG) ‖ N(0, I)), mean over batch and latent entries.
+        decoded_guide: D_g's guide mesh where ``guide`` was placed by the driving ΔG instead
+            (None: ``guide`` is D_g's); L_geo supervises this one, so D_g keeps learning the
+            subject's expressions for the avatar driven by a code alone (``geometry_guide``).
     """
 
     gaussians: PriorGaussians
@@ -84,6 +94,12 @@ class PriorOutput:
     expression: ExpressionCode
     maps: PriorMaps
     kl: Tensor
+    decoded_guide: GuideMesh | None = None
+
+    @property
+    def geometry_guide(self) -> GuideMesh:
+        """The guide mesh L_geo compares with the tracked meshes: D_g's."""
+        return self.guide if self.decoded_guide is None else self.decoded_guide
 
 
 def head_view_direction(camera_center: Tensor) -> Tensor:
@@ -104,7 +120,12 @@ class UniversalPrior(nn.Module):
     expression_encoder (Φ_exp), geometry_decoder (Φ_g), view_independent_decoder (Φ_fi),
     view_dependent_decoder (Φ_fv), eye_model.encoder (Φ_eye), eye_model.independent_decoder
     (Φ_ei), eye_model.albedo_decoder (Φ_ea), eye_model.visibility_decoder (Φ_ev).
+
+    ``guide_geometry`` (not a parameter): ``GUIDE_DECODED`` (default) or ``GUIDE_TRACKED``, where
+    ``forward`` places the guide mesh's head by its ΔG input instead of D_g's offsets.
     """
+
+    guide_geometry: str = GUIDE_DECODED
 
     def __init__(self, config: ModelConfig, template: PriorTemplate | None = None) -> None:
         super().__init__()
@@ -188,6 +209,7 @@ class UniversalPrior(nn.Module):
         gaze: Tensor,
         neck: Tensor,
         camera_center: Tensor,
+        head_offsets: Tensor | None = None,
     ) -> PriorOutput:
         """Decode an identity and expression for a head state and camera into anchored Gaussians.
 
@@ -197,10 +219,17 @@ class UniversalPrior(nn.Module):
             gaze: [B, 2, 3] unit gaze directions (canonical head frame).
             neck: [B, 3] axis-angle r_n.
             camera_center: [B, 3] camera centres in the head frame (metres).
+            head_offsets: [B, 3, H, W] the driving ΔG to place the guide mesh's head by instead
+                of D_g's offsets (``build_guide_mesh``); None: D_g's, as the paper.
         """
         template = self._require_template()
         maps = self.decode_maps(identity, expression.z, gaze, neck, head_view_direction(camera_center))
-        guide = build_guide_mesh(maps.geometry, identity.g_mean, gaze, neck, template)
+        guide = build_guide_mesh(maps.geometry, identity.g_mean, gaze, neck, template, head_offsets)
+        decoded = (
+            None
+            if head_offsets is None
+            else build_guide_mesh(maps.geometry, identity.g_mean, gaze, neck, template)
+        )
         gaussians = PriorGaussians.cat(
             [
                 face_gaussians(
@@ -215,6 +244,7 @@ class UniversalPrior(nn.Module):
             expression=expression,
             maps=maps,
             kl=kl_divergence(expression.mu, expression.logvar),
+            decoded_guide=decoded,
         )
 
     def forward(
@@ -245,4 +275,5 @@ class UniversalPrior(nn.Module):
         """
         identity = self.encode_identity(t_mean, g_mean)
         expression = self.encode_expression(delta_g, sample=sample, noise=noise)
-        return self.decode(identity, expression, gaze, neck, camera_center)
+        head_offsets = delta_g if self.guide_geometry == GUIDE_TRACKED else None
+        return self.decode(identity, expression, gaze, neck, camera_center, head_offsets)

@@ -32,6 +32,7 @@ from uravatar.io.images import write_png
 from uravatar.model import LossWeights, PriorTemplate, UniversalPrior
 from uravatar.model.config import ModelConfig
 from uravatar.model.losses import ssim_loss
+from uravatar.model.prior import GUIDE_DECODED, GUIDE_GEOMETRIES
 from uravatar.personalize.personal_texture import PARAMETER, PersonalizedPrior
 from uravatar.render.lighting import DistantLights
 from uravatar.render.prefiltered_environment import prefilter_environment
@@ -178,7 +179,9 @@ def perceptual_substitute(image: Tensor, target: Tensor) -> Tensor:
 
 class FinetuneTask(TrainTask):
     """Args: the subject's frames (one ``SubjectData`` carrying the fitted lights), the prior's
-    state dict and config, the template, loss weights, an optional local VGG-16."""
+    state dict and config, the template, loss weights, an optional local VGG-16, the parts kept
+    frozen, the personal learning rates, and where the guide mesh's head comes from
+    (``uravatar.model.prior.GUIDE_GEOMETRIES``: tracked, the frames' own ΔG, or decoded by D_g)."""
 
     def __init__(
         self,
@@ -191,10 +194,14 @@ class FinetuneTask(TrainTask):
         vgg: VGG16Features | None = None,
         frozen: tuple[str, ...] = (),
         rates: PersonalRates = PersonalRates(),
+        guide_geometry: str = GUIDE_DECODED,
     ) -> None:
         unknown = [name for name in frozen if name not in FREEZABLE]
         if unknown:
             raise ValueError(f"cannot freeze {unknown}: the prior's parts are {', '.join(FREEZABLE)}")
+        if guide_geometry not in GUIDE_GEOMETRIES:
+            raise ValueError(f"guide geometry {guide_geometry!r} is none of {', '.join(GUIDE_GEOMETRIES)}")
+        self.guide_geometry = guide_geometry
         self.corpus, self.prior_state, self.config, self.template, self.frozen = (
             corpus,
             prior_state,
@@ -230,6 +237,7 @@ class FinetuneTask(TrainTask):
         for name in self.frozen:
             for p in getattr(model, name).parameters():
                 p.requires_grad_(False)
+        model.guide_geometry = self.guide_geometry
         return model
 
     def parameter_groups(self, model: nn.Module) -> list[dict]:

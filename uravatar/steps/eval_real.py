@@ -53,10 +53,14 @@ CAPTION = "Self-reenactment of the real capture {subject}: {n} held-out frames (
 
 
 def render_ours(avatar: Avatar, subject, cameras: list) -> list[np.ndarray]:
-    """Each held-out sample from its own ΔG, gaze, neck and camera, under the fitted lights."""
-    codes = avatar.expression_code(subject.delta_g.permute(0, 2, 3, 1).numpy())
+    """Each held-out sample from its own ΔG (its code, and its head where the avatar's guide
+    geometry is tracked), gaze, neck and camera, under the fitted lights."""
+    deltas = subject.delta_g.permute(0, 2, 3, 1).numpy()
+    codes = avatar.expression_code(deltas)
     return [
-        avatar.render(codes[i], subject.gaze[i], subject.neck[i], cam.to(dtype=torch.float32))
+        avatar.render(
+            codes[i], subject.gaze[i], subject.neck[i], cam.to(dtype=torch.float32), delta_g=deltas[i]
+        )
         .image.numpy()
         .astype(np.float64)
         for i, cam in enumerate(cameras)
@@ -194,6 +198,8 @@ def main(argv: list[str] | None = None) -> None:
     avatars = {
         name: Avatar.from_stages(path, args.uv, args.light_fit, args.subject, STAGE) for name, path in models
     }
+    if ZERO_SHOT in avatars:  # the prior driven as ours is: the row then isolates the finetune
+        avatars[ZERO_SHOT].model.guide_geometry = avatars[OURS].guide_geometry
     avatar = avatars[OURS]
     subject, face_masks, frames = load_phone_subject(
         args.subject,

@@ -270,6 +270,8 @@ def main(argv: list[str] | None = None) -> None:
     avatars = {
         name: Avatar.from_stages(path, args.uv, args.light_fit, args.subject, STAGE) for name, path in models
     }
+    if ZERO_SHOT in avatars:  # the prior driven as ours is: the row then isolates the finetune
+        avatars[ZERO_SHOT].model.guide_geometry = avatars[OURS].guide_geometry
     template = next(iter(avatars.values())).template
     baseline = load_flare(args.baseline, STAGE, args.subject)
     masks = [face_mask(im, template) for im in images]

@@ -39,8 +39,9 @@ from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import MANIFEST_NAME, StageRun
 from uravatar.model import LossWeights
-from uravatar.model.checkpoint import load_prior
+from uravatar.model.checkpoint import load_prior, with_guide_geometry
 from uravatar.model.config import ModelConfig
+from uravatar.model.prior import GUIDE_DECODED, GUIDE_GEOMETRIES
 from uravatar.personalize.finetune import (
     FREEZABLE,
     FinetuneTask,
@@ -125,6 +126,12 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         metavar="PART=SCALE",
         help="train a part of the prior at SCALE times --lr (finetune.part_lr_scales)",
+    )
+    parser.add_argument(
+        "--guide-geometry",
+        default=GUIDE_DECODED,
+        choices=GUIDE_GEOMETRIES,
+        help="the guide mesh's head from D_g (decoded, the paper) or from each frame's tracked ΔG (tracked; finetune.guide_geometry)",
     )
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
@@ -218,7 +225,7 @@ def _write(
             shutil.copy2(args.work / name, tmp / name)
             run.add_output(name, tmp / name)
     shutil.copy2(args.light_fit / LIGHTS_FILE, tmp / LIGHTS_FILE)
-    atomic_write_json(tmp / "model.json", description)
+    atomic_write_json(tmp / "model.json", with_guide_geometry(description, args.guide_geometry))
 
 
 def _stage_run(
@@ -241,6 +248,7 @@ def _stage_run(
             "rates": rates,
             "frames": frames.tolist(),
             "hold_out_reenactment": args.hold_out_reenactment,
+            "guide_geometry": args.guide_geometry,
         },
     )
     for name, path in (
@@ -275,6 +283,7 @@ def main(argv: list[str] | None = None) -> None:
         vgg,
         frozen=tuple(args.freeze),
         rates=rates,
+        guide_geometry=args.guide_geometry,
     )
     settings = TrainSettings(
         steps=args.steps,
@@ -292,6 +301,7 @@ def main(argv: list[str] | None = None) -> None:
         "texture_lr_scale": rates.texture,
         "part_lr_scales": dict(rates.parts),
         "geometry_weight": extra.geometry,
+        "guide_geometry": args.guide_geometry,
     }
     l1_before = task.frame_l1(task.build_model())
     result = train(task, settings, args.work, signature=signature)

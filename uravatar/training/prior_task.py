@@ -61,7 +61,7 @@ def batch_loss(out, render, batch: PriorBatch, weights: LossWeights):
     return prior_loss(
         render.image,
         batch.target,
-        out.guide.head_vertices,
+        out.geometry_guide.head_vertices,
         batch.tracked,
         g.scales,
         g.opacities,

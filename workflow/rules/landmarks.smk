@@ -1,24 +1,4 @@
-# Stage 01_landmarks (2D face landmarks and person masks per ingested frame), and the importer
-# that turns a Goliath phone capture into a capture bundle for ingest.
-
-
-rule import_goliath_phone:
-    input:
-        heads=get_goliath_heads,
-    output:
-        capture=directory("results/imports/{subject}/capture"),
-    params:
-        step=step_command("import_goliath_phone"),
-    log:
-        "logs/import_goliath_phone/{subject}.log",
-    benchmark:
-        "results/benchmarks/import_goliath_phone/{subject}.tsv"
-    conda:
-        ENV
-    threads: 1
-    shell:
-        "{params.step} --heads {input.heads:q} --subject {wildcards.subject} "
-        "--out {output.capture} --threads {threads} 2> {log}"
+# Stage 01_landmarks (2D face landmarks and person masks per ingested frame).
 
 
 rule landmarks:

@@ -4,26 +4,6 @@
 # the prior's UV layout, the training-sample table). Contracts: docs/studio_capture.md.
 
 
-rule import_goliath_studio:
-    input:
-        capture=get_goliath_studio_path,
-    output:
-        bundle=directory("results/imports/{subject}/studio"),
-    params:
-        step=step_command("import_goliath_studio"),
-        max_size=max(PRESET.studio_width, PRESET.studio_height),
-    log:
-        "logs/import_goliath_studio/{subject}.log",
-    benchmark:
-        "results/benchmarks/import_goliath_studio/{subject}.tsv"
-    conda:
-        ENV
-    threads: 1
-    shell:
-        "{params.step} --subject {wildcards.subject} --capture {input.capture:q} "
-        "--max-size {params.max_size} --out {output.bundle} --threads {threads} 2> {log}"
-
-
 rule studio_track:
     input:
         capture=get_studio_capture,

@@ -1,27 +1,8 @@
-# The template's UV atlas (xatlas, computed once per template and UV size, shared by all
-# subjects) and 06_uv: T_mean from the de-lit frames, coverage, G_mean and per-frame ΔG in it.
+# 06_uv: T_mean from the de-lit frames, coverage, G_mean and per-frame ΔG in the template's UV
+# atlas (resources.smk).
 # uv_unwrap writes one directory atomically: t_mean.exr/.png, coverage.png, weight.exr,
 # face_region.png, g_mean.exr/.png, delta_g.npz/.png, atlas.npz, manifest.json
 # (docs/appearance_stages.md).
-
-
-rule uv_atlas:
-    output:
-        atlas="results/resources/uv_atlas_{columns}x{rows}x{eyes}_{size}.npz",
-        manifest="results/resources/uv_atlas_{columns}x{rows}x{eyes}_{size}.manifest.json",
-    params:
-        step=step_command("uv_atlas"),
-    log:
-        "logs/uv_atlas/{columns}x{rows}x{eyes}_{size}.log",
-    benchmark:
-        "results/benchmarks/uv_atlas/{columns}x{rows}x{eyes}_{size}.tsv"
-    conda:
-        ENV
-    threads: 1
-    shell:
-        "{params.step} --template-columns {wildcards.columns} --template-rows {wildcards.rows} "
-        "--eye-segments {wildcards.eyes} --size {wildcards.size} --out {output.atlas} "
-        "--manifest {output.manifest} --threads {threads} 2> {log}"
 
 
 rule uv_unwrap:

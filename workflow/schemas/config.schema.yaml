@@ -217,6 +217,11 @@ properties:
         type: number
         minimum: 0
         default: 1.0
+      guide_geometry:
+        description: "where the guide mesh's head comes from when the avatar is driven by a tracked mesh: decoded (D_g from the code, the paper) or tracked (the driving ΔG itself)"
+        type: string
+        enum: [decoded, tracked]
+        default: tracked
   baseline_fit:
     description: the FLARE-style baseline the evaluation compares with
     type: object
