@@ -75,6 +75,9 @@ light_fit:
 # guide-mesh decoder at 30x, L_geo at 1.0 and 300 steps, glasses_talking went from 23.06 to
 # 23.68 dB with val_a's relighting MAE unchanged (0.0824 -> 0.0821); the expression encoder at
 # 30x too reached 24.61 dB but relit val_a worse (MAE 0.0972) (validation only; docs/personalize.md).
+# guide_geometry: tracked places the guide mesh's head by the driving ΔG when the avatar is driven
+# by a tracked mesh (decoded: D_g's, the paper); glasses_talking 23.68 -> 24.99 dB, val_a MAE
+# 0.0880 -> 0.0844 (validation only; docs/personalize.md).
 finetune:
   steps: 300
   batch_size: 2
