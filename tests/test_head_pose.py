@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from conftest import REPO, synthesize_phone_scan
 from uravatar.capture import gaze as gz
-from uravatar.capture import pose_angles as angles
+from uravatar.capture import pose_angles
 from uravatar.capture.background_alignment import _pyramid, align_rotation
 from uravatar.capture.focal_search import choose_intrinsics
 from uravatar.capture.head_pose_inputs import HeadPoseInputs
@@ -538,7 +538,7 @@ def test_gaze_and_pnp_are_exact_on_noise_free_projections(template):
         _, irises = pose_rig(template.rig, Pose(np.zeros(len(EXPRESSIONS)), yaw_pitch, np.zeros(3)))
         model = template.landmarks.copy()
         model[IRISES] = irises
-        R = angles.FRONTAL @ Rotation.from_rotvec(rng.normal(0, 0.3, 3)).as_matrix()
+        R = pose_angles.FRONTAL @ Rotation.from_rotvec(rng.normal(0, 0.3, 3)).as_matrix()
         t = np.array([rng.normal(0, 0.02), rng.normal(0, 0.02), rng.uniform(0.35, 0.5)])
         uv = project(model, R, t, K)
         pose = solve_frame_pnp(uv[SKIN], np.ones(68, bool), template.landmarks[SKIN], K, 3.0, settings)
@@ -556,8 +556,8 @@ def test_gaze_and_pnp_are_exact_on_noise_free_projections(template):
         truth = (irises - template.eye_centres) / template.eye_radius
         np.testing.assert_allclose(gaze[0], truth, atol=1e-6)
         assert valid.all() and np.all(spread > 0)
-        np.testing.assert_allclose(angles.gaze_yaw_pitch(truth), yaw_pitch, atol=1e-9)
-        np.testing.assert_allclose(angles.gaze_from_yaw_pitch(yaw_pitch), truth, atol=1e-9)
+        np.testing.assert_allclose(pose_angles.gaze_yaw_pitch(truth), yaw_pitch, atol=1e-9)
+        np.testing.assert_allclose(pose_angles.gaze_from_yaw_pitch(yaw_pitch), truth, atol=1e-9)
 
 
 def test_neck_is_head_to_world_and_follows_the_synthetic_convention():
@@ -565,10 +565,10 @@ def test_neck_is_head_to_world_and_follows_the_synthetic_convention():
     angles = rng.uniform(-0.3, 0.3, (4, 3))
     N = np.stack([neck_rotation(a) for a in angles])
     world = Rotation.from_rotvec(rng.normal(0, 0.5, (4, 3))).as_matrix()
-    neck = angles.neck_rotations(world @ N, world, np.array([False, False, False, True]))
+    neck = pose_angles.neck_rotations(world @ N, world, np.array([False, False, False, True]))
     np.testing.assert_allclose(Rotation.from_rotvec(neck[:3]).as_matrix(), N[:3], atol=1e-9)
     assert np.all(neck[3] == 0.0)
-    np.testing.assert_allclose(angles.yaw_pitch_roll(N), angles, atol=1e-9)
+    np.testing.assert_allclose(pose_angles.yaw_pitch_roll(N), angles, atol=1e-9)
 
 
 def test_similarity_recovers_scale_rotation_translation():
