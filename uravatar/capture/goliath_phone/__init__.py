@@ -226,6 +226,18 @@ def _record(
     run.write(tmp / "manifest.json")
 
 
+def _capture_header(subject: str) -> dict:
+    """capture.json's first fields: the bundle format and what kind of capture it holds."""
+    return {
+        "format": CAPTURE_FORMAT,
+        "version": CAPTURE_VERSION,
+        "subject": subject,
+        "source": SOURCE,
+        "kind": "phone_frames",
+        "frames": "frames",
+    }
+
+
 def _goliath_record(
     heads_dir: Path, present: list[str], read: list, fps_source: str, mask_records: dict, job: _Import
 ) -> dict:
@@ -281,8 +293,7 @@ def import_goliath_phone(
     job = _Import(subject, assumptions, notes, warnings)
     present = _present_segments(root, segments, job)
 
-    capture = {"format": CAPTURE_FORMAT, "version": CAPTURE_VERSION, "subject": subject, "source": SOURCE}
-    capture.update(kind="phone_frames", frames="frames")
+    capture = _capture_header(subject)
     with atomic_directory(out_bundle_dir) as tmp:
         read, size, start = [], None, 0
         for name in present:
