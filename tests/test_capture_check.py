@@ -1,7 +1,7 @@
 """Captures that cannot make an avatar, made from the real clips of ../shared/data/real (skips
 where absent): a clip with no face, a tiny face, a 2-second clip and a fully blurred one. Each
 must be named as such by ``uravatar check`` in seconds, and 00_ingest (the first stage) must
-stop on it with the same reason, writing nothing; a good clip passes both and is cropped to the
+stop on it with the same reason, writing nothing (a dark clip and a clip with two people too); a good clip passes both and is cropped to the
 preset's pixel budget. Plus the blur metric and the crop on constructed images."""
 
 from __future__ import annotations
@@ -62,6 +62,21 @@ BAD_CLIPS = {
     "two_seconds": ("glasses_talking.mp4", 50, lambda f: f, "duration_s"),
     # the selfie out of focus
     "blurred": ("selfie_turns.mp4", 150, lambda f: cv2.GaussianBlur(f, (0, 0), 6), "blur"),
+    # the man making expressions at an eighth of the exposure: the head still moves, so frame
+    # selection must not take the dim frames for a phone held still
+    "dark": (
+        "expressions_plain.mp4",
+        150,
+        lambda f: np.clip(f.astype(np.float32) * 0.12, 0, 255).astype(np.uint8),
+        "face_grey",
+    ),
+    # the talking man beside his mirror image: two people in view
+    "two_people": (
+        "glasses_talking.mp4",
+        150,
+        lambda f: np.ascontiguousarray(np.concatenate([f, f[:, ::-1]], axis=1)),
+        "second_face",
+    ),
 }
 
 

@@ -15,7 +15,9 @@ Checks (:class:`CheckSettings`), each with what to reshoot when it fails:
   face box resized to a fixed height; 0 is sharp, 1 is flat. It compares the image's
   neighbouring-pixel variations with those left after a strong blur of its own, so it needs no
   reference and does not depend on the face's contrast;
-- exposure: the share of face pixels clipped at black or white.
+- exposure: the share of face pixels clipped at black or white, and the face's brightness;
+- one person: a second face, about as large as the subject's, on more than a few frames (two
+  people in view would give the trackers two identities to follow).
 
 The crop (:func:`plan_crop`): one square around the union of the face boxes over the clip,
 grown by ``margin`` face sizes on each side (hair, chin, neck), kept inside the frame, then
@@ -51,6 +53,14 @@ class CheckSettings:
             not tuned on) measure 0.40-0.55 as recorded and 0.72-0.81 blurred by σ 4 px at
             their 220-275 px faces.
         max_clipped: 0.25 of face pixels at 0-4 or 251-255 in any channel.
+        min_face_grey: 40 of 255, the median over frames of the face box's median sRGB grey
+            level. Phones expose a face to about mid-grey (the real clips measure 80-135);
+            below 40 its texture sits in the lowest sixth of the 8-bit range, where
+            compression and sensor noise dominate the landmarks and the albedo.
+        second_face_ratio: 0.5. A second face counts when its face box is at least this
+            fraction of the subject's (the largest face's) height, so a passer-by far behind
+            does not.
+        max_second_face_fraction: 0.2 of the selected frames may show a second face.
         blur_height: 128 px, the face-box height the blur metric works at.
     """
 
@@ -60,6 +70,9 @@ class CheckSettings:
     min_face_px: float = 96.0
     max_blur: float = 0.7
     max_clipped: float = 0.25
+    min_face_grey: float = 40.0
+    second_face_ratio: float = 0.5
+    max_second_face_fraction: float = 0.2
     blur_height: int = 128
 
 
@@ -155,23 +168,35 @@ def blur_metric(grey: np.ndarray) -> float:
     return float(max(values))
 
 
-def face_quality(image: np.ndarray, box: np.ndarray, settings: CheckSettings) -> tuple[float, float]:
-    """(blur metric, clipped fraction) of the face box of an sRGB uint8 image."""
+def face_quality(image: np.ndarray, box: np.ndarray, settings: CheckSettings) -> tuple[float, float, float]:
+    """(blur metric, clipped fraction, median grey level 0-255) of the face box of an sRGB uint8 image."""
     h, w = image.shape[:2]
     x0, y0, x1, y1 = [int(round(v)) for v in box]
     x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
     if x1 - x0 < 4 or y1 - y0 < 4:
-        return 1.0, 1.0
+        return 1.0, 1.0, 0.0
     patch = image[y0:y1, x0:x1]
     clipped = float(((patch <= 4) | (patch >= 251)).any(axis=-1).mean())
     grey = cv2.cvtColor(patch, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    level = float(np.median(grey))
     scale = settings.blur_height / grey.shape[0]
     grey = cv2.resize(
         grey,
         (max(4, round(grey.shape[1] * scale)), settings.blur_height),
         interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR,
     )
-    return blur_metric(grey), clipped
+    return blur_metric(grey), clipped, level
+
+
+def subject_and_second_face(faces: list[FaceMeshResult]) -> tuple[FaceMeshResult | None, float]:
+    """(the largest face, the next face's box height as a fraction of its height; 0 when alone)."""
+    if not faces:
+        return None, 0.0
+    heights = [float(b[3] - b[1]) for b in (face_box(f) for f in faces)]
+    order = np.argsort(heights)[::-1]
+    largest = heights[order[0]]
+    second = heights[order[1]] / largest if len(faces) > 1 and largest > 0 else 0.0
+    return faces[order[0]], second
 
 
 def _clip_checks(duration_s: float | None, fps: float | None, settings: CheckSettings) -> list[Check]:
@@ -202,15 +227,31 @@ def _clip_checks(duration_s: float | None, fps: float | None, settings: CheckSet
     return checks
 
 
+def _second_face_check(second_faces: np.ndarray, settings: CheckSettings) -> Check:
+    """More than a few frames with a second face about as large as the subject's."""
+    shown = second_faces >= settings.second_face_ratio
+    fraction = float(shown.mean()) if shown.size else 0.0
+    return Check(
+        "second_face",
+        fraction,
+        settings.max_second_face_fraction,
+        fraction <= settings.max_second_face_fraction,
+        f"a second face at least {100 * settings.second_face_ratio:.0f}% of the subject's size is in view on {int(shown.sum())} of {shown.size} selected frames (at most {100 * settings.max_second_face_fraction:.0f}%)",
+        "film the subject alone: nobody else in the frame, and no photo or screen showing a face",
+    )
+
+
 def assess(
     images: list[np.ndarray],
     results: list[FaceMeshResult | None],
     duration_s: float | None,
     fps: float | None,
     settings: CheckSettings = CheckSettings(),
+    second_faces: np.ndarray | None = None,
 ) -> Assessment:
     """The checks of the module docstring on the selected frames (sRGB uint8) and their
-    Face Mesh results."""
+    Face Mesh results; ``second_faces`` [K]: each frame's second face as a fraction of the
+    subject's height (``subject_and_second_face``), None when not searched."""
     checks = _clip_checks(duration_s, fps, settings)
     boxes = np.stack([face_box(r) for r in results]) if results else np.zeros((0, 4))
     found = np.isfinite(boxes).all(1)
@@ -239,7 +280,7 @@ def assess(
             )
         )
         quality = np.array([face_quality(images[k], boxes[k], settings) for k in np.flatnonzero(found)])
-        blur, clipped = float(np.median(quality[:, 0])), float(np.median(quality[:, 1]))
+        blur, clipped, level = (float(v) for v in np.median(quality, axis=0))
         checks.append(
             Check(
                 "blur",
@@ -260,6 +301,18 @@ def assess(
                 "film in even light, out of direct sun, with the exposure locked on the face",
             )
         )
+        checks.append(
+            Check(
+                "face_grey",
+                level,
+                settings.min_face_grey,
+                level >= settings.min_face_grey,
+                f"the face's median grey level is {level:.0f} of 255 (median over frames; at least {settings.min_face_grey:.0f})",
+                "film in more light: face a window or a lamp, and let the phone expose for the face",
+            )
+        )
+    if second_faces is not None:
+        checks.append(_second_face_check(np.asarray(second_faces, np.float64), settings))
     return Assessment(checks, boxes)
 
 

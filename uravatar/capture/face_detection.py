@@ -36,7 +36,8 @@ class FaceDetectionSettings:
     Fields:
         static_image_mode: True (default) detects the face afresh in every frame; selected
             frames are not consecutive, so tracking between them would not help.
-        max_num_faces: 1; a phone scan shows one person.
+        max_num_faces: 1; a phone scan shows one person. The capture check looks for 2, to
+            refuse a clip with a second person in view (``SECOND_FACE_SEARCH``).
         refine_landmarks: True adds the 10 iris points (478 in all); uravatar-70 needs the
             iris centres.
         min_detection_confidence: 0.5, MediaPipe's default face-detector threshold.
@@ -52,6 +53,9 @@ class FaceDetectionSettings:
     min_tracking_confidence: float = 0.5
     segmentation_model: int = 0
     mask_threshold: float = 0.5
+
+
+SECOND_FACE_SEARCH = FaceDetectionSettings(max_num_faces=2)
 
 
 @dataclass(frozen=True)
@@ -97,21 +101,26 @@ class FaceMeshDetector:
 
     def detect(self, image: np.ndarray) -> FaceMeshResult | None:
         """The face in `image` (RGB [H, W, 3]) or None when none is found."""
+        faces = self.detect_all(image)
+        return faces[0] if faces else None
+
+    def detect_all(self, image: np.ndarray) -> list[FaceMeshResult]:
+        """Every face MediaPipe finds in `image` (at most ``max_num_faces``), in its order."""
         rgb = as_rgb_uint8(image)
         height, width = rgb.shape[:2]
-        result = _process(self._mesh, rgb)
-        faces = result.multi_face_landmarks
-        if not faces:
-            return None
-        marks = faces[0].landmark
-        if len(marks) != MEDIAPIPE_POINTS:
-            raise RuntimeError(
-                f"MediaPipe returned {len(marks)} face points, expected {MEDIAPIPE_POINTS} "
-                "(refine_landmarks must be on)"
-            )
-        xyz = np.array([(m.x, m.y, m.z) for m in marks], dtype=np.float64)
-        points = np.stack([xyz[:, 0] * width, xyz[:, 1] * height], axis=1).astype(np.float32)
-        return FaceMeshResult(points=points, z=(xyz[:, 2] * width).astype(np.float32))
+        faces = _process(self._mesh, rgb).multi_face_landmarks or []
+        results = []
+        for face in faces:
+            marks = face.landmark
+            if len(marks) != MEDIAPIPE_POINTS:
+                raise RuntimeError(
+                    f"MediaPipe returned {len(marks)} face points, expected {MEDIAPIPE_POINTS} "
+                    "(refine_landmarks must be on)"
+                )
+            xyz = np.array([(m.x, m.y, m.z) for m in marks], dtype=np.float64)
+            points = np.stack([xyz[:, 0] * width, xyz[:, 1] * height], axis=1).astype(np.float32)
+            results.append(FaceMeshResult(points=points, z=(xyz[:, 2] * width).astype(np.float32)))
+        return results
 
     def close(self) -> None:
         self._mesh.close()

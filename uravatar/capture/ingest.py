@@ -154,21 +154,25 @@ def assess_capture(
 ) -> check.Assessment:
     """Face Mesh on the selected frames, the capture checks (uravatar.capture.capture_check)
     and the working crop. The caller decides what a failure means."""
-    from uravatar.capture.face_detection import face_mesh_detector
+    from uravatar.capture.face_detection import SECOND_FACE_SEARCH, face_mesh_detector
 
     selected = [d.index for d in decisions if d.selected]
-    images, results = [], []
-    detector = face_mesh_detector()
+    images, results, second_faces = [], [], []
+    detector = face_mesh_detector(SECOND_FACE_SEARCH)
     for frame in capture.source.frames_at(selected):
         if frame.srgb is None:
             continue
         images.append(frame.srgb)
-        results.append(detector.detect(frame.srgb))
+        subject, second = check.subject_and_second_face(detector.detect_all(frame.srgb))
+        results.append(subject)
+        second_faces.append(second)
     times = [s.timestamp_s for s in analysis.stats if math.isfinite(s.timestamp_s)]
     duration = (
         (max(times) - min(times) + (1.0 / capture.fps if capture.fps else 0.0)) if len(times) > 1 else None
     )
-    assessment = check.assess(images, results, duration, capture.fps, check_settings)
+    assessment = check.assess(
+        images, results, duration, capture.fps, check_settings, np.asarray(second_faces, np.float64)
+    )
     assessment.crop = check.plan_crop(assessment.boxes, analysis.width, analysis.height, crop_settings)
     return assessment
 

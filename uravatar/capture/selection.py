@@ -13,7 +13,9 @@
    time range keeps coverage of the yaw range without knowing the pose yet.
 4. A bin's candidate is a ``near_duplicate`` (phone held still, frozen or repeated frames)
    when its small grey thumbnail differs from the previously kept frame's by less than
-   ``duplicate_threshold``; the next sharpest candidate of the bin is tried instead.
+   ``duplicate_threshold``; the next sharpest candidate of the bin is tried instead. The
+   difference is taken relative to the thumbnails' grey range where that range is narrow (a
+   dark or flat clip), so a head moving in a dim room is not mistaken for a phone held still.
 
 Every frame gets a reason (:data:`REASONS`), selected ones ``sharpest_in_bin``.
 """
@@ -70,6 +72,11 @@ class SelectionSettings:
             mouth opening) that a mean over the frame would dilute.
         duplicate_threshold: 0.02 (about 5 grey levels of 255). Distance below which a
             candidate repeats the previously kept frame.
+        duplicate_min_contrast: 0.25. Grey range (1st to 99th percentile) below which two
+            thumbnails' difference is scaled up as if they spanned this range: a clip filmed
+            at an eighth of the usual exposure (grey range about 0.06 instead of the real
+            clips' 0.5-0.75) moves by an eighth of the grey levels. Clips with the usual range
+            are compared as they are.
     """
 
     max_frames: int = 60
@@ -79,6 +86,7 @@ class SelectionSettings:
     thumbnail_long_side: int = 64
     duplicate_percentile: float = 99.0
     duplicate_threshold: float = 0.02
+    duplicate_min_contrast: float = 0.25
 
     def problems(self) -> list[str]:
         """Human-readable reasons these settings cannot work (empty when they can)."""
@@ -93,6 +101,8 @@ class SelectionSettings:
             found.append(f"blur_fraction is {self.blur_fraction}, needs 0 <= f < 1")
         if self.duplicate_threshold < 0.0:
             found.append(f"duplicate_threshold is {self.duplicate_threshold}, needs >= 0")
+        if not 0.0 < self.duplicate_min_contrast <= 1.0:
+            found.append(f"duplicate_min_contrast is {self.duplicate_min_contrast}, needs 0 < c <= 1")
         return found
 
 
@@ -164,9 +174,20 @@ def thumbnail(grey: np.ndarray, long_side: int) -> np.ndarray:
     return resample_long_side(np.asarray(grey, dtype=np.float32), long_side)
 
 
-def thumbnail_distance(a: np.ndarray, b: np.ndarray, percentile: float) -> float:
-    """``percentile`` of |a - b| over the pixels of two thumbnails of one size."""
-    return float(np.percentile(np.abs(a.astype(np.float32) - b.astype(np.float32)), percentile))
+def grey_range(image: np.ndarray) -> float:
+    """1st to 99th percentile of a grey image's values."""
+    low, high = np.percentile(image, (1.0, 99.0))
+    return float(high - low)
+
+
+def thumbnail_distance(a: np.ndarray, b: np.ndarray, percentile: float, min_contrast: float = 0.0) -> float:
+    """``percentile`` of |a - b| over the pixels of two thumbnails of one size, divided by
+    their grey range / ``min_contrast`` where the wider of the two ranges is below ``min_contrast``."""
+    distance = float(np.percentile(np.abs(a.astype(np.float32) - b.astype(np.float32)), percentile))
+    contrast = max(grey_range(a), grey_range(b))
+    if min_contrast > 0.0 and contrast < min_contrast:
+        distance *= min_contrast / max(contrast, 1e-3)
+    return distance
 
 
 def measure_frame(
@@ -235,7 +256,12 @@ def select_frames(stats: Sequence[FrameStats], settings: SelectionSettings) -> l
             candidates.setdefault(int(bins[position]), []).append(position)
 
     def distance(a: int, b: int) -> float:
-        return thumbnail_distance(stats[a].thumbnail, stats[b].thumbnail, settings.duplicate_percentile)
+        return thumbnail_distance(
+            stats[a].thumbnail,
+            stats[b].thumbnail,
+            settings.duplicate_percentile,
+            settings.duplicate_min_contrast,
+        )
 
     last_kept: int | None = None
     for time_bin in sorted(candidates):
