@@ -21,6 +21,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -351,6 +352,57 @@ def test_laplacian_ignores_rigid_translation_and_penalises_bumps(template):
     bump = torch.zeros(1, n, 3)
     bump[0, n // 2] = 1.0
     assert float(L.laplacian_loss(lap, bump)) > 1e-4
+
+
+def test_frames_where_the_face_left_the_picture_are_skipped_not_fatal(scan, preset, tmp_path):
+    """A real clip whose face leaves the frame: NaN landmarks and an empty person mask on some
+    frames. Before, their NaN (weight 0 x NaN) and the empty mask's unbounded distance (inf x 0)
+    made the first step's loss NaN and the tracker crashed in backward (a segfault)."""
+    import shutil
+
+    subject = scan / "subjects" / SUBJECT
+    marks_dir = tmp_path / "01_landmarks"
+    shutil.copytree(subject / "01_landmarks", marks_dir)
+    marks = load_npz(marks_dir / "landmarks.npz")
+    gone = [2, 5]
+    marks["points"][gone] = np.nan
+    marks["valid"][gone] = False
+    save_npz(marks_dir / "landmarks.npz", **marks)
+    for k in gone:
+        mask = marks_dir / "masks" / f"{k:05d}.png"
+        cv2.imwrite(str(mask), np.zeros_like(cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE)))
+    out = tmp_path / "04_mesh_track"
+    mesh_track.main(
+        [
+            "--subject",
+            SUBJECT,
+            "--ingest",
+            str(subject / "00_ingest"),
+            "--landmarks",
+            str(marks_dir),
+            "--head-pose",
+            str(subject / "03_head_pose"),
+            *_template_args(preset),
+            "--iterations-scale",
+            "0.1",
+            "--out",
+            str(out),
+        ]
+    )
+    track = load_npz(out / "tracking.npz")
+    assert np.isfinite(track["vertices"]).all()
+    report = json.loads((out / "report.json").read_text())
+    assert report["frames"]["tracked"] == track["vertices"].shape[0] - len(gone)
+
+
+def test_signed_distance_is_bounded_for_a_mask_without_outline():
+    for mask in (np.zeros((30, 40), bool), np.ones((30, 40), bool)):
+        sdf = L.signed_distance(mask)
+        assert np.isfinite(sdf).all() and np.abs(sdf).max() <= np.hypot(30, 40)
+    d = L.inside_loss(
+        torch.full((1, 1, 8, 8), 3e38), torch.zeros(1, 4, 2), torch.zeros(1, 4, dtype=torch.bool)
+    )
+    assert torch.isfinite(d) and float(d) == 0.0
 
 
 def test_signed_distance_is_negative_inside_and_grows_outside():

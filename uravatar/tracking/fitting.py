@@ -55,8 +55,14 @@ class _Targets:
     def __init__(self, inputs: MeshTrackInputs, template: HeadTemplate, settings: MeshTrackSettings) -> None:
         self.px = inputs.width / 180.0
         self.K = torch.as_tensor(inputs.K, dtype=torch.float32)
-        self.points = torch.as_tensor(inputs.points)
-        weights = inputs.confidence * (inputs.confidence >= settings.min_confidence)
+        # A frame without a face has NaN landmarks; weight 0 times NaN is still NaN, and one NaN
+        # in the loss would poison every parameter at the first step.
+        found = np.isfinite(inputs.points).all(-1) & np.isfinite(inputs.confidence)
+        self.points = torch.as_tensor(
+            np.where(found[..., None], inputs.points, 0.0).astype(inputs.points.dtype)
+        )
+        confidence = np.where(found, inputs.confidence, 0.0)
+        weights = confidence * (confidence >= settings.min_confidence)
         weights[:, :17] *= settings.w_contour_landmarks
         weights[:, list(settings.heldout_landmarks)] = 0.0  # measured, never fitted
         weights *= inputs.usable[:, None]
@@ -326,6 +332,11 @@ class _Fitter:
             if with_expression:
                 terms.update(self._expression_terms(batch))
             total = sum(weights[name] * value for name, value in terms.items())
+            if not torch.isfinite(total):
+                bad = sorted(name for name, value in terms.items() if not torch.isfinite(value))
+                raise FloatingPointError(
+                    f"mesh_track {stage} step {step}: the loss is not finite (terms {', '.join(bad)})"
+                )
             total.backward()
             if with_expression:
                 with torch.no_grad():

@@ -32,11 +32,15 @@ def landmark_loss(projected: Tensor, observed: Tensor, weights: Tensor, huber_px
 
 
 def signed_distance(mask: np.ndarray) -> np.ndarray:
-    """``mask [H, W]`` bool → signed distance in pixels to its outline (> 0 outside)."""
+    """``mask [H, W]`` bool → signed distance in pixels to its outline (> 0 outside), at most
+    the image diagonal: an empty (or full) mask has no outline, and OpenCV then returns a
+    huge distance whose square overflows float32."""
     inside = mask.astype(np.uint8)
     outside = cv2.distanceTransform(1 - inside, cv2.DIST_L2, 5)
     inner = cv2.distanceTransform(inside, cv2.DIST_L2, 5)
-    return (outside - inner + np.where(inside > 0, 0.5, -0.5)).astype(np.float32)
+    diagonal = float(np.hypot(*mask.shape))
+    signed = outside - inner + np.where(inside > 0, 0.5, -0.5)
+    return np.clip(signed, -diagonal, diagonal).astype(np.float32)
 
 
 def sample_image(maps: Tensor, pixels: Tensor) -> Tensor:
@@ -54,7 +58,7 @@ def inside_loss(sdf: Tensor, pixels: Tensor, in_view: Tensor) -> Tensor:
     """Every projected vertex lies inside the person mask: mean of relu(sdf)² over vertices in
     view (``pixels [B, V, 2]``, ``in_view [B, V]`` bool, ``sdf [B, 1, H, W]``)."""
     d = sample_image(sdf, pixels)[..., 0]
-    return (torch.relu(d) ** 2 * in_view).sum() / in_view.sum().clamp(min=1)
+    return torch.where(in_view, torch.relu(d) ** 2, 0.0).sum() / in_view.sum().clamp(min=1)
 
 
 def contour_loss(
