@@ -134,7 +134,9 @@ def scan(tmp_path_factory, preset) -> Path:
     return root
 
 
-def _track(scan: Path, preset: ScalePreset, out: Path, *extra: str) -> Path:
+def _track(
+    scan: Path, preset: ScalePreset, out: Path, *extra: str, landmarks_dir: Path | None = None
+) -> Path:
     subject = scan / "subjects" / SUBJECT
     mesh_track.main(
         [
@@ -143,7 +145,7 @@ def _track(scan: Path, preset: ScalePreset, out: Path, *extra: str) -> Path:
             "--ingest",
             str(subject / "00_ingest"),
             "--landmarks",
-            str(subject / "01_landmarks"),
+            str(landmarks_dir or subject / "01_landmarks"),
             "--head-pose",
             str(subject / "03_head_pose"),
             *_template_args(preset),
@@ -371,23 +373,8 @@ def test_frames_where_the_face_left_the_picture_are_skipped_not_fatal(scan, pres
     for k in gone:
         mask = marks_dir / "masks" / f"{k:05d}.png"
         cv2.imwrite(str(mask), np.zeros_like(cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE)))
-    out = tmp_path / "04_mesh_track"
-    mesh_track.main(
-        [
-            "--subject",
-            SUBJECT,
-            "--ingest",
-            str(subject / "00_ingest"),
-            "--landmarks",
-            str(marks_dir),
-            "--head-pose",
-            str(subject / "03_head_pose"),
-            *_template_args(preset),
-            "--iterations-scale",
-            "0.1",
-            "--out",
-            str(out),
-        ]
+    out = _track(
+        scan, preset, tmp_path / "04_mesh_track", "--iterations-scale", "0.1", landmarks_dir=marks_dir
     )
     track = load_npz(out / "tracking.npz")
     assert np.isfinite(track["vertices"]).all()
