@@ -1,7 +1,7 @@
 """Captures that cannot make an avatar, made from the real clips of ../shared/data/real (skips
 where absent): a clip with no face, a tiny face, a 2-second clip and a fully blurred one. Each
 must be named as such by ``uravatar check`` in seconds, and 00_ingest (the first stage) must
-stop on it with the same reason, writing nothing (a dark clip and a clip with two people too); a good clip passes both and is cropped to the
+stop on it with the same reason, writing nothing (a dark clip, an upside-down one and a clip with two people too); a good clip passes both and is cropped to the
 preset's pixel budget. Plus the blur metric and the crop on constructed images."""
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import pytest
 
 from conftest import REPO
 from uravatar.capture import capture_check as cc
+from uravatar.capture.face_measures import blur_metric
 from uravatar.io.errors import StageInputError
 
 REAL = REPO.parent / "shared" / "data" / "real"
@@ -70,6 +71,8 @@ BAD_CLIPS = {
         lambda f: np.clip(f.astype(np.float32) * 0.12, 0, 255).astype(np.uint8),
         "face_grey",
     ),
+    # the selfie upside down, as a clip whose rotation flag was lost: Face Mesh still "finds" a face
+    "upside_down": ("selfie_turns.mp4", 150, lambda f: np.ascontiguousarray(f[::-1, ::-1]), "upright"),
     # the talking man beside his mirror image: two people in view
     "two_people": (
         "glasses_talking.mp4",
@@ -167,9 +170,9 @@ def test_blur_metric_orders_sharp_and_blurred():
     sharp = cv2.resize(
         rng.integers(0, 255, (32, 32)).astype(np.float32), (128, 128), interpolation=cv2.INTER_NEAREST
     )
-    values = [cc.blur_metric(cv2.GaussianBlur(sharp, (0, 0), s) if s else sharp) for s in (0, 1, 2, 4)]
+    values = [blur_metric(cv2.GaussianBlur(sharp, (0, 0), s) if s else sharp) for s in (0, 1, 2, 4)]
     assert values == sorted(values) and values[0] < 0.3 and values[-1] > 0.7
-    assert cc.blur_metric(np.full((64, 64), 100.0)) == 1.0
+    assert blur_metric(np.full((64, 64), 100.0)) == 1.0
 
 
 def test_crop_centres_the_faces_and_keeps_inside_the_frame():

@@ -16,6 +16,9 @@ Checks (:class:`CheckSettings`), each with what to reshoot when it fails:
   neighbouring-pixel variations with those left after a strong blur of its own, so it needs no
   reference and does not depend on the face's contrast;
 - exposure: the share of face pixels clipped at black or white, and the face's brightness;
+- orientation: the face detector scores the face highest with the picture as recorded, not
+  turned by a quarter or a half turn (a clip whose rotation flag was lost shows the face on
+  its side or upside down, and Face Mesh then fits an upright mesh to it without complaint);
 - one person: a second face, about as large as the subject's, on more than a few frames (two
   people in view would give the trackers two identities to follow).
 
@@ -35,6 +38,7 @@ import cv2
 import numpy as np
 
 from uravatar.capture.face_detection import FaceMeshResult
+from uravatar.capture.face_measures import face_box, face_quality
 
 
 @dataclass(frozen=True)
@@ -61,6 +65,10 @@ class CheckSettings:
             fraction of the subject's (the largest face's) height, so a passer-by far behind
             does not.
         max_second_face_fraction: 0.2 of the selected frames may show a second face.
+        orientation_frames: 8 selected frames, spread over the clip, scored at each quarter turn.
+        orientation_margin: 0.05. The picture counts as turned when another quarter turn's
+            median face score beats the recorded orientation's by this much. Upright, the real
+            clips score 0.90-0.95 and their best other turn 0.76-0.89 (two_faces: 0.89).
         blur_height: 128 px, the face-box height the blur metric works at.
     """
 
@@ -73,6 +81,8 @@ class CheckSettings:
     min_face_grey: float = 40.0
     second_face_ratio: float = 0.5
     max_second_face_fraction: float = 0.2
+    orientation_frames: int = 8
+    orientation_margin: float = 0.05
     blur_height: int = 128
 
 
@@ -137,68 +147,6 @@ class Assessment:
         }
 
 
-# MediaPipe's mesh indices of the face box: brows' top (10, forehead centre sits above the brows,
-# so the brow line 105/334 is used), chin 152, cheek extremes 234 / 454.
-_TOP, _CHIN, _RIGHT, _LEFT = (105, 334), 152, 234, 454
-
-
-def face_box(result: FaceMeshResult | None) -> np.ndarray:
-    """[x0, y0, x1, y1] from brows to chin and cheek to cheek; NaN without a face."""
-    if result is None:
-        return np.full(4, np.nan)
-    p = result.points
-    top = min(p[_TOP[0], 1], p[_TOP[1], 1])
-    return np.array([p[_RIGHT, 0], top, p[_LEFT, 0], p[_CHIN, 1]], np.float64)
-
-
-def blur_metric(grey: np.ndarray) -> float:
-    """Crété-Roffet et al. 2007 no-reference blur (0 sharp .. 1 flat) of a float image in [0, 255]."""
-    image = np.asarray(grey, np.float64)
-    kernel = np.ones(9) / 9.0
-    values = []
-    for axis in (0, 1):
-        blurred = cv2.filter2D(
-            image, -1, kernel[None, :] if axis == 1 else kernel[:, None], borderType=cv2.BORDER_REFLECT
-        )
-        d_image = np.abs(np.diff(image, axis=axis))
-        d_blur = np.abs(np.diff(blurred, axis=axis))
-        lost = np.maximum(0.0, d_image - d_blur)
-        total = d_image.sum()
-        values.append((total - lost.sum()) / total if total > 0 else 1.0)
-    return float(max(values))
-
-
-def face_quality(image: np.ndarray, box: np.ndarray, settings: CheckSettings) -> tuple[float, float, float]:
-    """(blur metric, clipped fraction, median grey level 0-255) of the face box of an sRGB uint8 image."""
-    h, w = image.shape[:2]
-    x0, y0, x1, y1 = [int(round(v)) for v in box]
-    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
-    if x1 - x0 < 4 or y1 - y0 < 4:
-        return 1.0, 1.0, 0.0
-    patch = image[y0:y1, x0:x1]
-    clipped = float(((patch <= 4) | (patch >= 251)).any(axis=-1).mean())
-    grey = cv2.cvtColor(patch, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    level = float(np.median(grey))
-    scale = settings.blur_height / grey.shape[0]
-    grey = cv2.resize(
-        grey,
-        (max(4, round(grey.shape[1] * scale)), settings.blur_height),
-        interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR,
-    )
-    return blur_metric(grey), clipped, level
-
-
-def subject_and_second_face(faces: list[FaceMeshResult]) -> tuple[FaceMeshResult | None, float]:
-    """(the largest face, the next face's box height as a fraction of its height; 0 when alone)."""
-    if not faces:
-        return None, 0.0
-    heights = [float(b[3] - b[1]) for b in (face_box(f) for f in faces)]
-    order = np.argsort(heights)[::-1]
-    largest = heights[order[0]]
-    second = heights[order[1]] / largest if len(faces) > 1 and largest > 0 else 0.0
-    return faces[order[0]], second
-
-
 def _clip_checks(duration_s: float | None, fps: float | None, settings: CheckSettings) -> list[Check]:
     """The clip's duration and frame rate, where the source knows them."""
     checks: list[Check] = []
@@ -241,6 +189,26 @@ def _second_face_check(second_faces: np.ndarray, settings: CheckSettings) -> Che
     )
 
 
+def orientation_check(scores: dict[int, float], frames: int, settings: CheckSettings) -> Check:
+    """The picture is upright: no other quarter turn's median face score (``scores``, clockwise
+    degrees → score) beats the recorded orientation's by ``orientation_margin``."""
+    best = max(scores, key=lambda turn: scores[turn])
+    turned = best != 0 and scores[best] - scores[0] >= settings.orientation_margin
+    message = (
+        f"the face is upright only with the picture turned {best}° clockwise (face score {scores[best]:.2f} against {scores[0]:.2f} as recorded, median of {frames} frames)"
+        if turned
+        else f"the face is upright as recorded (face score {scores[0]:.2f}; best other quarter turn {max(v for t, v in scores.items() if t):.2f}, median of {frames} frames)"
+    )
+    return Check(
+        "upright",
+        scores[best] - scores[0],
+        settings.orientation_margin,
+        not turned,
+        message,
+        f"the clip's rotation flag is missing or wrong: re-export it turned {best}° clockwise, or record with the phone's camera app, which stores the rotation",
+    )
+
+
 def assess(
     images: list[np.ndarray],
     results: list[FaceMeshResult | None],
@@ -248,10 +216,13 @@ def assess(
     fps: float | None,
     settings: CheckSettings = CheckSettings(),
     second_faces: np.ndarray | None = None,
+    orientation: dict[int, float] | None = None,
 ) -> Assessment:
     """The checks of the module docstring on the selected frames (sRGB uint8) and their
     Face Mesh results; ``second_faces`` [K]: each frame's second face as a fraction of the
-    subject's height (``subject_and_second_face``), None when not searched."""
+    subject's height (``subject_and_second_face``), None when not searched; ``orientation``:
+    clockwise quarter turn → median face score (``median_orientation_scores``), None when not
+    measured."""
     checks = _clip_checks(duration_s, fps, settings)
     boxes = np.stack([face_box(r) for r in results]) if results else np.zeros((0, 4))
     found = np.isfinite(boxes).all(1)
@@ -279,7 +250,9 @@ def assess(
                 "hold the phone closer: the face should fill a third of the frame's height or more",
             )
         )
-        quality = np.array([face_quality(images[k], boxes[k], settings) for k in np.flatnonzero(found)])
+        quality = np.array(
+            [face_quality(images[k], boxes[k], settings.blur_height) for k in np.flatnonzero(found)]
+        )
         blur, clipped, level = (float(v) for v in np.median(quality, axis=0))
         checks.append(
             Check(
@@ -313,6 +286,8 @@ def assess(
         )
     if second_faces is not None:
         checks.append(_second_face_check(np.asarray(second_faces, np.float64), settings))
+    if images and orientation is not None:
+        checks.append(orientation_check(orientation, min(len(images), settings.orientation_frames), settings))
     return Assessment(checks, boxes)
 
 
@@ -370,9 +345,6 @@ __all__ = [
     "Check",
     "CropPlan",
     "Assessment",
-    "face_box",
-    "blur_metric",
-    "face_quality",
     "assess",
     "plan_crop",
     "apply_crop",

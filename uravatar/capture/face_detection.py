@@ -153,6 +153,41 @@ class PersonSegmenter:
         self._segmentation.close()
 
 
+QUARTER_TURNS = (0, 90, 180, 270)
+_ROTATE_CODES = {90: 0, 180: 1, 270: 2}  # cv2.ROTATE_90_CLOCKWISE, ROTATE_180, ROTATE_90_COUNTERCLOCKWISE
+
+
+class FaceOrientation:
+    """Which quarter turn shows the face upright: MediaPipe's BlazeFace detector (short range,
+    bundled) scores a face highest when it is upright, while Face Mesh fits an upright mesh
+    onto an upside-down face without complaint (its forehead on the mouth). Not thread-safe."""
+
+    def __init__(self, min_confidence: float = 0.2) -> None:
+        import mediapipe as mp
+
+        self._detector = mp.solutions.face_detection.FaceDetection(
+            model_selection=0, min_detection_confidence=min_confidence
+        )
+
+    def scores(self, image: np.ndarray) -> dict[int, float]:
+        """{clockwise turn in degrees: the best face score of ``image`` (RGB) turned so}; 0 where none."""
+        import cv2
+
+        rgb = as_rgb_uint8(image)
+        found = {}
+        for turn in QUARTER_TURNS:
+            turned = rgb if turn == 0 else np.ascontiguousarray(cv2.rotate(rgb, _ROTATE_CODES[turn]))
+            detections = _process(self._detector, turned).detections or []
+            found[turn] = max((float(d.score[0]) for d in detections), default=0.0)
+        return found
+
+
+@functools.lru_cache(maxsize=1)
+def face_orientation() -> FaceOrientation:
+    """A process-wide FaceOrientation."""
+    return FaceOrientation()
+
+
 @functools.lru_cache(maxsize=2)
 def face_mesh_detector(settings: FaceDetectionSettings = FaceDetectionSettings()) -> FaceMeshDetector:
     """A process-wide FaceMeshDetector per settings (graphs are slow to build)."""

@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from uravatar.capture import capture_check as check
+from uravatar.capture.face_measures import median_orientation_scores, subject_and_second_face
 from uravatar.capture.frame_sources import (
     VIDEO,
 )
@@ -163,15 +164,22 @@ def assess_capture(
         if frame.srgb is None:
             continue
         images.append(frame.srgb)
-        subject, second = check.subject_and_second_face(detector.detect_all(frame.srgb))
+        subject, second = subject_and_second_face(detector.detect_all(frame.srgb))
         results.append(subject)
         second_faces.append(second)
     times = [s.timestamp_s for s in analysis.stats if math.isfinite(s.timestamp_s)]
     duration = (
         (max(times) - min(times) + (1.0 / capture.fps if capture.fps else 0.0)) if len(times) > 1 else None
     )
+    orientation = median_orientation_scores(images, check_settings.orientation_frames) if images else None
     assessment = check.assess(
-        images, results, duration, capture.fps, check_settings, np.asarray(second_faces, np.float64)
+        images,
+        results,
+        duration,
+        capture.fps,
+        check_settings,
+        np.asarray(second_faces, np.float64),
+        orientation,
     )
     assessment.crop = check.plan_crop(assessment.boxes, analysis.width, analysis.height, crop_settings)
     return assessment
