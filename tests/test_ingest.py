@@ -567,6 +567,14 @@ def _two_frames(folder: Path) -> tuple[str, Path]:
     return "frames", frames
 
 
+def _frozen(folder: Path) -> tuple[str, Path]:
+    frames = folder / "frozen"
+    still = _orbit_sequence(1)[0]
+    for i in range(30):  # one picture, thirty times: a photo made into a clip
+        write_png(frames / f"{i:02d}.png", still)
+    return "frames", frames
+
+
 @pytest.mark.parametrize(
     "make, cause",
     [
@@ -576,8 +584,17 @@ def _two_frames(folder: Path) -> tuple[str, Path]:
         (_cut_media, "truncated"),
         (_audio_only, "cannot open"),
         (_two_frames, "only 2 usable frames"),
+        (_frozen, "the picture barely changes"),
     ],
-    ids=["zero_length", "text_named_mp4", "truncated_index", "truncated_media", "audio_only", "two_frames"],
+    ids=[
+        "zero_length",
+        "text_named_mp4",
+        "truncated_index",
+        "truncated_media",
+        "audio_only",
+        "two_frames",
+        "frozen",
+    ],
 )
 def test_bad_input_fails_cleanly(tmp_path, make, cause):
     kind, source = make(tmp_path)

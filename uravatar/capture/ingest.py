@@ -21,6 +21,7 @@ from uravatar.capture.frame_sources import (
 )
 from uravatar.capture.ingest_sources import Capture
 from uravatar.capture.selection import (
+    REASON_DUPLICATE,
     REASON_SIZE_MISMATCH,
     REASON_UNREADABLE,
     FrameDecision,
@@ -65,7 +66,18 @@ class Analysis:
 # --------------------------------------------------------------------- measuring and selecting
 
 
-def _too_few(subject: str, count: int, settings: SelectionSettings, detail: str) -> StageInputError:
+def _too_few(
+    subject: str, count: int, settings: SelectionSettings, detail: str, repeats: bool = False
+) -> StageInputError:
+    """``repeats``: most frames were dropped as repeats of the last kept one, so the clip is not
+    short but still (a frozen stream, a photo made into a video, a head held motionless)."""
+    if repeats:
+        return StageInputError(
+            STAGE,
+            subject,
+            f"only {count} usable frames ({detail}): the picture barely changes from frame to frame",
+            "the head must move in the clip: turn it slowly left and right and talk, or move the phone around the still head; a photo or a frozen video cannot make an avatar",
+        )
     return StageInputError(
         STAGE,
         subject,
@@ -132,8 +144,10 @@ def select_capture(capture: Capture, analysis: Analysis, settings: SelectionSett
     decisions = select_frames(analysis.stats, settings)
     selected = sum(d.selected for d in decisions)
     if selected < settings.min_frames:
-        counts = ", ".join(f"{n} {reason}" for reason, n in reason_counts(decisions).items())
-        raise _too_few(capture.subject, selected, settings, f"of {analysis.frame_count} frames: {counts}")
+        by_reason = reason_counts(decisions)
+        counts = ", ".join(f"{n} {reason}" for reason, n in by_reason.items())
+        repeats = by_reason.get(REASON_DUPLICATE, 0) > analysis.frame_count / 2
+        raise _too_few(capture.subject, selected, settings, f"of {analysis.frame_count} frames: {counts}", repeats)
     return decisions
 
 
