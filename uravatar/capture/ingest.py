@@ -147,7 +147,9 @@ def select_capture(capture: Capture, analysis: Analysis, settings: SelectionSett
         by_reason = reason_counts(decisions)
         counts = ", ".join(f"{n} {reason}" for reason, n in by_reason.items())
         repeats = by_reason.get(REASON_DUPLICATE, 0) > analysis.frame_count / 2
-        raise _too_few(capture.subject, selected, settings, f"of {analysis.frame_count} frames: {counts}", repeats)
+        raise _too_few(
+            capture.subject, selected, settings, f"of {analysis.frame_count} frames: {counts}", repeats
+        )
     return decisions
 
 

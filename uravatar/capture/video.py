@@ -186,11 +186,21 @@ def probe_video(path: str | Path, subject: str) -> VideoInfo:
         capture.release()
 
 
-def _decode(path: Path, subject: str, rotation_deg: int) -> Iterator[VideoFrame]:
+def _decode(
+    path: Path, subject: str, rotation_deg: int, wanted: set[int] | None = None
+) -> Iterator[VideoFrame]:
+    """Frames in decode order; with ``wanted``, only those indices (the others are decoded,
+    as a sequential pass must, but neither converted nor copied out: grab without retrieve,
+    most of the cost of a 4K frame)."""
     capture = open_video(path, subject)
     try:
         index = 0
         while True:
+            if wanted is not None and index not in wanted:
+                if not capture.grab():
+                    return
+                index += 1
+                continue
             ok, bgr = capture.read()
             if not ok or bgr is None:
                 return
@@ -244,7 +254,7 @@ def decode_video_frames(info: VideoInfo, subject: str, indices: Sequence[int]) -
         return
     pending = iter(wanted)
     target = next(pending)
-    for frame in _decode(info.path, subject, info.rotation_deg):
+    for frame in _decode(info.path, subject, info.rotation_deg, wanted=set(wanted)):
         if frame.index == target:
             yield frame
             target = next(pending, None)
