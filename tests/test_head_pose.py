@@ -615,3 +615,24 @@ def test_background_alignment_recovers_a_camera_rotation():
         _pyramid(texture, mask, settings), _pyramid(target, mask, settings), K, np.eye(3), settings
     )
     assert rotation_angle_deg(R, R_true) < 0.1 and pixels > 1000 and rms < 0.02
+
+
+def test_the_principal_point_is_the_recorded_pictures_centre_carried_through_the_face_crop():
+    """A face cropped off-centre from a 1280x720 frame: the optical axis still meets the
+    picture at its centre, which the crop moves to the crop's left and below its middle; the
+    focal range is in units of the recorded picture's long side at the crop's scale."""
+    from uravatar.capture.capture_check import CropPlan, crop_intrinsics
+    from uravatar.capture.head_pose_inputs import uncropped_camera
+
+    plan = CropPlan(box=(443, 3, 1006, 566), width=240, height=240, scale=240 / 563)
+    capture = {
+        "crop": {"box": list(plan.box), "scale": plan.scale},
+        "source_width": 1280,
+        "source_height": 720,
+    }
+    (cx, cy), long_side = uncropped_camera(capture)
+    centred = {"fx": 1000.0, "fy": 1000.0, "cx": 639.5, "cy": 359.5}
+    moved = crop_intrinsics(centred, plan, 1280, 720)  # the convention provided intrinsics follow
+    assert cx == pytest.approx(moved["cx"]) and cy == pytest.approx(moved["cy"])
+    assert cx < 100 and cy > 140 and long_side == pytest.approx(1280 * plan.scale)
+    assert uncropped_camera({"crop": None}) == (None, None)

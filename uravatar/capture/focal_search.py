@@ -1,5 +1,5 @@
 """Intrinsics of the head-pose stage: COLMAP's, the capture's provided ones, or square pixels,
-centred principal point and the focal length that best explains the static-head frames
+the recorded picture's principal point and the focal length that best explains the static-head frames
 (``focal_search``: the profile of the landmark fitting cost over a log grid, refined by golden
 section), with its uncertainty interval."""
 
@@ -17,7 +17,7 @@ from uravatar.capture.head_pose_settings import (
     HeadPoseSettings,
 )
 from uravatar.capture.landmark_pnp import fit_subject_landmarks
-from uravatar.capture.pose_geometry import centred_intrinsics, intrinsics_matrix
+from uravatar.capture.pose_geometry import intrinsics_matrix
 
 
 @dataclass
@@ -34,12 +34,13 @@ class Intrinsics:
 def focal_search(
     inputs: HeadPoseInputs, template_landmarks: np.ndarray, settings: HeadPoseSettings
 ) -> Intrinsics:
-    """The focal length (square pixels, centred principal point) that best explains the
+    """The focal length (square pixels, the principal point at the recorded picture's centre,
+    ``HeadPoseInputs.estimated_K``) that best explains the
     static-head frames: for each candidate the subject landmarks and poses are fitted
     (`fit_subject_landmarks`), and the candidate with the least fitting cost (reprojection
     plus template prior, a profile of the MAP objective) wins; a log grid over
     `focal_range`, then golden-section refinement inside the best grid interval."""
-    long_side = max(inputs.width, inputs.height)
+    long_side = inputs.long_side
     pool = np.flatnonzero(inputs.rigid_frames & inputs.valid)
     if len(pool) < settings.min_shape_frames:
         pool = np.flatnonzero(inputs.valid)
@@ -60,7 +61,7 @@ def focal_search(
 
     def score(log_focal: float) -> float:
         if log_focal not in cache:
-            K = centred_intrinsics(float(np.exp(log_focal)), inputs.width, inputs.height)
+            K = inputs.estimated_K(float(np.exp(log_focal)))
             cache[log_focal] = fit_subject_landmarks(sub, template_landmarks, K, settings).cost
         return cache[log_focal]
 
@@ -81,7 +82,7 @@ def focal_search(
     best_x = min(cache, key=cache.get)
     search = sorted((float(np.exp(x)), float(v)) for x, v in cache.items())
     return Intrinsics(
-        centred_intrinsics(float(np.exp(best_x)), inputs.width, inputs.height),
+        inputs.estimated_K(float(np.exp(best_x))),
         np.zeros(5),
         INTRINSICS_ESTIMATED,
         search,
@@ -89,7 +90,7 @@ def focal_search(
 
 
 def focal_interval(
-    search: list[tuple[float, float]], long_side: int, tolerance: float = 0.02
+    search: list[tuple[float, float]], long_side: float, tolerance: float = 0.02
 ) -> list[float] | None:
     """The focal lengths (over the long side) whose fitting cost lies within ``tolerance`` of the
     best: the estimate's uncertainty (a clip that turns little constrains the focal length

@@ -66,7 +66,7 @@ from uravatar.capture.landmark_pnp import (
     pnp_landmark_ids,
     solve_all,
 )
-from uravatar.capture.pose_geometry import centred_intrinsics, project, rotation_angle_deg, undistort
+from uravatar.capture.pose_geometry import project, rotation_angle_deg, undistort
 from uravatar.capture.pose_smoothing import PoseTrack, interpolate_poses, smooth_poses
 
 if TYPE_CHECKING:  # gaze builds on this module; only its result type is named here
@@ -151,7 +151,7 @@ def find_segments(
 ) -> np.ndarray:
     """Labels of an unlabelled clip (uravatar.capture.segments): PnP against the template at a
     provisional focal length of the long side (the scores barely depend on it)."""
-    K = centred_intrinsics(float(max(inputs.width, inputs.height)), inputs.width, inputs.height)
+    K = inputs.estimated_K(inputs.long_side)
     track, have = pnp_track(inputs, template_landmarks, K, 0.2, settings)
     projected = np.stack(
         [project(template_landmarks, track.raw_R[k], track.raw_t[k], K) for k in range(inputs.count)]

@@ -14,6 +14,7 @@ from uravatar.capture import landmark_layouts as layouts
 from uravatar.capture.capture_mode import MODE_FILE, MODE_HANDHELD, MODE_STILL_CAMERA
 from uravatar.capture.head_pose_settings import STAGE, HeadPoseSettings
 from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
+from uravatar.capture.pose_geometry import intrinsics_matrix
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError, rerun_fix
 
@@ -33,6 +34,11 @@ class HeadPoseInputs:
             capture_mode): ``still_camera`` keeps one fixed camera as the world.
         rigid [K] bool or None: frames whose face is neutral, so the head is one rigid shape
             (subject landmarks and the focal search use them); None: the static frames.
+        principal_point: (cx, cy) in frame pixels where the phone's optical axis meets the
+            frames: the centre of the recorded picture, carried through 00_ingest's face crop
+            (not the crop's centre). None: the frames' centre.
+        source_long_side: the recorded picture's long side in frame pixels (its long side
+            times the crop's scale), the unit of the focal search's range. None: the frames'.
     """
 
     points: np.ndarray
@@ -49,10 +55,22 @@ class HeadPoseInputs:
     masks_dir: Path | None = None
     capture_mode: str = ""
     rigid: np.ndarray | None = None
+    principal_point: tuple[float, float] | None = None
+    source_long_side: float | None = None
 
     @property
     def count(self) -> int:
         return int(self.points.shape[0])
+
+    @property
+    def long_side(self) -> float:
+        """The recorded picture's long side in frame pixels (the focal length's unit)."""
+        return float(self.source_long_side or max(self.width, self.height))
+
+    def estimated_K(self, focal: float) -> np.ndarray:
+        """Square pixels of ``focal`` px, the principal point at ``principal_point``."""
+        cx, cy = self.principal_point or ((self.width - 1) / 2.0, (self.height - 1) / 2.0)
+        return intrinsics_matrix(focal, focal, cx, cy)
 
     @property
     def labelled(self) -> bool:
@@ -184,6 +202,19 @@ def _read_colmap(colmap_dir: Path | None, count: int, subject: str) -> tuple[dic
         ) from exc
 
 
+def uncropped_camera(capture: dict) -> tuple[tuple[float, float] | None, float | None]:
+    """(principal point, long side) of the recorded picture in the frames' pixels, from
+    capture.json's crop (box in source pixels, scale) and source size; (None, None) without a
+    crop. The recorded picture's centre is where a phone's optical axis meets it."""
+    crop, width, height = capture.get("crop"), capture.get("source_width"), capture.get("source_height")
+    if not crop or not width or not height:
+        return None, None
+    x0, y0 = (float(v) for v in crop["box"][:2])
+    scale = float(crop["scale"])
+    centre = (((width - 1) / 2.0 + 0.5 - x0) * scale - 0.5, ((height - 1) / 2.0 + 0.5 - y0) * scale - 0.5)
+    return centre, max(float(width), float(height)) * scale
+
+
 def read_inputs(
     ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, subject: str, settings: HeadPoseSettings
 ) -> HeadPoseInputs:
@@ -199,6 +230,7 @@ def read_inputs(
     if capture_mode in (MODE_STILL_CAMERA, MODE_HANDHELD) and not any(segment):
         static = np.zeros(count, bool)  # the head moves in front of the camera: never the world
     masks_dir = landmarks_dir / "masks"
+    principal_point, source_long_side = uncropped_camera(capture)
     return HeadPoseInputs(
         points=points,
         confidence=confidence,
@@ -213,6 +245,8 @@ def read_inputs(
         frames_dir=ingest_dir / "frames",
         masks_dir=masks_dir if masks_dir.is_dir() else None,
         capture_mode=capture_mode,
+        principal_point=principal_point,
+        source_long_side=source_long_side,
     )
 
 

@@ -45,12 +45,13 @@ def _intrinsics_section(inputs: HeadPoseInputs, tracked: TrackedHead) -> dict:
         "source": tracked.intrinsics.source,
         "K": tracked.intrinsics.K.tolist(),
         "dist": np.asarray(tracked.intrinsics.dist).tolist(),
-        "focal_over_long_side": float(tracked.intrinsics.K[0, 0] / max(inputs.width, inputs.height)),
+        # over the recorded picture's long side, not the face crop's: the phone's field of view
+        "focal_over_long_side": float(tracked.intrinsics.K[0, 0] / inputs.long_side),
+        "long_side_px": inputs.long_side,
+        "principal_point": list(inputs.principal_point) if inputs.principal_point else None,
         "provided": inputs.provided_intrinsics,
         "focal_search": tracked.intrinsics.search,
-        "focal_interval_over_long_side": focal_interval(
-            tracked.intrinsics.search, max(inputs.width, inputs.height)
-        ),
+        "focal_interval_over_long_side": focal_interval(tracked.intrinsics.search, inputs.long_side),
     }
 
 
