@@ -621,8 +621,12 @@ def test_the_principal_point_is_the_recorded_pictures_centre_carried_through_the
     """A face cropped off-centre from a 1280x720 frame: the optical axis still meets the
     picture at its centre, which the crop moves to the crop's left and below its middle; the
     focal range is in units of the recorded picture's long side at the crop's scale."""
-    from uravatar.capture.capture_check import CropPlan, crop_intrinsics
-    from uravatar.capture.head_pose_inputs import uncropped_camera
+    from uravatar.capture.capture_check import (
+        CropPlan,
+        crop_intrinsics,
+        recorded_camera,
+        recorded_camera_intrinsics,
+    )
 
     plan = CropPlan(box=(443, 3, 1006, 566), width=240, height=240, scale=240 / 563)
     capture = {
@@ -630,9 +634,13 @@ def test_the_principal_point_is_the_recorded_pictures_centre_carried_through_the
         "source_width": 1280,
         "source_height": 720,
     }
-    (cx, cy), long_side = uncropped_camera(capture)
+    (cx, cy), long_side = recorded_camera(capture)
     centred = {"fx": 1000.0, "fy": 1000.0, "cx": 639.5, "cy": 359.5}
     moved = crop_intrinsics(centred, plan, 1280, 720)  # the convention provided intrinsics follow
     assert cx == pytest.approx(moved["cx"]) and cy == pytest.approx(moved["cy"])
     assert cx < 100 and cy > 140 and long_side == pytest.approx(1280 * plan.scale)
-    assert uncropped_camera({"crop": None}) == (None, None)
+    assert recorded_camera({"crop": None}) == (None, None)
+    start = recorded_camera_intrinsics(capture | {"width": 240, "height": 240}, 0.8)  # COLMAP's
+    assert start["cx"] == pytest.approx(cx) and start["fx"] == pytest.approx(0.8 * long_side)
+    whole = {"crop": {"box": [0, 0, 512, 512], "scale": 0.47}, "source_width": 512, "source_height": 512}
+    assert recorded_camera_intrinsics(whole | {"width": 240, "height": 240}, 0.8) is None

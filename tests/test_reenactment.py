@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from uravatar.evaluation.reenactment import reenactment_split, reenactment_warnings, summary
+from uravatar.evaluation.reenactment import (
+    reenactment_split,
+    reenactment_warnings,
+    split_kind,
+    summary,
+    tracked_split,
+    tracked_split_kind,
+)
+from uravatar.io.arrays import save_npz
 
 OURS, ZERO, BASE = "Ours", "Zero", "Base"
 
@@ -33,3 +41,16 @@ def test_warnings_name_the_subject_the_figure_and_the_cause():
     assert any("18.00 dB face PSNR (under 20.0 dB)" in w and "mesh_track" in w for w in bad)
     assert any("finetuning lowered the held-out PSNR (19.50 -> 18.00 dB)" in w for w in bad)
     assert np.isfinite(_table({OURS: 20.0})["PSNR_tail"]).all()
+
+
+def test_frames_the_tracker_lost_are_neither_held_out_nor_trained_on(tmp_path):
+    """A clip whose face leaves the picture for its last six frames: the tail is taken from the
+    tracked frames, so every held-out frame has a tracked mesh to be rendered from."""
+    valid = np.ones(41, bool)
+    valid[35:] = False
+    save_npz(tmp_path / "tracking.npz", valid=valid)
+    kind = tracked_split_kind(tmp_path)
+    assert set(kind[35:]) == {"untracked"} and "untracked" not in set(kind[:35])
+    assert list(kind[:35]) == list(split_kind(35))
+    assert np.array_equal(tracked_split(tmp_path), np.isin(kind, ("tail", "spread")))
+    assert (kind == "tail").sum() == 6 and kind[34] == "tail"

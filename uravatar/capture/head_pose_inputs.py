@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from uravatar.capture import landmark_layouts as layouts
+from uravatar.capture.capture_check import recorded_camera
 from uravatar.capture.capture_mode import MODE_FILE, MODE_HANDHELD, MODE_STILL_CAMERA
 from uravatar.capture.head_pose_settings import STAGE, HeadPoseSettings
 from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
@@ -202,19 +203,6 @@ def _read_colmap(colmap_dir: Path | None, count: int, subject: str) -> tuple[dic
         ) from exc
 
 
-def uncropped_camera(capture: dict) -> tuple[tuple[float, float] | None, float | None]:
-    """(principal point, long side) of the recorded picture in the frames' pixels, from
-    capture.json's crop (box in source pixels, scale) and source size; (None, None) without a
-    crop. The recorded picture's centre is where a phone's optical axis meets it."""
-    crop, width, height = capture.get("crop"), capture.get("source_width"), capture.get("source_height")
-    if not crop or not width or not height:
-        return None, None
-    x0, y0 = (float(v) for v in crop["box"][:2])
-    scale = float(crop["scale"])
-    centre = (((width - 1) / 2.0 + 0.5 - x0) * scale - 0.5, ((height - 1) / 2.0 + 0.5 - y0) * scale - 0.5)
-    return centre, max(float(width), float(height)) * scale
-
-
 def read_inputs(
     ingest_dir: Path, landmarks_dir: Path, colmap_dir: Path | None, subject: str, settings: HeadPoseSettings
 ) -> HeadPoseInputs:
@@ -230,7 +218,7 @@ def read_inputs(
     if capture_mode in (MODE_STILL_CAMERA, MODE_HANDHELD) and not any(segment):
         static = np.zeros(count, bool)  # the head moves in front of the camera: never the world
     masks_dir = landmarks_dir / "masks"
-    principal_point, source_long_side = uncropped_camera(capture)
+    principal_point, source_long_side = recorded_camera(capture)
     return HeadPoseInputs(
         points=points,
         confidence=confidence,

@@ -54,13 +54,23 @@ def reenactment_split(count: int, settings: ReenactmentSettings = ReenactmentSet
     return held
 
 
-def tracked_split(mesh_track_dir, settings: ReenactmentSettings = ReenactmentSettings()) -> np.ndarray:
-    """The hold-out of a subject from its 04_mesh_track frame count."""
+def tracked_split_kind(mesh_track_dir, settings: ReenactmentSettings = ReenactmentSettings()) -> np.ndarray:
+    """[K] "train", "tail", "spread" or "untracked" of a subject's frames: the split is made over
+    the frames 04_mesh_track tracked, in order, so a frame without a face (it left the picture)
+    is never held out nor trained on."""
     from pathlib import Path
 
     from uravatar.io.arrays import load_npz
 
-    return reenactment_split(len(load_npz(Path(mesh_track_dir) / "tracking.npz")["valid"]), settings)
+    valid = np.asarray(load_npz(Path(mesh_track_dir) / "tracking.npz")["valid"], bool)
+    kind = np.full(valid.shape, "untracked", dtype=object)
+    kind[valid] = split_kind(int(valid.sum()), settings)
+    return kind.astype(str)
+
+
+def tracked_split(mesh_track_dir, settings: ReenactmentSettings = ReenactmentSettings()) -> np.ndarray:
+    """[K] bool, the held-out frames of a subject (``tracked_split_kind``'s tail and spread)."""
+    return np.isin(tracked_split_kind(mesh_track_dir, settings), ("tail", "spread"))
 
 
 def split_kind(count: int, settings: ReenactmentSettings = ReenactmentSettings()) -> np.ndarray:
@@ -176,6 +186,7 @@ __all__ = [
     "reenactment_warnings",
     "reenactment_split",
     "tracked_split",
+    "tracked_split_kind",
     "split_kind",
     "frame_metrics",
     "summary",

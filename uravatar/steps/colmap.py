@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from uravatar.capture import capture_mode as cm
+from uravatar.capture.capture_check import recorded_camera_intrinsics
 from uravatar.capture.colmap_sfm.alignment import AlignmentSettings
 from uravatar.capture.colmap_sfm.inputs import SKIN_LANDMARKS, read_frame_set, read_landmark_inputs
 from uravatar.capture.colmap_sfm.model import opencv_intrinsics, sparse_points
@@ -191,7 +192,8 @@ def main(argv: list[str] | None = None) -> None:
         labelled=labelled,
         neutral_segments=neutral_segments,
         mask_mode=args.mask_mode,
-        intrinsics=capture.get("provided_intrinsics"),
+        intrinsics=capture.get("provided_intrinsics")
+        or recorded_camera_intrinsics(capture, settings.focal_length_factor),
         template=template,
         settings=settings,
         alignment=align_settings,

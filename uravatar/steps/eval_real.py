@@ -96,7 +96,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def _held_out_frames(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray]:
     """(the held-out frames' 00_ingest ids, every frame's split kind)."""
-    held = re.tracked_split(args.mesh_track)
+    kind = re.tracked_split_kind(args.mesh_track)
+    held = np.isin(kind, ("tail", "spread"))
     if not held.any():
         raise StageInputError(
             STAGE,
@@ -104,7 +105,7 @@ def _held_out_frames(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray]:
             f"the capture has {len(held)} frames, too few to hold any out for self-reenactment",
             "capture a longer clip (at least 20 selected frames)",
         )
-    return np.flatnonzero(held), re.split_kind(len(held))
+    return np.flatnonzero(held), kind
 
 
 def _per_frame_metrics(
