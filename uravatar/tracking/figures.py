@@ -63,13 +63,21 @@ def write_overlays(
     projected: np.ndarray,
     labels: list[str],
     tiles: int = 12,
+    tracked: np.ndarray | None = None,
 ) -> list[int]:
-    """A contact sheet of up to ``tiles`` frames spread over the capture; returns their indices."""
+    """A contact sheet of up to ``tiles`` frames spread over the capture; returns their indices.
+    Frames not ``tracked`` [K] (no face, no pose) show the bare frame, labelled so: the mesh
+    held there is nobody's fit."""
     picks = np.unique(np.linspace(0, len(frames) - 1, min(tiles, len(frames))).round().astype(int)).tolist()
+    fitted = np.ones(len(frames), bool) if tracked is None else np.asarray(tracked, bool)
     images = [
-        overlay_frame(frames[k], vertices_cam[k], faces, K[k], observed[k], projected[k]) for k in picks
+        overlay_frame(frames[k], vertices_cam[k], faces, K[k], observed[k], projected[k])
+        if fitted[k]
+        else linear_to_srgb_uint8(frames[k])
+        for k in picks
     ]
-    write_png(path, contact_sheet(images, columns=min(6, len(images)), labels=[labels[k] for k in picks]))
+    names = [labels[k] if fitted[k] else f"{labels[k]} not tracked" for k in picks]
+    write_png(path, contact_sheet(images, columns=min(6, len(images)), labels=names))
     return picks
 
 
@@ -121,6 +129,7 @@ def write_tracking_figures(
         inputs.points[:, :68],
         projected_landmarks(result, template, inputs),
         labels,
+        tracked=inputs.usable,
     )
     if losses:
         plot_losses(folder / "loss.png", result.history, subject)
