@@ -1,7 +1,7 @@
 """Captures that cannot make an avatar, made from the real clips of ../shared/data/real (skips
 where absent): a clip with no face, a tiny face, a 2-second clip and a fully blurred one. Each
 must be named as such by ``uravatar check`` in seconds, and 00_ingest (the first stage) must
-stop on it with the same reason, writing nothing (a dark clip, an upside-down one and a clip with two people too); a good clip passes both and is cropped to the
+stop on it with the same reason, writing nothing (a dark clip and a clip with two people too); a clip whose rotation flag was lost is turned upright; a good clip passes both and is cropped to the
 preset's pixel budget. Plus the blur metric and the crop on constructed images."""
 
 from __future__ import annotations
@@ -71,8 +71,6 @@ BAD_CLIPS = {
         lambda f: np.clip(f.astype(np.float32) * 0.12, 0, 255).astype(np.uint8),
         "face_grey",
     ),
-    # the selfie upside down, as a clip whose rotation flag was lost: Face Mesh still "finds" a face
-    "upside_down": ("selfie_turns.mp4", 150, lambda f: np.ascontiguousarray(f[::-1, ::-1]), "upright"),
     # the talking man beside his mirror image: two people in view
     "two_people": (
         "glasses_talking.mp4",
@@ -131,6 +129,39 @@ def test_a_capture_that_cannot_work_is_named_by_check_and_by_ingest(tmp_path, na
     )
     assert reason in caught.value.problem  # the same words in both places
     assert not out.exists()
+
+
+@needs_real
+@pytest.mark.parametrize(
+    "turn, transform",
+    [(180, lambda f: np.ascontiguousarray(f[::-1, ::-1])), (90, lambda f: np.ascontiguousarray(np.rot90(f)))],
+    ids=["upside_down", "on_its_side"],
+)
+def test_a_clip_whose_rotation_flag_was_lost_is_turned_upright(tmp_path, turn, transform):
+    """Face Mesh fits an upright mesh to an upside-down face without complaint (its forehead
+    point on the mouth); the face detector's score at each quarter turn finds the turn, and
+    check and ingest both decode the video turned so."""
+    from uravatar.capture.face_detection import face_orientation
+    from uravatar.steps import ingest
+
+    clip = _write_clip(REAL / "selfie_turns.mp4", tmp_path / "turned.mp4", 150, transform)
+    done = subprocess.run(
+        [sys.executable, "-m", "uravatar.cli", "check", str(clip)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0 and f"turned {turn}° clockwise" in done.stdout, done.stdout + done.stderr
+    out = tmp_path / "00_ingest"
+    ingest.main(
+        ["--subject", "turned", "--source-kind", "video", "--source", str(clip), "--max-frames", "24"]
+        + ["--min-frames", "8", "--out", str(out)]
+    )
+    capture = json.loads((out / "capture.json").read_text())
+    assert capture["rotation_deg"] == turn and capture["assessment"]["turned_upright_deg"] == turn
+    frame = cv2.cvtColor(cv2.imread(str(out / "frames" / "00010.png")), cv2.COLOR_BGR2RGB)
+    scores = face_orientation().scores(frame)
+    assert scores[0] > max(scores[90], scores[180], scores[270]) + 0.05, scores
 
 
 @needs_real

@@ -621,12 +621,8 @@ def test_the_principal_point_is_the_recorded_pictures_centre_carried_through_the
     """A face cropped off-centre from a 1280x720 frame: the optical axis still meets the
     picture at its centre, which the crop moves to the crop's left and below its middle; the
     focal range is in units of the recorded picture's long side at the crop's scale."""
-    from uravatar.capture.capture_check import (
-        CropPlan,
-        crop_intrinsics,
-        recorded_camera,
-        recorded_camera_intrinsics,
-    )
+    from uravatar.capture.capture_check import CropPlan, crop_intrinsics
+    from uravatar.capture.pose_geometry import recorded_camera, recorded_camera_intrinsics
 
     plan = CropPlan(box=(443, 3, 1006, 566), width=240, height=240, scale=240 / 563)
     capture = {

@@ -189,6 +189,16 @@ def _second_face_check(second_faces: np.ndarray, settings: CheckSettings) -> Che
     )
 
 
+def upright_turn(assessment: Assessment) -> int:
+    """The clockwise quarter turn the ``upright`` check found the face upright at (0 when the
+    check passed or did not run)."""
+    failed = next((c for c in assessment.checks if c.name == "upright" and not c.passed), None)
+    scores = assessment.extra.get("orientation_scores")
+    if failed is None or not scores:
+        return 0
+    return int(max(scores, key=lambda turn: scores[turn]))
+
+
 def orientation_check(scores: dict[int, float], frames: int, settings: CheckSettings) -> Check:
     """The picture is upright: no other quarter turn's median face score (``scores``, clockwise
     degrees → score) beats the recorded orientation's by ``orientation_margin``."""
@@ -205,8 +215,50 @@ def orientation_check(scores: dict[int, float], frames: int, settings: CheckSett
         settings.orientation_margin,
         not turned,
         message,
-        f"the clip's rotation flag is missing or wrong: re-export it turned {best}° clockwise, or record with the phone's camera app, which stores the rotation",
+        f"the frames are stored turned (their orientation flag is missing or wrong): re-export them turned {best}° clockwise (00_ingest turns a video by itself)",
     )
+
+
+def _face_quality_checks(
+    images: list[np.ndarray], boxes: np.ndarray, found: np.ndarray, settings: CheckSettings
+) -> list[Check]:
+    """Sharpness, clipping and brightness of the face box, medians over the frames with a face."""
+    checks: list[Check] = []
+    quality = np.array(
+        [face_quality(images[k], boxes[k], settings.blur_height) for k in np.flatnonzero(found)]
+    )
+    blur, clipped, level = (float(v) for v in np.median(quality, axis=0))
+    checks.append(
+        Check(
+            "blur",
+            blur,
+            settings.max_blur,
+            blur <= settings.max_blur,
+            f"the face's blur metric is {blur:.2f} (median; 0 sharp, 1 flat; at most {settings.max_blur})",
+            "hold the phone steady, focus on the face (tap it), and film in more light",
+        )
+    )
+    checks.append(
+        Check(
+            "clipped",
+            clipped,
+            settings.max_clipped,
+            clipped <= settings.max_clipped,
+            f"{100 * clipped:.0f}% of the face's pixels are clipped to black or white (median; at most {100 * settings.max_clipped:.0f}%)",
+            "film in even light, out of direct sun, with the exposure locked on the face",
+        )
+    )
+    checks.append(
+        Check(
+            "face_grey",
+            level,
+            settings.min_face_grey,
+            level >= settings.min_face_grey,
+            f"the face's median grey level is {level:.0f} of 255 (median over frames; at least {settings.min_face_grey:.0f})",
+            "film in more light: face a window or a lamp, and let the phone expose for the face",
+        )
+    )
+    return checks
 
 
 def assess(
@@ -250,45 +302,14 @@ def assess(
                 "hold the phone closer: the face should fill a third of the frame's height or more",
             )
         )
-        quality = np.array(
-            [face_quality(images[k], boxes[k], settings.blur_height) for k in np.flatnonzero(found)]
-        )
-        blur, clipped, level = (float(v) for v in np.median(quality, axis=0))
-        checks.append(
-            Check(
-                "blur",
-                blur,
-                settings.max_blur,
-                blur <= settings.max_blur,
-                f"the face's blur metric is {blur:.2f} (median; 0 sharp, 1 flat; at most {settings.max_blur})",
-                "hold the phone steady, focus on the face (tap it), and film in more light",
-            )
-        )
-        checks.append(
-            Check(
-                "clipped",
-                clipped,
-                settings.max_clipped,
-                clipped <= settings.max_clipped,
-                f"{100 * clipped:.0f}% of the face's pixels are clipped to black or white (median; at most {100 * settings.max_clipped:.0f}%)",
-                "film in even light, out of direct sun, with the exposure locked on the face",
-            )
-        )
-        checks.append(
-            Check(
-                "face_grey",
-                level,
-                settings.min_face_grey,
-                level >= settings.min_face_grey,
-                f"the face's median grey level is {level:.0f} of 255 (median over frames; at least {settings.min_face_grey:.0f})",
-                "film in more light: face a window or a lamp, and let the phone expose for the face",
-            )
-        )
+        checks.extend(_face_quality_checks(images, boxes, found, settings))
     if second_faces is not None:
         checks.append(_second_face_check(np.asarray(second_faces, np.float64), settings))
+    extra = {}
     if images and orientation is not None:
         checks.append(orientation_check(orientation, min(len(images), settings.orientation_frames), settings))
-    return Assessment(checks, boxes)
+        extra["orientation_scores"] = {str(turn): score for turn, score in orientation.items()}
+    return Assessment(checks, boxes, extra=extra)
 
 
 def plan_crop(
@@ -337,44 +358,6 @@ def crop_intrinsics(intrinsics: dict, plan: CropPlan, width: int, height: int) -
     out["cy"] = ((float(intrinsics["cy"]) + 0.5) * sy - 0.5 - y0 + 0.5) * plan.scale - 0.5
     out["width"], out["height"] = plan.width, plan.height
     return out
-
-
-def recorded_camera(capture: dict) -> tuple[tuple[float, float] | None, float | None]:
-    """(principal point, long side) of the recorded picture in the frames' pixels, from
-    capture.json's crop (box in source pixels, scale) and source size; (None, None) without a
-    crop. The recorded picture's centre is where a phone's optical axis meets it."""
-    crop, width, height = capture.get("crop"), capture.get("source_width"), capture.get("source_height")
-    if not crop or not width or not height:
-        return None, None
-    x0, y0 = (float(v) for v in crop["box"][:2])
-    scale = float(crop["scale"])
-    centre = (((width - 1) / 2.0 + 0.5 - x0) * scale - 0.5, ((height - 1) / 2.0 + 0.5 - y0) * scale - 0.5)
-    return centre, max(float(width), float(height)) * scale
-
-
-def recorded_camera_intrinsics(capture: dict, focal_factor: float) -> dict | None:
-    """Starting pinhole intrinsics of the cropped frames for a camera with no provided ones: the
-    principal point at the recorded picture's centre, f = ``focal_factor`` x its long side (in
-    the frames' pixels), as capture.json's provided_intrinsics would be written; None when
-    00_ingest did not crop (the frames are the picture) or left the frames whole."""
-    centre, long_side = recorded_camera(capture)
-    whole = capture.get("crop") and list(capture["crop"]["box"]) == [
-        0,
-        0,
-        capture.get("source_width"),
-        capture.get("source_height"),
-    ]
-    if centre is None or long_side is None or whole:
-        return None
-    f = focal_factor * long_side
-    return {
-        "fx": f,
-        "fy": f,
-        "cx": centre[0],
-        "cy": centre[1],
-        "width": capture["width"],
-        "height": capture["height"],
-    }
 
 
 __all__ = [

@@ -23,7 +23,7 @@ import logging
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -180,6 +180,18 @@ class VideoSource(FrameSource):
             container_frame_count=video.container_frame_count,
             video=video,
         )
+
+    def turned(self, turn_deg: int) -> VideoSource:
+        """This video with ``turn_deg`` more clockwise rotation applied at decode (a clip whose
+        rotation flag was lost: uravatar.capture.ingest.upright_capture)."""
+        assert self.info.video is not None
+        rotation = (self.info.rotation_deg + int(turn_deg)) % 360
+        source = object.__new__(VideoSource)
+        source.subject, source.settings = self.subject, self.settings
+        source.info = replace(
+            self.info, rotation_deg=rotation, video=replace(self.info.video, rotation_deg=rotation)
+        )
+        return source
 
     def _frame(self, index: int, timestamp_s: float, rgb: np.ndarray) -> Frame:
         return Frame(index=index, timestamp_s=timestamp_s, srgb=rgb)

@@ -11,11 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from uravatar.capture import landmark_layouts as layouts
-from uravatar.capture.capture_check import recorded_camera
 from uravatar.capture.capture_mode import MODE_FILE, MODE_HANDHELD, MODE_STILL_CAMERA
 from uravatar.capture.head_pose_settings import STAGE, HeadPoseSettings
 from uravatar.capture.ingest_frames import FRAMES_CSV, read_ingested_frames
-from uravatar.capture.pose_geometry import intrinsics_matrix
+from uravatar.capture.pose_geometry import intrinsics_matrix, recorded_camera
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError, rerun_fix
 

@@ -16,9 +16,7 @@ import numpy as np
 
 from uravatar.capture import capture_check as check
 from uravatar.capture.face_measures import median_orientation_scores, subject_and_second_face
-from uravatar.capture.frame_sources import (
-    VIDEO,
-)
+from uravatar.capture.frame_sources import VIDEO, VideoSource
 from uravatar.capture.ingest_sources import Capture
 from uravatar.capture.selection import (
     REASON_DUPLICATE,
@@ -199,6 +197,34 @@ def assess_capture(
     )
     assessment.crop = check.plan_crop(assessment.boxes, analysis.width, analysis.height, crop_settings)
     return assessment
+
+
+def upright_capture(
+    capture: Capture,
+    analysis: Analysis,
+    decisions: Sequence[FrameDecision],
+    check_settings: check.CheckSettings,
+    crop_settings: check.CropSettings,
+) -> tuple[Capture, Analysis, check.Assessment]:
+    """``assess_capture``; where the face is upright only with the picture turned (a video whose
+    rotation flag was lost or is wrong), the video decoded turned and assessed again, so every
+    later stage sees it upright. Frame selection stands: sharpness and thumbnail differences do
+    not change under a quarter turn. Other sources are left to fail the check."""
+    assessment = assess_capture(capture, analysis, decisions, check_settings, crop_settings)
+    turn = check.upright_turn(assessment)
+    if not turn or not isinstance(capture.source, VideoSource):
+        return capture, analysis, assessment
+    LOG.warning(
+        "%s: the face is upright only with the picture turned %d° clockwise; the video is decoded so",
+        capture.subject,
+        turn,
+    )
+    capture = replace(capture, source=capture.source.turned(turn))
+    if turn in (90, 270):
+        analysis = replace(analysis, width=analysis.height, height=analysis.width)
+    turned = assess_capture(capture, analysis, decisions, check_settings, crop_settings)
+    turned.extra["turned_upright_deg"] = turn
+    return capture, analysis, turned
 
 
 def require_usable(capture: Capture, assessment: check.Assessment) -> None:

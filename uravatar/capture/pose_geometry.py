@@ -72,3 +72,41 @@ def scaled_intrinsics(K: np.ndarray, factor: float) -> np.ndarray:
     Ks[0, 1] *= factor
     Ks[:2, 2] = (K[:2, 2] + 0.5) * factor - 0.5
     return Ks
+
+
+def recorded_camera(capture: dict) -> tuple[tuple[float, float] | None, float | None]:
+    """(principal point, long side) of the recorded picture in the frames' pixels, from
+    capture.json's crop (box in source pixels, scale) and source size; (None, None) without a
+    crop. The recorded picture's centre is where a phone's optical axis meets it."""
+    crop, width, height = capture.get("crop"), capture.get("source_width"), capture.get("source_height")
+    if not crop or not width or not height:
+        return None, None
+    x0, y0 = (float(v) for v in crop["box"][:2])
+    scale = float(crop["scale"])
+    centre = (((width - 1) / 2.0 + 0.5 - x0) * scale - 0.5, ((height - 1) / 2.0 + 0.5 - y0) * scale - 0.5)
+    return centre, max(float(width), float(height)) * scale
+
+
+def recorded_camera_intrinsics(capture: dict, focal_factor: float) -> dict | None:
+    """Starting pinhole intrinsics of the cropped frames for a camera with no provided ones: the
+    principal point at the recorded picture's centre, f = ``focal_factor`` x its long side (in
+    the frames' pixels), as capture.json's provided_intrinsics would be written; None when
+    00_ingest did not crop (the frames are the picture) or left the frames whole."""
+    centre, long_side = recorded_camera(capture)
+    whole = capture.get("crop") and list(capture["crop"]["box"]) == [
+        0,
+        0,
+        capture.get("source_width"),
+        capture.get("source_height"),
+    ]
+    if centre is None or long_side is None or whole:
+        return None
+    f = focal_factor * long_side
+    return {
+        "fx": f,
+        "fy": f,
+        "cx": centre[0],
+        "cy": centre[1],
+        "width": capture["width"],
+        "height": capture["height"],
+    }

@@ -18,7 +18,7 @@ from uravatar.capture import capture_check as check
 from uravatar.capture import capture_mode as cm
 from uravatar.capture import landmark_layouts as layouts
 from uravatar.capture.frame_sources import VIDEO, folder_kind
-from uravatar.capture.ingest import analyse_capture, assess_capture, select_capture
+from uravatar.capture.ingest import analyse_capture, select_capture, upright_capture
 from uravatar.capture.ingest_sources import open_capture
 from uravatar.capture.landmarks import yaw_proxy
 from uravatar.capture.selection import SelectionSettings
@@ -59,6 +59,11 @@ class Preflight:
         if self.yaw_cue_range is not None:
             out.append(
                 f"  head yaw cue range {self.yaw_cue_range:.2f} (0 = no turn; about 1 = a turn to each side)"
+            )
+        turn = self.assessment.extra.get("turned_upright_deg") if self.assessment is not None else None
+        if turn:
+            out.append(
+                f"  turned {turn}° clockwise: the face is upright only so (the video's rotation flag is missing or wrong); 00_ingest turns it the same way"
             )
         if self.mode is not None:
             out.append(f"  capture mode: {self.mode.mode}: {self.mode.reason}")
@@ -106,7 +111,7 @@ def preflight(
         decisions = select_capture(capture, analysis, settings)
     except StageInputError as error:
         return Preflight(path, None, None, None, f"{error.problem}. Fix: {error.fix}")
-    assessment = assess_capture(
+    capture, analysis, assessment = upright_capture(
         capture, analysis, decisions, check.CheckSettings(), check.CropSettings(working_pixels=working_pixels)
     )
     if not assessment.passed:

@@ -33,7 +33,6 @@ import cv2
 import numpy as np
 
 from uravatar.capture import capture_mode as cm
-from uravatar.capture.capture_check import recorded_camera_intrinsics
 from uravatar.capture.colmap_sfm.alignment import AlignmentSettings
 from uravatar.capture.colmap_sfm.inputs import SKIN_LANDMARKS, read_frame_set, read_landmark_inputs
 from uravatar.capture.colmap_sfm.model import opencv_intrinsics, sparse_points
@@ -51,6 +50,7 @@ from uravatar.capture.colmap_sfm.settings import (
     SfmSettings,
     set_colmap_log_level,
 )
+from uravatar.capture.pose_geometry import recorded_camera_intrinsics
 from uravatar.geometry.head_template import head_template
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError

@@ -22,12 +22,12 @@ from uravatar.capture.capture_check import CheckSettings, CropSettings
 from uravatar.capture.ingest import (
     STAGE,
     analyse_capture,
-    assess_capture,
     check_settings,
     needs_assessment,
     require_usable,
     select_capture,
     subset_annotations,
+    upright_capture,
 )
 from uravatar.capture.ingest_frames import FRAMES_CSV
 from uravatar.capture.ingest_sources import SOURCE_KINDS, open_capture
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> None:
     run.add_input("source", args.source)
     assessment = None
     if needs_assessment(capture) and not args.no_check:
-        assessment = assess_capture(
+        capture, analysis, assessment = upright_capture(
             capture, analysis, decisions, CheckSettings(), CropSettings(working_pixels=args.working_pixels)
         )
         run.params.update(checks=CheckSettings(), crop=CropSettings(working_pixels=args.working_pixels))
