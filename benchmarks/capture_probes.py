@@ -115,6 +115,7 @@ def check(path: Path) -> tuple[float, str, list[str]]:
         if line.startswith("FAIL")
     ]
     verdict = "usable" if "usable: yes" in lines else "refused"
+    verdict += "".join(f", {line.split(':')[0]}" for line in lines if line.startswith("turned "))
     return wall, verdict, failed
 
 
