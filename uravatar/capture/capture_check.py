@@ -68,7 +68,7 @@ class CheckSettings:
         orientation_frames: 8 selected frames, spread over the clip, scored at each quarter turn.
         orientation_margin: 0.05. The picture counts as turned when another quarter turn's
             median face score beats the recorded orientation's by this much. Upright, the real
-            clips score 0.90-0.95 and their best other turn 0.76-0.89 (two_faces: 0.89).
+            clips score 0.90-0.95 and their best other turn 0.73-0.89 (two_faces: 0.89).
         blur_height: 128 px, the face-box height the blur metric works at.
     """
 
