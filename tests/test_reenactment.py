@@ -52,5 +52,5 @@ def test_frames_the_tracker_lost_are_neither_held_out_nor_trained_on(tmp_path):
     kind = tracked_split_kind(tmp_path)
     assert set(kind[35:]) == {"untracked"} and "untracked" not in set(kind[:35])
     assert list(kind[:35]) == list(split_kind(35))
-    assert np.array_equal(tracked_split(tmp_path), np.isin(kind, ("tail", "spread")))
+    assert np.array_equal(tracked_split(tmp_path), np.isin(kind, ("tail", "spread")))  # spelt out
     assert (kind == "tail").sum() == 6 and kind[34] == "tail"

@@ -39,6 +39,7 @@ import numpy as np
 
 from uravatar.capture.face_detection import FaceMeshResult
 from uravatar.capture.face_measures import face_box, face_quality
+from uravatar.capture.pose_geometry import cropped_pixel
 
 
 @dataclass(frozen=True)
@@ -191,19 +192,22 @@ def _second_face_check(second_faces: np.ndarray, settings: CheckSettings) -> Che
 
 def upright_turn(assessment: Assessment) -> int:
     """The clockwise quarter turn the ``upright`` check found the face upright at (0 when the
-    check passed or did not run)."""
-    failed = next((c for c in assessment.checks if c.name == "upright" and not c.passed), None)
-    scores = assessment.extra.get("orientation_scores")
-    if failed is None or not scores:
-        return 0
-    return int(max(scores, key=lambda turn: scores[turn]))
+    picture is upright or the check did not run)."""
+    return int(assessment.extra.get("upright_turn_deg", 0))
+
+
+def found_turn(scores: dict[int, float], settings: CheckSettings) -> int:
+    """The quarter turn (clockwise degrees) whose median face score beats the recorded
+    orientation's by ``orientation_margin``; 0 when none does."""
+    best = max(scores, key=lambda turn: scores[turn])
+    return best if best != 0 and scores[best] - scores[0] >= settings.orientation_margin else 0
 
 
 def orientation_check(scores: dict[int, float], frames: int, settings: CheckSettings) -> Check:
     """The picture is upright: no other quarter turn's median face score (``scores``, clockwise
     degrees → score) beats the recorded orientation's by ``orientation_margin``."""
     best = max(scores, key=lambda turn: scores[turn])
-    turned = best != 0 and scores[best] - scores[0] >= settings.orientation_margin
+    turned = found_turn(scores, settings) != 0
     message = (
         f"the face is upright only with the picture turned {best}° clockwise (face score {scores[best]:.2f} against {scores[0]:.2f} as recorded, median of {frames} frames)"
         if turned
@@ -309,6 +313,7 @@ def assess(
     if images and orientation is not None:
         checks.append(orientation_check(orientation, min(len(images), settings.orientation_frames), settings))
         extra["orientation_scores"] = {str(turn): score for turn, score in orientation.items()}
+        extra["upright_turn_deg"] = found_turn(orientation, settings)
     return Assessment(checks, boxes, extra=extra)
 
 
@@ -354,8 +359,8 @@ def crop_intrinsics(intrinsics: dict, plan: CropPlan, width: int, height: int) -
         float(intrinsics["fx"]) * sx * plan.scale,
         float(intrinsics["fy"]) * sy * plan.scale,
     )
-    out["cx"] = ((float(intrinsics["cx"]) + 0.5) * sx - 0.5 - x0 + 0.5) * plan.scale - 0.5
-    out["cy"] = ((float(intrinsics["cy"]) + 0.5) * sy - 0.5 - y0 + 0.5) * plan.scale - 0.5
+    out["cx"] = cropped_pixel((float(intrinsics["cx"]) + 0.5) * sx - 0.5, x0, plan.scale)
+    out["cy"] = cropped_pixel((float(intrinsics["cy"]) + 0.5) * sy - 0.5, y0, plan.scale)
     out["width"], out["height"] = plan.width, plan.height
     return out
 

@@ -19,6 +19,7 @@ long capture never has to sit in memory.
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 from abc import ABC, abstractmethod
@@ -186,8 +187,7 @@ class VideoSource(FrameSource):
         rotation flag was lost: uravatar.capture.ingest.upright_capture)."""
         assert self.info.video is not None
         rotation = (self.info.rotation_deg + int(turn_deg)) % 360
-        source = object.__new__(VideoSource)
-        source.subject, source.settings = self.subject, self.settings
+        source = copy.copy(self)
         source.info = replace(
             self.info, rotation_deg=rotation, video=replace(self.info.video, rotation_deg=rotation)
         )

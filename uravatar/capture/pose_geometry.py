@@ -74,6 +74,12 @@ def scaled_intrinsics(K: np.ndarray, factor: float) -> np.ndarray:
     return Ks
 
 
+def cropped_pixel(coordinate: float, start: float, scale: float) -> float:
+    """A pixel coordinate (OpenCV centres) of a frame in the crop starting at ``start`` and
+    resampled by ``scale`` (pixel edges scale: c' = (c + ½ − start) · scale − ½)."""
+    return (coordinate + 0.5 - start) * scale - 0.5
+
+
 def recorded_camera(capture: dict) -> tuple[tuple[float, float] | None, float | None]:
     """(principal point, long side) of the recorded picture in the frames' pixels, from
     capture.json's crop (box in source pixels, scale) and source size; (None, None) without a
@@ -83,7 +89,7 @@ def recorded_camera(capture: dict) -> tuple[tuple[float, float] | None, float | 
         return None, None
     x0, y0 = (float(v) for v in crop["box"][:2])
     scale = float(crop["scale"])
-    centre = (((width - 1) / 2.0 + 0.5 - x0) * scale - 0.5, ((height - 1) / 2.0 + 0.5 - y0) * scale - 0.5)
+    centre = (cropped_pixel((width - 1) / 2.0, x0, scale), cropped_pixel((height - 1) / 2.0, y0, scale))
     return centre, max(float(width), float(height)) * scale
 
 
@@ -91,15 +97,11 @@ def recorded_camera_intrinsics(capture: dict, focal_factor: float) -> dict | Non
     """Starting pinhole intrinsics of the cropped frames for a camera with no provided ones: the
     principal point at the recorded picture's centre, f = ``focal_factor`` x its long side (in
     the frames' pixels), as capture.json's provided_intrinsics would be written; None when
-    00_ingest did not crop (the frames are the picture) or left the frames whole."""
+    00_ingest did not crop or kept the whole picture (the frames' centre is then the picture's)."""
     centre, long_side = recorded_camera(capture)
-    whole = capture.get("crop") and list(capture["crop"]["box"]) == [
-        0,
-        0,
-        capture.get("source_width"),
-        capture.get("source_height"),
-    ]
-    if centre is None or long_side is None or whole:
+    if centre is None or long_side is None:
+        return None
+    if list(capture["crop"]["box"]) == [0, 0, capture["source_width"], capture["source_height"]]:
         return None
     f = focal_factor * long_side
     return {

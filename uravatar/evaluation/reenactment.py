@@ -54,6 +54,9 @@ def reenactment_split(count: int, settings: ReenactmentSettings = ReenactmentSet
     return held
 
 
+HELD_OUT_KINDS = ("tail", "spread")
+
+
 def tracked_split_kind(mesh_track_dir, settings: ReenactmentSettings = ReenactmentSettings()) -> np.ndarray:
     """[K] "train", "tail", "spread" or "untracked" of a subject's frames: the split is made over
     the frames 04_mesh_track tracked, in order, so a frame without a face (it left the picture)
@@ -70,7 +73,12 @@ def tracked_split_kind(mesh_track_dir, settings: ReenactmentSettings = Reenactme
 
 def tracked_split(mesh_track_dir, settings: ReenactmentSettings = ReenactmentSettings()) -> np.ndarray:
     """[K] bool, the held-out frames of a subject (``tracked_split_kind``'s tail and spread)."""
-    return np.isin(tracked_split_kind(mesh_track_dir, settings), ("tail", "spread"))
+    return is_held_out(tracked_split_kind(mesh_track_dir, settings))
+
+
+def is_held_out(kind: np.ndarray) -> np.ndarray:
+    """[K] bool: the split kinds (``split_kind``, ``tracked_split_kind``) that are held out."""
+    return np.isin(kind, HELD_OUT_KINDS)
 
 
 def split_kind(count: int, settings: ReenactmentSettings = ReenactmentSettings()) -> np.ndarray:
@@ -187,6 +195,8 @@ __all__ = [
     "reenactment_split",
     "tracked_split",
     "tracked_split_kind",
+    "is_held_out",
+    "HELD_OUT_KINDS",
     "split_kind",
     "frame_metrics",
     "summary",

@@ -97,7 +97,7 @@ def _parser() -> argparse.ArgumentParser:
 def _held_out_frames(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray]:
     """(the held-out frames' 00_ingest ids, every frame's split kind)."""
     kind = re.tracked_split_kind(args.mesh_track)
-    held = np.isin(kind, ("tail", "spread"))
+    held = re.is_held_out(kind)
     if not held.any():
         raise StageInputError(
             STAGE,
