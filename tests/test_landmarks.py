@@ -121,6 +121,25 @@ def test_ibug68_conversion_adds_unobserved_irises():
 
 
 @needs_portrait
+def test_the_subject_is_the_larger_of_two_faces():
+    """A smaller second face in view (a passer-by, a poster) must not take the subject's place,
+    whichever order MediaPipe lists them in."""
+    subject = _crop(_portrait(), *CROPS[0])
+    small = cv2.resize(subject, None, fx=0.6, fy=0.6, interpolation=cv2.INTER_AREA)
+    image = np.zeros((subject.shape[0], subject.shape[1] + small.shape[1], 3), np.uint8)
+    image[: small.shape[0], : small.shape[1]] = small
+    image[:, small.shape[1] :] = subject
+    detector = face_mesh_detector(lm.LandmarkSettings().detection)
+    faces = detector.detect_all(image)
+    assert len(faces) == 2
+    chosen = detector.detect(image)
+    assert chosen is not None and chosen.points[:, 0].min() > small.shape[1] - 5
+    frame = _detect(image)
+    assert frame.valid, frame.reason
+    assert frame.points[:, 0].min() > small.shape[1] - 5
+
+
+@needs_portrait
 def test_mapping_is_geometrically_sane_on_the_portrait():
     frame = _detect(_crop(_portrait(), *CROPS[0]))
     assert frame.valid, frame.reason

@@ -36,8 +36,10 @@ class FaceDetectionSettings:
     Fields:
         static_image_mode: True (default) detects the face afresh in every frame; selected
             frames are not consecutive, so tracking between them would not help.
-        max_num_faces: 1; a phone scan shows one person. The capture check looks for 2, to
-            refuse a clip with a second person in view (``SECOND_FACE_SEARCH``).
+        max_num_faces: 2; a phone scan shows one person, but a passer-by or a face on a
+            poster may be in view: with two found, the larger is the subject
+            (``FaceMeshDetector.detect``), and the capture check refuses a clip where a second
+            face of similar size is in view on many frames.
         refine_landmarks: True adds the 10 iris points (478 in all); uravatar-70 needs the
             iris centres.
         min_detection_confidence: 0.5, MediaPipe's default face-detector threshold.
@@ -47,15 +49,12 @@ class FaceDetectionSettings:
     """
 
     static_image_mode: bool = True
-    max_num_faces: int = 1
+    max_num_faces: int = 2
     refine_landmarks: bool = True
     min_detection_confidence: float = 0.5
     min_tracking_confidence: float = 0.5
     segmentation_model: int = 0
     mask_threshold: float = 0.5
-
-
-SECOND_FACE_SEARCH = FaceDetectionSettings(max_num_faces=2)
 
 
 @dataclass(frozen=True)
@@ -65,6 +64,11 @@ class FaceMeshResult:
 
     points: np.ndarray
     z: np.ndarray
+
+
+def face_height(face: FaceMeshResult) -> float:
+    """The height in pixels of the face mesh's bounding box."""
+    return float(np.ptp(face.points[:, 1]))
 
 
 def as_rgb_uint8(image: np.ndarray) -> np.ndarray:
@@ -100,9 +104,11 @@ class FaceMeshDetector:
         )
 
     def detect(self, image: np.ndarray) -> FaceMeshResult | None:
-        """The face in `image` (RGB [H, W, 3]) or None when none is found."""
+        """The subject's face in `image` (RGB [H, W, 3]): the tallest one found (MediaPipe's
+        own order follows detector confidence, which can favour a sharp face in the background),
+        or None when none is found."""
         faces = self.detect_all(image)
-        return faces[0] if faces else None
+        return max(faces, key=face_height) if faces else None
 
     def detect_all(self, image: np.ndarray) -> list[FaceMeshResult]:
         """Every face MediaPipe finds in `image` (at most ``max_num_faces``), in its order."""

@@ -8,7 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from uravatar.capture.face_detection import FaceMeshResult
+from uravatar.capture.face_detection import FaceMeshResult, face_height
 
 # MediaPipe's mesh indices of the face box: brows' top (10, forehead centre sits above the brows,
 # so the brow line 105/334 is used), chin 152, cheek extremes 234 / 454.
@@ -73,10 +73,11 @@ def median_orientation_scores(images: list[np.ndarray], frames: int) -> dict[int
 
 
 def subject_and_second_face(faces: list[FaceMeshResult]) -> tuple[FaceMeshResult | None, float]:
-    """(the largest face, the next face's box height as a fraction of its height; 0 when alone)."""
+    """(the subject: the tallest face, as ``FaceMeshDetector.detect`` picks it; the next face's
+    height as a fraction of its height; 0 when alone)."""
     if not faces:
         return None, 0.0
-    heights = [float(b[3] - b[1]) for b in (face_box(f) for f in faces)]
+    heights = [face_height(f) for f in faces]
     order = np.argsort(heights)[::-1]
     largest = heights[order[0]]
     second = heights[order[1]] / largest if len(faces) > 1 and largest > 0 else 0.0

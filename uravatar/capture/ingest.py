@@ -169,11 +169,11 @@ def assess_capture(
 ) -> check.Assessment:
     """Face Mesh on the selected frames, the capture checks (uravatar.capture.capture_check)
     and the working crop. The caller decides what a failure means."""
-    from uravatar.capture.face_detection import SECOND_FACE_SEARCH, face_mesh_detector
+    from uravatar.capture.face_detection import face_mesh_detector
 
     selected = [d.index for d in decisions if d.selected]
     images, results, second_faces = [], [], []
-    detector = face_mesh_detector(SECOND_FACE_SEARCH)
+    detector = face_mesh_detector()
     for frame in capture.source.frames_at(selected):
         if frame.srgb is None:
             continue
