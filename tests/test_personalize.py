@@ -144,3 +144,69 @@ def test_gpu_jobs_started_together_get_different_devices(tmp_path):
     devices = [job.communicate()[0].strip() for job in jobs]
     assert sorted(devices) in (["0", "0", "1"], ["0", "1", "1"])
     assert time.time() - start >= 2.9, "the third job did not wait for a free GPU"
+
+
+def _environment():
+    from uravatar.render.lighting import DistantLights
+    from uravatar.render.prefiltered_environment import PrefilterConfig, prefilter_environment
+
+    directions = torch.tensor([[0.0, 1.0, 0.0], [0.6, 0.0, 0.8], [-0.8, -0.6, 0.0]], dtype=torch.float64)
+    intensities = torch.tensor([[1.0, 0.8, 0.6], [0.3, 0.3, 0.4], [0.1, 0.2, 0.1]], dtype=torch.float64)
+    return prefilter_environment(DistantLights(directions, intensities), config=PrefilterConfig(height=8))
+
+
+def test_the_scan_light_correction_starts_as_no_change_and_learns_gain_and_low_sh():
+    from uravatar.personalize.scan_light import ScanLightCorrection
+
+    environment = _environment()
+    correction = ScanLightCorrection()
+    same = correction(environment)
+    torch.testing.assert_close(same.sh, environment.sh)
+    torch.testing.assert_close(same.log_radiance, environment.log_radiance)
+    with torch.no_grad():
+        correction.log_gain.copy_(torch.log(torch.tensor([2.0, 1.0, 0.5])))
+        correction.sh_delta[0] = torch.tensor([0.1, 0.0, 0.0])
+    changed = correction(environment)
+    torch.testing.assert_close(
+        changed.radiance_maps(),
+        environment.radiance_maps() * torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64),
+    )
+    expected = environment.sh * torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64)
+    expected[0, 0] += 0.1
+    torch.testing.assert_close(changed.sh, expected)
+    assert len(correction.sh_delta) == 9 < len(environment.sh)  # degree 2 only
+    changed.sh.sum().backward()
+    assert correction.log_gain.grad is not None and correction.sh_delta.grad is not None
+
+
+def test_the_scan_light_trains_at_its_own_rate_and_leaves_the_prior_state(tmp_path):
+    from uravatar.personalize.scan_light import (
+        ScanLightCorrection,
+        read_scan_light,
+        split_scan_light,
+        write_scan_light,
+    )
+
+    with torch.device("meta"):
+        model = UniversalPrior(from_preset_name("tiny"))
+    model.scan_light = ScanLightCorrection()
+    rates = PersonalRates(texture=0.0, parts=(), scan_light=20.0)
+    groups = FinetuneTask.parameter_groups(SimpleNamespace(rates=rates), model)
+    light = [g for g in groups if g.get("lr_scale") == 20.0]
+    assert len(light) == 1 and {id(p) for p in light[0]["params"]} == {
+        id(p) for p in model.scan_light.parameters()
+    }
+    correction = ScanLightCorrection()
+    with torch.no_grad():
+        correction.log_gain.fill_(0.25)
+    state, saved = split_scan_light(
+        {"a": torch.zeros(1), **{f"scan_light.{k}": v for k, v in correction.state_dict().items()}}
+    )
+    assert list(state) == ["a"] and saved is not None
+    write_scan_light(tmp_path, saved)
+    gain, delta = read_scan_light(tmp_path)
+    np.testing.assert_allclose(gain.numpy(), 0.25)
+    assert delta.shape == (9, 3)
+    assert read_scan_light(tmp_path / "elsewhere") is None
+    with pytest.raises(ValueError):
+        PersonalRates(scan_light=-1.0)
