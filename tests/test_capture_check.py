@@ -86,6 +86,35 @@ BAD_CLIPS = {
 def test_a_capture_that_cannot_work_is_named_by_check_and_by_ingest(tmp_path, name):
     source, frames, transform, failing = BAD_CLIPS[name]
     clip = _write_clip(REAL / source, tmp_path / f"{name}.mp4", frames, transform)
+    _named_by_check_and_by_ingest(clip, name, failing, tmp_path)
+
+
+def _hlg_copy(source: Path, out: Path) -> Path:
+    """The clip with its container's colour description saying HLG, as an iPhone's HDR video
+    does (only the colr box's transfer code changes; the pictures stay)."""
+    data = bytearray(source.read_bytes())
+    at = data.find(b"colrnclx")
+    assert at > 0, f"{source} has no colr box to edit"
+    data[at + 10 : at + 12] = (18).to_bytes(2, "big")
+    out.write_bytes(bytes(data))
+    return out
+
+
+@needs_real
+def test_an_hdr_video_is_refused_by_check_and_by_ingest_and_sdr_passes(tmp_path):
+    from uravatar.capture.video_colour import read_colour_description
+
+    sdr = read_colour_description(REAL / "landscape_small_face.mp4")
+    assert sdr is not None and (sdr.primaries, sdr.transfer, sdr.matrix) == (1, 1, 1) and sdr.hdr is None
+    assert read_colour_description(REAL / "selfie_turns.mp4") is None  # says nothing: taken as SDR
+    clip = _hlg_copy(REAL / "landscape_small_face.mp4", tmp_path / "hdr.mov")
+    assert read_colour_description(clip).hdr.startswith("HLG")
+    _named_by_check_and_by_ingest(clip, "hdr", "sdr", tmp_path)
+
+
+def _named_by_check_and_by_ingest(clip: Path, name: str, failing: str, tmp_path: Path) -> None:
+    """`uravatar check` fails the clip on check ``failing`` with reshoot advice, and 00_ingest
+    stops on the same words without leaving its folder."""
     started = time.perf_counter()
     done = subprocess.run(
         [sys.executable, "-m", "uravatar.cli", "check", str(clip)],

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from uravatar.capture.selection import (
     unusable_frame,
 )
 from uravatar.capture.video import STAGE, regularise_timestamps
+from uravatar.capture.video_colour import read_colour_description, sdr_check
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
 
@@ -195,6 +196,12 @@ def assess_capture(
         np.asarray(second_faces, np.float64),
         orientation,
     )
+    if capture.source.info.kind == VIDEO:
+        colour = read_colour_description(capture.source.info.path)
+        sdr = sdr_check(colour)
+        if sdr is not None:
+            assessment.checks.insert(0, sdr)
+            assessment.extra["colour"] = asdict(colour)
     assessment.crop = check.plan_crop(assessment.boxes, analysis.width, analysis.height, crop_settings)
     return assessment
 
