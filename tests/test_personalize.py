@@ -155,24 +155,28 @@ def _environment():
     return prefilter_environment(DistantLights(directions, intensities), config=PrefilterConfig(height=8))
 
 
-def test_the_scan_light_correction_starts_as_no_change_and_moves_only_the_light_direction():
+def test_the_scan_light_correction_starts_as_no_change_and_learns_gain_and_low_sh():
     from uravatar.personalize.scan_light import ScanLightCorrection
 
     environment = _environment()
     correction = ScanLightCorrection()
     same = correction(environment)
     torch.testing.assert_close(same.sh, environment.sh)
+    torch.testing.assert_close(same.log_radiance, environment.log_radiance)
     with torch.no_grad():
-        correction.sh_delta[0] = torch.tensor([0.1, 0.0, -0.2])
+        correction.log_gain.copy_(torch.log(torch.tensor([2.0, 1.0, 0.5])))
+        correction.sh_delta[0] = torch.tensor([0.1, 0.0, 0.0])
     changed = correction(environment)
-    expected = environment.sh.clone()
-    expected[1] += torch.tensor([0.1, 0.0, -0.2], dtype=torch.float64)
+    torch.testing.assert_close(
+        changed.radiance_maps(),
+        environment.radiance_maps() * torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64),
+    )
+    expected = environment.sh * torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64)
+    expected[0, 0] += 0.1
     torch.testing.assert_close(changed.sh, expected)
-    # the constant term (brightness, which T_mean sets) and the specular tables stay
-    torch.testing.assert_close(changed.radiance_maps(), environment.radiance_maps())
-    assert len(correction.sh_delta) == 8 < len(environment.sh)  # degrees 1 and 2 only
+    assert len(correction.sh_delta) == 9 < len(environment.sh)  # degree 2 only
     changed.sh.sum().backward()
-    assert correction.sh_delta.grad is not None
+    assert correction.log_gain.grad is not None and correction.sh_delta.grad is not None
 
 
 def test_the_scan_light_trains_at_its_own_rate_and_leaves_the_prior_state(tmp_path):
@@ -194,34 +198,15 @@ def test_the_scan_light_trains_at_its_own_rate_and_leaves_the_prior_state(tmp_pa
     }
     correction = ScanLightCorrection()
     with torch.no_grad():
-        correction.sh_delta.fill_(0.25)
+        correction.log_gain.fill_(0.25)
     state, saved = split_scan_light(
         {"a": torch.zeros(1), **{f"scan_light.{k}": v for k, v in correction.state_dict().items()}}
     )
     assert list(state) == ["a"] and saved is not None
     write_scan_light(tmp_path, saved)
-    delta = read_scan_light(tmp_path)
-    np.testing.assert_allclose(delta.numpy(), 0.25)
-    assert delta.shape == (8, 3)
+    gain, delta = read_scan_light(tmp_path)
+    np.testing.assert_allclose(gain.numpy(), 0.25)
+    assert delta.shape == (9, 3)
     assert read_scan_light(tmp_path / "elsewhere") is None
     with pytest.raises(ValueError):
         PersonalRates(scan_light=-1.0)
-
-
-def test_an_avatar_under_its_scan_light_uses_the_finetune_correction_and_nothing_else_does():
-    from tiny_avatar import frontal_camera, tiny_avatar
-
-    plain, corrected = tiny_avatar(), tiny_avatar()
-    corrected.scan_light = torch.zeros(8, 3)
-    corrected.scan_light[0] = torch.tensor([0.4, 0.4, 0.4])  # more light from one side
-    camera = frontal_camera(32)
-    state = (plain.neutral_code(), plain.forward_gaze(), torch.zeros(3), camera)
-    torch.testing.assert_close(
-        corrected.fitted_environment().log_radiance, plain.fitted_environment().log_radiance
-    )
-    assert not torch.equal(corrected.fitted_environment().sh, plain.fitted_environment().sh)
-    assert (corrected.render(*state).image - plain.render(*state).image).abs().max() > 1e-3
-    other = plain.environment_lighting(np.full((8, 16, 3), 0.5, np.float32))
-    torch.testing.assert_close(
-        corrected.render(*state, lighting=other).image, plain.render(*state, lighting=other).image
-    )

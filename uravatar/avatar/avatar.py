@@ -59,8 +59,7 @@ def rotate_lighting(lights: DistantLights, rotation: np.ndarray) -> DistantLight
 class Avatar:
     """Args: the network (eval mode, frozen), its head template, the identity maps T_mean and
     G_mean [S, S, 3] (prior UV layout, head frame), the fitted lights (body frame) and the
-    finetune's correction of them (the SH change [8, 3], ``uravatar.personalize.scan_light``)
-    where it learnt one."""
+    finetune's correction of them (log gain [3], SH change [9, 3]) where it learnt one."""
 
     def __init__(
         self,
@@ -69,7 +68,7 @@ class Avatar:
         t_mean: np.ndarray,
         g_mean: np.ndarray,
         lights: DistantLights,
-        scan_light: Tensor | None = None,
+        scan_light: tuple[Tensor, Tensor] | None = None,
     ) -> None:
         self.model = model.eval()
         for p in self.model.parameters():
@@ -138,7 +137,7 @@ class Avatar:
         if self._fitted_environment is None:
             environment = prefilter_environment(self.lights).to(dtype=torch.float32)
             if self.scan_light is not None:
-                environment = corrected_environment(environment, self.scan_light).to(dtype=torch.float32)
+                environment = corrected_environment(environment, *self.scan_light).to(dtype=torch.float32)
             self._fitted_environment = environment
         return self._fitted_environment
 

@@ -7,12 +7,10 @@ avatar the subject's under those lights, frozen, and the shading error that a he
 them leaves is not something a texture can absorb. The FLARE-style baseline fits its lights with
 its texture and has no such handicap.
 
-The correction is small on purpose: an additive change of the diffuse lighting's spherical
-harmonics of degrees 1 and 2 (with the constant term, the 9 coefficients that carry a Lambertian
-surface's irradiance), 24 numbers in all, learnt with the networks. It changes where the light
-comes from, not how bright it is: the trained T_mean already sets the brightness, and a free
-brightness of the light would trade against it (a darker albedo under a brighter scan light
-relights darker everywhere else). It belongs to the scan's light only: a relit avatar under any other
+The correction is small on purpose: a per-channel gain on the whole environment (diffuse and
+specular) and an additive change of its diffuse lighting's spherical harmonics up to degree 2
+(the 9 coefficients that carry a Lambertian surface's irradiance), 30 numbers in all, learnt
+with the networks. It belongs to the scan's light only: a relit avatar under any other
 environment never sees it; the self-reenactment under the scan's light does
 (``uravatar.avatar.Avatar.fitted_environment``).
 """
@@ -35,33 +33,42 @@ PREFIX = "scan_light."
 
 
 class ScanLightCorrection(nn.Module):
-    """sh_delta [(SH_DEGREE+1)² − 1, 3]: the change of SH coefficients 1 … 8 (degrees 1 and 2),
-    zero at the start (no change)."""
+    """log_gain [3] and sh_delta [(SH_DEGREE+1)², 3], both zero at the start (no change)."""
 
     def __init__(self) -> None:
         super().__init__()
-        self.sh_delta = nn.Parameter(torch.zeros((SH_DEGREE + 1) ** 2 - 1, 3))
+        self.log_gain = nn.Parameter(torch.zeros(3))
+        self.sh_delta = nn.Parameter(torch.zeros((SH_DEGREE + 1) ** 2, 3))
 
     def forward(self, environment: PrefilteredEnvironment) -> PrefilteredEnvironment:
-        return corrected_environment(environment, self.sh_delta)
+        return corrected_environment(environment, self.log_gain, self.sh_delta)
 
 
-def corrected_environment(environment: PrefilteredEnvironment, sh_delta: Tensor) -> PrefilteredEnvironment:
-    """The environment with sh_delta added to its SH coefficients 1 … len(sh_delta)
-    (differentiable in it); the constant term and the specular tables stay."""
-    sh_delta = sh_delta.to(environment.sh)
-    sh = environment.sh
-    sh = torch.cat([sh[:1], sh[1 : 1 + len(sh_delta)] + sh_delta, sh[1 + len(sh_delta) :]])
-    return PrefilteredEnvironment(environment.roughness, environment.log_radiance, environment.log_slope, sh)
+def corrected_environment(
+    environment: PrefilteredEnvironment, log_gain: Tensor, sh_delta: Tensor
+) -> PrefilteredEnvironment:
+    """The environment with every radiance scaled by exp(log_gain) per channel and sh_delta
+    added to its lowest SH coefficients (differentiable in both)."""
+    log_gain = log_gain.to(environment.log_radiance)
+    sh = environment.sh.to(log_gain) * torch.exp(log_gain)
+    sh_delta = sh_delta.to(sh)
+    sh = torch.cat([sh[: len(sh_delta)] + sh_delta, sh[len(sh_delta) :]])
+    return PrefilteredEnvironment(
+        environment.roughness, environment.log_radiance + log_gain, environment.log_slope, sh
+    )
 
 
 def split_scan_light(state: dict[str, Tensor]) -> tuple[dict[str, Tensor], dict | None]:
     """(the state dict without the correction, the correction as JSON-ready lists or None)."""
     state = dict(state)
-    delta = state.pop(PREFIX + "sh_delta", None)
-    if delta is None:
+    gain, delta = state.pop(PREFIX + "log_gain", None), state.pop(PREFIX + "sh_delta", None)
+    if gain is None or delta is None:
         return state, None
-    return state, {"sh_delta": delta.detach().cpu().double().tolist(), "sh_degree": SH_DEGREE}
+    return state, {
+        "log_gain": gain.detach().cpu().double().tolist(),
+        "sh_delta": delta.detach().cpu().double().tolist(),
+        "sh_degree": SH_DEGREE,
+    }
 
 
 def write_scan_light(folder: Path, correction: dict) -> Path:
@@ -70,21 +77,22 @@ def write_scan_light(folder: Path, correction: dict) -> Path:
     return path
 
 
-def read_scan_light(folder: Path) -> Tensor | None:
-    """sh_delta [8, 3] of a model folder's correction, or None where it has none."""
+def read_scan_light(folder: Path) -> tuple[Tensor, Tensor] | None:
+    """(log_gain [3], sh_delta [9, 3]) of a model folder's correction, or None where it has none."""
     path = Path(folder) / SCAN_LIGHT_FILE
     if not path.is_file():
         return None
-    return torch.as_tensor(np.asarray(json.loads(path.read_text())["sh_delta"], np.float64))
+    data = json.loads(path.read_text())
+    return (
+        torch.as_tensor(np.asarray(data["log_gain"], np.float64)),
+        torch.as_tensor(np.asarray(data["sh_delta"], np.float64)),
+    )
 
 
-def scan_light_figures(correction: dict, environment: PrefilteredEnvironment) -> dict[str, float]:
-    """Figures for the manifest: the SH change's norm against that of the scan light's own
-    coefficients 1 … 8 (0: no change; 1: a change as large as the light's direction-dependent
-    part)."""
-    delta = np.asarray(correction["sh_delta"], np.float64)
-    own = environment.sh[1 : 1 + len(delta)].detach().cpu().double().numpy()
+def scan_light_figures(correction: dict) -> dict[str, object]:
+    """Figures for the manifest: the gain per channel and the size of the SH change relative to
+    nothing (its norm, in the SH's radiance units)."""
     return {
-        "scan_light_sh_change": float(np.linalg.norm(delta)),
-        "scan_light_sh_change_relative": float(np.linalg.norm(delta) / max(np.linalg.norm(own), 1e-12)),
+        "scan_light_gain": [float(np.exp(g)) for g in correction["log_gain"]],
+        "scan_light_sh_delta_norm": float(np.linalg.norm(np.asarray(correction["sh_delta"]))),
     }

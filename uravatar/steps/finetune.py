@@ -64,7 +64,6 @@ from uravatar.personalize.scan_light import (
     split_scan_light,
     write_scan_light,
 )
-from uravatar.render.prefiltered_environment import PrefilteredEnvironment
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, train
 from uravatar.training.loop import unwrap_model
@@ -230,7 +229,6 @@ def _write(
     result: TrainResult,
     subject: SubjectData,
     description: dict,
-    environment: PrefilteredEnvironment,
 ) -> None:
     """model.pt (a UniversalPrior state dict; a trained T_mean goes beside it as t_mean.exr),
     the training figures, the frozen lights and model.json."""
@@ -240,7 +238,7 @@ def _write(
     run.add_output(MODEL_NAME, tmp / MODEL_NAME)
     if scan_light is not None:
         run.add_output(SCAN_LIGHT_FILE, write_scan_light(tmp, scan_light))
-        run.figures.update(scan_light_figures(scan_light, environment))
+        run.figures.update(scan_light_figures(scan_light))
     if personal_t_mean is not None:
         run.add_output("t_mean.exr", write_personal_texture(tmp, personal_t_mean))
         run.figures.update(
@@ -336,7 +334,7 @@ def main(argv: list[str] | None = None) -> None:
 
     run = _stage_run(args, settings, task, rates, frames)
     with atomic_directory(args.out) as tmp:
-        _write(tmp, args, run, result, subject, description, task.environment)
+        _write(tmp, args, run, result, subject, description)
         first, last = result.history[0], result.history[-1]
         run.figures.update(
             frame_l1_prior=l1_before,
