@@ -89,7 +89,6 @@ finetune:
   freeze: []
   vgg_weights: ""
   texture_lr_scale: 50
-  scan_light_lr_scale: 0
   part_lr_scales: {geometry_decoder: 30}
   geometry_weight: 1.0
   guide_geometry: tracked

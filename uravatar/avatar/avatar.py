@@ -26,7 +26,6 @@ from uravatar.model.render import Lighting, render_prior
 from uravatar.personalize.light_fit import read_fitted_lights
 from uravatar.personalize.personal_texture import read_personal_texture
 from uravatar.personalize.phone_data import read_prior_maps
-from uravatar.personalize.scan_light import corrected_environment, read_scan_light
 from uravatar.render.lighting import DistantLights
 from uravatar.render.prefiltered_environment import PrefilteredEnvironment, prefilter_environment
 from uravatar.training.prior_data import resize_map_array
@@ -58,8 +57,7 @@ def rotate_lighting(lights: DistantLights, rotation: np.ndarray) -> DistantLight
 
 class Avatar:
     """Args: the network (eval mode, frozen), its head template, the identity maps T_mean and
-    G_mean [S, S, 3] (prior UV layout, head frame), the fitted lights (body frame) and the
-    finetune's correction of them (log gain [3], SH change [9, 3]) where it learnt one."""
+    G_mean [S, S, 3] (prior UV layout, head frame), the fitted lights (body frame)."""
 
     def __init__(
         self,
@@ -68,7 +66,6 @@ class Avatar:
         t_mean: np.ndarray,
         g_mean: np.ndarray,
         lights: DistantLights,
-        scan_light: tuple[Tensor, Tensor] | None = None,
     ) -> None:
         self.model = model.eval()
         for p in self.model.parameters():
@@ -85,7 +82,6 @@ class Avatar:
                 _as_chw(self.t_mean, size), _as_chw(self.g_mean, size)
             )
         self._fitted_environment: PrefilteredEnvironment | None = None
-        self.scan_light = scan_light
 
     @property
     def latent_dim(self) -> int:
@@ -104,7 +100,7 @@ class Avatar:
         personal = read_personal_texture(model_dir)
         t_mean = t_mean if personal is None else personal
         lights = read_fitted_lights(Path(light_fit_dir), subject, stage)
-        return cls(model, template, t_mean, g_mean, lights, read_scan_light(model_dir))
+        return cls(model, template, t_mean, g_mean, lights)
 
     # ------------------------------------------------------------------ driving signals
 
@@ -131,14 +127,9 @@ class Avatar:
     # ------------------------------------------------------------------ lighting
 
     def fitted_environment(self) -> PrefilteredEnvironment:
-        """The fitted lights prefiltered (one lookup per Gaussian whatever the light count),
-        through the finetune's correction of the scan's light where it learnt one
-        (``uravatar.personalize.scan_light``)."""
+        """The fitted lights prefiltered (one lookup per Gaussian whatever the light count)."""
         if self._fitted_environment is None:
-            environment = prefilter_environment(self.lights).to(dtype=torch.float32)
-            if self.scan_light is not None:
-                environment = corrected_environment(environment, *self.scan_light).to(dtype=torch.float32)
-            self._fitted_environment = environment
+            self._fitted_environment = prefilter_environment(self.lights).to(dtype=torch.float32)
         return self._fitted_environment
 
     @staticmethod

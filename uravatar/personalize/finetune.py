@@ -1,9 +1,7 @@
 """Finetuning the universal prior on one phone scan (URAvatar Sec. 3.3.2), as a task of the
 generic training loop (``uravatar.training.train``: checkpoints, exact resume, loss curves).
 
-The fitted lights are frozen (as the paper; ``PersonalRates.scan_light`` lets a low-order
-correction of them be learnt, ``uravatar.personalize.scan_light``); every encoder and decoder is
-trained with
+The fitted lights are frozen; every encoder and decoder is trained with
 L = L_rec + L_reg + λ_kl L_kl (the prior's loss) + L_alpha (rendered alpha against the capture's
 matte) + L_perc. URAvatar's L_perc is a VGG loss, whose pretrained weights this pipeline never
 downloads: with a local VGG-16 state dict (torchvision's key names) it is the L1 between VGG-16
@@ -36,10 +34,8 @@ from uravatar.model.config import ModelConfig
 from uravatar.model.losses import ssim_loss
 from uravatar.model.prior import GUIDE_DECODED, GUIDE_GEOMETRIES
 from uravatar.personalize.personal_texture import PARAMETER, PersonalizedPrior
-from uravatar.personalize.scan_light import PREFIX as SCAN_LIGHT_PREFIX
-from uravatar.personalize.scan_light import ScanLightCorrection
 from uravatar.render.lighting import DistantLights
-from uravatar.render.prefiltered_environment import PrefilteredEnvironment, prefilter_environment
+from uravatar.render.prefiltered_environment import prefilter_environment
 from uravatar.training.loop import unwrap_model
 from uravatar.training.prior_data import PriorBatch, PriorCorpus
 from uravatar.training.prior_task import batch_loss, render_batch, reparameterization_noise
@@ -87,20 +83,14 @@ class PersonalRates:
             FLARE-style baseline renders directly; the expression encoder at 30x too fitted the
             validation clip better still but relit the synthetic validation subject worse
             (docs/personalize.md).
-        scan_light: 0 keeps the fitted lights frozen, as the paper; above 0 the finetune also
-            learns a low-order correction of the scan's light at that multiple
-            (``uravatar.personalize.scan_light``).
     """
 
     texture: float = 50.0
     parts: tuple[tuple[str, float], ...] = (("geometry_decoder", 30.0),)
-    scan_light: float = 0.0
 
     def __post_init__(self) -> None:
         if self.texture < 0:
             raise ValueError(f"PersonalRates.texture must be >= 0, got {self.texture}")
-        if self.scan_light < 0:
-            raise ValueError(f"PersonalRates.scan_light must be >= 0, got {self.scan_light}")
         for name, scale in self.parts:
             if name not in FREEZABLE or scale <= 0:
                 raise ValueError(
@@ -114,10 +104,6 @@ class PersonalRates:
     @property
     def trains_texture(self) -> bool:
         return self.texture > 0.0
-
-    @property
-    def corrects_scan_light(self) -> bool:
-        return self.scan_light > 0.0
 
 
 def parse_part_rates(items: list[str]) -> tuple[tuple[str, float], ...]:
@@ -251,33 +237,21 @@ class FinetuneTask(TrainTask):
         for name in self.frozen:
             for p in getattr(model, name).parameters():
                 p.requires_grad_(False)
-        if self.rates.corrects_scan_light:
-            model.scan_light = ScanLightCorrection()
         model.guide_geometry = self.guide_geometry
         return model
-
-    def scan_environment(
-        self, model: nn.Module, device: torch.device | None = None
-    ) -> PrefilteredEnvironment:
-        """The scan's prefiltered lights, through the model's learnt correction where it has one."""
-        environment = self.environment if device is None else self.environment.to(device=device)
-        correction = getattr(unwrap_model(model), "scan_light", None)
-        return environment if correction is None else correction(environment)
 
     def parameter_groups(self, model: nn.Module) -> list[dict]:
         """The networks at finetune.lr; the personal T_mean, when trained, at its rate."""
         texture = [p for name, p in model.named_parameters() if name == PARAMETER]
-        light = [p for name, p in model.named_parameters() if name.startswith(SCAN_LIGHT_PREFIX)]
         by_scale: dict[float, list] = {}
         for name, p in model.named_parameters():
-            if name != PARAMETER and not name.startswith(SCAN_LIGHT_PREFIX) and p.requires_grad:
+            if name != PARAMETER and p.requires_grad:
                 by_scale.setdefault(self.rates.part_scale(name), []).append(p)
         groups = [
             {"params": ps} if scale == 1.0 else {"params": ps, "lr_scale": scale}
             for scale, ps in by_scale.items()
         ]
-        groups += [{"params": texture, "lr_scale": self.rates.texture}] if texture else []
-        return groups + ([{"params": light, "lr_scale": self.rates.scan_light}] if light else [])
+        return groups + ([{"params": texture, "lr_scale": self.rates.texture}] if texture else [])
 
     def begin_step(self, step: int) -> None:
         self.step = step
@@ -295,8 +269,6 @@ class FinetuneTask(TrainTask):
 
     def loss(self, model: nn.Module, batch: tuple[PriorBatch, Tensor]) -> tuple[Tensor, dict[str, float]]:
         batch, noise = batch
-        if self.rates.corrects_scan_light:
-            batch.lights = [self.scan_environment(model, batch.target.device)] * len(batch.lights)
         out, render = render_batch(model, batch, noise=noise)
         terms = batch_loss(out, render, batch, self.weights)
         alpha = (render.alpha - batch.mask).abs().mean()
@@ -317,7 +289,7 @@ class FinetuneTask(TrainTask):
         errors = []
         for n in range(self.corpus.count):
             batch = self.corpus.batch(np.array([n]))
-            batch.lights = [self.scan_environment(model)]
+            batch.lights = [self.environment]
             _, render = render_batch(model, batch, sample=False)
             weight = batch.mask[..., None].expand_as(render.image)
             errors.append(
@@ -331,7 +303,7 @@ class FinetuneTask(TrainTask):
     def figures(self, model: nn.Module, out_dir: Path, step: int) -> None:
         """preview.png: captured on black (top) and the finetuned avatar (bottom)."""
         batch = self.corpus.batch(self.preview)
-        batch.lights = [self.scan_environment(model)] * len(self.preview)
+        batch.lights = [self.environment] * len(self.preview)
         _, render = render_batch(unwrap_model(model), batch, sample=False)
         top = np.concatenate(list((batch.target * batch.mask[..., None]).numpy()), axis=1)
         bottom = np.concatenate(list(render.image.clamp(0, 1).numpy()), axis=1)

@@ -58,12 +58,6 @@ from uravatar.personalize.personal_texture import (
     write_personal_texture,
 )
 from uravatar.personalize.phone_data import PhoneStages, load_phone_subject
-from uravatar.personalize.scan_light import (
-    SCAN_LIGHT_FILE,
-    scan_light_figures,
-    split_scan_light,
-    write_scan_light,
-)
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, train
 from uravatar.training.loop import unwrap_model
@@ -127,13 +121,6 @@ def _parser() -> argparse.ArgumentParser:
         help="train the subject's T_mean at this multiple of --lr (finetune.texture_lr_scale; 0: T_mean fixed, as the paper)",
     )
     parser.add_argument(
-        "--scan-light-lr-scale",
-        type=float,
-        default=PersonalRates().scan_light,
-        help="learn a low-order correction of the scan's fitted lights at this multiple of --lr "
-        "(finetune.scan_light_lr_scale; 0: the lights frozen, as the paper)",
-    )
-    parser.add_argument(
         "--part-lr-scale",
         nargs="*",
         default=None,
@@ -169,14 +156,7 @@ def _personal_rates(args: argparse.Namespace) -> PersonalRates:
             f"--part-lr-scale {' '.join(args.part_lr_scale or [])}: {exc}",
             f"set finetune.part_lr_scales to positive multiples of lr for parts among {', '.join(FREEZABLE)}",
         ) from None
-    if args.scan_light_lr_scale < 0:
-        raise StageInputError(
-            STAGE,
-            args.subject,
-            f"--scan-light-lr-scale {args.scan_light_lr_scale} is negative",
-            "set finetune.scan_light_lr_scale to 0 (lights frozen) or a positive multiple of finetune.lr",
-        )
-    return PersonalRates(texture=args.texture_lr_scale, parts=parts, scan_light=args.scan_light_lr_scale)
+    return PersonalRates(texture=args.texture_lr_scale, parts=parts)
 
 
 def _perceptual_network(args: argparse.Namespace) -> VGG16Features | None:
@@ -232,13 +212,9 @@ def _write(
 ) -> None:
     """model.pt (a UniversalPrior state dict; a trained T_mean goes beside it as t_mean.exr),
     the training figures, the frozen lights and model.json."""
-    state, scan_light = split_scan_light(unwrap_model(result.model).state_dict())
-    prior_state, personal_t_mean = split_personal_state(state)
+    prior_state, personal_t_mean = split_personal_state(unwrap_model(result.model).state_dict())
     torch.save(prior_state, tmp / MODEL_NAME)
     run.add_output(MODEL_NAME, tmp / MODEL_NAME)
-    if scan_light is not None:
-        run.add_output(SCAN_LIGHT_FILE, write_scan_light(tmp, scan_light))
-        run.figures.update(scan_light_figures(scan_light))
     if personal_t_mean is not None:
         run.add_output("t_mean.exr", write_personal_texture(tmp, personal_t_mean))
         run.figures.update(
@@ -323,7 +299,6 @@ def main(argv: list[str] | None = None) -> None:
         "perceptual": task.perceptual_kind,
         "frozen": list(args.freeze),
         "texture_lr_scale": rates.texture,
-        "scan_light_lr_scale": rates.scan_light,
         "part_lr_scales": dict(rates.parts),
         "geometry_weight": extra.geometry,
         "guide_geometry": args.guide_geometry,

@@ -73,7 +73,6 @@ rule finetune:
         freeze=get_finetune_freeze_arg,
         vgg=get_vgg_weights_arg,
         texture_lr_scale=lookup(dpath="finetune/texture_lr_scale", within=config),
-        scan_light_lr_scale=lookup(dpath="finetune/scan_light_lr_scale", within=config),
         part_rates=get_finetune_part_rates_arg,
         geometry_weight=lookup(dpath="finetune/geometry_weight", within=config),
         guide_geometry=lookup(dpath="finetune/guide_geometry", within=config),
@@ -91,5 +90,5 @@ rule finetune:
         "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "
         "--uv {input.uv} --light-init {input.light_init} --light-fit {input.light_fit} --steps {params.steps} --batch-size {params.batch_size} "
         "--lr {params.lr} --checkpoint-every {params.checkpoint_every} --frames {params.frames} {params.hold_out} "
-        "--image-scale {params.image_scale} --ssim-weight {params.ssim_weight} {params.freeze} {params.vgg} --texture-lr-scale {params.texture_lr_scale} --scan-light-lr-scale {params.scan_light_lr_scale} {params.part_rates} --geometry-weight {params.geometry_weight} --guide-geometry {params.guide_geometry} --work {params.work} --out {output.finetune} "
+        "--image-scale {params.image_scale} --ssim-weight {params.ssim_weight} {params.freeze} {params.vgg} --texture-lr-scale {params.texture_lr_scale} {params.part_rates} --geometry-weight {params.geometry_weight} --guide-geometry {params.guide_geometry} --work {params.work} --out {output.finetune} "
         "--threads {threads} 2> {log}"

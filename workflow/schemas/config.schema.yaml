@@ -200,11 +200,6 @@ properties:
         type: number
         minimum: 0
         default: 50
-      scan_light_lr_scale:
-        description: "a low-order correction of the scan's fitted lights (gain, SH up to degree 2) is learnt at this multiple of lr (0: the lights frozen, as the paper)"
-        type: number
-        minimum: 0
-        default: 0
       part_lr_scales:
         description: "parts of the prior trained at a multiple of lr"
         type: object
