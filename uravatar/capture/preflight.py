@@ -67,6 +67,12 @@ class Preflight:
             )
         if self.mode is not None:
             out.append(f"  capture mode: {self.mode.mode}: {self.mode.reason}")
+            if self.mode.mode == cm.MODE_ORBIT:
+                # The room moving says the phone moved, not that it moved far enough: 02_colmap
+                # measures the baseline (capture_mode.after_colmap).
+                out.append(
+                    f"  (02_colmap keeps {cm.MODE_ORBIT} only if its cameras have a baseline; otherwise the capture is {cm.MODE_HANDHELD}: head poses from the face)"
+                )
         out.append("  usable: yes" if self.usable else "  usable: NO")
         return out
 
