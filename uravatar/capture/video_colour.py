@@ -61,8 +61,8 @@ def read_colour_description(path: str | Path) -> ColourDescription | None:
 
 
 def sdr_check(colour: ColourDescription | None) -> Check | None:
-    """A failed ``sdr`` check when the container says the video is HDR; None when it says SDR or
-    nothing (a clip that does not say is taken as sRGB, as every decoder does)."""
+    """The ``sdr`` check: failed when the container names an HDR transfer, passed when it names
+    another; None when it names none (such a clip is taken as sRGB, as every decoder does)."""
     if colour is None:
         return None
     hdr = colour.hdr
