@@ -640,3 +640,34 @@ def test_the_principal_point_is_the_recorded_pictures_centre_carried_through_the
     assert start["cx"] == pytest.approx(cx) and start["fx"] == pytest.approx(0.8 * long_side)
     whole = {"crop": {"box": [0, 0, 512, 512], "scale": 0.47}, "source_width": 512, "source_height": 512}
     assert recorded_camera_intrinsics(whole | {"width": 240, "height": 240}, 0.8) is None
+
+
+def test_a_detectors_eyeballs_sit_behind_the_middle_of_its_eye_corners(template):
+    """Real clips: a detector puts an eye's corners either side of the iris at rest, while the
+    synthetic template's corners sit 4 mm to the side of its eyeball. The eyeballs move onto the
+    subject's corners; one whose corners are implausibly far keeps the point behind the middle
+    of the template's corners, never the template's eyeball (whose irises, kept there, made the
+    eyes of two real clips diverge by 32 degrees)."""
+    settings = gz.GazeSettings()
+    lm = template.landmarks
+    mids = np.array([0.5 * (lm[a] + lm[b]) for a, b in gz.EYE_CORNERS])
+    behind = template.eye_centres[:, 2] - mids[:, 2]
+    reference = mids + np.stack([np.zeros(2), np.zeros(2), behind], axis=1)
+    assert np.all(np.abs(reference[:, 0]) > np.abs(template.eye_centres[:, 0]) + 0.003)
+
+    subject = lm.copy()
+    subject[[a for a, _ in gz.EYE_CORNERS] + [b for _, b in gz.EYE_CORNERS]] += [0.002, -0.001, 0.003]
+    centres, moved = gz.corner_anchored_centres(lm, template.eye_centres, subject, settings, detector=True)
+    np.testing.assert_allclose(centres, reference + [0.002, -0.001, 0.003], atol=1e-12)
+    assert moved.all()
+
+    far = lm.copy()
+    far[list(gz.EYE_CORNERS[0])] += [0.0, 0.0, 0.02]  # the left corners triangulated 2 cm off
+    centres, moved = gz.corner_anchored_centres(lm, template.eye_centres, far, settings, detector=True)
+    assert moved.tolist() == [False, True]
+    np.testing.assert_allclose(centres[0], reference[0], atol=1e-12)
+
+    # the template's own layout keeps the template's offsets and eyeballs
+    centres, moved = gz.corner_anchored_centres(lm, template.eye_centres, lm, settings, detector=False)
+    np.testing.assert_allclose(centres, template.eye_centres, atol=1e-12)
+    assert moved.all()

@@ -100,23 +100,33 @@ def corner_anchored_centres(
     """Eyeball centres [2, 3] placed where the template has them relative to the midpoint of
     each eye's corners, on the subject's triangulated corners, and whether each was moved [2].
     Needs no assumption on where the subject looked (a plain clip has no gaze-forward segment);
-    a shift beyond max_centre_shift_m keeps the template's centre.
+    a shift beyond max_centre_shift_m from the reference keeps the reference.
 
-    With a detector's landmarks (``detector``) only the depth of the template's centre behind
-    the corners is kept, not its sideways offset: a real eye at rest has its iris in the middle
-    of the opening between the corners, where a detector's corners put it, while the synthetic
-    template's corners sit 4 mm to the side of its eyeball (kept, the eyes would diverge by
-    about 2 asin(4/12) = 39 degrees). Landmarks in the template's own layout (the synthetic
-    world's) keep the whole offset."""
+    With a detector's landmarks (``detector``) the subject's centre keeps only the depth of the
+    template's behind the corners, not its sideways offset, and the reference (what a shift is
+    measured from, and what an untrusted eye keeps) is the point that far behind the middle of
+    the template's corners: a real eye at rest has its iris in the middle of the opening between
+    the corners, where a detector's corners put it, while the synthetic template's corners sit
+    4 mm to the side of its eyeball. Measured from the template's eyeball, the real clips'
+    centres moved 4-9 mm, past the limit, and the eyes kept there diverged by about 32 degrees
+    (two of nine clips). Landmarks in the template's own layout (the synthetic world's) keep
+    the whole offset and the template's eyeball as the reference."""
     centres = template_centres.astype(np.float64).copy()
     moved = np.zeros(2, bool)
     for e, (a, b) in enumerate(EYE_CORNERS):
-        offset = template_centres[e] - 0.5 * (template_landmarks[a] + template_landmarks[b])
-        behind = np.array([0.0, 0.0, offset[2]]) if detector else offset
-        candidate = 0.5 * (subject_landmarks[a] + subject_landmarks[b]) + behind
+        template_mid = 0.5 * (template_landmarks[a] + template_landmarks[b])
+        subject_mid = 0.5 * (subject_landmarks[a] + subject_landmarks[b])
+        if detector:
+            behind = template_centres[e, 2] - template_mid[2]
+            reference = template_mid + np.array([0.0, 0.0, behind])
+            candidate = subject_mid + np.array([0.0, 0.0, behind])
+        else:
+            reference = centres[e].copy()
+            candidate = subject_mid + (template_centres[e] - template_mid)
+        centres[e] = reference
         if (
             np.isfinite(candidate).all()
-            and np.linalg.norm(candidate - template_centres[e]) <= settings.max_centre_shift_m
+            and np.linalg.norm(candidate - reference) <= settings.max_centre_shift_m
         ):
             centres[e], moved[e] = candidate, True
     return centres, moved

@@ -96,6 +96,22 @@ def _landmark_bundle(inputs: SfmInputs, rec: pycolmap.Reconstruction, threads: i
     return bundle
 
 
+def _handheld(
+    inputs: SfmInputs, mode: cm.CaptureMode, why: str, result: SfmResult, registered: list
+) -> SfmOutcome:
+    """The outcome of an unlabelled clip whose COLMAP model cannot place the head: handheld,
+    with the head's poses from the face and the camera's rotation from the room."""
+    log.info("%s: %s; taken as handheld", inputs.subject, why)
+    handheld = cm.CaptureMode(
+        cm.MODE_HANDHELD,
+        f"{mode.reason}, but {why}: the head's poses come from the face and the camera's rotation from the room",
+        mode.motion,
+        settings=mode.settings,
+    )
+    report = sfm_report(result, registered, inputs.frames, inputs.neutral) | {"colmap_run": True}
+    return SfmOutcome(handheld, report, result)
+
+
 def reconstruct(inputs: SfmInputs, mode: cm.CaptureMode, work: Path, threads: int) -> SfmOutcome:
     """Structure from motion in ``work`` (a scratch folder) for a capture whose mode before
     COLMAP is ``mode`` (not a still camera). Raises StageInputError where a labelled orbit
@@ -112,14 +128,13 @@ def reconstruct(inputs: SfmInputs, mode: cm.CaptureMode, work: Path, threads: in
     if not inputs.labelled and not enough_registered(registered, inputs.neutral, settings):
         # An unlabelled clip whose moving camera COLMAP cannot follow (a hand-held selfie, a
         # blurred room): the face still gives the head's poses.
-        handheld = cm.CaptureMode(
-            cm.MODE_HANDHELD,
-            f"{mode.reason}, but structure from motion registered only {len(registered)} of {len(frames.names)} frames: the head's poses come from the face and the camera's rotation from the room",
-            mode.motion,
-            settings=mode.settings,
+        return _handheld(
+            inputs,
+            mode,
+            f"structure from motion registered only {len(registered)} of {len(frames.names)} frames",
+            result,
+            registered,
         )
-        report = sfm_report(result, registered, frames, inputs.neutral) | {"colmap_run": True}
-        return SfmOutcome(handheld, report, result)
     require_registration(inputs.subject, registered, inputs.neutral, settings)
     rec = result.reconstruction
     landmark_bundle = None
@@ -128,18 +143,32 @@ def reconstruct(inputs: SfmInputs, mode: cm.CaptureMode, work: Path, threads: in
         registered = registered_frames(rec, frames)
     camera = shared_camera(rec)
     template = inputs.template
-    alignment = align_to_template(
-        inputs.subject,
-        camera,
-        registered,
-        inputs.neutral,
-        lm.points,
-        lm.confidence,
-        lm.valid,
-        template.landmarks[:SKIN_LANDMARKS],
-        template.size,
-        inputs.alignment,
-    )
+    try:
+        alignment = align_to_template(
+            inputs.subject,
+            camera,
+            registered,
+            inputs.neutral,
+            lm.points,
+            lm.confidence,
+            lm.valid,
+            template.landmarks[:SKIN_LANDMARKS],
+            template.size,
+            inputs.alignment,
+        )
+    except StageInputError as error:
+        if inputs.labelled:
+            raise
+        # COLMAP followed the camera through the room, but the face does not hold still in that
+        # room (a hand-held selfie of a person who moves): its landmarks cannot be triangulated
+        # as one rigid head, and the face's own poses are the head's.
+        return _handheld(
+            inputs,
+            mode,
+            f"the face's landmarks are not one still head in COLMAP's model ({error.problem})",
+            result,
+            registered,
+        )
     cameras = head_frame_cameras(alignment, camera, registered, frames)
     centres = tri.camera_centres(np.array([c["R"] for c in cameras]), np.array([c["t"] for c in cameras]))
     mode = cm.after_colmap(mode, cm.baseline_ratio(centres, np.zeros(3)))
