@@ -25,6 +25,7 @@ from torch import Tensor
 
 from uravatar.geometry.camera import PinholeCamera, intrinsics_from_fov
 from uravatar.render import splatting as splatting_module
+from uravatar.render.frozen_splat import FrozenSplat
 from uravatar.render.gaussians import (
     RADIUS_SIGMAS,
     conic_from_cov2d,
@@ -599,3 +600,24 @@ def test_gsplat_parity_with_torch_path():
     theirs = splat(**scene, cameras=cams, background=background, settings=SplatSettings(backend="gsplat"))
     for key in ("features", "alpha", "depth"):
         torch.testing.assert_close(getattr(theirs, key), getattr(ours, key), atol=2e-3, rtol=1e-3)
+
+
+def test_a_frozen_splat_is_the_rasterizers_image_and_feature_gradient():
+    """Fixed geometry, new features: the compositing recorded once (blend_matrix) renders what
+    splat renders, with splat's gradient in the features, in slabs too (a small pair budget)."""
+    scene = _random_scene(7, 300, channels=4)
+    camera = _cameras()[0]
+    settings = SplatSettings(max_pairs_per_chunk=2000)
+    geometry = {k: scene[k] for k in ("means", "quats", "scales", "opacities")}
+    frozen = FrozenSplat.build(**geometry, camera=camera, settings=settings)
+    weights = torch.rand(camera.height, camera.width, 4, generator=torch.Generator().manual_seed(1), dtype=DT)
+    for seed in (0, 1):
+        features = torch.rand(300, 4, generator=torch.Generator().manual_seed(seed), dtype=DT)
+        ours_in, core_in = features.clone().requires_grad_(True), features.clone().requires_grad_(True)
+        ours = frozen.render(ours_in)
+        core = splat(**geometry, features=core_in, cameras=[camera], settings=settings).features[0]
+        assert float(core.detach().abs().max()) > 0.1
+        torch.testing.assert_close(ours, core, rtol=1e-10, atol=1e-12)
+        (ours * weights).sum().backward()
+        (core * weights).sum().backward()
+        torch.testing.assert_close(ours_in.grad, core_in.grad, rtol=1e-10, atol=1e-12)

@@ -11,7 +11,9 @@ through the lights' SH projection, the specular one as c_spec = W I with W_nk = 
 a_n, σ_n), whose lobe axes and sharpness are fixed while the prior is frozen. So W is built once
 per frame (``FrameShading``) and a step costs a matrix product and the splat, not N·K
 exponentials and their gradients: the profiled main job spent 224 of light_fit's 398 s in them.
-W is N·K floats a frame (32 MB for 16k Gaussians and 512 lights).
+W is N·K floats a frame (32 MB for 16k Gaussians and 512 lights). The splat itself is linear in
+the colours and its pairs and weights depend on the frozen geometry alone, so it too is done once
+per frame (``uravatar.render.frozen_splat``): a step's render is a sparse product.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from uravatar.io.arrays import load_npz, save_npz
 from uravatar.io.errors import StageInputError
 from uravatar.model.assembly import PriorGaussians
 from uravatar.model.prior import UniversalPrior
+from uravatar.render.frozen_splat import FrozenSplat
 from uravatar.render.lighting import DistantLights, project_lights_to_sh, sg_sharpness_from_roughness
 from uravatar.render.radiance_transfer import (
     diffuse_radiance,
@@ -37,7 +40,6 @@ from uravatar.render.radiance_transfer import (
     specular_normals,
     view_directions,
 )
-from uravatar.render.splatting import splat
 from uravatar.training.prior_data import PriorCorpus, SubjectData
 
 _LOG = logging.getLogger("light_fit")
@@ -106,18 +108,34 @@ def _masked_l1(image: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     return ((image - target).abs() * weight).sum() / (weight.sum() * 3).clamp_min(1.0)
 
 
+class _SpecularProduct(torch.autograd.Function):
+    """``W @ I`` for the fixed ``W [N, K]``, with the backward ``(grad^T W)^T``: the same numbers as
+    autograd's ``W^T grad``, which reads the tall W column-wise and took 3.4x as long here."""
+
+    @staticmethod
+    def forward(ctx: torch.autograd.function.FunctionCtx, intensities: Tensor, weights: Tensor) -> Tensor:
+        ctx.weights = weights
+        return weights @ intensities
+
+    @staticmethod
+    def backward(ctx: torch.autograd.function.FunctionCtx, grad: Tensor) -> tuple[Tensor, None]:
+        return (grad.t() @ ctx.weights).t(), None
+
+
 @dataclass
 class FrameShading:
     """One frame's frozen Gaussians with the lighting-independent parts of their shading.
 
     Fields: gaussians (batch of one), camera (cast to the Gaussians' dtype), specular_weights
-    [N, K] W_nk = v_n G_s(ω_k; a_n, σ_n), so c_spec = W I; sh_degree of the diffuse transfer.
+    [N, K] W_nk = v_n G_s(ω_k; a_n, σ_n), so c_spec = W I; sh_degree of the diffuse transfer;
+    splat: the frame's compositing of the Gaussians (the rasterizer's torch path, once).
     """
 
     gaussians: PriorGaussians
     camera: PinholeCamera
     specular_weights: Tensor
     sh_degree: int
+    splat: FrozenSplat
 
     @classmethod
     @torch.no_grad()
@@ -131,7 +149,9 @@ class FrameShading:
         lobes = torch.exp(sharpness.reshape(-1, 1) * (axes @ directions.to(axes).T - 1.0))
         weights = appearance.visibility.reshape(-1, 1) * lobes
         coefficients = appearance.transfer_color.shape[1] + appearance.transfer_mono.shape[1]
-        return cls(gaussians, camera, weights, int(round(coefficients**0.5)) - 1)
+        g = gaussians
+        splat = FrozenSplat.build(g.means[0], g.quats[0], g.scales[0], g.opacities[0], camera)
+        return cls(gaussians, camera, weights, int(round(coefficients**0.5)) - 1, splat)
 
     def render(self, directions: Tensor, intensities: Tensor) -> Tensor:
         """[H, W, 3] the frame under lights (directions [K, 3], intensities [K, 3]); equal to
@@ -145,9 +165,8 @@ class FrameShading:
         diffuse = diffuse_radiance(
             appearance.albedo, appearance.transfer_color, appearance.transfer_mono, light_sh
         )
-        colour = diffuse.clamp_min(0.0) + self.specular_weights @ intensities
-        out = splat(g.means[0], g.quats[0], g.scales[0], g.opacities[0], colour, [self.camera])
-        return out.features[0]
+        colour = diffuse.clamp_min(0.0) + _SpecularProduct.apply(intensities, self.specular_weights)
+        return self.splat.render(colour)
 
 
 def flat_l1(targets: Tensor, masks: Tensor) -> float:

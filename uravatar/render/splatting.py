@@ -538,8 +538,10 @@ def _render_slab(
     width: int,
     height: int,
     settings: SplatSettings,
+    record: list | None = None,
 ) -> _PixelState:
     """Composite candidates ``[g_lo, g_hi)`` behind everything in ``state``; returns the new state.
+    With ``record``, each pair's (pixel, candidate, weight) is appended to it (``blend_matrix``).
 
     Pixels that have stopped are skipped (what makes later, farther slabs cheap).
     Pairs are generated row by row (source-major), stably sorted by pixel, and
@@ -584,6 +586,8 @@ def _render_slab(
     offset = pixel_u - centre
     alpha = pair_alpha(torch.addcmul(constant, neg_half_a, offset * offset), settings)
     weight, log_t = composite_weights(alpha, pixel, pixel_crow, settings.transmittance_min, state.log_t)
+    if record is not None:
+        record.append((pixel, gauss.index_select(0, row_sorted), weight.detach()))
     values = screen.extended.index_select(0, gauss)  # per row, so CSR columns are row ids
     blended = _BlendPairs.apply(
         weight, values, pixel, pixel_crow, row_sorted, row_crow, pixel_by_source, perm
@@ -599,8 +603,10 @@ def _splat_camera_torch(
     camera: PinholeCamera,
     background: Tensor | None,
     settings: SplatSettings,
+    record: list | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Torch path for one camera: ``(features [H, W, C], alpha [H, W], depth [H, W])``."""
+    """Torch path for one camera: ``(features [H, W, C], alpha [H, W], depth [H, W])``; with
+    ``record``, every pair's (pixel, Gaussian, weight) is appended to it."""
     width, height = camera.width, camera.height
     proj = project_gaussians(means, cov3d, camera, settings)
     gauss = _depth_sorted_candidates(proj.valid, proj.depths, opacities, settings.alpha_min)
@@ -626,7 +632,9 @@ def _splat_camera_torch(
         1, min(settings.max_pairs_per_chunk, round(settings.slab_pairs_per_pixel * width * height))
     )
     for g_lo, g_hi in _slabs(ext.estimated_pairs, slab_pairs):
-        state = _render_slab(screen, ext, g_lo, g_hi, state, width, height, settings)
+        state = _render_slab(screen, ext, g_lo, g_hi, state, width, height, settings, record)
+    if record is not None:  # candidates back to the caller's Gaussian ids
+        record[:] = [(pixel, gauss.index_select(0, candidate), weight) for pixel, candidate, weight in record]
     image = state.image.reshape(height, width, -1)
     feats, depth_img, alpha = image[..., :-_EXTRA_CHANNELS], image[..., -2], image[..., -1]
     if background is not None:
@@ -852,11 +860,44 @@ def splat(
     return SplatOutput(features=feats, alpha=alpha, depth=depth)
 
 
+@torch.no_grad()
+def blend_matrix(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    camera: PinholeCamera,
+    settings: SplatSettings | None = None,
+) -> Tensor:
+    """The torch path's compositing into one camera as a sparse COO matrix ``A [H * W, N]``
+    (coalesced): for any features ``f [N, C]``, ``(A @ f).reshape(H, W, C)`` is
+    ``splat(means, quats, scales, opacities, f, [camera]).features[0]`` (no background).
+
+    Which pairs exist and their weights ``alpha_k T_k`` depend on geometry and opacity alone, so
+    a fit of the features of fixed Gaussians (the light fit) composites once and then only
+    multiplies (``uravatar.render.frozen_splat``). Not differentiable."""
+    settings = settings or SplatSettings()
+    record: list = []
+    placeholder = means.new_zeros(len(means), 1)
+    _splat_camera_torch(
+        means, covariance_3d(quats, scales), opacities, placeholder, camera, None, settings, record
+    )
+    size = (camera.width * camera.height, len(means))
+    if not record:
+        return torch.sparse_coo_tensor(
+            torch.zeros(2, 0, dtype=torch.long), means.new_zeros(0), size
+        ).coalesce()
+    pixel, source, weight = (torch.cat(parts) for parts in zip(*record))
+    indices = torch.stack([pixel.long(), source.long()])
+    return torch.sparse_coo_tensor(indices, weight, size).coalesce()
+
+
 __all__ = [
     "BACKENDS",
     "DEFAULT_MAX_PAIRS_PER_CHUNK",
     "SplatOutput",
     "SplatSettings",
+    "blend_matrix",
     "composite_weights",
     "gsplat_available",
     "pair_alpha",
