@@ -112,6 +112,22 @@ def _handheld(
     return SfmOutcome(handheld, report, result)
 
 
+def _aligned(inputs: SfmInputs, camera: pycolmap.Camera, registered: list) -> Alignment:
+    lm, template = inputs.landmarks, inputs.template
+    return align_to_template(
+        inputs.subject,
+        camera,
+        registered,
+        inputs.neutral,
+        lm.points,
+        lm.confidence,
+        lm.valid,
+        template.landmarks[:SKIN_LANDMARKS],
+        template.size,
+        inputs.alignment,
+    )
+
+
 def reconstruct(inputs: SfmInputs, mode: cm.CaptureMode, work: Path, threads: int) -> SfmOutcome:
     """Structure from motion in ``work`` (a scratch folder) for a capture whose mode before
     COLMAP is ``mode`` (not a still camera). Raises StageInputError where a labelled orbit
@@ -144,18 +160,7 @@ def reconstruct(inputs: SfmInputs, mode: cm.CaptureMode, work: Path, threads: in
     camera = shared_camera(rec)
     template = inputs.template
     try:
-        alignment = align_to_template(
-            inputs.subject,
-            camera,
-            registered,
-            inputs.neutral,
-            lm.points,
-            lm.confidence,
-            lm.valid,
-            template.landmarks[:SKIN_LANDMARKS],
-            template.size,
-            inputs.alignment,
-        )
+        alignment = _aligned(inputs, camera, registered)
     except StageInputError as error:
         if inputs.labelled:
             raise
