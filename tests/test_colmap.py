@@ -209,6 +209,7 @@ def test_outputs_follow_the_contract(scan):
     alignment = json.loads((out / "alignment.json").read_text())
     assert alignment["scale"] > 0 and np.array(alignment["R"]).shape == (3, 3) and len(alignment["t"]) == 3
     assert alignment["residual_rms_m"] == pytest.approx(report["alignment_residual_rms_m"])
+    assert report["face_rotation_disagreement_deg"] < 3.0  # the head held still: faces agree with COLMAP
     manifest = read_manifest(out)
     assert manifest["stage"] == "colmap" and manifest["figures"]["registered"] == report["registered"]
     for key in (
@@ -536,3 +537,34 @@ def test_settings_problems_and_pairing():
     assert resolve_pairing(SfmSettings(exhaustive_max_frames=100), 100) == PAIRING_EXHAUSTIVE
     assert resolve_pairing(SfmSettings(exhaustive_max_frames=100), 101) == PAIRING_SEQUENTIAL
     assert resolve_pairing(SfmSettings(pairing=PAIRING_SEQUENTIAL), 10) == PAIRING_SEQUENTIAL
+
+
+def test_faces_that_turn_away_from_colmaps_cameras_are_measured():
+    """face_check: frames whose landmarks are the template seen by the cameras agree with them to
+    numerical precision; cameras turned by 20 degrees about the ear-to-ear axis (a head that
+    nodded while COLMAP's room stood still) disagree by 20."""
+    from scipy.spatial.transform import Rotation
+
+    from uravatar.capture.colmap_sfm.face_check import face_rotation_disagreement_deg
+    from uravatar.capture.pose_angles import FRONTAL
+    from uravatar.capture.pose_geometry import project
+
+    template = head_template(48, 36, 8)
+    K = np.array([[200.0, 0.0, 90.0], [0.0, 200.0, 160.0], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(1)
+    cameras, points = [], []
+    for k in range(6):
+        R = Rotation.from_rotvec(rng.normal(0, 0.2, 3)).as_matrix() @ FRONTAL
+        t = np.array([0.0, 0.0, 0.45])
+        points.append(project(template.landmarks, R, t, K))
+        cameras.append(
+            {"output": k, "K": K, "dist": np.zeros(5), "R": R, "t": t, "width": 180, "height": 320}
+        )
+    points = np.stack(points)
+    confidence, valid = np.ones(points.shape[:2]), np.ones(len(points), bool)
+    agree, compared = face_rotation_disagreement_deg(cameras, points, confidence, valid, template.landmarks)
+    assert compared == 6 and agree < 1e-3
+    nod = Rotation.from_euler("x", 20, degrees=True).as_matrix()
+    turned = [dict(c, R=c["R"] @ nod) for c in cameras]
+    differ, _ = face_rotation_disagreement_deg(turned, points, confidence, valid, template.landmarks)
+    assert differ == pytest.approx(20.0, abs=1e-3)

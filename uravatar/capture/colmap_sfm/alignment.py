@@ -42,6 +42,10 @@ class AlignmentSettings:
         max_rms: 0.06 of the template's size: a larger rms residual means the landmarks do not
             form a head (a failed reconstruction), not a subject unlike the template (whose
             face differs from the average by far less).
+        max_face_rotation_deg: 10 degrees: an unlabelled clip whose faces' own poses (template
+            PnP) turn further than this (median) from COLMAP's head-frame cameras has a head
+            that moved in the room, and is taken as handheld (``face_check``; synthetic orbits
+            0.7-1.5 degrees).
     """
 
     triangulation: tri.TriangulationSettings = field(default_factory=tri.TriangulationSettings)
@@ -50,6 +54,7 @@ class AlignmentSettings:
     min_views: int = 3
     min_landmarks: int = 20
     max_rms: float = 0.06
+    max_face_rotation_deg: float = 10.0
 
 
 @dataclass

@@ -27,6 +27,7 @@ from uravatar.capture.colmap_sfm.alignment import (
     head_frame_cameras,
     landmark_bundle_adjustment,
 )
+from uravatar.capture.colmap_sfm.face_check import face_rotation_disagreement_deg
 from uravatar.capture.colmap_sfm.inputs import SKIN_LANDMARKS, LandmarkInputs
 from uravatar.capture.colmap_sfm.masks import write_colmap_masks
 from uravatar.capture.colmap_sfm.model import registered_frames, shared_camera
@@ -128,6 +129,42 @@ def _aligned(inputs: SfmInputs, camera: pycolmap.Camera, registered: list) -> Al
     )
 
 
+def _still_head_cameras(
+    inputs: SfmInputs,
+    mode: cm.CaptureMode,
+    result: SfmResult,
+    registered: list,
+    camera: pycolmap.Camera,
+) -> tuple[Alignment, list[dict], float] | SfmOutcome:
+    """COLMAP's cameras in the head frame, the alignment and the faces' disagreement with them
+    (``face_check``), or, for an unlabelled clip whose head did not hold still in the room, the
+    handheld outcome."""
+    try:
+        alignment = _aligned(inputs, camera, registered)
+    except StageInputError as error:
+        if inputs.labelled:
+            raise
+        # COLMAP followed the camera through the room, but the face does not hold still in that
+        # room (a hand-held selfie of a person who moves): its landmarks cannot be triangulated
+        # as one rigid head, and the face's own poses are the head's.
+        why = f"the face's landmarks are not one still head in COLMAP's model ({error.problem})"
+        return _handheld(inputs, mode, why, result, registered)
+    cameras = head_frame_cameras(alignment, camera, registered, inputs.frames)
+    lm = inputs.landmarks
+    face_rotation, compared = face_rotation_disagreement_deg(
+        cameras, lm.points, lm.confidence, lm.valid, inputs.template.landmarks
+    )
+    log.info("faces against COLMAP's cameras: %.1f degrees (median of %d frames)", face_rotation, compared)
+    limit = inputs.alignment.max_face_rotation_deg
+    if not inputs.labelled and face_rotation > limit:
+        why = (
+            f"the faces' own poses (template PnP on {compared} frames) turn {face_rotation:.1f} degrees "
+            f"(median) from COLMAP's cameras, at most {limit:g}: the head moved in the room"
+        )
+        return _handheld(inputs, mode, why, result, registered)
+    return alignment, cameras, face_rotation
+
+
 def reconstruct(inputs: SfmInputs, mode: cm.CaptureMode, work: Path, threads: int) -> SfmOutcome:
     """Structure from motion in ``work`` (a scratch folder) for a capture whose mode before
     COLMAP is ``mode`` (not a still camera). Raises StageInputError where a labelled orbit
@@ -159,22 +196,10 @@ def reconstruct(inputs: SfmInputs, mode: cm.CaptureMode, work: Path, threads: in
         registered = registered_frames(rec, frames)
     camera = shared_camera(rec)
     template = inputs.template
-    try:
-        alignment = _aligned(inputs, camera, registered)
-    except StageInputError as error:
-        if inputs.labelled:
-            raise
-        # COLMAP followed the camera through the room, but the face does not hold still in that
-        # room (a hand-held selfie of a person who moves): its landmarks cannot be triangulated
-        # as one rigid head, and the face's own poses are the head's.
-        return _handheld(
-            inputs,
-            mode,
-            f"the face's landmarks are not one still head in COLMAP's model ({error.problem})",
-            result,
-            registered,
-        )
-    cameras = head_frame_cameras(alignment, camera, registered, frames)
+    placed = _still_head_cameras(inputs, mode, result, registered, camera)
+    if isinstance(placed, SfmOutcome):
+        return placed
+    alignment, cameras, face_rotation = placed
     centres = tri.camera_centres(np.array([c["R"] for c in cameras]), np.array([c["t"] for c in cameras]))
     mode = cm.after_colmap(mode, cm.baseline_ratio(centres, np.zeros(3)))
     report = sfm_report(result, registered, frames, inputs.neutral)
@@ -196,6 +221,7 @@ def reconstruct(inputs: SfmInputs, mode: cm.CaptureMode, work: Path, threads: in
         alignment_residual_rms_head_size=alignment.rms / template.size,
         alignment_scale=alignment.transform.scale,
         landmarks_triangulated=int(alignment.triangulated.sum()),
+        face_rotation_disagreement_deg=face_rotation,
         template_size_m=template.size,
     )
     return SfmOutcome(mode, report, result, rec, camera, alignment, cameras, landmark_bundle)
