@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from uravatar.appearance.light_init import sphere_neighbour_edges
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.io.arrays import load_npz, save_npz
 from uravatar.io.errors import StageInputError
@@ -52,12 +53,16 @@ LIGHTS_FILE = "lights.npz"
 class LightFitSettings:
     """Fields: iterations 300 Adam steps (the paper's 3k at its scale); batch_frames 4 frames
     per step; lr 0.05, relative to the mean initial intensity (Adam's steps are in parameter
-    units); seed 0 (frame sampling)."""
+    units); seed 0 (frame sampling); smoothness 0: weight of the mean L1 difference between
+    each light and its `neighbours` (6) nearest lights, relative to the mean initial intensity
+    (the tie 07_light_init's estimate has); 0 is the paper's plain L1."""
 
     iterations: int = 300
     batch_frames: int = 4
     lr: float = 0.05
     seed: int = 0
+    smoothness: float = 0.0
+    neighbours: int = 6
 
 
 @dataclass
@@ -196,6 +201,7 @@ def fit_lights(
     intensity = torch.nn.Parameter(initial.clone())
     scale = float(initial.mean().clamp_min(1e-6))
     optimizer = torch.optim.Adam([intensity], lr=settings.lr * scale)
+    edges = torch.as_tensor(sphere_neighbour_edges(directions.numpy(), settings.neighbours))
     rng = np.random.default_rng(settings.seed)
 
     def all_l1(values: Tensor) -> tuple[float, np.ndarray]:
@@ -212,7 +218,11 @@ def fit_lights(
         loss = torch.stack(
             [_masked_l1(frames[n].render(directions, intensity), targets[n], masks[n]) for n in batch]
         ).mean()
-        loss.backward()
+        if settings.smoothness > 0:
+            ties = (intensity[edges[:, 0]] - intensity[edges[:, 1]]).abs().mean() / scale
+            (loss + settings.smoothness * ties).backward()
+        else:
+            loss.backward()
         optimizer.step()
         with torch.no_grad():
             intensity.clamp_(min=0.0)

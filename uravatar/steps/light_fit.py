@@ -74,6 +74,7 @@ def _parser() -> argparse.ArgumentParser:
     for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init"):
         parser.add_argument(f"--{name}", type=Path, required=True)
     parser.add_argument("--iterations", type=int, default=LightFitSettings().iterations)
+    parser.add_argument("--smoothness", type=float, default=LightFitSettings().smoothness)
     parser.add_argument(
         "--hold-out-reenactment",
         action="store_true",
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
         STAGE,
         exclude=tracked_split(args.mesh_track) if args.hold_out_reenactment else None,
     )
-    settings = LightFitSettings(iterations=args.iterations)
+    settings = LightFitSettings(iterations=args.iterations, smoothness=args.smoothness)
     run = StageRun(
         stage=STAGE,
         subject=args.subject,

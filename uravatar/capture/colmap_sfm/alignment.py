@@ -45,7 +45,7 @@ class AlignmentSettings:
         max_face_rotation_deg: 10 degrees: an unlabelled clip whose faces' own poses (template
             PnP) turn further than this (median) from COLMAP's head-frame cameras has a head
             that moved in the room, and is taken as handheld (``face_check``; synthetic orbits
-            0.7-1.5 degrees).
+            3.5 degrees).
     """
 
     triangulation: tri.TriangulationSettings = field(default_factory=tri.TriangulationSettings)

@@ -3,9 +3,10 @@
 COLMAP reconstructs the room. Its cameras are the head's poses only if the head stayed still in
 that room while the phone moved (an orbit). Each registered frame's face also gives its own pose:
 PnP of the frame's landmarks against the template, independent of COLMAP. On the synthetic
-orbits the two agree to 0.7-1.5 degrees (median), the template's face being an average person's;
-on a clip whose person moves before a moving camera they differ by tens of degrees (25.7 on an
-unseen real clip, `lp_s20`), and COLMAP's cameras would then pose a head that was never still.
+orbit of tests/test_colmap.py the two agree to 3.5 degrees (median; the template's face is an
+average person's, not the subject's); on a clip whose person moves before a moving camera they
+differ by tens of degrees (25.4 on an unseen real clip, `lp_s20`), and COLMAP's cameras would
+then pose a head that was never still.
 """
 
 from __future__ import annotations
