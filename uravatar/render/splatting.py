@@ -885,7 +885,7 @@ def blend_matrix(
     size = (camera.width * camera.height, len(means))
     if not record:
         return torch.sparse_coo_tensor(
-            torch.zeros(2, 0, dtype=torch.long), means.new_zeros(0), size
+            torch.zeros(2, 0, dtype=torch.long, device=means.device), means.new_zeros(0), size
         ).coalesce()
     pixel, source, weight = (torch.cat(parts) for parts in zip(*record))
     indices = torch.stack([pixel.long(), source.long()])
