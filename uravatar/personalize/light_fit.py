@@ -201,7 +201,11 @@ def fit_lights(
     intensity = torch.nn.Parameter(initial.clone())
     scale = float(initial.mean().clamp_min(1e-6))
     optimizer = torch.optim.Adam([intensity], lr=settings.lr * scale)
-    edges = torch.as_tensor(sphere_neighbour_edges(directions.numpy(), settings.neighbours))
+    edges = (
+        torch.as_tensor(sphere_neighbour_edges(directions.numpy(), settings.neighbours))
+        if settings.smoothness > 0
+        else None
+    )
     rng = np.random.default_rng(settings.seed)
 
     def all_l1(values: Tensor) -> tuple[float, np.ndarray]:
@@ -218,7 +222,7 @@ def fit_lights(
         loss = torch.stack(
             [_masked_l1(frames[n].render(directions, intensity), targets[n], masks[n]) for n in batch]
         ).mean()
-        if settings.smoothness > 0:
+        if edges is not None:
             ties = (intensity[edges[:, 0]] - intensity[edges[:, 1]]).abs().mean() / scale
             (loss + settings.smoothness * ties).backward()
         else:

@@ -14,11 +14,11 @@ from __future__ import annotations
 import numpy as np
 
 from uravatar.capture import landmark_layouts as layouts
+from uravatar.capture.colmap_sfm.inputs import SKIN_LANDMARKS as SKIN
 from uravatar.capture.head_pose_settings import HeadPoseSettings
 from uravatar.capture.landmark_pnp import solve_frame_pnp
 from uravatar.capture.pose_geometry import rotation_angle_deg, undistort
 
-SKIN = 68  # the uravatar-70 skin points; the irises move with the gaze
 MIN_CONFIDENCE = 0.3
 
 
