@@ -4,7 +4,7 @@ evaluation table of the main job's prior.
 
     .venv/bin/python benchmarks/bench_prior_train.py [--steps 30] [--batch-size 4] [--gaussian-map-size 128]
 
-Reads the studio corpus the main job made (results/studio/*/{01_track,02_uv}, the synthetic
+Reads the studio corpus the main job made (results/studio/*/{s01_track,s02_uv}, the synthetic
 captures) and the training subjects of config/studio.tsv; runs prior_train twice into a
 scratch folder and prints both timings and their ratio side by side, then the main job's
 results/prior/evaluation/summary.md when it exists.
@@ -31,9 +31,9 @@ def _subject_args() -> list[str]:
     for row in sheet[sheet["split"] == "train"].itertuples():
         capture = REPO / "results" / "synthetic" / "studio" / row.subject_id / "capture"
         studio = REPO / "results" / "studio" / row.subject_id
-        if not (studio / "02_uv" / "samples.npz").is_file():
-            sys.exit(f"{studio}/02_uv is missing: run the main job (./bin/run-workflow) first")
-        args += ["--subject", row.subject_id, str(capture), str(studio / "01_track"), str(studio / "02_uv")]
+        if not (studio / "s02_uv" / "samples.npz").is_file():
+            sys.exit(f"{studio}/s02_uv is missing: run the main job (./bin/run-workflow) first")
+        args += ["--subject", row.subject_id, str(capture), str(studio / "s01_track"), str(studio / "s02_uv")]
     return args
 
 

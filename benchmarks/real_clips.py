@@ -102,7 +102,7 @@ def figures(work: Path, subject: str) -> dict:
             offsets=track["expression_offset_mm"]["median"],
             gates=track["gates"]["passed"],
         )
-    evaluation = _json(s / "eval_real" / "manifest.json")
+    evaluation = _json(s / "12_eval_real" / "manifest.json")
     if evaluation:
         row["reenactment"] = {
             k: v
@@ -199,7 +199,7 @@ def main() -> None:
         )
         (work / "config" / "subjects.tsv").write_text(sheet)
         targets = [
-            f"results/subjects/{c.stem}/{stage}" for c in clips for stage in ("10_export", "eval_real")
+            f"results/subjects/{c.stem}/{stage}" for c in clips for stage in ("10_export", "12_eval_real")
         ]
         command = [
             sys.executable,

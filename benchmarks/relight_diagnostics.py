@@ -7,7 +7,7 @@ albedo texture box-filtered to 64² and 32² (what texture resolution buys it).
 
     .venv/bin/python benchmarks/relight_diagnostics.py [--subject demo] [--results results]
 
-Reads the main job's outputs (09_finetune, results/prior/train, baseline_flare and the synthetic
+Reads the main job's outputs (09_finetune, results/prior/train, 11_baseline_flare and the synthetic
 subject's held-out captures and ground truth); renders as steps.evaluate does (about a minute).
 """
 
@@ -113,7 +113,7 @@ def main() -> None:
     states = [oracle_state(im, neutral[im.environment]) for im in images]
     renders = {name: render_ours(avatar, images, states, lighting) for name, avatar in avatars.items()}
 
-    baseline = load_flare(sub / "baseline_flare", STAGE, subject)
+    baseline = load_flare(sub / "11_baseline_flare", STAGE, subject)
     faces = head_faces(template)
     lights = {
         e.name: relight_lights(baseline.light_directions.numpy(), e.env * e.exposure, e.env_rotation)

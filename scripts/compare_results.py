@@ -1,6 +1,6 @@
 """Compare two workflow results trees file by file: does a restructuring change any result?
 
-    python scripts/compare_results.py BEFORE/results AFTER/results [--ignore eval/table.md ...]
+    python scripts/compare_results.py BEFORE/results AFTER/results [--ignore subjects/demo/12_eval/table.md ...]
 
 Run the main job at the commit before a change and at the commit after it (two fresh clones,
 ``./bin/run-workflow``), then point this script at both ``results/`` folders. Every file present

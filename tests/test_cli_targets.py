@@ -24,14 +24,14 @@ def test_run_targets_export_and_the_evaluation_of_each_kind_of_subject(tmp_path)
     (tmp_path / "sheets" / "studio.tsv").write_text("subject_id\tsource\tseed\nstudio000\tsynthetic\t1\n")
     assert subject_targets("demo", tmp_path) == [
         "results/subjects/demo/10_export",
-        "results/subjects/demo/eval",
+        "results/subjects/demo/12_eval",
     ]
     assert subject_targets("plain", tmp_path) == ["results/subjects/plain/10_export"]
     assert subject_targets("me", tmp_path) == [
         "results/subjects/me/10_export",
-        "results/subjects/me/eval_real",
+        "results/subjects/me/12_eval_real",
     ]
-    assert subject_targets("studio000", tmp_path) == ["results/studio/studio000/02_uv"]
+    assert subject_targets("studio000", tmp_path) == ["results/studio/studio000/s02_uv"]
     with pytest.raises(SystemExit, match="neither .*sheets/phone.tsv nor .*sheets/studio.tsv"):
         subject_targets("nobody", tmp_path)
 
@@ -46,7 +46,7 @@ def _clean_workdir(tmp_path):
     for stage in (
         "results/subjects/demo/04_mesh_track",
         "results/subjects/demo/05_albedo",
-        "results/studio/studio000/01_track",
+        "results/studio/studio000/s01_track",
     ):
         (work / stage).mkdir(parents=True)
         (work / stage / "manifest.json").write_text("{}")
@@ -67,8 +67,8 @@ def test_clean_deletes_one_known_stage_folder_of_a_subject_in_a_sheet(tmp_path, 
         and (work / "results/subjects/demo/05_albedo").is_dir()
     )
     assert (
-        main(["clean", "studio000", "--stage", "01_track"]) == 0
-        and not (work / "results/studio/studio000/01_track").exists()
+        main(["clean", "studio000", "--stage", "s01_track"]) == 0
+        and not (work / "results/studio/studio000/s01_track").exists()
     )
     assert main(["clean", "demo", "--stage", "06_uv"]) == 0 and "nothing to clean" in capsys.readouterr().out
 
@@ -79,7 +79,7 @@ def test_clean_deletes_one_known_stage_folder_of_a_subject_in_a_sheet(tmp_path, 
         ("demo", "../../../../precious", "is not a stage"),
         ("demo", "04_mesh_track/../../../../precious", "is not a stage"),
         ("demo", "/tmp", "is not a stage"),
-        ("demo", "01_track", "is not a stage"),  # a studio stage asked of a phone subject
+        ("demo", "s01_track", "is not a stage"),  # a studio stage asked of a phone subject
         ("../../precious", "04_mesh_track", "in neither"),
         ("nobody", "04_mesh_track", "in neither"),
     ],
@@ -112,9 +112,9 @@ def test_clean_refuses_a_stage_folder_that_links_outside_results(tmp_path, monke
     # a subject folder that is itself a link out of results/ is refused too
     shutil.rmtree(work / "results/studio/studio000")
     (work / "results/studio/studio000").symlink_to(outside, target_is_directory=True)
-    (outside / "01_track").mkdir()
-    assert main(["clean", "studio000", "--stage", "01_track"]) == 2
-    assert (outside / "01_track").is_dir()
+    (outside / "s01_track").mkdir()
+    assert main(["clean", "studio000", "--stage", "s01_track"]) == 2
+    assert (outside / "s01_track").is_dir()
 
 
 def test_status_tells_a_running_job_from_a_pending_and_an_interrupted_one(tmp_path):

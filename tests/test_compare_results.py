@@ -38,20 +38,24 @@ def test_identical_results_pass_whatever_their_manifests_say(tmp_path):
 
 def test_a_changed_or_missing_output_fails_and_is_named(tmp_path):
     a = _tree(
-        tmp_path / "a", **{"subjects/demo/eval/table.md": "0.05", "subjects/demo/10_export/avatar.ply": "ply"}
+        tmp_path / "a",
+        **{"subjects/demo/12_eval/table.md": "0.05", "subjects/demo/10_export/avatar.ply": "ply"},
     )
     b = _tree(
-        tmp_path / "b", **{"subjects/demo/eval/table.md": "0.06", "subjects/demo/10_export/relit.png": "png"}
+        tmp_path / "b",
+        **{"subjects/demo/12_eval/table.md": "0.06", "subjects/demo/10_export/relit.png": "png"},
     )
     result = _compare(a, b)
     assert result.returncode == 1
-    assert "differing: subjects/demo/eval/table.md" in result.stdout
+    assert "differing: subjects/demo/12_eval/table.md" in result.stdout
     assert (
         "subjects/demo/10_export/avatar.ply" in result.stdout
         and "subjects/demo/10_export/relit.png" in result.stdout
     )
     assert (
-        _compare(a, b, "--ignore", "subjects/demo/eval/*", "--ignore", "subjects/demo/10_export/*").returncode
+        _compare(
+            a, b, "--ignore", "subjects/demo/12_eval/*", "--ignore", "subjects/demo/10_export/*"
+        ).returncode
         == 0
     )
 

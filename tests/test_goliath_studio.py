@@ -547,7 +547,7 @@ def test_the_studio_chain_runs_on_the_imported_capture(imported, tmp_path):
             "--min-frames",
             "2",
             "--out",
-            str(tmp_path / "01_track"),
+            str(tmp_path / "s01_track"),
         ]
     )
     studio_uv.main(
@@ -557,20 +557,20 @@ def test_the_studio_chain_runs_on_the_imported_capture(imported, tmp_path):
             "--capture",
             str(capture),
             "--track",
-            str(tmp_path / "01_track"),
+            str(tmp_path / "s01_track"),
             *template,
             "--uv-size",
             "32",
             "--out",
-            str(tmp_path / "02_uv"),
+            str(tmp_path / "s02_uv"),
         ]
     )
     present = load_npz(capture / "views.npz")["present"]
-    poses = load_npz(tmp_path / "01_track" / "poses.npz")
-    table = load_npz(tmp_path / "02_uv" / "samples.npz")
+    poses = load_npz(tmp_path / "s01_track" / "poses.npz")
+    table = load_npz(tmp_path / "s02_uv" / "samples.npz")
     assert poses["valid"].sum() >= 2
     expected = np.argwhere(present & poses["valid"][:, None])
-    tracked = load_npz(tmp_path / "01_track" / "tracking.npz")["valid"].reshape(present.shape)
+    tracked = load_npz(tmp_path / "s01_track" / "tracking.npz")["valid"].reshape(present.shape)
     assert not (tracked & ~present).any(), "an absent view was tracked"
     assert {tuple(x) for x in np.stack([table["frame"], table["view"]], 1)} <= {tuple(x) for x in expected}
     assert table["frame"].size == int((present & poses["valid"][:, None] & tracked).sum())
@@ -580,4 +580,4 @@ def test_the_studio_chain_runs_on_the_imported_capture(imported, tmp_path):
             table["pattern_intensity"][k][pattern["lights"]], np.asarray(pattern["intensities"])
         )
     for name in ("t_mean.exr", "g_mean.exr", "delta_g.npz", "manifest.json"):
-        assert (tmp_path / "02_uv" / name).is_file(), name
+        assert (tmp_path / "s02_uv" / name).is_file(), name

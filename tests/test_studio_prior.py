@@ -91,7 +91,7 @@ def corpus(tmp_path_factory) -> Path:
             str(capture),
             *_template_args(),
             "--out",
-            str(root / subject / "01_track"),
+            str(root / subject / "s01_track"),
             "--threads",
             "1",
         )
@@ -102,12 +102,12 @@ def corpus(tmp_path_factory) -> Path:
             "--capture",
             str(capture),
             "--track",
-            str(root / subject / "01_track"),
+            str(root / subject / "s01_track"),
             *_template_args(),
             "--uv-size",
             UV_SIZE,
             "--out",
-            str(root / subject / "02_uv"),
+            str(root / subject / "s02_uv"),
         )
 
     with ThreadPoolExecutor(len(SUBJECTS)) as pool:
@@ -123,8 +123,8 @@ def _subject_args(root: Path, *subjects: str) -> list[str]:
             "--subject",
             s,
             str(root / "synthetic" / s / "capture"),
-            str(root / s / "01_track"),
-            str(root / s / "02_uv"),
+            str(root / s / "s01_track"),
+            str(root / s / "s02_uv"),
         ]
     return out
 
@@ -135,8 +135,8 @@ def _surface_errors(root: Path, subject: str) -> tuple[np.ndarray, np.ndarray]:
     template = head_template(*(int(x) for x in TEMPLATE))
     face, size = template_face_region(template), template.size
     track, poses = (
-        load_npz(root / subject / "01_track" / "tracking.npz"),
-        load_npz(root / subject / "01_track" / "poses.npz"),
+        load_npz(root / subject / "s01_track" / "tracking.npz"),
+        load_npz(root / subject / "s01_track" / "poses.npz"),
     )
     truth = load_npz(root / "synthetic" / subject / "ground_truth" / "meshes.npz")
     skin = truth["faces"][truth["face_material"] == 0]
@@ -162,7 +162,7 @@ def test_studio_tracking_fits_the_ground_truth_surface_better_than_the_template(
     )
     assert np.median(tracked) <= 0.008
     assert np.median(tracked) < np.median(rigid) and np.percentile(tracked, 90) < np.percentile(rigid, 90)
-    poses = load_npz(corpus / subject / "01_track" / "poses.npz")
+    poses = load_npz(corpus / subject / "s01_track" / "poses.npz")
     assert poses["valid"].all()
 
 
@@ -170,7 +170,7 @@ def test_studio_tracking_fits_the_ground_truth_surface_better_than_the_template(
 def test_t_mean_correlates_with_the_ground_truth_albedo(corpus, subject):
     import cv2
 
-    t_mean = read_exr(corpus / subject / "02_uv" / "t_mean.exr")[..., :3]
+    t_mean = read_exr(corpus / subject / "s02_uv" / "t_mean.exr")[..., :3]
     truth = read_exr(corpus / "synthetic" / subject / "ground_truth" / "albedo.exr")[..., :3]
     truth = cv2.resize(truth, t_mean.shape[:2][::-1], interpolation=cv2.INTER_AREA)
     correlation = [np.corrcoef(t_mean[..., c].ravel(), truth[..., c].ravel())[0, 1] for c in range(3)]
@@ -179,7 +179,7 @@ def test_t_mean_correlates_with_the_ground_truth_albedo(corpus, subject):
 
 
 def test_sample_table_covers_every_view_with_the_pattern_lights(corpus):
-    table = load_npz(corpus / "studio_a" / "02_uv" / "samples.npz")
+    table = load_npz(corpus / "studio_a" / "s02_uv" / "samples.npz")
     lights = json.loads((corpus / "synthetic" / "studio_a" / "capture" / "lights.json").read_text())
     exposure = json.loads((corpus / "synthetic" / "studio_a" / "capture" / "capture.json").read_text())[
         "exposure"
@@ -197,7 +197,7 @@ def test_sample_table_covers_every_view_with_the_pattern_lights(corpus):
 
 
 def test_studio_steps_read_no_ground_truth(corpus):
-    for stage in ("01_track", "02_uv"):
+    for stage in ("s01_track", "s02_uv"):
         inputs = read_manifest(corpus / "studio_a" / stage / "manifest.json")["inputs"]
         assert inputs and not any("ground_truth" in str(entry) for entry in json.dumps(inputs).split(","))
 
@@ -369,7 +369,7 @@ def test_a_capture_without_fully_lit_frames_fails_in_studio_uv(corpus, tmp_path)
         "--capture",
         str(capture),
         "--track",
-        str(corpus / "studio_a" / "01_track"),
+        str(corpus / "studio_a" / "s01_track"),
         *_template_args(),
         "--uv-size",
         UV_SIZE,

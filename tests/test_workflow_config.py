@@ -21,7 +21,7 @@ def test_dry_run_plans_demo_subject_and_studio_corpus(tmp_path):
     assert "results/synthetic/phone/demo/manifest.json" in plan
     for i in range(10):
         assert f"results/synthetic/studio/studio_{i:03d}/manifest.json" in plan
-        assert f"results/studio/studio_{i:03d}/02_uv" in plan
+        assert f"results/studio/studio_{i:03d}/s02_uv" in plan
     assert "synth_environment" in plan and "synth_phone" in plan and "synth_studio" in plan
     assert "results/prior/train" in plan and "results/prior/evaluation" in plan
     assert not (work / "results").exists(), "a dry run must not create results"

@@ -132,10 +132,10 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
     assert light["lights"] == 512 and light["reference_shown"] is True
     for studio_subject in ("studio_000", "studio_006"):
         for stage, name in (
-            ("01_track", "tracking.npz"),
-            ("01_track", "overlay.png"),
-            ("02_uv", "t_mean.exr"),
-            ("02_uv", "samples.npz"),
+            ("s01_track", "tracking.npz"),
+            ("s01_track", "overlay.png"),
+            ("s02_uv", "t_mean.exr"),
+            ("s02_uv", "samples.npz"),
         ):
             assert (finished_run / "results" / "studio" / studio_subject / stage / name).is_file(), (
                 f"{studio_subject}/{stage}/{name}"
@@ -184,8 +184,8 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
         assert (subject / "10_export" / name).is_file(), f"10_export/{name}"
     assert read_manifest(subject / "10_export" / "manifest.json")["figures"]["ply_max_abs_error"] < 1e-4
     for name in ("albedo.exr", "renders.png", "loss.png"):
-        assert (subject / "baseline_flare" / name).is_file(), f"baseline_flare/{name}"
-    table = (subject / "eval" / "table.md").read_text()
+        assert (subject / "11_baseline_flare" / name).is_file(), f"11_baseline_flare/{name}"
+    table = (subject / "12_eval" / "table.md").read_text()
     for row in (
         "| FLARE-style baseline |",
         "| Ours (zero-shot prior, no finetune) |",
@@ -199,7 +199,7 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
         assert row in table, row
     # the full-pipeline rows come from the pipeline's own tracking of the held-out captures,
     # which must be close to the truth for them to measure relighting
-    for name, figures in read_manifest(subject / "eval" / "manifest.json")["figures"][
+    for name, figures in read_manifest(subject / "12_eval" / "manifest.json")["figures"][
         "heldout_tracking"
     ].items():
         assert figures["landmark_source"] == "provided", name
@@ -207,7 +207,7 @@ def test_main_job_writes_every_target_with_manifests(finished_run):
             name,
             figures,
         )
-    differences = pd.read_csv(subject / "eval" / "differences.csv")
+    differences = pd.read_csv(subject / "12_eval" / "differences.csv")
     assert (
         len(differences) == 15
         and (differences["ci_low"] <= differences["mean_difference"]).all()
@@ -561,24 +561,24 @@ def test_a_real_clip_reaches_export_and_eval_real_with_its_figures_in_bounds(fin
     assert track["gates"]["passed"], track["gates"]["problems"]
     for name in ("bundle/bundle.json", "avatar.ply", "relit.png", "turntable.mp4", "driving.mp4"):
         assert (subject / "10_export" / name).is_file(), f"10_export/{name}"
-    for stage in ("08_light_fit", "09_finetune", "baseline_flare"):
+    for stage in ("08_light_fit", "09_finetune", "11_baseline_flare"):
         assert read_manifest(subject / stage / "manifest.json")["params"]["hold_out_reenactment"] is True, (
             stage
         )
-    figures = read_manifest(subject / "eval_real" / "manifest.json")["figures"]
+    figures = read_manifest(subject / "12_eval_real" / "manifest.json")["figures"]
     assert figures["frames"] >= 8
     for key in ("ours_psnr", "baseline_psnr", "zero_shot_psnr"):
         assert 5.0 < figures[key] < 60.0, (key, figures[key])
-    table = (subject / "eval_real" / "table.md").read_text()
+    table = (subject / "12_eval_real" / "table.md").read_text()
     assert (
         "| Ours |" in table
         and "| FLARE-style baseline |" in table
         and "| Ours − FLARE-style baseline | PSNR |" in table
     )
     assert "ci95" in figures["ours_minus_baseline_psnr"]
-    assert (subject / "eval_real" / "comparison.png").stat().st_size > 10_000
+    assert (subject / "12_eval_real" / "comparison.png").stat().st_size > 10_000
     assert not (
-        finished_run / "results" / "subjects" / "demo" / "eval_real"
+        finished_run / "results" / "subjects" / "demo" / "12_eval_real"
     ).exists()  # synthetic: Table 1 instead
 
 
@@ -643,7 +643,7 @@ def test_the_real_clips_stages_write_figures_for_a_person_to_check(finished_run)
         "07_light_init/comparison.png",
         "08_light_fit/renders.png",
         "10_export/relit.png",
-        "eval_real/comparison.png",
+        "12_eval_real/comparison.png",
     ):
         assert (subject / path).stat().st_size > 1000, path  # binary masks compress to a few kB
     width = json.loads((subject / "00_ingest" / "capture.json").read_text())["width"]

@@ -100,11 +100,11 @@ def work(tmp_path_factory) -> Path:
 
 
 @pytest.mark.parametrize(
-    "subject, stage, folder", [("studio_a", "studio_track", "01_track"), ("studio_b", "studio_uv", "02_uv")]
+    "subject, stage, folder", [("studio_a", "studio_track", "s01_track"), ("studio_b", "studio_uv", "s02_uv")]
 )
 def test_a_killed_stage_restarts_and_earlier_stages_are_kept(work, subject, stage, folder):
     """The kill lands while the step writes its output (its temp folder exists)."""
-    target = f"results/studio/{subject}/02_uv"
+    target = f"results/studio/{subject}/s02_uv"
     studio = work / "results" / "studio" / subject
     _kill_when(work, target, lambda: bool(_partial(studio, folder)))
     assert not (studio / folder).exists(), "the killed stage's folder appeared"
@@ -126,9 +126,9 @@ def test_a_killed_training_resumes_from_its_last_checkpoint(work):
     target = "results/prior/train"
     checkpoint = work / "results" / "cache" / "prior_train" / "checkpoint.pt"
     tracks = {
-        s: (work / "results" / "studio" / s / "02_uv").stat().st_mtime_ns
+        s: (work / "results" / "studio" / s / "s02_uv").stat().st_mtime_ns
         for s in ("studio_a", "studio_b")
-        if (work / "results" / "studio" / s / "02_uv").exists()
+        if (work / "results" / "studio" / s / "s02_uv").exists()
     }
     _kill_when(work, target, checkpoint.is_file)
     assert not (work / target).exists(), "the killed training left its output folder"
@@ -136,6 +136,6 @@ def test_a_killed_training_resumes_from_its_last_checkpoint(work):
     figures = read_manifest(work / target / "manifest.json")["figures"]
     assert figures["steps"] == 60 and figures["resumed_from"] is not None and figures["resumed_from"] >= 5
     for subject, mtime in tracks.items():
-        assert (work / "results" / "studio" / subject / "02_uv").stat().st_mtime_ns == mtime, (
+        assert (work / "results" / "studio" / subject / "s02_uv").stat().st_mtime_ns == mtime, (
             f"{subject} was recomputed"
         )

@@ -48,11 +48,11 @@ PHONE_STAGES = (
     "08_light_fit",
     "09_finetune",
     "10_export",
-    "baseline_flare",
-    "eval",
-    "eval_real",
+    "11_baseline_flare",
+    "12_eval",
+    "12_eval_real",
 )
-STUDIO_STAGES = ("01_track", "02_uv")
+STUDIO_STAGES = ("s01_track", "s02_uv")
 
 
 class CleanRefused(ValueError):
@@ -62,7 +62,7 @@ class CleanRefused(ValueError):
 def subject_targets(subject: str, workdir: Path) -> list[str]:
     """The final outputs of one subject's chain, from the sheets config/config.yaml names: a
     phone subject's 10_export and its evaluation (eval for a synthetic subject with held-out
-    environments, eval_real for a real capture), a studio subject's 02_uv."""
+    environments, eval_real for a real capture), a studio subject's s02_uv."""
     phone_sheet, studio_sheet = _sheet_paths(workdir)
     phone = _sheet(phone_sheet)
     studio = _sheet(studio_sheet)
@@ -70,12 +70,12 @@ def subject_targets(subject: str, workdir: Path) -> list[str]:
         row = phone.loc[subject]
         targets = [f"results/subjects/{subject}/10_export"]
         if row.get("source", "synthetic") != "synthetic":
-            targets.append(f"results/subjects/{subject}/eval_real")
+            targets.append(f"results/subjects/{subject}/12_eval_real")
         elif str(row.get("heldout_environments", "")).strip():
-            targets.append(f"results/subjects/{subject}/eval")
+            targets.append(f"results/subjects/{subject}/12_eval")
         return targets
     if subject in studio.index:
-        return [f"results/studio/{subject}/02_uv"]
+        return [f"results/studio/{subject}/s02_uv"]
     raise SystemExit(f"error: subject '{subject}' is in neither {phone_sheet} nor {studio_sheet}")
 
 
@@ -271,7 +271,7 @@ def parser() -> argparse.ArgumentParser:
         help="delete one stage folder of a subject in a sheet (it reruns next time); nothing outside results/",
     )
     clean.add_argument("subject")
-    clean.add_argument("--stage", required=True, help="a stage folder name, e.g. 04_mesh_track or 01_track")
+    clean.add_argument("--stage", required=True, help="a stage folder name, e.g. 04_mesh_track or s01_track")
     clean.set_defaults(func=cmd_clean)
     check = sub.add_parser(
         "check",

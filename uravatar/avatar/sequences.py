@@ -141,7 +141,7 @@ def turntable(
 
 
 def read_driver_delta_g(uv_dir: Path, subject: str, stage: str) -> np.ndarray:
-    """ΔG maps [K, S, S, 3] float32 of a driver: a studio subject's 02_uv (or a phone subject's
+    """ΔG maps [K, S, S, 3] float32 of a driver: a studio subject's s02_uv (or a phone subject's
     06_uv/prior) ``delta_g.npz``, prior UV layout. Missing or malformed is a ``StageInputError``."""
     path = Path(uv_dir) / "delta_g.npz"
     try:
@@ -151,7 +151,7 @@ def read_driver_delta_g(uv_dir: Path, subject: str, stage: str) -> np.ndarray:
             stage,
             subject,
             f"driver ΔG maps {path} are missing or unreadable ({type(exc).__name__}: {exc})",
-            "pass --driver-uv a studio subject's 02_uv folder (results/studio/<subject>/02_uv) or rerun its studio_uv",
+            "pass --driver-uv a studio subject's s02_uv folder (results/studio/<subject>/s02_uv) or rerun its studio_uv",
         ) from exc
     if delta.ndim != 4 or delta.shape[-1] != 3 or delta.shape[1] != delta.shape[2] or not len(delta):
         raise StageInputError(

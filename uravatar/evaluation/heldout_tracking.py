@@ -3,7 +3,7 @@ docs/evaluate.md.
 
 A held-out capture is calibrated and multi-view (calibration.json: each camera's world → camera
 transform and intrinsics), the kind of capture the studio corpus is, so it is tracked as studio
-01_track tracks one, with nothing of the ground truth: the landmarks and masks the capture
+s01_track tracks one, with nothing of the ground truth: the landmarks and masks the capture
 provides (the synthetic world's perturbed copies, as its phone scans carry) or else 01_landmarks'
 MediaPipe landmarks and person masks on every image; head poses triangulated from the calibrated
 views (``uravatar.studio.head_pose``); then the mesh tracker with the views of one time sharing
@@ -43,7 +43,7 @@ IMAGE_PATTERN = "images/cam{camera}/{frame:06d}.exr"
 
 
 def heldout_tracker_settings(landmark_source: str) -> MeshTrackSettings:
-    """Provided landmarks: studio 01_track's settings (the points are consistent across views).
+    """Provided landmarks: studio s01_track's settings (the points are consistent across views).
     MediaPipe's: 04_mesh_track's settings for detector landmarks (a one-sided contour, the
     expression prior), with the calibrated poses fixed and no temporal terms (held-out times are
     independent expressions), because MediaPipe's jaw outline slides with the view and the
@@ -62,7 +62,7 @@ def heldout_tracker_settings(landmark_source: str) -> MeshTrackSettings:
 @dataclass(frozen=True)
 class HeldoutTrackingSettings:
     """Fields: landmarks (01_landmarks' detector settings, for captures without provided
-    landmarks); pose (studio 01_track's triangulation settings). The tracker's settings follow
+    landmarks); pose (studio s01_track's triangulation settings). The tracker's settings follow
     the landmarks' source (``heldout_tracker_settings``)."""
 
     landmarks: LandmarkSettings = field(default_factory=LandmarkSettings)

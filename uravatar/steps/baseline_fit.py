@@ -1,12 +1,12 @@
-"""Step baseline_flare: the FLARE-style relightable mesh baseline of Table 1, fitted to the phone
-scan (``uravatar.evaluation.flare_baseline``; docs/evaluate.md).
+"""Step baseline_fit (folder 11_baseline_flare): the FLARE-style relightable mesh baseline of
+Table 1, fitted to the phone scan (``uravatar.evaluation.flare_baseline``; docs/evaluate.md).
 
     python -m uravatar.steps.baseline_fit --subject S \
         --ingest results/subjects/S/00_ingest --landmarks results/subjects/S/01_landmarks \
         --head-pose results/subjects/S/03_head_pose --mesh-track results/subjects/S/04_mesh_track \
         --uv results/subjects/S/06_uv --light-init results/subjects/S/07_light_init \
         --template-columns 96 --template-rows 72 --eye-segments 16 \
-        --iterations 600 --frames 16 --out results/subjects/S/baseline_flare
+        --iterations 600 --frames 16 --out results/subjects/S/11_baseline_flare
 
 The same neutral-orbit frames, face-region masks and body-frame cameras as the light fit
 (``uravatar.personalize.phone_data.load_phone_subject``); geometry is the tracked mesh, the fit

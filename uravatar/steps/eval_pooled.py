@@ -1,7 +1,7 @@
 """Step eval_pooled: the Table 1 evaluation pooled over the synthetic subjects of one split.
 
     python -m uravatar.steps.eval_pooled --split test \
-        --eval demo=results/subjects/demo/eval --eval other=results/subjects/other/eval \
+        --eval demo=results/subjects/demo/12_eval --eval other=results/subjects/other/12_eval \
         --out results/evaluation/test
 
 One subject's 30-odd held-out images are a wide interval; the subjects of a split (the subject

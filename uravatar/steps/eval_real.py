@@ -2,11 +2,11 @@
 (uravatar.evaluation.reenactment; docs/evaluate.md).
 
     python -m uravatar.steps.eval_real --subject S --model results/subjects/S/09_finetune \
-        [--zero-shot-model results/prior/train] --baseline results/subjects/S/baseline_flare \
+        [--zero-shot-model results/prior/train] --baseline results/subjects/S/11_baseline_flare \
         --ingest results/subjects/S/00_ingest --landmarks results/subjects/S/01_landmarks \
         --head-pose results/subjects/S/03_head_pose --mesh-track results/subjects/S/04_mesh_track \
         --uv results/subjects/S/06_uv --light-init results/subjects/S/07_light_init \
-        --light-fit results/subjects/S/08_light_fit --out results/subjects/S/eval_real
+        --light-fit results/subjects/S/08_light_fit --out results/subjects/S/12_eval_real
 
 The held-out frames (a contiguous tail and a spread sample) were left out of light_fit,
 finetune and baseline_fit (their --hold-out-reenactment); each is rendered here from its own

@@ -2,11 +2,11 @@
 (``uravatar.evaluation``; docs/evaluate.md).
 
     python -m uravatar.steps.evaluate --subject S --model results/subjects/S/09_finetune \
-        [--zero-shot-model results/prior/train] --baseline results/subjects/S/baseline_flare \
+        [--zero-shot-model results/prior/train] --baseline results/subjects/S/11_baseline_flare \
         --ingest results/subjects/S/00_ingest --mesh-track results/subjects/S/04_mesh_track \
         --uv results/subjects/S/06_uv --light-fit results/subjects/S/08_light_fit \
         --heldout results/synthetic/phone/S/heldout --truth results/synthetic/phone/S/ground_truth \
-        --out results/subjects/S/eval
+        --out results/subjects/S/12_eval
 
 Both methods were built from the phone scan under one environment; here they are relit with each
 held-out environment (ground truth, rotated into the body frame) and rendered at the held-out

@@ -3,7 +3,7 @@
 
     python -m uravatar.steps.export --subject S --model results/subjects/S/09_finetune \
         --uv results/subjects/S/06_uv --light-fit results/subjects/S/08_light_fit \
-        [--driver-uv results/studio/studio_006/02_uv] \
+        [--driver-uv results/studio/studio_006/s02_uv] \
         [--preset-environments sky_sun indoor_window studio_colored] --out results/subjects/S/10_export
 
 Writes into <out> (the folder appears atomically; docs/export.md):
@@ -111,7 +111,7 @@ def _parser() -> argparse.ArgumentParser:
         "--driver-uv",
         type=Path,
         default=None,
-        help="a studio subject's 02_uv folder whose ΔG maps drive the demo",
+        help="a studio subject's s02_uv folder whose ΔG maps drive the demo",
     )
     parser.add_argument(
         "--preset-environments",

@@ -1,7 +1,7 @@
 """Step prior_evaluate: the trained prior on held-out studio subjects, against two baselines.
 
     python -m uravatar.steps.prior_evaluate --prior results/prior \
-        --subject studio_006 results/synthetic/studio/studio_006/capture results/studio/studio_006/01_track results/studio/studio_006/02_uv \
+        --subject studio_006 results/synthetic/studio/studio_006/capture results/studio/studio_006/s01_track results/studio/studio_006/s02_uv \
         [--subject ...] --out results/prior_eval --threads 2
 
 Renders every camera of every frame of the held-out subjects under its own light pattern with

@@ -1,7 +1,7 @@
 """Step prior_train: the universal relightable prior trained on the studio corpus.
 
     python -m uravatar.steps.prior_train --model-preset tiny \
-        --subject studio_000 results/synthetic/studio/studio_000/capture results/studio/studio_000/01_track results/studio/studio_000/02_uv \
+        --subject studio_000 results/synthetic/studio/studio_000/capture results/studio/studio_000/s01_track results/studio/studio_000/s02_uv \
         [--subject ...] --template-columns 96 --template-rows 72 --eye-segments 16 \
         --steps 600 --batch-size 4 --lr 5e-4 --checkpoint-every 50 \
         --work results/cache/prior_train --out results/prior --threads 2
@@ -58,7 +58,7 @@ def _parser() -> argparse.ArgumentParser:
         "--gaussian-map-size",
         type=int,
         default=None,
-        help="face Gaussian maps of this side instead of the preset's (a power of two; the subjects' 02_uv maps should be at least this size)",
+        help="face Gaussian maps of this side instead of the preset's (a power of two; the subjects' s02_uv maps should be at least this size)",
     )
     parser.add_argument(
         "--subject",
@@ -66,7 +66,7 @@ def _parser() -> argparse.ArgumentParser:
         action="append",
         required=True,
         metavar=("NAME", "CAPTURE", "TRACK", "UV"),
-        help="a training subject: its capture bundle, 01_track and 02_uv",
+        help="a training subject: its capture bundle, s01_track and s02_uv",
     )
     add_template_arguments(parser)
     parser.add_argument("--steps", type=int, required=True)
@@ -94,7 +94,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _corpus(args: argparse.Namespace, config: ModelConfig, template: HeadTemplate) -> PriorCorpus:
-    """The training subjects' samples (capture, 01_track, 02_uv), at the model's map sizes."""
+    """The training subjects' samples (capture, s01_track, s02_uv), at the model's map sizes."""
     return PriorCorpus(
         [
             load_subject(

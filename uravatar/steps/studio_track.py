@@ -1,9 +1,9 @@
-"""Studio step 01_track: head pose from triangulated landmarks, then the phone scans' mesh tracker
+"""Studio step s01_track: head pose from triangulated landmarks, then the phone scans' mesh tracker
 on every camera of every frame.
 
     python -m uravatar.steps.studio_track --subject S --capture results/synthetic/studio/S/capture \
         --template-columns 96 --template-rows 72 --eye-segments 16 \
-        --out results/studio/S/01_track --threads 2 [--iterations-scale 1.0]
+        --out results/studio/S/s01_track --threads 2 [--iterations-scale 1.0]
 
 The views of one frame are folded into the tracker's frames and share one expression code
 (``uravatar.studio.tracking``); the calibration fixes every camera. Writes <out>/tracking.npz

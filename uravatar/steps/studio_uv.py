@@ -1,9 +1,9 @@
-"""Studio step 02_uv: albedo of the fully lit frames, then T_mean, G_mean and ΔG in the prior's
+"""Studio step s02_uv: albedo of the fully lit frames, then T_mean, G_mean and ΔG in the prior's
 UV layout, and the table of training samples.
 
     python -m uravatar.steps.studio_uv --subject S --capture results/synthetic/studio/S/capture \
-        --track results/studio/S/01_track --template-columns 96 --template-rows 72 --eye-segments 16 \
-        --uv-size 64 --out results/studio/S/02_uv
+        --track results/studio/S/s01_track --template-columns 96 --template-rows 72 --eye-segments 16 \
+        --uv-size 64 --out results/studio/S/s02_uv
 
 The albedo is the phone scans' (``uravatar.appearance.albedo``, URAvatar uses one algorithm for
 both): one shared albedo and SH illumination over every camera of the frames with all lights on;
@@ -59,7 +59,7 @@ TRACK_KEYS = ("vertices", "head_R", "head_t", "K", "valid", "faces", "frame_of",
 
 
 def _read_track(folder: Path, subject: str) -> tuple[dict, dict]:
-    fix = f"rerun studio_track (delete results/studio/{subject}/01_track)"
+    fix = f"rerun studio_track (delete results/studio/{subject}/s01_track)"
     out = []
     for name, keys in (
         ("tracking.npz", TRACK_KEYS),
@@ -81,7 +81,7 @@ def _parser() -> argparse.ArgumentParser:
     parser = base_parser(__doc__)
     parser.add_argument("--subject", required=True)
     parser.add_argument("--capture", type=Path, required=True, help="the studio capture bundle")
-    parser.add_argument("--track", type=Path, required=True, help="the subject's 01_track folder")
+    parser.add_argument("--track", type=Path, required=True, help="the subject's s01_track folder")
     add_template_arguments(parser)
     parser.add_argument(
         "--uv-size", type=int, required=True, help="texels per side of the prior's input maps"
@@ -98,8 +98,8 @@ def _lit_views(
         raise StageInputError(
             STAGE,
             args.subject,
-            f"01_track has {track['vertices'].shape[1]} vertices, the template {template.vertices.shape[0]}",
-            f"rerun studio_track with the same template sizes (delete results/studio/{args.subject}/01_track)",
+            f"s01_track has {track['vertices'].shape[1]} vertices, the template {template.vertices.shape[0]}",
+            f"rerun studio_track with the same template sizes (delete results/studio/{args.subject}/s01_track)",
         )
     frame_of, valid = track["frame_of"], track["valid"].astype(bool)
     lit = np.flatnonzero(valid & bundle.lights.full_on[frame_of])

@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     prior_maps = None
     if args.prior_uv_size:
-        # The prior reads the template grid's own UV layout (docs/studio_capture.md, 02_uv).
+        # The prior reads the template grid's own UV layout (docs/studio_capture.md, s02_uv).
         prior_texels = atlas_texels(template_uv_atlas(template, args.prior_uv_size))
         prior_maps = bake_subject_maps(
             albedo["albedo"], albedo["confidence"], tracked, prior_texels, settings, geometries

@@ -130,7 +130,7 @@ def estimate_studio_poses(
 
 
 def save_studio_poses(path: Path, poses: StudioPoses) -> Path:
-    """01_track's poses.npz (docs/studio_capture.md): the one writer of the artifact."""
+    """s01_track's poses.npz (docs/studio_capture.md): the one writer of the artifact."""
     return save_npz(
         path,
         R=poses.R,

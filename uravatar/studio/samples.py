@@ -1,4 +1,4 @@
-"""The training-sample table of one studio subject (02_uv/samples.npz), read by prior_train.
+"""The training-sample table of one studio subject (s02_uv/samples.npz), read by prior_train.
 
 One sample is one camera of one frame with a head pose. The table carries everything the
 trainer needs besides the images: per frame the head → world pose, neck rotation, gaze and light

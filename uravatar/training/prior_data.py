@@ -1,8 +1,8 @@
 """The studio corpus as training samples of the universal prior.
 
 One sample is one camera of one frame of one subject, under that frame's light pattern. Per
-subject: T_mean, G_mean and ΔG from 02_uv (the prior's UV layout), the tracked head from
-01_track (L_geo), the sample table (02_uv/samples.npz) and the capture's images and masks.
+subject: T_mean, G_mean and ΔG from s02_uv (the prior's UV layout), the tracked head from
+s01_track (L_geo), the sample table (s02_uv/samples.npz) and the capture's images and masks.
 
 The prior works in the *body* frame of a subject: the guide mesh turns the head about the neck
 pivot by the neck rotation and leaves the shoulders (``uravatar.model.guide_mesh``). The tracker
@@ -97,7 +97,7 @@ def load_subject(
     num_head_vertices: int,
     stage: str = "prior_train",
 ) -> SubjectData:
-    """Reads one subject's 01_track, 02_uv and capture images (all samples)."""
+    """Reads one subject's s01_track, s02_uv and capture images (all samples)."""
     fix = f"rerun the studio chain of {name} (delete results/studio/{name})"
     try:
         table = load_npz(uv / "samples.npz")

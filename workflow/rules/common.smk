@@ -215,12 +215,12 @@ def studio_subjects(split):
 
 
 def _studio_paths(subject):
-    """(capture bundle folder, 01_track, 02_uv) of a studio subject."""
-    return _studio_capture(subject)[1], f"results/studio/{subject}/01_track", f"results/studio/{subject}/02_uv"
+    """(capture bundle folder, s01_track, s02_uv) of a studio subject."""
+    return _studio_capture(subject)[1], f"results/studio/{subject}/s01_track", f"results/studio/{subject}/s02_uv"
 
 
 def get_prior_inputs(split):
-    """Named inputs (capture, 01_track, 02_uv of every subject of a split) for unpack()."""
+    """Named inputs (capture, s01_track, s02_uv of every subject of a split) for unpack()."""
 
     def inputs(wildcards):
         named = {}
@@ -240,10 +240,10 @@ def get_prior_subject_args(split):
 
 
 def get_export_driver_uv(wildcards):
-    """02_uv of the first held-out studio subject (else the first studio subject): its ΔG maps
+    """s02_uv of the first held-out studio subject (else the first studio subject): its ΔG maps
     drive the export's expression-transfer demo with another identity's expressions."""
     drivers = studio_subjects("heldout") or list(STUDIO_SPLIT)
-    return f"results/studio/{drivers[0]}/02_uv"
+    return f"results/studio/{drivers[0]}/s02_uv"
 
 
 def gpu_lease(command, gpus):
@@ -271,11 +271,11 @@ def get_final_output():
         expand("results/subjects/{subject}/{stage}", subject=SUBJECTS.index, stage=["06_uv", "07_light_init", "08_light_fit", "09_finetune", "10_export"])
     )
     # Table 1 needs held-out relighting captures with ground truth: synthetic subjects with some.
-    targets.extend(f"results/subjects/{subject}/eval" for subject in evaluated_subjects())
+    targets.extend(f"results/subjects/{subject}/12_eval" for subject in evaluated_subjects())
     # ... and pooled over the subjects of each split (validation: settings are chosen on it).
     targets.extend(f"results/evaluation/{split}" for split in sorted({SUBJECTS.loc[s, "split"] for s in evaluated_subjects()}))
     # Real captures have no ground truth: self-reenactment on frames held out of the avatar.
-    targets.extend(f"results/subjects/{subject}/eval_real" for subject in real_phone_subjects())
+    targets.extend(f"results/subjects/{subject}/12_eval_real" for subject in real_phone_subjects())
     # The studio corpus is reached through the prior's evaluation (which needs every subject's
     # chain); listing 342 synth manifests as targets too made the corpus dry run 10 % slower.
     targets.append("results/prior/evaluation")

@@ -2,7 +2,7 @@
 # finetune and the baseline, rendered from their own tracked state, ours against the baseline.
 #
 # Table 1 of URAvatar (environment relighting of phone-captured subjects, Sec. 4): the
-# FLARE-style mesh baseline fitted to the phone scan (baseline_flare; reads no ground truth) and
+# FLARE-style mesh baseline fitted to the phone scan (11_baseline_flare; reads no ground truth) and
 # the evaluation of ours (09_finetune, plus the zero-shot prior as an extra row) against it on
 # the held-out relighting captures (eval; reads the synthetic world's ground truth). Contracts:
 # docs/evaluate.md.
@@ -17,7 +17,7 @@ rule baseline_fit:
         uv="results/subjects/{subject}/06_uv",
         light_init="results/subjects/{subject}/07_light_init",
     output:
-        baseline=directory("results/subjects/{subject}/baseline_flare"),
+        baseline=directory("results/subjects/{subject}/11_baseline_flare"),
     params:
         step=step_command("baseline_fit"),
         template=TEMPLATE_ARGS,
@@ -42,7 +42,7 @@ rule evaluate:
     input:
         model="results/subjects/{subject}/09_finetune",
         zero_shot="results/prior/train",
-        baseline="results/subjects/{subject}/baseline_flare",
+        baseline="results/subjects/{subject}/11_baseline_flare",
         ingest="results/subjects/{subject}/00_ingest",
         mesh_track="results/subjects/{subject}/04_mesh_track",
         uv="results/subjects/{subject}/06_uv",
@@ -51,7 +51,7 @@ rule evaluate:
         truth="results/synthetic/phone/{subject}/ground_truth",
     output:
         evaluation=report(
-            directory("results/subjects/{subject}/eval"),
+            directory("results/subjects/{subject}/12_eval"),
             patterns=["{figure,comparison|table}.{ext,png|csv}"],
             caption="../report/evaluation.rst",
             category="Evaluation",
@@ -76,7 +76,7 @@ rule evaluate:
 
 rule eval_pooled:
     input:
-        evaluations=lambda wildcards: [f"results/subjects/{s}/eval" for s in evaluated_subjects(wildcards.split)],
+        evaluations=lambda wildcards: [f"results/subjects/{s}/12_eval" for s in evaluated_subjects(wildcards.split)],
     output:
         pooled=report(
             directory("results/evaluation/{split}"),
@@ -88,7 +88,7 @@ rule eval_pooled:
     params:
         step=step_command("eval_pooled"),
         evaluations=lambda wildcards: " ".join(
-            f"--eval {s}=results/subjects/{s}/eval" for s in evaluated_subjects(wildcards.split)
+            f"--eval {s}=results/subjects/{s}/12_eval" for s in evaluated_subjects(wildcards.split)
         ),
     log:
         "logs/eval_pooled/{split}.log",
@@ -105,7 +105,7 @@ rule eval_real:
     input:
         model="results/subjects/{subject}/09_finetune",
         zero_shot="results/prior/train",
-        baseline="results/subjects/{subject}/baseline_flare",
+        baseline="results/subjects/{subject}/11_baseline_flare",
         ingest="results/subjects/{subject}/00_ingest",
         landmarks="results/subjects/{subject}/01_landmarks",
         head_pose="results/subjects/{subject}/03_head_pose",
@@ -115,7 +115,7 @@ rule eval_real:
         light_fit="results/subjects/{subject}/08_light_fit",
     output:
         evaluation=report(
-            directory("results/subjects/{subject}/eval_real"),
+            directory("results/subjects/{subject}/12_eval_real"),
             patterns=["{figure,comparison|table}.{ext,png|csv}"],
             caption="../report/eval_real.rst",
             category="Evaluation",

@@ -1,6 +1,6 @@
 # The studio corpus, reprocessed per subject with the phone scans' code (URAvatar Sec. 3.2.6:
-# the same tracking, albedo and UV steps): 01_track (head pose from triangulated landmarks, the
-# mesh tracker over every camera), 02_uv (albedo of the fully lit frames, T_mean / G_mean / ΔG in
+# the same tracking, albedo and UV steps): s01_track (head pose from triangulated landmarks, the
+# mesh tracker over every camera), s02_uv (albedo of the fully lit frames, T_mean / G_mean / ΔG in
 # the prior's UV layout, the training-sample table). Contracts: docs/studio_capture.md.
 
 
@@ -8,7 +8,7 @@ rule studio_track:
     input:
         capture=get_studio_capture,
     output:
-        track=directory("results/studio/{subject}/01_track"),
+        track=directory("results/studio/{subject}/s01_track"),
     params:
         step=step_command("studio_track"),
         capture=get_studio_capture_dir,
@@ -29,9 +29,9 @@ rule studio_track:
 rule studio_uv:
     input:
         capture=get_studio_capture,
-        track="results/studio/{subject}/01_track",
+        track="results/studio/{subject}/s01_track",
     output:
-        uv=directory("results/studio/{subject}/02_uv"),
+        uv=directory("results/studio/{subject}/s02_uv"),
     params:
         step=step_command("studio_uv"),
         capture=get_studio_capture_dir,
