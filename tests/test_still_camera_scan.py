@@ -16,7 +16,6 @@ import dataclasses
 import json
 
 import numpy as np
-import pandas as pd
 import pytest
 import yaml
 from scipy.spatial.transform import Rotation
@@ -26,9 +25,9 @@ from uravatar.capture.head_pose_settings import WORLD_FIXED
 from uravatar.capture.pose_geometry import rotation_angle_deg
 from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
-from uravatar.headmodel.rig import EXPRESSIONS, Pose, neck_rotation, pose_rig
 from uravatar.io.arrays import load_npz
 from uravatar.steps import colmap, head_pose, ingest, landmarks
+from uravatar.synth.scan_truth import selected_frame_truth
 
 SUBJECT, SEED = "still1", 11
 # tiny's geometry, cameras, landmark noise and frame size; cheaper shading; 60 frames (2 s)
@@ -134,23 +133,7 @@ def scan(tmp_path_factory, preset) -> dict:
 
 
 def _truth(scan: dict, template) -> dict[str, np.ndarray]:
-    cameras = json.loads((scan["truth"] / "cameras.json").read_text())["frames"]
-    poses = pd.read_csv(scan["truth"] / "poses.csv")
-    table = pd.read_csv(scan["subject"] / "00_ingest" / "frames.csv", keep_default_na=False)
-    out = {"head_R": [], "neck": [], "gaze": [], "segment": []}
-    for index in table[table["selected"]].sort_values("output")["index"]:
-        cam, pose = cameras[int(index)], poses.iloc[int(index)]
-        N = neck_rotation(np.array([pose.neck_yaw, pose.neck_pitch, pose.neck_roll]))
-        out["head_R"].append(np.array(cam["R"]) @ N)
-        out["neck"].append(N)
-        gaze = np.array(
-            [[pose.gaze_left_yaw, pose.gaze_left_pitch], [pose.gaze_right_yaw, pose.gaze_right_pitch]]
-        )
-        _, irises = pose_rig(template.rig, Pose(np.zeros(len(EXPRESSIONS)), gaze, np.zeros(3)))
-        d = irises - template.rig.eye_centres
-        out["gaze"].append(d / np.linalg.norm(d, axis=1, keepdims=True))
-        out["segment"].append(str(pose.segment) if isinstance(pose.segment, str) else "")
-    return {k: np.array(v) for k, v in out.items()}
+    return selected_frame_truth(scan["truth"], scan["subject"] / "00_ingest" / "frames.csv", template)
 
 
 def test_the_scan_is_unlabelled_and_the_camera_is_found_still(scan):
