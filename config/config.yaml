@@ -62,6 +62,11 @@ prior_train:
 light_fit:
   iterations: 200
   frames: 12
+  # Without a tie the 512 lights fitted to one scan are a patchwork of saturated colours. 0.02 gives
+  # a plausible map at the same figures on validation: glasses_talking self-reenactment 24.97 dB
+  # (0: 24.99), val_a held-out relighting MAE / MSE / SSIM 0.0841 / 0.0134 / 0.7731 (0: 0.0837 /
+  # 0.0145 / 0.7694) (validation only; docs/personalize.md).
+  smoothness: 0.02
 
 # Finetuning (URAvatar Sec. 3.3.2; the paper: lr 1e-4, 10k iterations): the prior's encoders and
 # decoders on the scan's frames under the frozen fitted lights. frames are spread over the whole

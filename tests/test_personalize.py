@@ -5,6 +5,7 @@ environment)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -144,3 +145,20 @@ def test_gpu_jobs_started_together_get_different_devices(tmp_path):
     devices = [job.communicate()[0].strip() for job in jobs]
     assert sorted(devices) in (["0", "0", "1"], ["0", "1", "1"])
     assert time.time() - start >= 2.9, "the third job did not wait for a free GPU"
+
+
+def test_the_finetune_checkpoint_is_tied_to_every_input_folder():
+    """Every folder the finetune step reads goes into its checkpoint's signature, so a rerun after
+    an upstream stage changed trains afresh instead of resuming the old run (uravatar.steps.finetune)."""
+    from uravatar.steps import finetune as step
+
+    parser = step._parser()
+    folders = [a for a in parser._actions if a.type is Path and a.dest not in ("work", "out", "vgg_weights")]
+    argv = []
+    for action in parser._actions:
+        if action.required:
+            value = f"/data/{action.dest}" if action.type is Path else "1"
+            argv += [action.option_strings[0], "subject" if action.dest == "subject" else value]
+    args = parser.parse_args(argv)
+    hashed = {str(p) for p in step._scan_folders(args).values()}
+    assert len(folders) >= 8 and {f"/data/{a.dest}" for a in folders} <= hashed

@@ -232,3 +232,15 @@ def test_parameter_groups_train_at_their_own_rate_and_keep_it_on_resume(tmp_path
     assert resumed.resumed_from == 10
     for name, value in whole.state_dict().items():
         assert torch.equal(value, resumed.model.state_dict()[name]), name
+
+
+def test_a_checkpoint_of_other_data_is_not_resumed(tmp_path):
+    """The signature names the data (the steps put their inputs' digests in it): a run on changed
+    data starts from scratch, and a rerun on the same data continues."""
+    settings = _settings(steps=10, checkpoint_every=5)
+    first = train(ToyTask(), settings, tmp_path, context=CPU, signature={"data": "digest-a"})
+    assert first.resumed_from is None
+    changed = train(ToyTask(), settings, tmp_path, context=CPU, signature={"data": "digest-b"})
+    assert changed.resumed_from is None and len(changed.history) == 10
+    again = train(ToyTask(), settings, tmp_path, context=CPU, signature={"data": "digest-b"})
+    assert again.resumed_from == 10

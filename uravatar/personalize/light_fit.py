@@ -53,15 +53,16 @@ LIGHTS_FILE = "lights.npz"
 class LightFitSettings:
     """Fields: iterations 300 Adam steps (the paper's 3k at its scale); batch_frames 4 frames
     per step; lr 0.05, relative to the mean initial intensity (Adam's steps are in parameter
-    units); seed 0 (frame sampling); smoothness 0: weight of the mean L1 difference between
+    units); seed 0 (frame sampling); smoothness 0.02: weight of the mean L1 difference between
     each light and its `neighbours` (6) nearest lights, relative to the mean initial intensity
-    (the tie 07_light_init's estimate has); 0 is the paper's plain L1."""
+    (the tie 07_light_init's estimate has); 0 is the paper's plain L1 (config.yaml says why
+    0.02)."""
 
     iterations: int = 300
     batch_frames: int = 4
     lr: float = 0.05
     seed: int = 0
-    smoothness: float = 0.0
+    smoothness: float = 0.02
     neighbours: int = 6
 
 

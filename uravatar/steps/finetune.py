@@ -37,7 +37,7 @@ from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.geometry.head_template import HeadTemplate
 from uravatar.io.atomic import atomic_directory, atomic_write_json
 from uravatar.io.errors import StageInputError
-from uravatar.io.manifest import MANIFEST_NAME, StageRun
+from uravatar.io.manifest import MANIFEST_NAME, StageRun, path_digest
 from uravatar.model import LossWeights
 from uravatar.model.checkpoint import load_prior, with_guide_geometry
 from uravatar.model.config import ModelConfig
@@ -228,6 +228,20 @@ def _write(
     atomic_write_json(tmp / "model.json", with_guide_geometry(description, args.guide_geometry))
 
 
+def _scan_folders(args: argparse.Namespace) -> dict[str, Path]:
+    """The folders the run depends on: the prior it starts from and the stages its samples come from."""
+    return {
+        "prior": args.prior,
+        "ingest": args.ingest,
+        "landmarks": args.landmarks,
+        "head_pose": args.head_pose,
+        "mesh_track": args.mesh_track,
+        "uv": args.uv,
+        "light_init": args.light_init,
+        "light_fit": args.light_fit,
+    }
+
+
 def _stage_run(
     args: argparse.Namespace,
     settings: TrainSettings,
@@ -302,6 +316,12 @@ def main(argv: list[str] | None = None) -> None:
         "part_lr_scales": dict(rates.parts),
         "geometry_weight": extra.geometry,
         "guide_geometry": args.guide_geometry,
+        "image_scale": args.image_scale,
+        "hold_out_reenactment": args.hold_out_reenactment,
+        # The scan's data itself: after an upstream stage reruns (a new head pose, tracking or light
+        # fit), a checkpoint trained on its old outputs must not be resumed. Before this, a rerun
+        # from 02_colmap resumed the old run's step 300 and wrote an avatar of the old tracking.
+        "inputs": {name: path_digest(path) for name, path in _scan_folders(args).items()},
     }
     l1_before = task.frame_l1(task.build_model())
     result = train(task, settings, args.work, signature=signature)

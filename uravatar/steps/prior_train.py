@@ -28,7 +28,7 @@ import torch
 
 from uravatar.geometry.head_template import HeadTemplate, head_template
 from uravatar.io.atomic import atomic_directory, atomic_write_json
-from uravatar.io.manifest import MANIFEST_NAME, StageRun
+from uravatar.io.manifest import MANIFEST_NAME, StageRun, path_digest
 from uravatar.model import LossWeights
 from uravatar.model.checkpoint import model_description
 from uravatar.model.config import ModelConfig, from_preset_name
@@ -166,6 +166,10 @@ def main(argv: list[str] | None = None) -> None:
             "model": description,
             "subjects": [s[0] for s in args.subject],
             "loss_weights": asdict(weights),
+            # each subject's tracking and UV maps: a corpus re-tracked since a checkpoint was
+            # written is another corpus (the captures are not hashed: a studio capture can be large,
+            # and a changed capture reruns its tracking anyway)
+            "data": {name: [path_digest(track), path_digest(uv)] for name, _, track, uv in args.subject},
         }
         if context.is_main:
             log.info(

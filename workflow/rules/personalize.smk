@@ -26,6 +26,7 @@ rule light_fit:
         step=step_command("light_fit"),
         iterations=lookup(dpath="light_fit/iterations", within=config),
         frames=lookup(dpath="light_fit/frames", within=config),
+        smoothness=lookup(dpath="light_fit/smoothness", within=config),
         hold_out=hold_out_reenactment,
         reference=get_reference_environment_arg,
     log:
@@ -39,7 +40,7 @@ rule light_fit:
         "{params.step} --subject {wildcards.subject} --prior {input.prior} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "
         "--uv {input.uv} --light-init {input.light_init} --iterations {params.iterations} "
-        "--frames {params.frames} {params.hold_out} {params.reference} --out {output.light_fit} --threads {threads} 2> {log}"
+        "--frames {params.frames} --smoothness {params.smoothness} {params.hold_out} {params.reference} --out {output.light_fit} --threads {threads} 2> {log}"
 
 
 rule finetune:

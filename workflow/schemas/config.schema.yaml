@@ -144,6 +144,11 @@ properties:
         type: integer
         minimum: 1
         default: 12
+      smoothness:
+        description: "weight of the tie between each light and its nearest neighbours, relative to the mean initial intensity (0: the paper's plain L1)"
+        type: number
+        minimum: 0
+        default: 0.02
   finetune:
     description: finetuning the prior on the scan under the fitted lights
     type: object
