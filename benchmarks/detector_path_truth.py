@@ -34,19 +34,11 @@ from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import load_npz
 from uravatar.steps import colmap, head_pose, ingest, landmarks, mesh_track, synth_environment, synth_phone
+from uravatar.synth.cheap_shading import CHEAP_SHADING
 from uravatar.synth.scan_truth import selected_frame_truth
 
 REPO = Path(__file__).resolve().parents[1]
 SUBJECT = "still"
-# test_still_camera_scan's cheaper shading; the frame counts come from the arguments
-CHEAP_SHADING = dict(
-    supersample=1,
-    shadow_map_size=64,
-    environment_lights=4,
-    texture_size=128,
-    eye_texture_size=64,
-    environment_width=64,
-)
 
 
 def synthesize(root: Path, seed: int, preset: ScalePreset) -> None:

@@ -70,20 +70,12 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.manifest import read_manifest
 from uravatar.steps import head_pose as head_pose_step
 from uravatar.steps import ingest, landmarks
+from uravatar.synth.cheap_shading import CHEAP_SHADING
 
 SEED = 5
 SUBJECT = "hp1"
 # tiny's sizes, fewer frames, cheaper shading (none of which moves a landmark or a camera)
-PRESET_CHANGES = dict(
-    neutral_frames=16,
-    expression_frames=24,
-    supersample=1,
-    shadow_map_size=64,
-    environment_lights=4,
-    texture_size=128,
-    eye_texture_size=64,
-    environment_width=64,
-)
+PRESET_CHANGES = dict(neutral_frames=16, expression_frames=24, **CHEAP_SHADING)
 COLMAP_NOISE = (0.2, 0.001)  # degrees per axis, metres per axis
 TARGETS = dict(rotation_deg=2.0, translation_fraction=0.03, gaze_deg=5.0, neck_deg=3.0)
 INVALID_FRAMES = (3, 25)  # frames whose landmarks the no-COLMAP run loses (neutral, expression)

@@ -27,20 +27,12 @@ from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import load_npz
 from uravatar.steps import colmap, head_pose, ingest, landmarks
+from uravatar.synth.cheap_shading import CHEAP_SHADING
 from uravatar.synth.scan_truth import selected_frame_truth
 
 SUBJECT, SEED = "still1", 11
 # tiny's geometry, cameras, landmark noise and frame size; cheaper shading; 60 frames (2 s)
-PRESET_CHANGES = dict(
-    neutral_frames=30,
-    expression_frames=30,
-    supersample=1,
-    shadow_map_size=64,
-    environment_lights=4,
-    texture_size=128,
-    eye_texture_size=64,
-    environment_width=64,
-)
+PRESET_CHANGES = dict(neutral_frames=30, expression_frames=30, **CHEAP_SHADING)
 TARGETS = dict(rotation_deg=2.0, gaze_deg=5.0, neck_deg=3.0)
 
 
