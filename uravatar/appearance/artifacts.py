@@ -115,6 +115,20 @@ def read_albedo_stage(folder: str | Path) -> dict:
     }
 
 
+# The UV maps 06_uv (and the studio's s02_uv) always write; delta_g.png only when ΔG has frames.
+UV_MAP_FILES = (
+    "t_mean.exr",
+    "t_mean.png",
+    "coverage.png",
+    "weight.exr",
+    "face_region.png",
+    "g_mean.exr",
+    "g_mean.png",
+    "delta_g.npz",
+    "delta_g.png",
+)
+
+
 def write_uv_stage(
     folder: str | Path,
     t_mean: UnwrapResult,

@@ -24,7 +24,7 @@ import numpy as np
 
 from uravatar.appearance.albedo import estimate_albedo
 from uravatar.appearance.albedo_settings import AlbedoEstimate, AlbedoSettings
-from uravatar.appearance.artifacts import write_albedo_stage, write_uv_stage
+from uravatar.appearance.artifacts import UV_MAP_FILES, write_albedo_stage, write_uv_stage
 from uravatar.appearance.face_region import face_region_texels, template_face_region
 from uravatar.appearance.geometry_maps import geometry_maps
 from uravatar.appearance.screen import ScreenGeometry, frame_geometries
@@ -41,20 +41,7 @@ from uravatar.studio.samples import write_samples
 from uravatar.studio.uv_layout import template_uv_atlas
 
 STAGE = "studio_uv"
-OUTPUTS = (
-    "t_mean.exr",
-    "t_mean.png",
-    "coverage.png",
-    "weight.exr",
-    "face_region.png",
-    "g_mean.exr",
-    "g_mean.png",
-    "delta_g.npz",
-    "delta_g.png",
-    "albedo_sheet.png",
-    "lighting.npz",
-    "samples.npz",
-)
+OUTPUTS = UV_MAP_FILES + ("albedo_sheet.png", "lighting.npz", "samples.npz")
 TRACK_KEYS = ("vertices", "head_R", "head_t", "K", "valid", "faces", "frame_of", "view_of")
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from uravatar.appearance import inputs as appearance_inputs
-from uravatar.appearance.artifacts import write_prior_maps, write_uv_stage
+from uravatar.appearance.artifacts import UV_MAP_FILES, write_prior_maps, write_uv_stage
 from uravatar.appearance.face_region import face_region_texels, template_face_region
 from uravatar.appearance.inputs import Tracking
 from uravatar.appearance.uv_atlas import UVAtlas, atlas_texels
@@ -39,18 +39,7 @@ from uravatar.steps._common import add_template_arguments, base_parser, run_cli,
 from uravatar.studio.uv_layout import template_uv_atlas
 
 STAGE = "uv_unwrap"
-OUTPUTS = (
-    "t_mean.exr",
-    "t_mean.png",
-    "coverage.png",
-    "weight.exr",
-    "face_region.png",
-    "g_mean.exr",
-    "g_mean.png",
-    "delta_g.npz",
-    "delta_g.png",
-    "atlas.npz",
-)
+OUTPUTS = UV_MAP_FILES + ("atlas.npz",)
 PRIOR_OUTPUTS = ("prior/t_mean.exr", "prior/t_mean.png", "prior/g_mean.exr", "prior/delta_g.npz")
 
 
