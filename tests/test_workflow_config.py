@@ -47,6 +47,17 @@ def test_resized_gaussian_maps_reach_prior_train_and_the_prior_map_makers(tmp_pa
     assert rejected.returncode != 0 and "gaussian_map_size" in rejected.stderr + rejected.stdout
 
 
+def test_no_command_carries_the_checkouts_path(tmp_path):
+    """Snakemake reruns a job whose command changed; with the checkout's path in the commands,
+    a results folder would be remade from scratch when the code moves (a fresh clone)."""
+    result = run_snakemake(make_workdir(tmp_path), "-n", "-p", "--cores", "2")
+    assert result.returncode == 0, result.stderr + result.stdout
+    commands = [line for line in (result.stdout + result.stderr).splitlines() if "uravatar.steps." in line]
+    assert any("python -m uravatar.steps.synth_phone --subject demo" in line for line in commands)
+    checkout = str(Path(__file__).resolve().parents[1])
+    assert not [line for line in commands if checkout in line]
+
+
 def test_lint_is_clean(tmp_path):
     result = run_snakemake(make_workdir(tmp_path), "--lint")
     assert result.returncode == 0, result.stdout + result.stderr

@@ -10,8 +10,10 @@ sys.path.insert(0, workflow.basedir)
 from uravatar.config import ScalePreset, prior_map_size
 from uravatar.failures import failure_summary, run_failures
 from uravatar.render.environments import PROCEDURAL_ENVIRONMENTS
+from uravatar.workflow_environment import export_checkout
 from uravatar.workflow_validation import ConfigurationError, read_sheet, validate_config
 
+export_checkout(workflow.basedir)  # steps import this checkout (uravatar.workflow_environment)
 SCHEMAS = Path(workflow.basedir) / "workflow" / "schemas"
 RUN_STARTED = time.time() - 1.0  # logs written from here on belong to this run (the failure summary)
 ENV = "../../envs/uravatar.yaml"  # relative to the rule files
@@ -35,12 +37,8 @@ GAUSSIAN_MAP_ARGS = "" if GAUSSIAN_MAP_SIZE is None else f"--gaussian-map-size {
 
 
 def step_command(name):
-    """The command that runs step module `name`; it finds the package in this checkout
-    whether or not it is installed (conda environments do not install it)."""
-    return (
-        f"PYTHONPATH={shlex.quote(workflow.basedir)}${{PYTHONPATH:+:$PYTHONPATH}} "
-        f"python -m uravatar.steps.{name}"
-    )
+    """The command that runs step module `name` (``export_checkout`` above puts this checkout on PYTHONPATH)."""
+    return f"python -m uravatar.steps.{name}"
 
 
 
