@@ -20,7 +20,6 @@ import json
 import shutil
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -32,7 +31,6 @@ from scipy.spatial.transform import Rotation
 
 from conftest import REPO, synthesize_phone_scan
 from uravatar.capture import gaze as gz
-from uravatar.capture import landmark_layouts as lm
 from uravatar.capture import pose_angles
 from uravatar.capture.background_alignment import _pyramid, align_rotation
 from uravatar.capture.focal_search import choose_intrinsics
@@ -53,7 +51,7 @@ from uravatar.capture.head_pose_settings import (
     BackgroundSettings,
     HeadPoseSettings,
 )
-from uravatar.capture.landmark_pnp import pnp_landmark_ids, solve_frame_pnp
+from uravatar.capture.landmark_pnp import solve_frame_pnp
 from uravatar.capture.pose_geometry import (
     centred_intrinsics,
     intrinsics_matrix,
@@ -552,35 +550,6 @@ def test_gaze_and_pnp_are_exact_on_noise_free_projections(template):
         assert valid.all() and np.all(spread > 0)
         np.testing.assert_allclose(pose_angles.gaze_yaw_pitch(truth), yaw_pitch, atol=1e-9)
         np.testing.assert_allclose(pose_angles.gaze_from_yaw_pitch(yaw_pitch), truth, atol=1e-9)
-
-
-def test_detector_pnp_ignores_the_points_a_detector_places_by_appearance(template):
-    """A detector's brows, lip contours and jaw line lag the head's pitch (on the synthetic scan
-    with its truth they moved about half as far as the head, benchmarks/RESULTS.md). Drawn here
-    where a head pitched half as far would put them: PnP on every point but the jaw line takes
-    part of that lag for the pose (2° of 12°), the detector setting's points do not."""
-    K = centred_intrinsics(260.0, 180, 320)
-    t = np.array([0.0, 0.0, 0.4])
-    R = pose_angles.FRONTAL @ Rotation.from_euler("x", -12.0, degrees=True).as_matrix()
-    lagging = np.array(
-        [*lm.JAW, *lm.RIGHT_BROW, *lm.LEFT_BROW, *sorted(set(lm.MOUTH_OUTER) - {48, 54}), *lm.MOUTH_INNER]
-    )
-    uv = project(template.landmarks, R, t, K)
-    half = pose_angles.FRONTAL @ Rotation.from_euler("x", -6.0, degrees=True).as_matrix()
-    uv[lagging] = project(template.landmarks, half, t, K)[lagging]
-    errors = {}
-    for name, settings in (
-        ("every point", replace(HeadPoseSettings().for_landmark_source("mediapipe"), pnp_landmarks=None)),
-        ("detector", HeadPoseSettings().for_landmark_source("mediapipe")),
-    ):
-        ids = pnp_landmark_ids(settings)
-        threshold = settings.ransac_threshold * 180
-        pose = solve_frame_pnp(
-            uv[ids], np.ones(len(ids), bool), template.landmarks[ids], K, threshold, settings
-        )
-        assert pose.ok, name
-        errors[name] = rotation_angle_deg(pose.R, R)
-    assert errors["detector"] < 1e-3 and errors["every point"] > 1.0, errors
 
 
 def test_neck_is_head_to_world_and_follows_the_synthetic_convention():

@@ -74,14 +74,6 @@ class HeadPoseSettings:
             the jaw contour above the mouth (0–3, 13–16), the nose (27–35) and the eye corners
             (36, 39, 42, 45). An open jaw moves a third of the 68 points coherently, enough
             to win a RANSAC vote over all of them.
-        pnp_landmarks: None (every skin point but the excluded contour), or the only points PnP
-            and the subject landmarks' alignment to the template use.
-        detector_pnp_landmarks: the eye corners and lids (36–47), the nose (27–35) and the mouth
-            corners (48, 54), the pnp_landmarks of detector landmarks. A detector places the
-            brows, the lips' contours and the jaw line by appearance, and on the synthetic
-            still-camera scan with its truth (validation seed 11, benchmarks/RESULTS.md) they
-            are the points that do not move with the head: PnP on every point followed the
-            head's pitch 0.46× (rotation error 5.5°), on these 0.74× (3.3°).
         detector_ransac_threshold: 0.04 of the short side for detector landmarks (MediaPipe on
             a real face): the average template's proportions differ from a real face's by a
             few percent of the face, more than 0.02 allows (measured on the real selfie).
@@ -124,15 +116,6 @@ class HeadPoseSettings:
     iris_min_confidence: float = 0.3
     min_points: int = 8
     exclude_jaw_contour: bool = False
-    pnp_landmarks: tuple[int, ...] | None = None
-    detector_pnp_landmarks: tuple[int, ...] = (
-        *layouts.NOSE_BRIDGE,
-        *layouts.NOSE_LOWER,
-        *layouts.RIGHT_EYE,
-        *layouts.LEFT_EYE,
-        layouts.MOUTH_OUTER[0],
-        layouts.MOUTH_OUTER[6],
-    )
     stable_landmarks: tuple[int, ...] = (
         0,
         1,
@@ -189,7 +172,6 @@ class HeadPoseSettings:
         return replace(
             self,
             exclude_jaw_contour=True,
-            pnp_landmarks=self.detector_pnp_landmarks,
             ransac_threshold=self.detector_ransac_threshold,
             detector_landmarks=True,
         )

@@ -37,7 +37,7 @@ def _scale_px(settings_px: float, width: int, height: int) -> float:
 
 def pnp_landmark_ids(settings: HeadPoseSettings) -> np.ndarray:
     """The skin landmarks PnP uses (uravatar-70 indices)."""
-    ids = SKIN if settings.pnp_landmarks is None else np.array(sorted(settings.pnp_landmarks))
+    ids = SKIN
     if settings.exclude_jaw_contour:
         ids = np.array([i for i in ids if i not in layouts.JAW])
     return ids
