@@ -47,7 +47,7 @@ def synthesize(root: Path, seed: int, preset: ScalePreset) -> None:
         return
     synth_environment.main(
         [
-            "--name", "sky_sun", "--width", str(preset.environment_width), "--exr", str(env),
+            "--name", "sky_sun", "--seed", "0", "--width", str(preset.environment_width), "--exr", str(env),
             "--preview", str(root / "sky_sun.png"), "--manifest", str(root / "sky_sun.json"),
         ]
     )  # fmt: skip
@@ -73,14 +73,15 @@ def run_path(root: Path, path: str, preset: ScalePreset, with_mesh_track: bool) 
     if not (s / "03_head_pose" / "poses.npz").is_file():
         ingest.main(
             [*common, "--source-kind", source[0], "--source", source[1], "--max-frames",
-             str(preset.ingest_max_frames), "--min-frames", "8", "--out", str(s / "00_ingest")]
+             str(preset.ingest_max_frames), "--min-frames", "8", "--working-pixels",
+             str(preset.phone_width * preset.phone_height), "--out", str(s / "00_ingest")]
         )  # fmt: skip
         landmarks.main(
             [*common, "--ingest", str(s / "00_ingest"), "--min-frames", "8", "--out", str(s / "01_landmarks")]
         )
         colmap.main(
             [*common, "--ingest", str(s / "00_ingest"), "--landmarks", str(s / "01_landmarks"), *template,
-             "--out", str(s / "02_colmap")]
+             "--mask-mode", "static", "--out", str(s / "02_colmap")]
         )  # fmt: skip
         head_pose.main(
             [*common, "--ingest", str(s / "00_ingest"), "--landmarks", str(s / "01_landmarks"),

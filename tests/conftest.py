@@ -94,7 +94,7 @@ def synthesize_environment(folder: Path, name: str, width: int) -> Path:
     exr = folder / f"{name}.exr"
     synth_environment.main(
         [
-            "--name", name, "--width", str(width), "--exr", str(exr),
+            "--name", name, "--seed", "0", "--width", str(width), "--exr", str(exr),
             "--preview", str(folder / f"{name}.png"), "--manifest", str(folder / f"{name}.json"),
         ]
     )  # fmt: skip
@@ -102,17 +102,17 @@ def synthesize_environment(folder: Path, name: str, width: int) -> Path:
 
 
 def synthesize_phone_scan(
-    root: Path, subject: str, seed: int, preset: ScalePreset, threads: int = 2, extra: tuple[str, ...] = ()
+    root: Path, subject: str, seed: int, preset: ScalePreset, threads: int = 2, capture: str = "orbit"
 ) -> Path:
     """sky_sun under ``root`` and one synthetic phone scan of ``subject`` under it in root/phone
-    (``extra``: more synth_phone arguments, e.g. the capture mode), made by the synth steps as the
-    workflow runs them; returns the environment's EXR."""
+    (``capture``: orbit or still_camera), made by the synth steps as the workflow runs them;
+    returns the environment's EXR."""
     from uravatar.steps import synth_phone
 
     env = synthesize_environment(root, "sky_sun", preset.environment_width)
     synth_phone.main(
         [
-            "--subject", subject, "--seed", str(seed), *extra, "--environment", f"sky_sun={env}",
+            "--subject", subject, "--seed", str(seed), "--capture", capture, "--environment", f"sky_sun={env}",
             "--preset-json", preset.to_json(), "--out", str(root / "phone"), "--threads", str(threads),
         ]
     )  # fmt: skip

@@ -215,6 +215,8 @@ def _albedo_args(subject_dir: Path, world: World, out: Path, *extra: str) -> lis
         "--mesh-track",
         str(subject_dir / "04_mesh_track"),
         *_template_args(world),
+        "--min-frames",
+        "8",
         "--out",
         str(out),
         "--threads",
@@ -462,6 +464,8 @@ def test_light_init_refuses_a_reference_from_ground_truth(stages, world, tmp_pat
                 str(stages["subject"] / "05_albedo"),
                 "--reference-environment",
                 str(world.root / "ground_truth" / "environment.exr"),
+                "--count",
+                str(LIGHTS),
                 "--out",
                 str(out),
             ]
@@ -553,6 +557,8 @@ def test_light_init_cli_with_corrupt_lighting_exits_2(stages, tmp_path):
         SUBJECT,
         "--albedo",
         str(albedo),
+        "--count",
+        str(LIGHTS),
         "--out",
         str(out),
     ]

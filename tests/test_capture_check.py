@@ -146,6 +146,8 @@ def _named_by_check_and_by_ingest(clip: Path, name: str, failing: str, tmp_path:
                 "60",
                 "--min-frames",
                 "8",
+                "--working-pixels",
+                "57600",
                 "--out",
                 str(out),
             ]
@@ -184,7 +186,7 @@ def test_a_clip_whose_rotation_flag_was_lost_is_turned_upright(tmp_path, turn, t
     out = tmp_path / "00_ingest"
     ingest.main(
         ["--subject", "turned", "--source-kind", "video", "--source", str(clip), "--max-frames", "24"]
-        + ["--min-frames", "8", "--out", str(out)]
+        + ["--min-frames", "8", "--working-pixels", "57600", "--out", str(out)]
     )
     capture = json.loads((out / "capture.json").read_text())
     assert capture["rotation_deg"] == turn and capture["assessment"]["turned_upright_deg"] == turn
@@ -287,6 +289,8 @@ def test_exif_focal_length_of_stills_becomes_the_intrinsics_moved_with_the_crop(
             "24",
             "--min-frames",
             "8",
+            "--working-pixels",
+            "57600",
             "--out",
             str(out),
         ]

@@ -148,6 +148,8 @@ def test_real_still_clips_are_found_still(tmp_path, clip):
             "24",
             "--min-frames",
             "8",
+            "--working-pixels",
+            "57600",
             "--out",
             str(tmp_path / "00_ingest"),
         ]

@@ -272,6 +272,8 @@ def test_step_writes_every_output_from_the_bundle(sources, tmp_path):
         "3",
         "--sweep-frames",
         "2",
+        "--viewer-frames",
+        "6",
     ]
     with pytest.raises(StageInputError, match="unknown preset environments"):
         export_step.main([*common, "--preset-environments", "moon", "--out", str(tmp_path / "bad")])

@@ -119,6 +119,8 @@ def scan(tmp_path_factory, preset) -> Scan:
             str(preset.ingest_max_frames),
             "--min-frames",
             "8",
+            "--working-pixels",
+            "57600",
             "--out",
             str(subject_dir / "00_ingest"),
             "--threads",
@@ -486,6 +488,8 @@ def test_too_few_valid_frames_fail_without_output(scan, preset, tmp_path):
         str(preset.template_rows),
         "--eye-segments",
         str(preset.eye_segments),
+        "--min-frames",
+        "8",
         "--out",
         str(out),
     ]

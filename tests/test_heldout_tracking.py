@@ -84,6 +84,8 @@ def heldout_capture(tmp_path_factory, micro_preset):
             f"indoor_window={envs['indoor_window']}",
             "--preset-json",
             micro_preset.to_json(),
+            "--capture",
+            "orbit",
             "--out",
             str(out),
             "--threads",

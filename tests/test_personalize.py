@@ -157,7 +157,7 @@ def test_the_finetune_checkpoint_is_tied_to_every_input_folder():
     argv = []
     for action in parser._actions:
         if action.required:
-            value = f"/data/{action.dest}" if action.type is Path else "1"
+            value = f"/data/{action.dest}" if action.type is Path else (action.choices or ["1"])[0]
             argv += [action.option_strings[0], "subject" if action.dest == "subject" else value]
     args = parser.parse_args(argv)
     hashed = {str(p) for p in step._scan_folders(args).values()}

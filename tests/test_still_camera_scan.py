@@ -47,7 +47,7 @@ def preset() -> ScalePreset:
 @pytest.fixture(scope="module")
 def scan(tmp_path_factory, preset) -> dict:
     root = tmp_path_factory.mktemp("still_camera")
-    synthesize_phone_scan(root, SUBJECT, SEED, preset, extra=("--capture", "still_camera"))
+    synthesize_phone_scan(root, SUBJECT, SEED, preset, capture="still_camera")
     s = root / "subjects" / SUBJECT
     template = [
         "--template-columns",
@@ -69,6 +69,8 @@ def scan(tmp_path_factory, preset) -> dict:
             str(preset.ingest_max_frames),
             "--min-frames",
             "8",
+            "--working-pixels",
+            "57600",
             "--out",
             str(s / "00_ingest"),
             "--threads",
@@ -98,6 +100,8 @@ def scan(tmp_path_factory, preset) -> dict:
             "--landmarks",
             str(s / "01_landmarks"),
             *template,
+            "--mask-mode",
+            "static",
             "--out",
             str(s / "02_colmap"),
             "--threads",
@@ -115,6 +119,8 @@ def scan(tmp_path_factory, preset) -> dict:
             "--colmap",
             str(s / "02_colmap"),
             *template,
+            "--min-frames",
+            "8",
             "--out",
             str(s / "03_head_pose"),
             "--threads",

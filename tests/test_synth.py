@@ -51,6 +51,8 @@ def _generate(root: Path, preset: ScalePreset) -> dict[str, Path]:
             f"indoor_window={envs['indoor_window']}",
             "--preset-json",
             preset.to_json(),
+            "--capture",
+            "orbit",
             "--out",
             str(phone),
             "--threads",
@@ -338,6 +340,8 @@ def test_bad_environment_fails_clearly_and_leaves_nothing(tmp_path, micro_preset
                 f"square={square}",
                 "--preset-json",
                 micro_preset.to_json(),
+                "--capture",
+                "orbit",
                 "--out",
                 str(out),
             ]
@@ -356,6 +360,8 @@ def test_bad_environment_fails_clearly_and_leaves_nothing(tmp_path, micro_preset
                 f"gone={tmp_path / 'gone.exr'}",
                 "--preset-json",
                 micro_preset.to_json(),
+                "--capture",
+                "orbit",
                 "--out",
                 str(out),
             ]

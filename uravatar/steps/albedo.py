@@ -50,7 +50,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     add_template_arguments(parser)
     parser.add_argument(
-        "--min-frames", type=int, default=8, help="fewer valid (tracked) frames than this is an error"
+        "--min-frames",
+        required=True,
+        type=int,
+        help="fewer valid (tracked) frames than this is an error",
     )
     parser.add_argument(
         "--expression-tie-weight",

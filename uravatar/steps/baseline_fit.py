@@ -92,7 +92,7 @@ def _parser() -> argparse.ArgumentParser:
     for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init"):
         parser.add_argument(f"--{name}", type=Path, required=True)
     add_template_arguments(parser)
-    parser.add_argument("--iterations", type=int, default=FlareSettings().iterations)
+    parser.add_argument("--iterations", required=True, type=int)
     parser.add_argument("--texture-size", type=int, default=FlareSettings().texture_size)
     parser.add_argument(
         "--hold-out-reenactment",
@@ -100,7 +100,10 @@ def _parser() -> argparse.ArgumentParser:
         help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)",
     )
     parser.add_argument(
-        "--frames", type=int, default=16, help="neutral-orbit frames fitted (spread over the orbit)"
+        "--frames",
+        required=True,
+        type=int,
+        help="neutral-orbit frames fitted (spread over the orbit)",
     )
     parser.add_argument("--out", type=Path, required=True)
     return parser

@@ -42,7 +42,6 @@ from uravatar.capture.colmap_sfm.settings import (
     CAMERA_MODELS,
     COLMAP_LOG_LEVELS,
     MASK_MODES,
-    MASK_STATIC,
     NEUTRAL_SEGMENTS,
     PAIRINGS,
     STAGE,
@@ -67,8 +66,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--landmarks", type=Path, required=True, help="the subject's 01_landmarks folder")
     parser.add_argument(
         "--mask-mode",
+        required=True,
         choices=MASK_MODES,
-        default=MASK_STATIC,
         help="static: ignore the person outside the neutral orbit; head: only the person in the neutral orbit; none",
     )
     parser.add_argument("--camera-model", choices=CAMERA_MODELS, default=defaults.camera_model)

@@ -81,7 +81,11 @@ def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--split", required=True, help="the split's name (validation or test)")
     parser.add_argument(
-        "--eval", type=_named, action="append", default=[], help="SUBJECT=FOLDER of an evaluate output"
+        "--eval",
+        required=True,
+        type=_named,
+        action="append",
+        help="SUBJECT=FOLDER of an evaluate output",
     )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)

@@ -109,30 +109,33 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--light-fit", type=Path, required=True, help="the subject's 08_light_fit folder")
     parser.add_argument(
         "--driver-uv",
-        type=Path,
         default=None,
+        type=Path,
         help="a studio subject's s02_uv folder whose ΔG maps drive the demo",
     )
     parser.add_argument(
         "--preset-environments",
+        required=True,
         nargs="*",
-        default=list(PROCEDURAL_ENVIRONMENTS),
         help="library environments of relit.png",
     )
     parser.add_argument(
-        "--size", type=int, default=192, help="render size (square pixels) of the previews and the bake"
+        "--size",
+        required=True,
+        type=int,
+        help="render size (square pixels) of the previews and the bake",
     )
-    parser.add_argument("--turntable-frames", type=int, default=SequenceSettings.turntable_frames)
+    parser.add_argument("--turntable-frames", required=True, type=int)
     parser.add_argument(
         "--sweep-frames",
+        required=True,
         type=int,
-        default=SequenceSettings.gaze_frames,
         help="frames of each of the gaze and neck sweeps",
     )
     parser.add_argument(
         "--viewer-frames",
+        required=True,
         type=int,
-        default=ViewerSettings.frames,
         help="driving frames the browser viewer can show (about 6.4 MB each)",
     )
     parser.add_argument("--out", type=Path, required=True)

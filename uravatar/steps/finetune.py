@@ -41,7 +41,7 @@ from uravatar.io.manifest import MANIFEST_NAME, StageRun, path_digest
 from uravatar.model import LossWeights
 from uravatar.model.checkpoint import load_prior, with_guide_geometry
 from uravatar.model.config import ModelConfig
-from uravatar.model.prior import GUIDE_DECODED, GUIDE_GEOMETRIES
+from uravatar.model.prior import GUIDE_GEOMETRIES
 from uravatar.personalize.finetune import (
     FREEZABLE,
     FinetuneTask,
@@ -82,11 +82,11 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)",
     )
-    parser.add_argument("--frames", type=int, default=24, help="frames trained on (spread over the scan)")
+    parser.add_argument("--frames", required=True, type=int, help="frames trained on (spread over the scan)")
     parser.add_argument(
         "--image-scale",
+        required=True,
         type=float,
-        default=0.5,
         help="frames are resampled by this for training (0.5: a quarter of the pixels)",
     )
     parser.add_argument(
@@ -97,14 +97,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--ssim-weight",
+        required=True,
         type=float,
-        default=LossWeights().ssim,
         help="weight of 1 - SSIM in L_rec (prior_train.ssim_weight)",
     )
     parser.add_argument(
         "--geometry-weight",
+        required=True,
         type=float,
-        default=FinetuneWeights().geometry,
         help="weight of L_geo, the guide mesh against the tracked meshes (finetune.geometry_weight)",
     )
     parser.add_argument(
@@ -116,8 +116,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--texture-lr-scale",
+        required=True,
         type=float,
-        default=PersonalRates().texture,
         help="train the subject's T_mean at this multiple of --lr (finetune.texture_lr_scale; 0: T_mean fixed, as the paper)",
     )
     parser.add_argument(
@@ -129,7 +129,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--guide-geometry",
-        default=GUIDE_DECODED,
+        required=True,
         choices=GUIDE_GEOMETRIES,
         help="the guide mesh's head from D_g (decoded, the paper) or from each frame's tracked ΔG (tracked; finetune.guide_geometry)",
     )

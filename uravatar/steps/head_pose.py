@@ -42,7 +42,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--colmap", type=Path, default=None, help="the subject's 02_colmap folder (optional)")
     add_template_arguments(parser)
     parser.add_argument(
-        "--min-frames", type=int, default=8, help="fewer frames with valid landmarks than this is an error"
+        "--min-frames",
+        required=True,
+        type=int,
+        help="fewer frames with valid landmarks than this is an error",
     )
     parser.add_argument("--out", type=Path, required=True)
     return parser

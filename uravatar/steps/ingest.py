@@ -48,10 +48,16 @@ def _parser() -> argparse.ArgumentParser:
         "--source", type=Path, required=True, help="bundle folder, video file or stills folder"
     )
     parser.add_argument(
-        "--max-frames", type=int, default=DEFAULTS["max_frames"], help="cap on selected frames (= time bins)"
+        "--max-frames",
+        required=True,
+        type=int,
+        help="cap on selected frames (= time bins)",
     )
     parser.add_argument(
-        "--min-frames", type=int, default=DEFAULTS["min_frames"], help="fewer usable frames fail the stage"
+        "--min-frames",
+        required=True,
+        type=int,
+        help="fewer usable frames fail the stage",
     )
     parser.add_argument(
         "--fps",
@@ -73,8 +79,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--working-pixels",
+        required=True,
         type=int,
-        default=CropSettings().working_pixels,
         help="pixel budget of the face-centred crop of a plain capture (the preset's phone_width x phone_height)",
     )
     parser.add_argument(

@@ -73,15 +73,18 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--prior", type=Path, required=True, help="the prior_train output folder")
     for name in ("ingest", "landmarks", "head-pose", "mesh-track", "uv", "light-init"):
         parser.add_argument(f"--{name}", type=Path, required=True)
-    parser.add_argument("--iterations", type=int, default=LightFitSettings().iterations)
-    parser.add_argument("--smoothness", type=float, default=LightFitSettings().smoothness)
+    parser.add_argument("--iterations", required=True, type=int)
+    parser.add_argument("--smoothness", required=True, type=float)
     parser.add_argument(
         "--hold-out-reenactment",
         action="store_true",
         help="leave the self-reenactment frames out (uravatar.evaluation.reenactment; eval_real renders them)",
     )
     parser.add_argument(
-        "--frames", type=int, default=16, help="neutral-orbit frames fitted (spread over the orbit)"
+        "--frames",
+        required=True,
+        type=int,
+        help="neutral-orbit frames fitted (spread over the orbit)",
     )
     parser.add_argument("--reference-environment", type=Path, default=None)
     parser.add_argument("--out", type=Path, required=True)

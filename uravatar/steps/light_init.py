@@ -41,8 +41,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument(
         "--count",
+        required=True,
         type=int,
-        default=LightInitSettings().count,
         help="number of distant lights (the paper's N = 512)",
     )
     parser.add_argument(

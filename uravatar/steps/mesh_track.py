@@ -50,10 +50,16 @@ def _parser() -> argparse.ArgumentParser:
     add_template_arguments(parser)
     parser.add_argument("--stages", default=",".join(STAGES), help="a prefix of rigid,identity,expression")
     parser.add_argument(
-        "--iterations-scale", type=float, default=1.0, help="multiplies every stage's step count"
+        "--iterations-scale",
+        required=True,
+        type=float,
+        help="multiplies every stage's step count",
     )
     parser.add_argument(
-        "--min-frames", type=int, default=8, help="fewer trackable frames than this is an error"
+        "--min-frames",
+        required=True,
+        type=int,
+        help="fewer trackable frames than this is an error",
     )
     parser.add_argument("--out", type=Path, required=True)
     return parser

@@ -75,14 +75,14 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--checkpoint-every", type=int, required=True)
     parser.add_argument(
         "--ssim-weight",
+        required=True,
         type=float,
-        default=LossWeights().ssim,
         help="weight of 1 - SSIM in L_rec (RGCA's 0.2)",
     )
     parser.add_argument(
         "--lr-final-fraction",
+        required=True,
         type=float,
-        default=1.0,
         help="cosine-decay the lr to this fraction over --steps (1: constant)",
     )
     parser.add_argument("--seed", type=int, default=0)

@@ -44,7 +44,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     add_template_arguments(parser)
     parser.add_argument(
-        "--iterations-scale", type=float, default=1.0, help="multiplies every stage's step count"
+        "--iterations-scale",
+        required=True,
+        type=float,
+        help="multiplies every stage's step count",
     )
     parser.add_argument(
         "--min-frames", type=int, default=3, help="fewer frames with a head pose than this is an error"

@@ -19,7 +19,7 @@ PREVIEW_EXPOSURE = 1.0
 def main(argv: list[str] | None = None) -> None:
     parser = base_parser(__doc__)
     parser.add_argument("--name", required=True, choices=PROCEDURAL_ENVIRONMENTS)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", required=True, type=int)
     parser.add_argument("--width", type=int, required=True)
     parser.add_argument("--exr", type=Path, required=True)
     parser.add_argument("--preview", type=Path, required=True)

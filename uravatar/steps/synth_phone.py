@@ -24,7 +24,6 @@ from uravatar.io.images import read_linear_image, write_exr
 from uravatar.io.manifest import StageRun
 from uravatar.steps._common import add_preset_argument, base_parser, preset_from, run_cli, start
 from uravatar.synth.phone_scan import (
-    CAPTURE_ORBIT,
     CAPTURES,
     PhoneScanSettings,
     render_heldout,
@@ -83,8 +82,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--capture",
+        required=True,
         choices=CAPTURES,
-        default=CAPTURE_ORBIT,
         help="orbit: the phone orbits a still head, then expressions; still_camera: a still phone, the head turns and talks (no segment labels)",
     )
     parser.add_argument("--out", type=Path, required=True)
