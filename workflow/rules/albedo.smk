@@ -13,9 +13,7 @@ rule albedo:
         albedo=directory("results/subjects/{subject}/05_albedo"),
     params:
         step=step_command("albedo"),
-        template_columns=PRESET.template_columns,
-        template_rows=PRESET.template_rows,
-        eye_segments=PRESET.eye_segments,
+        template=TEMPLATE_ARGS,
         min_frames=lookup(dpath="ingest/min_frames", within=config),
     log:
         "logs/albedo/{subject}.log",
@@ -27,6 +25,5 @@ rule albedo:
     shell:
         "{params.step} --subject {wildcards.subject} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --mesh-track {input.mesh_track} "
-        "--template-columns {params.template_columns} --template-rows {params.template_rows} "
-        "--eye-segments {params.eye_segments} --min-frames {params.min_frames} "
+        "{params.template} --min-frames {params.min_frames} "
         "--out {output.albedo} --threads {threads} 2> {log}"

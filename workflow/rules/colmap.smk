@@ -21,9 +21,7 @@ rule colmap:
     params:
         step=step_command("colmap"),
         mask_mode=lookup(dpath="colmap/mask_mode", within=config),
-        template_columns=PRESET.template_columns,
-        template_rows=PRESET.template_rows,
-        eye_segments=PRESET.eye_segments,
+        template=TEMPLATE_ARGS,
     log:
         "logs/colmap/{subject}.log",
     benchmark:
@@ -34,5 +32,4 @@ rule colmap:
     shell:
         "{params.step} --subject {wildcards.subject} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --mask-mode {params.mask_mode} "
-        "--template-columns {params.template_columns} --template-rows {params.template_rows} "
-        "--eye-segments {params.eye_segments} --out {output.colmap} --threads {threads} 2> {log}"
+        "{params.template} --out {output.colmap} --threads {threads} 2> {log}"

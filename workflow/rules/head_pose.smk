@@ -14,9 +14,7 @@ rule head_pose:
         head_pose=directory("results/subjects/{subject}/03_head_pose"),
     params:
         step=step_command("head_pose"),
-        template_columns=PRESET.template_columns,
-        template_rows=PRESET.template_rows,
-        eye_segments=PRESET.eye_segments,
+        template=TEMPLATE_ARGS,
         min_frames=lookup(dpath="ingest/min_frames", within=config),
     log:
         "logs/head_pose/{subject}.log",
@@ -28,6 +26,5 @@ rule head_pose:
     shell:
         "{params.step} --subject {wildcards.subject} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --colmap {input.colmap} "
-        "--template-columns {params.template_columns} --template-rows {params.template_rows} "
-        "--eye-segments {params.eye_segments} --min-frames {params.min_frames} "
+        "{params.template} --min-frames {params.min_frames} "
         "--out {output.head_pose} --threads {threads} 2> {log}"

@@ -14,7 +14,7 @@ rule landmarks:
         ),
     params:
         step=step_command("landmarks"),
-        min_frames=config["ingest"]["min_frames"],
+        min_frames=lookup(dpath="ingest/min_frames", within=config),
     log:
         "logs/landmarks/{subject}.log",
     benchmark:

@@ -20,9 +20,7 @@ rule mesh_track:
         ),
     params:
         step=step_command("mesh_track"),
-        template_columns=PRESET.template_columns,
-        template_rows=PRESET.template_rows,
-        eye_segments=PRESET.eye_segments,
+        template=TEMPLATE_ARGS,
         iterations_scale=lookup(dpath="mesh_track/iterations_scale", within=config),
         min_frames=lookup(dpath="ingest/min_frames", within=config),
     log:
@@ -35,6 +33,5 @@ rule mesh_track:
     shell:
         "{params.step} --subject {wildcards.subject} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --head-pose {input.head_pose} "
-        "--template-columns {params.template_columns} --template-rows {params.template_rows} "
-        "--eye-segments {params.eye_segments} --iterations-scale {params.iterations_scale} "
+        "{params.template} --iterations-scale {params.iterations_scale} "
         "--min-frames {params.min_frames} --out {output.mesh_track} --threads {threads} 2> {log}"

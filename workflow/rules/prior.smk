@@ -14,7 +14,7 @@ rule prior_train:
         launcher=get_prior_launcher,
         subjects=get_prior_subject_args("train"),
         template=TEMPLATE_ARGS,
-        preset=config["scale"],
+        preset=lookup(dpath="scale", within=config),
         gaussian_map=GAUSSIAN_MAP_ARGS,
         steps=lookup(dpath="prior_train/steps", within=config),
         batch_size=lookup(dpath="prior_train/batch_size", within=config),
