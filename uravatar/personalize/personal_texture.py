@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from uravatar.io.images import read_exr, write_exr
 from uravatar.model.config import ModelConfig
-from uravatar.model.prior import PriorOutput, UniversalPrior
+from uravatar.model.prior import IdentityCode, UniversalPrior
 from uravatar.model.template import PriorTemplate
 
 PARAMETER = "personal_t_mean"
@@ -29,33 +29,16 @@ T_MEAN_FILE = "t_mean.exr"
 
 class PersonalizedPrior(UniversalPrior):
     """A ``UniversalPrior`` whose T_mean is a parameter (``personal_t_mean``, [1, 3, S, S])
-    initialised from the subject's map; ``forward`` ignores the T_mean it is given."""
+    initialised from the subject's map; its identity encoding ignores the T_mean it is given."""
 
     def __init__(self, config: ModelConfig, template: PriorTemplate, t_mean: Tensor) -> None:
         super().__init__(config, template)
         self.personal_t_mean = nn.Parameter(t_mean.detach().clone().reshape(1, *t_mean.shape[-3:]))
 
-    def forward(
-        self,
-        t_mean: Tensor,
-        g_mean: Tensor,
-        delta_g: Tensor,
-        gaze: Tensor,
-        neck: Tensor,
-        camera_center: Tensor,
-        sample: bool | None = None,
-        noise: Tensor | None = None,
-    ) -> PriorOutput:
-        return super().forward(
-            self.personal_t_mean.expand_as(t_mean),
-            g_mean,
-            delta_g,
-            gaze,
-            neck,
-            camera_center,
-            sample=sample,
-            noise=noise,
-        )
+    def encode_identity(
+        self, t_mean: Tensor, g_mean: Tensor, t_eye: Tensor | None = None, g_eye: Tensor | None = None
+    ) -> IdentityCode:
+        return super().encode_identity(self.personal_t_mean.expand_as(t_mean), g_mean, t_eye, g_eye)
 
 
 def split_personal_state(state: dict[str, Tensor]) -> tuple[dict[str, Tensor], np.ndarray | None]:

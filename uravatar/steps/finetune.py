@@ -334,13 +334,10 @@ def main(argv: list[str] | None = None) -> None:
         run.figures.update(
             frame_l1_prior=l1_before,
             frame_l1_finetuned=l1_after,
-            steps=result.steps,
+            **result.figures(),
             frames=int(subject.count),
             l1_first=first["l1"],
             l1_last=last["l1"],
-            final_loss=result.final_loss,
-            smoothed_final_loss=result.smoothed_final_loss,
-            resumed_from=result.resumed_from,
             perceptual=task.perceptual_kind,
         )
         run.write(tmp / MANIFEST_NAME)

@@ -199,12 +199,9 @@ def main(argv: list[str] | None = None) -> None:
         with atomic_directory(args.out) as tmp:
             _write(tmp, args, run, result, description)
             run.figures.update(
-                steps=result.steps,
+                **result.figures(),
                 samples=corpus.count,
                 subjects=len(corpus.subjects),
-                final_loss=result.final_loss,
-                smoothed_final_loss=result.smoothed_final_loss,
-                resumed_from=result.resumed_from,
                 processes=context.world_size,
             )
             run.write(tmp / MANIFEST_NAME)

@@ -77,3 +77,12 @@ class TrainResult:
     history: list[dict[str, float]] = field(repr=False)
     resumed_from: int | None
     model: nn.Module = field(repr=False)
+
+    def figures(self) -> dict:
+        """The run's headline figures for a stage manifest."""
+        return {
+            "steps": self.steps,
+            "final_loss": self.final_loss,
+            "smoothed_final_loss": self.smoothed_final_loss,
+            "resumed_from": self.resumed_from,
+        }
