@@ -28,7 +28,7 @@ rule colmap:
         "results/benchmarks/colmap/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --mask-mode {params.mask_mode} "

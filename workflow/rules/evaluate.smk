@@ -65,7 +65,7 @@ rule evaluate:
         "results/benchmarks/evaluate/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --model {input.model} "
         "--zero-shot-model {input.zero_shot} --baseline {input.baseline} --ingest {input.ingest} "
@@ -129,7 +129,7 @@ rule eval_real:
         "results/benchmarks/eval_real/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --model {input.model} "
         "--zero-shot-model {input.zero_shot} --baseline {input.baseline} --ingest {input.ingest} "

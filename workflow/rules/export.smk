@@ -19,7 +19,7 @@ rule export:
         ),
     params:
         step=step_command("export"),
-        environments=lambda wildcards: " ".join(config["export"]["environments"]),
+        environments=lookup(dpath="export/environments", within=config),
         size=lookup(dpath="export/size", within=config),
         turntable_frames=lookup(dpath="export/turntable_frames", within=config),
         sweep_frames=lookup(dpath="export/sweep_frames", within=config),
@@ -30,7 +30,7 @@ rule export:
         "results/benchmarks/export/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --model {input.model} --uv {input.uv} "
         "--light-fit {input.light_fit} --driver-uv {input.driver_uv} "

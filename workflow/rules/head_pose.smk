@@ -22,7 +22,7 @@ rule head_pose:
         "results/benchmarks/head_pose/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --colmap {input.colmap} "

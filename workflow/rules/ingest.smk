@@ -22,7 +22,7 @@ rule ingest:
         "results/benchmarks/ingest/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --source-kind {params.kind} "
         "--source {params.source:q} --max-frames {params.max_frames} "

@@ -21,7 +21,7 @@ rule landmarks:
         "results/benchmarks/landmarks/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --ingest {input.ingest} "
         "--min-frames {params.min_frames} --out {output.landmarks} --threads {threads} 2> {log}"

@@ -29,7 +29,7 @@ rule mesh_track:
         "results/benchmarks/mesh_track/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --head-pose {input.head_pose} "

@@ -35,7 +35,7 @@ rule light_fit:
         "results/benchmarks/light_fit/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --prior {input.prior} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "
@@ -85,7 +85,7 @@ rule finetune:
         "results/benchmarks/finetune/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --prior {input.prior} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "

@@ -60,7 +60,7 @@ rule prior_evaluate:
         "results/benchmarks/prior_evaluate/evaluate.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --prior {input.prior} {params.subjects} --out {output.evaluation} "
         "--threads {threads} 2> {log}"

@@ -20,7 +20,7 @@ rule studio_track:
         "results/benchmarks/studio_track/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --capture {params.capture} {params.template} "
         "--iterations-scale {params.iterations_scale} --out {output.track} --threads {threads} 2> {log}"

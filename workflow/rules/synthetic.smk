@@ -52,7 +52,7 @@ rule synth_phone:
         "results/benchmarks/synth_phone/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --seed {params.seed} --capture {params.capture} "
         "--environment {params.environment} {params.heldout} --preset-json {params.preset:q} "
@@ -81,7 +81,7 @@ rule synth_studio:
         "results/benchmarks/synth_studio/{subject}.tsv"
     conda:
         ENV
-    threads: config["threads"]
+    threads: lookup(dpath="threads", within=config)
     shell:
         "{params.step} --subject {wildcards.subject} --seed {params.seed} "
         "--preset-json {params.preset:q} --out {params.out} --threads {threads} 2> {log}"
