@@ -19,15 +19,14 @@ COMMAND = re.compile(r"-m uravatar\.steps\.(\w+) (.*?)(?: 2> \S+)?$")
 SHARED = {"--threads"}
 # Options a rule leaves out for some subjects, where the step's default then holds.
 CONDITIONAL = {("synth_phone", "--heldout")}  # a subject without held-out environments
-REAL_CLIP = REPO.parent / "shared" / "data" / "real" / "selfie_turns.mp4"
 
 
 def _planned_options(tmp_path) -> dict[str, set[str]]:
     """Step name → the options every planned job of it passes (over the main job and a video
     subject); an option only some jobs pass (a reference environment that only a synthetic
     subject has) may keep its default."""
-    clip = REAL_CLIP if REAL_CLIP.is_file() else tmp_path / "clip.mp4"
-    clip.touch(exist_ok=True)  # a dry run reads no input
+    clip = tmp_path / "clip.mp4"
+    clip.touch()  # a dry run reads no input (touching a shared clip would make every workflow rerun it)
     subjects = (REPO / "config" / "subjects.tsv").read_text().rstrip(
         "\n"
     ) + f"\nclip\tvideo\t{clip}\t0\tsky_sun\t\n"
@@ -69,7 +68,7 @@ def test_every_option_the_workflow_always_passes_is_required_by_the_step(tmp_pat
         for action in _step_parser(step, monkeypatch)._actions:
             name = max(action.option_strings, key=len, default="")
             flag = isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction))
-            optional_input = action.default is None  # no such input (a folder), not a value
+            optional_input = action.default is None  # absent: no such folder, or the preset's own value
             if (
                 name in options - SHARED
                 and not (action.required or flag or optional_input)

@@ -109,8 +109,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--light-fit", type=Path, required=True, help="the subject's 08_light_fit folder")
     parser.add_argument(
         "--driver-uv",
-        default=None,
         type=Path,
+        default=None,
         help="a studio subject's s02_uv folder whose ΔG maps drive the demo",
     )
     parser.add_argument(
