@@ -13,6 +13,15 @@ studio: config/studio.tsv
 # by side on a 2-core machine instead.
 threads: 1
 
+# The synthetic world's renderer: rasterized (Lambert + GGX + shadow maps + irradiance
+# diffusion: fast, and nearly the FLARE-style baseline's own model) or path_traced (Mitsuba 3:
+# subsurface scattering, interreflection and occlusion under the whole environment map, which
+# a BRDF on a mesh cannot represent; seconds per image, too slow for the demo's budget:
+# benchmarks/RESULTS.md, "Path-traced ground truth").
+synthetic:
+  light_transport: rasterized
+  path_traced_spp: 64
+
 # Frame selection of phone scans (the cap on selected frames is the preset's ingest_max_frames).
 ingest:
   min_frames: 8

@@ -63,7 +63,8 @@ from uravatar.io.color import linear_to_srgb_uint8, srgb_uint8_to_linear
 from uravatar.io.images import read_exr
 from uravatar.render.environments import procedural_environment
 from uravatar.render.lighting import fibonacci_sphere, project_envmap_to_sh, sh_irradiance
-from uravatar.synth.phone_scan import HEAD_CENTRE, PhoneScanSettings, environment_lights, sensor_noise
+from uravatar.synth.light_transport import environment_lights
+from uravatar.synth.phone_scan import HEAD_CENTRE, PhoneScanSettings, sensor_noise
 from uravatar.synth.render_gt import GroundTruthRenderer, RenderSettings
 from uravatar.synth.subject import auto_exposure, build_subject
 

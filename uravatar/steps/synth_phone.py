@@ -23,6 +23,7 @@ from uravatar.io.errors import StageInputError
 from uravatar.io.images import read_linear_image, write_exr
 from uravatar.io.manifest import StageRun
 from uravatar.steps._common import add_preset_argument, base_parser, preset_from, run_cli, start
+from uravatar.synth.light_transport import LIGHT_TRANSPORTS, LightTransport
 from uravatar.synth.phone_scan import (
     CAPTURES,
     PhoneScanSettings,
@@ -86,6 +87,18 @@ def _parser() -> argparse.ArgumentParser:
         choices=CAPTURES,
         help="orbit: the phone orbits a still head, then expressions; still_camera: a still phone, the head turns and talks (no segment labels)",
     )
+    parser.add_argument(
+        "--light-transport",
+        choices=LIGHT_TRANSPORTS,
+        default=LightTransport().kind,
+        help="rasterized: the fast ground truth; path_traced: Mitsuba 3 with subsurface scattering and interreflection",
+    )
+    parser.add_argument(
+        "--path-traced-spp",
+        type=int,
+        default=LightTransport().samples_per_pixel,
+        help="samples per pixel of the path-traced ground truth",
+    )
     parser.add_argument("--out", type=Path, required=True)
     add_preset_argument(parser)
     return parser
@@ -95,7 +108,8 @@ def main(argv: list[str] | None = None) -> None:
     args = _parser().parse_args(argv)
     log = start(args, STAGE)
     preset = preset_from(args)
-    settings = PhoneScanSettings(capture=args.capture)
+    transport = LightTransport(args.light_transport, args.path_traced_spp)
+    settings = PhoneScanSettings(capture=args.capture, light_transport=transport)
     env_name, env_path = args.environment
     run = StageRun(
         stage=STAGE,
@@ -139,7 +153,7 @@ def main(argv: list[str] | None = None) -> None:
         heldout_previews = []
         exposures = {}
         for name, henv in tqdm(heldout, desc=f"{args.subject} held-out relighting", mininterval=2.0):
-            frames_h, exposure = render_heldout(subject, henv, preset, settings.exposure_target)
+            frames_h, exposure = render_heldout(subject, henv, preset, settings.exposure_target, transport)
             heldout_previews.append(
                 write_heldout(
                     tmp / "heldout" / name,

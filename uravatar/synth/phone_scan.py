@@ -19,10 +19,9 @@ import torch
 from uravatar.config import ScalePreset
 from uravatar.geometry.camera import PinholeCamera, intrinsics_from_fov
 from uravatar.headmodel.rig import EXPRESSIONS, Pose
-from uravatar.render.environments import DirectionalLights, median_cut_lights
 from uravatar.render.latlong import sample_latlong
 from uravatar.synth.background import Room, build_room
-from uravatar.synth.render_gt import GroundTruthRenderer, Lights, RenderSettings
+from uravatar.synth.light_transport import FrameRenderer, LightTransport
 from uravatar.synth.subject import Subject, auto_exposure, project_landmarks
 
 HEAD_CENTRE = np.array([0.0, 0.0, 0.01])
@@ -46,6 +45,8 @@ class PhoneScanSettings:
             width), as a detector would have.
         room_texture_size: wall texture resolution.
         capture: "orbit" or "still_camera" (CAPTURES).
+        light_transport: the renderer of every frame (light_transport.py; rasterized by
+            default, path_traced for a ground truth that a BRDF on a mesh cannot represent).
     """
 
     fov_y_deg: float = 62.0
@@ -58,6 +59,7 @@ class PhoneScanSettings:
     landmark_noise_px: float = 0.8
     room_texture_size: int = 512
     capture: str = "orbit"
+    light_transport: LightTransport = LightTransport()
 
 
 def _smooth_noise(rng: np.random.Generator, n: int, knots: int) -> np.ndarray:
@@ -184,11 +186,6 @@ def expression_poses(n_orbit: int, n_expr: int) -> list[Pose]:
     return poses
 
 
-def environment_lights(env: np.ndarray, count: int) -> Lights:
-    lights: DirectionalLights = median_cut_lights(env, count)
-    return Lights("directional", lights.directions, lights.irradiance)
-
-
 @dataclass
 class PhoneFrame:
     """One rendered phone frame: linear rgb [H, W, 3] (exposed, before noise), alpha [H, W],
@@ -219,10 +216,7 @@ def render_phone_scan(
         if still
         else expression_poses(preset.neutral_frames, preset.expression_frames)
     )
-    lights = environment_lights(env, preset.environment_lights)
-    renderer = GroundTruthRenderer(
-        subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size)
-    )
+    renderer = FrameRenderer(subject.maps, env, preset, settings.light_transport)
     room = build_room(
         seed, settings.room_texture_size, brightness=np.median(env.reshape(-1, 3), axis=0) * 1.5
     )
@@ -232,7 +226,7 @@ def render_phone_scan(
         neutral = i < preset.neutral_frames and not still
         if lit is None or not neutral:
             mesh, landmarks3d = subject.scene(pose)
-            lit = renderer.light(mesh, lights)
+            lit = renderer.light(mesh)
         result = renderer.render(lit, cam, room.radiance)
         if exposure is None:
             exposure = auto_exposure(result.rgb, result.alpha, settings.exposure_target)
@@ -320,20 +314,21 @@ class HeldoutFrame:
 
 
 def render_heldout(
-    subject: Subject, env: np.ndarray, preset: ScalePreset, exposure_target: float
+    subject: Subject,
+    env: np.ndarray,
+    preset: ScalePreset,
+    exposure_target: float,
+    transport: LightTransport = LightTransport(),
 ) -> tuple[list[HeldoutFrame], float]:
     """All views × frames of one held-out environment, with the environment as background.
     Returns the frames and the exposure applied (a camera setting the capture records)."""
-    lights = environment_lights(env, preset.environment_lights)
-    renderer = GroundTruthRenderer(
-        subject.maps, RenderSettings(supersample=preset.supersample, shadow_map_size=preset.shadow_map_size)
-    )
+    renderer = FrameRenderer(subject.maps, env, preset, transport)
     background = lambda origin, dirs: sample_latlong(env, dirs)  # noqa: E731
     frames: list[HeldoutFrame] = []
     exposure = None
     for f, pose in enumerate(heldout_poses(preset.heldout_frames)):
         mesh, landmarks3d = subject.scene(pose)
-        lit = renderer.light(mesh, lights)
+        lit = renderer.light(mesh)
         for v, cam in enumerate(heldout_cameras(preset)):
             result = renderer.render(lit, cam, background)
             if exposure is None:

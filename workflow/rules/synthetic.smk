@@ -45,6 +45,8 @@ rule synth_phone:
         environment=get_phone_environment_arg,
         heldout=get_heldout_args,
         preset=PRESET_JSON,
+        transport=lookup(dpath="synthetic/light_transport", within=config),
+        spp=lookup(dpath="synthetic/path_traced_spp", within=config),
         out=lambda wildcards, output: Path(output.manifest).parent,
     log:
         "logs/synth_phone/{subject}.log",
@@ -56,6 +58,7 @@ rule synth_phone:
     shell:
         "{params.step} --subject {wildcards.subject} --seed {params.seed} --capture {params.capture} "
         "--environment {params.environment} {params.heldout} --preset-json {params.preset:q} "
+        "--light-transport {params.transport} --path-traced-spp {params.spp} "
         "--out {params.out} --threads {threads} 2> {log}"
 
 

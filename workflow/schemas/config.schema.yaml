@@ -21,6 +21,22 @@ properties:
     type: integer
     minimum: 1
     default: 1
+  synthetic:
+    description: how the synthetic world renders its captures
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      light_transport:
+        description: "rasterized (Lambert + GGX + shadow maps, fast) or path_traced (Mitsuba 3: subsurface scattering, interreflection, occlusion; seconds per image)"
+        type: string
+        enum: [rasterized, path_traced]
+        default: rasterized
+      path_traced_spp:
+        description: "samples per pixel of the path-traced ground truth"
+        type: integer
+        minimum: 1
+        default: 64
   ingest:
     description: frame selection of phone scans
     type: object
