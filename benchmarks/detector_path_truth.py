@@ -54,6 +54,7 @@ def synthesize(root: Path, seed: int, preset: ScalePreset) -> None:
     synth_phone.main(
         [
             "--subject", SUBJECT, "--seed", str(seed), "--capture", "still_camera",
+            "--light-transport", "rasterized", "--path-traced-spp", "64",
             "--environment", f"sky_sun={env}", "--preset-json", preset.to_json(),
             "--out", str(root / "phone"), "--threads", "2",
         ]

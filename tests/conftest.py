@@ -113,6 +113,7 @@ def synthesize_phone_scan(
     synth_phone.main(
         [
             "--subject", subject, "--seed", str(seed), "--capture", capture, "--environment", f"sky_sun={env}",
+            "--light-transport", "rasterized", "--path-traced-spp", "64",
             "--preset-json", preset.to_json(), "--out", str(root / "phone"), "--threads", str(threads),
         ]
     )  # fmt: skip

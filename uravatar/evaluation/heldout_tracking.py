@@ -42,17 +42,20 @@ from uravatar.tracking.settings import MeshTrackSettings
 IMAGE_PATTERN = "images/cam{camera}/{frame:06d}.exr"
 
 
-def heldout_tracker_settings(landmark_source: str) -> MeshTrackSettings:
+def heldout_tracker_settings(landmark_source: str, iterations_scale: float = 1.0) -> MeshTrackSettings:
     """Provided landmarks: studio s01_track's settings (the points are consistent across views).
     MediaPipe's: 04_mesh_track's settings for detector landmarks (a one-sided contour, the
     expression prior), with the calibrated poses fixed and no temporal terms (held-out times are
     independent expressions), because MediaPipe's jaw outline slides with the view and the
     studio settings, which trust it, fold the face (measured: 21 mm rms from the tracked scan's
-    neutral on a neutral held-out frame, against 8 mm with these)."""
+    neutral on a neutral held-out frame, against 8 mm with these). `iterations_scale` scales
+    every stage's steps, as mesh_track.iterations_scale does 04_mesh_track's."""
     if landmark_source == "provided":
-        return studio_track_settings()
+        return studio_track_settings(iterations_scale)
+    base = MeshTrackSettings().for_landmark_source("mediapipe")
     return replace(
-        MeshTrackSettings().for_landmark_source("mediapipe"),
+        base,
+        iterations={k: max(1, round(v * iterations_scale)) if v else 0 for k, v in base.iterations.items()},
         lr_pose=0.0,
         w_code_temporal=0.0,
         w_pose_temporal=0.0,
@@ -62,11 +65,13 @@ def heldout_tracker_settings(landmark_source: str) -> MeshTrackSettings:
 @dataclass(frozen=True)
 class HeldoutTrackingSettings:
     """Fields: landmarks (01_landmarks' detector settings, for captures without provided
-    landmarks); pose (studio s01_track's triangulation settings). The tracker's settings follow
-    the landmarks' source (``heldout_tracker_settings``)."""
+    landmarks); pose (studio s01_track's triangulation settings); iterations_scale (of the
+    tracker's steps). The tracker's settings follow the landmarks' source
+    (``heldout_tracker_settings``)."""
 
     landmarks: LandmarkSettings = field(default_factory=LandmarkSettings)
     pose: StudioPoseSettings = field(default_factory=StudioPoseSettings)
+    iterations_scale: float = 1.0
 
 
 @dataclass
@@ -230,7 +235,7 @@ def track_heldout(
             "check the held-out capture's framing and exposure, or regenerate the synthetic subject",
         )
     inputs, folded = fold_views(bundle, poses, np.arange(T), images, masks)
-    result = track_mesh(inputs, template, heldout_tracker_settings(source))
+    result = track_mesh(inputs, template, heldout_tracker_settings(source, settings.iterations_scale))
     report = tracking_report(result, template, inputs)
     first_view = [folded.observation(k, 0) for k in range(T)]
     figures = {

@@ -55,7 +55,13 @@ from uravatar.evaluation.heldout_render import (
     render_baseline,
     render_ours,
 )
-from uravatar.evaluation.heldout_tracking import PlacedState, TrackedHeldout, place_state, track_heldout
+from uravatar.evaluation.heldout_tracking import (
+    HeldoutTrackingSettings,
+    PlacedState,
+    TrackedHeldout,
+    place_state,
+    track_heldout,
+)
 from uravatar.evaluation.paired_differences import (
     compare_methods,
     differences_figures,
@@ -118,6 +124,12 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--truth", type=Path, required=True, help="the synthetic subject's ground_truth folder"
     )
+    parser.add_argument(
+        "--iterations-scale",
+        type=float,
+        required=True,
+        help="scales the held-out tracker's steps (the workflow's mesh_track.iterations_scale)",
+    )
     parser.add_argument("--out", type=Path, required=True)
     return parser
 
@@ -148,12 +160,18 @@ def track_environments(
     environments: list[HeldoutEnvironment],
     template,
     world_to_body: Rigid,
-    subject: str,
+    args: argparse.Namespace,
     log,
 ) -> tuple[dict[str, TrackedHeldout], list[PlacedState]]:
-    """The pipeline's tracking of every held-out capture and each image's placed state; warns
-    where the tracking is far from the truth."""
-    tracked = {env.name: track_heldout(d, template, subject, STAGE) for d, env in zip(env_dirs, environments)}
+    """The pipeline's tracking of every held-out capture (args: the subject, the tracker's
+    iterations scale) and each image's placed state; warns where the tracking is far from the
+    truth."""
+    subject = args.subject
+    settings = HeldoutTrackingSettings(iterations_scale=args.iterations_scale)
+    tracked = {
+        env.name: track_heldout(d, template, subject, STAGE, settings)
+        for d, env in zip(env_dirs, environments)
+    }
     images = [im for env in environments for im in env.images]
     forward = Avatar.forward_gaze().numpy()
     states = [
@@ -276,7 +294,7 @@ def main(argv: list[str] | None = None) -> None:
     baseline = load_flare(args.baseline, STAGE, args.subject)
     masks = [face_mask(im, template) for im in images]
     targets = [im.image.astype(np.float64) for im in images]
-    tracked, states = track_environments(env_dirs, environments, template, world_to_body, args.subject, log)
+    tracked, states = track_environments(env_dirs, environments, template, world_to_body, args, log)
     renders = render_methods(avatars, baseline, template, environments, states)
 
     pipeline = [BASELINE] + [name for name, _ in models][::-1]

@@ -90,13 +90,13 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--light-transport",
         choices=LIGHT_TRANSPORTS,
-        default=LightTransport().kind,
+        required=True,
         help="rasterized: the fast ground truth; path_traced: Mitsuba 3 with subsurface scattering and interreflection",
     )
     parser.add_argument(
         "--path-traced-spp",
         type=int,
-        default=LightTransport().samples_per_pixel,
+        required=True,
         help="samples per pixel of the path-traced ground truth",
     )
     parser.add_argument("--out", type=Path, required=True)

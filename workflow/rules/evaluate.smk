@@ -59,6 +59,7 @@ rule evaluate:
         ),
     params:
         step=step_command("evaluate"),
+        iterations_scale=lookup(dpath="mesh_track/iterations_scale", within=config),
     log:
         "logs/evaluate/{subject}.log",
     benchmark:
@@ -70,8 +71,8 @@ rule evaluate:
         "{params.step} --subject {wildcards.subject} --model {input.model} "
         "--zero-shot-model {input.zero_shot} --baseline {input.baseline} --ingest {input.ingest} "
         "--mesh-track {input.mesh_track} --uv {input.uv} --light-fit {input.light_fit} "
-        "--heldout {input.heldout} --truth {input.truth} --out {output.evaluation} "
-        "--threads {threads} 2> {log}"
+        "--heldout {input.heldout} --truth {input.truth} --iterations-scale {params.iterations_scale} "
+        "--out {output.evaluation} --threads {threads} 2> {log}"
 
 
 rule eval_pooled:
