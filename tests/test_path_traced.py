@@ -37,7 +37,7 @@ from uravatar.synth.path_traced import (  # noqa: E402
     single_scattering_albedo,
 )
 
-FAST = PathTracedSettings(samples_per_pixel=64, max_depth=16, medium_grid=24)
+FAST = PathTracedSettings(samples_per_pixel=64, max_depth=16, medium_voxel_mm=8.0)
 
 
 def _smooth_environment(height: int = 32) -> np.ndarray:

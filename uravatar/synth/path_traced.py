@@ -33,7 +33,10 @@ from uravatar.render.latlong import sample_latlong
 from uravatar.synth.render_gt import Background, RenderResult, SceneMesh
 from uravatar.synth.textures import MaterialMaps
 
-SKIN_IOR = 1.4
+# barycentric coordinates of the surface samples whose albedo colours the skin's medium
+SURFACE_SAMPLES = np.array(
+    [[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]]
+)
 CORNEA_IOR = 1.376
 
 
@@ -49,7 +52,7 @@ class PathTracedSettings:
             makes the tracer's heterogeneous medium an order of magnitude slower).
         boundary_transmission: fraction of light that crosses the skin boundary where the
             scatter map is 1 (the rest meets its diffuse + specular surface).
-        medium_grid: voxels per axis of the skin medium's albedo grid.
+        medium_voxel_mm: voxel side of the skin medium's albedo grid, in millimetres.
         environment_height: rows of the lat-long map handed to the tracer (its columns are twice
             that); the environment's own resolution is resampled to it.
         eye_supersample: supersampling of the rasterized eye-coverage mask.
@@ -60,7 +63,7 @@ class PathTracedSettings:
     max_depth: int = 32
     mean_free_path_mm: float = 2.0
     boundary_transmission: float = 0.8
-    medium_grid: int = 48
+    medium_voxel_mm: float = 3.0
     environment_height: int = 64
     eye_supersample: int = 2
     seed: int = 0
@@ -242,18 +245,25 @@ class PathTracedRenderer:
 
     def _medium(self, mesh: SceneMesh, skin_faces: np.ndarray) -> dict:
         """A medium of constant extinction whose albedo at each point is the single-scattering
-        albedo of the nearest skin vertex's albedo (a voxel grid over the head's box)."""
+        albedo of the nearest skin surface sample's albedo (four samples per face, so texture
+        detail finer than the vertices survives; a voxel grid over the skin's box)."""
         mi = _mitsuba()
         s = self.settings
-        used = np.unique(mesh.faces[skin_faces].ravel())
-        points = mesh.vertices[used]
-        texel = _texel_albedo(self.maps.albedo, mesh.uv[used])
+        corners = mesh.faces[skin_faces]
+        points = np.einsum("sk,fkc->fsc", SURFACE_SAMPLES, mesh.vertices[corners]).reshape(-1, 3)
+        uv = np.einsum("sk,fkc->fsc", SURFACE_SAMPLES, mesh.uv[corners]).reshape(-1, 2)
+        texel = _texel_albedo(self.maps.albedo, uv)
         low, high = points.min(0) - 1e-3, points.max(0) + 1e-3
-        n = s.medium_grid
-        axes = [np.linspace(low[k], high[k], n) for k in range(3)]
+        counts = np.maximum(np.ceil((high - low) / (s.medium_voxel_mm / 1000.0)).astype(int), 2)
+        axes = [np.linspace(low[k], high[k], counts[k]) for k in range(3)]
         zz, yy, xx = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
-        _, nearest = cKDTree(points).query(np.stack([xx, yy, zz], -1).reshape(-1, 3))
-        grid = single_scattering_albedo(texel[nearest]).reshape(n, n, n, 3).astype(np.float32)
+        # voxels deeper than a few diffusion lengths are seldom reached: the skin's median albedo
+        # there (and an unbounded nearest-point search through them costs seconds)
+        _, nearest = cKDTree(points).query(
+            np.stack([xx, yy, zz], -1).reshape(-1, 3), distance_upper_bound=0.02
+        )
+        colour = np.vstack([texel, np.median(texel, axis=0, keepdims=True)])
+        grid = single_scattering_albedo(colour[nearest]).reshape(*zz.shape, 3).astype(np.float32)
         extinction = np.ones((2, 2, 2, 1), np.float32)
         to_world = mi.ScalarTransform4f().translate(low.tolist()).scale((high - low).tolist())
         return {
