@@ -78,10 +78,21 @@ class TracedFrame:
 
 
 @lru_cache(maxsize=1)
-def _mitsuba():
+def _mitsuba_module():
     import mitsuba as mi
 
     mi.set_variant("scalar_rgb")
+    return mi
+
+
+def _mitsuba():
+    """Mitsuba in its CPU variant, its thread pool sized as torch's (the step's --threads and
+    the suite's cap), so a one-thread step does not take every core."""
+    import drjit as dr
+
+    mi = _mitsuba_module()
+    if dr.thread_count() != torch.get_num_threads():
+        dr.set_thread_count(torch.get_num_threads())
     return mi
 
 
