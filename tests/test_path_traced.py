@@ -9,7 +9,6 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from conftest import synthesize_environment
 from uravatar.geometry.camera import PinholeCamera
@@ -21,7 +20,7 @@ from uravatar.render.latlong import latlong_directions, sample_latlong
 from uravatar.steps import synth_phone
 from uravatar.synth.light_transport import environment_lights
 from uravatar.synth.phone_scan import heldout_cameras
-from uravatar.synth.render_gt import GroundTruthRenderer, RenderSettings
+from uravatar.synth.render_gt import GroundTruthRenderer, RenderSettings, pixel_ray_directions
 from uravatar.synth.subject import build_subject
 from uravatar.synth.textures import MaterialMaps
 
@@ -55,16 +54,6 @@ def _camera(width: int, height: int, cx_shift: float = 0.0, target=(0.0, 0.0, 0.
     )
 
 
-def _world_rays(camera: PinholeCamera) -> np.ndarray:
-    cam = camera.to(torch.float64)
-    v, u = torch.meshgrid(
-        torch.arange(cam.height, dtype=torch.float64),
-        torch.arange(cam.width, dtype=torch.float64),
-        indexing="ij",
-    )
-    return F.normalize(cam.pixel_rays(torch.stack([u, v], -1)) @ cam.R, dim=-1).numpy()
-
-
 def test_environment_through_the_camera_matches_our_latlong_lookup():
     """Rendering an empty scene with the environment visible gives each pixel the radiance our
     own lat-long lookup gives its ray: envmap and sensor conventions, principal point included."""
@@ -83,7 +72,9 @@ def test_environment_through_the_camera_matches_our_latlong_lookup():
     }
     scene = _scene_with_sensor(mi, scene_dict, camera, FAST)
     image = np.array(mi.render(scene, seed=0, spp=16), dtype=np.float32)[..., :3]
-    expected = sample_latlong(env, _world_rays(camera).reshape(-1, 3)).reshape(image.shape)
+    expected = sample_latlong(
+        env, pixel_ray_directions(camera.to(torch.float64)).reshape(-1, 3).numpy()
+    ).reshape(image.shape)
     error = np.abs(image - expected).mean() / expected.mean()
     assert error < 0.02, f"environment through the camera differs from our lookup by {error:.3f}"
 

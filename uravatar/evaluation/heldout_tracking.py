@@ -52,10 +52,8 @@ def heldout_tracker_settings(landmark_source: str, iterations_scale: float = 1.0
     every stage's steps, as mesh_track.iterations_scale does 04_mesh_track's."""
     if landmark_source == "provided":
         return studio_track_settings(iterations_scale)
-    base = MeshTrackSettings().for_landmark_source("mediapipe")
     return replace(
-        base,
-        iterations={k: max(1, round(v * iterations_scale)) if v else 0 for k, v in base.iterations.items()},
+        MeshTrackSettings().for_landmark_source("mediapipe").with_iterations_scale(iterations_scale),
         lr_pose=0.0,
         w_code_temporal=0.0,
         w_pose_temporal=0.0,

@@ -70,11 +70,7 @@ def _settings(args: argparse.Namespace) -> MeshTrackSettings:
     the landmarks' source (a detector's landmarks weigh less than provided ones)."""
     defaults = MeshTrackSettings()
     try:
-        settings = replace(
-            defaults,
-            stages=tuple(s for s in args.stages.split(",") if s),
-            iterations={k: max(1, round(v * args.iterations_scale)) for k, v in defaults.iterations.items()},
-        )
+        settings = replace(defaults, stages=tuple(s for s in args.stages.split(",") if s))
     except ValueError as exc:
         raise StageInputError(
             STAGE, args.subject, str(exc), "pass --stages as a prefix of rigid,identity,expression"
@@ -84,7 +80,7 @@ def _settings(args: argparse.Namespace) -> MeshTrackSettings:
         if (args.landmarks / "landmarks.npz").is_file()
         else "provided"
     )
-    return settings.for_landmark_source(landmark_source)
+    return settings.with_iterations_scale(args.iterations_scale).for_landmark_source(landmark_source)
 
 
 def _reject_if_failing(

@@ -40,11 +40,9 @@ class FoldedViews:
 def studio_track_settings(iterations_scale: float = 1.0) -> MeshTrackSettings:
     """The phone tracker's settings with the pose refinement and temporal terms off (studio
     frames are independent expressions, not a video)."""
-    base = MeshTrackSettings()
-    iterations = {"rigid": 0, "identity": 80, "expression": 120}
     return replace(
-        base,
-        iterations={k: max(1, round(v * iterations_scale)) if v else 0 for k, v in iterations.items()},
+        MeshTrackSettings(),
+        iterations={"rigid": 0, "identity": 80, "expression": 120},
         lr_pose=0.0,
         w_code_temporal=0.0,
         w_pose_temporal=0.0,
@@ -52,7 +50,7 @@ def studio_track_settings(iterations_scale: float = 1.0) -> MeshTrackSettings:
         w_contour=0.0,
         w_inside=0.0,
         batch_frames=6,
-    )
+    ).with_iterations_scale(iterations_scale)
 
 
 def fold_views(

@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.rasterizer import rasterize
 from uravatar.render.latlong import sample_latlong
-from uravatar.synth.render_gt import Background, RenderResult, SceneMesh
+from uravatar.synth.render_gt import Background, RenderResult, SceneMesh, pixel_ray_directions
 from uravatar.synth.textures import MaterialMaps
 
 # barycentric coordinates of the surface samples whose albedo colours the skin's medium
@@ -323,20 +323,11 @@ class PathTracedRenderer:
         rgb, alpha = image[..., :3], np.clip(image[..., 3], 0.0, 1.0)
         if background is not None:
             cam = camera.to(torch.float64)
-            rays = F.normalize(cam.pixel_rays(_pixel_grid(camera)) @ cam.R, dim=-1).reshape(-1, 3)
+            rays = pixel_ray_directions(cam).reshape(-1, 3)
             bg = background(cam.center.numpy(), rays.numpy()).reshape(rgb.shape)
             rgb = rgb + (1.0 - alpha[..., None]) * bg.astype(np.float32)
         eye_alpha = _eye_coverage(frame.mesh, camera, s.eye_supersample)
         return RenderResult(rgb.astype(np.float32), alpha.astype(np.float32), eye_alpha)
-
-
-def _pixel_grid(camera: PinholeCamera) -> torch.Tensor:
-    v, u = torch.meshgrid(
-        torch.arange(camera.height, dtype=torch.float64),
-        torch.arange(camera.width, dtype=torch.float64),
-        indexing="ij",
-    )
-    return torch.stack([u, v], -1)
 
 
 def _scene_with_sensor(mi, scene_dict: dict, camera: PinholeCamera, settings: PathTracedSettings):

@@ -145,7 +145,7 @@ def _sample(texture: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(img, grid, mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0].T
 
 
-def _pixel_rays(camera: PinholeCamera) -> torch.Tensor:
+def pixel_ray_directions(camera: PinholeCamera) -> torch.Tensor:
     """[H, W, 3] world-space unit ray directions through pixel centres."""
     dtype = camera.K.dtype
     v, u = torch.meshgrid(
@@ -297,7 +297,7 @@ class GroundTruthRenderer:
             height, width = cam.height, cam.width
             image = torch.zeros(height * width, 3, dtype=self.dtype)
             if background is not None:
-                rays = _pixel_rays(cam).reshape(-1, 3)[~flat_hit]
+                rays = pixel_ray_directions(cam).reshape(-1, 3)[~flat_hit]
                 bg = background(cam.center.double().numpy(), rays.double().numpy())
                 image[~flat_hit] = torch.as_tensor(bg, dtype=self.dtype)
             image[flat_hit] = radiance

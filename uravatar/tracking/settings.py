@@ -87,6 +87,12 @@ class MeshTrackSettings:
     expression_free_mm: float = 8.0
     heldout_landmarks: tuple[int, ...] = ()
 
+    def with_iterations_scale(self, scale: float) -> "MeshTrackSettings":
+        """These settings with every stage's steps × `scale` (at least one; a stage of zero
+        steps stays off): what each tracking stage's iterations_scale option means."""
+        scaled = {k: max(1, round(v * scale)) if v else 0 for k, v in self.iterations.items()}
+        return replace(self, iterations=scaled)
+
     def for_landmark_source(self, source: str) -> "MeshTrackSettings":
         """Detector landmarks (01_landmarks' ``mediapipe``) mean a real person: hair and glasses
         in the mask, a face the template matches less well (see contour_one_sided and
