@@ -1,20 +1,20 @@
 """sRGB <-> linear conversions (IEC 61966-2-1) and integer quantisation.
 
-numpy paths delegate to colour-science; the torch paths re-implement the same
-piecewise curve so they stay differentiable and on-device.
+Both the numpy and the torch paths evaluate the standard's piecewise curve here, with the
+constants colour-science uses (tests/test_io.py holds both to colour-science's values). The numpy
+path does not call colour-science itself: importing it (its plotting, pandas and matplotlib) took
+about 1.6 s on a loaded 2-core machine, and every step process reads or writes sRGB images.
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-import colour
 import numpy as np
 
 if TYPE_CHECKING:  # torch is heavy; only the *_torch functions need it
     import torch
 
-CCTF_FUNCTION = "sRGB"
 UINT8_MAX = 255
 UINT16_MAX = 65535
 
@@ -31,14 +31,22 @@ SRGB_OFFSET = 0.055
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
     """sRGB-encoded values in [0, 1] (clipped) -> linear, float32, same shape."""
-    clipped = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
-    return np.asarray(colour.cctf_decoding(clipped, function=CCTF_FUNCTION), dtype=np.float32)
+    v = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+    linear = np.where(
+        v <= SRGB_ENCODED_THRESHOLD, v / SRGB_LINEAR_SLOPE, ((v + SRGB_OFFSET) / SRGB_SCALE) ** SRGB_GAMMA
+    )
+    return linear.astype(np.float32)
 
 
 def linear_to_srgb(x: np.ndarray) -> np.ndarray:
     """Linear values (clipped to [0, 1]) -> sRGB-encoded float32, same shape."""
-    clipped = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
-    return np.asarray(colour.cctf_encoding(clipped, function=CCTF_FUNCTION), dtype=np.float32)
+    linear = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+    encoded = np.where(
+        linear <= SRGB_LINEAR_THRESHOLD,
+        linear * SRGB_LINEAR_SLOPE,
+        SRGB_SCALE * linear ** (1.0 / SRGB_GAMMA) - SRGB_OFFSET,
+    )
+    return encoded.astype(np.float32)
 
 
 def _quantize(x01: np.ndarray, max_value: int, dtype: type[np.integer]) -> np.ndarray:
