@@ -49,7 +49,8 @@ studio_track:
 # ssim_weight weighs 1 - SSIM in L_rec (RGCA's is 0.2; 2.0 measured better on the held-out
 # studio subjects of prior_evaluate, benchmarks/RESULTS.md); gaussian_map_size: side of the face
 # Gaussian maps instead of the preset's (null: tiny's 64). 128 was first picked on the demo's
-# Table 1 (the test split); re-measured on the validation subject val_a with 1000-step priors,
+# Table 1 (the test split); re-measured on the validation subject val_a with 1000-step priors
+# on the plain grid UV layout (before the face-weighted one, docs/model.md),
 # 128 leads 64 on every metric for ours (MAE 0.0824 / 0.0891, SSIM 0.7992 / 0.7502), though the
 # FLARE-style baseline leads both (MAE 0.0502; benchmarks/RESULTS.md); processes > 1 trains data-parallel under torchrun: one
 # worker per GPU (set it to the GPU count), or one thread each on CPU (2 on a 2-core machine:
@@ -84,7 +85,8 @@ light_fit:
 # empty for the documented substitute. texture_lr_scale trains the subject's T_mean at that
 # multiple of lr (0: fixed, as the paper); 50 (at 150 steps) was chosen on the validation clip
 # glasses_talking (self-reenactment 20.92 -> 23.06 dB) and the validation subject val_a (held-out
-# relighting SSIM 0.768 -> 0.799). part_lr_scales trains named parts of the prior at a multiple
+# relighting SSIM 0.768 -> 0.799); with the face-weighted UV layout (2.5x the face texels), 20:
+# glasses_talking 25.16 -> 25.27 dB, val_a MAE / SSIM 0.0938 / 0.7679 -> 0.0921 / 0.7721. part_lr_scales trains named parts of the prior at a multiple
 # of lr and geometry_weight weighs L_geo (the guide mesh against the tracked meshes): with the
 # guide-mesh decoder at 30x, L_geo at 1.0 and 300 steps, glasses_talking went from 23.06 to
 # 23.68 dB with val_a's relighting MAE unchanged (0.0824 -> 0.0821); the expression encoder at
@@ -102,7 +104,7 @@ finetune:
   ssim_weight: 0.2
   freeze: []
   vgg_weights: ""
-  texture_lr_scale: 50
+  texture_lr_scale: 20
   part_lr_scales: {geometry_decoder: 30}
   geometry_weight: 1.0
   guide_geometry: tracked

@@ -29,6 +29,7 @@ from uravatar.avatar.sequences import (
 )
 from uravatar.avatar.views import orbit_camera
 from uravatar.geometry.head_template import head_template
+from uravatar.geometry.prior_layout import PRIOR_LAYOUT
 from uravatar.io.arrays import save_npz
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import write_exr
@@ -123,7 +124,9 @@ def sources(tmp_path_factory) -> dict:
         intensities=lights.intensities.numpy(),
     )
     delta = (0.003 * np.random.default_rng(1).standard_normal((2, size, size, 3))).astype(np.float32)
-    save_npz(root / "driver" / "delta_g.npz", delta_g=delta, frame=np.arange(2))
+    save_npz(
+        root / "driver" / "delta_g.npz", delta_g=delta, frame=np.arange(2), layout=np.array(PRIOR_LAYOUT.name)
+    )
     avatar = Avatar(model, template, t_mean, g_mean, lights)
     bundle = write_bundle(root / "bundle", "tiny_subject", model_dir, t_mean, g_mean, lights)
     return dict(root=root, model_dir=model_dir, avatar=avatar, bundle=bundle, template=template)
@@ -250,8 +253,14 @@ def test_turntable_and_driving_videos_decode_to_their_frame_counts(sources, tmp_
 def test_bad_driver_maps_are_a_stage_input_error(tmp_path):
     with pytest.raises(StageInputError, match="missing or unreadable"):
         read_driver_delta_g(tmp_path, "s", "export")
-    save_npz(tmp_path / "delta_g.npz", delta_g=np.zeros((2, 8, 8), np.float32))
+    save_npz(
+        tmp_path / "delta_g.npz", delta_g=np.zeros((2, 8, 8), np.float32), layout=np.array(PRIOR_LAYOUT.name)
+    )
     with pytest.raises(StageInputError, match=r"not \[K, S, S, 3\]"):
+        read_driver_delta_g(tmp_path, "s", "export")
+    # maps baked before the prior's layout was recorded (the plain template grid) are refused
+    save_npz(tmp_path / "delta_g.npz", delta_g=np.zeros((2, 8, 8, 3), np.float32))
+    with pytest.raises(StageInputError, match="UV layout 'template-grid'"):
         read_driver_delta_g(tmp_path, "s", "export")
 
 

@@ -25,6 +25,7 @@ from scipy.spatial import cKDTree
 from uravatar.appearance.face_region import template_face_region
 from uravatar.config import ScalePreset
 from uravatar.geometry.head_template import head_template
+from uravatar.geometry.prior_layout import PRIOR_LAYOUT
 from uravatar.io.arrays import load_npz
 from uravatar.io.images import read_exr
 from uravatar.io.manifest import read_manifest
@@ -175,6 +176,13 @@ def test_t_mean_correlates_with_the_ground_truth_albedo(corpus, subject):
     t_mean = read_exr(corpus / subject / "s02_uv" / "t_mean.exr")[..., :3]
     truth = read_exr(corpus / "synthetic" / subject / "ground_truth" / "albedo.exr")[..., :3]
     truth = cv2.resize(truth, t_mean.shape[:2][::-1], interpolation=cv2.INTER_AREA)
+    # the truth's texture is in the template grid's UVs; T_mean in the prior's stretched layout
+    size = t_mean.shape[0]
+    centres = (np.arange(size) + 0.5) / size
+    grid = PRIOR_LAYOUT.inverse(np.stack(np.meshgrid(centres, centres), -1)) * size - 0.5
+    truth = cv2.remap(
+        truth, grid[..., 0].astype(np.float32), grid[..., 1].astype(np.float32), cv2.INTER_LINEAR
+    )
     correlation = [np.corrcoef(t_mean[..., c].ravel(), truth[..., c].ravel())[0, 1] for c in range(3)]
     print(f"{subject}: T_mean vs ground-truth albedo correlation {np.round(correlation, 3)}")
     assert min(correlation) >= 0.8

@@ -59,7 +59,7 @@ def finished_run(tmp_path_factory):
             "ssim_weight": 0.2,
             "freeze": [],
             "vgg_weights": "",
-            "texture_lr_scale": 50,
+            "texture_lr_scale": 20,
         },
         "baseline_fit": {"iterations": 40, "frames": 4},
         "export": {"environments": ["sky_sun"], "size": 64, "turntable_frames": 4, "sweep_frames": 2},

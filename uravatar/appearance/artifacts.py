@@ -20,6 +20,7 @@ from uravatar.appearance.illumination import dominant_direction
 from uravatar.appearance.light_init import comparison_image, lights_latlong, lights_sh
 from uravatar.appearance.uv_atlas import UVAtlas, save_uv_atlas
 from uravatar.appearance.uv_bake import UnwrapResult
+from uravatar.geometry.prior_layout import PRIOR_LAYOUT
 from uravatar.io.arrays import load_npz, save_npz
 from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.images import contact_sheet, read_exr, write_exr, write_png, write_preview_png
@@ -138,6 +139,7 @@ def write_uv_stage(
     chart_texels: np.ndarray,
     atlas: UVAtlas | None = None,
     frame_ids: np.ndarray | None = None,
+    layout: str | None = None,
 ) -> dict:
     """06_uv: T_mean, coverage, G_mean, ΔG and the face region in the atlas.
 
@@ -148,6 +150,8 @@ def write_uv_stage(
         face_texels: [S, S] bool face region; chart_texels: [S, S] bool texels inside charts.
         atlas: the atlas the maps use (a copy is stored, with its key), optional.
         frame_ids: [K] output indices of the ΔG frames.
+        layout: the prior layout's name (``uravatar.geometry.prior_layout``) when the maps are in
+            it, recorded in delta_g.npz.
     """
     folder = Path(folder)
     write_exr(folder / "t_mean.exr", t_mean.texture.astype(np.float32))
@@ -158,7 +162,8 @@ def write_uv_stage(
     write_exr(folder / "g_mean.exr", g_mean.astype(np.float32), half=False)
     write_png(folder / "g_mean.png", linear_to_srgb_uint8(position_preview(g_mean, chart_texels)))
     ids = np.arange(len(delta_g)) if frame_ids is None else np.asarray(frame_ids)
-    save_npz(folder / "delta_g.npz", delta_g=delta_g.astype(np.float16), frame=ids)
+    tag = {} if layout is None else {"layout": np.array(layout)}
+    save_npz(folder / "delta_g.npz", delta_g=delta_g.astype(np.float16), frame=ids, **tag)
     if len(delta_g):
         write_png(
             folder / "delta_g.png", delta_g_preview(delta_g, chart_texels, _frame_names(len(delta_g), ids))
@@ -184,7 +189,12 @@ def write_prior_maps(
     write_exr(folder / "t_mean.exr", t_mean.texture.astype(np.float32))
     write_preview_png(folder / "t_mean.png", t_mean.texture.astype(np.float32))
     write_exr(folder / "g_mean.exr", g_mean.astype(np.float32), half=False)
-    save_npz(folder / "delta_g.npz", delta_g=delta_g.astype(np.float16), frame=np.asarray(frame_ids))
+    save_npz(
+        folder / "delta_g.npz",
+        delta_g=delta_g.astype(np.float16),
+        frame=np.asarray(frame_ids),
+        layout=np.array(PRIOR_LAYOUT.name),
+    )
 
 
 def delta_g_preview(

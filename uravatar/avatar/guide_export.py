@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from uravatar.avatar.avatar import Avatar
+from uravatar.geometry.prior_layout import prior_uv
 from uravatar.geometry.uv_maps import sample_uv_map
 from uravatar.io.meshes import save_mesh
 
@@ -41,7 +42,7 @@ def guide_mesh(avatar: Avatar, z: Tensor, gaze: Tensor, neck: Tensor) -> GuideMe
     vertices = out.guide.vertices[0].numpy().astype(np.float32)
     n_head = avatar.template.num_head_vertices
     t_mean = torch.as_tensor(avatar.t_mean.transpose(2, 0, 1).copy())[None]
-    head_uv = torch.as_tensor(avatar.template.uv[:n_head], dtype=torch.float32)
+    head_uv = torch.as_tensor(prior_uv(avatar.template)[:n_head], dtype=torch.float32)
     head = sample_uv_map(t_mean, head_uv)[0].numpy()
     gaussians = out.gaussians
     eye = gaussians.is_eye.numpy()

@@ -21,6 +21,7 @@ from torch import Tensor
 from uravatar.avatar.avatar import Avatar
 from uravatar.avatar.views import orbit_camera, sweep
 from uravatar.geometry.camera import PinholeCamera
+from uravatar.geometry.prior_layout import require_prior_layout
 from uravatar.io.arrays import load_npz
 from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.errors import StageInputError
@@ -144,15 +145,18 @@ def read_driver_delta_g(uv_dir: Path, subject: str, stage: str) -> np.ndarray:
     """ΔG maps [K, S, S, 3] float32 of a driver: a studio subject's s02_uv (or a phone subject's
     06_uv/prior) ``delta_g.npz``, prior UV layout. Missing or malformed is a ``StageInputError``."""
     path = Path(uv_dir) / "delta_g.npz"
+    fix = "pass --driver-uv a studio subject's s02_uv folder (results/studio/<subject>/s02_uv) or rerun its studio_uv"
     try:
-        delta = np.asarray(load_npz(path)["delta_g"], np.float32)
+        arrays = load_npz(path)
+        delta = np.asarray(arrays["delta_g"], np.float32)
     except (OSError, ValueError, KeyError) as exc:
         raise StageInputError(
             stage,
             subject,
             f"driver ΔG maps {path} are missing or unreadable ({type(exc).__name__}: {exc})",
-            "pass --driver-uv a studio subject's s02_uv folder (results/studio/<subject>/s02_uv) or rerun its studio_uv",
+            fix,
         ) from exc
+    require_prior_layout(arrays, path, stage, subject, fix)
     if delta.ndim != 4 or delta.shape[-1] != 3 or delta.shape[1] != delta.shape[2] or not len(delta):
         raise StageInputError(
             stage,

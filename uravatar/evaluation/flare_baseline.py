@@ -5,9 +5,10 @@ only — no shadows, no learned radiance transfer.
 Geometry is the tracked mesh (04_mesh_track; for relighting, the evaluated frame's mesh); what
 is fitted to the phone frames is the appearance and the scan's environment:
 
-- diffuse albedo: a texture in the prior's UV layout (the template grid's UVs,
-  ``uravatar.studio.uv_layout.template_uv_atlas``), parameterised as a sum of a 1/16-, 1/4- and
-  full-resolution level (coarse levels fill texels few frames see);
+- diffuse albedo: a texture in the prior's UV layout (the template grid's UVs with the face
+  stretched, ``uravatar.geometry.prior_layout``: the same texels on the face as our Gaussians),
+  parameterised as a sum of a 1/16-, 1/4- and full-resolution level (coarse levels fill texels
+  few frames see);
 - specular: GGX normal distribution (α = roughness²), Smith–Schlick masking (k = α/2) and Schlick
   Fresnel with a global roughness and a global specular reflectance F0;
 - environment: N distant lights (07_light_init's directions and initial intensities), the same

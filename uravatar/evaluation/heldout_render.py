@@ -13,6 +13,7 @@ from uravatar.evaluation.flare_baseline import FlareModel, head_faces, mesh_pixe
 from uravatar.evaluation.heldout import HeldoutImage, prior_delta_g
 from uravatar.evaluation.heldout_tracking import PlacedState
 from uravatar.geometry.head_template import HeadTemplate
+from uravatar.geometry.prior_layout import prior_uv
 from uravatar.personalize.phone_data import face_region_mask
 from uravatar.render.lighting import DistantLights, envmap_to_lights
 
@@ -97,7 +98,7 @@ def render_baseline(
             mesh_pixels(
                 state.vertices_body[: template.num_head_vertices],
                 faces,
-                template.uv,
+                prior_uv(template),
                 im.camera,  # the state's vertices are in the body frame already
                 weld=template.rig.weld,
             ),

@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 
 from uravatar.geometry.head_template import HeadTemplate, head_template
+from uravatar.geometry.prior_layout import GRID_LAYOUT, PRIOR_LAYOUT
 from uravatar.io.errors import StageInputError
 from uravatar.model.config import ModelConfig, from_preset_name
 from uravatar.model.prior import GUIDE_DECODED, GUIDE_GEOMETRIES, UniversalPrior
@@ -33,6 +34,7 @@ def model_description(
         "model_preset": preset,
         "template": [columns, rows, eyes],
         "config": asdict(from_preset_name(preset, gaussian_map_size)),
+        "uv_layout": PRIOR_LAYOUT.name,
     }
     if gaussian_map_size is not None:
         description["gaussian_map_size"] = int(gaussian_map_size)
@@ -61,6 +63,11 @@ def load_prior(folder: Path, subject: str, stage: str) -> tuple[UniversalPrior, 
     or unreadable one is a ``StageInputError`` of ``stage`` naming the rule to rerun."""
     try:
         description = load_model_description(folder)
+        layout = description.get("uv_layout", GRID_LAYOUT)  # absent: written before the layout moved
+        if layout != PRIOR_LAYOUT.name:
+            raise ValueError(
+                f"it was trained on the UV layout {layout!r}, this code reads {PRIOR_LAYOUT.name!r}"
+            )
         state = torch.load(Path(folder) / MODEL_FILE, map_location="cpu", weights_only=True)
         config = description_config(description)
         template = head_template(*description["template"])

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from uravatar.geometry.head_template import HeadTemplate
+from uravatar.geometry.prior_layout import prior_uv
 from uravatar.geometry.uv_anchors import UVAnchors, anchor_positions, build_uv_anchors
 from uravatar.headmodel import topology as rig_template
 from uravatar.model.config import ModelConfig
@@ -35,7 +36,7 @@ _ANCHOR_FIELDS = ("texel", "triangle", "barycentrics")
 def _eye_boxes(template: HeadTemplate, margin: float) -> np.ndarray:
     """[2, 4] (u0, v0, u1, v1) head-UV boxes around each eye (left, right)."""
     head = template.vertices[: template.num_head_vertices]
-    uv = template.uv[: template.num_head_vertices].astype(np.float64)
+    uv = prior_uv(template)[: template.num_head_vertices]
     boxes = []
     for centre in template.eye_centres:
         near = np.linalg.norm(head - centre, axis=1) < margin * template.eye_radius
@@ -69,7 +70,7 @@ class PriorTemplate(nn.Module):
         self.eye_radius = float(template.eye_radius)
 
         head_faces = torch.as_tensor(rig.topology.faces, dtype=torch.int64)
-        head_uv = torch.as_tensor(template.uv[:n_head], dtype=torch.float64)
+        head_uv = torch.as_tensor(prior_uv(template)[:n_head], dtype=torch.float64)
         eye_faces = torch.as_tensor(rig.eyeball.faces, dtype=torch.int64)
         eye_uv = torch.as_tensor(rig.eyeball.uv, dtype=torch.float64)
         head_vertices = torch.as_tensor(template.vertices[:n_head], dtype=torch.float64)

@@ -72,7 +72,7 @@ class PersonalRates:
     the identity only if its own parts learn faster.
 
     Fields:
-        texture: 50 (chosen on the validation clip, docs/personalize.md). The subject's T_mean
+        texture: 20 (chosen on the validation sets, docs/personalize.md). The subject's T_mean
             as a parameter (``uravatar.personalize.personal_texture``); 0 keeps T_mean fixed,
             as the paper.
             (Training E_id itself 10x faster gained nothing on the validation clip:
@@ -85,7 +85,7 @@ class PersonalRates:
             (docs/personalize.md).
     """
 
-    texture: float = 50.0
+    texture: float = 20.0
     parts: tuple[tuple[str, float], ...] = (("geometry_decoder", 30.0),)
 
     def __post_init__(self) -> None:

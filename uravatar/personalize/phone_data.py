@@ -24,6 +24,7 @@ from uravatar.appearance.face_region import template_face_region
 from uravatar.appearance.screen import camera_from_pose
 from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.head_template import HeadTemplate
+from uravatar.geometry.prior_layout import require_prior_layout
 from uravatar.geometry.rasterizer import rasterize_screen
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
@@ -190,6 +191,8 @@ def load_phone_subject(
     track = _load(stages.mesh_track / "tracking.npz", stage, subject, "04_mesh_track")
     poses = _load(stages.head_pose / "poses.npz", stage, subject, "03_head_pose")
     delta = _load(stages.uv / "prior" / "delta_g.npz", stage, subject, "06_uv")
+    rerun = f"rerun uv_unwrap (delete results/subjects/{subject}/06_uv)"
+    require_prior_layout(delta, stages.uv / "prior" / "delta_g.npz", stage, subject, rerun)
     init = _load(stages.light_init / "lights_init.npz", stage, subject, "07_light_init")
     t_mean, g_mean = read_prior_maps(stages.uv, subject, stage)
     delta_frames = np.asarray(delta["frame"], np.int64)

@@ -42,6 +42,7 @@ from uravatar.evaluation.flare_baseline import (  # noqa: E402
 )
 from uravatar.evaluation.reenactment import tracked_split  # noqa: E402
 from uravatar.geometry.head_template import HeadTemplate, head_template  # noqa: E402
+from uravatar.geometry.prior_layout import prior_uv  # noqa: E402
 from uravatar.io.arrays import load_npz, save_npz  # noqa: E402
 from uravatar.io.atomic import atomic_directory  # noqa: E402
 from uravatar.io.color import linear_to_srgb_uint8  # noqa: E402
@@ -116,7 +117,7 @@ def _pixel_sets(subject: SubjectData, template: HeadTemplate, face_masks: np.nda
         mesh_pixels(
             subject.tracked[i].numpy(),
             faces,
-            template.uv,
+            prior_uv(template),
             camera,
             face_masks[i],
             template.rig.weld,

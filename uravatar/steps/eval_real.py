@@ -36,6 +36,7 @@ from uravatar.evaluation.paired_differences import (
     differences_frame,
     differences_markdown,
 )
+from uravatar.geometry.prior_layout import prior_uv
 from uravatar.io.atomic import atomic_directory, atomic_write_text
 from uravatar.io.errors import StageInputError
 from uravatar.io.images import contact_sheet, outline, write_png
@@ -71,7 +72,7 @@ def render_baseline(baseline, subject, template, cameras: list) -> list[np.ndarr
     faces = head_faces(template)
     return [
         baseline.render(
-            mesh_pixels(subject.tracked[i].numpy(), faces, template.uv, cam, weld=template.rig.weld)
+            mesh_pixels(subject.tracked[i].numpy(), faces, prior_uv(template), cam, weld=template.rig.weld)
         ).astype(np.float64)
         for i, cam in enumerate(cameras)
     ]

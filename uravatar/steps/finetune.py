@@ -7,7 +7,7 @@
         --uv results/subjects/S/06_uv --light-init results/subjects/S/07_light_init \
         --light-fit results/subjects/S/08_light_fit \
         --steps 300 --batch-size 2 --lr 1e-4 --checkpoint-every 25 --frames 24 \
-        --texture-lr-scale 50 --part-lr-scale geometry_decoder=30 --geometry-weight 1.0 \
+        --texture-lr-scale 20 --part-lr-scale geometry_decoder=30 --geometry-weight 1.0 \
         --work results/cache/finetune/S --out results/subjects/S/09_finetune [--vgg-weights vgg16.pth]
 
 Every encoder and decoder trains on the scan's frames (neutral orbit and expressions) with the

@@ -31,6 +31,7 @@ from uravatar.appearance.screen import ScreenGeometry, frame_geometries
 from uravatar.appearance.uv_atlas import atlas_texels
 from uravatar.appearance.uv_bake import BakeSettings, UnwrapResult, unwrap_frames
 from uravatar.geometry.head_template import HeadTemplate, head_template
+from uravatar.geometry.prior_layout import PRIOR_LAYOUT
 from uravatar.io.arrays import load_npz
 from uravatar.io.atomic import atomic_directory
 from uravatar.io.errors import StageInputError
@@ -216,7 +217,15 @@ def main(argv: list[str] | None = None) -> None:
     with atomic_directory(args.out) as tmp:
         albedo_figures = write_albedo_stage(tmp, estimate, obs_images, lit, per_frame=False)
         figures = write_uv_stage(
-            tmp, t_mean, g_mean, delta_g, face_texels, covered, None, np.arange(bundle.frames)
+            tmp,
+            t_mean,
+            g_mean,
+            delta_g,
+            face_texels,
+            covered,
+            None,
+            np.arange(bundle.frames),
+            PRIOR_LAYOUT.name,
         )
         samples = write_samples(
             tmp / "samples.npz",

@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 from torch import Tensor
 
 from uravatar.geometry.camera import PinholeCamera
+from uravatar.geometry.prior_layout import require_prior_layout
 from uravatar.headmodel import topology as tpl
 from uravatar.io.arrays import load_npz
 from uravatar.io.errors import StageInputError
@@ -112,6 +113,7 @@ def load_subject(
     missing = [k for k in SAMPLE_KEYS if k not in table]
     if missing:
         raise StageInputError(stage, name, f"{uv / 'samples.npz'} lacks {missing}", fix)
+    require_prior_layout(delta, uv / "delta_g.npz", stage, name, fix)
     frame, view = table["frame"].astype(np.int64), table["view"].astype(np.int64)
     F = int(table["head_R"].shape[0])
     R_bw, t_bw = body_to_world(table["head_R"], table["head_t"], table["neck"])

@@ -220,7 +220,7 @@ properties:
         description: "the subject's T_mean is trained at this multiple of lr (0: kept fixed, as the paper)"
         type: number
         minimum: 0
-        default: 50
+        default: 20
       part_lr_scales:
         description: "parts of the prior trained at a multiple of lr"
         type: object
