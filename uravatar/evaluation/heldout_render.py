@@ -92,13 +92,13 @@ def render_baseline(
     lights: dict[str, DistantLights],
 ) -> list[np.ndarray]:
     """The baseline's mesh (each state's body-frame vertices) at each held-out camera."""
-    faces = head_faces(template)
+    faces, uv = head_faces(template), prior_uv(template)
     return [
         baseline.render(
             mesh_pixels(
                 state.vertices_body[: template.num_head_vertices],
                 faces,
-                prior_uv(template),
+                uv,
                 im.camera,  # the state's vertices are in the body frame already
                 weld=template.rig.weld,
             ),

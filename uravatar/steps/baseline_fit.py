@@ -112,12 +112,12 @@ def _parser() -> argparse.ArgumentParser:
 
 def _pixel_sets(subject: SubjectData, template: HeadTemplate, face_masks: np.ndarray) -> list[PixelSet]:
     """Each frame's face-region pixels of the tracked mesh, with their captured colours."""
-    faces = head_faces(template)
+    faces, uv = head_faces(template), prior_uv(template)
     return [
         mesh_pixels(
             subject.tracked[i].numpy(),
             faces,
-            prior_uv(template),
+            uv,
             camera,
             face_masks[i],
             template.rig.weld,

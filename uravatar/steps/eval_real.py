@@ -69,10 +69,10 @@ def render_ours(avatar: Avatar, subject, cameras: list) -> list[np.ndarray]:
 
 
 def render_baseline(baseline, subject, template, cameras: list) -> list[np.ndarray]:
-    faces = head_faces(template)
+    faces, uv = head_faces(template), prior_uv(template)
     return [
         baseline.render(
-            mesh_pixels(subject.tracked[i].numpy(), faces, prior_uv(template), cam, weld=template.rig.weld)
+            mesh_pixels(subject.tracked[i].numpy(), faces, uv, cam, weld=template.rig.weld)
         ).astype(np.float64)
         for i, cam in enumerate(cameras)
     ]
