@@ -93,7 +93,9 @@ light_fit:
 # 30x too reached 24.61 dB but relit val_a worse (MAE 0.0972) (validation only; docs/personalize.md).
 # guide_geometry: tracked places the guide mesh's head by the driving ΔG when the avatar is driven
 # by a tracked mesh (decoded: D_g's, the paper); glasses_talking 23.68 -> 24.99 dB, val_a MAE
-# 0.0880 -> 0.0844 (validation only; docs/personalize.md).
+# 0.0880 -> 0.0844 (validation only; docs/personalize.md). processes > 1 trains data-parallel under
+# torchrun, one thread each: the same global batch and noise, so the same losses to float precision;
+# 1.37x faster per step on 2 cores (benchmarks/RESULTS.md; set 1 on a GPU machine).
 finetune:
   steps: 300
   batch_size: 2
@@ -108,6 +110,7 @@ finetune:
   part_lr_scales: {geometry_decoder: 30}
   geometry_weight: 1.0
   guide_geometry: tracked
+  processes: 2
 
 # The FLARE-style baseline of the evaluation (a mesh with a fitted albedo texture, Lambertian +
 # Cook-Torrance under 512 distant lights, no learned transfer): Adam steps, neutral-orbit frames.

@@ -104,6 +104,35 @@ def test_unknown_config_key_and_wrong_type_are_named(repo):
         validate_config(cfg, SCHEMAS / "config.schema.yaml")
 
 
+def test_a_batch_the_data_parallel_workers_cannot_share_is_named(repo):
+    import yaml
+
+    for section in ("prior_train", "finetune"):
+        cfg = yaml.safe_load((repo / "config" / "config.yaml").read_text())
+        cfg[section]["processes"], cfg[section]["batch_size"] = 2, 3
+        with pytest.raises(
+            ConfigurationError,
+            match=rf"'{section}.batch_size' is 3, not a multiple of '{section}.processes' \(2\)",
+        ):
+            validate_config(cfg, SCHEMAS / "config.schema.yaml")
+
+
+def test_the_finetune_runs_data_parallel_when_asked(tmp_path):
+    finetune = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())[
+        "finetune"
+    ]
+    for processes, launcher in (
+        (2, "torch.distributed.run --standalone --nproc_per_node 2 -m uravatar.steps.finetune"),
+        (1, "python -m uravatar.steps.finetune"),
+    ):
+        work = make_workdir(tmp_path / str(processes), {"finetune": {**finetune, "processes": processes}})
+        result = run_snakemake(work, "-n", "-p", "--cores", "2")
+        assert result.returncode == 0, result.stderr + result.stdout
+        commands = [line for line in result.stdout.splitlines() if "uravatar.steps.finetune" in line]
+        assert commands and all(launcher in line for line in commands), commands[:1]
+        assert all(("torch.distributed.run" in line) == (processes > 1) for line in commands)
+
+
 def test_sheet_rules(tmp_path):
     sheet = tmp_path / "s.tsv"
     sheet.write_text("subject_id\tsource\tsplit\na\tsynthetic\ttrain\na\tsynthetic\theldout\n")

@@ -95,7 +95,24 @@ def validate_config(
     error = _first_error(_validator(str(schema_path)), config)
     if error is not None:
         raise ConfigurationError(f"{source}: field '{_field_path(error)}' {_explain(error)}")
+    _check_data_parallel(config, source)
     return config
+
+
+DATA_PARALLEL_SECTIONS = ("prior_train", "finetune")  # sections whose step can run under torchrun
+
+
+def _check_data_parallel(config: dict[str, Any], source: str) -> None:
+    """Every data-parallel worker gets the same number of samples per step, so the global batch
+    must be a multiple of the workers (the schema cannot say so: it relates two fields)."""
+    for section in DATA_PARALLEL_SECTIONS:
+        settings = config.get(section) or {}
+        processes, batch = settings.get("processes", 1), settings.get("batch_size")
+        if batch is not None and batch % processes != 0:
+            raise ConfigurationError(
+                f"{source}: field '{section}.batch_size' is {batch}, not a multiple of "
+                f"'{section}.processes' ({processes}): give batch_size a multiple of processes, or set processes to 1"
+            )
 
 
 def read_sheet(path: str | Path, schema_path: str | Path) -> pd.DataFrame:

@@ -60,6 +60,7 @@ from uravatar.personalize.personal_texture import (
 from uravatar.personalize.phone_data import PhoneStages, load_phone_subject
 from uravatar.steps._common import base_parser, run_cli
 from uravatar.training import LOSS_CSV_NAME, LOSS_PNG_NAME, MODEL_NAME, TrainSettings, train
+from uravatar.training.distributed import DistributedContext, cleanup_distributed, distributed_context
 from uravatar.training.loop import unwrap_model
 from uravatar.training.prior_data import PriorCorpus, SubjectData
 from uravatar.training.task import TrainResult
@@ -275,12 +276,44 @@ def _stage_run(
     return run
 
 
+def _signature(
+    args: argparse.Namespace, description: dict, task: FinetuneTask, rates: PersonalRates, frames: np.ndarray
+) -> dict:
+    """What a checkpoint in --work must have been trained with to be resumed."""
+    return {
+        "prior": description,
+        "subject": args.subject,
+        "frames": frames.tolist(),
+        "perceptual": task.perceptual_kind,
+        "frozen": list(args.freeze),
+        "texture_lr_scale": rates.texture,
+        "part_lr_scales": dict(rates.parts),
+        "geometry_weight": task.extra.geometry,
+        "guide_geometry": args.guide_geometry,
+        "image_scale": args.image_scale,
+        "hold_out_reenactment": args.hold_out_reenactment,
+        # The scan's data itself: after an upstream stage reruns (a new head pose, tracking or light
+        # fit), a checkpoint trained on its old outputs must not be resumed. Before this, a rerun
+        # from 02_colmap resumed the old run's step 300 and wrote an avatar of the old tracking.
+        "inputs": {name: path_digest(path) for name, path in _scan_folders(args).items()},
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.use_deterministic_algorithms(True)
-    log = logging.getLogger(STAGE)
+    context = distributed_context()
+    try:
+        _finetune(args, context)
+    finally:
+        cleanup_distributed()
 
+
+def _finetune(args: argparse.Namespace, context: DistributedContext) -> None:
+    """The step on this process: every rank trains its share of each batch (under torchrun);
+    the main rank alone measures the frames before and after and writes the stage folder."""
+    log = logging.getLogger(STAGE)
     prior, template, description = load_prior(args.prior, args.subject, STAGE)
     subject, frames = _scan_under_fitted_lights(args, template, prior.config)
     vgg = _perceptual_network(args)
@@ -304,30 +337,18 @@ def main(argv: list[str] | None = None) -> None:
         batch_size=args.batch_size,
         lr=args.lr,
         checkpoint_every=args.checkpoint_every,
-        threads=max(1, args.threads),
+        # under torchrun each worker takes its share of the cores (the loop's default)
+        threads=None if context.is_distributed else max(1, args.threads),
     )
-    signature = {
-        "prior": description,
-        "subject": args.subject,
-        "frames": frames.tolist(),
-        "perceptual": task.perceptual_kind,
-        "frozen": list(args.freeze),
-        "texture_lr_scale": rates.texture,
-        "part_lr_scales": dict(rates.parts),
-        "geometry_weight": extra.geometry,
-        "guide_geometry": args.guide_geometry,
-        "image_scale": args.image_scale,
-        "hold_out_reenactment": args.hold_out_reenactment,
-        # The scan's data itself: after an upstream stage reruns (a new head pose, tracking or light
-        # fit), a checkpoint trained on its old outputs must not be resumed. Before this, a rerun
-        # from 02_colmap resumed the old run's step 300 and wrote an avatar of the old tracking.
-        "inputs": {name: path_digest(path) for name, path in _scan_folders(args).items()},
-    }
-    l1_before = task.frame_l1(task.build_model())
-    result = train(task, settings, args.work, signature=signature)
+    signature = _signature(args, description, task, rates, frames)
+    l1_before = task.frame_l1(task.build_model()) if context.is_main else float("nan")
+    result = train(task, settings, args.work, context=context, signature=signature)
+    if not context.is_main:
+        return
     l1_after = task.frame_l1(result.model)
 
     run = _stage_run(args, settings, task, rates, frames)
+    run.params["processes"] = context.world_size
     with atomic_directory(args.out) as tmp:
         _write(tmp, args, run, result, subject, description)
         first, last = result.history[0], result.history[-1]

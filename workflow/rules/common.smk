@@ -252,15 +252,24 @@ def gpu_lease(command, gpus):
     return command.replace("python -m", "python -m uravatar.gpu_lease -- python -m", 1)
 
 
-def get_prior_launcher(wildcards, threads):
-    """One process (on a GPU of its own when prior_train.gpus is 1), or torchrun with
-    prior_train.processes data-parallel workers (one per visible GPU, cuda:LOCAL_RANK)."""
-    processes = int(config["prior_train"]["processes"])
-    if processes <= 1:
-        return gpu_lease(step_command("prior_train"), config["prior_train"]["gpus"])
-    return step_command("prior_train").replace(
-        "python -m", f"OMP_NUM_THREADS=1 python -m torch.distributed.run --standalone --nproc_per_node {processes} -m", 1
+def data_parallel_launcher(step, processes, gpus=0):
+    """One process (on a GPU of its own when gpus is 1), or torchrun with `processes`
+    data-parallel workers (gloo on CPU; on a GPU machine one worker per visible GPU)."""
+    if int(processes) <= 1:
+        return gpu_lease(step_command(step), gpus)
+    return step_command(step).replace(
+        "python -m", f"OMP_NUM_THREADS=1 python -m torch.distributed.run --standalone --nproc_per_node {int(processes)} -m", 1
     )
+
+
+def get_prior_launcher(wildcards, threads):
+    """prior_train's launcher: prior_train.processes workers, prior_train.gpus GPUs."""
+    return data_parallel_launcher("prior_train", config["prior_train"]["processes"], config["prior_train"]["gpus"])
+
+
+def get_finetune_launcher(wildcards, threads):
+    """finetune's launcher: finetune.processes workers (the step gives the same numbers either way)."""
+    return data_parallel_launcher("finetune", config["finetune"]["processes"])
 
 
 def get_final_output():

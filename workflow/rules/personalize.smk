@@ -62,7 +62,7 @@ rule finetune:
             subcategory="{subject}",
         ),
     params:
-        step=step_command("finetune"),
+        launcher=get_finetune_launcher,
         steps=lookup(dpath="finetune/steps", within=config),
         batch_size=lookup(dpath="finetune/batch_size", within=config),
         lr=lookup(dpath="finetune/lr", within=config),
@@ -85,9 +85,9 @@ rule finetune:
         "results/benchmarks/finetune/{subject}.tsv"
     conda:
         ENV
-    threads: lookup(dpath="threads", within=config)
+    threads: max(config["threads"], config["finetune"]["processes"])  # a core per data-parallel worker
     shell:
-        "{params.step} --subject {wildcards.subject} --prior {input.prior} --ingest {input.ingest} "
+        "{params.launcher} --subject {wildcards.subject} --prior {input.prior} --ingest {input.ingest} "
         "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "
         "--uv {input.uv} --light-init {input.light_init} --light-fit {input.light_fit} --steps {params.steps} --batch-size {params.batch_size} "
         "--lr {params.lr} --checkpoint-every {params.checkpoint_every} --frames {params.frames} {params.hold_out} "

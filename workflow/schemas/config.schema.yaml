@@ -238,6 +238,11 @@ properties:
         type: number
         minimum: 0
         default: 1.0
+      processes:
+        description: "data-parallel worker processes (torchrun; must divide batch_size; 1 on a GPU machine)"
+        type: integer
+        minimum: 1
+        default: 2
       guide_geometry:
         description: "where the guide mesh's head comes from when the avatar is driven by a tracked mesh: decoded (D_g from the code, the paper) or tracked (the driving ΔG itself)"
         type: string
