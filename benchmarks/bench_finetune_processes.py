@@ -23,22 +23,11 @@ from pathlib import Path
 import torch
 import yaml
 
+from uravatar.cli import PHONE_STAGES
+
 REPO = Path(__file__).resolve().parents[1]
 STAGES = ("ingest", "landmarks", "head_pose", "mesh_track", "uv", "light_init", "light_fit")
-FOLDERS = dict(
-    zip(
-        STAGES,
-        (
-            "00_ingest",
-            "01_landmarks",
-            "03_head_pose",
-            "04_mesh_track",
-            "06_uv",
-            "07_light_init",
-            "08_light_fit",
-        ),
-    )
-)
+FOLDERS = {stage: next(f for f in PHONE_STAGES if f[3:] == stage) for stage in STAGES}  # uv -> 06_uv
 
 
 def _step_args(workdir: Path, subject: str, steps: int, scratch: Path) -> list[str]:
