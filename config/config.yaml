@@ -95,7 +95,7 @@ light_fit:
 # by a tracked mesh (decoded: D_g's, the paper); glasses_talking 23.68 -> 24.99 dB, val_a MAE
 # 0.0880 -> 0.0844 (validation only; docs/personalize.md). processes > 1 trains data-parallel under
 # torchrun, one thread each: the same global batch and noise, so the same losses to float precision;
-# 1.37x faster per step on 2 cores (benchmarks/RESULTS.md; set 1 on a GPU machine).
+# its training loop 1.58x faster on 2 cores (benchmarks/RESULTS.md; set 1 on a GPU machine).
 finetune:
   steps: 300
   batch_size: 2
