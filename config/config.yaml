@@ -96,6 +96,9 @@ light_fit:
 # 0.0880 -> 0.0844 (validation only; docs/personalize.md). processes > 1 trains data-parallel under
 # torchrun, one thread each: the same global batch and noise, so the same losses to float precision;
 # its training loop 1.58x faster on 2 cores (benchmarks/RESULTS.md; set 1 on a GPU machine).
+# face_weight weighs an L1 over the face region beside L_rec's over the whole matte: 10 against 0
+# on the validation clip glasses_talking 25.27 -> 25.34 dB (SSIM 0.7807 -> 0.7863), val_a's held-out
+# relighting MAE / SSIM 0.0921 / 0.7721 -> 0.0819 / 0.7982 (validation only; docs/personalize.md).
 finetune:
   steps: 300
   batch_size: 2
@@ -110,6 +113,7 @@ finetune:
   part_lr_scales: {geometry_decoder: 30}
   geometry_weight: 1.0
   guide_geometry: tracked
+  face_weight: 10.0
   processes: 2
 
 # The FLARE-style baseline of the evaluation (a mesh with a fitted albedo texture, Lambertian +

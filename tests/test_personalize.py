@@ -20,6 +20,7 @@ from uravatar.personalize.finetune import (
     FinetuneTask,
     PersonalRates,
     VGG16Features,
+    face_region_l1,
     gradient_l1,
     parse_part_rates,
     perceptual_substitute,
@@ -52,6 +53,19 @@ def test_perceptual_substitute_is_zero_for_equal_images_and_grows_with_blur():
     assert float(perceptual_substitute(image, image)) == pytest.approx(0.0, abs=1e-6)
     assert float(perceptual_substitute(blurred, image)) > 0.05
     assert float(gradient_l1(blurred, image)) > 0
+
+
+def test_the_face_term_looks_only_inside_the_face_region():
+    target = torch.zeros(2, 6, 8, 3)
+    image = target.clone()
+    face = torch.zeros(2, 6, 8, dtype=torch.bool)
+    face[:, 2:4, 3:6] = True
+    image[:, 0, 0] = 0.7  # outside the face: the whole-matte L1 sees it, the face term does not
+    assert float(face_region_l1(image, target, face)) == 0.0
+    image[0, 2, 3] = 0.6  # one face pixel of twelve, all three channels
+    assert float(face_region_l1(image, target, face)) == pytest.approx(0.6 / 12)
+    assert float(face_region_l1(image, target, None)) == 0.0
+    assert float(face_region_l1(image, target, torch.zeros_like(face))) == 0.0
 
 
 def test_vgg_trunk_uses_torchvision_parameter_names():

@@ -58,11 +58,16 @@ SUBSTITUTE = "gradient L1 + (1 - SSIM) at 1/2 and 1/4 resolution (no pretrained 
 class FinetuneWeights:
     """Fields: alpha 1.0 (L1 of rendered alpha against the matte); perceptual 0.1; geometry 1.0,
     L_geo's weight in the finetune in place of the prior's ``LossWeights.geometry`` (0.1), so the
-    guide mesh follows the subject's tracked meshes (docs/personalize.md)."""
+    guide mesh follows the subject's tracked meshes (docs/personalize.md); face 10.0, an L1 over
+    the face region (the tracked mesh's face triangles inside the matte, as eval_real measures)
+    beside L_rec's over the whole matte, so the face keeps its share of the fit where hair and
+    clothes fill the frame (validation: glasses_talking 25.27 -> 25.34 dB, val_a's relighting MAE
+    0.0921 -> 0.0819; docs/personalize.md)."""
 
     alpha: float = 1.0
     perceptual: float = 0.1
     geometry: float = 1.0
+    face: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -167,6 +172,14 @@ def gradient_l1(image: Tensor, target: Tensor) -> Tensor:
     return (dx(image) - dx(target)).abs().mean() + (dy(image) - dy(target)).abs().mean()
 
 
+def face_region_l1(image: Tensor, target: Tensor, face: Tensor | None) -> Tensor:
+    """Mean L1 of [B, H, W, 3] images over the face region [B, H, W] (0 without one or where it is empty)."""
+    if face is None:
+        return image.new_zeros(())
+    weight = face[..., None].to(image.dtype)
+    return ((image - target).abs() * weight).sum() / (3.0 * weight.sum()).clamp_min(1.0)
+
+
 def perceptual_substitute(image: Tensor, target: Tensor) -> Tensor:
     """Gradient L1 plus 1 − SSIM at half and quarter resolution of [B, H, W, 3] images."""
     loss = gradient_l1(image, target)
@@ -195,6 +208,7 @@ class FinetuneTask(TrainTask):
         frozen: tuple[str, ...] = (),
         rates: PersonalRates = PersonalRates(),
         guide_geometry: str = GUIDE_DECODED,
+        face_masks: Tensor | None = None,
     ) -> None:
         unknown = [name for name in frozen if name not in FREEZABLE]
         if unknown:
@@ -211,6 +225,11 @@ class FinetuneTask(TrainTask):
         )
         self.weights = replace(weights, geometry=extra.geometry)
         self.extra, self.vgg, self.rates = extra, vgg, rates
+        if face_masks is not None and tuple(face_masks.shape) != tuple(corpus.subjects[0].masks.shape):
+            raise ValueError(
+                f"face masks {tuple(face_masks.shape)} do not match the frames' mattes {tuple(corpus.subjects[0].masks.shape)}"
+            )
+        self.face_masks = None if face_masks is None else face_masks.float()
         self.num_samples = corpus.count
         self.step = 0
         self.preview = np.unique(np.linspace(0, corpus.count - 1, min(4, corpus.count)).round().astype(int))
@@ -256,29 +275,40 @@ class FinetuneTask(TrainTask):
     def begin_step(self, step: int) -> None:
         self.step = step
 
-    def batch(self, indices: np.ndarray, device: torch.device) -> tuple[PriorBatch, Tensor]:
+    def batch(self, indices: np.ndarray, device: torch.device) -> tuple[PriorBatch, Tensor, Tensor | None]:
+        """(the frames, their reparameterisation noise, their face-region masks or None)."""
         batch = self.corpus.batch(indices, device)
         batch.target = batch.target * batch.mask[..., None]  # the avatar renders on black
         batch.lights = [self.environment.to(device=device)] * len(indices)
-        return batch, reparameterization_noise(self.step, indices, self.config.latent_dim).to(device)
+        noise = reparameterization_noise(self.step, indices, self.config.latent_dim).to(device)
+        face = None if self.face_masks is None else self.face_masks[torch.as_tensor(indices)].to(device)
+        return batch, noise, face
 
     def perceptual(self, image: Tensor, target: Tensor) -> Tensor:
         if self.vgg is None:
             return perceptual_substitute(image, target)
         return sum((a - b).abs().mean() for a, b in zip(self.vgg(image), self.vgg(target)))
 
-    def loss(self, model: nn.Module, batch: tuple[PriorBatch, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        batch, noise = batch
+    def loss(
+        self, model: nn.Module, batch: tuple[PriorBatch, Tensor, Tensor | None]
+    ) -> tuple[Tensor, dict[str, float]]:
+        batch, noise, face = batch
         out, render = render_batch(model, batch, noise=noise)
         terms = batch_loss(out, render, batch, self.weights)
         alpha = (render.alpha - batch.mask).abs().mean()
         perceptual = self.perceptual(render.image, batch.target)
+        face_l1 = face_region_l1(render.image, batch.target, face)
         total = terms.total + self.extra.alpha * alpha + self.extra.perceptual * perceptual
+        total = total + self.extra.face * face_l1
         logged = {
             name: float(getattr(terms, name).detach())
             for name in ("l1", "ssim", "geometry", "kl", "scale", "negative_color")
         }
-        logged.update(alpha=float(alpha.detach()), perceptual=float(perceptual.detach()))
+        logged.update(
+            alpha=float(alpha.detach()),
+            perceptual=float(perceptual.detach()),
+            face_l1=float(face_l1.detach()),
+        )
         return total, logged
 
     @torch.no_grad()

@@ -7,7 +7,7 @@
         --uv results/subjects/S/06_uv --light-init results/subjects/S/07_light_init \
         --light-fit results/subjects/S/08_light_fit \
         --steps 300 --batch-size 2 --lr 1e-4 --checkpoint-every 25 --frames 24 \
-        --texture-lr-scale 20 --part-lr-scale geometry_decoder=30 --geometry-weight 1.0 \
+        --texture-lr-scale 20 --part-lr-scale geometry_decoder=30 --geometry-weight 1.0 --face-weight 10 \
         --work results/cache/finetune/S --out results/subjects/S/09_finetune [--vgg-weights vgg16.pth]
 
 Every encoder and decoder trains on the scan's frames (neutral orbit and expressions) with the
@@ -18,7 +18,7 @@ a killed run resumes. With --texture-lr-scale above 0 the subject's T_mean is tr
 (``uravatar.personalize.personal_texture``) and written as <out>/t_mean.exr, which the avatar
 reads in place of 06_uv's; --part-lr-scale trains named parts of the prior faster (the
 guide-mesh decoder, so held-out expressions' guide mesh follows the tracking) and
---geometry-weight weighs L_geo. <out>/ appears atomically with model.pt, model.json, lights.npz (the
+--geometry-weight weighs L_geo; --face-weight an L1 over the face region beside L_rec's. <out>/ appears atomically with model.pt, model.json, lights.npz (the
 frozen lights), [t_mean.exr,] loss.csv, loss.png, preview.png and manifest.json.
 """
 
@@ -109,6 +109,12 @@ def _parser() -> argparse.ArgumentParser:
         help="weight of L_geo, the guide mesh against the tracked meshes (finetune.geometry_weight)",
     )
     parser.add_argument(
+        "--face-weight",
+        required=True,
+        type=float,
+        help="weight of the L1 over the face region beside L_rec's over the matte (finetune.face_weight)",
+    )
+    parser.add_argument(
         "--freeze",
         nargs="*",
         default=[],
@@ -175,10 +181,11 @@ def _perceptual_network(args: argparse.Namespace) -> VGG16Features | None:
 
 def _scan_under_fitted_lights(
     args: argparse.Namespace, template: HeadTemplate, config: ModelConfig
-) -> tuple[SubjectData, np.ndarray]:
-    """The scan's training frames (and their 00_ingest ids), lit by 08_light_fit's lights."""
+) -> tuple[SubjectData, np.ndarray, np.ndarray]:
+    """The scan's training frames lit by 08_light_fit's lights, their face-region masks [N, H, W]
+    and their 00_ingest ids."""
     fitted = read_fitted_lights(args.light_fit, args.subject, STAGE)
-    subject, _, frames = load_phone_subject(
+    subject, face_masks, frames = load_phone_subject(
         args.subject,
         PhoneStages.from_args(args),
         template,
@@ -200,7 +207,7 @@ def _scan_under_fitted_lights(
             np.broadcast_to(fitted.intensities.numpy(), shape).copy(), dtype=torch.float32
         ),
     )
-    return subject, frames
+    return subject, face_masks, frames
 
 
 def _write(
@@ -289,6 +296,7 @@ def _signature(
         "texture_lr_scale": rates.texture,
         "part_lr_scales": dict(rates.parts),
         "geometry_weight": task.extra.geometry,
+        "face_weight": task.extra.face,
         "guide_geometry": args.guide_geometry,
         "image_scale": args.image_scale,
         "hold_out_reenactment": args.hold_out_reenactment,
@@ -315,10 +323,10 @@ def _finetune(args: argparse.Namespace, context: DistributedContext) -> None:
     the main rank alone measures the frames before and after and writes the stage folder."""
     log = logging.getLogger(STAGE)
     prior, template, description = load_prior(args.prior, args.subject, STAGE)
-    subject, frames = _scan_under_fitted_lights(args, template, prior.config)
+    subject, face_masks, frames = _scan_under_fitted_lights(args, template, prior.config)
     vgg = _perceptual_network(args)
     weights = replace(LossWeights(), ssim=args.ssim_weight)
-    extra = FinetuneWeights(geometry=args.geometry_weight)
+    extra = FinetuneWeights(geometry=args.geometry_weight, face=args.face_weight)
     rates = _personal_rates(args)
     task = FinetuneTask(
         PriorCorpus([subject]),
@@ -331,6 +339,7 @@ def _finetune(args: argparse.Namespace, context: DistributedContext) -> None:
         frozen=tuple(args.freeze),
         rates=rates,
         guide_geometry=args.guide_geometry,
+        face_masks=torch.as_tensor(face_masks),
     )
     settings = TrainSettings(
         steps=args.steps,

@@ -238,6 +238,11 @@ properties:
         type: number
         minimum: 0
         default: 1.0
+      face_weight:
+        description: "weight of an L1 over the face region (the tracked mesh's face inside the matte) beside L_rec's over the whole matte"
+        type: number
+        minimum: 0
+        default: 10.0
       processes:
         description: "data-parallel worker processes (torchrun; must divide batch_size; 1 on a GPU machine)"
         type: integer
