@@ -97,7 +97,7 @@ light_fit:
 # torchrun, one thread each: the same global batch and noise, so the same losses to float precision;
 # its training loop 1.58x faster on 2 cores (benchmarks/RESULTS.md; set 1 on a GPU machine).
 # face_weight weighs an L1 over the face region beside L_rec's over the whole matte: 10 against 0
-# on the validation clip glasses_talking 25.27 -> 25.34 dB (SSIM 0.7807 -> 0.7863), val_a's held-out
+# on the validation clip glasses_talking 25.27 -> 25.34 dB (SSIM 0.7814 -> 0.7863), val_a's held-out
 # relighting MAE / SSIM 0.0921 / 0.7721 -> 0.0819 / 0.7982 (validation only; docs/personalize.md).
 finetune:
   steps: 300
