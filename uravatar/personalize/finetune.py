@@ -193,8 +193,9 @@ def perceptual_substitute(image: Tensor, target: Tensor) -> Tensor:
 class FinetuneTask(TrainTask):
     """Args: the subject's frames (one ``SubjectData`` carrying the fitted lights), the prior's
     state dict and config, the template, loss weights, an optional local VGG-16, the parts kept
-    frozen, the personal learning rates, and where the guide mesh's head comes from
-    (``uravatar.model.prior.GUIDE_GEOMETRIES``: tracked, the frames' own ΔG, or decoded by D_g)."""
+    frozen, the personal learning rates, where the guide mesh's head comes from
+    (``uravatar.model.prior.GUIDE_GEOMETRIES``: tracked, the frames' own ΔG, or decoded by D_g),
+    and the frames' face-region masks [N, H, W] for ``FinetuneWeights.face`` (None: no face term)."""
 
     def __init__(
         self,
