@@ -51,6 +51,8 @@ def _step_args(workdir: Path, subject: str, steps: int, scratch: Path) -> list[s
         str(cfg["geometry_weight"]),
         "--face-weight",
         str(cfg["face_weight"]),
+        "--texture-smoothness",
+        str(cfg["texture_smoothness"]),
     ]
     args += ["--guide-geometry", cfg["guide_geometry"], "--part-lr-scale"]
     args += [f"{part}={scale}" for part, scale in cfg["part_lr_scales"].items()]

@@ -99,6 +99,10 @@ light_fit:
 # face_weight weighs an L1 over the face region beside L_rec's over the whole matte: 10 against 0
 # on the validation clip glasses_talking 25.27 -> 25.34 dB (SSIM 0.7814 -> 0.7863), val_a's held-out
 # relighting MAE / SSIM 0.0921 / 0.7721 -> 0.0819 / 0.7982 (validation only; docs/personalize.md).
+# texture_smoothness weighs the total variation of the finetune's change to T_mean: without it the
+# finetuned map is a coloured checkerboard; 1.0 against 0 on glasses_talking 25.34 / 0.7863 ->
+# 25.32 / 0.7885, val_a 0.0819 / 0.7982 -> 0.0820 / 0.7983, a clean map (validation only;
+# docs/personalize.md).
 finetune:
   steps: 300
   batch_size: 2
@@ -114,6 +118,7 @@ finetune:
   geometry_weight: 1.0
   guide_geometry: tracked
   face_weight: 10.0
+  texture_smoothness: 1.0
   processes: 2
 
 # The FLARE-style baseline of the evaluation (a mesh with a fitted albedo texture, Lambertian +

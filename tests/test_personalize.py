@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 import torch
 
+from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import save_npz
 from uravatar.io.errors import StageInputError
-from uravatar.model import UniversalPrior
+from uravatar.model import PriorTemplate, UniversalPrior
 from uravatar.model.config import from_preset_name
 from uravatar.personalize.finetune import (
     FinetuneTask,
@@ -24,7 +25,9 @@ from uravatar.personalize.finetune import (
     gradient_l1,
     parse_part_rates,
     perceptual_substitute,
+    texture_smoothness,
 )
+from uravatar.personalize.personal_texture import PersonalizedPrior
 from uravatar.personalize.phone_data import PhoneStages, load_phone_subject, scaled_intrinsics, select_frames
 
 
@@ -66,6 +69,25 @@ def test_the_face_term_looks_only_inside_the_face_region():
     assert float(face_region_l1(image, target, face)) == pytest.approx(0.6 / 12)
     assert float(face_region_l1(image, target, None)) == 0.0
     assert float(face_region_l1(image, target, torch.zeros_like(face))) == 0.0
+
+
+def test_the_texture_tie_sees_only_the_finetunes_change_to_t_mean():
+    """The subject's own texture detail costs nothing; a checkerboard added on top does, and a
+    uniform shift of the whole map does not."""
+    config = from_preset_name("tiny")
+    template = PriorTemplate(head_template(32, 24, 8), config)
+    size = config.gaussian_map_size
+    detailed = torch.rand(3, size, size, generator=torch.Generator().manual_seed(0))
+    model = PersonalizedPrior(config, template, detailed)
+    assert float(texture_smoothness(model)) == 0.0
+    with torch.no_grad():
+        model.personal_t_mean.add_(0.1)
+    assert float(texture_smoothness(model)) == pytest.approx(0.0, abs=1e-6)
+    checker = (torch.arange(size)[:, None] + torch.arange(size)[None]) % 2 * 0.05
+    with torch.no_grad():
+        model.personal_t_mean.add_(checker)
+    assert float(texture_smoothness(model)) == pytest.approx(2 * 0.05, rel=1e-4)
+    assert float(texture_smoothness(UniversalPrior(config, template))) == 0.0
 
 
 def test_vgg_trunk_uses_torchvision_parameter_names():

@@ -32,6 +32,7 @@ from torch import Tensor
 
 from uravatar.appearance.screen import screen_geometry, vertex_normals
 from uravatar.geometry.camera import PinholeCamera
+from uravatar.model.losses import total_variation
 from uravatar.render.lighting import DistantLights
 
 CHUNK = 4096  # pixels shaded at once in full-image renders (× N lights temporaries)
@@ -222,12 +223,6 @@ class FlareModel(torch.nn.Module):
             )
             out[pixels.index[part]] = self.shade(sub, lights, texture)
         return out.reshape(pixels.height, pixels.width, 3).numpy()
-
-
-def total_variation(texture: Tensor) -> Tensor:
-    return (texture[..., 1:, :] - texture[..., :-1, :]).abs().mean() + (
-        texture[..., :, 1:] - texture[..., :, :-1]
-    ).abs().mean()
 
 
 @dataclass

@@ -158,6 +158,13 @@ def scale_bound_loss(scales: Tensor, min_scale: float, max_scale: float) -> Tens
     ).mean()
 
 
+def total_variation(texture: Tensor) -> Tensor:
+    """Mean absolute difference of neighbouring texels of [..., H, W] maps, along each axis, summed."""
+    return (texture[..., 1:, :] - texture[..., :-1, :]).abs().mean() + (
+        texture[..., :, 1:] - texture[..., :, :-1]
+    ).abs().mean()
+
+
 def negative_color_loss(diffuse: Tensor) -> Tensor:
     """Mean of min(c, 0)² over diffuse colours [..., 3] (RGCA negcolor)."""
     return diffuse.clamp_max(0.0).pow(2).mean()
@@ -248,6 +255,7 @@ def prior_loss(
 
 
 __all__ = [
+    "total_variation",
     "LossTerms",
     "LossWeights",
     "eye_opacity_loss",

@@ -31,7 +31,7 @@ from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.images import write_png
 from uravatar.model import LossWeights, PriorTemplate, UniversalPrior
 from uravatar.model.config import ModelConfig
-from uravatar.model.losses import ssim_loss
+from uravatar.model.losses import ssim_loss, total_variation
 from uravatar.model.prior import GUIDE_DECODED, GUIDE_GEOMETRIES
 from uravatar.personalize.personal_texture import PARAMETER, PersonalizedPrior
 from uravatar.render.lighting import DistantLights
@@ -62,12 +62,17 @@ class FinetuneWeights:
     the face region (the tracked mesh's face triangles inside the matte, as eval_real measures)
     beside L_rec's over the whole matte, so the face keeps its share of the fit where hair and
     clothes fill the frame (validation: glasses_talking 25.27 -> 25.34 dB, val_a's relighting MAE
-    0.0921 -> 0.0819; docs/personalize.md)."""
+    0.0921 -> 0.0819; docs/personalize.md); texture_smoothness 1.0, the total variation of the
+    finetune's change to T_mean (``uravatar.personalize.personal_texture``): the face Gaussians
+    overlap, so a texel pattern finer than their footprint barely changes a training frame, and
+    without a tie Adam's steps leave a coloured checkerboard in the map (validation: glasses_talking
+    25.34 -> 25.32 dB, SSIM 0.7863 -> 0.7885; val_a unchanged; a clean map)."""
 
     alpha: float = 1.0
     perceptual: float = 0.1
     geometry: float = 1.0
     face: float = 10.0
+    texture_smoothness: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -178,6 +183,14 @@ def face_region_l1(image: Tensor, target: Tensor, face: Tensor | None) -> Tensor
         return image.new_zeros(())
     weight = face[..., None].to(image.dtype)
     return ((image - target).abs() * weight).sum() / (3.0 * weight.sum()).clamp_min(1.0)
+
+
+def texture_smoothness(model: nn.Module) -> Tensor:
+    """Total variation of the finetune's change to the subject's T_mean (0 where T_mean is fixed)."""
+    model = unwrap_model(model)
+    if not isinstance(model, PersonalizedPrior):
+        return next(model.parameters()).new_zeros(())
+    return total_variation(model.texture_change())
 
 
 def perceptual_substitute(image: Tensor, target: Tensor) -> Tensor:
@@ -301,6 +314,8 @@ class FinetuneTask(TrainTask):
         face_l1 = face_region_l1(render.image, batch.target, face)
         total = terms.total + self.extra.alpha * alpha + self.extra.perceptual * perceptual
         total = total + self.extra.face * face_l1
+        smoothness = texture_smoothness(model)
+        total = total + self.extra.texture_smoothness * smoothness
         logged = {
             name: float(getattr(terms, name).detach())
             for name in ("l1", "ssim", "geometry", "kl", "scale", "negative_color")
@@ -309,6 +324,7 @@ class FinetuneTask(TrainTask):
             alpha=float(alpha.detach()),
             perceptual=float(perceptual.detach()),
             face_l1=float(face_l1.detach()),
+            texture_tv=float(smoothness.detach()),
         )
         return total, logged
 

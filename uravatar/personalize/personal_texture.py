@@ -33,7 +33,13 @@ class PersonalizedPrior(UniversalPrior):
 
     def __init__(self, config: ModelConfig, template: PriorTemplate, t_mean: Tensor) -> None:
         super().__init__(config, template)
-        self.personal_t_mean = nn.Parameter(t_mean.detach().clone().reshape(1, *t_mean.shape[-3:]))
+        initial = t_mean.detach().clone().reshape(1, *t_mean.shape[-3:])
+        self.personal_t_mean = nn.Parameter(initial.clone())
+        self.register_buffer("initial_t_mean", initial, persistent=False)
+
+    def texture_change(self) -> Tensor:
+        """[1, 3, S, S] how far the finetune has moved T_mean from the subject's map."""
+        return self.personal_t_mean - self.initial_t_mean
 
     def encode_identity(
         self, t_mean: Tensor, g_mean: Tensor, t_eye: Tensor | None = None, g_eye: Tensor | None = None

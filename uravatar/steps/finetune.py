@@ -7,7 +7,7 @@
         --uv results/subjects/S/06_uv --light-init results/subjects/S/07_light_init \
         --light-fit results/subjects/S/08_light_fit \
         --steps 300 --batch-size 2 --lr 1e-4 --checkpoint-every 25 --frames 24 \
-        --texture-lr-scale 20 --part-lr-scale geometry_decoder=30 --geometry-weight 1.0 --face-weight 10 \
+        --texture-lr-scale 20 --part-lr-scale geometry_decoder=30 --geometry-weight 1.0 --face-weight 10 --texture-smoothness 1 \
         --work results/cache/finetune/S --out results/subjects/S/09_finetune [--vgg-weights vgg16.pth]
 
 Every encoder and decoder trains on the scan's frames (neutral orbit and expressions) with the
@@ -18,7 +18,8 @@ a killed run resumes. With --texture-lr-scale above 0 the subject's T_mean is tr
 (``uravatar.personalize.personal_texture``) and written as <out>/t_mean.exr, which the avatar
 reads in place of 06_uv's; --part-lr-scale trains named parts of the prior faster (the
 guide-mesh decoder, so held-out expressions' guide mesh follows the tracking) and
---geometry-weight weighs L_geo; --face-weight an L1 over the face region beside L_rec's. <out>/ appears atomically with model.pt, model.json, lights.npz (the
+--geometry-weight weighs L_geo; --face-weight an L1 over the face region beside L_rec's;
+--texture-smoothness the total variation of the change to T_mean. <out>/ appears atomically with model.pt, model.json, lights.npz (the
 frozen lights), [t_mean.exr,] loss.csv, loss.png, preview.png and manifest.json.
 """
 
@@ -113,6 +114,12 @@ def _parser() -> argparse.ArgumentParser:
         required=True,
         type=float,
         help="weight of the L1 over the face region beside L_rec's over the matte (finetune.face_weight)",
+    )
+    parser.add_argument(
+        "--texture-smoothness",
+        required=True,
+        type=float,
+        help="weight of the total variation of the finetune's change to T_mean (finetune.texture_smoothness)",
     )
     parser.add_argument(
         "--freeze",
@@ -297,6 +304,7 @@ def _signature(
         "part_lr_scales": dict(rates.parts),
         "geometry_weight": task.extra.geometry,
         "face_weight": task.extra.face,
+        "texture_smoothness": task.extra.texture_smoothness,
         "guide_geometry": args.guide_geometry,
         "image_scale": args.image_scale,
         "hold_out_reenactment": args.hold_out_reenactment,
@@ -326,7 +334,9 @@ def _finetune(args: argparse.Namespace, context: DistributedContext) -> None:
     subject, face_masks, frames = _scan_under_fitted_lights(args, template, prior.config)
     vgg = _perceptual_network(args)
     weights = replace(LossWeights(), ssim=args.ssim_weight)
-    extra = FinetuneWeights(geometry=args.geometry_weight, face=args.face_weight)
+    extra = FinetuneWeights(
+        geometry=args.geometry_weight, face=args.face_weight, texture_smoothness=args.texture_smoothness
+    )
     rates = _personal_rates(args)
     task = FinetuneTask(
         PriorCorpus([subject]),

@@ -243,6 +243,11 @@ properties:
         type: number
         minimum: 0
         default: 10.0
+      texture_smoothness:
+        description: "weight of the total variation of the finetune's change to the subject's T_mean"
+        type: number
+        minimum: 0
+        default: 1.0
       processes:
         description: "data-parallel worker processes (torchrun; must divide batch_size; 1 on a GPU machine)"
         type: integer
