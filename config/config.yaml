@@ -80,7 +80,10 @@ light_fit:
 
 # Finetuning (URAvatar Sec. 3.3.2; the paper: lr 1e-4, 10k iterations): the prior's encoders and
 # decoders on the scan's frames under the frozen fitted lights. frames are spread over the whole
-# scan (orbit and expressions), resampled by image_scale; freeze keeps parts of the prior frozen
+# scan (orbit and expressions), resampled by image_scale, and splatted with the low-pass dilation
+# scaled by image_scale^2, so a training render is the full-resolution avatar area-averaged
+# (validation: lp_s32 29.39 -> 30.37 dB, lp_s29 28.27 -> 28.51, glasses_talking 25.32 -> 25.27,
+# val_a MAE 0.0820 -> 0.0851; docs/personalize.md); freeze keeps parts of the prior frozen
 # (none, as the paper); vgg_weights: a local VGG-16 state dict (torchvision names) for L_perc,
 # empty for the documented substitute. texture_lr_scale trains the subject's T_mean at that
 # multiple of lr (0: fixed, as the paper); 50 (at 150 steps) was chosen on the validation clip

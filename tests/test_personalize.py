@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from uravatar.geometry.camera import PinholeCamera
 from uravatar.geometry.head_template import head_template
 from uravatar.io.arrays import save_npz
 from uravatar.io.errors import StageInputError
@@ -25,10 +26,12 @@ from uravatar.personalize.finetune import (
     gradient_l1,
     parse_part_rates,
     perceptual_substitute,
+    splat_at_scale,
     texture_smoothness,
 )
 from uravatar.personalize.personal_texture import PersonalizedPrior
 from uravatar.personalize.phone_data import PhoneStages, load_phone_subject, scaled_intrinsics, select_frames
+from uravatar.render.splatting import splat
 
 
 def test_frames_come_from_the_neutral_orbit_spread_evenly():
@@ -88,6 +91,37 @@ def test_the_texture_tie_sees_only_the_finetunes_change_to_t_mean():
         model.personal_t_mean.add_(checker)
     assert float(texture_smoothness(model)) == pytest.approx(2 * 0.05, rel=1e-4)
     assert float(texture_smoothness(UniversalPrior(config, template))) == 0.0
+
+
+def test_a_half_resolution_render_is_the_full_resolution_one_area_averaged():
+    """Two layers of overlapping, half-transparent Gaussians (red in front, green behind): with
+    3DGS's dilation in pixels the half-resolution frame mixes the layers differently, and the
+    finetune, which trains on such frames, would fit colours that are off at full resolution."""
+    generator = torch.Generator().manual_seed(0)
+    count = 400
+    xy = torch.rand(count, 2, generator=generator) * 0.1 - 0.05
+    depth = torch.where(torch.arange(count) < count // 2, 0.0, 0.004)  # the green layer 4 mm behind
+    means = torch.cat([xy, depth[:, None]], dim=1)
+    quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(count, 4)
+    scales = torch.tensor([[0.0024, 0.0016, 0.0002]]).expand(count, 3)
+    opacities = torch.full((count,), 0.4)
+    colours = torch.where(
+        (torch.arange(count) < count // 2)[:, None], torch.tensor([1.0, 0, 0]), torch.tensor([0, 1.0, 0])
+    )
+    full = PinholeCamera.look_at([0, 0, -0.5], [0, 0, 0], [0, -1, 0], 500.0, 500.0, 31.5, 31.5, 64, 64)
+    reference = splat(means, quats, scales, opacities, colours, [full]).features[0]
+    averaged = torch.nn.functional.avg_pool2d(reference.permute(2, 0, 1)[None], 2)[0].permute(1, 2, 0)
+    half = full.scaled(0.5)
+    plain = splat(means, quats, scales, opacities, colours, [half]).features[0]
+    matched = splat(means, quats, scales, opacities, colours, [half], settings=splat_at_scale(0.5)).features[
+        0
+    ]
+    plain_bias = (plain - averaged).mean((0, 1))  # the layers' colours, frame-wide
+    matched_bias = (matched - averaged).mean((0, 1))
+    assert float(plain_bias[0]) > 0.02 and float(plain_bias[1]) > 0.01
+    assert float(matched_bias.abs().max()) < 0.002
+    assert float((matched - averaged).abs().mean()) < float((plain - averaged).abs().mean()) / 3
+    assert splat_at_scale(1.0).eps2d == pytest.approx(0.3)
 
 
 def test_vgg_trunk_uses_torchvision_parameter_names():

@@ -36,6 +36,7 @@ from uravatar.model.prior import GUIDE_DECODED, GUIDE_GEOMETRIES
 from uravatar.personalize.personal_texture import PARAMETER, PersonalizedPrior
 from uravatar.render.lighting import DistantLights
 from uravatar.render.prefiltered_environment import prefilter_environment
+from uravatar.render.splatting import SplatSettings
 from uravatar.training.loop import unwrap_model
 from uravatar.training.prior_data import PriorBatch, PriorCorpus
 from uravatar.training.prior_task import batch_loss, render_batch, reparameterization_noise
@@ -177,6 +178,17 @@ def gradient_l1(image: Tensor, target: Tensor) -> Tensor:
     return (dx(image) - dx(target)).abs().mean() + (dy(image) - dy(target)).abs().mean()
 
 
+def splat_at_scale(image_scale: float) -> SplatSettings:
+    """Splat settings for frames resampled by ``image_scale``. 3DGS's low-pass dilation is in
+    pixels², so at half resolution it widens each Gaussian four times as much, against its
+    footprint, as at the full resolution the avatar is evaluated and exported at, and the layers of
+    overlapping Gaussians mix differently. Scaled by image_scale², a training render is the
+    full-resolution render area-averaged (on landscape_small_face's finetuned avatar the face was
+    0.020 / 0.006 / 0.011 brighter in R / G / B at half resolution; with the scaled dilation, 1e-4)."""
+    default = SplatSettings()
+    return replace(default, eps2d=default.eps2d * image_scale**2)
+
+
 def face_region_l1(image: Tensor, target: Tensor, face: Tensor | None) -> Tensor:
     """Mean L1 of [B, H, W, 3] images over the face region [B, H, W] (0 without one or where it is empty)."""
     if face is None:
@@ -208,7 +220,8 @@ class FinetuneTask(TrainTask):
     state dict and config, the template, loss weights, an optional local VGG-16, the parts kept
     frozen, the personal learning rates, where the guide mesh's head comes from
     (``uravatar.model.prior.GUIDE_GEOMETRIES``: tracked, the frames' own ΔG, or decoded by D_g),
-    and the frames' face-region masks [N, H, W] for ``FinetuneWeights.face`` (None: no face term)."""
+    the frames' face-region masks [N, H, W] for ``FinetuneWeights.face`` (None: no face term),
+    and the factor the frames were resampled by (``splat_at_scale``)."""
 
     def __init__(
         self,
@@ -223,6 +236,7 @@ class FinetuneTask(TrainTask):
         rates: PersonalRates = PersonalRates(),
         guide_geometry: str = GUIDE_DECODED,
         face_masks: Tensor | None = None,
+        image_scale: float = 1.0,
     ) -> None:
         unknown = [name for name in frozen if name not in FREEZABLE]
         if unknown:
@@ -244,6 +258,7 @@ class FinetuneTask(TrainTask):
                 f"face masks {tuple(face_masks.shape)} do not match the frames' mattes {tuple(corpus.subjects[0].masks.shape)}"
             )
         self.face_masks = None if face_masks is None else face_masks.float()
+        self.splat = splat_at_scale(image_scale)
         self.num_samples = corpus.count
         self.step = 0
         self.preview = np.unique(np.linspace(0, corpus.count - 1, min(4, corpus.count)).round().astype(int))
@@ -307,7 +322,7 @@ class FinetuneTask(TrainTask):
         self, model: nn.Module, batch: tuple[PriorBatch, Tensor, Tensor | None]
     ) -> tuple[Tensor, dict[str, float]]:
         batch, noise, face = batch
-        out, render = render_batch(model, batch, noise=noise)
+        out, render = render_batch(model, batch, noise=noise, settings=self.splat)
         terms = batch_loss(out, render, batch, self.weights)
         alpha = (render.alpha - batch.mask).abs().mean()
         perceptual = self.perceptual(render.image, batch.target)
@@ -337,7 +352,7 @@ class FinetuneTask(TrainTask):
         for n in range(self.corpus.count):
             batch = self.corpus.batch(np.array([n]))
             batch.lights = [self.environment]
-            _, render = render_batch(model, batch, sample=False)
+            _, render = render_batch(model, batch, sample=False, settings=self.splat)
             weight = batch.mask[..., None].expand_as(render.image)
             errors.append(
                 float(
@@ -351,7 +366,7 @@ class FinetuneTask(TrainTask):
         """preview.png: captured on black (top) and the finetuned avatar (bottom)."""
         batch = self.corpus.batch(self.preview)
         batch.lights = [self.environment] * len(self.preview)
-        _, render = render_batch(unwrap_model(model), batch, sample=False)
+        _, render = render_batch(unwrap_model(model), batch, sample=False, settings=self.splat)
         top = np.concatenate(list((batch.target * batch.mask[..., None]).numpy()), axis=1)
         bottom = np.concatenate(list(render.image.clamp(0, 1).numpy()), axis=1)
         write_png(Path(out_dir) / "preview.png", linear_to_srgb_uint8(np.concatenate([top, bottom], axis=0)))

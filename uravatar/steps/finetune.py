@@ -307,6 +307,7 @@ def _signature(
         "texture_smoothness": task.extra.texture_smoothness,
         "guide_geometry": args.guide_geometry,
         "image_scale": args.image_scale,
+        "splat_eps2d": task.splat.eps2d,
         "hold_out_reenactment": args.hold_out_reenactment,
         # The scan's data itself: after an upstream stage reruns (a new head pose, tracking or light
         # fit), a checkpoint trained on its old outputs must not be resumed. Before this, a rerun
@@ -350,6 +351,7 @@ def _finetune(args: argparse.Namespace, context: DistributedContext) -> None:
         rates=rates,
         guide_geometry=args.guide_geometry,
         face_masks=torch.as_tensor(face_masks),
+        image_scale=args.image_scale,
     )
     settings = TrainSettings(
         steps=args.steps,

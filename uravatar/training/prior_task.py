@@ -21,6 +21,7 @@ from uravatar.io.color import linear_to_srgb_uint8
 from uravatar.io.images import write_png
 from uravatar.model import LossWeights, PriorTemplate, UniversalPrior, prior_loss, render_prior
 from uravatar.model.config import ModelConfig
+from uravatar.render.splatting import SplatSettings
 from uravatar.training.loop import unwrap_model
 from uravatar.training.prior_data import PriorBatch, PriorCorpus
 from uravatar.training.task import TrainTask
@@ -40,9 +41,14 @@ def reparameterization_noise(step: int, indices: np.ndarray, dim: int) -> Tensor
 
 
 def render_batch(
-    model: nn.Module, batch: PriorBatch, sample: bool | None = None, noise: Tensor | None = None
+    model: nn.Module,
+    batch: PriorBatch,
+    sample: bool | None = None,
+    noise: Tensor | None = None,
+    settings: SplatSettings | None = None,
 ):
-    """Forward (through ``model``, so DDP sees it) and render; returns (output, render)."""
+    """Forward (through ``model``, so DDP sees it) and render (``settings``: the splat's, None for
+    the defaults); returns (output, render)."""
     out = model(
         batch.t_mean,
         batch.g_mean,
@@ -53,7 +59,7 @@ def render_batch(
         sample=sample,
         noise=noise,
     )
-    return out, render_prior(out.gaussians, batch.cameras, batch.lights)
+    return out, render_prior(out.gaussians, batch.cameras, batch.lights, settings=settings)
 
 
 def batch_loss(out, render, batch: PriorBatch, weights: LossWeights):
