@@ -97,30 +97,16 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="a local VGG-16 state dict (torchvision names); never downloaded",
     )
-    parser.add_argument(
-        "--ssim-weight",
-        required=True,
-        type=float,
-        help="weight of 1 - SSIM in L_rec (prior_train.ssim_weight)",
-    )
-    parser.add_argument(
-        "--geometry-weight",
-        required=True,
-        type=float,
-        help="weight of L_geo, the guide mesh against the tracked meshes (finetune.geometry_weight)",
-    )
-    parser.add_argument(
-        "--face-weight",
-        required=True,
-        type=float,
-        help="weight of the L1 over the face region beside L_rec's over the matte (finetune.face_weight)",
-    )
-    parser.add_argument(
-        "--texture-smoothness",
-        required=True,
-        type=float,
-        help="weight of the total variation of the finetune's change to T_mean (finetune.texture_smoothness)",
-    )
+    for flag, meaning in (
+        ("--ssim-weight", "1 - SSIM in L_rec (prior_train.ssim_weight)"),
+        ("--geometry-weight", "L_geo, the guide mesh against the tracked meshes (finetune.geometry_weight)"),
+        ("--face-weight", "the L1 over the face region beside L_rec's over the matte (finetune.face_weight)"),
+        (
+            "--texture-smoothness",
+            "the total variation of the finetune's change to T_mean (finetune.texture_smoothness)",
+        ),
+    ):
+        parser.add_argument(flag, required=True, type=float, help=f"weight of {meaning}")
     parser.add_argument(
         "--freeze",
         nargs="*",
