@@ -358,5 +358,4 @@ __all__ = [
     "load_flare",
     "mesh_pixels",
     "settings_dict",
-    "total_variation",
 ]

@@ -255,7 +255,6 @@ def prior_loss(
 
 
 __all__ = [
-    "total_variation",
     "LossTerms",
     "LossWeights",
     "eye_opacity_loss",
@@ -270,4 +269,5 @@ __all__ = [
     "ssim_loss",
     "ssim_map",
     "ssim_statistics",
+    "total_variation",
 ]
