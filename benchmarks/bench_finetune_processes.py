@@ -53,6 +53,8 @@ def _step_args(workdir: Path, subject: str, steps: int, scratch: Path) -> list[s
         str(cfg["face_weight"]),
         "--texture-smoothness",
         str(cfg["texture_smoothness"]),
+        "--light-response-tie",
+        str(cfg["light_response_tie"]),
     ]
     args += ["--guide-geometry", cfg["guide_geometry"], "--part-lr-scale"]
     args += [f"{part}={scale}" for part, scale in cfg["part_lr_scales"].items()]

@@ -106,6 +106,13 @@ light_fit:
 # finetuned map is a coloured checkerboard; 1.0 against 0 on glasses_talking 25.34 / 0.7863 ->
 # 25.32 / 0.7885, val_a 0.0819 / 0.7982 -> 0.0820 / 0.7983, a clean map (validation only;
 # docs/personalize.md).
+# light_response_tie ties the finetuned decoders' light response (D_fi's transfer residuals and
+# roughness, D_fv's visibility and normal offsets) to the frozen prior's: trained freely they bake
+# the scan's light in, and the avatar relit val_a's held-out environments worse than the zero-shot
+# prior (MAE / MSE / SSIM 0.0851 / 0.0135 / 0.7847 against 0.0786 / 0.0118 / 0.7818). 300 is the
+# smallest weight tried that relights better than the prior on all three (0.0774 / 0.0113 / 0.8009;
+# 100: MAE 0.0794); glasses_talking's self-reenactment 25.27 -> 24.89 dB (validation only;
+# docs/personalize.md).
 finetune:
   steps: 300
   batch_size: 2
@@ -122,6 +129,7 @@ finetune:
   guide_geometry: tracked
   face_weight: 10.0
   texture_smoothness: 1.0
+  light_response_tie: 300.0
   processes: 2
 
 # The FLARE-style baseline of the evaluation (a mesh with a fitted albedo texture, Lambertian +

@@ -33,6 +33,7 @@ from uravatar.model import LossWeights, PriorTemplate, UniversalPrior
 from uravatar.model.config import ModelConfig
 from uravatar.model.losses import ssim_loss, total_variation
 from uravatar.model.prior import GUIDE_DECODED, GUIDE_GEOMETRIES
+from uravatar.personalize.light_response_tie import LightResponseTie
 from uravatar.personalize.personal_texture import PARAMETER, PersonalizedPrior
 from uravatar.render.lighting import DistantLights
 from uravatar.render.prefiltered_environment import prefilter_environment
@@ -67,13 +68,20 @@ class FinetuneWeights:
     finetune's change to T_mean (``uravatar.personalize.personal_texture``): the face Gaussians
     overlap, so a texel pattern finer than their footprint barely changes a training frame, and
     without a tie Adam's steps leave a coloured checkerboard in the map (validation: glasses_talking
-    25.34 -> 25.32 dB, SSIM 0.7863 -> 0.7885; val_a unchanged; a clean map)."""
+    25.34 -> 25.32 dB, SSIM 0.7863 -> 0.7885; val_a unchanged; a clean map); light_response 300,
+    the tie of D_fi's and D_fv's light response to the frozen prior's
+    (``uravatar.personalize.light_response_tie``): the smallest weight tried at which the finetuned
+    avatar relit val_a's held-out environments better than the zero-shot prior on MAE, MSE and SSIM
+    (0 gave 0.0851 / 0.0135 / 0.7847 against the prior's 0.0786 / 0.0118 / 0.7818; 300: 0.0774 /
+    0.0113 / 0.8009), at a cost of 0.38 dB on glasses_talking's self-reenactment (validation;
+    docs/personalize.md)."""
 
     alpha: float = 1.0
     perceptual: float = 0.1
     geometry: float = 1.0
     face: float = 10.0
     texture_smoothness: float = 1.0
+    light_response: float = 300.0
 
 
 @dataclass(frozen=True)
@@ -259,6 +267,7 @@ class FinetuneTask(TrainTask):
             )
         self.face_masks = None if face_masks is None else face_masks.float()
         self.splat = splat_at_scale(image_scale)
+        self.light_tie = LightResponseTie(prior_state, config, template) if extra.light_response > 0 else None
         self.num_samples = corpus.count
         self.step = 0
         self.preview = np.unique(np.linspace(0, corpus.count - 1, min(4, corpus.count)).round().astype(int))
@@ -331,6 +340,8 @@ class FinetuneTask(TrainTask):
         total = total + self.extra.face * face_l1
         smoothness = texture_smoothness(model)
         total = total + self.extra.texture_smoothness * smoothness
+        tie = total.new_zeros(()) if self.light_tie is None else self.light_tie(out, batch)
+        total = total + self.extra.light_response * tie
         logged = {
             name: float(getattr(terms, name).detach())
             for name in ("l1", "ssim", "geometry", "kl", "scale", "negative_color")
@@ -340,6 +351,7 @@ class FinetuneTask(TrainTask):
             perceptual=float(perceptual.detach()),
             face_l1=float(face_l1.detach()),
             texture_tv=float(smoothness.detach()),
+            light_response=float(tie.detach()),
         )
         return total, logged
 

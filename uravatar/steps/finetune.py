@@ -8,6 +8,7 @@
         --light-fit results/subjects/S/08_light_fit \
         --steps 300 --batch-size 2 --lr 1e-4 --checkpoint-every 25 --frames 24 \
         --texture-lr-scale 20 --part-lr-scale geometry_decoder=30 --geometry-weight 1.0 --face-weight 10 --texture-smoothness 1 \
+        --light-response-tie 300 \
         --work results/cache/finetune/S --out results/subjects/S/09_finetune [--vgg-weights vgg16.pth]
 
 Every encoder and decoder trains on the scan's frames (neutral orbit and expressions) with the
@@ -19,7 +20,8 @@ a killed run resumes. With --texture-lr-scale above 0 the subject's T_mean is tr
 reads in place of 06_uv's; --part-lr-scale trains named parts of the prior faster (the
 guide-mesh decoder, so held-out expressions' guide mesh follows the tracking) and
 --geometry-weight weighs L_geo; --face-weight an L1 over the face region beside L_rec's;
---texture-smoothness the total variation of the change to T_mean. <out>/ appears atomically with model.pt, model.json, lights.npz (the
+--texture-smoothness the total variation of the change to T_mean; --light-response-tie the tie of
+the decoders' light response to the prior's (``uravatar.personalize.light_response_tie``). <out>/ appears atomically with model.pt, model.json, lights.npz (the
 frozen lights), [t_mean.exr,] loss.csv, loss.png, preview.png and manifest.json.
 """
 
@@ -104,6 +106,10 @@ def _parser() -> argparse.ArgumentParser:
         (
             "--texture-smoothness",
             "the total variation of the finetune's change to T_mean (finetune.texture_smoothness)",
+        ),
+        (
+            "--light-response-tie",
+            "the tie of the decoders' light response to the prior's (finetune.light_response_tie)",
         ),
     ):
         parser.add_argument(flag, required=True, type=float, help=f"weight of {meaning}")
@@ -291,6 +297,7 @@ def _signature(
         "geometry_weight": task.extra.geometry,
         "face_weight": task.extra.face,
         "texture_smoothness": task.extra.texture_smoothness,
+        "light_response_tie": task.extra.light_response,
         "guide_geometry": args.guide_geometry,
         "image_scale": args.image_scale,
         "splat_eps2d": task.splat.eps2d,
@@ -322,7 +329,10 @@ def _finetune(args: argparse.Namespace, context: DistributedContext) -> None:
     vgg = _perceptual_network(args)
     weights = replace(LossWeights(), ssim=args.ssim_weight)
     extra = FinetuneWeights(
-        geometry=args.geometry_weight, face=args.face_weight, texture_smoothness=args.texture_smoothness
+        geometry=args.geometry_weight,
+        face=args.face_weight,
+        texture_smoothness=args.texture_smoothness,
+        light_response=args.light_response_tie,
     )
     rates = _personal_rates(args)
     task = FinetuneTask(

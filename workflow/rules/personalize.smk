@@ -78,6 +78,7 @@ rule finetune:
         geometry_weight=lookup(dpath="finetune/geometry_weight", within=config),
         face_weight=lookup(dpath="finetune/face_weight", within=config),
         texture_smoothness=lookup(dpath="finetune/texture_smoothness", within=config),
+        light_response_tie=lookup(dpath="finetune/light_response_tie", within=config),
         guide_geometry=lookup(dpath="finetune/guide_geometry", within=config),
         # Checkpoints outside the output: a killed finetune resumes (as prior_train's).
         work="results/cache/finetune/{subject}",
@@ -93,5 +94,5 @@ rule finetune:
         "--landmarks {input.landmarks} --head-pose {input.head_pose} --mesh-track {input.mesh_track} "
         "--uv {input.uv} --light-init {input.light_init} --light-fit {input.light_fit} --steps {params.steps} --batch-size {params.batch_size} "
         "--lr {params.lr} --checkpoint-every {params.checkpoint_every} --frames {params.frames} {params.hold_out} "
-        "--image-scale {params.image_scale} --ssim-weight {params.ssim_weight} {params.freeze} {params.vgg} --texture-lr-scale {params.texture_lr_scale} {params.part_rates} --geometry-weight {params.geometry_weight} --face-weight {params.face_weight} --texture-smoothness {params.texture_smoothness} --guide-geometry {params.guide_geometry} --work {params.work} --out {output.finetune} "
+        "--image-scale {params.image_scale} --ssim-weight {params.ssim_weight} {params.freeze} {params.vgg} --texture-lr-scale {params.texture_lr_scale} {params.part_rates} --geometry-weight {params.geometry_weight} --face-weight {params.face_weight} --texture-smoothness {params.texture_smoothness} --light-response-tie {params.light_response_tie} --guide-geometry {params.guide_geometry} --work {params.work} --out {output.finetune} "
         "--threads {threads} 2> {log}"

@@ -248,6 +248,11 @@ properties:
         type: number
         minimum: 0
         default: 1.0
+      light_response_tie:
+        description: "weight of the tie of the finetuned decoders' light response (transfer, roughness, visibility, normal offsets) to the prior's"
+        type: number
+        minimum: 0
+        default: 300.0
       processes:
         description: "data-parallel worker processes (torchrun; must divide batch_size; 1 on a GPU machine)"
         type: integer
