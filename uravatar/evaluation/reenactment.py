@@ -165,7 +165,7 @@ def reenactment_warnings(
         )
     if psnr[ours] < psnr[baseline] - thresholds.baseline_margin_db:
         out.append(
-            f"{subject}: the avatar trails the FLARE-style baseline by {psnr[baseline] - psnr[ours]:.2f} dB face PSNR ({psnr[ours]:.2f} vs {psnr[baseline]:.2f}): the universal prior draws this face less sharply than a texture fitted to the clip (its Gaussians are wider than the face's detail; more finetune steps did not narrow it on the validation clip): a larger model preset, or a prior trained on a larger corpus"
+            f"{subject}: the avatar trails the FLARE-style baseline by {psnr[baseline] - psnr[ours]:.2f} dB face PSNR ({psnr[ours]:.2f} vs {psnr[baseline]:.2f}): the universal prior draws this face less sharply than a texture fitted to the clip (its Gaussians are wider than the face's detail; more finetune steps did not narrow it on the validation clip), and with finetune.light_response_tie above 0 the finetune keeps the prior's light response rather than baking this clip's light in (0 replays the clip better under its own light and relights worse: docs/personalize.md): a larger model preset, or a prior trained on a larger corpus"
         )
     if zero_shot is not None and zero_shot in psnr and psnr[ours] < psnr[zero_shot]:
         out.append(
