@@ -14,6 +14,7 @@ from uravatar.personalize.light_response_tie import LightResponseTie
 
 
 def _batch(template: PriorTemplate, size: int) -> SimpleNamespace:
+    """Two samples of one subject; t_mean and g_mean [B, 3, S, S] as a PriorBatch carries them."""
     generator = torch.Generator().manual_seed(0)
     gaze = torch.nn.functional.normalize(torch.tensor([[0.1, 0.05, 1.0], [0.08, 0.05, 1.0]]), dim=-1)
     return SimpleNamespace(
@@ -24,6 +25,10 @@ def _batch(template: PriorTemplate, size: int) -> SimpleNamespace:
         neck=torch.tensor([[0.05, 0.2, -0.03], [0.0, -0.1, 0.02]]),
         camera_center=torch.tensor([[0.05, 0.02, 0.6], [-0.2, 0.0, 0.55]]),
     )
+
+
+def _tie(state: dict, config, template, batch: SimpleNamespace) -> LightResponseTie:
+    return LightResponseTie(state, config, template, batch.t_mean[0], batch.g_mean[0])
 
 
 def _forward(model: UniversalPrior, batch: SimpleNamespace):
@@ -41,10 +46,10 @@ def prior():
 
 def test_the_tie_is_zero_for_the_prior_and_blind_to_geometry(prior):
     config, template, state = prior
-    tie = LightResponseTie(state, config, template)
     model = UniversalPrior(config, PriorTemplate(template, config))
     model.load_state_dict(state)
     batch = _batch(PriorTemplate(template, config), config.gaussian_map_size)
+    tie = _tie(state, config, template, batch)
     assert float(tie(_forward(model, batch), batch).detach()) == pytest.approx(0.0, abs=1e-7)
     with torch.no_grad():  # where the Gaussians sit is free
         for p in model.geometry_decoder.parameters():
@@ -54,16 +59,16 @@ def test_the_tie_is_zero_for_the_prior_and_blind_to_geometry(prior):
 
 def test_a_changed_transfer_decoder_pays_and_only_the_model_gets_the_gradient(prior):
     config, template, state = prior
-    tie = LightResponseTie(state, config, template)
     model = UniversalPrior(config, PriorTemplate(template, config))
     model.load_state_dict(state)
     with torch.no_grad():
         for p in model.view_independent_decoder.parameters():
             p.add_(0.05 * torch.randn_like(p))
     batch = _batch(PriorTemplate(template, config), config.gaussian_map_size)
+    tie = _tie(state, config, template, batch)
     value = tie(_forward(model, batch), batch)
     assert float(value.detach()) > 1e-4
     value.backward()
     moved = [p.grad for p in model.view_independent_decoder.parameters() if p.grad is not None]
     assert moved and any(float(g.abs().max()) > 0 for g in moved)
-    assert all(p.grad is None for p in tie.reference.parameters())
+    assert all(p.grad is None for p in tie.parameters())

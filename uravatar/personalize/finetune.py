@@ -267,7 +267,13 @@ class FinetuneTask(TrainTask):
             )
         self.face_masks = None if face_masks is None else face_masks.float()
         self.splat = splat_at_scale(image_scale)
-        self.light_tie = LightResponseTie(prior_state, config, template) if extra.light_response > 0 else None
+        self.light_tie = (
+            LightResponseTie(
+                prior_state, config, template, corpus.subjects[0].t_mean, corpus.subjects[0].g_mean
+            )
+            if extra.light_response > 0
+            else None
+        )
         self.num_samples = corpus.count
         self.step = 0
         self.preview = np.unique(np.linspace(0, corpus.count - 1, min(4, corpus.count)).round().astype(int))

@@ -43,39 +43,36 @@ def light_response_difference(
 
 
 class LightResponseTie(nn.Module):
-    """Args: the prior's state dict, config and template (the frozen reference is rebuilt from
-    them); call with the finetune's forward output and its batch."""
+    """Args: the prior's state dict, config and template, and the subject's T_mean and G_mean
+    ([3, S, S] each, 06_uv's maps); call with the finetune's forward output and its batch. Keeps
+    frozen copies of D_fi and D_fv and the prior's bias maps for this subject, nothing else."""
 
-    def __init__(self, prior_state: dict, config: ModelConfig, template) -> None:
+    def __init__(
+        self, prior_state: dict, config: ModelConfig, template, t_mean: Tensor, g_mean: Tensor
+    ) -> None:
         super().__init__()
-        reference = UniversalPrior(config, PriorTemplate(template, config))
-        reference.load_state_dict(prior_state)
-        for p in reference.parameters():
-            p.requires_grad_(False)
-        self.reference = reference.eval()
-        self._biases: dict[str, list[Tensor]] | None = None
-
-    def _reference_biases(self, batch: PriorBatch) -> dict[str, list[Tensor]]:
-        """The prior's bias maps for the subject's own maps (one subject: computed once)."""
-        if self._biases is None:
-            code = self.reference.identity_encoder(batch.t_mean[:1], batch.g_mean[:1])
-            self._biases = {k: [b.detach() for b in v] for k, v in code.biases.items()}
-        return self._biases
+        prior = UniversalPrior(config, PriorTemplate(template, config))
+        prior.load_state_dict(prior_state)
+        prior.requires_grad_(False)
+        with torch.no_grad():
+            code = prior.identity_encoder(t_mean[None], g_mean[None])
+        self.biases = {
+            name: [b.detach() for b in code.biases[name]] for name in ("view_independent", "view_dependent")
+        }
+        self.view_independent_decoder = prior.view_independent_decoder.eval()
+        self.view_dependent_decoder = prior.view_dependent_decoder.eval()
 
     @torch.no_grad()
     def reference_maps(self, z: Tensor, batch: PriorBatch) -> tuple[ViewIndependentMaps, ViewDependentMaps]:
-        self.reference.to(z.device)
-        biases = self._reference_biases(batch)
-        count = z.shape[0]
+        """The prior's D_fi and D_fv maps at codes z [B, D] and the batch's gaze, neck and views."""
+        self.to(z.device)
 
         def expanded(name: str) -> list[Tensor]:
-            return [b.to(z.device).expand(count, *b.shape[1:]) for b in biases[name]]
+            return [b.to(z.device).expand(z.shape[0], *b.shape[1:]) for b in self.biases[name]]
 
         view_dir = head_view_direction(batch.camera_center)
-        vi = self.reference.view_independent_decoder(z, batch.gaze, batch.neck, expanded("view_independent"))
-        vd = self.reference.view_dependent_decoder(
-            z, batch.gaze, batch.neck, view_dir, expanded("view_dependent")
-        )
+        vi = self.view_independent_decoder(z, batch.gaze, batch.neck, expanded("view_independent"))
+        vd = self.view_dependent_decoder(z, batch.gaze, batch.neck, view_dir, expanded("view_dependent"))
         return vi, vd
 
     def forward(self, out: PriorOutput, batch: PriorBatch) -> Tensor:
