@@ -243,6 +243,39 @@ class Processed:
     seconds: dict
 
 
+def _estimate(cap, tr, face_v, geos, still_under_light: np.ndarray | None = None) -> AlbedoEstimate:
+    return estimate_albedo(
+        cap.frames,
+        cap.masks,
+        tr.vertices,
+        tr.faces,
+        tr.face_material,
+        tr.num_head_vertices,
+        tr.head_R,
+        tr.head_t,
+        tr.K,
+        weld=tr.weld,
+        geometries=geos,
+        reference_vertices=face_v,
+        still_under_light=still_under_light,
+    )
+
+
+def _unwrap(images: np.ndarray, confidence: np.ndarray | None, tr, texels, geos) -> UnwrapResult:
+    return unwrap_frames(
+        images,
+        confidence,
+        tr.vertices,
+        tr.faces,
+        tr.head_R,
+        tr.head_t,
+        tr.K,
+        texels,
+        weld=tr.weld,
+        geometries=geos,
+    )
+
+
 @pytest.fixture(scope="module")
 def processed(world, atlas_and_region) -> dict[str, Processed]:
     _, tr, captures, _ = world
@@ -254,45 +287,10 @@ def processed(world, atlas_and_region) -> dict[str, Processed]:
             tr.vertices, tr.faces, tr.head_R, tr.head_t, tr.K, WIDTH, HEIGHT, cap.masks, tr.weld
         )
         t1 = time.perf_counter()
-        est = estimate_albedo(
-            cap.frames,
-            cap.masks,
-            tr.vertices,
-            tr.faces,
-            tr.face_material,
-            tr.num_head_vertices,
-            tr.head_R,
-            tr.head_t,
-            tr.K,
-            weld=tr.weld,
-            geometries=geos,
-            reference_vertices=face_v,
-        )
+        est = _estimate(cap, tr, face_v, geos)
         t2 = time.perf_counter()
-        t_mean = unwrap_frames(
-            est.screen_albedo,
-            est.confidence,
-            tr.vertices,
-            tr.faces,
-            tr.head_R,
-            tr.head_t,
-            tr.K,
-            texels,
-            weld=tr.weld,
-            geometries=geos,
-        )
-        naive = unwrap_frames(
-            cap.frames,
-            None,
-            tr.vertices,
-            tr.faces,
-            tr.head_R,
-            tr.head_t,
-            tr.K,
-            texels,
-            weld=tr.weld,
-            geometries=geos,
-        )
+        t_mean = _unwrap(est.screen_albedo, est.confidence, tr, texels, geos)
+        naive = _unwrap(cap.frames, None, tr, texels, geos)
         t3 = time.perf_counter()
         secs = {"rasterize": t1 - t0, "albedo": t2 - t1, "unwrap_x2": t3 - t2}
         print(f"\n[{name}] " + ", ".join(f"{k} {v:.1f} s" for k, v in secs.items()))
@@ -663,3 +661,32 @@ def test_demo_phone_scan_video(world):
     )
     assert coverage >= 0.95 and de <= 6.0 and de < 0.5 * de_naive
     assert corr >= 0.9 and direction_error <= 20.0
+
+
+def _detail(texture: np.ndarray) -> np.ndarray:
+    """Luminance minus its 2-texel Gaussian blur: the map's fine detail."""
+    luminance = np.log(np.maximum(texture @ np.array([0.2126, 0.7152, 0.0722]), 1e-4)).astype(np.float32)
+    return luminance - cv2.GaussianBlur(luminance, (0, 0), 2.0)
+
+
+def test_where_the_head_moves_under_the_light_t_mean_keeps_the_albedos_detail(
+    world, atlas_and_region, processed
+):
+    """Without the pull toward the vertex-resolution smooth albedo (frames whose head is not
+    still under the light), the de-lit pixels keep I/S: T_mean's fine detail follows the ground
+    truth's more closely than with the pull, which takes brows and lip lines for shadows."""
+    subject, tr, captures, _ = world
+    _, texels, face_v, face_t = atlas_and_region
+    gt = resample_to_atlas(subject.maps.albedo, tr.uv, tr.faces, texels)
+    pulled = processed[ENV_B]
+    est = _estimate(captures[ENV_B], tr, face_v, pulled.geometries, np.zeros(VIEWS, bool))
+    free = _unwrap(est.screen_albedo, est.confidence, tr, texels, pulled.geometries)
+    select = cv2.erode(face_t.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    select &= pulled.t_mean.coverage & free.coverage
+    truth = _detail(gt)[select]
+    corr_pulled = float(np.corrcoef(_detail(pulled.t_mean.texture)[select], truth)[0, 1])
+    corr_free = float(np.corrcoef(_detail(free.texture)[select], truth)[0, 1])
+    print(
+        f"\n[{ENV_B}] T_mean detail against the ground truth's: correlation {corr_pulled:.3f} with the pull, {corr_free:.3f} without"
+    )
+    assert corr_free > 0.3 and corr_free > 2.0 * corr_pulled

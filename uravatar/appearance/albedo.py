@@ -4,8 +4,9 @@ The paper de-lights frames with a proprietary portrait relighting network (Switc
 takes its illumination estimate as the light fit's initialisation (Sec. 3.3.1). We estimate both
 from the tracked geometry instead: ``intrinsic.solve_intrinsic`` finds one albedo shared by all
 frames and per-frame SH illumination in the head frame; each frame is then de-lit,
-albedo = I / S_k(n), with pixels the model cannot explain (cast shadows, highlights, clipping)
-flagged by a confidence and pulled toward the shared smooth albedo. The screen-space albedo is
+albedo = I / S_k(n), with clipped pixels flagged by a confidence and, on frames whose head is
+still under the light, pixels the model cannot explain (cast shadows, highlights) pulled toward
+the shared smooth albedo. The screen-space albedo is
 what ``uv_bake`` unwraps into T_mean.
 """
 
@@ -103,6 +104,7 @@ def estimate_albedo(
     geometries: list[ScreenGeometry] | None = None,
     reference_vertices: np.ndarray | None = None,
     delight: bool = True,
+    still_under_light: np.ndarray | None = None,
 ) -> AlbedoEstimate:
     """Shared albedo and per-frame SH illumination of tracked frames; de-lit frames.
 
@@ -127,6 +129,9 @@ def estimate_albedo(
         delight: also de-light every frame (``screen_albedo``, ``confidence``, ``shading``);
             False leaves them None, for callers that stream frames through ``delight_frame``
             (memory: three [K, H, W, 3] arrays at full resolution).
+        still_under_light: [K] bool, the frames whose head is still relative to the light (a
+            neutral orbit); default every frame. Only there are de-lit pixels that stray from the
+            smooth albedo pulled toward it (``delight_frame``'s ``pull``).
 
     Returns:
         ``AlbedoEstimate``.
@@ -149,8 +154,9 @@ def estimate_albedo(
     sh = result.sh / gain
 
     vertex_albedo, observed = _vertex_albedo(result.albedo * gain, lookup[ids])
+    pull = np.ones(num_frames, bool) if still_under_light is None else np.asarray(still_under_light, bool)
     delit = (
-        _delight_all(frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion)
+        _delight_all(frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion, pull)
         if delight
         else (None, None, None)
     )
@@ -256,7 +262,7 @@ def _reference_unknowns(
 
 
 def _delight_all(
-    frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion
+    frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion, pull
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every frame de-lit (``delight_frame``): albedo [K, H, W, 3], confidence [K, H, W],
     shading [K, H, W, 3]."""
@@ -275,6 +281,7 @@ def _delight_all(
             usable_face,
             st,
             occlusion[k],
+            pull=bool(pull[k]),
         )
     return screen_albedo, confidence, shading
 
@@ -289,13 +296,24 @@ def delight_frame(
     model_faces: np.ndarray,
     settings: AlbedoSettings,
     vertex_occlusion: np.ndarray | None = None,
+    pull: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """De-lit albedo [H, W, 3], confidence [H, W] and shading [H, W, 3] of one frame
     (``vertex_occlusion`` [V, C]: the shadowed-transfer correction, or None).
 
-    albedo = I / S(n) where the pixel fits the model; toward the shared smooth albedo ρ where it
-    does not: albedo = c · I/S + (1 − c) · ρ with c the log-ratio confidence (faces without a
-    model albedo, e.g. the eyes, keep I/S and their confidence from clipping and shading only).
+    albedo = I / S(n) where the pixel fits the model; with ``pull``, toward the shared smooth
+    albedo ρ where it does not: albedo = c · I/S + (1 − c) · ρ with c the log-ratio confidence
+    (faces without a model albedo, e.g. the eyes, keep I/S and their confidence from clipping and
+    shading only). Without ``pull`` every lit pixel keeps I/S, confidence from clipping only.
+
+    Why the pull is for frames whose head is still under the light only: a cast shadow is then
+    the same in every frame, and only the smooth model can flag it. Where the head moves under
+    the light, shadows move over the face and T_mean's merge across frames rejects them
+    (``uv_bake``), while ρ, on the template's vertices (about 50 across the face), holds no
+    eyebrow, lip line or spectacle rim: the pull took them for shadows. On the real clip
+    glasses_talking (no still-head frames) T_mean was a smear of the subject's face with the
+    pull; without it, its features are there, and the avatar reproduced the clip at 25.21 dB
+    instead of 24.89 (validation; docs/appearance_stages.md).
     Public so a step can stream frames: ``delight_frame(frame_k, geo_k, est.sh[k], faces,
     est.vertex_albedo, est.vertex_observed, head_skin_faces(...), settings)``.
 
@@ -308,6 +326,7 @@ def delight_frame(
         model_faces: [F] bool faces the smooth albedo models (``head_skin_faces``).
         settings: ``AlbedoSettings`` (confidence scale, clipping, shading floor).
         vertex_occlusion: [V, C] occlusion transfer, or None.
+        pull: pull pixels that stray from ρ toward it (the head still under the light).
     """
     fg = geo.foreground
     degree = int(np.sqrt(sh.shape[0])) - 1
@@ -327,7 +346,7 @@ def delight_frame(
     has_model = lit & model_faces[tri] & vertex_observed[corners].all(-1)
     model = np.einsum("hwk,hwkc->hwc", geo.barycentrics, vertex_albedo[corners])
     ratio = np.log(np.maximum(raw @ LUMINANCE, 1e-4) / np.maximum(model @ LUMINANCE, 1e-4))
-    conf = np.where(has_model, cauchy_weight(ratio, settings.outlier_scale), 1.0)
+    conf = np.where(has_model & pull, cauchy_weight(ratio, settings.outlier_scale), 1.0)
     conf = np.where(lit & (frame.max(-1) < settings.saturation), conf, 0.0)
     albedo = np.where(has_model[..., None], conf[..., None] * raw + (1.0 - conf[..., None]) * model, raw)
     albedo = np.where(lit[..., None], albedo, 0.0)

@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> None:
         tie_weights=tie,
         geometries=geometries,
         reference_vertices=template_face_region(template),
+        still_under_light=tracked.static,
     )
 
     with atomic_directory(args.out) as tmp:
