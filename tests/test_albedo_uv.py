@@ -20,7 +20,7 @@ import pytest
 import torch
 import trimesh
 
-from uravatar.appearance.albedo import estimate_albedo
+from uravatar.appearance.albedo import estimate_albedo, pulled_frames
 from uravatar.appearance.albedo_settings import AlbedoEstimate
 from uravatar.appearance.artifacts import (
     read_albedo_stage,
@@ -243,7 +243,7 @@ class Processed:
     seconds: dict
 
 
-def _estimate(cap, tr, face_v, geos, still_under_light: np.ndarray | None = None) -> AlbedoEstimate:
+def _estimate(cap, tr, face_v, geos, pull_frames: np.ndarray | None = None) -> AlbedoEstimate:
     return estimate_albedo(
         cap.frames,
         cap.masks,
@@ -257,7 +257,7 @@ def _estimate(cap, tr, face_v, geos, still_under_light: np.ndarray | None = None
         weld=tr.weld,
         geometries=geos,
         reference_vertices=face_v,
-        still_under_light=still_under_light,
+        pull_frames=pull_frames,
     )
 
 
@@ -690,3 +690,10 @@ def test_where_the_head_moves_under_the_light_t_mean_keeps_the_albedos_detail(
         f"\n[{ENV_B}] T_mean detail against the ground truth's: correlation {corr_pulled:.3f} with the pull, {corr_free:.3f} without"
     )
     assert corr_free > 0.3 and corr_free > 2.0 * corr_pulled
+
+
+def test_the_pull_covers_a_capture_with_a_still_head_segment_and_nothing_else():
+    orbit = np.array([True, True, False, False])
+    selfie = np.zeros(4, bool)
+    assert pulled_frames(orbit).tolist() == [True] * 4
+    assert pulled_frames(selfie).tolist() == [False] * 4

@@ -4,9 +4,9 @@ The paper de-lights frames with a proprietary portrait relighting network (Switc
 takes its illumination estimate as the light fit's initialisation (Sec. 3.3.1). We estimate both
 from the tracked geometry instead: ``intrinsic.solve_intrinsic`` finds one albedo shared by all
 frames and per-frame SH illumination in the head frame; each frame is then de-lit,
-albedo = I / S_k(n), with clipped pixels flagged by a confidence and, on frames whose head is
-still under the light, pixels the model cannot explain (cast shadows, highlights) pulled toward
-the shared smooth albedo. The screen-space albedo is
+albedo = I / S_k(n), with clipped pixels flagged by a confidence and, in captures with a
+still-head segment (``pulled_frames``), pixels the model cannot explain (cast shadows,
+highlights) pulled toward the shared smooth albedo. The screen-space albedo is
 what ``uv_bake`` unwraps into T_mean.
 """
 
@@ -104,9 +104,10 @@ def estimate_albedo(
     geometries: list[ScreenGeometry] | None = None,
     reference_vertices: np.ndarray | None = None,
     delight: bool = True,
-    still_under_light: np.ndarray | None = None,
+    pull_frames: np.ndarray | None = None,
 ) -> AlbedoEstimate:
-    """Shared albedo and per-frame SH illumination of tracked frames; de-lit frames.
+    """Shared albedo and per-frame SH illumination of tracked frames, and the de-lit frames: an
+    ``AlbedoEstimate``.
 
     Args:
         frames: [K, H, W, 3] scene-linear frames.
@@ -119,34 +120,27 @@ def estimate_albedo(
         weld: [V] canonical vertex ids (seam duplicates → one unknown, smooth normals); the
             template's ``rig.weld``. Default: every vertex its own.
         settings: ``AlbedoSettings``.
-        tie_weights: [K] pull of each frame's SH toward the shared SH (``inf``: use it); e.g.
-            ``inf`` in the neutral orbit, where the head is static in the world.
+        tie_weights: [K] pull of each frame's SH toward the shared SH (``inf``: use it, as in
+            the neutral orbit, where the head is static in the world).
         reference_rotations: [K, 3, 3] shared frame → head frame of each frame, when the head
             turns relative to the light (None: the shared SH is in the head frame).
         geometries: the frames' ``screen.frame_geometries`` when already computed.
         reference_vertices: [V] bool, the face region (``face_region.face_region_vertices``)
             whose albedo statistics fix the normalisation; default every observed vertex.
-        delight: also de-light every frame (``screen_albedo``, ``confidence``, ``shading``);
-            False leaves them None, for callers that stream frames through ``delight_frame``
-            (memory: three [K, H, W, 3] arrays at full resolution).
-        still_under_light: [K] bool, the frames whose head is still relative to the light (a
-            neutral orbit); default every frame. Only there are de-lit pixels that stray from the
-            smooth albedo pulled toward it (``delight_frame``'s ``pull``).
-
-    Returns:
-        ``AlbedoEstimate``.
+        delight: also de-light every frame (``screen_albedo``, ``confidence``, ``shading``); False
+            leaves them None, for callers that stream frames (``delight_frame``; memory).
+        pull_frames: [K] bool, frames de-lit with ``delight_frame``'s ``pull`` (``pulled_frames``
+            chooses them); default every frame.
     """
     st = settings or AlbedoSettings()
     frames = np.asarray(frames)
-    num_frames = frames.shape[0]
     faces = np.asarray(faces, np.int64)
-    num_vertices = vertices.shape[1]
-    ids = np.arange(num_vertices) if weld is None else np.asarray(weld, np.int64)
+    ids = np.arange(vertices.shape[1]) if weld is None else np.asarray(weld, np.int64)
     usable_face = head_skin_faces(faces, face_material, num_head_vertices)
     if geometries is None:
         height, width = frames.shape[1:3]
         geometries = frame_geometries(vertices, faces, head_R, head_t, K, width, height, masks, weld)
-    occlusion = _vertex_occlusion(vertices, faces, weld, st) if st.occlusion else [None] * num_frames
+    occlusion = _vertex_occlusion(vertices, faces, weld, st) if st.occlusion else [None] * len(frames)
     samples, lookup, edges = _intrinsic_samples(frames, geometries, faces, ids, usable_face, occlusion, st)
     result = solve_intrinsic(samples, edges, st.intrinsic, tie_weights, reference_rotations)
     reference = _reference_unknowns(reference_vertices, lookup, ids, samples.num_vertices)
@@ -154,16 +148,17 @@ def estimate_albedo(
     sh = result.sh / gain
 
     vertex_albedo, observed = _vertex_albedo(result.albedo * gain, lookup[ids])
-    pull = np.ones(num_frames, bool) if still_under_light is None else np.asarray(still_under_light, bool)
-    delit = (
-        _delight_all(frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion, pull)
+    screen_albedo, confidence, shading = (
+        _delight_all(
+            frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion, pull_frames
+        )
         if delight
         else (None, None, None)
     )
     return AlbedoEstimate(
-        screen_albedo=delit[0],
-        confidence=delit[1],
-        shading=delit[2],
+        screen_albedo=screen_albedo,
+        confidence=confidence,
+        shading=shading,
         foreground=np.stack([g.foreground for g in geometries]),
         sh=sh,
         shared_sh=result.shared_sh / gain,
@@ -261,12 +256,35 @@ def _reference_unknowns(
     return reference
 
 
+def pulled_frames(static: np.ndarray) -> np.ndarray:
+    """[K] bool, the frames de-lit with the pull toward the smooth albedo (``delight_frame``):
+    every frame of a capture with a still-head segment (``static``, the neutral orbit), none of a
+    capture without one (a real selfie clip).
+
+    Under a still head a cast shadow is the same in every frame, and only the smooth model can
+    flag it. Where the head moves under the light, shadows move over the face and T_mean's merge
+    across frames rejects them (``uv_bake``). The smooth albedo lives on the template's vertices
+    (about 50 across the face) and holds no eyebrow, lip line or spectacle rim, so the pull took
+    them for shadows: on the real clip glasses_talking (no still-head frames) T_mean was a smear
+    of the face with the pull and shows its features without it; its avatar reproduced the clip
+    at 25.21 dB instead of 24.89, the zero-shot prior at 22.94 instead of 21.53 (validation;
+    docs/appearance_stages.md). A capture with a still-head segment keeps the pull on its moving
+    frames too: the merge weighs their detail against the pulled majority and rejects most of it,
+    while their shadows stay (the synthetic validation subject val_a, pulled on its 40 orbit
+    frames only, relit at MAE / MSE / SSIM 0.0781 / 0.0114 / 0.7986 against 0.0774 / 0.0113 /
+    0.8009 pulled throughout).
+    """
+    static = np.asarray(static, bool)
+    return np.full(static.shape, bool(static.any()))
+
+
 def _delight_all(
     frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion, pull
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every frame de-lit (``delight_frame``): albedo [K, H, W, 3], confidence [K, H, W],
     shading [K, H, W, 3]."""
     num_frames, height, width = np.asarray(frames).shape[:3]
+    pull = np.ones(num_frames, bool) if pull is None else np.asarray(pull, bool)
     screen_albedo = np.zeros((num_frames, height, width, 3), np.float32)
     confidence = np.zeros((num_frames, height, width), np.float32)
     shading = np.zeros((num_frames, height, width, 3), np.float32)
@@ -306,14 +324,6 @@ def delight_frame(
     (faces without a model albedo, e.g. the eyes, keep I/S and their confidence from clipping and
     shading only). Without ``pull`` every lit pixel keeps I/S, confidence from clipping only.
 
-    Why the pull is for frames whose head is still under the light only: a cast shadow is then
-    the same in every frame, and only the smooth model can flag it. Where the head moves under
-    the light, shadows move over the face and T_mean's merge across frames rejects them
-    (``uv_bake``), while ρ, on the template's vertices (about 50 across the face), holds no
-    eyebrow, lip line or spectacle rim: the pull took them for shadows. On the real clip
-    glasses_talking (no still-head frames) T_mean was a smear of the subject's face with the
-    pull; without it, its features are there, and the avatar reproduced the clip at 25.21 dB
-    instead of 24.89 (validation; docs/appearance_stages.md).
     Public so a step can stream frames: ``delight_frame(frame_k, geo_k, est.sh[k], faces,
     est.vertex_albedo, est.vertex_observed, head_skin_faces(...), settings)``.
 
@@ -326,7 +336,7 @@ def delight_frame(
         model_faces: [F] bool faces the smooth albedo models (``head_skin_faces``).
         settings: ``AlbedoSettings`` (confidence scale, clipping, shading floor).
         vertex_occlusion: [V, C] occlusion transfer, or None.
-        pull: pull pixels that stray from ρ toward it (the head still under the light).
+        pull: pull pixels that stray from ρ toward it (``pulled_frames`` says where).
     """
     fg = geo.foreground
     degree = int(np.sqrt(sh.shape[0])) - 1

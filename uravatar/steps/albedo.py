@@ -21,7 +21,7 @@ import argparse
 from pathlib import Path
 
 from uravatar.appearance import inputs as appearance_inputs
-from uravatar.appearance.albedo import estimate_albedo
+from uravatar.appearance.albedo import estimate_albedo, pulled_frames
 from uravatar.appearance.albedo_settings import AlbedoSettings
 from uravatar.appearance.artifacts import write_albedo_stage
 from uravatar.appearance.face_region import template_face_region
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> None:
         tie_weights=tie,
         geometries=geometries,
         reference_vertices=template_face_region(template),
-        still_under_light=tracked.static,
+        pull_frames=pulled_frames(tracked.static),
     )
 
     with atomic_directory(args.out) as tmp:
