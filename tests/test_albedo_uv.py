@@ -20,7 +20,7 @@ import pytest
 import torch
 import trimesh
 
-from uravatar.appearance.albedo import estimate_albedo, pulled_frames
+from uravatar.appearance.albedo import estimate_albedo, pulls_toward_smooth_albedo
 from uravatar.appearance.albedo_settings import AlbedoEstimate
 from uravatar.appearance.artifacts import (
     read_albedo_stage,
@@ -243,7 +243,7 @@ class Processed:
     seconds: dict
 
 
-def _estimate(cap, tr, face_v, geos, pull_frames: np.ndarray | None = None) -> AlbedoEstimate:
+def _estimate(cap, tr, face_v, geos, pull: bool = True) -> AlbedoEstimate:
     return estimate_albedo(
         cap.frames,
         cap.masks,
@@ -257,7 +257,7 @@ def _estimate(cap, tr, face_v, geos, pull_frames: np.ndarray | None = None) -> A
         weld=tr.weld,
         geometries=geos,
         reference_vertices=face_v,
-        pull_frames=pull_frames,
+        pull=pull,
     )
 
 
@@ -679,7 +679,7 @@ def test_where_the_head_moves_under_the_light_t_mean_keeps_the_albedos_detail(
     _, texels, face_v, face_t = atlas_and_region
     gt = resample_to_atlas(subject.maps.albedo, tr.uv, tr.faces, texels)
     pulled = processed[ENV_B]
-    est = _estimate(captures[ENV_B], tr, face_v, pulled.geometries, np.zeros(VIEWS, bool))
+    est = _estimate(captures[ENV_B], tr, face_v, pulled.geometries, pull=False)
     free = _unwrap(est.screen_albedo, est.confidence, tr, texels, pulled.geometries)
     select = cv2.erode(face_t.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     select &= pulled.t_mean.coverage & free.coverage
@@ -695,5 +695,5 @@ def test_where_the_head_moves_under_the_light_t_mean_keeps_the_albedos_detail(
 def test_the_pull_covers_a_capture_with_a_still_head_segment_and_nothing_else():
     orbit = np.array([True, True, False, False])
     selfie = np.zeros(4, bool)
-    assert pulled_frames(orbit).tolist() == [True] * 4
-    assert pulled_frames(selfie).tolist() == [False] * 4
+    assert pulls_toward_smooth_albedo(orbit) is True
+    assert pulls_toward_smooth_albedo(selfie) is False

@@ -5,7 +5,7 @@ takes its illumination estimate as the light fit's initialisation (Sec. 3.3.1). 
 from the tracked geometry instead: ``intrinsic.solve_intrinsic`` finds one albedo shared by all
 frames and per-frame SH illumination in the head frame; each frame is then de-lit,
 albedo = I / S_k(n), with clipped pixels flagged by a confidence and, in captures with a
-still-head segment (``pulled_frames``), pixels the model cannot explain (cast shadows,
+still-head segment (``pulls_toward_smooth_albedo``), pixels the model cannot explain (cast shadows,
 highlights) pulled toward the shared smooth albedo. The screen-space albedo is
 what ``uv_bake`` unwraps into T_mean.
 """
@@ -104,7 +104,7 @@ def estimate_albedo(
     geometries: list[ScreenGeometry] | None = None,
     reference_vertices: np.ndarray | None = None,
     delight: bool = True,
-    pull_frames: np.ndarray | None = None,
+    pull: bool = True,
 ) -> AlbedoEstimate:
     """Shared albedo and per-frame SH illumination of tracked frames, and the de-lit frames: an
     ``AlbedoEstimate``.
@@ -129,8 +129,8 @@ def estimate_albedo(
             whose albedo statistics fix the normalisation; default every observed vertex.
         delight: also de-light every frame (``screen_albedo``, ``confidence``, ``shading``); False
             leaves them None, for callers that stream frames (``delight_frame``; memory).
-        pull_frames: [K] bool, frames de-lit with ``delight_frame``'s ``pull`` (``pulled_frames``
-            chooses them); default every frame.
+        pull: de-light with ``delight_frame``'s ``pull`` (``pulls_toward_smooth_albedo`` says
+            for which captures); default True.
     """
     st = settings or AlbedoSettings()
     frames = np.asarray(frames)
@@ -149,9 +149,7 @@ def estimate_albedo(
 
     vertex_albedo, observed = _vertex_albedo(result.albedo * gain, lookup[ids])
     screen_albedo, confidence, shading = (
-        _delight_all(
-            frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion, pull_frames
-        )
+        _delight_all(frames, geometries, sh, faces, vertex_albedo, observed, usable_face, st, occlusion, pull)
         if delight
         else (None, None, None)
     )
@@ -256,10 +254,10 @@ def _reference_unknowns(
     return reference
 
 
-def pulled_frames(static: np.ndarray) -> np.ndarray:
-    """[K] bool, the frames de-lit with the pull toward the smooth albedo (``delight_frame``):
-    every frame of a capture with a still-head segment (``static``, the neutral orbit), none of a
-    capture without one (a real selfie clip).
+def pulls_toward_smooth_albedo(static: np.ndarray) -> bool:
+    """Whether a capture is de-lit with the pull toward the smooth albedo (``delight_frame``), in
+    every frame: a capture with a still-head segment (``static`` [K], the neutral orbit) is, one
+    without (a real selfie clip) is not.
 
     Under a still head a cast shadow is the same in every frame, and only the smooth model can
     flag it. Where the head moves under the light, shadows move over the face and T_mean's merge
@@ -274,8 +272,7 @@ def pulled_frames(static: np.ndarray) -> np.ndarray:
     frames only, relit at MAE / MSE / SSIM 0.0781 / 0.0114 / 0.7986 against 0.0774 / 0.0113 /
     0.8009 pulled throughout).
     """
-    static = np.asarray(static, bool)
-    return np.full(static.shape, bool(static.any()))
+    return bool(np.asarray(static, bool).any())
 
 
 def _delight_all(
@@ -284,7 +281,6 @@ def _delight_all(
     """Every frame de-lit (``delight_frame``): albedo [K, H, W, 3], confidence [K, H, W],
     shading [K, H, W, 3]."""
     num_frames, height, width = np.asarray(frames).shape[:3]
-    pull = np.ones(num_frames, bool) if pull is None else np.asarray(pull, bool)
     screen_albedo = np.zeros((num_frames, height, width, 3), np.float32)
     confidence = np.zeros((num_frames, height, width), np.float32)
     shading = np.zeros((num_frames, height, width, 3), np.float32)
@@ -299,7 +295,7 @@ def _delight_all(
             usable_face,
             st,
             occlusion[k],
-            pull=bool(pull[k]),
+            pull=pull,
         )
     return screen_albedo, confidence, shading
 
@@ -336,7 +332,7 @@ def delight_frame(
         model_faces: [F] bool faces the smooth albedo models (``head_skin_faces``).
         settings: ``AlbedoSettings`` (confidence scale, clipping, shading floor).
         vertex_occlusion: [V, C] occlusion transfer, or None.
-        pull: pull pixels that stray from ρ toward it (``pulled_frames`` says where).
+        pull: pull pixels that stray from ρ toward it (``pulls_toward_smooth_albedo`` says where).
     """
     fg = geo.foreground
     degree = int(np.sqrt(sh.shape[0])) - 1

@@ -47,8 +47,8 @@ class AlbedoSettings:
             (±7%) keep confidence 0.8, cast shadows and highlights fall to the smooth albedo.
             On the synthetic world 0.15 beats 0.25 and 0.35 against ground truth (I/S carries
             noise and shading error comparable to fine skin detail); larger keeps more detail.
-            Applied on the frames ``estimate_albedo``'s ``pull_frames`` names only
-            (``albedo.pulled_frames`` says which and why).
+            Applied only where ``estimate_albedo``'s ``pull`` is set
+            (``albedo.pulls_toward_smooth_albedo`` says for which captures and why).
         min_shading_fraction: pixels whose shading is below this fraction of the frame's median
             shading get zero confidence (I/S amplifies noise); default 0.05.
         normalization: how the per-channel ρ·S ambiguity is fixed (no image can: a subject's

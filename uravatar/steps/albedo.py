@@ -21,7 +21,7 @@ import argparse
 from pathlib import Path
 
 from uravatar.appearance import inputs as appearance_inputs
-from uravatar.appearance.albedo import estimate_albedo, pulled_frames
+from uravatar.appearance.albedo import estimate_albedo, pulls_toward_smooth_albedo
 from uravatar.appearance.albedo_settings import AlbedoSettings
 from uravatar.appearance.artifacts import write_albedo_stage
 from uravatar.appearance.face_region import template_face_region
@@ -79,6 +79,7 @@ def main(argv: list[str] | None = None) -> None:
     masks = appearance_inputs.read_masks(args.landmarks, frame_ids, args.subject, STAGE, frames.shape[1:3])
     tie = appearance_inputs.tie_weights(tracked.static, args.expression_tie_weight)
     settings = AlbedoSettings()
+    pull = pulls_toward_smooth_albedo(tracked.static)
 
     run = StageRun(
         stage=STAGE,
@@ -87,6 +88,7 @@ def main(argv: list[str] | None = None) -> None:
             "template": [args.template_columns, args.template_rows, args.eye_segments],
             "min_frames": args.min_frames,
             "expression_tie_weight": args.expression_tie_weight,
+            "pull_toward_smooth_albedo": pull,
             "settings": settings,
             "input_paths": {
                 "tracking": args.mesh_track / "tracking.npz",
@@ -115,7 +117,7 @@ def main(argv: list[str] | None = None) -> None:
         tie_weights=tie,
         geometries=geometries,
         reference_vertices=template_face_region(template),
-        pull_frames=pulled_frames(tracked.static),
+        pull=pull,
     )
 
     with atomic_directory(args.out) as tmp:
